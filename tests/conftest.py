@@ -1,0 +1,33 @@
+"""Shared fixtures. Real-data tests read the 7-Scenes sample from $PHOTOLOC_7SCENES_SAMPLE or
+../shared/data/7scenes-sample (relative to the repository) and skip with a reason when it is absent."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def sample_root_or_none() -> Path | None:
+    env = os.environ.get("PHOTOLOC_7SCENES_SAMPLE")
+    candidates = [Path(env)] if env else []
+    candidates.append(REPO.parent / "shared" / "data" / "7scenes-sample")
+    for path in candidates:
+        if (path / "redkitchen" / "TrainSplit.txt").is_file():
+            return path
+    return None
+
+
+@pytest.fixture(scope="session")
+def sample_root() -> Path:
+    """Root of the real 7-Scenes sample (scene 'redkitchen')."""
+    root = sample_root_or_none()
+    if root is None:
+        pytest.skip(
+            "real 7-Scenes sample not found: set PHOTOLOC_7SCENES_SAMPLE or place it at "
+            f"{REPO.parent / 'shared' / 'data' / '7scenes-sample'}"
+        )
+    return root
