@@ -1,0 +1,306 @@
+"""The 7-Scenes reader: frame listing, validated file readers and `load_frame` (decode -> register -> resize).
+
+Layout: ROOT/<scene>/{TrainSplit.txt, TestSplit.txt} with lines `sequenceN` (-> folder seq-0N), and
+ROOT/<scene>/seq-XX/frame-XXXXXX.{color.png | color.jpg, depth.png, pose.txt}; optional
+ROOT/<scene>/camera.json (photoloc.data.camera). Poses on disk are camera-to-world 4x4 (metres) of the
+DEPTH camera. `load_frame` with registration on (the default) returns the depth re-projected into the
+colour camera and the colour camera's pose, pose_color = pose_depth @ inv(depth_to_color), with the colour
+intrinsics (docs/architecture.md). With registration off, depth and pose are used as stored.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from PIL import Image
+from scipy.spatial.transform import Rotation
+
+from photoloc.data.camera import Calibration, load_calibration, validate_rigid
+from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, register_depth, resize_depth
+from photoloc.errors import ConfigError, DataError
+
+Split = Literal["train", "test", "all"]
+SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
+_FRAME_FILE = re.compile(r"^frame-(\d+)\.(color\.png|color\.jpg|depth\.png|pose\.txt)$")
+_SPLIT_LINE = re.compile(r"^sequence(\d+)$")
+
+
+# --- listing --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FrameRecord:
+    """Where one frame's files are. `sequence` is the folder name (e.g. "seq-01"), `frame` its number."""
+
+    scene: str
+    sequence: str
+    frame: int
+    color_path: Path
+    depth_path: Path
+    pose_path: Path
+
+    @property
+    def name(self) -> str:
+        """"seq-01/frame-000000"-style identifier, unique within a scene."""
+        return f"{self.sequence}/frame-{self.frame:06d}"
+
+
+def _split_sequences(split_file: Path) -> list[str]:
+    """Sequence folder names listed in a TrainSplit/TestSplit file (blank lines ignored)."""
+    try:
+        lines = split_file.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        raise DataError("split file not found", split_file) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataError(f"cannot read split file ({exc})", split_file) from None
+    sequences = []
+    for lineno, line in enumerate(lines, 1):
+        line = line.strip()
+        if not line:
+            continue
+        match = _SPLIT_LINE.match(line)
+        if match is None:
+            raise DataError(f"line {lineno}: expected 'sequenceN', got {line!r}", split_file)
+        sequences.append(f"seq-{int(match.group(1)):02d}")
+    return sequences
+
+
+def _sequence_frames(scene: str, seq_dir: Path) -> list[FrameRecord]:
+    """All complete frames of one sequence folder, by frame number. A frame missing a file -> DataError."""
+    if not seq_dir.is_dir():
+        raise DataError("sequence folder not found (listed in the split file)", seq_dir)
+    files: dict[int, dict[str, str]] = {}
+    for entry in os.listdir(seq_dir):
+        match = _FRAME_FILE.match(entry)
+        if match:
+            kind = match.group(2).split(".")[0]
+            slot = files.setdefault(int(match.group(1)), {})
+            # Both colour formats present: the PNG (the original dataset's format) wins.
+            if kind == "color" and "color" in slot and slot["color"].endswith(".png"):
+                continue
+            slot[kind] = entry
+    records = []
+    for number in sorted(files):
+        slot = files[number]
+        for kind, example in (("color", "color.png or .color.jpg"), ("depth", "depth.png"), ("pose", "pose.txt")):
+            if kind not in slot:
+                raise DataError(f"missing {kind} file (frame-{number:06d}.{example})",
+                                seq_dir / f"frame-{number:06d}.{example.split(' ')[0]}")
+        records.append(FrameRecord(scene, seq_dir.name, number, seq_dir / slot["color"],
+                                   seq_dir / slot["depth"], seq_dir / slot["pose"]))
+    return records
+
+
+def list_frames(root: str | os.PathLike, scene: str, split: Split = "train") -> list[FrameRecord]:
+    """The frames of `split` ("train", "test" or "all" = both) of ROOT/scene, by sequence then frame.
+
+    Sequences come from TrainSplit.txt / TestSplit.txt (`sequenceN` -> seq-0N), in numeric order.
+    A missing scene/split/sequence or a frame lacking a file -> DataError naming the path; a split
+    without frames -> DataError naming the split file.
+    """
+    if split not in ("train", "test", "all"):
+        raise ConfigError(f"split must be 'train', 'test' or 'all', got {split!r}")
+    scene_dir = Path(root) / scene
+    if not scene_dir.is_dir():
+        raise DataError("scene folder not found", scene_dir)
+    names = ("train", "test") if split == "all" else (split,)
+    split_files = [scene_dir / SPLIT_FILES[n] for n in names]
+    sequences = sorted({s for f in split_files for s in _split_sequences(f)}, key=lambda s: int(s[4:]))
+    records = [r for seq in sequences for r in _sequence_frames(scene, scene_dir / seq)]
+    if not records:
+        what = f"sequences {sequences}" if sequences else "no sequences"
+        raise DataError(f"empty split '{split}': {what}, no frames",
+                        split_files[0] if len(split_files) == 1 else scene_dir)
+    return records
+
+
+# --- file readers ------------------------------------------------------------------------------------
+def read_pose(path: str | os.PathLike) -> np.ndarray:
+    """A 4x4 float64 camera-to-world pose from a text file (4 rows of 4 numbers), validated rigid.
+
+    Missing, malformed, non-finite, non-rigid (|R^T R - I| > 1e-2, det R != +1) or last row != 0 0 0 1
+    -> DataError naming the file.
+    """
+    path = Path(path)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data": reported below
+            values = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except FileNotFoundError:
+        raise DataError("pose file not found", path) from None
+    except (OSError, ValueError) as exc:
+        raise DataError(f"cannot parse pose ({exc})", path) from None
+    try:
+        return validate_rigid(values, "pose")
+    except DataError as exc:
+        raise DataError(str(exc), path) from None
+
+
+_COLOR_MODES = {"RGB", "RGBA", "L", "P", "LA"}
+
+
+def read_color(path: str | os.PathLike) -> np.ndarray:
+    """An HxWx3 uint8 RGB image (PNG/JPEG; grey, palette and RGBA images are converted to RGB).
+
+    Missing, corrupt or truncated files, and 16-bit or other non-colour modes -> DataError naming the file.
+    """
+    path = Path(path)
+    try:
+        with Image.open(path) as img:
+            img.load()
+            if img.mode not in _COLOR_MODES:
+                raise DataError(f"not an 8-bit colour image (PIL mode {img.mode})", path)
+            return np.asarray(img.convert("RGB"), dtype=np.uint8)
+    except FileNotFoundError:
+        raise DataError("colour image not found", path) from None
+    except (OSError, SyntaxError, ValueError) as exc:
+        raise DataError(f"corrupt or unreadable colour image ({exc})", path) from None
+
+
+def read_depth_mm(path: str | os.PathLike) -> np.ndarray:
+    """An HxW uint16 depth image in millimetres, as stored (0 and 65535 mean invalid).
+
+    Must be a single-channel 16-bit PNG; missing, corrupt or 8-bit/colour files -> DataError naming it.
+    """
+    path = Path(path)
+    try:
+        with Image.open(path) as img:
+            img.load()
+            mode = img.mode
+            if mode in ("I;16", "I;16L", "I;16B", "I;16N"):
+                return np.asarray(img).astype(np.uint16, copy=False)
+            if mode == "I":
+                arr = np.asarray(img)
+                if arr.min(initial=0) < 0 or arr.max(initial=0) > 65535:
+                    raise DataError("32-bit depth image with values outside 0..65535 mm", path)
+                return arr.astype(np.uint16)
+            raise DataError(f"depth must be a 16-bit single-channel PNG in mm, got PIL mode {mode}", path)
+    except FileNotFoundError:
+        raise DataError("depth image not found", path) from None
+    except (OSError, SyntaxError, ValueError) as exc:
+        raise DataError(f"corrupt or unreadable depth image ({exc})", path) from None
+
+
+# --- poses as position + quaternion -------------------------------------------------------------------
+def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
+    """3x3 rotation (or ...x3x3) -> unit quaternion (w, x, y, z), w >= 0, float64 (scipy)."""
+    return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat(canonical=True, scalar_first=True)
+
+
+def rotation_from_quaternion(q: np.ndarray) -> np.ndarray:
+    """Quaternion (w, x, y, z) (normalised here; ...x4) -> 3x3 rotation matrix, float64 (scipy)."""
+    q = np.asarray(q, dtype=np.float64)
+    if not np.all(np.isfinite(q)) or np.any(np.linalg.norm(q, axis=-1) < 1e-12):
+        raise DataError(f"quaternion must be finite and non-zero, got {q.tolist()}")
+    return Rotation.from_quat(q, scalar_first=True).as_matrix()
+
+
+def pose_to_position_quaternion(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-to-world 4x4 -> (position (3,) metres = camera centre in the world, quaternion (4,) w-first, w >= 0)."""
+    pose = np.asarray(pose, dtype=np.float64)
+    return pose[..., :3, 3].copy(), quaternion_from_rotation(pose[..., :3, :3])
+
+
+def pose_from_position_quaternion(position: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
+    """(position (3,), quaternion (4,) w-first) -> camera-to-world 4x4 float64."""
+    pose = np.eye(4)
+    pose[:3, :3] = rotation_from_quaternion(quaternion)
+    pose[:3, 3] = np.asarray(position, dtype=np.float64)
+    return pose
+
+
+# --- frames --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FrameSettings:
+    """How frames are prepared for training.
+
+    width, height: output size in pixels (paper: 320x240). register_depth: re-project depth into the
+    colour camera (ignored when the calibration says depth is already registered). max_depth_m: depths
+    beyond this become invalid (None: keep all).
+    """
+
+    width: int = 320
+    height: int = 240
+    register_depth: bool = True
+    max_depth_m: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ConfigError(f"FrameSettings.{name} must be a positive integer, got {value!r}")
+        if not isinstance(self.register_depth, bool):
+            raise ConfigError(f"FrameSettings.register_depth must be a bool, got {self.register_depth!r}")
+        if self.max_depth_m is not None and not (math.isfinite(self.max_depth_m) and self.max_depth_m > 0):
+            raise ConfigError(f"FrameSettings.max_depth_m must be positive or None, got {self.max_depth_m!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One prepared frame.
+
+    image: HxWx3 uint8 RGB; depth: HxW float32 metres of z, 0 = invalid, whole millimetres; pose: 4x4
+    float64 camera-to-world (of the colour camera when depth was registered); K: 3x3 float64 at HxW.
+    """
+
+    image: np.ndarray
+    depth: np.ndarray
+    pose: np.ndarray
+    K: np.ndarray
+
+    @property
+    def position(self) -> np.ndarray:
+        """Camera centre in the world, (3,) float64 metres."""
+        return self.pose[:3, 3].copy()
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        """Orientation (camera-to-world rotation) as (w, x, y, z), w >= 0, float64."""
+        return quaternion_from_rotation(self.pose[:3, :3])
+
+
+def _check_size(array: np.ndarray, width: int, height: int, what: str, path: Path) -> None:
+    if array.shape[:2] != (height, width):
+        raise DataError(f"{what} is {array.shape[1]}x{array.shape[0]}, expected {width}x{height} "
+                        f"(camera calibration)", path)
+
+
+def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Resize HxWx3 uint8 with PIL's antialiased bilinear filter (pixel centres as Intrinsics.scaled)."""
+    if image.shape[:2] == (height, width):
+        return image
+    return np.asarray(Image.fromarray(image).resize((width, height), Image.Resampling.BILINEAR))
+
+
+def load_frame(record: FrameRecord, calibration: Calibration | None = None,
+               settings: FrameSettings = FrameSettings()) -> Frame:
+    """Decode one frame, register its depth into the colour camera (if asked), resize to settings' size.
+
+    calibration=None reads the scene's (camera.json or 7-Scenes). Colour must be calibration.color's size
+    and depth calibration.depth's, else DataError naming the file. The depth is quantised to whole mm
+    (as the cache stores it), so cached and uncached frames are identical.
+    """
+    if calibration is None:
+        calibration = load_calibration(record.color_path.parent.parent)
+    image = read_color(record.color_path)
+    _check_size(image, *calibration.color.size, "colour image", record.color_path)
+    depth_mm = read_depth_mm(record.depth_path)
+    _check_size(depth_mm, *calibration.depth.size, "depth image", record.depth_path)
+    pose = read_pose(record.pose_path)
+    depth = depth_mm_to_m(depth_mm)
+    if settings.register_depth and not calibration.depth_registered:
+        depth = register_depth(depth, calibration)
+        pose = pose @ np.linalg.inv(calibration.depth_to_color)
+    w, h = settings.width, settings.height
+    image = resize_image(image, w, h)
+    depth = resize_depth(depth, w, h)
+    if settings.max_depth_m is not None:
+        depth[depth > settings.max_depth_m] = 0.0
+    depth = depth_mm_to_m(depth_m_to_mm(depth))
+    K = calibration.color.scaled(w, h).matrix()
+    return Frame(image=np.ascontiguousarray(image), depth=depth, pose=pose, K=K)
