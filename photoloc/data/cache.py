@@ -1,0 +1,252 @@
+"""Preprocessing cache: decode, register and resize every frame ONCE into memory-mapped arrays.
+
+`FrameStore.open(root, scene, split, settings)` returns the frames of a split; with `use_cache=True` (the
+default) they come from a cache entry, built on first use (tqdm progress bar) and rebuilt whenever its key
+changes. Training code sees the same `Frame`s either way (the uncached path quantises depth to mm too).
+
+Cache dir: `cache_dir`, else $PHOTOLOC_CACHE, else ~/.cache/photoloc. One entry is a folder
+`<scene>-<split>-<family>-<key>/` holding
+
+    images.npy    N x H x W x 3 uint8 RGB
+    depth_mm.npy  N x H x W uint16 millimetres, 0 = invalid (registered/resized as load_frame does)
+    poses.npy     N x 4 x 4 float64 camera-to-world (colour camera when registered)
+    K.npy         N x 3 x 3 float64 intrinsics at H x W
+    manifest.json format version, key, settings, calibration, frame names; written last
+
+`family` hashes the scene folder's absolute path, the split and the FrameSettings; `key` hashes the format
+version, the calibration, and every source file's path, size and mtime (ns). An entry is built in a
+temporary folder and renamed into place only when complete, so a killed build never leaves an entry that
+looks valid; a valid entry is one whose manifest matches its key and whose arrays have the right shapes.
+After a build, entries of the same family with another key (stale sources) and dead builds' temporary
+folders are deleted. Deleting the cache dir is always safe.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import socket
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from photoloc.data.camera import Calibration, load_calibration
+from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m
+from photoloc.data.sevenscenes import Frame, FrameRecord, FrameSettings, Split, list_frames, load_frame
+from photoloc.errors import DataError
+
+CACHE_FORMAT_VERSION = 1
+_ARRAYS = ("images", "depth_mm", "poses", "K")
+
+
+def default_cache_dir() -> Path:
+    """$PHOTOLOC_CACHE if set, else ~/.cache/photoloc."""
+    env = os.environ.get("PHOTOLOC_CACHE")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "photoloc"
+
+
+def _digest(obj: object) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()
+
+
+def _stat(path: Path) -> list:
+    try:
+        st = path.stat()
+    except OSError as exc:
+        raise DataError(f"cannot stat source file ({exc.strerror or exc})", path) from None
+    return [str(path), st.st_size, st.st_mtime_ns]
+
+
+def _expected_shapes(n: int, settings: FrameSettings) -> dict[str, tuple[int, ...]]:
+    h, w = settings.height, settings.width
+    return {"images": (n, h, w, 3), "depth_mm": (n, h, w), "poses": (n, 4, 4), "K": (n, 3, 3)}
+
+
+_DTYPES = {"images": np.uint8, "depth_mm": np.uint16, "poses": np.float64, "K": np.float64}
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class FrameStore:
+    """The prepared frames of one split, cached (memory-mapped arrays) or decoded on every access.
+
+    `records[i]` is the source of `frame(i)`; `settings` and `calibration` say how frames were prepared;
+    `cache_path` is the cache entry in use (None when uncached). Picklable (DataLoader workers reopen
+    the memory maps lazily instead of copying them).
+    """
+
+    def __init__(self, records: list[FrameRecord], calibration: Calibration, settings: FrameSettings,
+                 cache_path: Path | None = None, scene_dir: Path | None = None, split: str | None = None):
+        self.records = list(records)
+        self.calibration = calibration
+        self.settings = settings
+        self.cache_path = cache_path
+        self.scene_dir = scene_dir
+        self.split = split
+        self._arrays: dict[str, np.ndarray] | None = None
+
+    # --- construction -------------------------------------------------------------------------------
+    @classmethod
+    def open(cls, root: str | os.PathLike, scene: str, split: Split = "train",
+             settings: FrameSettings = FrameSettings(), cache_dir: str | os.PathLike | None = None,
+             use_cache: bool = True, progress: bool = True, workers: int | None = None) -> "FrameStore":
+        """The frames of ROOT/scene's `split` prepared with `settings`, from (or into) the cache.
+
+        use_cache=False decodes, registers and resizes on every `frame(i)` (same results). `workers`
+        threads build the cache (default: min(4, CPU count)). Errors in the data -> DataError naming the
+        file; an unwritable cache dir -> DataError naming it.
+        """
+        scene_dir = Path(root).resolve() / scene
+        records = list_frames(root, scene, split)
+        calibration = load_calibration(scene_dir)
+        store = cls(records, calibration, settings, None, scene_dir, split)
+        if use_cache:
+            base = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+            store.cache_path = store._ensure_cache(base, scene, split, progress, workers)
+        return store
+
+    def _keys(self, scene: str, split: str) -> tuple[str, str, str]:
+        family = _digest({"scene_dir": str(self.scene_dir), "split": split,
+                          "settings": dataclasses.asdict(self.settings)})[:12]
+        sources = [[r.name] + _stat(r.color_path) + _stat(r.depth_path) + _stat(r.pose_path)
+                   for r in self.records]
+        key = _digest({"version": CACHE_FORMAT_VERSION, "calibration": self.calibration.to_dict(),
+                       "sources": sources})
+        return f"{scene}-{split}-{family}", key[:16], key
+
+    def _ensure_cache(self, base: Path, scene: str, split: str, progress: bool, workers: int | None) -> Path:
+        prefix, short, key = self._keys(scene, split)
+        final = base / f"{prefix}-{short}"
+        if self._valid_entry(final, key):
+            return final
+        try:
+            base.mkdir(parents=True, exist_ok=True)
+            if final.exists():  # a broken entry (e.g. a truncated array): replace it
+                shutil.rmtree(final)
+            tmp = base / f".{prefix}-{short}.tmp-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+            tmp.mkdir()
+        except OSError as exc:
+            raise DataError(f"cannot write the frame cache ({exc.strerror or exc}); set PHOTOLOC_CACHE, "
+                            "pass cache_dir, or use_cache=False", base) from None
+        try:
+            self._build(tmp, key, progress, workers)
+            try:
+                os.rename(tmp, final)
+            except OSError:
+                if not self._valid_entry(final, key):  # not a concurrent build that won the race
+                    raise
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+        self._prune(base, prefix, final)
+        return final
+
+    def _build(self, tmp: Path, key: str, progress: bool, workers: int | None) -> None:
+        n = len(self.records)
+        arrays = {name: np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=_DTYPES[name],
+                                                  shape=shape)
+                  for name, shape in _expected_shapes(n, self.settings).items()}
+        workers = workers or min(4, os.cpu_count() or 1)
+        desc = f"caching {self.records[0].scene}/{self.split} {self.settings.width}x{self.settings.height}"
+        pool = ThreadPoolExecutor(max_workers=workers)  # PIL decoding and numpy release the GIL
+        try:
+            with tqdm(total=n, desc=desc, unit="frame", disable=not progress) as bar:
+                frames = pool.map(lambda r: load_frame(r, self.calibration, self.settings), self.records)
+                for i, frame in enumerate(frames):
+                    arrays["images"][i] = frame.image
+                    arrays["depth_mm"][i] = depth_m_to_mm(frame.depth)
+                    arrays["poses"][i] = frame.pose
+                    arrays["K"][i] = frame.K
+                    bar.update()
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)  # on an error, do not decode the rest first
+        for array in arrays.values():
+            array.flush()
+        del arrays
+        manifest = {
+            "format_version": CACHE_FORMAT_VERSION,
+            "key": key,
+            "settings": dataclasses.asdict(self.settings),
+            "calibration": self.calibration.to_dict(),
+            "scene_dir": str(self.scene_dir),
+            "split": self.split,
+            "frames": [r.name for r in self.records],
+        }
+        with open(tmp / "manifest.json", "w", encoding="utf-8") as fh:
+            json.dump(manifest, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+
+    def _valid_entry(self, path: Path, key: str) -> bool:
+        try:
+            manifest = json.loads((path / "manifest.json").read_text(encoding="utf-8"))
+            if manifest.get("key") != key or manifest.get("format_version") != CACHE_FORMAT_VERSION:
+                return False
+            for name, shape in _expected_shapes(len(self.records), self.settings).items():
+                arr = np.load(path / f"{name}.npy", mmap_mode="r")
+                if arr.shape != shape or arr.dtype != _DTYPES[name]:
+                    return False
+        except (OSError, ValueError):
+            return False
+        return True
+
+    @staticmethod
+    def _prune(base: Path, prefix: str, keep: Path) -> None:
+        """Delete stale entries of this family and temporary folders of dead builds on this host."""
+        host = socket.gethostname()
+        for entry in base.iterdir():
+            name = entry.name
+            if name.startswith(prefix + "-") and entry != keep:
+                shutil.rmtree(entry, ignore_errors=True)
+            elif name.startswith(f".{prefix}-") and ".tmp-" in name:
+                parts = name.rsplit(".tmp-", 1)[1].rsplit("-", 2)
+                if len(parts) == 3 and parts[0] == host and parts[1].isdigit() and not _pid_alive(int(parts[1])):
+                    shutil.rmtree(entry, ignore_errors=True)
+
+    # --- access -------------------------------------------------------------------------------------
+    @property
+    def arrays(self) -> dict[str, np.ndarray] | None:
+        """The read-only memory-mapped cache arrays (None when uncached)."""
+        if self.cache_path is None:
+            return None
+        if self._arrays is None:
+            self._arrays = {name: np.load(self.cache_path / f"{name}.npy", mmap_mode="r") for name in _ARRAYS}
+        return self._arrays
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def frame(self, i: int) -> Frame:
+        """Frame i: image HxWx3 uint8, depth HxW float32 m (0 invalid), pose 4x4 c2w float64, K 3x3."""
+        n = len(self.records)
+        if not -n <= i < n:
+            raise IndexError(f"frame index {i} out of range for {n} frames")
+        arrays = self.arrays
+        if arrays is None:
+            return load_frame(self.records[i], self.calibration, self.settings)
+        return Frame(image=np.array(arrays["images"][i]), depth=depth_mm_to_m(arrays["depth_mm"][i]),
+                     pose=np.array(arrays["poses"][i]), K=np.array(arrays["K"][i]))
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_arrays"] = None
+        return state
+
+    def __repr__(self) -> str:
+        where = self.cache_path if self.cache_path is not None else "uncached"
+        return (f"FrameStore({self.scene_dir}, split={self.split!r}, {len(self)} frames, "
+                f"{self.settings.width}x{self.settings.height}, {where})")
