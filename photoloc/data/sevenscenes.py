@@ -155,7 +155,7 @@ def read_color(path: str | os.PathLike) -> np.ndarray:
             img.load()
             if img.mode not in _COLOR_MODES:
                 raise DataError(f"not an 8-bit colour image (PIL mode {img.mode})", path)
-            return np.asarray(img.convert("RGB"), dtype=np.uint8)
+            return np.array(img.convert("RGB"), dtype=np.uint8)  # a writable copy
     except FileNotFoundError:
         raise DataError("colour image not found", path) from None
     except (OSError, SyntaxError, ValueError) as exc:
@@ -173,7 +173,7 @@ def read_depth_mm(path: str | os.PathLike) -> np.ndarray:
             img.load()
             mode = img.mode
             if mode in ("I;16", "I;16L", "I;16B", "I;16N"):
-                return np.asarray(img).astype(np.uint16, copy=False)
+                return np.array(img, dtype=np.uint16)
             if mode == "I":
                 arr = np.asarray(img)
                 if arr.min(initial=0) < 0 or arr.max(initial=0) > 65535:
@@ -274,7 +274,7 @@ def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
     """Resize HxWx3 uint8 with PIL's antialiased bilinear filter (pixel centres as Intrinsics.scaled)."""
     if image.shape[:2] == (height, width):
         return image
-    return np.asarray(Image.fromarray(image).resize((width, height), Image.Resampling.BILINEAR))
+    return np.array(Image.fromarray(image).resize((width, height), Image.Resampling.BILINEAR))
 
 
 def load_frame(record: FrameRecord, calibration: Calibration | None = None,
