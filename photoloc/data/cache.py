@@ -112,11 +112,26 @@ class FrameStore:
         """
         scene_dir = Path(root).resolve() / scene
         records = list_frames(root, scene, split)
-        calibration = load_calibration(scene_dir)
+        return cls.from_records(records, load_calibration(scene_dir), settings, cache_dir=cache_dir,
+                                use_cache=use_cache, progress=progress, workers=workers,
+                                scene_dir=scene_dir, split=split)
+
+    @classmethod
+    def from_records(cls, records: list[FrameRecord], calibration: Calibration,
+                     settings: FrameSettings = FrameSettings(), cache_dir: str | os.PathLike | None = None,
+                     use_cache: bool = True, progress: bool = True, workers: int | None = None,
+                     scene_dir: Path | None = None, split: str = "custom") -> "FrameStore":
+        """A store over any list of records of ONE scene (e.g. a subset); `split` names its cache entry.
+
+        scene_dir defaults to the records' scene folder (the parent of their sequence folders).
+        """
+        if not records:
+            raise DataError(f"no frames in split {split!r}", scene_dir)
+        scene_dir = Path(scene_dir) if scene_dir is not None else records[0].color_path.parent.parent.resolve()
         store = cls(records, calibration, settings, None, scene_dir, split)
         if use_cache:
             base = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-            store.cache_path = store._ensure_cache(base, scene, split, progress, workers)
+            store.cache_path = store._ensure_cache(base, records[0].scene, split, progress, workers)
         return store
 
     def _keys(self, scene: str, split: str) -> tuple[str, str, str]:

@@ -117,7 +117,13 @@ def _resize_axis(depth: np.ndarray, n_out: int, axis: int) -> np.ndarray:
         # are contiguous runs of source pixels, each holding at least one (cell width 1/s >= 1).
         cell = np.floor((np.arange(n_in) + 0.5) * s).astype(np.int64)
         starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]])
-        return np.minimum.reduceat(depth, starts, axis=axis)
+        ends = np.r_[starts[1:], n_in]
+        # min over each run as a few strided minima (runs differ in length by at most one; a clamped
+        # index repeats the run's last pixel, which cannot change a minimum): ~5x faster than reduceat.
+        out = np.take(depth, starts, axis=axis)
+        for k in range(1, int((ends - starts).max())):
+            np.minimum(out, np.take(depth, np.minimum(starts + k, ends - 1), axis=axis), out=out)
+        return out
     src = np.minimum(np.floor((np.arange(n_out) + 0.5) / s).astype(np.int64), n_in - 1)
     return np.take(depth, src, axis=axis)
 

@@ -58,7 +58,9 @@ class _FrameTensors:
 
     @staticmethod
     def tensors(frame: Frame, depth: np.ndarray, index: int) -> dict[str, torch.Tensor]:
-        image = torch.from_numpy(frame.image).permute(2, 0, 1).to(torch.float32).div_(255.0).contiguous()
+        # numpy, single-threaded: torch's intra-op threads only add contention for a 230 kB image
+        image = torch.from_numpy(np.ascontiguousarray(frame.image.transpose(2, 0, 1), dtype=np.float32)
+                                 / np.float32(255.0))
         return {
             "image": image,
             "depth": torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))[None],
