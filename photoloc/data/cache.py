@@ -110,7 +110,7 @@ class FrameStore:
         threads build the cache (default: min(4, CPU count)). Errors in the data -> DataError naming the
         file; an unwritable cache dir -> DataError naming it.
         """
-        scene_dir = Path(root).resolve() / scene
+        scene_dir = Path(root).absolute() / scene
         records = list_frames(root, scene, split)
         return cls.from_records(records, load_calibration(scene_dir), settings, cache_dir=cache_dir,
                                 use_cache=use_cache, progress=progress, workers=workers,
@@ -127,7 +127,7 @@ class FrameStore:
         """
         if not records:
             raise DataError(f"no frames in split {split!r}", scene_dir)
-        scene_dir = Path(scene_dir) if scene_dir is not None else records[0].color_path.parent.parent.resolve()
+        scene_dir = Path(scene_dir) if scene_dir is not None else records[0].color_path.parent.parent.absolute()
         store = cls(records, calibration, settings, None, scene_dir, split)
         if use_cache:
             base = Path(cache_dir) if cache_dir is not None else default_cache_dir()

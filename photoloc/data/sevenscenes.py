@@ -105,7 +105,7 @@ def list_frames(root: str | os.PathLike, scene: str, split: Split = "train") -> 
     """
     if split not in ("train", "test", "all"):
         raise ConfigError(f"split must be 'train', 'test' or 'all', got {split!r}")
-    scene_dir = Path(root) / scene
+    scene_dir = Path(root).absolute() / scene  # absolute: records (and cache keys) do not depend on the cwd
     if not scene_dir.is_dir():
         raise DataError("scene folder not found", scene_dir)
     names = ("train", "test") if split == "all" else (split,)
