@@ -181,3 +181,57 @@ def test_unwritable_cache_dir(scene_root, tmp_path):
     with pytest.raises(DataError, match="cannot write the frame cache") as info:
         FrameStore.open(scene_root, SCENE, "train", cache_dir=blocker / "cache", progress=False)
     assert str(blocker / "cache") in str(info.value)
+
+
+# --- poses / positions / quaternions / image without decoding frames -------------------------------------
+@pytest.mark.parametrize("register", [True, False])
+def test_poses_match_frames_cached_and_uncached(scene_root, tmp_path, register):
+    settings = FrameSettings(register_depth=register)
+    cached = FrameStore.open(scene_root, SCENE, "all", settings, cache_dir=tmp_path / "cache", progress=False)
+    plain = FrameStore.open(scene_root, SCENE, "all", settings, use_cache=False)
+    for store in (cached, plain):
+        poses, positions, quats = store.poses(), store.positions(), store.quaternions()
+        assert poses.shape == (8, 4, 4) and positions.shape == (8, 3) and quats.shape == (8, 4)
+        assert poses.dtype == positions.dtype == quats.dtype == np.float64
+        for i in range(len(store)):
+            frame = store.frame(i)
+            np.testing.assert_array_equal(poses[i], frame.pose)
+            np.testing.assert_array_equal(positions[i], frame.position)
+            np.testing.assert_allclose(quats[i], frame.quaternion, atol=1e-15)
+        assert np.all(quats[:, 0] >= 0)
+        np.testing.assert_allclose(np.linalg.norm(quats, axis=1), 1.0, atol=1e-12)
+        poses[0, 0, 3] = 99.0  # a copy: the store is not changed
+        assert store.poses()[0, 0, 3] != 99.0
+    raw = np.stack([np.loadtxt(r.pose_path) for r in plain.records])
+    expected = raw @ np.linalg.inv(SEVEN_SCENES_CALIBRATION.depth_to_color) if register else raw
+    np.testing.assert_allclose(plain.poses(), expected, atol=1e-12)
+    # the colour camera's centre is |t(depth_to_color)| = 2.56 cm from the depth camera's
+    offset = np.linalg.norm(plain.positions() - raw[:, :3, 3], axis=1)
+    expected_offset = np.linalg.norm(SEVEN_SCENES_CALIBRATION.depth_to_color[:3, 3]) if register else 0.0
+    np.testing.assert_allclose(offset, expected_offset, atol=1e-5)  # the sample's R are orthonormal to ~4e-4
+
+
+def test_uncached_poses_and_image_decode_nothing_else(scene_root, monkeypatch):
+    store = FrameStore.open(scene_root, SCENE, "train", use_cache=False)
+    expected_image = store.frame(2).image
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("must not be decoded")
+
+    monkeypatch.setattr("photoloc.data.cache.load_frame", forbidden)
+    monkeypatch.setattr("photoloc.data.sevenscenes.read_depth_mm", forbidden)
+    np.testing.assert_array_equal(store.image(2), expected_image)
+    monkeypatch.setattr("photoloc.data.sevenscenes.read_color", forbidden)
+    assert store.poses().shape == (5, 4, 4)
+    with pytest.raises(IndexError):
+        store.image(5)
+
+
+def test_cached_image_and_bad_pose_file(scene_root, tmp_path):
+    cached = FrameStore.open(scene_root, SCENE, "train", cache_dir=tmp_path / "cache", progress=False)
+    np.testing.assert_array_equal(cached.image(-1), cached.frame(-1).image)
+    bad = scene_root / SCENE / "seq-01" / "frame-000001.pose.txt"
+    bad.write_text("1 0 0\n")
+    with pytest.raises(DataError, match="pose") as info:
+        FrameStore.open(scene_root, SCENE, "train", use_cache=False).poses()
+    assert str(bad) in str(info.value)

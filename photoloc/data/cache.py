@@ -38,7 +38,8 @@ from tqdm import tqdm
 
 from photoloc.data.camera import Calibration, load_calibration
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m
-from photoloc.data.sevenscenes import Frame, FrameRecord, FrameSettings, Split, list_frames, load_frame
+from photoloc.data.sevenscenes import (Frame, FrameRecord, FrameSettings, Split, frame_pose, list_frames, load_frame,
+                                      load_image, quaternion_from_rotation)
 from photoloc.errors import DataError
 
 CACHE_FORMAT_VERSION = 1
@@ -86,7 +87,8 @@ class FrameStore:
 
     `records[i]` is the source of `frame(i)`; `settings` and `calibration` say how frames were prepared;
     `cache_path` is the cache entry in use (None when uncached). Picklable (DataLoader workers reopen
-    the memory maps lazily instead of copying them).
+    the memory maps lazily instead of copying them). `poses()`, `positions()`, `quaternions()` give all
+    frames' ground truth at once and `image(i)` one image, without decoding anything else.
     """
 
     def __init__(self, records: list[FrameRecord], calibration: Calibration, settings: FrameSettings,
@@ -98,6 +100,7 @@ class FrameStore:
         self.scene_dir = scene_dir
         self.split = split
         self._arrays: dict[str, np.ndarray] | None = None
+        self._poses: np.ndarray | None = None  # uncached poses(), read once
 
     # --- construction -------------------------------------------------------------------------------
     @classmethod
@@ -247,14 +250,45 @@ class FrameStore:
 
     def frame(self, i: int) -> Frame:
         """Frame i: image HxWx3 uint8, depth HxW float32 m (0 invalid), pose 4x4 c2w float64, K 3x3."""
-        n = len(self.records)
-        if not -n <= i < n:
-            raise IndexError(f"frame index {i} out of range for {n} frames")
+        self._check_index(i)
         arrays = self.arrays
         if arrays is None:
             return load_frame(self.records[i], self.calibration, self.settings)
         return Frame(image=np.array(arrays["images"][i]), depth=depth_mm_to_m(arrays["depth_mm"][i]),
                      pose=np.array(arrays["poses"][i]), K=np.array(arrays["K"][i]))
+
+    def image(self, i: int) -> np.ndarray:
+        """Frame i's HxWx3 uint8 RGB image (== frame(i).image); uncached, only the colour file is decoded."""
+        self._check_index(i)
+        arrays = self.arrays
+        if arrays is None:
+            return load_image(self.records[i], self.calibration, self.settings)
+        return np.array(arrays["images"][i])
+
+    def poses(self) -> np.ndarray:
+        """Nx4x4 float64 camera-to-world poses of all frames (== frame(i).pose: the colour camera's when
+        registered). From the cache arrays, else from the pose files alone (no image is decoded); the
+        uncached result is read once and kept. Returns a fresh writable copy."""
+        if self.arrays is not None:
+            return np.array(self.arrays["poses"], dtype=np.float64)
+        if self._poses is None:
+            poses = np.stack([frame_pose(r, self.calibration, self.settings) for r in self.records])
+            poses.setflags(write=False)
+            self._poses = poses
+        return self._poses.copy()
+
+    def positions(self) -> np.ndarray:
+        """Nx3 float64 camera centres in the world (metres), the translations of `poses()`."""
+        return np.ascontiguousarray(self.poses()[:, :3, 3])
+
+    def quaternions(self) -> np.ndarray:
+        """Nx4 float64 unit quaternions (w, x, y, z), w >= 0, of the rotations of `poses()` (== frame(i).quaternion)."""
+        return quaternion_from_rotation(self.poses()[:, :3, :3]).reshape(len(self), 4)
+
+    def _check_index(self, i: int) -> None:
+        n = len(self.records)
+        if not -n <= i < n:
+            raise IndexError(f"frame index {i} out of range for {n} frames")
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()

@@ -277,6 +277,32 @@ def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
     return np.array(Image.fromarray(image).resize((width, height), Image.Resampling.BILINEAR))
 
 
+def registers_depth(calibration: Calibration, settings: FrameSettings) -> bool:
+    """Whether frames prepared with `settings` are re-projected into the colour camera (and take its pose)."""
+    return settings.register_depth and not calibration.depth_registered
+
+
+def frame_pose(record: FrameRecord, calibration: Calibration, settings: FrameSettings = FrameSettings()) -> np.ndarray:
+    """The 4x4 float64 camera-to-world pose `load_frame` gives this frame, from its pose file alone.
+
+    Registered (the default): the colour camera's, pose_depth @ inv(depth_to_color); else the file's pose.
+    """
+    pose = read_pose(record.pose_path)
+    if registers_depth(calibration, settings):
+        pose = pose @ np.linalg.inv(calibration.depth_to_color)
+    return pose
+
+
+def load_image(record: FrameRecord, calibration: Calibration, settings: FrameSettings = FrameSettings()) -> np.ndarray:
+    """The HxWx3 uint8 RGB image `load_frame` gives this frame (decoded and resized; no depth is read).
+
+    The colour file must be calibration.color's size, else DataError naming it.
+    """
+    image = read_color(record.color_path)
+    _check_size(image, *calibration.color.size, "colour image", record.color_path)
+    return np.ascontiguousarray(resize_image(image, settings.width, settings.height))
+
+
 def load_frame(record: FrameRecord, calibration: Calibration | None = None,
                settings: FrameSettings = FrameSettings()) -> Frame:
     """Decode one frame, register its depth into the colour camera (if asked), resize to settings' size.
@@ -287,20 +313,17 @@ def load_frame(record: FrameRecord, calibration: Calibration | None = None,
     """
     if calibration is None:
         calibration = load_calibration(record.color_path.parent.parent)
-    image = read_color(record.color_path)
-    _check_size(image, *calibration.color.size, "colour image", record.color_path)
+    image = load_image(record, calibration, settings)
     depth_mm = read_depth_mm(record.depth_path)
     _check_size(depth_mm, *calibration.depth.size, "depth image", record.depth_path)
-    pose = read_pose(record.pose_path)
+    pose = frame_pose(record, calibration, settings)
     depth = depth_mm_to_m(depth_mm)
-    if settings.register_depth and not calibration.depth_registered:
+    if registers_depth(calibration, settings):
         depth = register_depth(depth, calibration)
-        pose = pose @ np.linalg.inv(calibration.depth_to_color)
     w, h = settings.width, settings.height
-    image = resize_image(image, w, h)
     depth = resize_depth(depth, w, h)
     if settings.max_depth_m is not None:
         depth[depth > settings.max_depth_m] = 0.0
     depth = depth_mm_to_m(depth_m_to_mm(depth))
     K = calibration.color.scaled(w, h).matrix()
-    return Frame(image=np.ascontiguousarray(image), depth=depth, pose=pose, K=K)
+    return Frame(image=image, depth=depth, pose=pose, K=K)
