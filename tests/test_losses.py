@@ -1,4 +1,5 @@
-"""photoloc.losses: masks, L_P, L_S, L_D, the total, on hand-made cases and on an analytic synthetic scene."""
+"""photoloc.losses: masks, L_P, L_S, L_D, the total, on hand-made cases, on an analytic box room (exact
+renders, optional noise) and on the project's synthetic scene generator (photoloc.data.synth)."""
 
 from __future__ import annotations
 
@@ -520,3 +521,65 @@ def test_bad_batches_raise_data_errors():
         loss(xp, qp, xc, qc, bad)
     with pytest.raises(DataError, match="predictions"):
         loss(xp[:, :2], qp, xc, qc, batch)
+
+
+# --- the project's synthetic scene generator (photoloc.data.synth) --------------------------------------
+@pytest.fixture(scope="module")
+def synth_pair():
+    """Frames 5 and 6 of sequence 0 of a SyntheticScene at 160x120 (textured room, exact depth, uint8 colour)."""
+    synth = pytest.importorskip("photoloc.data.synth", reason="photoloc.data.synth (the scene generator) absent")
+    scene = synth.SyntheticScene(synth.SynthConfig(width=160, height=120, sequences=2, frames=40), seed=0)
+    traj = scene.trajectories()[0]
+    (rgb_p, depth_p), (rgb_c, _) = scene.render(traj[5]), scene.render(traj[6])
+    pp, pc = torch.from_numpy(traj[5]), torch.from_numpy(traj[6])
+    xp, qp = G.matrix_to_pose(pp)
+    xc, qc = G.matrix_to_pose(pc)
+    img = lambda a: torch.from_numpy(np.array(a)).permute(2, 0, 1).double() / 255  # noqa: E731
+    return dict(image_prev=img(rgb_p)[None], image_cur=img(rgb_c)[None],
+                depth_prev=torch.from_numpy(np.array(depth_p)).double()[None, None], pose_prev=pp[None],
+                pose_cur=pc[None], position_prev=xp[None], position_cur=xc[None], quaternion_prev=qp[None],
+                quaternion_cur=qc[None], K=torch.from_numpy(scene.K)[None])
+
+
+@pytest.mark.parametrize("kind", ["kornia", "avgpool3"])
+def test_synth_scene_true_pose_lowest_and_terms_rise(synth_pair, kind):
+    batch = synth_pair
+    loss = GeometryAwareLoss(LossConfig(ssim=kind, adaptive="off"))
+    cur = batch["pose_cur"][0]
+
+    def terms(T):
+        out = loss_at(loss, batch, (cur @ T)[None])
+        return out["L_P"].item(), out["L_S"].item()
+
+    lp_true, ls_true = terms(rigid())
+    assert lp_true < 0.005  # uint8 rounding and bilinear resampling of exact renders
+    base = lp_true + ls_true
+    for d in ([1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]):
+        seq = [sum(terms(rigid(t=tuple(s * np.array(d))))) for s in (0.005, 0.01, 0.02, 0.04)]
+        assert base < seq[0] < seq[1] < seq[2] < seq[3], (d, base, seq)
+    for axis in ([1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]):
+        seq = [sum(terms(rigid(rot(axis, a)))) for a in (0.25, 0.5, 1.0, 2.0)]
+        assert base < seq[0] < seq[1] < seq[2] < seq[3], (axis, base, seq)
+
+
+@pytest.mark.parametrize("kind", ["kornia", "avgpool3"])
+def test_synth_scene_descent_recovers_the_relative_pose(synth_pair, kind):
+    batch = synth_pair
+    start = batch["pose_cur"][0] @ rigid(rot([1.5, -1.2, 0.3], 1.9), (0.02, -0.015, 0.015))
+    x0, q0 = G.matrix_to_pose(start[None])
+    loss = GeometryAwareLoss(LossConfig(lambda_d=0, lambda_p=1, lambda_s=1, adaptive="off", ssim=kind))
+    xp, qp = predict(batch, "prev", requires_grad=False)
+    x, q = x0.clone().requires_grad_(True), q0.clone().requires_grad_(True)
+    opt = torch.optim.LBFGS([x, q], lr=1, max_iter=100, line_search_fn="strong_wolfe", tolerance_grad=1e-12,
+                            tolerance_change=1e-14, history_size=20)
+
+    def closure():
+        opt.zero_grad()
+        total = loss(xp, qp, x, q, batch)["total"]
+        total.backward()
+        return total
+
+    opt.step(closure)
+    t_err = G.translation_error(x.detach(), batch["position_cur"]).item()
+    r_err = G.rotation_error_deg(q.detach(), batch["quaternion_cur"]).item()
+    assert t_err < 0.01 and r_err < 0.5, (t_err, r_err)  # measured ~4-5 mm, 0.1-0.16 deg
