@@ -11,15 +11,63 @@ from photoloc.errors import PhotolocError
 
 # --- synth -------------------------------------------------------------------------------------------
 def _add_synth(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("synth", help="render a synthetic RGB-D scene in 7-Scenes layout")
+    p = sub.add_parser("synth", help="render a synthetic RGB-D scene in 7-Scenes layout",
+                       description="Render a synthetic RGB-D scene (exact poses and depth) and write it as "
+                                   "ROOT/NAME in the 7-Scenes layout plus camera.json (depth registered).")
     p.add_argument("root", help="dataset root; the scene is written to ROOT/NAME")
     p.add_argument("--scene", required=True, help="scene name (folder under ROOT)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed: same seed, same files (default 0)")
+    p.add_argument("--width", type=int, default=640, help="image width in pixels (default 640)")
+    p.add_argument("--height", type=int, default=480, help="image height in pixels (default 480)")
+    p.add_argument("--sequences", type=int, default=4, help="number of sequences (default 4)")
+    p.add_argument("--frames", type=int, default=200, help="frames per sequence (default 200)")
+    p.add_argument("--test-sequences", default="",
+                   help="comma-separated 1-based sequences for TestSplit.txt (default: the last quarter, >= 1)")
+    p.add_argument("--step", type=float, default=0.01, dest="step_m",
+                   help="mean hand-held translation per frame in metres (default 0.01)")
+    p.add_argument("--kinect-depth", action="store_true",
+                   help="Kinect-like depth: noise growing with z^2, holes at edges, 0.4-4 m range, dropouts")
+    p.add_argument("--lighting-change", action="store_true", help="a different lighting per sequence")
+    p.add_argument("--outdoor", action="store_true",
+                   help="street loop driven by a car, sparse LIDAR depth (< 5 %% of pixels, < 20 m)")
+    p.add_argument("--png-level", type=int, default=1, help="zlib level of the PNG files, 0-9 (default 1)")
+    p.add_argument("--overwrite", action="store_true", help="replace ROOT/NAME if photoloc synth made it")
     p.set_defaults(func=_run_synth)
 
 
 def _run_synth(args: argparse.Namespace) -> int:
-    raise PhotolocError("synth is not implemented yet")
+    import time
+
+    from photoloc.data.synth import SynthConfig, read_synth_info, write_scene
+    from photoloc.errors import ConfigError
+
+    try:
+        test = tuple(int(x) for x in args.test_sequences.split(",") if x.strip())
+    except ValueError:
+        raise ConfigError(f"--test-sequences must be comma-separated integers, got {args.test_sequences!r}") from None
+    config = SynthConfig(width=args.width, height=args.height, sequences=args.sequences, frames=args.frames,
+                         test_sequences=test, step_m=args.step_m, kinect_depth=args.kinect_depth,
+                         lighting_change=args.lighting_change, outdoor=args.outdoor,
+                         png_compress_level=args.png_level)
+    start = time.perf_counter()
+    path = write_scene(args.root, args.scene, config, args.seed, overwrite=args.overwrite)
+    seconds = time.perf_counter() - start
+    info = read_synth_info(path)
+    total = sum(s["frames"] for s in info["sequences"])
+    k = info["intrinsics"]
+    kind = "outdoor street loop, LIDAR depth" if config.outdoor else (
+        "indoor room, " + ("Kinect-like depth" if config.kinect_depth else "exact depth"))
+    print(f"photoloc synth: wrote {path.resolve()}")
+    print(f"  {kind}; lighting change: {'yes' if config.lighting_change else 'no'}; seed {args.seed}")
+    print(f"  resolution {config.width}x{config.height}, fx=fy={k['fx']:.1f}, cx={k['cx']:.1f}, cy={k['cy']:.1f}")
+    for split in ("train", "test"):
+        seqs = [s for s in info["sequences"] if s["split"] == split]
+        listed = ", ".join(f"{s['sequence']} ({s['frames']} frames)" for s in seqs)
+        print(f"  {split:5s}: {listed}; {sum(s['frames'] for s in seqs)} frames")
+    coverage = sum(s["depth_coverage"] * s["frames"] for s in info["sequences"]) / total
+    print(f"  depth coverage: {100 * coverage:.2f} % of pixels (mean over frames)")
+    print(f"  {total} frames in {seconds:.1f} s = {total / seconds:.1f} frames/s (render + write)")
+    return 0
 
 
 # --- main --------------------------------------------------------------------------------------------
