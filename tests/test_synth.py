@@ -399,6 +399,9 @@ def test_bad_pose_and_name(room, tmp_path):
         write_scene(tmp_path, "../evil", SMALL)
     with pytest.raises(ConfigError):
         SyntheticScene(SMALL, seed=-1)
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(DataError, match="afile"):
+        write_scene(tmp_path / "afile", "s", SMALL)
 
 
 def test_cli_end_to_end(tmp_path, capsys):

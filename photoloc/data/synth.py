@@ -327,11 +327,14 @@ def write_scene(root: str | os.PathLike, name: str, config: SynthConfig | None =
     scene = SyntheticScene(config, seed)
     trajs = scene.trajectories()
     train, test = scene.split()
-    root.mkdir(parents=True, exist_ok=True)
     tmp = root / f".{name}.partial-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir()
+    except OSError as exc:
+        raise DataError(f"cannot create the scene folder ({exc.strerror or exc})", exc.filename or root) from None
     total = sum(len(t) for t in trajs)
     done = 0
     stats = []
@@ -340,30 +343,34 @@ def write_scene(root: str | os.PathLike, name: str, config: SynthConfig | None =
         (tmp / "TrainSplit.txt").write_text("".join(f"sequence{s}\n" for s in train))
         (tmp / "TestSplit.txt").write_text("".join(f"sequence{s}\n" for s in test))
         save_calibration(scene.calibration, tmp)
-        # PNG encoding (zlib releases the GIL) runs in a writer thread while the next frame renders
+        # depth conversion, PNG encoding and file writes run in a writer thread while the next frame
+        # renders (zlib and numpy's loops release the GIL); at most 2 frames wait in the queue
         with ThreadPoolExecutor(max_workers=1) as pool:
-            pending = []
+            pending: list = []
+            valid = [0] * len(trajs)
+
+            def collect(future) -> None:
+                k_, n_ = future.result()
+                valid[k_] += n_
+
             for k, traj in enumerate(trajs):
                 seq_dir = tmp / f"seq-{k + 1:02d}"
                 seq_dir.mkdir()
-                valid = 0
                 for i in range(len(traj)):
                     rgb, depth, pose = scene.frame(k, i)
-                    mm = depth_m_to_mm(depth)
-                    valid += int(np.count_nonzero(mm))
-                    stem = seq_dir / f"frame-{i:06d}"
-                    write_pose(Path(f"{stem}.pose.txt"), pose)
-                    pending.append(pool.submit(_write_pair, stem, rgb, mm, level))
+                    pending.append(pool.submit(_write_frame, seq_dir / f"frame-{i:06d}", k, rgb, depth, pose,
+                                               level))
                     if len(pending) > 2:
-                        pending.pop(0).result()
+                        collect(pending.pop(0))
                     done += 1
                     if progress is not None:
                         progress(done, total)
-                stats.append({"sequence": f"sequence{k + 1}", "folder": seq_dir.name,
-                              "split": "test" if (k + 1) in test else "train", "frames": len(traj),
-                              "depth_coverage": round(valid / (len(traj) * config.width * config.height), 6)})
-            for p in pending:
-                p.result()
+            for future in pending:
+                collect(future)
+        for k, traj in enumerate(trajs):
+            stats.append({"sequence": f"sequence{k + 1}", "folder": f"seq-{k + 1:02d}",
+                          "split": "test" if (k + 1) in test else "train", "frames": len(traj),
+                          "depth_coverage": round(valid[k] / (len(traj) * config.width * config.height), 6)})
         info = {"generator": "photoloc.data.synth", "format": 1, "seed": scene.seed,
                 "config": config.to_dict(), "intrinsics": scene.intrinsics.to_dict(),
                 "world": "metres, z up; poses camera-to-world, OpenCV camera axes",
@@ -372,15 +379,23 @@ def write_scene(root: str | os.PathLike, name: str, config: SynthConfig | None =
         if target.exists():
             shutil.rmtree(target) if target.is_dir() else target.unlink()
         os.replace(tmp, target)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise DataError(f"cannot write the scene ({exc.strerror or exc})", exc.filename or target) from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return target
 
 
-def _write_pair(stem: Path, rgb: np.ndarray, depth_mm: np.ndarray, level: int) -> None:
+def _write_frame(stem: Path, sequence: int, rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray,
+                 level: int) -> tuple[int, int]:
+    """Write one frame's three files; returns (sequence, number of valid depth pixels)."""
+    mm = depth_m_to_mm(depth)
+    write_pose(Path(f"{stem}.pose.txt"), pose)
     write_png(Path(f"{stem}.color.png"), rgb, level)
-    write_png(Path(f"{stem}.depth.png"), depth_mm, level)
+    write_png(Path(f"{stem}.depth.png"), mm, level)
+    return sequence, int(np.count_nonzero(mm))
 
 
 def read_synth_info(scene_dir: str | os.PathLike) -> dict:

@@ -257,13 +257,35 @@ class BoxScene:
             boxes = np.flatnonzero(act)
         full = (slice(None),) * len(shape)
         for b in boxes:
-            if crops is not None:
-                u0, u1, v0, v1 = crops[b]
-                sl = (slice(max(v0 - row0, 0), v1 - row0), slice(u0, u1))
-            else:
-                sl = full
             lo = (self.LO[b] - o).astype(np.float32)
             hi = (self.HI[b] - o).astype(np.float32)
+            if crops is not None:
+                u0, u1, v0, v1 = crops[b]
+                r0, r1 = max(v0 - row0, 0), min(v1 - row0, shape[0])
+                sl = (slice(r0, r1), slice(u0, u1))
+                # each direction component is affine in (u, v), so its sign over the rectangle is that
+                # of the 4 corner rays; with constant signs the entry/exit planes are known per axis
+                corner = dirs[:, [r0, r0, r1 - 1, r1 - 1], [u0, u1 - 1, u0, u1 - 1]]
+                pos = (corner > 0).all(axis=1)
+                neg = (corner < 0).all(axis=1)
+                if (pos | neg).all():
+                    ic = inv[(slice(None),) + sl]
+                    near = [ic[k] * (lo[k] if pos[k] else hi[k]) for k in range(3)]
+                    tn = np.maximum(np.maximum(near[0], near[1]), near[2])
+                    tf = np.minimum(np.minimum(ic[0] * (hi[0] if pos[0] else lo[0]),
+                                               ic[1] * (hi[1] if pos[1] else lo[1])),
+                                    ic[2] * (hi[2] if pos[2] else lo[2]))
+                    tb = t_best[sl]
+                    hit = (tn <= tf) & (tn > NEAR) & (tn < tb)
+                    if not hit.any():
+                        continue
+                    f = [6 * b + 2 * k + int(neg[k]) for k in range(3)]  # entry face per axis
+                    fid = np.where(tn == near[0], f[0], np.where(tn == near[1], f[1], f[2]))
+                    np.copyto(tb, tn, where=hit)
+                    np.copyto(face[sl], fid, where=hit)
+                    continue
+            else:
+                sl = full
             ic = inv[(slice(None),) + sl]
             tn = tf = None
             tmins = []
@@ -281,8 +303,8 @@ class BoxScene:
                 continue
             # entry axis: the slab whose entry parameter is the largest; side: low plane when moving up
             axis = np.where(tn == tmins[0], 0, np.where(tn == tmins[1], 1, 2))
-            neg = np.where(axis == 0, ic[0] < 0, np.where(axis == 1, ic[1] < 0, ic[2] < 0))
-            fid = 6 * b + 2 * axis + neg
+            neg_ = np.where(axis == 0, ic[0] < 0, np.where(axis == 1, ic[1] < 0, ic[2] < 0))
+            fid = 6 * b + 2 * axis + neg_
             np.copyto(tb, tn, where=hit)
             np.copyto(face[sl], fid, where=hit)
         depth = np.where(face >= 0, t_best, np.float32(0)).astype(np.float32)

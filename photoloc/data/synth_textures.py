@@ -302,13 +302,27 @@ class TextureAtlas:
     def sample_trilinear(self, tex: np.ndarray, lod: np.ndarray, s: np.ndarray,
                          t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Trilinear lookup: `lod` (float32, log2 of level-0 texels per pixel) is clipped to
-        [0, MIP_LEVELS - 1]; the bilinear samples of levels floor(lod) and floor(lod) + 1 are blended."""
+        [0, MIP_LEVELS - 1]; the bilinear samples of levels floor(lod) and floor(lod) + 1 are blended.
+
+        Magnified pixels (lod <= 0, most of a 640x480 indoor frame) need only level 0, so the second
+        level is sampled on the pixels that blend only (compacted), not on the whole array."""
         lod = np.clip(lod, np.float32(0.0), np.float32(MIP_LEVELS - 1))
         l0f = np.floor(lod)
         a = lod - l0f
         l0 = l0f.astype(np.int64)
-        c0 = self.sample(tex, l0, s, t)
-        if not a.any():
+        c0 = self.sample(tex, 0 if not l0.any() else l0, s, t)
+        blend = np.flatnonzero(a.ravel() > 0)
+        if blend.size == 0:
             return c0
-        c1 = self.sample(tex, np.minimum(l0 + 1, MIP_LEVELS - 1), s, t)
-        return tuple(x + a * (y - x) for x, y in zip(c0, c1))  # type: ignore[return-value]
+        if blend.size > a.size // 2:
+            c1 = self.sample(tex, np.minimum(l0 + 1, MIP_LEVELS - 1), s, t)
+            return tuple(x + a * (y - x) for x, y in zip(c0, c1))  # type: ignore[return-value]
+        sub = [x.ravel().take(blend) for x in (tex, l0, s, t, a)]
+        c1 = self.sample(sub[0], np.minimum(sub[1] + 1, MIP_LEVELS - 1), sub[2], sub[3])
+        out = []
+        for x, y in zip(c0, c1):
+            flat = x.reshape(-1)  # c0's arrays are fresh: blend in place
+            x0 = flat.take(blend)
+            flat[blend] = x0 + sub[4] * (y - x0)
+            out.append(x)
+        return out[0], out[1], out[2]
