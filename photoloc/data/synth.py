@@ -21,6 +21,11 @@ On disk (what `write_scene` makes, readable by photoloc.data.sevenscenes):
 
 Sequence k (0-based, as in `trajectories()[k]`) is written as seq-{k+1:02d} and listed as
 "sequence{k+1}". Same seed and config -> byte-identical files (on one platform and library set).
+
+What is rendered (modules): synth_layout (the room / street boxes and their textures), synth_textures
+(skimage photographs, procedural patterns, mip-mapped atlas), synth_render (the ray caster and
+shading), synth_motion (the room's tour and hand-held sequences; the car on the loop), synth_sensors
+(Kinect-like depth, LIDAR), synth_png (the PNG writer).
 """
 
 from __future__ import annotations
@@ -29,7 +34,6 @@ import dataclasses
 import json
 import os
 import shutil
-import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field

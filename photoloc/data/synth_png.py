@@ -1,10 +1,12 @@
 """A minimal, fast PNG writer for the synthetic scenes (8-bit RGB/grey, 16-bit grey).
 
-Why by hand: writing the PNGs dominated the synthetic generator. Pillow's encoder (the library used
-for reading everywhere else) picks a filter per row adaptively and holds the GIL while it compresses:
-22.7 ms for a 640x480 RGB frame at compress_level=1 on the 2-core dev machine. Here the PNG "Up"
-filter is one numpy subtraction and zlib (the compressor Pillow uses too) releases the GIL, so a
-writer thread overlaps with rendering: 12.1 ms for the same frame, same zlib level, 6 % larger file.
+Why by hand: with Pillow, PNG writing cost almost as much as rendering a synthetic frame. Pillow's encoder (the
+library used for reading everywhere else) chooses a PNG filter per row adaptively and does not run in
+parallel in a second thread (16 frames on 2 threads: 0.8-1.0x the serial time's speed, vs 1.2x for
+this writer, on the loaded 2-core machine). Here the PNG "Up" filter is one numpy subtraction and zlib
+(the compressor Pillow uses too) releases the GIL, so a writer thread overlaps with rendering.
+A 640x480 RGB frame at zlib level 1 on the 2-core dev machine: 12.1 ms vs Pillow's 22.7 ms (quiet),
+14.7 vs 26.8 ms (loaded; benchmarks/bench_synth.py), files ~6 % larger.
 The files are standard PNGs (signature, IHDR, one IDAT, IEND; CRCs from zlib) that Pillow reads back
 bit-exactly (tests/test_synth.py).
 """
