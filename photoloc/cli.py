@@ -30,6 +30,8 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lighting-change", action="store_true", help="a different lighting per sequence")
     p.add_argument("--outdoor", action="store_true",
                    help="street loop driven by a car, sparse LIDAR depth (< 5 %% of pixels, < 20 m)")
+    p.add_argument("--no-mipmap", action="store_true",
+                   help="plain bilinear textures (exactly view-independent colour, aliases at low resolution)")
     p.add_argument("--png-level", type=int, default=1, help="zlib level of the PNG files, 0-9 (default 1)")
     p.add_argument("--overwrite", action="store_true", help="replace ROOT/NAME if photoloc synth made it")
     p.set_defaults(func=_run_synth)
@@ -48,9 +50,16 @@ def _run_synth(args: argparse.Namespace) -> int:
     config = SynthConfig(width=args.width, height=args.height, sequences=args.sequences, frames=args.frames,
                          test_sequences=test, step_m=args.step_m, kinect_depth=args.kinect_depth,
                          lighting_change=args.lighting_change, outdoor=args.outdoor,
-                         png_compress_level=args.png_level)
+                         mipmap=not args.no_mipmap, png_compress_level=args.png_level)
+
+    def progress(done: int, total: int) -> None:  # a live counter on a terminal only
+        if done == total or done % 20 == 0:
+            print(f"\r  rendering {done}/{total} frames", end="\n" if done == total else "", file=sys.stderr,
+                  flush=True)
+
     start = time.perf_counter()
-    path = write_scene(args.root, args.scene, config, args.seed, overwrite=args.overwrite)
+    path = write_scene(args.root, args.scene, config, args.seed, overwrite=args.overwrite,
+                       progress=progress if sys.stderr.isatty() else None)
     seconds = time.perf_counter() - start
     info = read_synth_info(path)
     total = sum(s["frames"] for s in info["sequences"])
