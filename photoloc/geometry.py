@@ -10,6 +10,7 @@ Frames of a training pair: ``prev`` = t-1 (the frame that has a depth map), ``cu
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -172,7 +173,7 @@ def reproject(depth_dst: Tensor, dst_to_src: Tensor, K: Tensor, size_src: tuple[
     bilinear neighbours are real pixels).
     """
     Hs, Ws = int(size_src[0]), int(size_src[1])
-    depth_ok = torch.isfinite(depth_dst) & (depth_dst > 0)
+    depth_ok = (depth_dst > 0) & (depth_dst < math.inf)  # NaN fails both; cheaper than isfinite
     depth = torch.where(depth_ok, depth_dst, torch.zeros_like(depth_dst))
     points_src = transform_points(dst_to_src, backproject(depth, K))
     pixels, front = project(points_src, K, z_min)

@@ -150,27 +150,41 @@ def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
 
 def ssim_kornia(x: Tensor, y: Tensor, window: int = 7) -> Tensor:
     """SSIM map ``(B, C, H, W)`` of images in [0, 1], kornia's Gaussian window (sigma 1.5, ``window`` taps,
-    reflect padding, C1 = 0.01^2, C2 = 0.03^2)."""
+    reflect padding, C1 = 0.01^2, C2 = 0.03^2).
+
+    float32 CPU images are handed to kornia in channels-last layout: oneDNN then runs the depthwise
+    convolutions without re-blocking the channels, which halves the forward+backward time (6 pairs at
+    240x320: 281 -> 138 ms on one core here) for bit-identical values and gradients. float64 has no oneDNN
+    convolution and is slower that way, so it stays NCHW.
+    """
+    if x.device.type == "cpu" and x.dtype == torch.float32 and y.dtype == torch.float32:
+        x = x.contiguous(memory_format=torch.channels_last)
+        y = y.contiguous(memory_format=torch.channels_last)
     return kornia.metrics.ssim(x, y, window, max_val=1.0)
 
 
 def _box3(t: Tensor) -> Tensor:
-    """3x3 mean of ``(B, C, H, W)`` with reflect padding, as two separable shifted-slice sums.
+    """3x3 mean of ``(B, C, H, W)`` with reflect padding: a depthwise convolution with a 1/9 kernel.
 
-    By hand because torch's ``avg_pool2d(kernel_size=3, stride=1)`` is slow on the CPU: for the SSIM moments of 6
-    pairs at 240x320 it took 35 ms forward and 33 ms backward here, the slice sums about half of that in all.
+    Not ``avg_pool2d(3, stride=1)`` nor shifted-slice sums: on the CPU both are slower, forward+backward, than
+    oneDNN's depthwise convolution (9 moment channels of 6 images at 240x320 on one core: avg_pool2d 105 ms,
+    slice sums 87 ms, convolution 62 ms NCHW / 53 ms channels-last; kornia.filters.box_blur 75 ms).
     """
-    p = F.pad(t, (1, 1, 1, 1), mode="reflect")
-    h = p[..., :-2] + p[..., 1:-1] + p[..., 2:]
-    return (h[..., :-2, :] + h[..., 1:-1, :] + h[..., 2:, :]) * (1.0 / 9.0)
+    C = t.shape[1]
+    weight = torch.full((C, 1, 3, 3), 1.0 / 9.0, dtype=t.dtype, device=t.device)
+    padded = F.pad(t, (1, 1, 1, 1), mode="reflect")
+    if t.device.type == "cpu" and t.dtype == torch.float32:
+        padded = padded.contiguous(memory_format=torch.channels_last)
+    return F.conv2d(padded, weight, groups=C)
 
 
 def ssim_avgpool3(x: Tensor, y: Tensor) -> Tensor:
     """SSIM map ``(B, C, H, W)`` of images in [0, 1] with a 3x3 box window and reflect padding (monodepth2's
     variant; C1 = 0.01^2, C2 = 0.03^2, population variances).
 
-    Written here because no library has it. The moments of ``x`` and those involving ``y`` are filtered as two
-    stacks, so when only ``y`` needs a gradient (the warped image) the backward pass skips ``x``'s moments.
+    Written here because no library has this variant (kornia's SSIM window is Gaussian). The moments of ``x``
+    and those involving ``y`` are filtered as two stacks, so when only ``y`` needs a gradient (the warped
+    image) the backward pass skips ``x``'s moments.
     """
     c1, c2 = 0.01**2, 0.03**2
     mu_x, e_xx = _box3(torch.cat([x, x * x], dim=1)).chunk(2, dim=1)
