@@ -164,18 +164,20 @@ def project(points: Tensor, K: Tensor, z_min: float = 1e-3) -> tuple[Tensor, Ten
 
 # --- the warp (eq. 1) -------------------------------------------------------------------------------------
 def reproject(depth_dst: Tensor, dst_to_src: Tensor, K: Tensor, size_src: tuple[int, int] | torch.Size,
-              z_min: float = 1e-3) -> tuple[Tensor, Tensor]:
+              z_min: float = 1e-3, points_dst: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Where the pixels of the destination frame land in the source frame: ``u_src = K T D(u) K^-1 u``.
 
     depth_dst ``(B, 1, H, W)`` (z, metres; 0 or non-finite = invalid), dst_to_src ``(B, 4, 4)``, K ``(B, 3, 3)``
     (shared), size_src = (H_s, W_s). Returns pixels ``(B, H, W, 2)`` (u, v) and valid ``(B, 1, H, W)``: valid
     depth, ``z > z_min`` in the source camera and ``0 <= u <= W_s - 1``, ``0 <= v <= H_s - 1`` (all four
-    bilinear neighbours are real pixels).
+    bilinear neighbours are real pixels). ``points_dst`` ``(B, H, W, 3)``: ``backproject(depth_dst, K)`` if
+    already computed (several poses, one depth map), with invalid depths as 0.
     """
     Hs, Ws = int(size_src[0]), int(size_src[1])
     depth_ok = (depth_dst > 0) & (depth_dst < math.inf)  # NaN fails both; cheaper than isfinite
-    depth = torch.where(depth_ok, depth_dst, torch.zeros_like(depth_dst))
-    points_src = transform_points(dst_to_src, backproject(depth, K))
+    if points_dst is None:
+        points_dst = backproject(torch.where(depth_ok, depth_dst, torch.zeros_like(depth_dst)), K)
+    points_src = transform_points(dst_to_src, points_dst)
     pixels, front = project(points_src, K, z_min)
     u, v = pixels[..., 0], pixels[..., 1]
     inside = (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
@@ -195,7 +197,8 @@ class WarpResult(NamedTuple):
     pixels: Tensor
 
 
-def warp(image_src: Tensor, depth_dst: Tensor, dst_to_src: Tensor, K: Tensor, z_min: float = 1e-3) -> WarpResult:
+def warp(image_src: Tensor, depth_dst: Tensor, dst_to_src: Tensor, K: Tensor, z_min: float = 1e-3,
+         points_dst: Tensor | None = None) -> WarpResult:
     """Synthesise the destination view from the source image (inverse warping, eq. 1).
 
     Each destination pixel ``u_dst`` is back-projected with its depth ``depth_dst`` ``(B, 1, H, W)`` (z, metres,
@@ -215,9 +218,9 @@ def warp(image_src: Tensor, depth_dst: Tensor, dst_to_src: Tensor, K: Tensor, z_
     ``normalize_pixel_coordinates`` maps centres 0 and W-1 to -1 and +1, which is grid_sample's
     ``align_corners=True`` — the two are used together (mixing them shifts the image by up to half a pixel,
     the monodepth2 pitfall). A pixel is inside when ``0 <= u <= W_s - 1`` and ``0 <= v <= H_s - 1``, so all
-    four bilinear neighbours are real pixels.
+    four bilinear neighbours are real pixels. ``points_dst``: see :func:`reproject`.
     """
-    pixels, valid = reproject(depth_dst, dst_to_src, K, image_src.shape[-2:], z_min)
+    pixels, valid = reproject(depth_dst, dst_to_src, K, image_src.shape[-2:], z_min, points_dst)
     Hs, Ws = image_src.shape[-2:]
     grid = normalize_pixel_coordinates(pixels, Hs, Ws)
     sampled = torch.nn.functional.grid_sample(

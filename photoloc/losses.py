@@ -26,6 +26,7 @@ from torch import Tensor, nn
 from photoloc.errors import ConfigError, DataError
 from photoloc.geometry import (
     WarpResult,
+    backproject,
     normalize_quaternion,
     pose_to_matrix,
     relative_transform,
@@ -280,7 +281,7 @@ class PoseLoss(nn.Module):
             for (_, pq), (_, gq) in zip(pred, gt)
         )
         if self.config.learn_beta:
-            s_x, s_q = self.s_x.to(L_x.dtype), self.s_q.to(L_x.dtype)
+            s_x, s_q = self.s_x.to(L_x), self.s_q.to(L_x)  # dtype and device of the predictions
             L_d = L_x * torch.exp(-s_x) + s_x + L_q * torch.exp(-s_q) + s_q
             beta = torch.exp(s_x - s_q).detach()
         else:
@@ -334,12 +335,14 @@ class GeometryAwareLoss(nn.Module):
         targets, warpeds, masks, valids = [], [], [], []
         first: WarpResult | None = None
         for target, source, depth, T_pred, T_gt in directions:
-            res = warp(source, depth, T_pred, K, cfg.z_min)
+            # one back-projection for both the predicted and the ground-truth reprojection
+            points = backproject(torch.where((depth > 0) & (depth < math.inf), depth, torch.zeros_like(depth)), K)
+            res = warp(source, depth, T_pred, K, cfg.z_min, points)
             first = first or res
             mask = res.valid
             with torch.no_grad():
                 if cfg.adaptive == "gt":
-                    ref_pixels, ref_valid = reproject(depth, T_gt, K, source.shape[-2:], cfg.z_min)
+                    ref_pixels, ref_valid = reproject(depth, T_gt, K, source.shape[-2:], cfg.z_min, points)
                     mask = mask & ref_valid & self_adaption_mask(res.pixels, ref_pixels, cfg.adaptive_threshold_px)
                 elif cfg.adaptive == "flow":
                     grid = pixel_grid(depth.shape[-2], depth.shape[-1], res.pixels)
