@@ -1,0 +1,535 @@
+"""ONNX export and inference engines for a trained `PoseRegressor`.
+
+- `export_onnx(model, path, height, width, precision)`: an ONNX model (opset 18, dynamic batch) taking
+  ``images`` Bx3xHxW float32 RGB in [0, 1] and giving ``position`` Bx3 (metres) and ``quaternion`` Bx4 (unit,
+  w-first, w >= 0), both camera-to-world. Precisions: "fp32"; "int8" (ONNX Runtime static QDQ quantisation,
+  per-channel int8 weights, uint8 activations calibrated on `calibration_images`; the fully connected head
+  stays fp32 so the metre-scale outputs are not quantised); "bf16" is refused (ConfigError): ONNX Runtime's CPU
+  execution provider has no bfloat16 kernels for Conv/Gemm/MatMul/Add/Relu/pooling (see
+  `ort_cpu_runs_bf16_conv`).
+- `Localizer(model_or_checkpoint, engine)`: images -> poses with one of ENGINES (torch eager fp32; torch bf16
+  trunk + channels_last; torch.compile with freezing of that bf16 trunk; ONNX Runtime fp32 / int8). "auto"
+  tries them fastest first (order measured by benchmarks/bench_inference.py) and keeps the first whose poses on
+  a calibration batch stay within `position_tol_m` / `rotation_tol_deg` of eager fp32.
+- `localize_files` / `export_checkpoint`: the functions behind ``photoloc localize`` / ``photoloc export``.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from photoloc.data.sevenscenes import resize_image
+from photoloc.errors import ConfigError, DataError
+from photoloc.geometry import pose_to_matrix, rotation_error_deg, translation_error
+from photoloc.models import PoseRegressor, load_model, unit_quaternion
+
+__all__ = [
+    "PRECISIONS",
+    "ENGINES",
+    "AUTO_ORDER",
+    "DEFAULT_SIZE",
+    "export_onnx",
+    "export_checkpoint",
+    "Localizer",
+    "localize_files",
+    "prepare_images",
+    "read_images",
+    "pose_matrices",
+    "ort_cpu_runs_bf16_conv",
+]
+
+PRECISIONS = ("fp32", "bf16", "int8")
+ENGINES = ("auto", "eager", "bf16", "compile", "onnx", "onnx-int8")
+# "auto" tries these in this order (fastest first at batch 1, 320x240, ResNet-50 and EfficientNet-Lite0 on the
+# 2-core AVX-512/AMX machine; see benchmarks/results/inference.md) and keeps the first that passes the accuracy
+# check. "eager" always passes (it is the reference).
+AUTO_ORDER = ("compile", "onnx-int8", "bf16", "onnx", "eager")
+# Engines "auto" builds only after engine "bf16" passed its check (see Localizer._choose).
+_GATED_ON_BF16 = ("compile", "onnx-int8")
+DEFAULT_SIZE = (240, 320)
+OPSET = 18
+_BF16_REFUSAL = ("precision 'bf16': ONNX Runtime's CPU execution provider (onnxruntime {version}) has no bfloat16 "
+                 "kernels for Conv, Gemm, MatMul, Add, Relu or pooling (sessions fail with NOT_IMPLEMENTED), so a "
+                 "bf16 ONNX model would not run on CPU. Use precision 'int8' (or 'fp32') for ONNX, or the torch "
+                 "engines 'bf16' / 'compile' of photoloc.export.Localizer for bf16 on CPU")
+
+
+# --- images ----------------------------------------------------------------------------------------------
+def read_images(paths: Iterable[str | os.PathLike]) -> list[np.ndarray]:
+    """Read image files -> list of HxWx3 uint8 RGB arrays. DataError naming the file if one cannot be read."""
+    from PIL import Image, UnidentifiedImageError
+
+    out = []
+    for path in paths:
+        try:
+            with Image.open(path) as im:
+                out.append(np.asarray(im.convert("RGB"), dtype=np.uint8).copy())
+        except FileNotFoundError:
+            raise DataError("no such image file", path) from None
+        except (UnidentifiedImageError, OSError, ValueError) as exc:
+            raise DataError(f"not a readable image ({type(exc).__name__}: {exc})", path) from None
+    return out
+
+
+def _resize(x: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Bx3xhxw float -> Bx3xHxW, bilinear with antialiasing (as PIL's BILINEAR resize), clamped to [0, 1]."""
+    if x.shape[-2:] == (height, width):
+        return x
+    return F.interpolate(x, size=(height, width), mode="bilinear", antialias=True, align_corners=False).clamp_(0, 1)
+
+
+def prepare_images(images: Any, height: int, width: int) -> torch.Tensor:
+    """Images -> Bx3xHxW float32 RGB in [0, 1] at (height, width), contiguous, on the CPU.
+
+    Accepts a Bx3xhxw (or 3xhxw) float tensor in [0, 1] or uint8 tensor, or a list of HxWx3 uint8 arrays (or
+    PIL images / 3xhxw float tensors). Other sizes are resized, aspect ratio not kept, as the training frames
+    were: uint8 arrays with photoloc.data.sevenscenes.resize_image (PIL bilinear), tensors with antialiased
+    bilinear interpolation. DataError for a wrong shape, dtype, NaN or range."""
+    if isinstance(images, torch.Tensor):
+        x = images.detach().cpu()
+        if x.ndim == 3:
+            x = x.unsqueeze(0)
+        if x.ndim != 4 or x.shape[1] != 3 or x.shape[0] == 0:
+            raise DataError(f"images: expected a Bx3xHxW tensor, got shape {tuple(images.shape)}")
+        if x.dtype == torch.uint8:
+            x = x.float() / 255.0
+        elif not x.is_floating_point():
+            raise DataError(f"images: expected a float tensor in [0, 1] or uint8, got {x.dtype}")
+        x = x.float()
+        if not torch.isfinite(x).all():
+            raise DataError("images: tensor contains NaN or infinite values")
+        lo, hi = float(x.min()), float(x.max())
+        if lo < -1e-3 or hi > 1 + 1e-3:
+            raise DataError(f"images: values must be RGB in [0, 1], got range [{lo:.3g}, {hi:.3g}]"
+                            + (" (0-255 scale? divide by 255)" if hi > 1.5 else ""))
+        return _resize(x.clamp(0, 1), height, width).contiguous()
+    if isinstance(images, np.ndarray) and images.ndim == 3:
+        images = [images]
+    if not isinstance(images, (list, tuple)) or len(images) == 0:
+        raise DataError(f"images: expected a Bx3xHxW tensor or a non-empty list of HxWx3 uint8 arrays, "
+                        f"got {type(images).__name__}")
+    batch = []
+    for i, im in enumerate(images):
+        if isinstance(im, torch.Tensor):
+            batch.append(prepare_images(im, height, width))
+            continue
+        if not isinstance(im, np.ndarray):
+            try:
+                from PIL import Image
+
+                if isinstance(im, Image.Image):
+                    im = np.asarray(im.convert("RGB"))
+            except ImportError:  # pragma: no cover - pillow is a dependency
+                pass
+        if not isinstance(im, np.ndarray) or im.ndim != 3 or im.shape[2] != 3 or im.dtype != np.uint8:
+            desc = f"array {im.dtype} {im.shape}" if isinstance(im, np.ndarray) else type(im).__name__
+            raise DataError(f"images[{i}]: expected an HxWx3 uint8 RGB array, got {desc}")
+        # uint8 images are resized exactly as the training frames were (PIL bilinear, antialiased, uint8)
+        im = resize_image(np.ascontiguousarray(im), width, height)
+        batch.append(torch.from_numpy(np.ascontiguousarray(im)).permute(2, 0, 1).unsqueeze(0).float() / 255.0)
+    return torch.cat(batch).contiguous()
+
+
+# --- pose helpers --------------------------------------------------------------------------------------
+def pose_matrices(positions: torch.Tensor, quaternions: torch.Tensor) -> np.ndarray:
+    """Bx3 positions (metres) and Bx4 w-first quaternions -> Bx4x4 float64 camera-to-world matrices."""
+    return pose_to_matrix(torch.as_tensor(positions, dtype=torch.float64),
+                          torch.as_tensor(quaternions, dtype=torch.float64)).numpy()
+
+
+# --- modules used by the engines -----------------------------------------------------------------------
+class _DeployModule(nn.Module):
+    """PoseRegressor -> (position Bx3, unit quaternion Bx4 with w >= 0): what export and the engines return."""
+
+    def __init__(self, model: PoseRegressor):
+        super().__init__()
+        self.model = model
+
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        position, quaternion = self.model(images)
+        return position, unit_quaternion(quaternion)
+
+
+class _Bf16TrunkModule(nn.Module):
+    """The trunk in bfloat16 and channels_last, the rest in float32: normalisation (fp32) -> cast -> trunk (bf16)
+    -> global average pool (fp32) -> FC head (fp32). The head stays fp32 because a bf16 output has only 8
+    significant bits: 2^-8 of a 3 m position is ~1 cm."""
+
+    def __init__(self, model: PoseRegressor):
+        super().__init__()
+        self.model = copy.deepcopy(model).eval()
+        self.model.backbone.to(dtype=torch.bfloat16, memory_format=torch.channels_last)
+
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self.model.normalize(images).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+        features = torch.flatten(self.model.pool(self.model.backbone(x).float()), 1)
+        position, quaternion = self.model.head(features)
+        return position, unit_quaternion(quaternion)
+
+
+def _check_model(model: Any) -> PoseRegressor:
+    if not isinstance(model, PoseRegressor):
+        raise ConfigError(f"expected a photoloc.models.PoseRegressor, got {type(model).__name__}")
+    return model
+
+
+def _resolve_size(model: PoseRegressor, height: int | None, width: int | None) -> tuple[int, int]:
+    default = model.input_size or DEFAULT_SIZE
+    h = default[0] if height is None else height
+    w = default[1] if width is None else width
+    if not (isinstance(h, int) and isinstance(w, int) and h >= 32 and w >= 32):
+        raise ConfigError(f"height/width: must be integers >= 32, got {h!r} x {w!r}")
+    return h, w
+
+
+# --- ONNX ----------------------------------------------------------------------------------------------
+def ort_cpu_runs_bf16_conv() -> bool:
+    """Whether this onnxruntime's CPU execution provider can run a bfloat16 Conv (opset 22). False for 1.32."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    graph = helper.make_graph(
+        [helper.make_node("Conv", ["x", "w"], ["y"])], "bf16_probe",
+        [helper.make_tensor_value_info("x", TensorProto.BFLOAT16, [1, 1, 4, 4]),
+         helper.make_tensor_value_info("w", TensorProto.BFLOAT16, [1, 1, 3, 3])],
+        [helper.make_tensor_value_info("y", TensorProto.BFLOAT16, None)])
+    probe = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 22)])
+    try:
+        ort.InferenceSession(probe.SerializeToString(), providers=["CPUExecutionProvider"])
+    except Exception:  # NOT_IMPLEMENTED: no kernel
+        return False
+    return True
+
+
+def _torch_to_onnx(module: nn.Module, path: Path, height: int, width: int, opset: int) -> None:
+    import contextlib
+    import io
+
+    dummy = torch.rand(2, 3, height, width)
+    batch = torch.export.Dim("batch", min=1, max=4096)
+    # The dynamo exporter reports its progress on stdout; keep library calls quiet.
+    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+        warnings.simplefilter("ignore")
+        program = torch.onnx.export(module.eval(), (dummy,), input_names=["images"],
+                                    output_names=["position", "quaternion"], opset_version=opset,
+                                    dynamic_shapes={"images": {0: batch}}, dynamo=True, verbose=False)
+    program.save(str(path))
+
+
+class _CalibrationReader:
+    """onnxruntime.quantization CalibrationDataReader over Nx3xHxW images, one image per call."""
+
+    def __init__(self, images: torch.Tensor):
+        self._images = images.numpy()
+        self._next = 0
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        if self._next >= len(self._images):
+            return None
+        self._next += 1
+        return {"images": self._images[self._next - 1:self._next]}
+
+    def rewind(self) -> None:
+        self._next = 0
+
+
+def _quantize_int8(src: Path, dst: Path, calibration: torch.Tensor, workdir: Path) -> None:
+    import onnx
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    pre = workdir / "preprocessed.onnx"
+    quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+    graph = onnx.load(str(pre)).graph
+    # The FC head (the first Gemm/MatMul and every node after it, the quaternion normalisation included) stays
+    # fp32: it costs ~0.03 % of the network, and quantised it would put the metre-scale position on a grid of
+    # (range / 255) ~ 1 cm steps and the unit quaternion off unit norm.
+    consumers: dict[str, list[Any]] = {}
+    for node in graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+    stack = [n for n in graph.node if n.op_type in ("Gemm", "MatMul")]
+    exclude: set[str] = set()
+    while stack:
+        node = stack.pop()
+        if node.name in exclude:
+            continue
+        exclude.add(node.name)
+        for out in node.output:
+            stack.extend(consumers.get(out, []))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        quantize_static(str(pre), str(dst), _CalibrationReader(calibration), quant_format=QuantFormat.QDQ,
+                        per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                        nodes_to_exclude=sorted(exclude), calibrate_method=CalibrationMethod.MinMax)
+
+
+def export_onnx(model: PoseRegressor, path: str | os.PathLike, height: int | None = None, width: int | None = None,
+                precision: str = "fp32", calibration_images: Any = None, opset: int = OPSET) -> Path:
+    """Export `model` to ONNX at `path` and return the path.
+
+    Input ``images`` Bx3xHxW float32 RGB in [0, 1] (dynamic batch, fixed H x W: the given size, else the model's
+    input_size, else 240x320); outputs ``position`` Bx3 (metres) and ``quaternion`` Bx4 (unit, w-first, w >= 0),
+    camera-to-world. precision "fp32", or "int8" (static QDQ, per-channel weights; needs `calibration_images`:
+    a Nx3xHxW tensor in [0, 1] or a list of HxWx3 uint8 arrays, e.g. ~16-64 training images). "bf16" raises
+    ConfigError (no bf16 kernels in ONNX Runtime's CPU provider). The model's config, size and precision are
+    stored in the ONNX metadata (keys photoloc_model_config, photoloc_input_size, photoloc_precision)."""
+    import onnx
+
+    model = _check_model(model)
+    if precision not in PRECISIONS:
+        raise ConfigError(f"precision: unknown {precision!r}; choose one of {', '.join(PRECISIONS)}")
+    if precision == "bf16":
+        import onnxruntime
+
+        raise ConfigError(_BF16_REFUSAL.format(version=onnxruntime.__version__))
+    if not (isinstance(opset, int) and opset >= 17):
+        raise ConfigError(f"opset: must be >= 17, got {opset!r}")
+    h, w = _resolve_size(model, height, width)
+    calibration = None
+    if precision == "int8":
+        if calibration_images is None:
+            raise ConfigError("precision 'int8' needs calibration_images (a few dozen representative images, "
+                              "e.g. from the training split) to calibrate the activation ranges")
+        calibration = prepare_images(calibration_images, h, w)
+    path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"{path}: is a directory; give the .onnx file to write")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    module = _DeployModule(copy.deepcopy(model).float().cpu().eval())
+    with tempfile.TemporaryDirectory(prefix="photoloc-onnx-") as tmp:
+        fp32 = Path(tmp) / "fp32.onnx"
+        _torch_to_onnx(module, fp32, h, w, opset)
+        result = fp32
+        if precision == "int8":
+            result = Path(tmp) / "int8.onnx"
+            _quantize_int8(fp32, result, calibration, Path(tmp))
+        proto = onnx.load(str(result))
+        meta = {"photoloc_model_config": json.dumps(model.config()), "photoloc_input_size": json.dumps([h, w]),
+                "photoloc_precision": precision}
+        for key, value in meta.items():
+            entry = proto.metadata_props.add()
+            entry.key, entry.value = key, value
+        onnx.save(proto, str(path))
+    return path
+
+
+def export_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike, precision: str = "fp32",
+                      height: int | None = None, width: int | None = None,
+                      calibration_paths: Sequence[str | os.PathLike] | None = None) -> Path:
+    """``photoloc export``: checkpoint file -> ONNX file (see `export_onnx`); int8 calibrates on the image files
+    `calibration_paths`."""
+    model = load_model(checkpoint)
+    calibration = read_images(calibration_paths) if calibration_paths else None
+    return export_onnx(model, out, height, width, precision, calibration)
+
+
+# --- engines ---------------------------------------------------------------------------------------------
+Runner = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+
+
+def _eager_runner(model: PoseRegressor) -> Runner:
+    module = _DeployModule(model).eval()
+
+    def run(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.inference_mode():
+            return module(x)
+    return run
+
+
+def _bf16_runner(model: PoseRegressor) -> Runner:
+    module = _Bf16TrunkModule(model).eval()
+
+    def run(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.inference_mode():
+            return module(x)
+    return run
+
+
+def _compile_runner(model: PoseRegressor) -> Runner:
+    """torch.compile (inductor) of the bf16-trunk module with freezing: weights become constants, BatchNorm is
+    folded into the convolutions and oneDNN (AMX bf16 here) convolution weights are pre-packed. One compilation
+    per new batch size (~10-30 s on 2 cores; cached on disk by inductor afterwards)."""
+    module = _Bf16TrunkModule(model).eval()
+    compiled = torch.compile(module, options={"freezing": True}, dynamic=False)
+
+    def run(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.inference_mode():
+            return compiled(x)
+    return run
+
+
+def _onnx_runner(model: PoseRegressor, height: int, width: int, precision: str, calibration: Any,
+                 threads: int | None) -> Runner:
+    import onnxruntime as ort
+
+    with tempfile.TemporaryDirectory(prefix="photoloc-ort-") as tmp:
+        path = export_onnx(model, Path(tmp) / "model.onnx", height, width, precision, calibration)
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.intra_op_num_threads = threads or torch.get_num_threads()
+        options.inter_op_num_threads = 1
+        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+    def run(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        position, quaternion = session.run(["position", "quaternion"], {"images": x.numpy()})
+        return torch.from_numpy(position), torch.from_numpy(quaternion)
+    return run
+
+
+class Localizer:
+    """Images -> camera-to-world poses with a chosen inference engine.
+
+    Args:
+        model_or_checkpoint: a PoseRegressor or the path of a checkpoint (see photoloc.models.load_model).
+        engine: one of ENGINES. "eager": torch fp32 (the reference). "bf16": torch, trunk in bfloat16 +
+            channels_last, head fp32. "compile": that module through torch.compile with freezing (compiles on
+            the first call of each batch size). "onnx" / "onnx-int8": ONNX Runtime CPU, fp32 / static int8 QDQ
+            (needs calibration images). "auto": the first of `candidates` (default AUTO_ORDER, fastest first)
+            whose poses on the calibration batch are within position_tol_m and rotation_tol_deg of eager fp32
+            (max over the batch); "compile" and "onnx-int8" are only built if "bf16" passes (see _choose).
+        height, width: network input size (default: the model's input_size, else 240x320); inputs of other
+            sizes are resized.
+        calibration_images: images (as for __call__) for int8 calibration and the "auto" check; without them
+            "auto" checks on the first batch it is called with, and skips "onnx-int8".
+        position_tol_m, rotation_tol_deg: the "auto" accuracy check. The defaults (1 mm, 0.05 deg) make the
+            check sufficient for the benchmark target: if every frame's pose moves by at most d, every frame's
+            error moves by at most d (triangle inequality), and so does the median error.
+        threads: ONNX Runtime intra-op threads (default: torch.get_num_threads()).
+        candidates: the engines "auto" may pick, in order (default AUTO_ORDER); if none passes it uses eager.
+
+    __call__(images) -> (positions Bx3 float32 metres, quaternions Bx4 float32 unit w-first w >= 0).
+    After the engine is chosen, `engine` names it and `auto_report` holds the "auto" measurements.
+    """
+
+    def __init__(self, model_or_checkpoint: PoseRegressor | str | os.PathLike, engine: str = "auto",
+                 height: int | None = None, width: int | None = None, calibration_images: Any = None,
+                 position_tol_m: float = 1e-3, rotation_tol_deg: float = 0.05, threads: int | None = None,
+                 candidates: Sequence[str] = AUTO_ORDER):
+        if engine not in ENGINES:
+            raise ConfigError(f"engine: unknown {engine!r}; choose one of {', '.join(ENGINES)}")
+        bad = [c for c in candidates if c not in ENGINES or c == "auto"]
+        if bad or not candidates:
+            raise ConfigError(f"candidates: must be a non-empty list of {', '.join(ENGINES[1:])}, got {list(candidates)}")
+        self.candidates = tuple(candidates)
+        if isinstance(model_or_checkpoint, (str, os.PathLike)):
+            model = load_model(model_or_checkpoint)
+        else:
+            model = _check_model(model_or_checkpoint)
+        self.model = model.float().cpu().eval()
+        self.height, self.width = _resolve_size(self.model, height, width)
+        self.requested_engine = engine
+        self.position_tol_m = float(position_tol_m)
+        self.rotation_tol_deg = float(rotation_tol_deg)
+        self.threads = threads
+        self.calibration = (None if calibration_images is None
+                            else prepare_images(calibration_images, self.height, self.width))
+        self.auto_report: list[dict[str, Any]] = []
+        self.engine: str | None = None
+        self._run: Runner | None = None
+        if engine == "onnx-int8" and self.calibration is None:
+            raise ConfigError("engine 'onnx-int8' needs calibration_images (representative images, e.g. a few "
+                              "dozen from the training split)")
+        if engine != "auto":
+            self._run = self._build(engine)
+            self.engine = engine
+        elif self.calibration is not None:
+            self._choose(self.calibration)
+
+    def _build(self, engine: str) -> Runner:
+        if engine == "eager":
+            return _eager_runner(self.model)
+        if engine == "bf16":
+            return _bf16_runner(self.model)
+        if engine == "compile":
+            return _compile_runner(self.model)
+        if engine == "onnx":
+            return _onnx_runner(self.model, self.height, self.width, "fp32", None, self.threads)
+        if engine == "onnx-int8":
+            return _onnx_runner(self.model, self.height, self.width, "int8", self.calibration, self.threads)
+        raise ConfigError(f"engine: unknown {engine!r}")  # pragma: no cover - checked in __init__
+
+    def _choose(self, batch: torch.Tensor) -> None:
+        """Pick the first candidate within tolerance of eager fp32 on `batch`; record every measurement.
+
+        Cheap gate: "compile" runs the same bf16 arithmetic as "bf16", and "onnx-int8" (8-bit activations)
+        was less accurate than bf16 on every model the benchmark measured, so both are built (tens of seconds)
+        only if the eager "bf16" engine (built in well under a second) passes the tolerance."""
+        reference = _eager_runner(self.model)
+        ref_pos, ref_quat = reference(batch)
+        measured: dict[str, tuple[Runner | None, dict[str, Any]]] = {}
+
+        def measure(candidate: str) -> tuple[Runner | None, dict[str, Any]]:
+            if candidate in measured:
+                return measured[candidate]
+            if candidate == "eager":
+                result: tuple[Runner | None, dict[str, Any]] = (reference, {
+                    "engine": "eager", "max_position_diff_m": 0.0, "max_rotation_diff_deg": 0.0, "accepted": True})
+            elif candidate == "onnx-int8" and self.calibration is None:
+                result = (None, {"engine": candidate, "skipped": "no calibration_images"})
+            elif candidate in _GATED_ON_BF16 and not measure("bf16")[1].get("accepted", False):
+                result = (None, {"engine": candidate, "skipped": "engine 'bf16' was outside the tolerance"})
+            else:
+                try:
+                    run = self._build(candidate)
+                    pos, quat = run(batch)
+                except Exception as exc:  # an engine that cannot be built here is skipped, not fatal
+                    result = (None, {"engine": candidate, "skipped": f"{type(exc).__name__}: {exc}"[:300]})
+                else:
+                    dpos = float(translation_error(pos.double(), ref_pos.double()).max())
+                    drot = float(rotation_error_deg(quat.double(), ref_quat.double()).max())
+                    accepted = dpos <= self.position_tol_m and drot <= self.rotation_tol_deg
+                    result = (run if accepted else None, {
+                        "engine": candidate, "max_position_diff_m": dpos, "max_rotation_diff_deg": drot,
+                        "accepted": accepted})
+            measured[candidate] = result
+            self.auto_report.append(result[1])
+            return result
+
+        for candidate in self.candidates:
+            run, report = measure(candidate)
+            if run is not None:
+                self.engine, self._run = candidate, run
+                return
+        self.engine, self._run = "eager", reference
+
+    def __call__(self, images: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        x = prepare_images(images, self.height, self.width)
+        if self._run is None:
+            self._choose(x)
+        assert self._run is not None
+        position, quaternion = self._run(x)
+        return position.float(), quaternion.float()
+
+
+def localize_files(model_or_checkpoint: PoseRegressor | str | os.PathLike, paths: Sequence[str | os.PathLike],
+                   engine: str = "auto", height: int | None = None, width: int | None = None,
+                   batch_size: int = 12, calibration_paths: Sequence[str | os.PathLike] | None = None
+                   ) -> list[dict[str, Any]]:
+    """``photoloc localize``: image files -> one JSON-able dict per image: {"image", "position" [x, y, z] m,
+    "quaternion" [w, x, y, z] (unit, w >= 0), "pose" 4x4 camera-to-world, "engine"}."""
+    if batch_size < 1:
+        raise ConfigError(f"batch_size: must be >= 1, got {batch_size}")
+    calibration = read_images(calibration_paths) if calibration_paths else None
+    localizer = Localizer(model_or_checkpoint, engine, height, width, calibration)
+    results: list[dict[str, Any]] = []
+    for start in range(0, len(paths), batch_size):
+        chunk = list(paths[start:start + batch_size])
+        positions, quaternions = localizer(read_images(chunk))
+        poses = pose_matrices(positions, quaternions)
+        for path, p, q, pose in zip(chunk, positions.tolist(), quaternions.tolist(), poses.tolist()):
+            results.append({"image": str(path), "position": p, "quaternion": q, "pose": pose,
+                            "engine": localizer.engine})
+    return results

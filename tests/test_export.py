@@ -1,0 +1,286 @@
+"""photoloc.export: ONNX export (fp32 / int8 / bf16 refused) and the inference engines of Localizer."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from photoloc.errors import ConfigError, DataError
+from photoloc.export import (
+    ENGINES,
+    Localizer,
+    export_checkpoint,
+    export_onnx,
+    localize_files,
+    ort_cpu_runs_bf16_conv,
+    pose_matrices,
+    prepare_images,
+    read_images,
+)
+from photoloc.geometry import quaternion_to_matrix, rotation_error_deg
+from photoloc.models import PoseRegressor, load_model
+
+H, W = 64, 96
+
+
+def _photos(n: int, height: int = H, width: int = W) -> list[np.ndarray]:
+    """n real photos (skimage's colour images, shifted crops) as HxWx3 uint8 at height x width."""
+    import skimage.data
+
+    sources = [skimage.data.astronaut(), skimage.data.coffee(), skimage.data.chelsea(), skimage.data.rocket()]
+    out = []
+    for i in range(n):
+        img = sources[i % len(sources)][..., :3]
+        dy, dx = (i // len(sources)) * 17, (i // len(sources)) * 23
+        crop = np.ascontiguousarray(img[dy:dy + 3 * img.shape[0] // 4, dx:dx + 3 * img.shape[1] // 4])
+        out.append(np.array(Image.fromarray(crop).resize((width, height), Image.Resampling.BILINEAR)))
+    return out
+
+
+def _tensor(images: list[np.ndarray]) -> torch.Tensor:
+    return torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255
+
+
+@pytest.fixture(scope="module")
+def model() -> PoseRegressor:
+    """A ResNet-18 pose net whose BatchNorm statistics come from real photos (so its features are O(1), as in a
+    trained net), with zero head biases (so output differences are not hidden behind a constant offset)."""
+    torch.manual_seed(0)
+    net = PoseRegressor("resnet18", input_size=(H, W))
+    for m in net.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.reset_running_stats()
+            m.momentum = None  # cumulative average
+    net.train()
+    with torch.no_grad():
+        net(_tensor(_photos(16)))
+        net.fc_position.weight.mul_(30)  # positions of O(1) m
+    return net.eval()
+
+
+@pytest.fixture(scope="module")
+def reference(model):
+    x = _tensor(_photos(6, H, W))
+    with torch.no_grad():
+        position, quaternion = model.predict(x)
+    return x, position, quaternion
+
+
+def _relative(p: torch.Tensor, ref: torch.Tensor) -> float:
+    return float((p - ref).norm() / ref.norm())
+
+
+# --- export --------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("backbone", ["resnet18", "efficientnet_lite0"])
+def test_export_fp32_round_trip(tmp_path, backbone):
+    import onnx
+    import onnxruntime as ort
+
+    torch.manual_seed(1)
+    net = PoseRegressor(backbone).eval()
+    path = export_onnx(net, tmp_path / "sub" / "model.onnx", H, W)
+    proto = onnx.load(str(path))
+    assert max(o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")) >= 17
+    meta = {p.key: p.value for p in proto.metadata_props}
+    assert meta["photoloc_precision"] == "fp32" and meta["photoloc_input_size"] == f"[{H}, {W}]"
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    for batch in (1, 3):  # dynamic batch
+        x = _tensor(_photos(batch))
+        position, quaternion = session.run(["position", "quaternion"], {"images": x.numpy()})
+        with torch.no_grad():
+            ref_p, ref_q = net.predict(x)
+        assert position.shape == (batch, 3) and quaternion.shape == (batch, 4)
+        assert np.allclose(position, ref_p.numpy(), rtol=1e-4, atol=1e-5)
+        assert np.allclose(quaternion, ref_q.numpy(), rtol=1e-4, atol=1e-5)
+        assert np.allclose(np.linalg.norm(quaternion, axis=1), 1, atol=1e-5) and (quaternion[:, 0] >= 0).all()
+
+
+@pytest.fixture(scope="module")
+def int8_file(tmp_path_factory, model):
+    """`photoloc export --precision int8` of a checkpoint, calibrated on 12 image files."""
+    tmp = tmp_path_factory.mktemp("int8")
+    ckpt = tmp / "ck.pt"
+    torch.save({"model_config": model.config(), "model": model.state_dict()}, ckpt)
+    files = []
+    for i, img in enumerate(_photos(12)):
+        files.append(tmp / f"calib{i}.png")
+        Image.fromarray(img).save(files[-1])
+    return export_checkpoint(ckpt, tmp / "out" / "int8.onnx", precision="int8", calibration_paths=files)
+
+
+def test_export_int8_quantises_the_trunk_not_the_head(int8_file, reference):
+    import onnx
+    import onnxruntime as ort
+
+    x, ref_p, ref_q = reference
+    proto = onnx.load(str(int8_file))
+    ops = [n.op_type for n in proto.graph.node]
+    assert ops.count("QuantizeLinear") > 20 and ops.count("DequantizeLinear") > 20
+    assert {p.key: p.value for p in proto.metadata_props}["photoloc_precision"] == "int8"
+    # the FC head is left in float: its weights are float initializers, not DequantizeLinear outputs
+    producers = {out: n.op_type for n in proto.graph.node for out in n.output}
+    gemms = [n for n in proto.graph.node if n.op_type == "Gemm"]
+    assert len(gemms) == 3 and all(producers.get(n.input[1]) != "DequantizeLinear" for n in gemms)
+    # per-channel weights: each conv weight's scale has one entry per output channel
+    inits = {i.name: i for i in proto.graph.initializer}
+    scales = [inits[n.input[1]] for n in proto.graph.node
+              if n.op_type == "DequantizeLinear" and n.input[0] in inits and len(inits[n.input[0]].dims) == 4]
+    assert scales and all(s.dims and s.dims[0] > 1 for s in scales)
+    session = ort.InferenceSession(str(int8_file), providers=["CPUExecutionProvider"])
+    position, quaternion = session.run(["position", "quaternion"], {"images": x.numpy()})
+    assert _relative(torch.from_numpy(position), ref_p) < 0.10  # 8-bit activations and weights
+    assert np.allclose(np.linalg.norm(quaternion, axis=1), 1, atol=1e-5) and (quaternion[:, 0] >= 0).all()
+
+
+def test_export_int8_needs_calibration_and_bad_precisions(tmp_path, model):
+    with pytest.raises(ConfigError, match="needs calibration_images"):
+        export_onnx(model, tmp_path / "a.onnx", precision="int8")
+    with pytest.raises(ConfigError, match="unknown 'fp8'"):
+        export_onnx(model, tmp_path / "a.onnx", precision="fp8")
+    with pytest.raises(ConfigError, match="opset"):
+        export_onnx(model, tmp_path / "a.onnx", opset=13)
+    with pytest.raises(ConfigError, match="is a directory"):
+        export_onnx(model, tmp_path, precision="fp32")
+    assert not (tmp_path / "a.onnx").exists()
+
+
+def test_bf16_onnx_is_refused_because_ort_cpu_cannot_run_it(tmp_path, model):
+    # The refusal is a measured fact of this onnxruntime: if a future version gains a CPU bf16 Conv kernel,
+    # this fails and the bf16 export should be implemented instead.
+    assert not ort_cpu_runs_bf16_conv()
+    with pytest.raises(ConfigError, match="no bfloat16 kernels"):
+        export_onnx(model, tmp_path / "bf16.onnx", precision="bf16")
+
+
+def test_export_checkpoint_errors(tmp_path):
+    with pytest.raises(ConfigError, match="nothing.pt: no such"):
+        export_checkpoint(tmp_path / "nothing.pt", tmp_path / "x.onnx")
+
+
+# --- engines ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("engine, tolerance", [("eager", 1e-5), ("onnx", 1e-5), ("bf16", 0.05), ("onnx-int8", 0.10)])
+def test_engines_give_the_same_poses(model, reference, engine, tolerance):
+    x, ref_p, ref_q = reference
+    localizer = Localizer(model, engine, calibration_images=_photos(12))
+    assert localizer.engine == engine and (localizer.height, localizer.width) == (H, W)
+    position, quaternion = localizer(x)
+    assert position.dtype == torch.float32 and position.shape == (6, 3) and quaternion.shape == (6, 4)
+    assert _relative(position, ref_p) <= tolerance
+    assert torch.allclose(quaternion.norm(dim=1), torch.ones(6), atol=1e-5) and (quaternion[:, 0] >= 0).all()
+    assert float(rotation_error_deg(quaternion, ref_q).max()) <= 1e-3 + 100 * tolerance
+
+
+@pytest.mark.slow
+def test_compile_engine_gives_the_same_poses(model, reference):
+    x, ref_p, ref_q = reference
+    localizer = Localizer(model, "compile")
+    position, quaternion = localizer(x)
+    assert _relative(position, ref_p) < 0.05  # bf16 trunk, as engine "bf16"
+    assert torch.allclose(quaternion.norm(dim=1), torch.ones(6), atol=1e-5)
+
+
+def test_auto_keeps_the_first_engine_within_tolerance(model, reference):
+    x, _, _ = reference
+    strict = Localizer(model, "auto", calibration_images=x, candidates=("bf16", "eager"))
+    assert strict.engine == "eager"  # bf16 is ~1 % off: > 1 mm at O(1) m
+    rejected = strict.auto_report[0]
+    assert rejected["engine"] == "bf16" and not rejected["accepted"] and rejected["max_position_diff_m"] > 1e-3
+    loose = Localizer(model, "auto", calibration_images=x, candidates=("bf16", "eager"), position_tol_m=10.0,
+                      rotation_tol_deg=180.0)
+    assert loose.engine == "bf16"
+    # without calibration images the first batch decides, and the int8 / compile candidates are gated
+    lazy = Localizer(model, "auto")
+    assert lazy.engine is None
+    lazy(x)
+    assert lazy.engine == "onnx"  # ORT fp32 agrees to ~1e-6
+    skipped = {r["engine"]: r.get("skipped") for r in lazy.auto_report}
+    assert skipped["compile"] == "engine 'bf16' was outside the tolerance"
+    assert skipped["onnx-int8"] == "no calibration_images"
+
+
+def test_localizer_inputs(model, reference):
+    x, ref_p, _ = reference
+    localizer = Localizer(model, "eager")
+    # uint8 photos at another size are resized like the training frames (PIL bilinear)
+    big = _photos(2, 2 * H, 2 * W)
+    small = [np.array(Image.fromarray(im).resize((W, H), Image.Resampling.BILINEAR)) for im in big]
+    p_big, _ = localizer(big)
+    p_small, _ = localizer(small)
+    assert torch.allclose(p_big, p_small)
+    assert torch.allclose(localizer(x[0])[0], ref_p[:1], atol=1e-6)  # a single 3xHxW tensor
+    assert torch.allclose(localizer((x * 255).round().to(torch.uint8))[0], localizer(x)[0], atol=1e-3)
+    with pytest.raises(DataError, match="0-255 scale"):
+        localizer(x * 255)
+    with pytest.raises(DataError, match="NaN"):
+        localizer(torch.full((1, 3, H, W), float("nan")))
+    with pytest.raises(DataError, match="Bx3xHxW"):
+        localizer(torch.rand(1, 4, H, W))
+    with pytest.raises(DataError, match=r"images\[1\]: expected an HxWx3 uint8"):
+        localizer([big[0], big[1].astype(np.float32)])
+    with pytest.raises(DataError, match="non-empty list"):
+        localizer([])
+
+
+def test_localizer_settings_and_checkpoints(tmp_path, model):
+    with pytest.raises(ConfigError, match="unknown 'tensorrt'"):
+        Localizer(model, "tensorrt")
+    with pytest.raises(ConfigError, match="needs calibration_images"):
+        Localizer(model, "onnx-int8")
+    with pytest.raises(ConfigError, match="candidates"):
+        Localizer(model, "auto", candidates=("auto",))
+    with pytest.raises(ConfigError, match="PoseRegressor"):
+        Localizer(torch.nn.Linear(2, 2), "eager")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x00" * 100)
+    with pytest.raises(ConfigError, match="bad.pt: not a readable"):
+        Localizer(bad, "eager")
+    ckpt = tmp_path / "ck.pt"
+    torch.save({"model_config": model.config(), "model": model.state_dict()}, ckpt)
+    loc = Localizer(ckpt, "eager", height=32, width=48)
+    assert (loc.height, loc.width) == (32, 48) and loc(_photos(1))[0].shape == (1, 3)
+    assert set(ENGINES) == {"auto", "eager", "bf16", "compile", "onnx", "onnx-int8"}
+
+
+def test_localize_files_and_pose_matrices(tmp_path, model):
+    paths = []
+    for i, img in enumerate(_photos(3, 2 * H, 2 * W)):
+        paths.append(tmp_path / f"img{i}.jpg")
+        Image.fromarray(img).save(paths[-1], quality=95)
+    ckpt = tmp_path / "ck.pt"
+    torch.save({"model_config": model.config(), "model": model.state_dict()}, ckpt)
+    rows = localize_files(ckpt, paths, engine="eager", batch_size=2)
+    assert [r["image"] for r in rows] == [str(p) for p in paths] and rows[0]["engine"] == "eager"
+    expected, _ = load_model(ckpt).predict(_tensor([np.asarray(Image.open(p).convert("RGB").resize(
+        (W, H), Image.Resampling.BILINEAR)) for p in paths]))
+    for row, exp in zip(rows, expected.detach()):
+        pose = np.array(row["pose"])
+        q = np.array(row["quaternion"])
+        assert np.allclose(row["position"], exp.numpy(), atol=1e-5)
+        assert np.allclose(pose[:3, 3], row["position"]) and np.allclose(pose[3], [0, 0, 0, 1])
+        assert np.allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-6)
+        assert np.linalg.det(pose[:3, :3]) == pytest.approx(1.0, abs=1e-6)
+        assert np.allclose(pose[:3, :3], quaternion_to_matrix(torch.tensor(q, dtype=torch.float64)).numpy())
+    broken = tmp_path / "broken.jpg"
+    broken.write_bytes(b"definitely not a jpeg")
+    with pytest.raises(DataError, match="broken.jpg: not a readable image"):
+        localize_files(ckpt, [paths[0], broken], engine="eager")
+    with pytest.raises(DataError, match="gone.png: no such image file"):
+        read_images([tmp_path / "gone.png"])
+
+
+def test_pose_matrices_of_known_rotations():
+    half = 0.5 ** 0.5
+    q = torch.tensor([[1.0, 0, 0, 0], [half, 0, 0, half]])  # identity; 90 deg about z
+    poses = pose_matrices(torch.tensor([[1.0, 2, 3], [0, 0, 0]]), q)
+    assert poses.dtype == np.float64 and poses.shape == (2, 4, 4)
+    assert np.allclose(poses[0], [[1, 0, 0, 1], [0, 1, 0, 2], [0, 0, 1, 3], [0, 0, 0, 1]])
+    assert np.allclose(poses[1][:3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]])
+
+
+def test_prepare_images_resizes_tensors():
+    x = torch.rand(2, 3, 2 * H, 2 * W)
+    out = prepare_images(x, H, W)
+    assert out.shape == (2, 3, H, W) and out.dtype == torch.float32
+    assert torch.allclose(out.mean(), x.mean(), atol=1e-2)
