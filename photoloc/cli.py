@@ -32,7 +32,7 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
                    help="street loop driven by a car, sparse LIDAR depth (< 5 %% of pixels, < 20 m)")
     p.add_argument("--no-mipmap", action="store_true",
                    help="plain bilinear textures (exactly view-independent colour, aliases at low resolution)")
-    p.add_argument("--png-level", type=int, default=1, help="zlib level of the PNG files, 0-9 (default 1)")
+    p.add_argument("--png-level", type=int, default=1, help="deflate level of the PNG files, 0-3 (default 1)")
     p.add_argument("--overwrite", action="store_true", help="replace ROOT/NAME if photoloc synth made it")
     p.set_defaults(func=_run_synth)
 

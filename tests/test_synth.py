@@ -217,13 +217,15 @@ def test_png_writer_round_trips_through_pillow():
     mm = rng.integers(0, 65536, (37, 53), dtype=np.uint16)
     grey = rng.integers(0, 256, (5, 7), dtype=np.uint8)
     for img in (rgb, mm, grey):
-        for level in (0, 1, 9):
+        for level in (0, 1, 3):
             with Image.open(io.BytesIO(encode_png(img, level))) as im:
                 np.testing.assert_array_equal(np.array(im), img)
     with pytest.raises(DataError):
         encode_png(np.zeros((4, 4, 3), np.float32))
     with pytest.raises(DataError):
         encode_png(np.zeros((0, 4), np.uint8))
+    with pytest.raises(DataError, match="level"):
+        encode_png(grey, 9)
 
 
 # --- motion -------------------------------------------------------------------------------------------------
@@ -382,7 +384,7 @@ def test_texture_richness_is_comparable_to_real_7scenes(synth_texture_stats, sam
 # --- config, bad input, CLI ------------------------------------------------------------------------------
 @pytest.mark.parametrize("kwargs", [dict(width=0), dict(sequences=1), dict(frames=-3), dict(test_sequences=(5,)),
                                     dict(sequences=2, test_sequences=(1, 2)), dict(step_m=0.0),
-                                    dict(png_compress_level=11), dict(focal_px=-1.0)])
+                                    dict(png_compress_level=4), dict(focal_px=-1.0)])
 def test_bad_config_is_a_config_error(kwargs):
     with pytest.raises(ConfigError):
         SynthConfig(**kwargs)

@@ -45,7 +45,7 @@ from photoloc.data.camera import Calibration, Intrinsics, save_calibration
 from photoloc.data.depth import depth_m_to_mm
 from photoloc.data.synth_layout import Layout, build_room, build_street
 from photoloc.data.synth_motion import handheld_trajectory, room_tour, vehicle_trajectory
-from photoloc.data.synth_png import write_png
+from photoloc.data.synth_png import PNG_LEVELS, write_png
 from photoloc.data.synth_render import Hits, Lighting, camera_rays, world_dirs
 from photoloc.data.synth_sensors import KinectModel, LidarModel
 from photoloc.errors import ConfigError, DataError
@@ -80,7 +80,7 @@ class SynthConfig:
       photometric error, worst at low resolutions). False: plain bilinear lookup, so a surface
       point's colour is exactly the same from every view (with mipmaps it changes only with the
       viewing distance and angle, smoothly: ~0.01 mip levels between consecutive frames).
-    - png_compress_level: zlib level of the PNG files (1 = fast; 0-9).
+    - png_compress_level: deflate level of the PNG files, 0-3 (ISA-L; 1 = fast, 3 = smallest).
     """
 
     width: int = 640
@@ -118,8 +118,8 @@ class SynthConfig:
             raise ConfigError("synth test_sequences leave no training sequence")
         if not (np.isfinite(self.step_m) and self.step_m > 0):
             raise ConfigError(f"synth step_m must be positive, got {self.step_m}")
-        if not 0 <= self.png_compress_level <= 9:
-            raise ConfigError(f"png_compress_level must be 0..9, got {self.png_compress_level}")
+        if self.png_compress_level not in PNG_LEVELS:
+            raise ConfigError(f"png_compress_level must be one of {PNG_LEVELS}, got {self.png_compress_level}")
 
     def split(self) -> tuple[list[int], list[int]]:
         """(train, test) 1-based sequence numbers."""
