@@ -195,8 +195,9 @@ class SyntheticScene:
                colour: bool = True) -> tuple[Hits, np.ndarray | None]:
         """Cast (and shade) a full image. Returns the full-image Hits and the HxWx3 uint8 colour.
 
-        Works in bands of ~16k pixels: the ~100 numpy passes of casting and shading then run on arrays
-        that stay in the CPU cache (measured 1.5x faster than whole-image passes for the texture lookup).
+        Casts the whole image, then shades it in bands of 32k pixels: the ~100 numpy passes of shading
+        then run on arrays that stay in the CPU cache (the texture lookup measured 1.5x faster than in
+        whole-image passes; 16k and 32k bands were equal, a banded cast was slower).
         Colour is round(255 * c) clipped, computed as floor(255 * c + 0.5)."""
         pose = _check_pose(pose_c2w)
         c = self.config
