@@ -76,9 +76,10 @@ class LossConfig:
     ssim: ``"kornia"`` (kornia.metrics.ssim, Gaussian sigma = 1.5, ``ssim_window`` taps) or ``"avgpool3"``
         (3x3 box window, monodepth2-style, cheaper).
     ssim_window: kornia's window size. Default 7: with kornia's fixed sigma = 1.5 a 7-tap window keeps +-2 sigma,
-        about 95 % of each axis' Gaussian weight, so its SSIM is within a few thousandths of the classic 11-tap
-        one on our images, at 7/11 of the filtering cost; and a smaller window lets less of the masked-out
-        region's border into each valid pixel's statistics. Set 11 for the Wang et al. 2004 reference window.
+        about 95 % of each axis' Gaussian weight, so its SSIM map is within 0.003 (mean absolute difference) of
+        the classic 11-tap one on real 7-Scenes warps (L_S within ~3 %), its SSIM forward+backward is ~20 %
+        cheaper (6 pairs at 240x320, one core: ~130 vs ~158 ms), and a smaller window lets less of the
+        masked-out region's border into each valid pixel's statistics. 11 = the Wang et al. 2004 window.
     z_min: points with camera-t z <= z_min (metres) are "behind camera t" and masked.
     bidirectional: when the batch has ``depth_cur``, also warp I_{t-1} onto t's grid with D_t and pool both
         directions into L_P and L_S.
