@@ -79,11 +79,114 @@ def _run_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- train -------------------------------------------------------------------------------------------
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train a pose regressor (the paper's recipe or the cpu preset)",
+                       description="Train on ROOT/NAME (7-Scenes layout). Settings: preset <- --config YAML <- "
+                                   "key=value overrides, e.g. loss.lambda_p=0 model.backbone=resnet18. "
+                                   "The resolved config is saved as RUN/config.yaml.")
+    p.add_argument("--data", help="dataset root (ROOT/NAME/...)")
+    p.add_argument("--scene", help="scene name")
+    p.add_argument("--preset", default="cpu", help="paper | cpu (default: cpu)")
+    p.add_argument("--config", help="YAML file of settings (same keys as RUN/config.yaml)")
+    p.add_argument("--out", help="run folder to create")
+    p.add_argument("--resume", metavar="RUN", help="continue the killed run in RUN exactly")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    p.add_argument("overrides", nargs="*", metavar="key=value")
+    p.set_defaults(func=_run_train)
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from omegaconf import OmegaConf
+
+    from photoloc import train as training
+
+    if args.resume:
+        if args.data or args.scene or args.out or args.config:
+            raise PhotolocError("--resume RUN takes no --data/--scene/--out/--config: the run's config.yaml is used")
+        metrics = training.resume_run(args.resume, list(args.overrides))
+        run = args.resume
+    else:
+        overrides = list(args.overrides)
+        if args.data:
+            overrides.append(f"data.root={args.data}")
+        if args.scene:
+            overrides.append(f"data.scene={args.scene}")
+        cfg = training.resolve_config(args.preset, args.config, overrides)
+        if args.print_config:
+            print(OmegaConf.to_yaml(OmegaConf.structured(cfg)))
+            return 0
+        if not args.out:
+            raise PhotolocError("--out RUN is required (the run folder to create)")
+        metrics = training.train(cfg, args.out)
+        run = args.out
+    if metrics and "recall" in metrics:
+        print(training.format_table(metrics))
+        print(f"run: {run}  (metrics, predictions and plots in {run}/eval)")
+    return 0
+
+
+# --- eval --------------------------------------------------------------------------------------------
+def _add_eval(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="evaluate a trained model on a split: metrics.json, CSV, plots")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--run", help="run folder (uses RUN/checkpoints/final.pt, else last.pt)")
+    g.add_argument("--checkpoint", help="checkpoint file")
+    p.add_argument("--data", help="dataset root (default: the run's)")
+    p.add_argument("--scene", help="scene name (default: the run's)")
+    p.add_argument("--split", default="test", help="train | test | all (default: test)")
+    p.add_argument("--out", help="output folder (default: RUN/eval-SPLIT or next to the checkpoint)")
+    p.add_argument("--engine", default="eager", help="inference engine (see `photoloc localize --help`)")
+    p.set_defaults(func=_run_eval)
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from photoloc.evaluate import evaluate_checkpoint, format_table
+
+    if args.run:
+        run = Path(args.run)
+        ckpt = run / "checkpoints" / "final.pt"
+        if not ckpt.is_file():
+            ckpt = run / "checkpoints" / "last.pt"
+        out = Path(args.out) if args.out else run / f"eval-{args.split}"
+    else:
+        ckpt = Path(args.checkpoint)
+        out = Path(args.out) if args.out else ckpt.parent / f"eval-{args.split}"
+    metrics = evaluate_checkpoint(ckpt, out, root=args.data, scene=args.scene, split=args.split,
+                                  engine=args.engine)
+    print(format_table(metrics))
+    print(f"wrote {out}/metrics.json, predictions.csv and plots: " + ", ".join(metrics["plots"]))
+    return 0
+
+
+# --- demo --------------------------------------------------------------------------------------------
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="synthesise a scene (or use the real sample), train the cpu preset, evaluate")
+    p.add_argument("--real", action="store_true",
+                   help="use the real 7-Scenes sample ($PHOTOLOC_7SCENES_SAMPLE or ../shared/data/7scenes-sample)")
+    p.add_argument("--out", default="runs/demo", help="folder for the data and the run (default: runs/demo)")
+    p.add_argument("--quick", action="store_true", help="toy size: a smoke test in about a minute")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="training overrides")
+    p.set_defaults(func=_run_demo)
+
+
+def _run_demo(args: argparse.Namespace) -> int:
+    from photoloc.demo import run_demo
+
+    run_demo(real=args.real, out=args.out, quick=args.quick, overrides=list(args.overrides))
+    return 0
+
+
 # --- main --------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="photoloc", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     _add_synth(sub)
+    _add_train(sub)
+    _add_eval(sub)
+    _add_demo(sub)
     return parser
 
 

@@ -1,0 +1,79 @@
+"""`photoloc demo`: the README's first command. Synthesise a room (or use the real 7-Scenes sample), train
+the cpu preset with the full loss L_D + L_P + L_S, evaluate on the test split, print the table and say
+where the plots are."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+
+from photoloc.errors import DataError
+
+DEMO_SCENE = "synthroom"
+#: The demo's synthetic scene: 640x480 like 7-Scenes, 4 training + 2 test sequences of hand-held motion.
+DEMO_SYNTH = {"width": 640, "height": 480, "sequences": 6, "frames": 150}
+QUICK_SYNTH = {"width": 160, "height": 120, "sequences": 3, "frames": 30}
+QUICK_OVERRIDES = ["data.width=96", "data.height=72", "optim.epochs=2", "optim.batch_pairs=4",
+                   "runtime.val_every=0"]
+
+
+def real_sample_root() -> Path:
+    """The real sample: $PHOTOLOC_7SCENES_SAMPLE, else ../shared/data/7scenes-sample from the working
+    directory or from the repository."""
+    env = os.environ.get("PHOTOLOC_7SCENES_SAMPLE")
+    candidates = [Path(env)] if env else []
+    repo = Path(__file__).resolve().parents[1]
+    candidates += [Path.cwd().parent / "shared/data/7scenes-sample", repo.parent / "shared/data/7scenes-sample"]
+    for c in candidates:
+        if (c / "redkitchen" / "TrainSplit.txt").is_file():
+            return c
+    raise DataError("real 7-Scenes sample not found: set PHOTOLOC_7SCENES_SAMPLE to the folder holding "
+                    "redkitchen/ (looked in: " + ", ".join(str(c) for c in candidates) + ")")
+
+
+def run_demo(real: bool = False, out: str | os.PathLike = "runs/demo", quick: bool = False,
+             overrides: list[str] | None = None) -> dict:
+    from photoloc import train as training
+
+    out = Path(out)
+    started = time.perf_counter()
+    if real:
+        root, scene = real_sample_root(), "redkitchen"
+        print(f"data: the real 7-Scenes sample at {root}/{scene}")
+    else:
+        from photoloc.data.synth import SynthConfig, write_scene
+
+        root, scene = out / "data", DEMO_SCENE
+        params = QUICK_SYNTH if quick else DEMO_SYNTH
+        if not (root / scene / "TrainSplit.txt").is_file() or _synth_params(root / scene) != params:
+            t0 = time.perf_counter()
+            shutil.rmtree(root / scene, ignore_errors=True)
+            write_scene(root, scene, SynthConfig(**params), seed=0)
+            print(f"synthesised {root / scene} ({params['sequences']} sequences x {params['frames']} frames, "
+                  f"{params['width']}x{params['height']}) in {time.perf_counter() - t0:.0f} s")
+        else:
+            print(f"data: reusing {root / scene}")
+    run = out / ("run-real" if real else "run")
+    shutil.rmtree(run, ignore_errors=True)
+    cfg = training.resolve_config("cpu", overrides=[f"data.root={root}", f"data.scene={scene}"]
+                                  + (QUICK_OVERRIDES if quick else []) + list(overrides or []))
+    print(f"training the cpu preset ({cfg.model.backbone}, {cfg.data.width}x{cfg.data.height}, "
+          f"{cfg.optim.epochs} epochs, L_D + L_P + L_S) into {run}")
+    metrics = training.train(cfg, run)
+    print(training.format_table(metrics))
+    print(f"total {time.perf_counter() - started:.0f} s; metrics, predictions and plots in {run / 'eval'}: "
+          + ", ".join(metrics.get("plots", [])))
+    return metrics
+
+
+def _synth_params(scene_dir: Path) -> dict | None:
+    from photoloc.data.synth import read_synth_info
+
+    try:
+        info = read_synth_info(scene_dir)
+    except Exception:
+        return None
+    cfg = info.get("config", info)
+    return {k: cfg.get(k) for k in DEMO_SYNTH}
