@@ -326,6 +326,10 @@ class PoseRegressor(nn.Module):
         self.dropout = nn.Dropout(self.dropout_p)
         self.fc_position = nn.Linear(hidden, 3)
         self.fc_quaternion = nn.Linear(hidden, 4)
+        # position = position_mean + position_scale * fc_position(h): identity (0, 1) unless
+        # set_position_prior() is called; saved with the weights so every engine and export applies it.
+        self.register_buffer("position_mean", torch.zeros(3))
+        self.register_buffer("position_scale", torch.ones(3))
         for layer in (self.fc, self.fc_position, self.fc_quaternion):
             nn.init.normal_(layer.weight, mean=0.0, std=self.init_std)
             nn.init.zeros_(layer.bias)
@@ -347,7 +351,18 @@ class PoseRegressor(nn.Module):
     def head(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """BxC features -> (position Bx3 metres, raw quaternion Bx4 w-first)."""
         h = self.dropout(self.relu(self.fc(features)))
-        return self.fc_position(h), self.fc_quaternion(h)
+        position = self.position_mean.to(h.dtype) + self.position_scale.to(h.dtype) * self.fc_position(h)
+        return position, self.fc_quaternion(h)
+
+    def set_position_prior(self, positions: torch.Tensor | Any) -> None:
+        """Centre and scale the position output on the training positions (Nx3, metres): the head then
+        regresses (x - mean) / std per axis, so it starts at the mean training position and a scene far
+        from the origin (e.g. RobotCar, hundreds of metres) trains like one at it. Not in the paper."""
+        p = torch.as_tensor(positions, dtype=torch.float32)
+        if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 1 or not torch.isfinite(p).all():
+            raise DataError(f"position prior needs finite Nx3 positions, got shape {tuple(p.shape)}")
+        self.position_mean.copy_(p.mean(0))
+        self.position_scale.copy_(p.std(0, unbiased=False).clamp_min(0.05) if p.shape[0] > 1 else torch.ones(3))
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Bx3xHxW RGB in [0, 1] -> (position Bx3 metres, raw un-normalised quaternion Bx4 w-first)."""

@@ -64,6 +64,7 @@ class DataConfig:
 class ModelConfig:
     backbone: str = "resnet50"  #: resnet18 | resnet34 | resnet50 | googlenet | efficientnet_lite0
     pretrained: str = "imagenet"  #: imagenet | none | path to a weights file
+    center_positions: bool = False  #: regress positions centred/scaled on the training set (not in the paper)
 
 
 @dataclass
@@ -380,7 +381,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False) ->
                         both_depths=cfg.loss.bidirectional, seed=rt.seed)
 
     model = PoseRegressor(backbone=cfg.model.backbone, pretrained=cfg.model.pretrained)
-    # position prior: see models (pending)
+    if cfg.model.center_positions:
+        model.set_position_prior(train_store.positions())
     loss_fn = GeometryAwareLoss(cfg.loss)
     model.to(device)
     loss_fn.to(device)
