@@ -25,7 +25,6 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Mapping
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -374,15 +373,6 @@ class PoseRegressor(nn.Module):
         """Bx3xHxW RGB in [0, 1] -> (position Bx3 metres, unit quaternion Bx4 w-first with w >= 0)."""
         position, quaternion = self(images)
         return position, unit_quaternion(quaternion)
-
-    def set_position_prior(self, positions: Any) -> None:
-        """Start the position output at the mean of `positions` (Nx3 metres, e.g. the training cameras):
-        fc_position's bias := the mean (its weights stay Gaussian). ConfigError for a bad array."""
-        p = torch.as_tensor(np.asarray(positions, dtype=np.float64))
-        if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] == 0 or not torch.isfinite(p).all():
-            raise ConfigError(f"position prior: expected a non-empty finite Nx3 array, got shape {tuple(p.shape)}")
-        with torch.no_grad():
-            self.fc_position.bias.copy_(p.mean(dim=0).to(self.fc_position.bias))
 
     def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
         """{"backbone": trunk parameters, "head": the FC layers} (the paper's layer-wise learning rates)."""

@@ -119,10 +119,18 @@ def test_parameter_groups_partition_and_position_prior():
     assert len(groups["backbone"]) + len(groups["head"]) == len(list(model.parameters()))
     assert {id(p) for p in groups["head"]} == {id(p) for m in (model.fc, model.fc_position, model.fc_quaternion)
                                                for p in m.parameters()}
-    positions = np.array([[1.0, 2.0, 3.0], [3.0, 2.0, 1.0]])
-    model.set_position_prior(positions)
-    assert torch.allclose(model.fc_position.bias, torch.tensor([2.0, 2.0, 2.0]))
-    with pytest.raises(ConfigError, match="position prior"):
+    # position prior: position = mean + std * fc_position(h), per axis, kept in the state_dict
+    positions = np.array([[1.0, 2.0, 3.0], [3.0, 2.0, 1.0], [2.0, 2.0, 2.0]])
+    model.eval()
+    x = torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        before, _ = model(x)
+        model.set_position_prior(positions)
+        after, _ = model(x)
+    std = torch.tensor(positions.std(axis=0), dtype=torch.float32).clamp_min(0.05)
+    assert torch.allclose(after, torch.tensor([2.0, 2.0, 2.0]) + std * before, atol=1e-6)
+    assert torch.equal(model.state_dict()["position_mean"], torch.tensor([2.0, 2.0, 2.0]))
+    with pytest.raises(DataError, match="position prior"):
         model.set_position_prior(np.array([[np.nan, 0.0, 0.0]]))
 
 
