@@ -35,14 +35,14 @@ def small_store(sample_root, tmp_path) -> FrameStore:
 
 def test_pairs_on_real_split(sample_root):
     store = FrameStore.open(sample_root, SCENE, "train", use_cache=False)  # listing only: no decoding
-    pairs = PairDataset(store)
+    pairs = PairDataset(store, skip_repeated=False)
     # 4 training sequences of 90, 240, 240, 80 frames: one pair fewer than frames in each.
     assert len(pairs) == 650 - 4
-    assert len(PairDataset(store, gap=2)) == 650 - 8
+    assert len(PairDataset(store, gap=2, skip_repeated=False)) == 650 - 8
     for i, j in pairs.pairs:
         a, b = store.records[i], store.records[j]
         assert a.sequence == b.sequence and b.frame - a.frame == 1
-    assert len(PairDataset(FrameStore.open(sample_root, SCENE, "test", use_cache=False))) == 200 - 2
+    assert len(PairDataset(FrameStore.open(sample_root, SCENE, "test", use_cache=False), skip_repeated=False)) == 200 - 2
 
 
 def test_pair_sample_keys_and_values(small_store):
@@ -135,3 +135,28 @@ def test_no_pairs_and_bad_settings(sample_root, tmp_path):
         with pytest.raises(DataError, match="no frames") as info:
             cls(empty)
         assert str(root / SCENE) in str(info.value)
+
+
+def test_pairs_with_a_repeated_colour_image_are_dropped(sample_root, tmp_path):
+    """The real sample repeats colour images (the colour stream stalled while the pose moved on)."""
+    from photoloc.data.cache import FrameStore
+    from photoloc.data.pairs import PairDataset
+    from photoloc.data.sevenscenes import FrameSettings, list_frames
+
+    records = [r for r in list_frames(sample_root, "redkitchen", "train") if r.sequence == "seq-03"][:40]
+    store = FrameStore.from_records(records, load_calibration_for(records), FrameSettings(64, 48),
+                                    cache_dir=tmp_path, progress=False)
+    kept = PairDataset(store)
+    everything = PairDataset(store, skip_repeated=False)
+    assert len(kept.repeated) >= 3 and len(kept) + len(kept.repeated) == len(everything)
+    for i, j in kept.repeated:
+        assert (store.frame(i).image == store.frame(j).image).all()
+        assert abs(store.frame(i).pose - store.frame(j).pose).max() > 0
+    for i, j in kept.pairs:
+        assert (store.frame(i).image != store.frame(j).image).any()
+
+
+def load_calibration_for(records):
+    from photoloc.data.camera import load_calibration
+
+    return load_calibration(records[0].color_path.parent.parent)

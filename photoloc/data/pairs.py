@@ -93,6 +93,14 @@ class FrameDataset(Dataset):
         return self._conv.tensors(frame, depth, i)
 
 
+def _same_image(store: FrameStore, i: int, j: int) -> bool:
+    """Whether frames i and j of the store have byte-identical colour images (after preparation)."""
+    arrays = store.arrays
+    if arrays is not None:
+        return bool(np.array_equal(arrays["images"][i], arrays["images"][j]))
+    return bool(np.array_equal(store.image(i), store.image(j)))
+
+
 class PairDataset(Dataset):
     """Training pairs (t - gap, t) of the SAME sequence whose frame numbers differ by exactly `gap`.
 
@@ -100,10 +108,14 @@ class PairDataset(Dataset):
     quaternion_*, K, index_prev/cur (docs/architecture.md). `pairs[k]` = (index_prev, index_cur) into the
     store, ordered by index_cur. depth_fraction < 1 sparsifies each depth with its frame's seed.
     An empty store or no pair at this gap -> DataError naming the scene folder.
+
+    skip_repeated: drop pairs whose two colour images are identical. The real 7-Scenes sample has such
+    frames (67 of its 650 training frames): the colour stream repeated its previous image while the pose
+    moved on by up to ~1 cm, so no relative pose explains the pair. `repeated` lists the dropped pairs.
     """
 
     def __init__(self, store: FrameStore, gap: int = 1, depth_fraction: float = 1.0,
-                 both_depths: bool = False, seed: int = 0):
+                 both_depths: bool = False, seed: int = 0, skip_repeated: bool = True):
         if isinstance(gap, bool) or not isinstance(gap, int) or gap < 1:
             raise ConfigError(f"pair gap must be a positive integer, got {gap!r}")
         _check_store(store)
@@ -117,6 +129,11 @@ class PairDataset(Dataset):
             for i, r in enumerate(store.records)
             if (r.sequence, r.frame - gap) in where
         ]
+        self.repeated: list[tuple[int, int]] = []
+        if skip_repeated:
+            self.repeated = [p for p in self.pairs if _same_image(store, *p)]
+            dropped = set(self.repeated)
+            self.pairs = [p for p in self.pairs if p not in dropped]
         if not self.pairs:
             raise DataError(f"no frame pairs with gap {gap} in split {store.split!r} "
                             f"({len(store)} frames; pairs need frames t - {gap} and t of one sequence)",
