@@ -38,6 +38,7 @@ __all__ = [
     "PRECISIONS",
     "ENGINES",
     "AUTO_ORDER",
+    "AUTO_ORDERS",
     "DEFAULT_SIZE",
     "export_onnx",
     "export_checkpoint",
@@ -51,10 +52,13 @@ __all__ = [
 
 PRECISIONS = ("fp32", "bf16", "int8")
 ENGINES = ("auto", "eager", "bf16", "compile", "onnx", "onnx-int8")
-# "auto" tries these in this order (fastest first at batch 1, 320x240, ResNet-50 and EfficientNet-Lite0 on the
-# 2-core AVX-512/AMX machine; see benchmarks/results/inference.md) and keeps the first that passes the accuracy
-# check. "eager" always passes (it is the reference).
+# "auto" tries the engines fastest first and keeps the first that passes the accuracy check ("eager", the
+# reference, always passes). The orders are those of benchmarks/bench_inference.py at 320x240 on the 2-core
+# AVX-512/AMX machine (batch 1 and batch 12 agree): ResNet-50 compile < onnx-int8 < bf16 < onnx < eager;
+# EfficientNet-Lite0 onnx (ORT fp32) < onnx-int8 < compile < bf16 < eager (torch's depthwise convolutions are
+# slow). ResNet-18/34 and GoogLeNet (not measured) use the ResNet-50 order.
 AUTO_ORDER = ("compile", "onnx-int8", "bf16", "onnx", "eager")
+AUTO_ORDERS = {"efficientnet_lite0": ("onnx", "onnx-int8", "compile", "bf16", "eager")}
 # Engines "auto" builds only after engine "bf16" passed its check (see Localizer._choose).
 _GATED_ON_BF16 = ("compile", "onnx-int8")
 DEFAULT_SIZE = (240, 320)
@@ -397,7 +401,7 @@ class Localizer:
         engine: one of ENGINES. "eager": torch fp32 (the reference). "bf16": torch, trunk in bfloat16 +
             channels_last, head fp32. "compile": that module through torch.compile with freezing (compiles on
             the first call of each batch size). "onnx" / "onnx-int8": ONNX Runtime CPU, fp32 / static int8 QDQ
-            (needs calibration images). "auto": the first of `candidates` (default AUTO_ORDER, fastest first)
+            (needs calibration images). "auto": the first of `candidates` (fastest first for the backbone)
             whose poses on the calibration batch are within position_tol_m and rotation_tol_deg of eager fp32
             (max over the batch); "compile" and "onnx-int8" are only built if "bf16" passes (see _choose).
         height, width: network input size (default: the model's input_size, else 240x320); inputs of other
@@ -408,7 +412,8 @@ class Localizer:
             check sufficient for the benchmark target: if every frame's pose moves by at most d, every frame's
             error moves by at most d (triangle inequality), and so does the median error.
         threads: ONNX Runtime intra-op threads (default: torch.get_num_threads()).
-        candidates: the engines "auto" may pick, in order (default AUTO_ORDER); if none passes it uses eager.
+        candidates: the engines "auto" may pick, in order (default: AUTO_ORDERS[backbone], else AUTO_ORDER);
+            if none passes it uses eager.
 
     __call__(images) -> (positions Bx3 float32 metres, quaternions Bx4 float32 unit w-first w >= 0).
     After the engine is chosen, `engine` names it and `auto_report` holds the "auto" measurements.
@@ -417,17 +422,19 @@ class Localizer:
     def __init__(self, model_or_checkpoint: PoseRegressor | str | os.PathLike, engine: str = "auto",
                  height: int | None = None, width: int | None = None, calibration_images: Any = None,
                  position_tol_m: float = 1e-3, rotation_tol_deg: float = 0.05, threads: int | None = None,
-                 candidates: Sequence[str] = AUTO_ORDER):
+                 candidates: Sequence[str] | None = None):
         if engine not in ENGINES:
             raise ConfigError(f"engine: unknown {engine!r}; choose one of {', '.join(ENGINES)}")
-        bad = [c for c in candidates if c not in ENGINES or c == "auto"]
-        if bad or not candidates:
-            raise ConfigError(f"candidates: must be a non-empty list of {', '.join(ENGINES[1:])}, got {list(candidates)}")
-        self.candidates = tuple(candidates)
         if isinstance(model_or_checkpoint, (str, os.PathLike)):
             model = load_model(model_or_checkpoint)
         else:
             model = _check_model(model_or_checkpoint)
+        if candidates is None:
+            candidates = AUTO_ORDERS.get(model.backbone_name, AUTO_ORDER)
+        bad = [c for c in candidates if c not in ENGINES or c == "auto"]
+        if bad or not candidates:
+            raise ConfigError(f"candidates: must be a non-empty list of {', '.join(ENGINES[1:])}, got {list(candidates)}")
+        self.candidates = tuple(candidates)
         self.model = model.float().cpu().eval()
         self.height, self.width = _resolve_size(self.model, height, width)
         self.requested_engine = engine
