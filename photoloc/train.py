@@ -198,8 +198,12 @@ def _pick_device(cfg: TrainConfig) -> torch.device:
 
 
 # --- the model and its loss, as one module so that DDP syncs every trained parameter ------------------
-class _TrainStep(torch.nn.Module):
-    """Network + loss: forward(batch) -> dict of loss terms (fp32)."""
+class TrainStep(torch.nn.Module):
+    """Network + loss: forward(pair batch of docs/architecture.md) -> dict of loss terms (fp32 scalars).
+
+    The images of both frames go through the network as one batch (channels_last if asked, under bf16
+    autocast if asked); the loss always computes in fp32. `train` runs exactly this module per step.
+    """
 
     def __init__(self, model: PoseRegressor, loss: GeometryAwareLoss, bf16: bool, channels_last: bool):
         super().__init__()
@@ -222,6 +226,12 @@ def _param_groups(model: PoseRegressor, loss: GeometryAwareLoss, cfg: OptimConfi
     rest = groups["head"] + list(loss.parameters())
     return [{"params": groups["backbone"], "lr": cfg.lr_backbone, "name": "backbone"},
             {"params": rest, "lr": cfg.lr_head, "name": "head"}]
+
+
+def make_optimizer(model: PoseRegressor, loss: GeometryAwareLoss, cfg: OptimConfig) -> torch.optim.Adam:
+    """The Adam optimiser `train` uses: layer-wise learning rates, the paper's betas and eps."""
+    return torch.optim.Adam(_param_groups(model, loss, cfg), betas=(cfg.adam_beta1, cfg.adam_beta2), eps=cfg.eps,
+                            weight_decay=cfg.weight_decay)
 
 
 # --- checkpoints --------------------------------------------------------------------------------------
@@ -388,7 +398,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False) ->
     loss_fn.to(device)
     if rt.channels_last:
         model.to(memory_format=torch.channels_last)
-    step_module = _TrainStep(model, loss_fn, rt.bf16, rt.channels_last)
+    step_module = TrainStep(model, loss_fn, rt.bf16, rt.channels_last)
     if world.world > 1:
         step_module = torch.nn.parallel.DistributedDataParallel(
             step_module, device_ids=[device.index] if device.type == "cuda" else None)
@@ -401,8 +411,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False) ->
         raise ConfigError(f"{len(pairs)} training pairs over {world.world} process(es) make no mini-batch of "
                           f"{B} pairs: lower optim.batch_pairs")
     total_steps = steps_per_epoch * cfg.optim.epochs
-    optimizer = torch.optim.Adam(_param_groups(model, loss_fn, cfg.optim), betas=(cfg.optim.adam_beta1,
-                                 cfg.optim.adam_beta2), eps=cfg.optim.eps, weight_decay=cfg.optim.weight_decay)
+    optimizer = make_optimizer(model, loss_fn, cfg.optim)
     scheduler = torch.optim.lr_scheduler.PolynomialLR(optimizer, total_iters=total_steps,
                                                       power=cfg.optim.poly_power)
     start_epoch, start_step, global_step, history = 0, 0, 0, []
@@ -558,5 +567,5 @@ def resume_run(run_dir: str | os.PathLike, overrides: list[str] | None = None) -
 
 
 __all__ = ["TrainConfig", "DataConfig", "ModelConfig", "OptimConfig", "RuntimeConfig", "PRESETS",
-           "resolve_config", "train", "resume_run", "load_checkpoint", "save_checkpoint", "open_store",
+           "TrainStep", "make_optimizer", "resolve_config", "train", "resume_run", "load_checkpoint", "save_checkpoint", "open_store",
            "predict_store", "format_table"]
