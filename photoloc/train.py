@@ -567,5 +567,5 @@ def resume_run(run_dir: str | os.PathLike, overrides: list[str] | None = None) -
 
 
 __all__ = ["TrainConfig", "DataConfig", "ModelConfig", "OptimConfig", "RuntimeConfig", "PRESETS",
-           "TrainStep", "make_optimizer", "resolve_config", "train", "resume_run", "load_checkpoint", "save_checkpoint", "open_store",
-           "predict_store", "format_table"]
+           "TrainStep", "make_optimizer", "resolve_config", "train", "resume_run", "load_checkpoint",
+           "save_checkpoint", "open_store", "predict_store", "format_table"]
