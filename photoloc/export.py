@@ -27,6 +27,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 import torch
 import torch.nn.functional as F
+from PIL import Image, UnidentifiedImageError
 from torch import nn
 
 from photoloc.data.sevenscenes import resize_image
@@ -72,8 +73,6 @@ _BF16_REFUSAL = ("precision 'bf16': ONNX Runtime's CPU execution provider (onnxr
 # --- images ----------------------------------------------------------------------------------------------
 def read_images(paths: Iterable[str | os.PathLike]) -> list[np.ndarray]:
     """Read image files -> list of HxWx3 uint8 RGB arrays. DataError naming the file if one cannot be read."""
-    from PIL import Image, UnidentifiedImageError
-
     out = []
     for path in paths:
         try:
@@ -96,8 +95,8 @@ def _resize(x: torch.Tensor, height: int, width: int) -> torch.Tensor:
 def prepare_images(images: Any, height: int, width: int) -> torch.Tensor:
     """Images -> Bx3xHxW float32 RGB in [0, 1] at (height, width), contiguous, on the CPU.
 
-    Accepts a Bx3xhxw (or 3xhxw) float tensor in [0, 1] or uint8 tensor, or a list of HxWx3 uint8 arrays (or
-    PIL images / 3xhxw float tensors). Other sizes are resized, aspect ratio not kept, as the training frames
+    Accepts a Bx3xhxw (or 3xhxw) float tensor in [0, 1] or uint8 tensor, a BxHxWx3 uint8 array, or a list of
+    HxWx3 uint8 arrays (or PIL images / 3xhxw float tensors). Other sizes are resized, aspect ratio not kept, as the training frames
     were: uint8 arrays with photoloc.data.sevenscenes.resize_image (PIL bilinear), tensors with antialiased
     bilinear interpolation. DataError for a wrong shape, dtype, NaN or range."""
     if isinstance(images, torch.Tensor):
@@ -118,8 +117,8 @@ def prepare_images(images: Any, height: int, width: int) -> torch.Tensor:
             raise DataError(f"images: values must be RGB in [0, 1], got range [{lo:.3g}, {hi:.3g}]"
                             + (" (0-255 scale? divide by 255)" if hi > 1.5 else ""))
         return _resize(x.clamp(0, 1), height, width).contiguous()
-    if isinstance(images, np.ndarray) and images.ndim == 3:
-        images = [images]
+    if isinstance(images, np.ndarray) and images.ndim in (3, 4):
+        images = [images] if images.ndim == 3 else list(images)  # HxWx3 or BxHxWx3
     if not isinstance(images, (list, tuple)) or len(images) == 0:
         raise DataError(f"images: expected a Bx3xHxW tensor or a non-empty list of HxWx3 uint8 arrays, "
                         f"got {type(images).__name__}")
@@ -128,14 +127,8 @@ def prepare_images(images: Any, height: int, width: int) -> torch.Tensor:
         if isinstance(im, torch.Tensor):
             batch.append(prepare_images(im, height, width))
             continue
-        if not isinstance(im, np.ndarray):
-            try:
-                from PIL import Image
-
-                if isinstance(im, Image.Image):
-                    im = np.asarray(im.convert("RGB"))
-            except ImportError:  # pragma: no cover - pillow is a dependency
-                pass
+        if isinstance(im, Image.Image):
+            im = np.asarray(im.convert("RGB"))
         if not isinstance(im, np.ndarray) or im.ndim != 3 or im.shape[2] != 3 or im.dtype != np.uint8:
             desc = f"array {im.dtype} {im.shape}" if isinstance(im, np.ndarray) else type(im).__name__
             raise DataError(f"images[{i}]: expected an HxWx3 uint8 RGB array, got {desc}")
@@ -385,6 +378,8 @@ def _onnx_runner(model: PoseRegressor, height: int, width: int, precision: str, 
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.intra_op_num_threads = threads or torch.get_num_threads()
         options.inter_op_num_threads = 1
+        # no busy-waiting between calls: on a shared CPU the spinning threads would slow whatever runs next
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
     def run(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

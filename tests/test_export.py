@@ -215,6 +215,7 @@ def test_localizer_inputs(model, reference):
     p_big, _ = localizer(big)
     p_small, _ = localizer(small)
     assert torch.allclose(p_big, p_small)
+    assert torch.allclose(localizer(np.stack(small))[0], p_small)  # a BxHxWx3 uint8 array
     assert torch.allclose(localizer(x[0])[0], ref_p[:1], atol=1e-6)  # a single 3xHxW tensor
     assert torch.allclose(localizer((x * 255).round().to(torch.uint8))[0], localizer(x)[0], atol=1e-3)
     with pytest.raises(DataError, match="0-255 scale"):
