@@ -179,6 +179,69 @@ def _run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- localize / export ---------------------------------------------------------------------------
+def _add_localize(sub: argparse._SubParsersAction) -> None:
+    from photoloc.export import ENGINES
+
+    p = sub.add_parser("localize", help="camera pose of each image, as JSON lines",
+                       description="Prints one JSON object per image: image, position [x, y, z] (m), quaternion "
+                                   "[w, x, y, z] (unit, w >= 0), pose (4x4 camera-to-world), engine. Images of "
+                                   "another size are resized to the network's input size.")
+    p.add_argument("--checkpoint", required=True, help="training checkpoint (RUN/checkpoints/final.pt)")
+    p.add_argument("images", nargs="+", metavar="IMAGE")
+    p.add_argument("--engine", default="auto", choices=ENGINES,
+                   help="inference engine; auto = the fastest whose poses match eager fp32 (default)")
+    p.add_argument("--batch-size", type=int, default=12)
+    p.add_argument("--calibration", nargs="*", metavar="IMAGE", help="images for int8 calibration / the auto check")
+    p.set_defaults(func=_run_localize)
+
+
+def _run_localize(args: argparse.Namespace) -> int:
+    import json
+
+    from photoloc.export import localize_files
+
+    for row in localize_files(args.checkpoint, args.images, engine=args.engine, batch_size=args.batch_size,
+                              calibration_paths=args.calibration):
+        print(json.dumps(row))
+    return 0
+
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="export a checkpoint for deployment (ONNX, fp32 or int8)")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--format", default="onnx", choices=["onnx"])
+    p.add_argument("--precision", default="fp32", choices=["fp32", "bf16", "int8"])
+    p.add_argument("--out", help="output file (default: next to the checkpoint, <name>.<precision>.onnx)")
+    p.add_argument("--calibration", nargs="*", metavar="IMAGE",
+                   help="int8 calibration images (default: 32 training frames of the checkpoint's data)")
+    p.set_defaults(func=_run_export)
+
+
+def _run_export(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from photoloc.export import export_onnx
+    from photoloc.models import load_model, read_checkpoint
+
+    ckpt = Path(args.checkpoint)
+    out = Path(args.out) if args.out else ckpt.with_name(f"{ckpt.stem}.{args.precision}.onnx")
+    model = load_model(ckpt)
+    calibration = None
+    if args.precision == "int8":
+        if args.calibration:
+            from photoloc.export import read_images
+
+            calibration = read_images(args.calibration)
+        else:
+            from photoloc.evaluate import checkpoint_store, spread_images
+
+            calibration = spread_images(checkpoint_store(read_checkpoint(ckpt), "train", source=ckpt))
+    path = export_onnx(model, out, precision=args.precision, calibration_images=calibration)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {args.precision})")
+    return 0
+
+
 # --- main --------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="photoloc", description=__doc__)
@@ -187,6 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train(sub)
     _add_eval(sub)
     _add_demo(sub)
+    _add_localize(sub)
+    _add_export(sub)
     return parser
 
 

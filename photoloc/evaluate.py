@@ -195,40 +195,54 @@ def format_table(metrics: dict) -> str:
 
 
 
+
+def checkpoint_store(ckpt: dict, split: str, root: str | None = None, scene: str | None = None,
+                     source: object = "checkpoint"):
+    """The FrameStore of `split` prepared as the checkpoint was trained (its config's data section:
+    resolution, registration, cache); root/scene default to the checkpoint's."""
+    from photoloc.data.cache import FrameStore
+    from photoloc.data.sevenscenes import FrameSettings
+    from photoloc.errors import ConfigError
+
+    data = dict((ckpt.get("config") or {}).get("data") or {})
+    root = root or data.get("root")
+    scene = scene or data.get("scene")
+    if not root or not scene:
+        raise ConfigError(f"{source}: the checkpoint does not name its data; pass --data ROOT --scene NAME")
+    input_size = (ckpt.get("model_config") or {}).get("input_size") or (240, 320)
+    settings = FrameSettings(width=int(data.get("width", input_size[1])), height=int(data.get("height", input_size[0])),
+                             register_depth=bool(data.get("register_depth", True)))
+    return FrameStore.open(root, scene, split, settings, cache_dir=data.get("cache_dir"),
+                           use_cache=bool(data.get("use_cache", True)))
+
+
+def spread_images(store, count: int = 32) -> list[np.ndarray]:
+    """`count` colour images (HxWx3 uint8) spread evenly over a store: int8 calibration / engine checks."""
+    step = max(1, len(store) // count)
+    return [store.image(i) for i in range(0, len(store), step)][:count]
+
+
 def evaluate_checkpoint(checkpoint: str | Path, out_dir: str | Path, root: str | None = None,
                         scene: str | None = None, split: str = "test", engine: str = "eager",
                         batch_size: int = 16, calibration_frames: int = 32) -> dict:
     """`photoloc eval`: predict every frame of ROOT/scene's `split` with a training checkpoint and write
     the report (see write_report). Data root, scene and preprocessing default to the checkpoint's config;
     `engine` is one of photoloc.export.ENGINES (int8 and "auto" calibrate on training frames)."""
-    from photoloc.data.cache import FrameStore
     from photoloc.data.pairs import FrameDataset
-    from photoloc.data.sevenscenes import FrameSettings
-    from photoloc.errors import ConfigError
     from photoloc.export import Localizer
     from photoloc.models import load_model, read_checkpoint
 
     ckpt = read_checkpoint(checkpoint)
-    data = dict((ckpt.get("config") or {}).get("data") or {})
-    root = root or data.get("root")
-    scene = scene or data.get("scene")
-    if not root or not scene:
-        raise ConfigError(f"{checkpoint}: the checkpoint does not name its data; pass --data ROOT --scene NAME")
-    settings = FrameSettings(width=int(data.get("width", 320)), height=int(data.get("height", 240)),
-                             register_depth=bool(data.get("register_depth", True)))
-    store = FrameStore.open(root, scene, split, settings, cache_dir=data.get("cache_dir"),
-                            use_cache=bool(data.get("use_cache", True)))
+    store = checkpoint_store(ckpt, split, root, scene, checkpoint)
     calibration = None
     if engine in ("auto", "onnx-int8"):
-        train = FrameStore.open(root, scene, "train", settings, cache_dir=data.get("cache_dir"),
-                                use_cache=bool(data.get("use_cache", True)))
-        step = max(1, len(train) // calibration_frames)
-        calibration = [train.frame(i).image for i in range(0, len(train), step)][:calibration_frames]
-    localizer = Localizer(load_model(checkpoint), engine=engine, height=settings.height, width=settings.width,
-                          calibration_images=calibration)
+        calibration = spread_images(checkpoint_store(ckpt, "train", root, scene, checkpoint), calibration_frames)
+    localizer = Localizer(load_model(checkpoint), engine=engine, height=store.settings.height,
+                          width=store.settings.width, calibration_images=calibration)
     records = store.records
     pred = predict(localizer, FrameDataset(store), [r.sequence for r in records], [r.frame for r in records],
                    batch_size=batch_size)
-    return write_report(pred, Path(out_dir), title=f"{scene} {split}",
-                        extra={"checkpoint": str(checkpoint), "split": split, "scene": scene,
+    scene_name = records[0].scene
+    return write_report(pred, Path(out_dir), title=f"{scene_name} {split}",
+                        extra={"checkpoint": str(checkpoint), "split": split, "scene": scene_name,
                                "engine": localizer.engine})

@@ -390,7 +390,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False) ->
     pairs = PairDataset(train_store, gap=cfg.data.gap, depth_fraction=cfg.data.depth_fraction,
                         both_depths=cfg.loss.bidirectional, seed=rt.seed)
 
-    model = PoseRegressor(backbone=cfg.model.backbone, pretrained=cfg.model.pretrained)
+    model = PoseRegressor(backbone=cfg.model.backbone, pretrained=cfg.model.pretrained,
+                          input_size=(cfg.data.height, cfg.data.width))
     if cfg.model.center_positions:
         model.set_position_prior(train_store.positions())
     loss_fn = GeometryAwareLoss(cfg.loss)
