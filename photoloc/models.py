@@ -284,8 +284,8 @@ class PoseRegressor(nn.Module):
         hidden: width of the FC layer after global average pooling (paper: 2048).
         dropout: dropout probability before the position/quaternion FCs (paper: none, so 0).
         init_std: std of the Gaussian initialising the three FC layers' weights (biases 0). The paper says
-            "remaining layers with Gaussian distribution" without a std; 0.01 is the usual choice (Caffe/TF
-            PoseNet-style heads) and keeps the initial outputs small (|position| ~ 1e-2 m).
+            "remaining layers with Gaussian distribution" without a std; 0.01 is our choice, a common
+            Gaussian-filler value that keeps the initial outputs small (|fc_position| ~ 1e-2).
         input_size: (H, W) the model is meant to run at (metadata used by export / Localizer defaults).
     """
 
@@ -476,8 +476,19 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
 def load_model(checkpoint_path: str | os.PathLike) -> PoseRegressor:
     """A PoseRegressor (eval mode, CPU) from a checkpoint {"model_config": dict, "model": state_dict, ...} saved
     with torch.save and read with torch.load(weights_only=True). ConfigError for a missing, corrupt or
-    mismatching file."""
+    mismatching file.
+
+    If model_config has no input_size, the training run's image size (the checkpoint's
+    ``config["data"]["height"/"width"]``, as photoloc.train writes it) becomes the model's input_size, so
+    export and Localizer run at the size the model was trained at."""
     obj = read_checkpoint(checkpoint_path)
+    config = dict(obj["model_config"])
+    data = obj.get("config", {}).get("data", {}) if isinstance(obj.get("config"), Mapping) else {}
+    if config.get("input_size") is None and isinstance(data, Mapping):
+        h, w = data.get("height"), data.get("width")
+        if isinstance(h, int) and isinstance(w, int):
+            config["input_size"] = [h, w]
+    obj["model_config"] = config
     try:
         model = PoseRegressor.from_config(obj["model_config"], load_pretrained=False)
     except ConfigError as exc:

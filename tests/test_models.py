@@ -185,6 +185,14 @@ def test_load_model_round_trip(tmp_path):
             assert torch.equal(a, b)
 
 
+def test_load_model_takes_the_training_size(tmp_path):
+    model = PoseRegressor("resnet18")
+    path = tmp_path / "ck.pt"
+    torch.save({"model_config": model.config(), "model": model.state_dict(),
+                "config": {"data": {"height": 168, "width": 224}}}, path)
+    assert load_model(path).input_size == (168, 224)
+
+
 def test_load_model_from_pretrained_config_does_not_fetch_weights(tmp_path, monkeypatch):
     # a checkpoint whose model was built with pretrained="imagenet" must load offline from its state_dict alone
     model = PoseRegressor("resnet18")
