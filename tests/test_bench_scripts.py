@@ -1,0 +1,206 @@
+"""Smoke tests of the training benchmarks (benchmarks/bench_training.py) and the GPU scripts
+(benchmarks/gpu_training_speed.py, benchmarks/gpu_paper_run.py) with tiny settings on a synthetic scene: they
+run, write what they promise, and their numbers are consistent with what they claim to measure."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import sys
+from pathlib import Path
+
+import kornia
+import numpy as np
+import pytest
+import torch
+
+from photoloc.data.cache import FrameStore
+from photoloc.data.pairs import PairDataset
+from photoloc.data.sevenscenes import FrameSettings
+from photoloc.data.synth import SynthConfig, write_scene
+from photoloc.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+bt = importlib.import_module("bench_training")
+gts = importlib.import_module("gpu_training_speed")
+gpr = importlib.import_module("gpu_paper_run")
+
+TINY = ["--set", "model.backbone=resnet18", "--set", "model.pretrained=none", "--set", "data.width=64",
+        "--set", "data.height=48", "--set", "optim.batch_pairs=2", "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("data")
+    write_scene(root, "tiny", SynthConfig(width=128, height=96, sequences=3, frames=12), seed=3)
+    return root
+
+
+def _stores(root: Path, scene: str, cache: Path, width: int = 64, height: int = 48):
+    store = FrameStore.open(root, scene, "train", FrameSettings(width, height), cache_dir=cache, progress=False)
+    return store, PairDataset(store)
+
+
+def test_peer_loader_gives_our_samples_on_a_registered_scene(tiny_root, tmp_path):
+    store, ours = _stores(tiny_root, "tiny", tmp_path / "cache")
+    peer = bt.PeerPairs(store.records, ours.pairs, store.calibration, 64, 48)
+    assert len(peer) == len(ours)
+    for k in (0, len(ours) - 1):
+        a, b = ours[k], peer[k]
+        assert set(a) == set(b)
+        for key in a:
+            assert a[key].shape == b[key].shape and a[key].dtype == b[key].dtype, key
+        # same PIL bilinear resize of the same PNG, the same pose file
+        torch.testing.assert_close(b["image_prev"], a["image_prev"], atol=1e-6, rtol=0)
+        torch.testing.assert_close(b["image_cur"], a["image_cur"], atol=1e-6, rtol=0)
+        for key in ("pose_prev", "pose_cur", "position_prev", "quaternion_cur", "K"):
+            torch.testing.assert_close(b[key], a[key], atol=1e-5, rtol=0)
+        assert int(b["index_prev"]) == int(a["index_prev"]) and int(b["index_cur"]) == int(a["index_cur"])
+        # depth: nearest (peer) vs min-pool (ours) resizing of the same map: same range, mostly the same pixels
+        da, db = a["depth_prev"], b["depth_prev"]
+        close = ((da - db).abs() < 0.05) | (da == 0) | (db == 0)
+        assert close.float().mean() > 0.9 and (db > 0).float().mean() > 0.5
+
+
+@pytest.mark.real_data
+def test_peer_loader_registration_matches_our_pose_on_real_frames(sample_root, tmp_path):
+    store = FrameStore.open(sample_root, "redkitchen", "train", FrameSettings(80, 60), use_cache=False)
+    pairs = [(0, 1)]
+    naive = bt.PeerPairs(store.records, pairs, store.calibration, 80, 60, register=False)[0]
+    registered = bt.PeerPairs(store.records, pairs, store.calibration, 80, 60, register=True)[0]
+    ours = store.frame(0)
+    # registered: the colour camera's pose, as our loader gives; naive: the depth camera's (25 mm apart)
+    np.testing.assert_allclose(registered["pose_prev"].numpy(), ours.pose, atol=1e-5)
+    gap = np.linalg.norm(naive["position_prev"].numpy() - ours.pose[:3, 3])
+    assert 0.01 < gap < 0.05
+    assert not torch.equal(naive["depth_prev"], registered["depth_prev"])
+
+
+def test_peer_ssim_is_plain_kornia_and_is_restored():
+    import photoloc.losses as losses
+
+    x, y = torch.rand(2, 3, 24, 32), torch.rand(2, 3, 24, 32)
+    original = losses.ssim_kornia
+    with bt.peer_ssim():
+        assert losses.ssim_kornia is not original
+        peer = losses.ssim_kornia(x, y, 11)
+    assert losses.ssim_kornia is original
+    torch.testing.assert_close(peer, kornia.metrics.ssim(x, y, 11, max_val=1.0), atol=0, rtol=0)
+    torch.testing.assert_close(peer, original(x, y, 11), atol=1e-6, rtol=0)  # same values, other layout
+    with pytest.raises(RuntimeError):
+        with bt.peer_ssim():
+            raise RuntimeError("boom")
+    assert losses.ssim_kornia is original
+
+
+def test_variants_differ_from_ours_by_the_factors_they_name():
+    ours = bt.VARIANTS["ours"]
+    for factor, name in bt.LEAVE_ONE_OUT:
+        v = bt.VARIANTS[name]
+        diff = [f for f in ("cache", "channels_last", "bf16", "our_ssim") if getattr(v, f) != getattr(ours, f)]
+        assert len(diff) == 1, (name, diff)
+    prev = bt.VARIANTS["peer"]
+    for factor, name in bt.CUMULATIVE:
+        v = bt.VARIANTS[name]
+        assert sum(getattr(v, f) != getattr(prev, f) for f in ("cache", "channels_last", "bf16", "our_ssim")) == 1
+        prev = v
+    assert prev == ours
+
+
+@pytest.mark.slow
+def test_bench_training_quick_tiny_writes_consistent_results(tiny_root, tmp_path):
+    out = tmp_path / "out"
+    rc = bt.main(["--quick", "--root", str(tiny_root), "--scene", "tiny", *TINY, "--presets", "paper",
+                  "--min-block-seconds", "0", "--memory-variants", "ours", "--scaling-frames", "8,16",
+                  "--scaling-render", "64x48", "--cache-dir", str(tmp_path / "cache"), "--out", str(out)])
+    assert rc == 0
+    result = json.loads((out / "training_quick.json").read_text())
+    assert (out / "training_quick.md").read_text().count("ours / peer") == 1
+    p = result["presets"][0]
+    assert set(p["rows"]) == set(bt.VARIANTS)
+    for name, row in p["rows"].items():
+        assert row["images_per_s"] > 0 and row["timed_steps"] >= 1, name
+        assert math.isclose(row["images_per_s"], p["images_per_step"] / row["step_s"])
+        assert row["data_s"] <= row["step_s"]
+    rows = p["rows"]
+    assert math.isclose(p["ours_over_peer"], rows["ours"]["images_per_s"] / rows["peer"]["images_per_s"])
+    assert math.isclose(float(np.prod([c["gain"] for c in p["cumulative"]])), p["ours_over_peer"], rel_tol=1e-9)
+    assert p["loader"]["ours_frames_per_s"] > 0 and p["loader"]["peer_frames_per_s"] > 0
+    assert 0 < p["geometry_terms"]["isolated_loss_s"]
+    mem = result["memory"][0]
+    assert mem["variant"] == "ours" and mem["peak_rss_mb"] >= mem["rss_before_first_step_mb"] > 100
+    sc = result["scaling"]
+    assert [r["frames"] for r in sc["rows"]] == [8, 16]
+    for r in sc["rows"]:
+        assert r["cache_mb"] * 1e6 >= r["frames"] * 64 * 48 * (3 + 2)  # uint8 RGB + uint16 depth per frame
+        sequences = r["frames"] // 8
+        assert r["pairs"] == r["frames"] - sequences and r["steps_per_epoch"] == r["pairs"] // 2
+        assert r["epoch_extrapolated"] == (r["measured_steps"] < r["steps_per_epoch"])
+    per_frame = [r["cache_bytes_per_frame"] for r in sc["rows"]]
+    assert abs(per_frame[0] - per_frame[1]) / per_frame[1] < 0.1  # the cache grows linearly
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("flag, kind, key", [("--accuracy", "bf16", "bf16"), ("--ssim-accuracy", "ssim", "ssim")])
+def test_accuracy_modes_train_twice_with_one_difference(tiny_root, tmp_path, flag, kind, key):
+    out = tmp_path / "out"
+    rc = bt.main([flag, "--root", str(tiny_root), "--scene", "tiny", *TINY, "--set", "optim.epochs=1",
+                  "--set", "runtime.val_every=0", "--set", f"data.cache_dir={tmp_path / 'cache'}", "--quick",
+                  "--out", str(out)])
+    assert rc == 0
+    acc = json.loads((out / f"training_{kind}_accuracy_quick.json").read_text())["accuracy"]
+    a, b = acc["runs"]
+    assert a["seed"] == b["seed"] == 0
+    assert a["config"][key] != b["config"][key]
+    assert {k: v for k, v in a["config"].items() if k not in (key, "ssim_window")} == \
+        {k: v for k, v in b["config"].items() if k not in (key, "ssim_window")}
+    for r in (a, b):
+        assert math.isfinite(r["median_translation_m"]) and math.isfinite(r["median_rotation_deg"])
+    d = acc["differences"][0]
+    assert math.isclose(d["delta_median_translation_mm"], 1000 * (a["median_translation_m"] - b["median_translation_m"]))
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal without CUDA")
+def test_gpu_scripts_refuse_without_cuda_unless_allowed(tmp_path):
+    with pytest.raises(ConfigError, match="--allow-cpu"):
+        gts.main(["--quick", "--out", str(tmp_path)])
+    with pytest.raises(ConfigError, match="--allow-cpu"):
+        gpr.main(["--minutes", "0.1", "--out", str(tmp_path)])
+    assert not list(tmp_path.iterdir())
+
+
+def test_gpu_training_speed_on_cpu_tiny(tiny_root, tmp_path):
+    out = tmp_path / "out"
+    rc = gts.main(["--allow-cpu", "--quick", "--modes", "fp32,bf16 channels_last,peer", "--root", str(tiny_root),
+                   "--scene", "tiny", *[a for a in TINY if a not in ("--threads", "1")], "--workers", "0",
+                   "--seconds-per-mode", "0.1", "--cache-dir", str(tmp_path / "cache"), "--out", str(out)])
+    assert rc == 0
+    result = json.loads((out / "gpu_training_speed_quick.json").read_text())
+    assert [r["mode"] for r in result["modes"]] == ["fp32", "bf16 channels_last", "peer"]
+    for r in result["modes"]:
+        assert r["images_per_s"] > 0 and r["compute_only_images_per_s"] > 0 and len(r["windows"]) >= 1
+        assert r["timed_steps"] == len(r["windows"]) * r["window_steps"]
+    assert result["modes"][1]["variant"]["bf16"] and not result["modes"][0]["variant"]["bf16"]
+
+
+@pytest.mark.parametrize("minutes, stopped", [(10.0, False), (0.001, True)])
+def test_gpu_paper_run_on_cpu_tiny(tiny_root, tmp_path, minutes, stopped):
+    out = tmp_path / "out"
+    rc = gpr.main(["--allow-cpu", "--minutes", str(minutes), "--root", str(tiny_root), "--scene", "tiny",
+                   "--set", "model.backbone=resnet18", "--set", "data.width=64", "--set", "data.height=48",
+                   "--set", "optim.batch_pairs=4", "--set", "optim.epochs=1", "--set", "runtime.threads=1",
+                   "--workers", "0", "--cache-dir", str(tmp_path / "cache"), "--run-dir", str(tmp_path / "run"),
+                   "--out", str(out)])
+    assert rc == 0
+    result = json.loads((out / "gpu_paper_run.json").read_text())
+    run, error = result["run"], result["test_error"]
+    assert run["stopped"] is stopped
+    assert run["pretrained"] == gpr.imagenet_weights("resnet18")[0] and run["pretrained_reason"]
+    assert error["frames"] == 12  # the test sequence
+    assert math.isfinite(error["median_translation_m"]) and math.isfinite(error["median_rotation_deg"])
+    assert math.isclose(run["epochs_done"], run["global_step"] / run["steps_per_epoch"])
+    if not stopped:
+        assert run["global_step"] == run["steps_per_epoch"] == (2 * 11) // 4
+    assert (tmp_path / "run" / "checkpoints" / "last.pt").is_file()
