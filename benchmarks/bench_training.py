@@ -42,7 +42,6 @@ import json
 import math
 import os
 import platform
-import resource
 import shlex
 import statistics
 import subprocess
@@ -517,7 +516,8 @@ def memory_child(spec: dict) -> dict:
     runner = Runner(variant, cfg, data, shared, order, spec["workers"], torch.device("cpu"))
     before = _status_kb("VmRSS")
     res = runner.block(spec["steps"])
-    peak = max(_status_kb("VmHWM"), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+    # VmHWM, not getrusage's ru_maxrss: that one survives execve, so it would report the parent's peak
+    peak = _status_kb("VmHWM")
     return {"rss_before_first_step_mb": before / 1024, "peak_rss_mb": peak / 1024,
             "step_increase_mb": (peak - before) / 1024, "steps": spec["steps"], "step_s": res["wall_s"]}
 
