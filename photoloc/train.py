@@ -58,6 +58,7 @@ class DataConfig:
     use_cache: bool = True
     cache_dir: Optional[str] = None
     num_workers: int = 0
+    color_jitter: float = 0.0  #: network input only: random brightness/contrast/saturation +- this (0 = off)
 
 
 @dataclass
@@ -152,6 +153,7 @@ def validate_config(cfg: TrainConfig) -> None:
         (cfg.data.width >= 32 and cfg.data.height >= 32, "data.width/height must be >= 32"),
         (cfg.data.gap >= 1, "data.gap must be >= 1"),
         (0.0 < cfg.data.depth_fraction <= 1.0, "data.depth_fraction must be in (0, 1]"),
+        (0.0 <= cfg.data.color_jitter < 1.0, "data.color_jitter must be in [0, 1)"),
         (cfg.optim.epochs >= 1, "optim.epochs must be >= 1"),
         (cfg.optim.batch_pairs >= 1, "optim.batch_pairs must be >= 1"),
         (cfg.optim.lr_backbone >= 0 and cfg.optim.lr_head > 0, "learning rates must be positive"),
@@ -198,20 +200,34 @@ def _pick_device(cfg: TrainConfig) -> torch.device:
 
 
 # --- the model and its loss, as one module so that DDP syncs every trained parameter ------------------
+def color_jitter(strength: float) -> torch.nn.Module:
+    """kornia's per-image random brightness, contrast and saturation in [1 - strength, 1 + strength]
+    (no hue change, no geometric change: pose-safe). Bx3xHxW RGB in [0, 1] -> same."""
+    import kornia.augmentation as KA
+
+    return KA.ColorJiggle(brightness=strength, contrast=strength, saturation=strength, hue=0.0, p=1.0)
+
+
 class TrainStep(torch.nn.Module):
     """Network + loss: forward(pair batch of docs/architecture.md) -> dict of loss terms (fp32 scalars).
 
     The images of both frames go through the network as one batch (channels_last if asked, under bf16
     autocast if asked); the loss always computes in fp32. `train` runs exactly this module per step.
+    With `jitter` > 0 the network sees colour-jittered images (color_jitter) while the photometric terms
+    compare the original ones.
     """
 
-    def __init__(self, model: PoseRegressor, loss: GeometryAwareLoss, bf16: bool, channels_last: bool):
+    def __init__(self, model: PoseRegressor, loss: GeometryAwareLoss, bf16: bool, channels_last: bool,
+                 jitter: float = 0.0):
         super().__init__()
         self.model, self.loss, self.bf16, self.channels_last = model, loss, bf16, channels_last
+        self.jitter = color_jitter(jitter) if jitter > 0 else None
 
     def forward(self, batch: dict) -> dict:
         b = batch["image_prev"].shape[0]
         images = torch.cat([batch["image_prev"], batch["image_cur"]])
+        if self.jitter is not None and self.training:
+            images = self.jitter(images)
         if self.channels_last:
             images = images.contiguous(memory_format=torch.channels_last)
         with torch.autocast(images.device.type, dtype=torch.bfloat16, enabled=self.bf16):
@@ -399,7 +415,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False) ->
     loss_fn.to(device)
     if rt.channels_last:
         model.to(memory_format=torch.channels_last)
-    step_module = TrainStep(model, loss_fn, rt.bf16, rt.channels_last)
+    step_module = TrainStep(model, loss_fn, rt.bf16, rt.channels_last, cfg.data.color_jitter)
     if world.world > 1:
         step_module = torch.nn.parallel.DistributedDataParallel(
             step_module, device_ids=[device.index] if device.type == "cuda" else None)
