@@ -75,6 +75,8 @@ from photoloc.models import PoseRegressor  # noqa: E402
 from photoloc.train import TrainConfig, TrainStep, make_optimizer, resolve_config, train  # noqa: E402
 
 RESULTS = REPO / "benchmarks" / "results"
+#: the synthetic stand-in for the real sample where it is absent (GPU scripts): 640x480, 600 train / 200 test frames
+SYNTH_LIKE_SAMPLE = SynthConfig(width=640, height=480, sequences=4, frames=200)
 
 
 # --- machine and data --------------------------------------------------------------------------------------
@@ -108,7 +110,7 @@ def machine() -> dict:
     if torch.cuda.is_available():
         info.update(gpu=torch.cuda.get_device_name(0), cuda=torch.version.cuda,
                     cudnn=torch.backends.cudnn.version(),
-                    cudnn_allow_tf32=torch.backends.cudnn.allow_tf32,
+                    cudnn_allow_tf32=torch.backends.cudnn.allow_tf32, cudnn_benchmark=torch.backends.cudnn.benchmark,
                     matmul_allow_tf32=torch.backends.cuda.matmul.allow_tf32)
     return info
 
@@ -179,7 +181,8 @@ class PeerPairs(Dataset):
         if self.register:
             pose = pose @ np.linalg.inv(self.calibration.depth_to_color)
         quaternion = Rotation.from_matrix(pose[:3, :3]).as_quat(canonical=True, scalar_first=True)
-        out.update(pose=torch.from_numpy(pose.astype(np.float32)), position=torch.from_numpy(pose[:3, 3].astype(np.float32)),
+        out.update(pose=torch.from_numpy(pose.astype(np.float32)),
+                   position=torch.from_numpy(pose[:3, 3].astype(np.float32)),
                    quaternion=torch.from_numpy(quaternion.astype(np.float32)), index=torch.tensor(i))
         return out
 
@@ -354,7 +357,8 @@ class Runner:
             iterator = iter(loader)
             for _ in range(n_steps):
                 batch = next(iterator)
-                batch = {k: (v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+                batch = {k: (v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v)
+                         for k, v in batch.items()}
                 t_data = time.perf_counter()
                 self.train_step(batch)
                 if self.device.type == "cuda":
@@ -667,7 +671,8 @@ def markdown(result: dict) -> str:
                   "measured steps / epoch steps |",
                   "|---:|---:|---:|---:|---:|---|"]
         for r in sc["rows"]:
-            lines.append(f"| {r['frames']} | {r['cache_build_s']:.1f} | {r['cache_mb']:.1f} | {r['loader_epoch_s']:.1f} | "
+            lines.append(f"| {r['frames']} | {r['cache_build_s']:.1f} | {r['cache_mb']:.1f} | "
+                         f"{r['loader_epoch_s']:.1f} | "
                          f"{r['epoch_s']:.1f}{' (extrapolated)' if r['epoch_extrapolated'] else ''} | "
                          f"{r['measured_steps']} / {r['steps_per_epoch']} |")
     lines += ["", "images/s counts the images through the network (2 per pair) per wall-clock second of the whole "
@@ -748,7 +753,8 @@ def accuracy_markdown(result: dict) -> str:
              "| setting | seed | median m | median deg | mean m | mean deg | train min | images/s |",
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in a["runs"]:
-        lines.append(f"| {r['setting']} | {r['seed']} | {r['median_translation_m']:.3f} | {r['median_rotation_deg']:.2f} | "
+        lines.append(f"| {r['setting']} | {r['seed']} | {r['median_translation_m']:.3f} | "
+                     f"{r['median_rotation_deg']:.2f} | "
                      f"{r['mean_translation_m']:.3f} | {r['mean_rotation_deg']:.2f} | {r['seconds'] / 60:.1f} | "
                      f"{_fmt(r['median_images_per_s'], 1)} |")
     lines += ["", f"Differences ({a['differences_of']}, same seed):", ""]
@@ -794,7 +800,8 @@ def parse_args(argv: list[str] | None):
     p.add_argument("--warmup", type=int, default=None, help="warm-up rounds (default 1)")
     p.add_argument("--min-block-seconds", type=float, default=2.0,
                    help="steps per block = ceil(this / the fastest warm-up step), so fast presets run a few steps")
-    p.add_argument("--loader-batches", type=int, default=None, help="batches per loader-only pass (default 20, quick 3)")
+    p.add_argument("--loader-batches", type=int, default=None,
+                   help="batches per loader-only pass (default 20, quick 3)")
     p.add_argument("--loader-repeats", type=int, default=None, help="loader-only passes (default 3, quick 1)")
     p.add_argument("--peer-register", action="store_true", help="the peers' loader registers depth (default: not)")
     p.add_argument("--no-memory", action="store_true", help="skip the peak-RSS measurement")

@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     command = " ".join(shlex.quote(a) for a in [sys.executable, *(sys.argv if argv is None else [__file__, *argv])])
     info = bt.machine()
     with tempfile.TemporaryDirectory(prefix="gpu_paper_run-") as tmp:
-        root, scene, label = bt.find_data(args.root, args.scene, args.synthetic, Path(tmp))
+        root, scene, label = bt.find_data(args.root, args.scene, args.synthetic, Path(tmp), bt.SYNTH_LIKE_SAMPLE)
         auto, reason = imagenet_weights(resolve_config("paper", overrides=args.set).model.backbone)
         base = [f"data.root={root}", f"data.scene={scene}", f"data.num_workers={args.workers}",
                 f"runtime.device={device.type}", f"runtime.stop_after_minutes={args.minutes}",

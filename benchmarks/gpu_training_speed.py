@@ -129,7 +129,8 @@ def markdown(result: dict) -> str:
              f"step; DataLoader workers {s['workers']}; weights: random init; took {result['seconds'] / 60:.1f} min"
              + ("; QUICK run: numbers mean little" if s["quick"] else ""),
              "",
-             "| mode | images/s (median of windows) | windows x steps | compute-only images/s | peak GPU memory (GiB) |",
+             "| mode | images/s (median of windows) | windows x steps | compute-only images/s | "
+             "peak GPU memory (GiB) |",
              "|---|---:|---|---:|---:|"]
     for r in result["modes"]:
         lines.append(f"| {r['mode']} | {bt._fmt(r['images_per_s'], 1)} | {len(r['windows'])} x {r['window_steps']} | "
@@ -180,14 +181,14 @@ def main(argv: list[str] | None = None) -> int:
     info = bt.machine()
     rows = []
     with tempfile.TemporaryDirectory(prefix="gpu_training_speed-") as tmp:
-        root, scene, label = bt.find_data(args.root, args.scene, args.synthetic, Path(tmp))
+        root, scene, label = bt.find_data(args.root, args.scene, args.synthetic, Path(tmp), bt.SYNTH_LIKE_SAMPLE)
         cfg = bt.preset_config("paper", root, scene, [f"runtime.device={device.type}", *args.set])
         data = bt.preset_data(cfg, args.cache_dir, peer_register=False)
         for name in modes:
             print(f"mode {name} ...", flush=True)
             rows.append(run_mode(name, MODES[name], cfg, data, args, device))
-            print(f"  {rows[-1]['images_per_s']:.1f} images/s (compute-only {rows[-1]['compute_only_images_per_s']:.1f})",
-                  flush=True)
+            r = rows[-1]
+            print(f"  {r['images_per_s']:.1f} images/s (compute-only {r['compute_only_images_per_s']:.1f})", flush=True)
     result = {"benchmark": "gpu_training_speed", "command": command, "machine": info, "device": str(device),
               "seconds": time.perf_counter() - started,
               "settings": {"data": label, "preset": "paper", "backbone": cfg.model.backbone, "width": cfg.data.width,

@@ -159,7 +159,8 @@ def test_accuracy_modes_train_twice_with_one_difference(tiny_root, tmp_path, fla
     for r in (a, b):
         assert math.isfinite(r["median_translation_m"]) and math.isfinite(r["median_rotation_deg"])
     d = acc["differences"][0]
-    assert math.isclose(d["delta_median_translation_mm"], 1000 * (a["median_translation_m"] - b["median_translation_m"]))
+    delta = 1000 * (a["median_translation_m"] - b["median_translation_m"])
+    assert math.isclose(d["delta_median_translation_mm"], delta)
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal without CUDA")
