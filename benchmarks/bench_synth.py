@@ -35,8 +35,8 @@ from PIL import Image  # noqa: E402
 
 from photoloc.data.depth import depth_m_to_mm  # noqa: E402
 from photoloc.data.synth import SynthConfig, SyntheticScene, write_scene  # noqa: E402
-from photoloc.data.synth_png import encode_png  # noqa: E402
-from photoloc.data.synth_render import world_dirs  # noqa: E402
+from photoloc.data.synth.png import encode_png  # noqa: E402
+from photoloc.data.synth.render import world_dirs  # noqa: E402
 
 
 def machine() -> dict:

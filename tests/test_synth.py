@@ -19,8 +19,8 @@ from photoloc.cli import main
 from photoloc.data.camera import load_calibration
 from photoloc.data.sevenscenes import FrameSettings, list_frames, load_frame, read_color, read_depth_mm, read_pose
 from photoloc.data.synth import SYNTH_JSON, SynthConfig, SyntheticScene, read_synth_info, write_scene
-from photoloc.data.synth_motion import rotation_ypr
-from photoloc.data.synth_png import encode_png
+from photoloc.data.synth.motion import rotation_ypr
+from photoloc.data.synth.png import encode_png
 from photoloc.errors import ConfigError, DataError
 
 REPO = Path(__file__).resolve().parents[1]

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from photoloc.data import synth_textures as tx
-from photoloc.data.synth_render import BoxScene, Lighting, Material
+from photoloc.data.synth import textures as tx
+from photoloc.data.synth.render import BoxScene, Lighting, Material
 
 
 @dataclass
@@ -225,7 +225,7 @@ def build_room(rng: np.random.Generator) -> Layout:
 def build_street(rng: np.random.Generator) -> Layout:
     """The outdoor scene (see the module docstring): a 60 x 36 m loop road (centre line, corner radius
     7 m, ~180 m long) around a block, buildings on both sides, street furniture, parked cars."""
-    from photoloc.data.synth_motion import rounded_rectangle
+    from photoloc.data.synth.motion import rounded_rectangle
 
     atlas = tx.TextureAtlas()
     kit = _Kit(rng, atlas)

@@ -14,7 +14,7 @@ from PIL import Image
 from scipy import ndimage, special
 
 from photoloc.data.depth import project_points_to_depth
-from photoloc.data.synth_render import BoxScene
+from photoloc.data.synth.render import BoxScene
 
 
 @dataclass(frozen=True)

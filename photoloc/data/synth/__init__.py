@@ -22,10 +22,10 @@ On disk (what `write_scene` makes, readable by photoloc.data.sevenscenes):
 Sequence k (0-based, as in `trajectories()[k]`) is written as seq-{k+1:02d} and listed as
 "sequence{k+1}". Same seed and config -> byte-identical files (on one platform and library set).
 
-What is rendered (modules): synth_layout (the room / street boxes and their textures), synth_textures
-(skimage photographs, procedural patterns, mip-mapped atlas), synth_render (the ray caster and
-shading), synth_motion (the room's tour and hand-held sequences; the car on the loop), synth_sensors
-(Kinect-like depth, LIDAR), synth_png (the PNG writer).
+What is rendered (modules): layout (the room / street boxes and their textures), textures
+(skimage photographs, procedural patterns, mip-mapped atlas), render (the ray caster and
+shading), motion (the room's tour and hand-held sequences; the car on the loop), sensors
+(Kinect-like depth, LIDAR), png (the PNG writer).
 """
 
 from __future__ import annotations
@@ -43,11 +43,11 @@ import numpy as np
 
 from photoloc.data.camera import Calibration, Intrinsics, save_calibration
 from photoloc.data.depth import depth_m_to_mm
-from photoloc.data.synth_layout import Layout, build_room, build_street
-from photoloc.data.synth_motion import handheld_trajectory, room_tour, vehicle_trajectory
-from photoloc.data.synth_png import PNG_LEVELS, write_png
-from photoloc.data.synth_render import Hits, Lighting, camera_rays, world_dirs
-from photoloc.data.synth_sensors import KinectModel, LidarModel
+from photoloc.data.synth.layout import Layout, build_room, build_street
+from photoloc.data.synth.motion import handheld_trajectory, room_tour, vehicle_trajectory
+from photoloc.data.synth.png import PNG_LEVELS, write_png
+from photoloc.data.synth.render import Hits, Lighting, camera_rays, world_dirs
+from photoloc.data.synth.sensors import KinectModel, LidarModel
 from photoloc.errors import ConfigError, DataError
 
 __all__ = ["SynthConfig", "SyntheticScene", "write_scene", "KinectModel", "LidarModel", "SYNTH_JSON"]

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from photoloc.data.synth_textures import TextureAtlas
+from photoloc.data.synth.textures import TextureAtlas
 from photoloc.errors import ConfigError
 
 NEAR = 0.02  # metres: hits nearer than this (camera-frame z) are ignored
