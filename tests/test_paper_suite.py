@@ -114,6 +114,9 @@ def test_convergence_targets_from_the_first_curve_and_retrieval():
     assert t["final error of L_D"]["epochs"] == {"L_D": 3, "L_D + L_P + L_S": 2}
     assert t["retrieval"]["epochs"] == {"L_D": None, "L_D + L_P + L_S": 3}
     assert c["epochs_run"] == {"L_D": 3, "L_D + L_P + L_S": 3}
+    only_full = ps.convergence({"t2_ours_full": cells["t2_ours_full"]}, refs)  # no L_D curve: no L_D target
+    assert list(only_full["targets"]["median_translation_m"]) == ["retrieval"]
+    assert ps.convergence({}, refs) == {}
 
 
 def test_read_curve_keeps_the_last_row_of_a_repeated_epoch(tmp_path):
