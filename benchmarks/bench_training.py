@@ -115,6 +115,18 @@ def machine() -> dict:
     return info
 
 
+def git_commit() -> str | None:
+    """The repository's HEAD commit (with '+dirty' when tracked files differ), or None without git."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True,
+                              timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (head + ("+dirty" if dirty else "")) or None
+
+
 def load_average() -> list[float] | None:
     return [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
 
@@ -421,7 +433,8 @@ def bench_preset(preset: str, cfg: TrainConfig, data: PresetData, args, device: 
         raise ConfigError(f"{len(data.ours)} pairs make no batch of {B} pairs: lower optim.batch_pairs")
     # the block size follows the warm-up step time; draw enough samples for the longest possible run
     max_block = max(1, math.ceil(args.min_block_seconds / 0.05))
-    order = sample_order(len(data.ours), (args.warmup + args.repeats * max_block + 2) * B, cfg.runtime.seed)
+    max_rounds = args.warmup + max(args.repeats, args.max_repeats)
+    order = sample_order(len(data.ours), (max_rounds * max_block + 2) * B, cfg.runtime.seed)
     positions = data.store.positions()
     shared = {cl: SharedModel(cfg, cl, device, steps_per_epoch, positions) for cl in (False, True)}
     runners = {name: Runner(v, cfg, data, shared[v.channels_last], list(order), args.workers, device)
@@ -434,9 +447,10 @@ def bench_preset(preset: str, cfg: TrainConfig, data: PresetData, args, device: 
                                                for n in VARIANTS}
     loss_s: dict[str, list[float]] = {n: [] for n in loss_only}
     warm: dict[str, float] = {}
-    block = 1
-    for r in range(args.warmup + args.repeats):
+    block, rounds, r = 1, args.warmup + args.repeats, 0
+    while r < rounds:
         timed = r >= args.warmup
+        round_start = time.perf_counter()
         for name, runner in runners.items():
             res = runner.block(block if timed else 1)
             if timed:
@@ -449,10 +463,16 @@ def bench_preset(preset: str, cfg: TrainConfig, data: PresetData, args, device: 
             t = run()
             if timed:
                 loss_s[name].append(t)
-        if r == args.warmup - 1 or (args.warmup == 0 and r == 0):
-            block = min(max_block, max(1, math.ceil(args.min_block_seconds / min(warm.values() or [1.0]))))
-        print(f"  {preset}: round {r + 1}/{args.warmup + args.repeats}{' (warm-up)' if not timed else ''} done, "
-              f"load {load_average()}", flush=True)
+        if r == args.warmup - 1:
+            # a few steps per block where steps are short; more rounds (up to --max-repeats) where they are cheap,
+            # to fill --timed-seconds: more interleaved rounds average the shared machine's load changes better
+            block = min(max_block, max(1, math.ceil(args.min_block_seconds / min(warm.values()))))
+            round_s = (time.perf_counter() - round_start) * block
+            extra = int(args.timed_seconds // round_s) if round_s > 0 else 0
+            rounds = args.warmup + max(args.repeats, min(args.max_repeats, extra))
+        print(f"  {preset}: round {r + 1}/{rounds}{' (warm-up)' if not timed else ''} done, load {load_average()}",
+              flush=True)
+        r += 1
 
     images = 2 * B
     rows = {}
@@ -492,7 +512,7 @@ def bench_preset(preset: str, cfg: TrainConfig, data: PresetData, args, device: 
         "backbone": cfg.model.backbone, "width": cfg.data.width, "height": cfg.data.height,
         "batch_pairs": B, "images_per_step": images, "pairs": len(data.ours), "steps_per_epoch": steps_per_epoch,
         "cache_open_s": data.open_seconds, "cache_path": str(data.store.cache_path),
-        "block_steps": block, "warmup_step_s": warm,
+        "block_steps": block, "timed_rounds": rounds - args.warmup, "warmup_step_s": warm,
         "rows": rows, "ours_over_peer": ips["ours"] / ips["peer"], "meets_2x": ips["ours"] / ips["peer"] >= 2.0,
         "cumulative": cumulative, "leave_one_out": leave_one_out, "loader": loader,
         "geometry_terms": geometry, "all_seconds": steps, "loss_only_seconds": loss_s,
@@ -610,7 +630,8 @@ def markdown(result: dict) -> str:
         f"load average at start {m['load_average_at_start']}, at end {result['load_average_at_end']}",
         f"- data: {s['data']}; DataLoader workers {s['workers']}; peer depth registration: "
         f"{'on' if s['peer_register'] else 'off (as stored, colour intrinsics)'}; weights: random init",
-        f"- medians of {s['repeats']} interleaved rounds after {s['warmup']} warm-up round(s); took "
+        f"- medians of >= {s['repeats']} interleaved rounds (per preset below) after {s['warmup']} warm-up round(s); "
+        f"git {result.get('git_commit')}; took "
         f"{result['seconds'] / 60:.1f} min{'; QUICK run: numbers mean little' if s['quick'] else ''}",
     ]
     for p in result["presets"]:
@@ -618,7 +639,8 @@ def markdown(result: dict) -> str:
         lines += [
             "",
             f"## preset {p['preset']}: {p['backbone']}, {p['width']}x{p['height']}, {p['images_per_step']} images per "
-            f"step ({p['pairs']} pairs, {p['steps_per_epoch']} steps per epoch)",
+            f"step ({p['pairs']} pairs, {p['steps_per_epoch']} steps per epoch; {p['timed_rounds']} timed rounds of "
+            f"{p['block_steps']} step(s) per variant)",
             "",
             f"**ours / peer = {p['ours_over_peer']:.2f}x** (target >= 2x: {'met' if p['meets_2x'] else 'NOT met'})",
             "",
@@ -800,6 +822,10 @@ def parse_args(argv: list[str] | None):
     p.add_argument("--warmup", type=int, default=None, help="warm-up rounds (default 1)")
     p.add_argument("--min-block-seconds", type=float, default=2.0,
                    help="steps per block = ceil(this / the fastest warm-up step), so fast presets run a few steps")
+    p.add_argument("--timed-seconds", type=float, default=None,
+                   help="per preset, run more timed rounds (up to --max-repeats) while they fit in this many seconds "
+                        "by the warm-up round's time (default 150, quick 0)")
+    p.add_argument("--max-repeats", type=int, default=None, help="most timed rounds per preset (default 4 x repeats)")
     p.add_argument("--loader-batches", type=int, default=None,
                    help="batches per loader-only pass (default 20, quick 3)")
     p.add_argument("--loader-repeats", type=int, default=None, help="loader-only passes (default 3, quick 1)")
@@ -824,6 +850,8 @@ def parse_args(argv: list[str] | None):
     q = args.quick
     args.repeats = args.repeats if args.repeats is not None else (1 if q else 5)
     args.warmup = args.warmup if args.warmup is not None else 1
+    args.timed_seconds = args.timed_seconds if args.timed_seconds is not None else (0.0 if q else 150.0)
+    args.max_repeats = args.max_repeats if args.max_repeats is not None else 4 * args.repeats
     args.loader_batches = args.loader_batches if args.loader_batches is not None else (3 if q else 20)
     args.loader_repeats = args.loader_repeats if args.loader_repeats is not None else (1 if q else 3)
     args.scaling_frames = args.scaling_frames or ([20, 40] if q else [200, 800, 3200])
@@ -864,7 +892,7 @@ def main(argv: list[str] | None = None) -> int:
                 runs_dir = args.runs_dir or tmp / "runs"
                 acc = accuracy(args, kind, root, scene, label, runs_dir)
                 result = {"benchmark": "bench_training", "mode": f"{kind}_accuracy", "command": command,
-                          "machine": info, "load_average_at_end": load_average(),
+                          "machine": info, "load_average_at_end": load_average(), "git_commit": git_commit(),
                           "seconds": time.perf_counter() - started, "accuracy": acc}
                 _write(args.out, f"training_{kind}_accuracy{'_quick' if args.quick else ''}", result,
                        accuracy_markdown(result))
@@ -891,7 +919,7 @@ def main(argv: list[str] | None = None) -> int:
             scaling = scaling_study(args, scfg, tmp, device)
     result = {
         "benchmark": "bench_training", "command": command, "machine": info, "load_average_at_end": load_average(),
-        "seconds": time.perf_counter() - started,
+        "seconds": time.perf_counter() - started, "git_commit": git_commit(),
         "settings": {"data": label, "workers": args.workers, "threads": torch.get_num_threads(),
                      "repeats": args.repeats, "warmup": args.warmup, "quick": args.quick, "set": args.set,
                      "peer_register": args.peer_register, "pretrained": "none",

@@ -144,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         history = [h for h in ckpt.get("history", []) if "median_translation_m" in h]
     result = {
         "benchmark": "gpu_paper_run", "command": command, "machine": info, "device": str(device), "data": label,
+        "git_commit": bt.git_commit(),
         "seconds": time.perf_counter() - started,
         "run": {"preset": "paper", "backbone": cfg.model.backbone, "width": cfg.data.width, "height": cfg.data.height,
                 "images_per_step": 2 * B, "bf16": cfg.runtime.bf16, "channels_last": cfg.runtime.channels_last,

@@ -113,15 +113,17 @@ def test_variants_differ_from_ours_by_the_factors_they_name():
 def test_bench_training_quick_tiny_writes_consistent_results(tiny_root, tmp_path):
     out = tmp_path / "out"
     rc = bt.main(["--quick", "--root", str(tiny_root), "--scene", "tiny", *TINY, "--presets", "paper",
-                  "--min-block-seconds", "0", "--memory-variants", "ours", "--scaling-frames", "8,16",
+                  "--min-block-seconds", "0", "--timed-seconds", "1e6", "--max-repeats", "3",
+                  "--memory-variants", "ours", "--scaling-frames", "8,16",
                   "--scaling-render", "64x48", "--cache-dir", str(tmp_path / "cache"), "--out", str(out)])
     assert rc == 0
     result = json.loads((out / "training_quick.json").read_text())
     assert (out / "training_quick.md").read_text().count("ours / peer") == 1
     p = result["presets"][0]
     assert set(p["rows"]) == set(bt.VARIANTS)
+    assert p["timed_rounds"] == 3  # extended from --repeats 1 (quick) up to --max-repeats within --timed-seconds
     for name, row in p["rows"].items():
-        assert row["images_per_s"] > 0 and row["timed_steps"] >= 1, name
+        assert row["images_per_s"] > 0 and row["timed_steps"] == 3 * p["block_steps"], name
         assert math.isclose(row["images_per_s"], p["images_per_step"] / row["step_s"])
         assert row["data_s"] <= row["step_s"]
     rows = p["rows"]
