@@ -54,12 +54,12 @@ __all__ = [
 PRECISIONS = ("fp32", "bf16", "int8")
 ENGINES = ("auto", "eager", "bf16", "compile", "onnx", "onnx-int8")
 # "auto" tries the engines fastest first and keeps the first that passes the accuracy check ("eager", the
-# reference, always passes). The orders are those of benchmarks/bench_inference.py at 320x240 on the 2-core
-# AVX-512/AMX machine (batch 1 and batch 12 agree): ResNet-50 compile < onnx-int8 < bf16 < onnx < eager;
-# EfficientNet-Lite0 onnx (ORT fp32) < onnx-int8 < compile < bf16 < eager (torch's depthwise convolutions are
-# slow). ResNet-18/34 and GoogLeNet (not measured) use the ResNet-50 order.
+# reference, always passes). The orders are the batch-1 latencies of benchmarks/bench_inference.py at 320x240
+# on the 2-core AVX-512/AMX machine: ResNet-50 compile 16.6 ms < onnx-int8 20.6 < bf16 30.7 < onnx 47.9 <
+# eager 78.6; EfficientNet-Lite0 onnx-int8 8.3 < compile 9.9 < onnx 11.8 < bf16 18.1 < eager 30.0 (torch's
+# eager depthwise convolutions are slow). ResNet-18/34 and GoogLeNet (not measured) use the ResNet-50 order.
 AUTO_ORDER = ("compile", "onnx-int8", "bf16", "onnx", "eager")
-AUTO_ORDERS = {"efficientnet_lite0": ("onnx", "onnx-int8", "compile", "bf16", "eager")}
+AUTO_ORDERS = {"efficientnet_lite0": ("onnx-int8", "compile", "onnx", "bf16", "eager")}
 # Engines "auto" builds only after engine "bf16" passed its check (see Localizer._choose).
 _GATED_ON_BF16 = ("compile", "onnx-int8")
 DEFAULT_SIZE = (240, 320)
@@ -359,11 +359,16 @@ def _compile_runner(model: PoseRegressor) -> Runner:
     """torch.compile (inductor) of the bf16-trunk module with freezing: weights become constants, BatchNorm is
     folded into the convolutions and oneDNN (AMX bf16 here) convolution weights are pre-packed. One compilation
     per new batch size (~10-30 s on 2 cores; cached on disk by inductor afterwards)."""
+    from torch._inductor import config as inductor_config
+
     module = _Bf16TrunkModule(model).eval()
-    compiled = torch.compile(module, options={"freezing": True}, dynamic=False)
+    compiled = torch.compile(module, dynamic=False)
 
     def run(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        with torch.inference_mode():
+        # Freezing must be on in inductor's config when a batch size compiles (the first call of each):
+        # torch.compile(options={"freezing": True}) does not turn it on (measured: 23 ms vs 14 ms, ResNet-50
+        # batch 1), so the config is patched around every call, leaving the global setting alone.
+        with torch.inference_mode(), inductor_config.patch(freezing=True):
             return compiled(x)
     return run
 
