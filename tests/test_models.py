@@ -91,6 +91,26 @@ def test_normalisation_is_inside_the_model():
     assert "mean" not in resnet.state_dict() and "std" not in resnet.state_dict()
 
 
+def test_googlenet_normalisation_equals_torchvision_transform_input():
+    """torchvision feeds its (TF-ported) GoogLeNet weights ImageNet-normalised input and converts it with
+    transform_input=True; our (x - 0.5) / 0.5 normalisation must give the trunk the same input."""
+    import torchvision
+
+    torch.manual_seed(6)
+    tv = torchvision.models.googlenet(weights=None, aux_logits=False, transform_input=True, init_weights=True)
+    tv.dropout.p = 0.0
+    model = PoseRegressor("googlenet")
+    model.backbone.load_state_dict({k: v for k, v in tv.state_dict().items() if not k.startswith("fc.")})
+    x = torch.rand(2, 3, 96, 128)
+    imagenet = (x - torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)) / torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    tv.train()
+    model.train()  # batch statistics: O(1) activations for a random net
+    with torch.no_grad():
+        expected = tv(imagenet)
+        ours = tv.fc(model.features(x))
+    assert torch.allclose(ours, expected, rtol=1e-4, atol=1e-4)
+
+
 def test_heads_gaussian_init():
     torch.manual_seed(1)
     model = PoseRegressor("resnet18", init_std=0.02)
