@@ -85,6 +85,14 @@ def test_errors_are_one_clear_line(trained, tmp_path, capsys):
     assert "nowhere" in capsys.readouterr().err
 
 
+def test_overrides_may_stand_among_the_options(capsys):
+    assert main(["train", "optim.epochs=3", "--preset", "paper", "loss.lambda_p=0.5", "--print-config"]) == 0
+    out = capsys.readouterr().out
+    assert "epochs: 3" in out and "lambda_p: 0.5" in out
+    with pytest.raises(SystemExit):
+        main(["train", "--preset", "paper", "--no-such-flag"])
+
+
 def test_the_installed_entry_point_runs():
     exe = shutil.which("photoloc") or str(Path(sys.executable).with_name("photoloc"))
     proc = subprocess.run([exe, "--help"], capture_output=True, text=True, timeout=120)
