@@ -111,10 +111,12 @@ class TrainConfig:
 PRESETS: dict[str, dict] = {
     "paper": {},
     "cpu": {
-        "data": {"width": 224, "height": 168},
-        "model": {"backbone": "efficientnet_lite0", "pretrained": "imagenet"},
-        "optim": {"epochs": 30, "batch_pairs": 8, "lr_backbone": 5e-4, "lr_head": 5e-4},
-        "runtime": {"bf16": True, "channels_last": True, "val_every": 5},
+        "data": {"width": 160, "height": 120},
+        "model": {"backbone": "efficientnet_lite0", "pretrained": "imagenet", "center_positions": True},
+        "optim": {"epochs": 16, "batch_pairs": 8, "lr_backbone": 5e-4, "lr_head": 5e-4},
+        # bf16 autocast makes EfficientNet-Lite0 slower here (depthwise convolutions): 33 vs 42 images/s at
+        # 160x120, 17 vs 23 at 224x168 (benchmarks/results/training.md); it pays off for ResNet-50 only.
+        "runtime": {"bf16": False, "channels_last": True, "val_every": 4},
     },
 }
 

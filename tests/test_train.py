@@ -47,7 +47,7 @@ def test_presets_resolve_to_the_paper_recipe():
     assert (paper.loss.beta, paper.loss.lambda_d, paper.loss.lambda_p, paper.loss.lambda_s) == (3, 1, 0.01, 0.1)
     assert paper.loss.adaptive_threshold_px == 10 and paper.loss.strategy == "self_supervised"
     cpu = resolve_config("cpu")
-    assert cpu.model.backbone == "efficientnet_lite0" and cpu.runtime.bf16
+    assert cpu.model.backbone == "efficientnet_lite0" and cpu.runtime.channels_last and cpu.model.center_positions
     assert set(PRESETS) >= {"paper", "cpu"}
 
 
