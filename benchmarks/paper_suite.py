@@ -61,7 +61,7 @@ from photoloc.errors import ConfigError, DataError  # noqa: E402
 # =====================================================================================================
 PRESET = "cpu"  #: "ours" = this preset's backbone, resolution, optimiser (read from photoloc.train.PRESETS)
 SEEDS = 3  #: seeds per trained cell (--seeds)
-EPOCHS = {"real": 8, "outdoor": 8}  #: epochs of every trained run per data set (--epochs overrides both)
+EPOCHS = {"real": 7, "outdoor": 7}  #: epochs of every trained run per data set (--epochs overrides both)
 COMMON = ["runtime.progress=false", "runtime.log_every_steps=5", "runtime.val_every=0"]
 CURVES = ["runtime.val_every=1"]  #: validate after every epoch: the convergence curves (val.csv)
 NETWORKS = {
