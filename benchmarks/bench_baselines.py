@@ -29,7 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_loader import default_root, machine  # noqa: E402
+from common import default_root, machine  # noqa: E402
 
 from photoloc.baselines import (  # noqa: E402
     BASELINE_DESCRIPTIONS,

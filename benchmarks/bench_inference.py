@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import shlex
 import statistics
 import sys
@@ -31,6 +29,9 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import default_root, machine  # noqa: E402
 
 from photoloc.export import Localizer  # noqa: E402
 from photoloc.geometry import rotation_error_deg, translation_error  # noqa: E402
@@ -38,37 +39,6 @@ from photoloc.models import PoseRegressor, count_gflops, count_parameters, load_
 
 ENGINES = ("eager", "bf16", "compile", "onnx", "onnx-int8")
 TARGET_MS, TARGET_RATIO, TARGET_DT_M, TARGET_DR_DEG = 25.0, 4.0, 1e-3, 0.05
-
-
-def machine() -> dict:
-    import onnxruntime
-
-    cpu, flags = platform.processor() or "unknown", []
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-            if line.startswith("flags") and not flags:
-                flags = line.split(":", 1)[1].split()
-    except OSError:
-        pass
-    return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "isa": [f for f in flags if f.startswith(("avx512f", "avx512_bf16", "avx512_vnni", "amx", "avx_vnni"))],
-        "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "torch_threads": torch.get_num_threads(),
-        "onnxruntime": onnxruntime.__version__,
-        "numpy": np.__version__,
-    }
-
-
-def default_root() -> Path:
-    env = os.environ.get("PHOTOLOC_7SCENES_SAMPLE")
-    return Path(env) if env else REPO.parent / "shared" / "data" / "7scenes-sample"
-
 
 def open_split(root: Path, scene: str, split: str, height: int, width: int, register_depth: bool = True):
     from photoloc.data.cache import FrameStore

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shlex
 import statistics
 import sys
@@ -29,42 +28,14 @@ from torch.utils.data import DataLoader, Subset
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import default_root, machine  # noqa: E402
 
 from photoloc.data.cache import FrameStore  # noqa: E402
 from photoloc.data.depth import depth_mm_to_m, register_depth, resize_depth  # noqa: E402
 from photoloc.data.pairs import PairDataset  # noqa: E402
 from photoloc.data.sevenscenes import FrameSettings, read_color, read_depth_mm, read_pose, resize_image  # noqa: E402
-
-
-def machine() -> dict:
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
-    return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "usable_cores": usable,
-        "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "numpy": np.__version__,
-        "platform": platform.platform(),
-    }
-
-
-def default_root() -> Path:
-    env = os.environ.get("PHOTOLOC_7SCENES_SAMPLE")
-    return Path(env) if env else REPO.parent / "shared" / "data" / "7scenes-sample"
-
 
 def time_epoch(dataset, batch_size: int, workers: int, seed: int) -> tuple[float, int]:
     """Seconds to iterate one shuffled epoch, and the number of frames delivered."""

@@ -22,9 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-import os
-import platform
 import shlex
 import statistics
 import sys
@@ -38,6 +35,9 @@ from torch import nn
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import default_root, machine  # noqa: E402
 
 from photoloc import geometry as G  # noqa: E402
 from photoloc.losses import GeometryAwareLoss, LossConfig  # noqa: E402
@@ -49,33 +49,6 @@ LOSS_VARIANTS = {
     "L_P alone": LossConfig(lambda_d=0, lambda_s=0),
 }
 STEP_MODES = ("fp32", "fp32 channels_last", "bf16 autocast channels_last")
-
-
-def machine() -> dict:
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-        "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "torchvision": torchvision.__version__,
-        "platform": platform.platform(),
-    }
-
-
-def default_root() -> Path:
-    env = os.environ.get("PHOTOLOC_7SCENES_SAMPLE")
-    return Path(env) if env else REPO.parent / "shared" / "data" / "7scenes-sample"
-
 
 # --- the pair batch -----------------------------------------------------------------------------------
 def real_batch(root: Path, n_pairs: int, width: int, height: int) -> dict[str, torch.Tensor]:

@@ -18,7 +18,6 @@ import argparse
 import io
 import json
 import os
-import platform
 import shlex
 import statistics
 import sys
@@ -26,10 +25,12 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import machine  # noqa: E402
 
 from PIL import Image  # noqa: E402
 
@@ -37,33 +38,6 @@ from photoloc.data.depth import depth_m_to_mm  # noqa: E402
 from photoloc.data.synth import SynthConfig, SyntheticScene, write_scene  # noqa: E402
 from photoloc.data.synth.png import encode_png  # noqa: E402
 from photoloc.data.synth.render import world_dirs  # noqa: E402
-
-
-def machine() -> dict:
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        import torch
-        torch_version = torch.__version__
-    except ImportError:  # the generator does not use torch
-        torch_version = None
-    return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "usable_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-        "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "torch": torch_version,
-        "platform": platform.platform(),
-    }
-
 
 VARIANTS = {
     "indoor": dict(),

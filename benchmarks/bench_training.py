@@ -40,8 +40,6 @@ import csv
 import dataclasses
 import json
 import math
-import os
-import platform
 import shlex
 import statistics
 import subprocess
@@ -61,6 +59,9 @@ from torch.utils.data import DataLoader, Dataset
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import default_root, git_commit, load_average, machine, run, write_results  # noqa: E402
 
 import photoloc.losses as losses_module  # noqa: E402
 from photoloc.data.cache import FrameStore  # noqa: E402
@@ -69,7 +70,7 @@ from photoloc.data.depth import register_depth  # noqa: E402
 from photoloc.data.pairs import PairDataset  # noqa: E402
 from photoloc.data.sevenscenes import FrameRecord, FrameSettings, list_frames, registers_depth  # noqa: E402
 from photoloc.data.synth import SynthConfig, write_scene  # noqa: E402
-from photoloc.errors import ConfigError, DataError  # noqa: E402
+from photoloc.errors import ConfigError  # noqa: E402
 from photoloc.losses import GeometryAwareLoss  # noqa: E402
 from photoloc.models import PoseRegressor  # noqa: E402
 from photoloc.train import TrainConfig, TrainStep, make_optimizer, resolve_config, train  # noqa: E402
@@ -80,63 +81,6 @@ SYNTH_LIKE_SAMPLE = SynthConfig(width=640, height=480, sequences=4, frames=200)
 
 
 # --- machine and data --------------------------------------------------------------------------------------
-def machine() -> dict:
-    """CPU model, cores, load average, versions (and the GPU when CUDA is up)."""
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
-    info = {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "usable_cores": usable,
-        "torch_threads": torch.get_num_threads(),
-        "load_average_at_start": [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None,
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "torchvision": torchvision.__version__,
-        "kornia": kornia.__version__,
-        "numpy": np.__version__,
-        "platform": platform.platform(),
-    }
-    if torch.cuda.is_available():
-        info.update(gpu=torch.cuda.get_device_name(0), cuda=torch.version.cuda,
-                    cudnn=torch.backends.cudnn.version(),
-                    cudnn_allow_tf32=torch.backends.cudnn.allow_tf32, cudnn_benchmark=torch.backends.cudnn.benchmark,
-                    matmul_allow_tf32=torch.backends.cuda.matmul.allow_tf32)
-    return info
-
-
-def git_commit() -> str | None:
-    """The repository's HEAD commit (with '+dirty' when tracked files differ), or None without git."""
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True,
-                              timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return (head + ("+dirty" if dirty else "")) or None
-
-
-def load_average() -> list[float] | None:
-    return [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
-
-
-def default_root() -> Path:
-    """$PHOTOLOC_7SCENES_SAMPLE, else ../shared/data/7scenes-sample next to the repository."""
-    env = os.environ.get("PHOTOLOC_7SCENES_SAMPLE")
-    return Path(env) if env else REPO.parent / "shared" / "data" / "7scenes-sample"
-
-
 def find_data(root: Path, scene: str, synthetic: bool, tmp: Path, synth: SynthConfig | None = None,
               quiet: bool = False) -> tuple[Path, str, str]:
     """(root, scene, label): the 7-Scenes-layout scene ROOT/scene when present (and not `synthetic`), else a
@@ -459,8 +403,8 @@ def bench_preset(preset: str, cfg: TrainConfig, data: PresetData, args, device: 
                 steps[name]["cpu_s"].append(res["cpu_s"] / len(res["wall_s"]))
             else:
                 warm[name] = res["wall_s"][0]
-        for name, run in loss_only.items():
-            t = run()
+        for name, run_loss in loss_only.items():
+            t = run_loss()
             if timed:
                 loss_s[name].append(t)
         if r == args.warmup - 1:
@@ -862,14 +806,6 @@ def parse_args(argv: list[str] | None):
     return args
 
 
-def _write(out: Path, stem: str, result: dict, md: str) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"{stem}.json").write_text(json.dumps(result, indent=2) + "\n")
-    (out / f"{stem}.md").write_text(md)
-    print(md)
-    print(f"wrote {out / (stem + '.json')} and {out / (stem + '.md')}")
-
-
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.memory_child is not None:
@@ -894,7 +830,7 @@ def main(argv: list[str] | None = None) -> int:
                 result = {"benchmark": "bench_training", "mode": f"{kind}_accuracy", "command": command,
                           "machine": info, "load_average_at_end": load_average(), "git_commit": git_commit(),
                           "seconds": time.perf_counter() - started, "accuracy": acc}
-                _write(args.out, f"training_{kind}_accuracy{'_quick' if args.quick else ''}", result,
+                write_results(args.out, f"training_{kind}_accuracy{'_quick' if args.quick else ''}", result,
                        accuracy_markdown(result))
             return 0
 
@@ -926,13 +862,9 @@ def main(argv: list[str] | None = None) -> int:
                      "variants": {n: dataclasses.asdict(v) for n, v in VARIANTS.items()}},
         "presets": presets, "memory": memory, "scaling": scaling,
     }
-    _write(args.out, "training_quick" if args.quick else "training", result, markdown(result))
+    write_results(args.out, "training_quick" if args.quick else "training", result, markdown(result))
     return 0
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except (ConfigError, DataError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    run(main)

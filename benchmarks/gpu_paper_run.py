@@ -33,7 +33,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_training as bt  # noqa: E402
-from photoloc.errors import ConfigError, DataError  # noqa: E402
+from common import run, write_results  # noqa: E402
+from photoloc.errors import ConfigError  # noqa: E402
 from photoloc.evaluate import pose_metrics  # noqa: E402
 from photoloc.models import load_model  # noqa: E402
 from photoloc.train import load_checkpoint, open_store, predict_store, resolve_config, train  # noqa: E402
@@ -156,13 +157,9 @@ def main(argv: list[str] | None = None) -> int:
                 "images_per_s_overall": global_step * 2 * B / train_seconds if train_seconds > 0 else float("nan")},
         "test_error": error, "history": history,
     }
-    bt._write(args.out, "gpu_paper_run", result, markdown(result))
+    write_results(args.out, "gpu_paper_run", result, markdown(result))
     return 0
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except (ConfigError, DataError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    run(main)

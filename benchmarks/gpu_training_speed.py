@@ -37,7 +37,8 @@ from torch.utils.data import DataLoader
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_training as bt  # noqa: E402
-from photoloc.errors import ConfigError, DataError  # noqa: E402
+from common import run, write_results  # noqa: E402
+from photoloc.errors import ConfigError  # noqa: E402
 
 MODES: dict[str, bt.Variant] = {
     "fp32": bt.Variant(cache=True, channels_last=False, bf16=False, our_ssim=True),
@@ -200,13 +201,9 @@ def main(argv: list[str] | None = None) -> int:
                            "pretrained": cfg.model.pretrained, "cache_open_s": data.open_seconds},
               "modes": rows}
     stem = "gpu_training_speed_quick" if args.quick else "gpu_training_speed"
-    bt._write(args.out, stem, result, markdown(result))
+    write_results(args.out, stem, result, markdown(result))
     return 0
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except (ConfigError, DataError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    run(main)

@@ -50,7 +50,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_loader import machine  # noqa: E402
+from common import machine  # noqa: E402
 
 from photoloc.data.synth import SynthConfig  # noqa: E402
 from photoloc.errors import ConfigError, DataError  # noqa: E402

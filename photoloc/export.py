@@ -193,7 +193,6 @@ def _resolve_size(model: PoseRegressor, height: int | None, width: int | None) -
 # --- ONNX ----------------------------------------------------------------------------------------------
 def ort_cpu_runs_bf16_conv() -> bool:
     """Whether this onnxruntime's CPU execution provider can run a bfloat16 Conv (opset 22). False for 1.32."""
-    import onnx
     import onnxruntime as ort
     from onnx import TensorProto, helper
 
