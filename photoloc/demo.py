@@ -13,8 +13,8 @@ from photoloc.errors import DataError
 
 DEMO_SCENE = "synthroom"
 #: The demo's synthetic scene: 640x480 like 7-Scenes, 4 training + 2 test sequences of hand-held motion.
-DEMO_SYNTH = {"width": 640, "height": 480, "sequences": 6, "frames": 150}
-QUICK_SYNTH = {"width": 160, "height": 120, "sequences": 3, "frames": 30}
+DEMO_SYNTH = {"width": 640, "height": 480, "sequences": 6, "frames": 150, "test_sequences": [5, 6]}
+QUICK_SYNTH = {"width": 160, "height": 120, "sequences": 3, "frames": 30, "test_sequences": [3]}
 QUICK_OVERRIDES = ["data.width=96", "data.height=72", "optim.epochs=2", "optim.batch_pairs=4",
                    "runtime.val_every=0"]
 
@@ -50,7 +50,8 @@ def run_demo(real: bool = False, out: str | os.PathLike = "runs/demo", quick: bo
         if not (root / scene / "TrainSplit.txt").is_file() or _synth_params(root / scene) != params:
             t0 = time.perf_counter()
             shutil.rmtree(root / scene, ignore_errors=True)
-            write_scene(root, scene, SynthConfig(**params), seed=0)
+            write_scene(root, scene, SynthConfig(**{**params, "test_sequences": tuple(params["test_sequences"])}),
+                        seed=0)
             print(f"synthesised {root / scene} ({params['sequences']} sequences x {params['frames']} frames, "
                   f"{params['width']}x{params['height']}) in {time.perf_counter() - t0:.0f} s")
         else:
@@ -76,4 +77,4 @@ def _synth_params(scene_dir: Path) -> dict | None:
     except Exception:
         return None
     cfg = info.get("config", info)
-    return {k: cfg.get(k) for k in DEMO_SYNTH}
+    return {k: (list(cfg[k]) if isinstance(cfg.get(k), (list, tuple)) else cfg.get(k)) for k in DEMO_SYNTH}

@@ -99,3 +99,14 @@ def test_the_installed_entry_point_runs():
     assert proc.returncode == 0
     for command in ("synth", "train", "eval", "localize", "export", "demo"):
         assert command in proc.stdout
+
+
+@pytest.mark.slow
+def test_demo_quick_end_to_end(tmp_path, capsys, monkeypatch):
+    """The README's first command at toy size: synthesise, train the cpu preset, evaluate, print the table."""
+    monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
+    assert main(["demo", "--quick", "--out", str(tmp_path / "demo"), "runtime.threads=1"]) == 0
+    out = capsys.readouterr().out
+    assert "| all |" in out and "error_cdf.png" in out
+    metrics = json.loads((tmp_path / "demo" / "run" / "eval" / "metrics.json").read_text())
+    assert metrics["frames"] == 30 and np.isfinite(metrics["median_translation_m"])
