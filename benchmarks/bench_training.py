@@ -14,9 +14,11 @@ Throughput variants (photoloc.train.TrainStep + make_optimizer + PolynomialLR, t
   --peer-register it is, using photoloc.data.depth.register_depth), fp32, NCHW, kornia.metrics.ssim window 11
   called on NCHW tensors as usual; the same torch DataLoader settings (--workers) as ours.
 - "ours": the frame cache (photoloc.data.cache.FrameStore, memory-mapped uint8/uint16) through
-  photoloc.data.pairs.PairDataset, bf16 autocast, channels_last, the loss's default SSIM (kornia window 7, which
-  photoloc.losses.ssim_kornia runs channels-last).
-- cumulative steps peer -> +cache -> +channels_last -> +bf16 -> +our SSIM (= ours), and leave-one-out variants
+  photoloc.data.pairs.PairDataset, channels_last, the loss's default SSIM (kornia window 7, which
+  photoloc.losses.ssim_kornia runs channels-last), and bf16 autocast as the preset says: the cpu preset runs fp32
+  (bf16 is slower for EfficientNet-Lite0, shown as "ours + bf16"), the paper preset is measured with
+  runtime.bf16=true (its default is fp32, as in the paper).
+- cumulative steps peer -> +cache -> +channels_last (-> +bf16) -> +our SSIM (= ours), and leave-one-out variants
   (ours without each factor), and "ours, L_D only" (L_P = L_S = 0) for the share of the geometry-aware terms.
 Presets: "paper" (ResNet-50, 320x240, 6 pairs = 12 images) and "cpu" (photoloc.train.PRESETS["cpu"]: its
 backbone, resolution and batch). Weights: random init (model.pretrained=none; speed does not depend on them).
@@ -199,6 +201,27 @@ LEAVE_ONE_OUT = [("frame cache", "ours - cache"), ("channels_last", "ours - chan
                   "peer + cache + channels_last + bf16")]
 
 
+#: bf16 autocast in "ours" follows the preset's runtime.bf16; the paper preset (fp32 by default, as trained in the
+#: paper) is measured as `--preset paper runtime.bf16=true`, the setting this machine's users should run with.
+BENCH_PRESET_SETS = {"paper": ["runtime.bf16=true"]}
+
+
+def preset_variants(bf16: bool) -> tuple[dict[str, Variant], list[tuple[str, str]], list[tuple[str, str]]]:
+    """(variants, cumulative, leave-one-out) for a preset whose "ours" runs with bf16 autocast on or off. Off
+    (EfficientNet-Lite0: bf16 is slower there): every "ours" variant is fp32, the bf16 steps of the ablations
+    are left out and "ours + bf16" shows what bf16 would give."""
+    if bf16:
+        return VARIANTS, CUMULATIVE, LEAVE_ONE_OUT
+    variants = {name: (dataclasses.replace(v, bf16=False) if name.startswith("ours") else v)
+                for name, v in VARIANTS.items()
+                if name not in ("peer + cache + channels_last + bf16", "ours - bf16")}
+    variants["ours + bf16"] = VARIANTS["ours"]
+    cumulative = [(f, n) for f, n in CUMULATIVE if f != "bf16 autocast"]
+    leave_one_out = [("frame cache", "ours - cache"), ("channels_last", "ours - channels_last"),
+                     (LEAVE_ONE_OUT[-1][0], "peer + cache + channels_last"), ("(adding) bf16 autocast", "ours + bf16")]
+    return variants, cumulative, leave_one_out
+
+
 def loss_config(cfg: TrainConfig, variant: Variant):
     """The variant's LossConfig: the preset's, with kornia window 11 for the peers' SSIM, L_P = L_S = 0 off."""
     loss = cfg.loss
@@ -212,7 +235,8 @@ def loss_config(cfg: TrainConfig, variant: Variant):
 def preset_config(preset: str, root: Path, scene: str, sets: list[str], pretrained: str = "none") -> TrainConfig:
     """resolve_config(preset) on ROOT/scene with random init (speed does not depend on the weights) <- --set."""
     return resolve_config(preset, overrides=[f"data.root={root}", f"data.scene={scene}",
-                                             f"model.pretrained={pretrained}", *sets])
+                                             f"model.pretrained={pretrained}", *BENCH_PRESET_SETS.get(preset, []),
+                                             *sets])
 
 
 @dataclass
@@ -372,6 +396,7 @@ def median(values: list[float]) -> float:
 def bench_preset(preset: str, cfg: TrainConfig, data: PresetData, args, device: torch.device) -> dict:
     """Interleaved rounds of every variant; medians, ratios, ablations, loader-only and L_P + L_S share."""
     B = cfg.optim.batch_pairs
+    variants, cumulative_steps, leave_steps = preset_variants(cfg.runtime.bf16)
     steps_per_epoch = len(data.ours) // B
     if steps_per_epoch == 0:
         raise ConfigError(f"{len(data.ours)} pairs make no batch of {B} pairs: lower optim.batch_pairs")
@@ -382,13 +407,13 @@ def bench_preset(preset: str, cfg: TrainConfig, data: PresetData, args, device: 
     positions = data.store.positions()
     shared = {cl: SharedModel(cfg, cl, device, steps_per_epoch, positions) for cl in (False, True)}
     runners = {name: Runner(v, cfg, data, shared[v.channels_last], list(order), args.workers, device)
-               for name, v in VARIANTS.items()}
+               for name, v in variants.items()}
     first_batch = next(iter(DataLoader(data.ours, batch_size=B, sampler=order[:B])))
-    loss_only = {"ours": loss_only_runner(cfg, VARIANTS["ours"], first_batch, device),
-                 "peer": loss_only_runner(cfg, VARIANTS["peer"], first_batch, device)}
+    loss_only = {"ours": loss_only_runner(cfg, variants["ours"], first_batch, device),
+                 "peer": loss_only_runner(cfg, variants["peer"], first_batch, device)}
 
     steps: dict[str, dict[str, list[float]]] = {n: {"data_s": [], "compute_s": [], "wall_s": [], "cpu_s": []}
-                                               for n in VARIANTS}
+                                               for n in variants}
     loss_s: dict[str, list[float]] = {n: [] for n in loss_only}
     warm: dict[str, float] = {}
     block, rounds, r = 1, args.warmup + args.repeats, 0
@@ -428,16 +453,16 @@ def bench_preset(preset: str, cfg: TrainConfig, data: PresetData, args, device: 
                       "timed_steps": len(t["wall_s"])}
     ips = {n: r["images_per_s"] for n, r in rows.items()}
     cumulative, prev = [], "peer"
-    for factor, name in CUMULATIVE:
+    for factor, name in cumulative_steps:
         cumulative.append({"factor": factor, "variant": name, "images_per_s": ips[name],
                            "gain": ips[name] / ips[prev], "vs_peer": ips[name] / ips["peer"]})
         prev = name
     leave_one_out = [{"factor": f, "variant": n, "images_per_s": ips[n], "ours_over_without": ips["ours"] / ips[n]}
-                     for f, n in LEAVE_ONE_OUT]
+                     for f, n in leave_steps]
 
     lb = args.loader_batches
     loader = {"batches": lb, "workers": args.workers}
-    for key, variant in (("ours", VARIANTS["ours"]), ("peer", VARIANTS["peer"])):
+    for key, variant in (("ours", variants["ours"]), ("peer", variants["peer"])):
         fps = [loader_only(data.dataset(variant), order, B, lb, args.workers) for _ in range(args.loader_repeats)]
         loader[f"{key}_frames_per_s"] = median(fps)
     loader["ours_step_compute_images_per_s"] = rows["ours"]["compute_images_per_s"]
@@ -453,7 +478,7 @@ def bench_preset(preset: str, cfg: TrainConfig, data: PresetData, args, device: 
                 "peer_isolated_share": median(loss_s["peer"]) / rows["peer"]["step_s"]}
     return {
         "preset": preset,
-        "backbone": cfg.model.backbone, "width": cfg.data.width, "height": cfg.data.height,
+        "backbone": cfg.model.backbone, "bf16": cfg.runtime.bf16, "width": cfg.data.width, "height": cfg.data.height,
         "batch_pairs": B, "images_per_step": images, "pairs": len(data.ours), "steps_per_epoch": steps_per_epoch,
         "cache_open_s": data.open_seconds, "cache_path": str(data.store.cache_path),
         "block_steps": block, "timed_rounds": rounds - args.warmup, "warmup_step_s": warm,
@@ -476,7 +501,7 @@ def memory_child(spec: dict) -> dict:
     if spec.get("threads"):
         torch.set_num_threads(spec["threads"])
     cfg = preset_config(spec["preset"], Path(spec["root"]), spec["scene"], spec["set"])
-    variant = VARIANTS[spec["variant"]]
+    variant = preset_variants(cfg.runtime.bf16)[0][spec["variant"]]
     data = preset_data(cfg, Path(spec["cache_dir"]) if spec.get("cache_dir") else None, spec["peer_register"])
     B = cfg.optim.batch_pairs
     order = sample_order(len(data.ours), (spec["steps"] + 1) * B, cfg.runtime.seed)
@@ -542,7 +567,8 @@ def scaling_study(args, cfg: TrainConfig, tmp: Path, device: torch.device) -> di
             shared = SharedModel(cfg, True, device, spe)
         data = PresetData(store, pairs, PeerPairs(store.records, pairs.pairs, calibration, cfg.data.width,
                                                   cfg.data.height), build_s)
-        runner = Runner(VARIANTS["ours"], cfg, data, shared, order, args.workers, device)
+        runner = Runner(preset_variants(cfg.runtime.bf16)[0]["ours"], cfg, data, shared, order, args.workers,
+                        device)
         runner.block(1)  # warm-up (first size: new model; later: new data)
         measured = spe if args.epoch_steps <= 0 else min(spe, args.epoch_steps)
         res = runner.block(measured)
@@ -584,7 +610,7 @@ def markdown(result: dict) -> str:
             "",
             f"## preset {p['preset']}: {p['backbone']}, {p['width']}x{p['height']}, {p['images_per_step']} images per "
             f"step ({p['pairs']} pairs, {p['steps_per_epoch']} steps per epoch; {p['timed_rounds']} timed rounds of "
-            f"{p['block_steps']} step(s) per variant)",
+            f"{p['block_steps']} step(s) per variant); ours: {'bf16 autocast' if p.get('bf16') else 'fp32'}",
             "",
             f"**ours / peer = {p['ours_over_peer']:.2f}x** (target >= 2x: {'met' if p['meets_2x'] else 'NOT met'})",
             "",

@@ -95,18 +95,28 @@ def test_peer_ssim_is_plain_kornia_and_is_restored():
     assert losses.ssim_kornia is original
 
 
-def test_variants_differ_from_ours_by_the_factors_they_name():
-    ours = bt.VARIANTS["ours"]
-    for factor, name in bt.LEAVE_ONE_OUT:
-        v = bt.VARIANTS[name]
+@pytest.mark.parametrize("bf16", [True, False])
+def test_variants_differ_from_ours_by_the_factors_they_name(bf16):
+    variants, cumulative, leave_one_out = bt.preset_variants(bf16)
+    ours = variants["ours"]
+    assert ours.bf16 == bf16 and ours.cache and ours.channels_last and ours.our_ssim
+    for factor, name in leave_one_out:
+        v = variants[name]
         diff = [f for f in ("cache", "channels_last", "bf16", "our_ssim") if getattr(v, f) != getattr(ours, f)]
         assert len(diff) == 1, (name, diff)
-    prev = bt.VARIANTS["peer"]
-    for factor, name in bt.CUMULATIVE:
-        v = bt.VARIANTS[name]
+    prev = variants["peer"]
+    for factor, name in cumulative:
+        v = variants[name]
         assert sum(getattr(v, f) != getattr(prev, f) for f in ("cache", "channels_last", "bf16", "our_ssim")) == 1
         prev = v
     assert prev == ours
+    assert all(not v.bf16 for n, v in variants.items() if n.startswith("peer") and "bf16" not in n)
+
+
+def test_bench_follows_the_presets_bf16_setting(tiny_root):
+    assert bt.preset_config("paper", tiny_root, "tiny", []).runtime.bf16  # measured as runtime.bf16=true
+    assert not bt.preset_config("cpu", tiny_root, "tiny", []).runtime.bf16
+    assert not bt.preset_config("paper", tiny_root, "tiny", ["runtime.bf16=false"]).runtime.bf16
 
 
 @pytest.mark.slow
