@@ -1,0 +1,42 @@
+"""The README's Python API example runs as written (on a tiny synthetic scene, with a tiny training budget)."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from photoloc.data.synth import SynthConfig, write_scene
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def readme_python_example() -> str:
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+    assert len(blocks) == 1, "README.md should hold exactly one Python example"
+    return blocks[0]
+
+
+def substitute(code: str, old: str, new: str) -> str:
+    assert old in code, f"README example no longer contains {old!r}: update this test with it"
+    return code.replace(old, new)
+
+
+@pytest.mark.slow
+def test_readme_python_example_runs(tmp_path, monkeypatch):
+    root = tmp_path / "data"
+    write_scene(root, "room", SynthConfig(width=128, height=96, sequences=3, frames=16), seed=0)
+    monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
+    monkeypatch.chdir(tmp_path)
+    code = readme_python_example()
+    code = substitute(code, 'ROOT, SCENE = "data", "room"', f'ROOT, SCENE = {str(root)!r}, "room"')
+    # the example's training, made tiny: 64x48, one epoch, no validation
+    code = substitute(code, 'f"data.scene={SCENE}"]',
+                      'f"data.scene={SCENE}", "data.width=64", "data.height=48", "optim.epochs=1", '
+                      '"optim.batch_pairs=4", "runtime.val_every=0"]')
+    namespace: dict = {}
+    exec(compile(code, str(README), "exec"), namespace)
+    terms, positions, quaternions = namespace["terms"], namespace["positions"], namespace["quaternions"]
+    assert set(terms) >= {"total", "L_D", "L_P", "L_S"}
+    assert positions.shape == (4, 3) and quaternions.shape == (4, 4)
+    assert (tmp_path / "runs" / "r1" / "checkpoints" / "final.pt").is_file()
