@@ -289,3 +289,13 @@ def test_quick_suite_end_to_end_then_reuses_every_run(tmp_path, monkeypatch):
         assert "hand-written conclusion" in docs.read_text()
     finally:
         shutil.rmtree(work, ignore_errors=True)  # ~70 MB of checkpoints per run
+
+
+def test_synthetic_data_is_rendered_once(tmp_path):
+    size = (ps.QUICK_SYNTH["outdoor"].width, ps.QUICK_SYNTH["outdoor"].height)
+    first = ps.prepare_data(True, tmp_path, {"outdoor"}, size)
+    colour = sorted((Path(first["outdoor"]["root"]) / first["outdoor"]["scene"]).rglob("*.color.png"))[0]
+    stamp = colour.stat().st_mtime_ns
+    second = ps.prepare_data(True, tmp_path, {"outdoor"}, size)
+    assert second == first
+    assert colour.stat().st_mtime_ns == stamp  # not rendered again (it would change the frame cache's key)
