@@ -17,17 +17,22 @@ def load_average() -> list[float] | None:
     return [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
 
 
+#: the CPU features that decide the speed of fp32 / bf16 / int8 kernels here
+ISA_FLAGS = ("avx2", "avx512f", "avx_vnni", "avx512_bf16", "avx512_vnni", "amx_bf16", "amx_tile", "amx_int8")
+
+
 def machine() -> dict:
     """CPU model, cores, load average, library versions (and the GPU when CUDA is up)."""
     import numpy as np
     import torch
 
-    cpu = platform.processor() or "unknown"
+    cpu, flags = platform.processor() or "unknown", set()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
+            if line.startswith("model name") and cpu in ("unknown", platform.processor()):
                 cpu = line.split(":", 1)[1].strip()
-                break
+            elif line.startswith("flags") and not flags:
+                flags = set(line.split(":", 1)[1].split())
     except OSError:
         pass
     try:
@@ -35,7 +40,7 @@ def machine() -> dict:
     except AttributeError:
         usable = os.cpu_count()
     info = {"cpu": cpu, "cores": os.cpu_count(), "usable_cores": usable, "torch_threads": torch.get_num_threads(),
-            "load_average_at_start": load_average(), "python": platform.python_version(),
+            "isa": [f for f in ISA_FLAGS if f in flags], "load_average_at_start": load_average(), "python": platform.python_version(),
             "torch": torch.__version__, "numpy": np.__version__, "platform": platform.platform()}
     for name in ("torchvision", "kornia", "onnxruntime"):
         try:
