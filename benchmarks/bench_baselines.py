@@ -15,7 +15,6 @@ reuses the same descriptors; --bf16 adds a run under bfloat16 autocast.
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
 import statistics
 import sys
@@ -29,7 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import default_root, machine  # noqa: E402
+from common import default_root, machine, write_results  # noqa: E402
 
 from photoloc.baselines import (  # noqa: E402
     BASELINE_DESCRIPTIONS,
@@ -131,11 +130,7 @@ def main(argv: list[str] | None = None) -> int:
                                     "test_descriptors_s": test_s,
                                     "test_images_per_s_median": len(test) / statistics.median(test_s)}
     info["wall_seconds"] = time.perf_counter() - wall
-    args.out.mkdir(parents=True, exist_ok=True)
-    stem = "baselines_quick" if args.quick else "baselines"
-    (args.out / f"{stem}.json").write_text(json.dumps(info, indent=2) + "\n")
-    (args.out / f"{stem}.md").write_text(markdown(info))
-    print(markdown(info))
+    write_results(args.out, "baselines_quick" if args.quick else "baselines", info, markdown(info))
     return 0
 
 

@@ -17,7 +17,6 @@ medians. Inputs are real frames of the sample's test split (random images withou
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
 import statistics
 import sys
@@ -31,7 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import default_root, machine  # noqa: E402
+from common import default_root, machine, write_results  # noqa: E402
 
 from photoloc.export import Localizer  # noqa: E402
 from photoloc.geometry import rotation_error_deg, translation_error  # noqa: E402
@@ -289,13 +288,7 @@ def main(argv: list[str] | None = None) -> int:
                 "accuracy": None if acc is None or e not in acc["engines"] else acc["engines"][e]["accuracy_holds"]}
             for e, r in r50.items() if e != "eager"}}
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    name = "inference_quick" if args.quick else "inference"
-    (out / f"{name}.json").write_text(json.dumps(result, indent=2) + "\n")
-    (out / f"{name}.md").write_text(markdown(result) + "\n")
-    print(markdown(result))
-    print(f"wrote {out / (name + '.json')} and {out / (name + '.md')}")
+    write_results(args.out, "inference_quick" if args.quick else "inference", result, markdown(result))
     return 0
 
 

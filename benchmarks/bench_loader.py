@@ -13,8 +13,6 @@ folder (its build time is reported too) unless --cache-dir is given.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import shlex
 import statistics
 import sys
@@ -30,7 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import default_root, machine  # noqa: E402
+from common import default_root, load_average, machine, write_results  # noqa: E402
 
 from photoloc.data.cache import FrameStore  # noqa: E402
 from photoloc.data.depth import depth_mm_to_m, register_depth, resize_depth  # noqa: E402
@@ -144,12 +142,9 @@ def main(argv: list[str] | None = None) -> int:
                             "uncached_frames_per_s": med["uncached"], "speedup": med["cached"] / med["uncached"]})
         info["summary"] = summary
         info["stage_ms_per_frame"] = stage_breakdown(plain, cached, n=min(20, len(sources)))
-        info["load_average_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+        info["load_average_at_end"] = load_average()
 
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "loader.json").write_text(json.dumps(info, indent=2) + "\n")
-    (args.out / "loader.md").write_text(markdown(info))
-    print(markdown(info))
+    write_results(args.out, "loader", info, markdown(info))
     return 0
 
 

@@ -21,7 +21,6 @@ float32 there: see GeometryAwareLoss). Pairs: consecutive real 7-Scenes frames w
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
 import statistics
 import sys
@@ -37,7 +36,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import default_root, machine  # noqa: E402
+from common import default_root, machine, write_results  # noqa: E402
 
 from photoloc import geometry as G  # noqa: E402
 from photoloc.losses import GeometryAwareLoss, LossConfig  # noqa: E402
@@ -241,8 +240,6 @@ def main(argv: list[str] | None = None) -> int:
         "all_cpu_seconds": cpu_times,
         "rows": rows,
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "losses.json").write_text(json.dumps(result, indent=2) + "\n")
     lines = [
         "# bench_losses: L_P + L_S forward+backward (6 pairs) vs a ResNet-50 training step (12 images)",
         "",
@@ -262,8 +259,7 @@ def main(argv: list[str] | None = None) -> int:
                      f"{100 * row['cpu_time_fraction']:.1f} % |")
     lines += ["", "Wall-clock medians decide the target; the CPU-time ratio (process CPU seconds, all threads) is "
               "shown because wall time on a shared machine also counts waiting for other jobs."]
-    (args.out / "losses.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_results(args.out, "losses", result, "\n".join(lines))
     return 0
 
 

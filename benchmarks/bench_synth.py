@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import io
-import json
-import os
 import shlex
 import statistics
 import sys
@@ -30,7 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import machine  # noqa: E402
+from common import load_average, machine, write_results  # noqa: E402
 
 from PIL import Image  # noqa: E402
 
@@ -206,11 +204,8 @@ def main(argv: list[str] | None = None) -> int:
         result["variants"].append(v)
     result["png"] = png_comparison(SyntheticScene(SynthConfig(width=args.width, height=args.height), args.seed),
                                    5 if args.quick else 15)
-    result["machine"]["load_average_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "synth.json").write_text(json.dumps(result, indent=2) + "\n")
-    (args.out / "synth.md").write_text(markdown(result))
-    print(markdown(result))
+    result["machine"]["load_average_at_end"] = load_average()
+    write_results(args.out, "synth", result, markdown(result))
     return 0
 
 

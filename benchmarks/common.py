@@ -26,22 +26,23 @@ def machine() -> dict:
     import numpy as np
     import torch
 
-    cpu, flags = platform.processor() or "unknown", set()
+    model, flags = None, set()
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name") and cpu in ("unknown", platform.processor()):
-                cpu = line.split(":", 1)[1].strip()
+        for line in Path("/proc/cpuinfo").read_text().splitlines():  # the first CPU's model name and flags
+            if line.startswith("model name") and model is None:
+                model = line.split(":", 1)[1].strip()
             elif line.startswith("flags") and not flags:
                 flags = set(line.split(":", 1)[1].split())
     except OSError:
         pass
+    cpu = model or platform.processor() or "unknown"
     try:
         usable = len(os.sched_getaffinity(0))
     except AttributeError:
         usable = os.cpu_count()
     info = {"cpu": cpu, "cores": os.cpu_count(), "usable_cores": usable, "torch_threads": torch.get_num_threads(),
-            "isa": [f for f in ISA_FLAGS if f in flags], "load_average_at_start": load_average(), "python": platform.python_version(),
-            "torch": torch.__version__, "numpy": np.__version__, "platform": platform.platform()}
+            "isa": [f for f in ISA_FLAGS if f in flags], "load_average_at_start": load_average(),
+            "python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__, "platform": platform.platform()}
     for name in ("torchvision", "kornia", "onnxruntime"):
         try:
             info[name] = __import__(name).__version__

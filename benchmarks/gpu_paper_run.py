@@ -33,7 +33,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_training as bt  # noqa: E402
-from common import run, write_results  # noqa: E402
+from common import git_commit, run, write_results  # noqa: E402
 from photoloc.errors import ConfigError  # noqa: E402
 from photoloc.evaluate import pose_metrics  # noqa: E402
 from photoloc.models import load_model  # noqa: E402
@@ -145,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         history = [h for h in ckpt.get("history", []) if "median_translation_m" in h]
     result = {
         "benchmark": "gpu_paper_run", "command": command, "machine": info, "device": str(device), "data": label,
-        "git_commit": bt.git_commit(),
+        "git_commit": git_commit(),
         "seconds": time.perf_counter() - started,
         "run": {"preset": "paper", "backbone": cfg.model.backbone, "width": cfg.data.width, "height": cfg.data.height,
                 "images_per_step": 2 * B, "bf16": cfg.runtime.bf16, "channels_last": cfg.runtime.channels_last,

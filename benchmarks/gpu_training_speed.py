@@ -37,7 +37,7 @@ from torch.utils.data import DataLoader
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_training as bt  # noqa: E402
-from common import run, write_results  # noqa: E402
+from common import git_commit, run, write_results  # noqa: E402
 from photoloc.errors import ConfigError  # noqa: E402
 
 MODES: dict[str, bt.Variant] = {
@@ -191,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
             r = rows[-1]
             print(f"  {r['images_per_s']:.1f} images/s (compute-only {r['compute_only_images_per_s']:.1f})", flush=True)
     result = {"benchmark": "gpu_training_speed", "command": command, "machine": info, "device": str(device),
-              "git_commit": bt.git_commit(),
+              "git_commit": git_commit(),
               "seconds": time.perf_counter() - started,
               "settings": {"data": label, "preset": "paper", "backbone": cfg.model.backbone, "width": cfg.data.width,
                            "height": cfg.data.height, "images_per_step": 2 * cfg.optim.batch_pairs,
