@@ -405,8 +405,7 @@ def prepare_data(quick: bool, work: Path, needed: set[str], size: tuple[int, int
             continue
         config = dataclasses.replace(QUICK_SYNTH[name] if quick else OUTDOOR_SYNTH, width=size[0], height=size[1])
         root, scene = work / "data", f"{name}-synth"
-        # through JSON, as read_synth_info returns it (tuples become lists), or every call would render again
-        want = json.loads(json.dumps({"seed": SYNTH_SEED, "config": config.to_dict()}))
+        want = {"seed": SYNTH_SEED, "config": config.to_dict()}
         try:
             info = read_synth_info(root / scene)
             have = {"seed": info.get("seed"), "config": info.get("config")}

@@ -77,4 +77,4 @@ def _synth_params(scene_dir: Path) -> dict | None:
     except Exception:
         return None
     cfg = info.get("config", info)
-    return {k: (list(cfg[k]) if isinstance(cfg.get(k), (list, tuple)) else cfg.get(k)) for k in DEMO_SYNTH}
+    return {k: cfg.get(k) for k in DEMO_SYNTH}

@@ -176,6 +176,7 @@ def test_written_scene_is_a_readable_7scenes_scene(tmp_path):
     info = read_synth_info(path)
     assert info["seed"] == 3 and [s["split"] for s in info["sequences"]] == ["train", "test", "train"]
     assert all(s["depth_coverage"] == 1.0 for s in info["sequences"])
+    assert info["config"] == config.to_dict()  # the settings read back compare equal (nested tuples as lists)
 
 
 def _digest(folder: Path) -> dict[str, str]:

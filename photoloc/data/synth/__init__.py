@@ -129,9 +129,9 @@ class SynthConfig:
         return train, test
 
     def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["test_sequences"] = list(self.test_sequences)
-        return d
+        """The settings in their JSON form, as synth.json stores them (tuples, also nested ones, as lists), so
+        a dict read back with read_synth_info compares equal."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
 
 
 class SyntheticScene:
