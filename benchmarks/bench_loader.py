@@ -4,7 +4,7 @@ cache (memory-mapped arrays) vs without it (decode + register + resize every fra
     .venv/bin/python benchmarks/bench_loader.py            # full: all training pairs, 3 repeats
     .venv/bin/python benchmarks/bench_loader.py --quick    # a 48-pair subset, 2 repeats (checks the script)
 
-Writes benchmarks/results/loader.json and benchmarks/results/loader.md. Throughput counts frames delivered
+Writes benchmarks/results/loader.json and .md (loader_quick.* with --quick). Throughput counts frames delivered
 (2 per pair); the reported number is the median over repeats, and the speed-up is the ratio of the two
 medians for the same worker count, measured in the same run. The cache is built in a fresh temporary
 folder (its build time is reported too) unless --cache-dir is given.
@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         info["stage_ms_per_frame"] = stage_breakdown(plain, cached, n=min(20, len(sources)))
         info["load_average_at_end"] = load_average()
 
-    write_results(args.out, "loader", info, markdown(info))
+    write_results(args.out, "loader_quick" if args.quick else "loader", info, markdown(info))
     return 0
 
 

@@ -5,7 +5,7 @@ ResNet-50 training step on 12 images at 320x240 (issue 3 / issue 6 target: <= 10
     .venv/bin/python benchmarks/bench_losses.py --quick    # 2 repeats after 1 warm-up (checks the script)
     .venv/bin/python benchmarks/bench_losses.py --threads 1 # one intra-op thread (steadier on a shared CPU)
 
-Writes benchmarks/results/losses.json and benchmarks/results/losses.md. Everything is measured in one run,
+Writes benchmarks/results/losses.json and .md (losses_quick.* with --quick). Everything is measured in one run,
 interleaved (one of each per repeat), and reported as medians; each ratio is loss median / step median.
 
 The step: torchvision ResNet-50 (random init) with the paper's head (2048-FC, ReLU, 3 + 4 outputs), Adam,
@@ -259,7 +259,7 @@ def main(argv: list[str] | None = None) -> int:
                      f"{100 * row['cpu_time_fraction']:.1f} % |")
     lines += ["", "Wall-clock medians decide the target; the CPU-time ratio (process CPU seconds, all threads) is "
               "shown because wall time on a shared machine also counts waiting for other jobs."]
-    write_results(args.out, "losses", result, "\n".join(lines))
+    write_results(args.out, "losses_quick" if args.quick else "losses", result, "\n".join(lines))
     return 0
 
 

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_synth.py            # 3 runs x 60 frames per variant
     .venv/bin/python benchmarks/bench_synth.py --quick    # 2 runs x 8 frames (checks the script)
 
-Writes benchmarks/results/synth.json and benchmarks/results/synth.md. For each variant (indoor exact
+Writes benchmarks/results/synth.json and .md (synth_quick.* with --quick). For each variant (indoor exact
 depth, indoor Kinect-like depth, outdoor LIDAR) a run renders `--frames` consecutive frames of sequence 1
 (SyntheticScene.frame: colour + sensor depth), and a render+write run calls write_scene for one sequence of
 `--frames` frames into a temporary folder (rendering, PNG encoding in the writer thread, pose text,
@@ -205,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     result["png"] = png_comparison(SyntheticScene(SynthConfig(width=args.width, height=args.height), args.seed),
                                    5 if args.quick else 15)
     result["machine"]["load_average_at_end"] = load_average()
-    write_results(args.out, "synth", result, markdown(result))
+    write_results(args.out, "synth_quick" if args.quick else "synth", result, markdown(result))
     return 0
 
 
