@@ -434,22 +434,13 @@ def data_overrides(data: dict[str, dict], work: Path, quick: bool) -> dict[str, 
                    *(QUICK["overrides"] if quick else [])] for name, d in data.items()}
 
 
-def open_store(cfg, split: str):
-    """The FrameStore training will use (same settings and cache), built without a progress bar."""
-    from photoloc.data.cache import FrameStore
-    from photoloc.data.sevenscenes import FrameSettings
-
-    settings = FrameSettings(width=cfg.data.width, height=cfg.data.height, register_depth=cfg.data.register_depth)
-    return FrameStore.open(cfg.data.root, cfg.data.scene, split, settings, cache_dir=cfg.data.cache_dir,
-                           use_cache=cfg.data.use_cache, progress=False)
-
-
 def describe_data(name: str, d: dict, cfg) -> dict:
     """Frame counts, training pairs and (outdoor) the depth coverage at the training resolution; builds the
     frame caches the runs use."""
     from photoloc.data.pairs import PairDataset
+    from photoloc.train import open_store
 
-    train, test = open_store(cfg, cfg.data.train_split), open_store(cfg, cfg.data.val_split)
+    train, test = (open_store(cfg, split, progress=False) for split in (cfg.data.train_split, cfg.data.val_split))
     pairs = PairDataset(train, gap=cfg.data.gap)
     d = dict(d)
     d["frames"] = {"train": len(train), "test": len(test)}
@@ -474,6 +465,7 @@ def references(cfg, work: Path, data: str) -> dict:
     """photoloc.baselines rows on the data set of `cfg` at its resolution, cached in <work>/references."""
     from photoloc.baselines import BASELINE_DESCRIPTIONS, run_baseline
     from photoloc.evaluate import pose_metrics
+    from photoloc.train import open_store
 
     settings = {"root": cfg.data.root, "scene": cfg.data.scene, "width": cfg.data.width, "height": cfg.data.height,
                 "register_depth": cfg.data.register_depth, "train": cfg.data.train_split, "test": cfg.data.val_split,
@@ -481,7 +473,7 @@ def references(cfg, work: Path, data: str) -> dict:
     path = work / "references" / f"{data}-{run_key(settings)}.json"
     if path.is_file():
         return json.loads(path.read_text())
-    train, test = open_store(cfg, cfg.data.train_split), open_store(cfg, cfg.data.val_split)
+    train, test = (open_store(cfg, split, progress=False) for split in (cfg.data.train_split, cfg.data.val_split))
     rows = {}
     for name in REFERENCE_BASELINES:
         t0 = time.perf_counter()

@@ -343,11 +343,12 @@ def _frame_settings(cfg: TrainConfig) -> FrameSettings:
     return FrameSettings(width=cfg.data.width, height=cfg.data.height, register_depth=cfg.data.register_depth)
 
 
-def open_store(cfg: TrainConfig, split: str) -> FrameStore:
+def open_store(cfg: TrainConfig, split: str, progress: bool = True) -> FrameStore:
+    """The frames of `split` with the config's settings and cache (a progress bar while the cache builds)."""
     if not cfg.data.root or not cfg.data.scene:
         raise ConfigError("data.root and data.scene must be set (--data ROOT --scene NAME)")
     return FrameStore.open(cfg.data.root, cfg.data.scene, split, _frame_settings(cfg),
-                           cache_dir=cfg.data.cache_dir, use_cache=cfg.data.use_cache)
+                           cache_dir=cfg.data.cache_dir, use_cache=cfg.data.use_cache, progress=progress)
 
 
 def _seed_everything(seed: int) -> None:
