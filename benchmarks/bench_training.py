@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
 import dataclasses
 import json
 import math
@@ -63,7 +62,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import default_root, git_commit, load_average, machine, run, write_results  # noqa: E402
+from common import default_root, git_commit, load_average, machine, read_log, run, write_results  # noqa: E402
 
 import photoloc.losses as losses_module  # noqa: E402
 from photoloc.data.cache import FrameStore  # noqa: E402
@@ -681,20 +680,12 @@ ACCURACY_MODES = {
 
 
 def _val_history(run: Path) -> list[dict]:
-    path = run / "val.csv"
-    if not path.is_file():
-        return []
-    with open(path, newline="") as f:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+    return [{k: float(v) for k, v in row.items()} for row in read_log(run, "val.csv")]
 
 
 def _median_images_per_s(run: Path) -> float:
-    path = run / "log.csv"
-    if not path.is_file():
-        return float("nan")
-    with open(path, newline="") as f:
-        values = [float(row["images_per_s"]) for row in csv.DictReader(f)]
-    return median(values[1:] or values)
+    values = [float(row["images_per_s"]) for row in read_log(run, "log.csv")]
+    return median(values[1:] or values) if values else float("nan")
 
 
 def accuracy(args, kind: str, root: Path, scene: str, label: str, runs_dir: Path) -> dict:

@@ -3,6 +3,7 @@ JSON + Markdown result files."""
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import platform
@@ -42,7 +43,8 @@ def machine() -> dict:
         usable = os.cpu_count()
     info = {"cpu": cpu, "cores": os.cpu_count(), "usable_cores": usable, "torch_threads": torch.get_num_threads(),
             "isa": [f for f in ISA_FLAGS if f in flags], "load_average_at_start": load_average(),
-            "python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__, "platform": platform.platform()}
+            "python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
+            "platform": platform.platform()}
     for name in ("torchvision", "kornia", "onnxruntime"):
         try:
             info[name] = __import__(name).__version__
@@ -71,6 +73,15 @@ def default_root() -> Path:
     """The real 7-Scenes sample: $PHOTOLOC_7SCENES_SAMPLE, else ../shared/data/7scenes-sample next to the repo."""
     env = os.environ.get("PHOTOLOC_7SCENES_SAMPLE")
     return Path(env) if env else REPO.parent / "shared" / "data" / "7scenes-sample"
+
+
+def read_log(run_dir: Path, name: str) -> list[dict[str, str]]:
+    """The rows of a training run's log.csv or val.csv (written by photoloc.train); [] when the run has none."""
+    path = Path(run_dir) / name
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
 
 
 def write_results(out: Path, stem: str, result: dict, markdown: str) -> None:

@@ -19,7 +19,6 @@ Writes benchmarks/results/gpu_paper_run.{json,md} (the run folder, with checkpoi
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import shlex
 import statistics
@@ -33,7 +32,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_training as bt  # noqa: E402
-from common import git_commit, run, write_results  # noqa: E402
+from common import git_commit, read_log, run, write_results  # noqa: E402
 from photoloc.errors import ConfigError  # noqa: E402
 from photoloc.evaluate import pose_metrics  # noqa: E402
 from photoloc.models import load_model  # noqa: E402
@@ -58,11 +57,7 @@ def imagenet_weights(backbone: str) -> tuple[str, str]:
 
 
 def _log_images_per_s(run: Path) -> list[float]:
-    path = run / "log.csv"
-    if not path.is_file():
-        return []
-    with open(path, newline="") as f:
-        return [float(row["images_per_s"]) for row in csv.DictReader(f)]
+    return [float(row["images_per_s"]) for row in read_log(run, "log.csv")]
 
 
 def markdown(result: dict) -> str:

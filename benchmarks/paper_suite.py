@@ -30,7 +30,6 @@ section (between the CONCLUSION markers) is written by hand and kept as it is by
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import fnmatch
 import hashlib
@@ -50,7 +49,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import machine  # noqa: E402
+from common import machine, read_log  # noqa: E402
 
 from photoloc.data.synth import SynthConfig  # noqa: E402
 from photoloc.errors import ConfigError, DataError  # noqa: E402
@@ -269,13 +268,8 @@ def run_state(run_dir: Path, key: str) -> str:
 def read_curve(run_dir: Path) -> list[dict]:
     """Validation rows of val.csv (epoch, median_translation_m, median_rotation_deg), one per epoch (the
     last row wins: a resumed run may repeat the epoch it was killed in), by epoch."""
-    path = run_dir / "val.csv"
-    if not path.is_file():
-        return []
-    rows: dict[int, dict] = {}
-    with open(path, newline="") as f:
-        for r in csv.DictReader(f):
-            rows[int(r["epoch"])] = {"epoch": int(r["epoch"]), **{m: float(r[m]) for m in METRICS}}
+    rows = {int(r["epoch"]): {"epoch": int(r["epoch"]), **{m: float(r[m]) for m in METRICS}}
+            for r in read_log(run_dir, "val.csv")}
     return [rows[e] for e in sorted(rows)]
 
 
@@ -284,11 +278,7 @@ def photometric_activity(run_dir: Path) -> dict | None:
     mask_fraction (the share of pixels in L_P / L_S after the depth, visibility and self-adaption masks),
     the share of logged steps with any masked pixel, and the mean of L_P and L_S. None without those
     columns (L_D-only runs log no mask)."""
-    path = run_dir / "log.csv"
-    if not path.is_file():
-        return None
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
+    rows = read_log(run_dir, "log.csv")
     if not rows or "mask_fraction" not in rows[0]:
         return None
     mask = np.array([float(r["mask_fraction"]) for r in rows])
