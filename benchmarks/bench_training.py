@@ -481,6 +481,7 @@ def bench_preset(preset: str, cfg: TrainConfig, data: PresetData, args, device: 
         "batch_pairs": B, "images_per_step": images, "pairs": len(data.ours), "steps_per_epoch": steps_per_epoch,
         "cache_open_s": data.open_seconds, "cache_path": str(data.store.cache_path),
         "block_steps": block, "timed_rounds": rounds - args.warmup, "warmup_step_s": warm,
+        "variants": {n: dataclasses.asdict(v) for n, v in variants.items()},
         "rows": rows, "ours_over_peer": ips["ours"] / ips["peer"], "meets_2x": ips["ours"] / ips["peer"] >= 2.0,
         "cumulative": cumulative, "leave_one_out": leave_one_out, "loader": loader,
         "geometry_terms": geometry, "all_seconds": steps, "loss_only_seconds": loss_s,
@@ -875,8 +876,7 @@ def main(argv: list[str] | None = None) -> int:
         "seconds": time.perf_counter() - started, "git_commit": git_commit(),
         "settings": {"data": label, "workers": args.workers, "threads": torch.get_num_threads(),
                      "repeats": args.repeats, "warmup": args.warmup, "quick": args.quick, "set": args.set,
-                     "peer_register": args.peer_register, "pretrained": "none",
-                     "variants": {n: dataclasses.asdict(v) for n, v in VARIANTS.items()}},
+                     "peer_register": args.peer_register, "pretrained": "none"},
         "presets": presets, "memory": memory, "scaling": scaling,
     }
     write_results(args.out, "training_quick" if args.quick else "training", result, markdown(result))
