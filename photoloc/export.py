@@ -55,9 +55,10 @@ PRECISIONS = ("fp32", "bf16", "int8")
 ENGINES = ("auto", "eager", "bf16", "compile", "onnx", "onnx-int8")
 # "auto" tries the engines fastest first and keeps the first that passes the accuracy check ("eager", the
 # reference, always passes). The orders are the batch-1 latencies of benchmarks/bench_inference.py at 320x240
-# on the 2-core AVX-512/AMX machine: ResNet-50 compile 16.6 ms < onnx-int8 20.6 < bf16 30.7 < onnx 47.9 <
-# eager 78.6; EfficientNet-Lite0 onnx-int8 8.3 < compile 9.9 < onnx 11.8 < bf16 18.1 < eager 30.0 (torch's
-# eager depthwise convolutions are slow). ResNet-18/34 and GoogLeNet (not measured) use the ResNet-50 order.
+# on the 2-core AVX-512/AMX machine (benchmarks/results/inference.md): ResNet-50 compile 18.4 ms < onnx-int8
+# 21.6 < bf16 34.3 < onnx 50.0 < eager 82.4; EfficientNet-Lite0 onnx-int8 7.9 < compile 9.4 < onnx 11.3 < bf16
+# 16.2 < eager 26.9 (torch's eager depthwise convolutions are slow). ResNet-18/34 and GoogLeNet (not measured)
+# use the ResNet-50 order.
 AUTO_ORDER = ("compile", "onnx-int8", "bf16", "onnx", "eager")
 AUTO_ORDERS = {"efficientnet_lite0": ("onnx-int8", "compile", "onnx", "bf16", "eager")}
 # Engines "auto" builds only after engine "bf16" passed its check (see Localizer._choose).

@@ -114,8 +114,8 @@ PRESETS: dict[str, dict] = {
         "data": {"width": 160, "height": 120},
         "model": {"backbone": "efficientnet_lite0", "pretrained": "imagenet", "center_positions": True},
         "optim": {"epochs": 16, "batch_pairs": 8, "lr_backbone": 5e-4, "lr_head": 5e-4},
-        # bf16 autocast makes EfficientNet-Lite0 slower here (depthwise convolutions): 33 vs 42 images/s at
-        # 160x120, 17 vs 23 at 224x168 (benchmarks/results/training.md); it pays off for ResNet-50 only.
+        # bf16 autocast makes EfficientNet-Lite0 slower here (depthwise convolutions): 30.8 vs 40.1 images/s at
+        # 160x120 (benchmarks/results/training.md); it pays off for ResNet-50 only (2.0x there).
         "runtime": {"bf16": False, "channels_last": True, "val_every": 4},
     },
 }
