@@ -129,14 +129,16 @@ def _run_train(args: argparse.Namespace) -> int:
 # --- eval --------------------------------------------------------------------------------------------
 def _add_eval(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="evaluate a trained model on a split: metrics.json, CSV, plots")
-    g = p.add_mutually_exclusive_group(required=True)
+    g = p.add_mutually_exclusive_group()
     g.add_argument("--run", help="run folder (uses RUN/checkpoints/final.pt, else last.pt)")
     g.add_argument("--checkpoint", help="checkpoint file")
+    p.add_argument("--map", help="evaluate the map localizer against this map (with --run/--checkpoint: its prior)")
     p.add_argument("--data", help="dataset root (default: the run's)")
     p.add_argument("--scene", help="scene name (default: the run's)")
     p.add_argument("--split", default="test", help="train | test | all (default: test)")
     p.add_argument("--out", help="output folder (default: RUN/eval-SPLIT or next to the checkpoint)")
     p.add_argument("--engine", default="eager", help="inference engine (see `photoloc localize --help`)")
+    _add_localizer_options(p)
     p.set_defaults(func=_run_eval)
 
 
@@ -151,9 +153,18 @@ def _run_eval(args: argparse.Namespace) -> int:
         if not ckpt.is_file():
             ckpt = run / "checkpoints" / "last.pt"
         out = Path(args.out) if args.out else run / f"eval-{args.split}"
-    else:
+    elif args.checkpoint:
         ckpt = Path(args.checkpoint)
         out = Path(args.out) if args.out else ckpt.parent / f"eval-{args.split}"
+    else:
+        ckpt = None
+    if args.map:
+        args.checkpoint = str(ckpt) if ckpt else None
+        return _run_map_eval(args)
+    if ckpt is None:
+        from photoloc.errors import ConfigError
+
+        raise ConfigError("eval: give --run or --checkpoint (the regressor), or --map (the map localizer)")
     metrics = evaluate_checkpoint(ckpt, out, root=args.data, scene=args.scene, split=args.split,
                                   engine=args.engine)
     print(format_table(metrics))
@@ -187,18 +198,28 @@ def _add_localize(sub: argparse._SubParsersAction) -> None:
                        description="Prints one JSON object per image: image, position [x, y, z] (m), quaternion "
                                    "[w, x, y, z] (unit, w >= 0), pose (4x4 camera-to-world), engine. Images of "
                                    "another size are resized to the network's input size.")
-    p.add_argument("--checkpoint", required=True, help="training checkpoint (RUN/checkpoints/final.pt)")
+    p.add_argument("--checkpoint", help="training checkpoint (RUN/checkpoints/final.pt)")
+    p.add_argument("--map", help="localize against this map (`photoloc map build`); --checkpoint then gives the prior")
+    p.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"),
+                   help="with --map: the query camera's intrinsics at the image's size (default: the map's camera)")
     p.add_argument("images", nargs="+", metavar="IMAGE")
     p.add_argument("--engine", default="auto", choices=ENGINES,
                    help="inference engine; auto = the fastest whose poses match eager fp32 (default)")
     p.add_argument("--batch-size", type=int, default=12)
     p.add_argument("--calibration", nargs="*", metavar="IMAGE", help="images for int8 calibration / the auto check")
+    _add_localizer_options(p)
     p.set_defaults(func=_run_localize)
 
 
 def _run_localize(args: argparse.Namespace) -> int:
     import json
 
+    if args.map:
+        return _run_map_localize(args)
+    if not args.checkpoint:
+        from photoloc.errors import ConfigError
+
+        raise ConfigError("localize: give --checkpoint (the regressor), --map (the map localizer), or both")
     from photoloc.export import localize_files
 
     for row in localize_files(args.checkpoint, args.images, engine=args.engine, batch_size=args.batch_size,
@@ -242,6 +263,114 @@ def _run_export(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- map (photoloc.maploc) ---------------------------------------------------------------------------
+def _add_map(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("map", help="build or inspect an RGB-D map for `localize --map` / `eval --map`")
+    msub = p.add_subparsers(dest="map_command", required=True)
+    b = msub.add_parser("build", help="keyframes, global descriptors and 3D keypoints of a split",
+                        description="Builds MAP from a split of a 7-Scenes-layout scene (7-Scenes, `photoloc synth`, "
+                                    "or your own recording with camera.json): keyframe colour, registered depth, "
+                                    "poses, intrinsics, a global descriptor per keyframe and SIFT keypoints with "
+                                    "their 3D world points. Format: docs/maploc.md.")
+    b.add_argument("--data", required=True, help="dataset root")
+    b.add_argument("--scene", required=True, help="scene name")
+    b.add_argument("--split", default="train", help="train | test | all (default: train)")
+    b.add_argument("--out", required=True, help="map folder to write")
+    b.add_argument("--checkpoint", help="global descriptors from this trained regressor (default: ImageNet Lite0)")
+    b.add_argument("--every", type=int, default=1, help="keep every N-th frame as a keyframe (default: 1)")
+    b.add_argument("--image-scale", type=float, default=0.5,
+                   help="stored keyframe image/depth size relative to the frames, for refinement (default: 0.5)")
+    b.add_argument("--max-keypoints", type=int, default=2000, help="SIFT keypoints per keyframe (default: 2000)")
+    b.set_defaults(func=_run_map_build)
+    i = msub.add_parser("info", help="print a map's summary (and check its digests with --verify)")
+    i.add_argument("map")
+    i.add_argument("--verify", action="store_true", help="check every array against its SHA-256")
+    i.set_defaults(func=_run_map_info)
+
+
+def _run_map_build(args: argparse.Namespace) -> int:
+    from photoloc.maploc.map import build_scene_map
+
+    built = build_scene_map(args.data, args.scene, args.out, split=args.split, checkpoint=args.checkpoint,
+                            every=args.every, image_scale=args.image_scale, max_keypoints=args.max_keypoints)
+    print(built.summary())
+    print(f"built in {built.manifest['build_seconds']:.1f} s")
+    return 0
+
+
+def _run_map_info(args: argparse.Namespace) -> int:
+    from photoloc.maploc.map import Map
+
+    print(Map.open(args.map, verify=args.verify).summary())
+    return 0
+
+
+def _add_localizer_options(p: argparse.ArgumentParser) -> None:
+    """The stage switches of photoloc.maploc.LocalizerConfig, for `localize --map` and `eval --map`."""
+    g = p.add_argument_group("map localizer (with --map)")
+    g.add_argument("--retrieval-k", type=int, default=5, help="keyframes by global descriptor (0: off; default 5)")
+    g.add_argument("--prior-k", type=int, default=3, help="keyframes nearest the regressed pose (default 3)")
+    g.add_argument("--no-pnp", action="store_true", help="skip matching + PnP")
+    g.add_argument("--no-refine", action="store_true", help="skip the photometric refinement")
+    g.add_argument("--min-inliers", type=int, default=20, help="PnP inliers needed (default 20)")
+
+
+def _localizer_config(args: argparse.Namespace):
+    from photoloc.maploc.localizer import LocalizerConfig
+
+    return LocalizerConfig(retrieval_k=args.retrieval_k, prior_k=args.prior_k if args.checkpoint else 0,
+                           pnp=not args.no_pnp, refine=not args.no_refine, min_inliers=args.min_inliers,
+                           prior_engine=getattr(args, "engine", "auto") or "auto")
+
+
+
+def _run_map_localize(args: argparse.Namespace) -> int:
+    import json
+
+    import numpy as np
+
+    from photoloc.export import read_images
+    from photoloc.maploc.localizer import MapLocalizer
+
+    localizer = MapLocalizer(args.map, args.checkpoint, _localizer_config(args))
+    K = None
+    if args.intrinsics:
+        fx, fy, cx, cy = args.intrinsics
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    for path in args.images:
+        (image,) = read_images([path])
+        print(json.dumps({"image": str(path), **localizer.localize(image, K).to_dict()}))
+    return 0
+
+
+def _run_map_eval(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from photoloc.data.cache import FrameStore
+    from photoloc.errors import ConfigError
+    from photoloc.evaluate import format_table
+    from photoloc.maploc.evaluate import evaluate_map
+    from photoloc.maploc.localizer import MapLocalizer
+    from photoloc.maploc.map import Map
+
+    the_map = Map.open(args.map)
+    source = the_map.manifest["source"]
+    root, scene = args.data, args.scene
+    if not root or not scene:
+        raise ConfigError("eval --map: give --data ROOT --scene NAME (the frames to localize)")
+    from photoloc.data.sevenscenes import FrameSettings
+
+    W, H = source["size"]
+    store = FrameStore.open(root, scene, args.split, FrameSettings(int(W), int(H), register_depth=True))
+    out = Path(args.out) if args.out else Path(args.map) / f"eval-{args.split}"
+    metrics = evaluate_map(MapLocalizer(the_map, args.checkpoint, _localizer_config(args)), store, out)
+    print(format_table(metrics))
+    print("stages: " + ", ".join(f"{k} {v}" for k, v in metrics["stages"].items() if v)
+          + f"; median latency {metrics['latency_ms']['total']['median_ms']:.0f} ms per query")
+    print(f"wrote {out}/metrics.json, predictions.csv and plots: " + ", ".join(metrics["plots"]))
+    return 0
+
+
 # --- main --------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="photoloc", description=__doc__)
@@ -252,6 +381,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_demo(sub)
     _add_localize(sub)
     _add_export(sub)
+    _add_map(sub)
     return parser
 
 

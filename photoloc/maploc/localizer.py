@@ -1,0 +1,345 @@
+"""Localization against an RGB-D map, as a short composition of steps (hloc's picture):
+
+    prior     the regressor's pose (optional: a checkpoint), milliseconds
+    retrieve  top-k keyframes by global descriptor, together with the keyframes nearest the prior
+    match     SIFT matches of the query against each candidate, lifted to 2D-3D through the keyframes' depth
+    pnp       PnP inside LO-RANSAC with non-linear refinement of the inliers (PoseLib)
+    refine    the paper's constraint at test time: λ_P·L_P + λ_S·L_S between the query and its best keyframes
+              warped through their depth, minimised over the query pose (photoloc.maploc.refine)
+
+Each stage can be switched off (LocalizerConfig). When PnP fails (fewer than min_inliers inliers) the answer
+falls back to refinement from the prior, then to the prior itself, then to the top retrieved keyframe's pose,
+and `stage` says which; `confidence` is 0 for a fallback that no geometric check supports. Never a NaN.
+Poses are camera-to-world 4x4 float64, metres.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import poselib
+import torch
+
+from photoloc.errors import ConfigError, DataError
+from photoloc.maploc.features import FeatureConfig, extract, match
+from photoloc.maploc.map import DescriptorModel, Map, _scaled_K
+
+__all__ = ["LocalizerConfig", "LocalizeResult", "MapLocalizer", "STAGES", "solve_pnp"]
+
+#: What produced a pose, best first.
+STAGES = ("pnp+refine", "pnp", "prior+refine", "prior", "retrieval")
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    """Settings of MapLocalizer; each stage can be switched off.
+
+    retrieval_k: keyframes taken by global descriptor (0: none); prior_k: keyframes nearest the regressed
+    pose (needs a checkpoint; 0: none); pnp / refine: run those stages; min_inliers: PnP inliers needed to
+    accept its pose; max_reproj_error_px: RANSAC inlier threshold at the map's source resolution (scaled with
+    the query's size); refine_keyframes: keyframes the photometric refinement compares with; features: the
+    matching settings (None: the map's); refine_config: photoloc.maploc.refine.RefineConfig (None: defaults);
+    prior_engine: the regressor's inference engine (photoloc.export.ENGINES)."""
+
+    retrieval_k: int = 5
+    prior_k: int = 3
+    pnp: bool = True
+    refine: bool = True
+    min_inliers: int = 20
+    max_reproj_error_px: float = 4.0
+    refine_keyframes: int = 3
+    features: FeatureConfig | None = None
+    refine_config: Any = None
+    prior_engine: str = "auto"
+
+    def __post_init__(self) -> None:
+        for name in ("retrieval_k", "prior_k", "min_inliers", "refine_keyframes"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ConfigError(f"localizer.{name}: must be a non-negative integer, got {value!r}")
+        if self.min_inliers < 4:
+            raise ConfigError(f"localizer.min_inliers: must be >= 4 (PnP needs 4 points), got {self.min_inliers}")
+        if self.refine and self.refine_keyframes < 1:
+            raise ConfigError("localizer.refine_keyframes: must be >= 1 when refine is on")
+        for name in ("pnp", "refine"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"localizer.{name}: must be a bool, got {getattr(self, name)!r}")
+        if not (math.isfinite(self.max_reproj_error_px) and self.max_reproj_error_px > 0):
+            raise ConfigError(f"localizer.max_reproj_error_px: must be positive, got {self.max_reproj_error_px!r}")
+        if self.pnp and self.retrieval_k == 0 and self.prior_k == 0:
+            raise ConfigError("localizer: pnp needs candidate keyframes: set retrieval_k or prior_k > 0")
+        from photoloc.export import ENGINES
+
+        if self.prior_engine not in ENGINES:
+            raise ConfigError(f"localizer.prior_engine: unknown {self.prior_engine!r}; choose one of {', '.join(ENGINES)}")
+
+
+@dataclass
+class LocalizeResult:
+    """One query's answer. pose: 4x4 float64 camera-to-world; stage: one of STAGES; confidence in [0, 1]
+    (0: a fallback no geometric check supports; with PnP n / (n + min_inliers) for n inliers);
+    inliers: PnP inliers (0 without PnP); photometric_error: λ_P·L_P + λ_S·L_S at the answer (None without
+    refinement); keyframes: map indices used; timings_ms: per stage; note: why a fallback was taken."""
+
+    pose: np.ndarray
+    stage: str
+    confidence: float
+    inliers: int = 0
+    photometric_error: float | None = None
+    keyframes: list[int] = field(default_factory=list)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    note: str = ""
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.pose[:3, 3].copy()
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        from photoloc.data.sevenscenes import quaternion_from_rotation
+
+        return quaternion_from_rotation(self.pose[:3, :3])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"position": self.position.tolist(), "quaternion": self.quaternion.tolist(), "pose": self.pose.tolist(),
+                "stage": self.stage, "confidence": self.confidence, "inliers": self.inliers,
+                "photometric_error": self.photometric_error, "keyframes": self.keyframes,
+                "timings_ms": self.timings_ms, "note": self.note}
+
+
+def _file_sha256(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _rotation_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
+    """Angles (deg) between rotations ...x3x3 (broadcast)."""
+    cos = (np.einsum("...ij,...ij->...", Ra, Rb) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, size: tuple[int, int],
+              max_reproj_error_px: float = 4.0, min_inliers: int = 20) -> tuple[np.ndarray | None, np.ndarray]:
+    """Camera pose from 2D-3D correspondences: PoseLib's LO-RANSAC (P3P) with non-linear refinement of the
+    inliers (Cauchy loss). points2d Nx2 (u, v) px, points3d Nx3 world metres, K 3x3, size (width, height).
+    -> (4x4 float64 camera-to-world, or None when fewer than min_inliers inliers; inlier mask N bool)."""
+    points2d = np.asarray(points2d, np.float64).reshape(-1, 2)
+    points3d = np.asarray(points3d, np.float64).reshape(-1, 3)
+    none = np.zeros(len(points2d), bool)
+    if len(points2d) < max(4, min_inliers):
+        return None, none
+    camera = {"model": "PINHOLE", "width": int(size[0]), "height": int(size[1]),
+              "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]}
+    pose, info = poselib.estimate_absolute_pose(points2d, points3d, camera,
+                                                {"max_reproj_error": float(max_reproj_error_px)}, {})
+    inliers = np.asarray(info.get("inliers", none), bool)
+    R, t = np.asarray(pose.R), np.asarray(pose.t)
+    if inliers.sum() < min_inliers or not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        return None, inliers
+    c2w = np.eye(4)
+    c2w[:3, :3] = R.T
+    c2w[:3, 3] = -R.T @ t
+    return c2w, inliers
+
+
+class MapLocalizer:
+    """Images -> camera-to-world poses against a Map (see the module docstring).
+
+    Args:
+        map_or_path: a Map or the folder of one.
+        checkpoint: a training checkpoint whose regressor gives the prior (optional). When the map's global
+            descriptors come from a checkpoint, queries use that checkpoint's trunk too.
+        cfg: LocalizerConfig.
+    """
+
+    def __init__(self, map_or_path: Map | str | os.PathLike, checkpoint: str | os.PathLike | None = None,
+                 cfg: LocalizerConfig = LocalizerConfig()):
+        self.map = map_or_path if isinstance(map_or_path, Map) else Map.open(map_or_path)
+        self.cfg = cfg
+        self.features = cfg.features or FeatureConfig(**self.map.manifest["settings"]["features"])
+        self.checkpoint = Path(checkpoint) if checkpoint is not None else None
+        if self.checkpoint is None and cfg.prior_k > 0 and cfg.retrieval_k == 0:
+            raise ConfigError("localizer: prior_k > 0 with retrieval off needs a checkpoint (--checkpoint)")
+        if self.checkpoint is None and cfg.retrieval_k == 0:
+            raise ConfigError("localizer: without a checkpoint, retrieval (retrieval_k > 0) is the only way to a "
+                              "first pose")
+        self._model = None
+        self._prior = None
+        if self.checkpoint is not None:
+            from photoloc.export import Localizer
+            from photoloc.models import load_model
+
+            self._model = load_model(self.checkpoint)
+            self._prior = Localizer(self._model, engine=cfg.prior_engine)
+        self._descriptor = self._descriptor_model() if cfg.retrieval_k > 0 else None
+        self._poses = self.map.poses()
+        self._global = np.asarray(self.map.arrays["global"], np.float32)
+        self._keyframe_cache: dict[int, Any] = {}
+        self._refine_cfg = None
+        if cfg.refine:
+            from photoloc.maploc.refine import RefineConfig
+
+            self._refine_cfg = cfg.refine_config if cfg.refine_config is not None else RefineConfig()
+
+    def _descriptor_model(self) -> DescriptorModel:
+        spec = self.map.manifest["descriptor"]
+        size = tuple(spec["size"])
+        if spec["kind"] == "imagenet":
+            return DescriptorModel.imagenet(size, spec.get("backbone", "efficientnet_lite0"))
+        path = self.checkpoint if self.checkpoint is not None else Path(spec["checkpoint"])
+        if not path.is_file():
+            raise DataError(f"the map's global descriptors come from checkpoint {spec['checkpoint']}; it is not there: "
+                            "pass it with --checkpoint", self.map.path)
+        if _file_sha256(path) != spec["sha256"]:
+            raise ConfigError(f"{path}: the map's global descriptors were computed with another checkpoint "
+                              f"({spec['checkpoint']}); localize with that one or rebuild the map")
+        if self._model is None:
+            from photoloc.models import load_model
+
+            self._model = load_model(path)
+        return DescriptorModel(self._model, size, spec)
+
+    # --- steps -------------------------------------------------------------------------------------
+    def _query(self, image: np.ndarray, K: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, float]:
+        """The query at the size it is matched at: (image HxWx3 uint8, K 3x3, scale vs the map's source)."""
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise DataError(f"query image must be HxWx3 uint8 RGB, got {image.shape} {image.dtype}")
+        W, H = self.map.source_size
+        if K is not None:
+            K = np.asarray(K, np.float64)
+            if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+                raise DataError(f"query intrinsics must be a finite 3x3 matrix with positive focal lengths, got {K.tolist()}")
+            return image, K, image.shape[1] / W
+        if image.shape[:2] != (H, W):  # the map's camera, resized: scale its intrinsics
+            from photoloc.data.sevenscenes import resize_image
+
+            image = resize_image(image, W, H)
+        return image, self.map.source_K, 1.0
+
+    def _prior_pose(self, image: np.ndarray) -> np.ndarray:
+        from photoloc.export import pose_matrices
+
+        position, quaternion = self._prior([image])
+        return pose_matrices(position, quaternion)[0].astype(np.float64)
+
+    def _nearest_keyframes(self, c2w: np.ndarray, k: int, max_angle_deg: float = 45.0) -> list[int]:
+        """k keyframes nearest a pose by position, among those looking within max_angle_deg of it (all if none)."""
+        dist = np.linalg.norm(self._poses[:, :3, 3] - c2w[:3, 3], axis=1)
+        angle = _rotation_deg(self._poses[:, :3, :3], c2w[None, :3, :3])
+        dist = np.where(angle <= max_angle_deg, dist, dist + 1e3)
+        return [int(i) for i in np.argsort(dist, kind="stable")[:k]]
+
+    def _pnp(self, feats, K: np.ndarray, size: tuple[int, int], candidates: Sequence[int], scale: float
+             ) -> tuple[np.ndarray | None, int, dict[int, int]]:
+        """2D-3D matches against the candidates, then solve_pnp -> (c2w or None, inliers, inliers per keyframe)."""
+        p2d, p3d, owner = [], [], []
+        for i in candidates:
+            _, desc, xyz = self.map.keypoints(i)
+            iq, idb = match(feats.descriptors, desc, self.features.ratio, self.features.mutual)
+            p2d.append(feats.keypoints[iq])
+            p3d.append(xyz[idb])
+            owner.append(np.full(len(iq), i))
+        if not p2d:
+            return None, 0, {}
+        p2d, p3d, owner = np.concatenate(p2d), np.concatenate(p3d), np.concatenate(owner)
+        c2w, inliers = solve_pnp(p2d, p3d, K, size, self.cfg.max_reproj_error_px * scale, self.cfg.min_inliers)
+        if c2w is None:
+            return None, int(inliers.sum()), {}
+        per_keyframe = {int(i): int(c) for i, c in zip(*np.unique(owner[inliers], return_counts=True))}
+        return c2w, int(inliers.sum()), per_keyframe
+
+    def _view(self, i: int):
+        from photoloc.maploc.refine import RefineView
+
+        if i not in self._keyframe_cache:
+            image, depth, K, c2w = self.map.keyframe(i)
+            self._keyframe_cache[i] = RefineView(
+                image=torch.from_numpy(image).permute(2, 0, 1).float().div_(255.0),
+                depth=torch.from_numpy(depth)[None], K=torch.from_numpy(K).float(),
+                c2w=torch.from_numpy(c2w).double())
+        return self._keyframe_cache[i]
+
+    def _refine(self, image: np.ndarray, K: np.ndarray, c2w: np.ndarray, keyframes: Sequence[int]):
+        from photoloc.maploc.refine import refine_pose
+
+        query = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+        views = [self._view(i) for i in keyframes]
+        return refine_pose(query, torch.from_numpy(K).float(), views, c2w, self._refine_cfg)
+
+    # --- the pipeline ------------------------------------------------------------------------------
+    def localize(self, image: np.ndarray, K: np.ndarray | None = None) -> LocalizeResult:
+        """One HxWx3 uint8 RGB query -> LocalizeResult. K: the query's own 3x3 intrinsics at its size;
+        without it the query is taken to be the map's camera (resized to the map's source size if needed)."""
+        cfg, clock = self.cfg, {}
+        started = time.perf_counter()
+
+        def tick(name: str, t0: float) -> float:
+            now = time.perf_counter()
+            clock[name] = round(1000 * (now - t0), 2)
+            return now
+
+        t = time.perf_counter()
+        image, K, scale = self._query(image, K)
+        prior = None
+        if self._prior is not None:
+            prior = self._prior_pose(image)
+            t = tick("prior", t)
+        candidates: list[int] = []
+        if cfg.retrieval_k > 0:
+            query_global = self._descriptor(image[None])[0]
+            order = np.argsort(-(self._global @ query_global), kind="stable")[:cfg.retrieval_k]
+            candidates = [int(i) for i in order]
+            t = tick("retrieval", t)
+        if prior is not None and cfg.prior_k > 0:
+            candidates += [i for i in self._nearest_keyframes(prior, cfg.prior_k) if i not in candidates]
+        pose, inliers, per_keyframe, note = None, 0, {}, ""
+        if cfg.pnp:
+            feats = extract(image, self.features)
+            t = tick("features", t)
+            pose, inliers, per_keyframe = self._pnp(feats, K, (image.shape[1], image.shape[0]), candidates, scale)
+            t = tick("pnp", t)
+            if pose is None:
+                note = f"PnP failed ({inliers} inliers < {cfg.min_inliers})"
+        stage = "pnp" if pose is not None else None
+        confidence = inliers / (inliers + cfg.min_inliers) if pose is not None else 0.0
+        if pose is None and prior is not None:
+            pose, stage = prior, "prior"
+        photometric = None
+        if cfg.refine and pose is not None:
+            if stage == "pnp" and per_keyframe:
+                best = sorted(per_keyframe, key=lambda i: (-per_keyframe[i], i))[:cfg.refine_keyframes]
+            else:
+                best = self._nearest_keyframes(pose, cfg.refine_keyframes)
+            result = self._refine(image, K, pose, best)
+            t = tick("refine", t)
+            if np.all(np.isfinite(result.c2w)) and result.cost <= result.cost_init:
+                pose, photometric = np.asarray(result.c2w, np.float64), float(result.cost)
+                stage = stage + "+refine"
+                if stage == "prior+refine":
+                    confidence = 0.0  # nothing geometric supports a pose refined from the regressor alone
+            else:
+                photometric = float(result.cost_init)
+                note = (note + "; " if note else "") + "refinement did not lower the photometric error"
+            candidates += [i for i in best if i not in candidates]
+        if pose is None:
+            if not candidates:
+                raise DataError("no pose: retrieval and prior are both off")  # pragma: no cover - config forbids
+            pose, stage, confidence = self._poses[candidates[0]].copy(), "retrieval", 0.0
+            note = (note + "; " if note else "") + "answer is the top retrieved keyframe's pose"
+        clock["total"] = round(1000 * (time.perf_counter() - started), 2)
+        return LocalizeResult(pose=pose, stage=stage, confidence=float(confidence), inliers=int(inliers),
+                              photometric_error=photometric, keyframes=candidates, timings_ms=clock, note=note)
+
+    def __call__(self, images: Sequence[np.ndarray], K: np.ndarray | None = None) -> list[LocalizeResult]:
+        return [self.localize(image, K) for image in images]

@@ -1,0 +1,384 @@
+"""The RGB-D map: keyframes (colour, registered depth, camera-to-world pose, intrinsics), a global descriptor
+per keyframe, and local keypoints with descriptors and their 3D world points.
+
+On-disk format (version 1), a folder:
+
+    MAP/manifest.json        {"format": "photoloc-map", "version": 1, "source", "settings", "descriptor",
+                              "counts", "arrays": {name: {"shape", "dtype", "bytes"}}, "sha256": {name: hex}}
+    MAP/<name>.npy           one NumPy array each, memory-mapped on open:
+      images      N x H x W x 3 uint8   keyframe colour (RGB) at the map's image size
+      depth_mm    N x H x W uint16      registered depth, z in millimetres, 0 = invalid
+      K           N x 3 x 3 float64     intrinsics at H x W
+      poses       N x 4 x 4 float64     camera-to-world, metres
+      global      N x C float32         L2-normalised global descriptors
+      kp_offsets  (N+1) int64           keyframe i owns keypoints kp_offsets[i]:kp_offsets[i+1]
+      kp_uv       M x 2 float32         keypoint pixels (u, v) in the source frame (before any resize)
+      kp_desc     M x D float16         local descriptors (RootSIFT, unit norm)
+      kp_xyz      M x 3 float32         world points (metres) of the keypoints, through the depth
+      names       N   unicode           "seq-01/frame-000000"
+
+Only keypoints whose depth is valid are stored (a keypoint without a 3D point cannot give a 2D-3D match).
+The folder is written as MAP.partial-PID and renamed when complete, so a map on disk is always whole.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from photoloc.data.cache import FrameStore
+from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, resize_depth
+from photoloc.data.sevenscenes import resize_image
+from photoloc.errors import ConfigError, DataError
+from photoloc.maploc.features import FeatureConfig, LocalFeatures, extract, lift
+
+__all__ = ["MAP_FORMAT", "MAP_VERSION", "MapConfig", "Map", "build_map", "DescriptorModel"]
+
+MAP_FORMAT = "photoloc-map"
+MAP_VERSION = 1
+_ARRAYS = {  # name -> (dtype, dimensions after the first)
+    "images": ("uint8", 3), "depth_mm": ("uint16", 2), "K": ("float64", 2), "poses": ("float64", 2),
+    "global": ("float32", 1), "kp_offsets": ("int64", 0), "kp_uv": ("float32", 1), "kp_desc": ("float16", 1),
+    "kp_xyz": ("float32", 1), "names": (None, 0),
+}
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """How a map is built. every: keep every N-th frame of the split as a keyframe; image_scale: size of the
+    stored keyframe images and depth relative to the source frames (what photometric refinement reads;
+    features are always extracted at the source size); descriptor_size: (width, height) at which global
+    descriptors are computed."""
+
+    every: int = 1
+    image_scale: float = 0.5
+    descriptor_size: tuple[int, int] = (320, 240)
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.every, bool) or not isinstance(self.every, int) or self.every < 1:
+            raise ConfigError(f"map.every: must be a positive integer, got {self.every!r}")
+        if not 0.0 < float(self.image_scale) <= 1.0:
+            raise ConfigError(f"map.image_scale: must be in (0, 1], got {self.image_scale!r}")
+        size = tuple(self.descriptor_size)
+        if len(size) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 32 for s in size):
+            raise ConfigError(f"map.descriptor_size: must be (width, height), integers >= 32, got {self.descriptor_size!r}")
+        object.__setattr__(self, "descriptor_size", size)
+        if isinstance(self.features, dict):
+            object.__setattr__(self, "features", FeatureConfig(**self.features))
+
+
+class DescriptorModel:
+    """Global image descriptors: the L2-normalised pooled trunk features of a PoseRegressor (the trained
+    regressor's when built from a checkpoint, else ImageNet EfficientNet-Lite0), on images resized to
+    `size` (width, height). `spec` is what the map records, so queries use the same descriptor."""
+
+    def __init__(self, model: torch.nn.Module, size: tuple[int, int], spec: dict[str, Any]):
+        self.model = model.eval()
+        self.size = tuple(size)
+        self.spec = {**spec, "size": list(self.size)}
+
+    @classmethod
+    def imagenet(cls, size: tuple[int, int] = (320, 240), backbone: str = "efficientnet_lite0") -> "DescriptorModel":
+        from photoloc.baselines import feature_model
+
+        return cls(feature_model(backbone, "imagenet"), size, {"kind": "imagenet", "backbone": backbone})
+
+    @classmethod
+    def from_checkpoint(cls, model: torch.nn.Module, checkpoint: str | os.PathLike, size: tuple[int, int],
+                        digest: str) -> "DescriptorModel":
+        return cls(model, size, {"kind": "checkpoint", "checkpoint": str(checkpoint), "sha256": digest})
+
+    @torch.inference_mode()
+    def __call__(self, images: np.ndarray | list[np.ndarray]) -> np.ndarray:
+        """BxHxWx3 uint8 (or a list of HxWx3) -> BxC float32, unit L2 norm."""
+        from photoloc.export import prepare_images
+
+        x = prepare_images(images, self.size[1], self.size[0])
+        feats = torch.nn.functional.normalize(self.model.features(x).float(), dim=1)
+        out = feats.numpy()
+        if not np.all(np.isfinite(out)):
+            raise DataError("non-finite global descriptor")
+        return out
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class Map:
+    """An RGB-D map opened from disk (arrays memory-mapped, read-only). See the module docstring."""
+
+    def __init__(self, path: Path, manifest: dict, arrays: dict[str, np.ndarray]):
+        self.path = path
+        self.manifest = manifest
+        self.arrays = arrays
+
+    # --- reading ----------------------------------------------------------------------------------------
+    @classmethod
+    def open(cls, path: str | os.PathLike, verify: bool = False) -> "Map":
+        """Open MAP; a missing or foreign folder, another version, a truncated or missing array -> DataError
+        naming the file. verify=True also checks every array's SHA-256 against the manifest (reads it all)."""
+        path = Path(path)
+        manifest_path = path / "manifest.json"
+        if not manifest_path.is_file():
+            raise DataError("not a photoloc map (no manifest.json); build one with `photoloc map build`", path)
+        try:
+            manifest = json.loads(manifest_path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise DataError(f"unreadable map manifest ({exc})", manifest_path) from None
+        if not isinstance(manifest, dict) or manifest.get("format") != MAP_FORMAT:
+            raise DataError(f"not a photoloc map manifest (format {manifest.get('format') if isinstance(manifest, dict) else None!r})",
+                            manifest_path)
+        if manifest.get("version") != MAP_VERSION:
+            raise DataError(f"map format version {manifest.get('version')!r}; this photoloc reads version "
+                            f"{MAP_VERSION}: rebuild the map with `photoloc map build`", manifest_path)
+        arrays = {}
+        for name, (dtype, ndim) in _ARRAYS.items():
+            file = path / f"{name}.npy"
+            expected = (manifest.get("arrays") or {}).get(name) or {}
+            try:
+                arr = np.load(file, mmap_mode="r") if name != "names" else np.load(file)
+            except FileNotFoundError:
+                raise DataError("map array missing", file) from None
+            except (OSError, ValueError, EOFError) as exc:
+                raise DataError(f"truncated or corrupt map array ({exc})", file) from None
+            if list(arr.shape) != expected.get("shape") or str(arr.dtype) != expected.get("dtype", str(arr.dtype)):
+                raise DataError(f"map array is {arr.shape} {arr.dtype}, the manifest says "
+                                f"{expected.get('shape')} {expected.get('dtype')}", file)
+            if dtype is not None and str(arr.dtype) != dtype:
+                raise DataError(f"map array has dtype {arr.dtype}, expected {dtype}", file)
+            if verify and _sha256(file) != (manifest.get("sha256") or {}).get(name):
+                raise DataError("map array does not match its SHA-256 in the manifest (damaged)", file)
+            arrays[name] = arr
+        self = cls(path, manifest, arrays)
+        self._check_consistent()
+        return self
+
+    def _check_consistent(self) -> None:
+        a = self.arrays
+        n = len(a["poses"])
+        for name in ("images", "depth_mm", "K", "global", "names"):
+            if len(a[name]) != n:
+                raise DataError(f"map arrays disagree: {name} has {len(a[name])} rows, poses {n}", self.path)
+        offsets = a["kp_offsets"]
+        if len(offsets) != n + 1 or offsets[0] != 0 or offsets[-1] != len(a["kp_uv"]) or np.any(np.diff(offsets) < 0):
+            raise DataError("map keypoint offsets are inconsistent", self.path / "kp_offsets.npy")
+        if not (len(a["kp_uv"]) == len(a["kp_desc"]) == len(a["kp_xyz"])):
+            raise DataError("map keypoint arrays disagree in length", self.path)
+        if not np.all(np.isfinite(a["poses"])):
+            raise DataError("map poses hold NaN or inf", self.path / "poses.npy")
+
+    # --- access ---------------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.arrays["poses"])
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(width, height) of the stored keyframe images and depth."""
+        return int(self.arrays["images"].shape[2]), int(self.arrays["images"].shape[1])
+
+    @property
+    def source_size(self) -> tuple[int, int]:
+        """(width, height) of the frames the keypoints were detected in (the size queries are expected at)."""
+        w, h = self.manifest["source"]["size"]
+        return int(w), int(h)
+
+    @property
+    def source_K(self) -> np.ndarray:
+        """3x3 float64 intrinsics of the source frames (those of the first keyframe, at source_size)."""
+        return np.asarray(self.manifest["source"]["K"], dtype=np.float64)
+
+    def poses(self) -> np.ndarray:
+        """Nx4x4 float64 camera-to-world poses of the keyframes."""
+        return np.array(self.arrays["poses"])
+
+    def keypoints(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Keyframe i's (uv Mx2 float32 px at source size, descriptors MxD float32, world points Mx3 float32)."""
+        s, e = int(self.arrays["kp_offsets"][i]), int(self.arrays["kp_offsets"][i + 1])
+        return (np.asarray(self.arrays["kp_uv"][s:e]), np.asarray(self.arrays["kp_desc"][s:e], np.float32),
+                np.asarray(self.arrays["kp_xyz"][s:e]))
+
+    def keyframe(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Keyframe i at the map's image size: (image HxWx3 uint8, depth HxW float32 m, K 3x3, c2w 4x4)."""
+        a = self.arrays
+        return (np.asarray(a["images"][i]), depth_mm_to_m(np.asarray(a["depth_mm"][i])), np.array(a["K"][i]),
+                np.array(a["poses"][i]))
+
+    def nbytes(self) -> int:
+        """Bytes of the map's arrays (on disk and, once touched, in memory)."""
+        return int(sum(arr.nbytes for arr in self.arrays.values()))
+
+    def summary(self) -> str:
+        m = self.manifest
+        return (f"{self.path}: {len(self)} keyframes of {m['source']['scene']} {m['source']['split']}, "
+                f"{len(self.arrays['kp_xyz'])} 3D points, {self.nbytes() / 1e6:.1f} MB, "
+                f"keyframes {self.image_size[0]}x{self.image_size[1]}, descriptor {m['descriptor']['kind']}")
+
+    def __repr__(self) -> str:
+        return f"Map({self.summary()})"
+
+
+# --- building ----------------------------------------------------------------------------------------
+def _save_atomic(out: Path, write: Callable[[Path], None]) -> None:
+    """Write into OUT.partial-PID, then replace OUT; leftovers of dead builds are removed first."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for stale in out.parent.glob(f"{out.name}.partial-*"):
+        pid = stale.name.rsplit("-", 1)[-1]
+        if not pid.isdigit() or not _pid_alive(int(pid)):
+            shutil.rmtree(stale, ignore_errors=True)
+    tmp = out.parent / f"{out.name}.partial-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        write(tmp)
+        if out.exists():
+            if not (out / "manifest.json").is_file():
+                raise DataError("exists and is not a photoloc map: refusing to replace it", out)
+            old = out.parent / f"{out.name}.old-{os.getpid()}"
+            os.replace(out, old)
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def build_map(store: FrameStore, out: str | os.PathLike, cfg: MapConfig = MapConfig(),
+              descriptor: DescriptorModel | None = None, progress: bool = True) -> Map:
+    """Build a map of every `cfg.every`-th frame of `store` into the folder `out` and open it.
+
+    store: frames at the source size (features are detected there), with depth registered to colour. A store
+    whose depth is not registered to its colour images (7-Scenes with data.register_depth=false) is refused:
+    its 3D points would sit 10-20 px off the keypoints."""
+    from photoloc.data.sevenscenes import registers_depth
+
+    if not store.calibration.depth_registered and not registers_depth(store.calibration, store.settings):
+        raise ConfigError(f"{store.scene_dir}: the depth of this scene is not registered to its colour images and "
+                          "registration is off (register_depth=false); a map needs registered depth")
+    out = Path(out)
+    descriptor = descriptor or DescriptorModel.imagenet(cfg.descriptor_size)
+    keep = list(range(0, len(store), cfg.every))
+    W, H = store.settings.width, store.settings.height
+    w, h = max(8, round(W * cfg.image_scale)), max(8, round(H * cfg.image_scale))
+    started = time.perf_counter()
+
+    def write(tmp: Path) -> None:
+        n = len(keep)
+        images = np.lib.format.open_memmap(tmp / "images.npy", "w+", np.uint8, (n, h, w, 3))
+        depth_mm = np.lib.format.open_memmap(tmp / "depth_mm.npy", "w+", np.uint16, (n, h, w))
+        Ks, poses, names = np.zeros((n, 3, 3)), np.zeros((n, 4, 4)), []
+        uv, desc, xyz, offsets = [], [], [], [0]
+        globals_, batch = [], []
+        from tqdm import tqdm
+
+        for j, i in enumerate(tqdm(keep, desc="map", unit="kf", disable=not progress)):
+            frame = store.frame(i)
+            feats: LocalFeatures = extract(frame.image, cfg.features)
+            ok, points = lift(feats.keypoints, frame.depth, frame.K, frame.pose, cfg.features.edge_tolerance)
+            uv.append(feats.keypoints[ok])
+            desc.append(feats.descriptors[ok].astype(np.float16))
+            xyz.append(points)
+            offsets.append(offsets[-1] + int(ok.sum()))
+            images[j] = resize_image(frame.image, w, h)
+            depth_mm[j] = depth_m_to_mm(resize_depth(frame.depth, w, h))
+            Ks[j] = _scaled_K(frame.K, W, H, w, h)
+            poses[j] = frame.pose
+            rec = store.records[i]
+            names.append(f"{rec.sequence}/{rec.name}")
+            batch.append(frame.image)
+            if len(batch) == 16 or j == n - 1:
+                globals_.append(descriptor(np.stack(batch)))
+                batch = []
+        images.flush()
+        depth_mm.flush()
+        del images, depth_mm
+        arrays = {"K": Ks, "poses": poses, "global": np.concatenate(globals_).astype(np.float32),
+                  "kp_offsets": np.asarray(offsets, np.int64),
+                  "kp_uv": np.concatenate(uv).reshape(-1, 2).astype(np.float32),
+                  "kp_desc": np.concatenate(desc).reshape(-1, 128).astype(np.float16),
+                  "kp_xyz": np.concatenate(xyz).reshape(-1, 3).astype(np.float32), "names": np.asarray(names)}
+        for name, arr in arrays.items():
+            np.save(tmp / f"{name}.npy", arr)
+        meta = {}
+        for name in _ARRAYS:
+            arr = np.load(tmp / f"{name}.npy", mmap_mode="r") if name != "names" else np.load(tmp / f"{name}.npy")
+            meta[name] = {"shape": list(arr.shape), "dtype": str(arr.dtype), "bytes": int(arr.nbytes)}
+        first = store.frame(0)
+        manifest = {
+            "format": MAP_FORMAT, "version": MAP_VERSION,
+            "source": {"scene_dir": str(store.scene_dir), "scene": store.records[0].scene, "split": store.split,
+                       "size": [W, H], "K": first.K.tolist(), "register_depth": store.settings.register_depth,
+                       "frames": len(store)},
+            "settings": {**asdict(cfg), "descriptor_size": list(cfg.descriptor_size)},
+            "descriptor": descriptor.spec,
+            "counts": {"keyframes": n, "points": int(offsets[-1])},
+            "build_seconds": round(time.perf_counter() - started, 2),
+            "arrays": meta,
+            "sha256": {name: _sha256(tmp / f"{name}.npy") for name in _ARRAYS},
+        }
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
+
+    _save_atomic(out, write)
+    return Map.open(out)
+
+
+def _scaled_K(K: np.ndarray, W: int, H: int, w: int, h: int) -> np.ndarray:
+    """Intrinsics at W x H -> at w x h (pixel centres as docs/architecture.md: u -> (u + 0.5) s - 0.5)."""
+    sx, sy = w / W, h / H
+    out = np.array(K, dtype=np.float64)
+    out[0, 0] *= sx
+    out[1, 1] *= sy
+    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def build_scene_map(root: str | os.PathLike, scene: str, out: str | os.PathLike, split: str = "train",
+                    checkpoint: str | os.PathLike | None = None, every: int = 1, image_scale: float = 0.5,
+                    max_keypoints: int = 2000, progress: bool = True) -> Map:
+    """`photoloc map build`: the map of ROOT/scene's `split` at the scene's colour resolution, depth registered.
+
+    checkpoint: global descriptors from that trained regressor's trunk at its input size (else ImageNet
+    EfficientNet-Lite0 at MapConfig.descriptor_size)."""
+    from photoloc.data.camera import load_calibration
+    from photoloc.data.sevenscenes import FrameSettings
+
+    calibration = load_calibration(Path(root) / scene)
+    W, H = calibration.color.size
+    store = FrameStore.open(root, scene, split, FrameSettings(W, H, register_depth=True), progress=progress)
+    cfg = MapConfig(every=every, image_scale=image_scale, features=FeatureConfig(max_keypoints=max_keypoints))
+    descriptor = None
+    if checkpoint is not None:
+        from photoloc.models import load_model
+
+        model = load_model(checkpoint)
+        h, w = getattr(model, "input_size", None) or (cfg.descriptor_size[1], cfg.descriptor_size[0])
+        descriptor = DescriptorModel.from_checkpoint(model, checkpoint, (int(w), int(h)), _sha256(Path(checkpoint)))
+    return build_map(store, out, cfg, descriptor, progress)

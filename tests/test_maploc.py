@@ -1,0 +1,224 @@
+"""photoloc.maploc: features and lifting, PnP, the map format and its damage checks, the localizer's
+stages and fallbacks, the CLI (`map build`, `localize --map`, `eval --map`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from photoloc.cli import main
+from photoloc.data.cache import FrameStore
+from photoloc.data.sevenscenes import FrameSettings
+from photoloc.data.synth import SynthConfig, write_scene
+from photoloc.errors import ConfigError, DataError
+from photoloc.maploc import FeatureConfig, LocalizerConfig, Map, MapConfig, MapLocalizer, build_map
+from photoloc.maploc.features import extract, lift, match
+from photoloc.maploc.localizer import solve_pnp
+
+W, H = 320, 240
+
+
+def pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """(translation m, rotation deg) between two camera-to-world poses."""
+    dR = a[:3, :3].T @ b[:3, :3]
+    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory) -> tuple[Path, str]:
+    root = tmp_path_factory.mktemp("maploc") / "data"
+    write_scene(root, "room", SynthConfig(width=W, height=H, sequences=2, frames=24, test_sequences=(2,)), seed=0)
+    return root, "room"
+
+
+@pytest.fixture(scope="module")
+def train_store(scene, tmp_path_factory) -> FrameStore:
+    root, name = scene
+    return FrameStore.open(root, name, "train", FrameSettings(W, H), cache_dir=tmp_path_factory.mktemp("cache"),
+                           progress=False)
+
+
+@pytest.fixture(scope="module")
+def scene_map(train_store, tmp_path_factory) -> Map:
+    """Every second training frame is a keyframe: the odd frames are queries the map has not seen."""
+    return build_map(train_store, tmp_path_factory.mktemp("map") / "room.map", MapConfig(every=2), progress=False)
+
+
+# --- features -----------------------------------------------------------------------------------------
+def test_lift_inverts_projection_and_drops_depth_edges():
+    K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
+    depth = np.full((120, 160), 2.0, np.float32)
+    depth[:, 80:] = 4.0  # a depth edge at u = 79.5
+    c2w = np.eye(4)
+    c2w[:3, :3] = Rotation.from_euler("xyz", [5, -10, 3], degrees=True).as_matrix()
+    c2w[:3, 3] = [0.3, -0.2, 1.0]
+    uv = np.array([[10.2, 20.7], [60.0, 100.0], [79.6, 50.0], [80.4, 50.0], [150.0, 5.0]], np.float32)
+    keep, xyz = lift(uv, depth, K, c2w)
+    assert keep.tolist() == [True, True, False, False, True]
+    w2c = np.linalg.inv(c2w)
+    cam = xyz @ w2c[:3, :3].T + w2c[:3, 3]
+    # the depth of the nearest pixel, the exact ray of the keypoint
+    assert np.allclose(cam[:, 2], [2.0, 2.0, 4.0], atol=1e-5)
+    proj = cam @ K.T
+    assert np.allclose(proj[:, :2] / proj[:, 2:], uv[keep], atol=1e-3)
+
+
+def test_extract_and_match_find_a_shifted_image(train_store):
+    image = train_store.frame(0).image
+    a = extract(image)
+    b = extract(np.ascontiguousarray(np.roll(image, 7, axis=1)))
+    assert len(a.keypoints) > 30 and a.descriptors.shape[1] == 128
+    assert np.allclose(np.linalg.norm(a.descriptors, axis=1), 1.0, atol=1e-4)  # RootSIFT is unit length
+    iq, idb = match(b.descriptors, a.descriptors, ratio=0.8, mutual=True)
+    shift = b.keypoints[iq] - a.keypoints[idb]
+    inside = b.keypoints[iq, 0] > 10
+    assert inside.sum() > 20 and np.median(shift[inside, 0]) == pytest.approx(7.0, abs=0.05)
+    black = extract(np.zeros((H, W, 3), np.uint8))
+    assert len(black.keypoints) == 0 and match(black.descriptors, a.descriptors)[0].size == 0
+
+
+# --- PnP ----------------------------------------------------------------------------------------------
+def test_pnp_recovers_exact_pose_below_a_millimetre_with_outliers():
+    rng = np.random.default_rng(0)
+    K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
+    c2w = np.eye(4)
+    c2w[:3, :3] = Rotation.from_euler("xyz", [10, 25, -5], degrees=True).as_matrix()
+    c2w[:3, 3] = [0.5, -0.3, 0.2]
+    cam = np.stack([rng.uniform(-1.5, 1.5, 300), rng.uniform(-1, 1, 300), rng.uniform(1, 4, 300)], 1)
+    world = cam @ c2w[:3, :3].T + c2w[:3, 3]
+    uv = cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    uv[:90] = rng.uniform([0, 0], [640, 480], (90, 2))  # 30 % outliers
+    est, inliers = solve_pnp(uv, world, K, (640, 480))
+    t, r = pose_error(est, c2w)
+    assert t < 1e-3 and r < 0.01
+    assert inliers[90:].all() and inliers[:90].mean() < 0.1
+    none, mask = solve_pnp(uv[:10], world[:10], K, (640, 480), min_inliers=20)
+    assert none is None and not mask.any()
+
+
+# --- the map on disk ------------------------------------------------------------------------------------
+def test_map_holds_keyframes_points_and_summary(scene_map, train_store):
+    assert len(scene_map) == (len(train_store) + 1) // 2
+    assert np.array_equal(scene_map.poses(), train_store.poses()[::2])
+    assert scene_map.image_size == (W // 2, H // 2) and scene_map.source_size == (W, H)
+    uv, desc, xyz = scene_map.keypoints(3)
+    assert len(uv) == len(desc) == len(xyz) > 10
+    image, depth, K, c2w = scene_map.keyframe(3)
+    assert image.shape == (H // 2, W // 2, 3) and depth.shape == (H // 2, W // 2) and depth.max() > 0
+    # stored points project onto their keypoints in their own keyframe
+    w2c = np.linalg.inv(c2w)
+    cam = xyz @ w2c[:3, :3].T + w2c[:3, 3]
+    K_src = scene_map.source_K
+    proj = cam @ K_src.T
+    assert np.abs(proj[:, :2] / proj[:, 2:] - uv).max() < 0.01
+    text = scene_map.summary()
+    assert "keyframes" in text and "3D points" in text and "MB" in text
+    Map.open(scene_map.path, verify=True)
+
+
+def test_damaged_maps_are_refused_naming_the_file(scene_map, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad.map"
+    shutil.copytree(scene_map.path, bad)
+    data = (bad / "kp_xyz.npy").read_bytes()
+    (bad / "kp_xyz.npy").write_bytes(data[: len(data) // 2])
+    with pytest.raises(DataError, match="kp_xyz.npy"):
+        Map.open(bad)
+    manifest = json.loads((scene_map.path / "manifest.json").read_text())
+    shutil.copy(scene_map.path / "kp_xyz.npy", bad / "kp_xyz.npy")
+    arr = np.load(bad / "poses.npy")
+    arr[0, 0, 3] += 1.0
+    np.save(bad / "poses.npy", arr)  # same shape, other bytes
+    Map.open(bad)
+    with pytest.raises(DataError, match="SHA-256"):
+        Map.open(bad, verify=True)
+    (bad / "manifest.json").write_text(json.dumps({**manifest, "version": 99}))
+    with pytest.raises(DataError, match="version 99"):
+        Map.open(bad)
+    with pytest.raises(DataError, match="not a photoloc map"):
+        Map.open(tmp_path)
+
+
+def test_map_build_leaves_no_partial_folder_on_failure(train_store, tmp_path):
+    class Broken:
+        spec = {"kind": "broken"}
+
+        def __call__(self, images):
+            raise DataError("descriptor failed")
+
+    with pytest.raises(DataError):
+        build_map(train_store, tmp_path / "m", MapConfig(every=4), descriptor=Broken(), progress=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_settings_are_validated():
+    with pytest.raises(ConfigError, match="every"):
+        MapConfig(every=0)
+    with pytest.raises(ConfigError, match="max_keypoints"):
+        FeatureConfig(max_keypoints=2)
+    with pytest.raises(ConfigError, match="min_inliers"):
+        LocalizerConfig(min_inliers=3)
+    with pytest.raises(ConfigError, match="candidate"):
+        LocalizerConfig(retrieval_k=0, prior_k=0)
+    with pytest.raises(ConfigError, match="prior_engine"):
+        LocalizerConfig(prior_engine="fast")
+
+
+# --- localization ---------------------------------------------------------------------------------------
+def test_pnp_localizes_unseen_frames_to_centimetres(scene_map, train_store):
+    localizer = MapLocalizer(scene_map, cfg=LocalizerConfig(refine=False, retrieval_k=4))
+    errors = []
+    for i in range(1, len(train_store), 6):  # odd frames: between keyframes
+        frame = train_store.frame(i)
+        result = localizer.localize(frame.image, frame.K)
+        assert result.stage == "pnp" and result.inliers >= 20 and 0 < result.confidence < 1
+        errors.append(pose_error(result.pose, frame.pose))
+        assert set(result.timings_ms) >= {"retrieval", "features", "pnp", "total"}
+    t, r = np.median(errors, axis=0)
+    assert t < 0.01 and r < 0.5
+
+
+def test_query_of_another_size_is_resized_with_the_map_intrinsics(scene_map, train_store):
+    from photoloc.data.sevenscenes import resize_image
+
+    localizer = MapLocalizer(scene_map, cfg=LocalizerConfig(refine=False, retrieval_k=4))
+    frame = train_store.frame(5)
+    small = resize_image(frame.image, W * 3 // 4, H * 3 // 4)
+    result = localizer.localize(small)  # no K: the map's camera, resized
+    t, r = pose_error(result.pose, frame.pose)
+    assert result.stage == "pnp" and t < 0.03 and r < 1.0
+    with pytest.raises(DataError, match="HxWx3 uint8"):
+        localizer.localize(np.zeros((H, W), np.uint16))
+    with pytest.raises(DataError, match="intrinsics"):
+        localizer.localize(frame.image, np.full((3, 3), np.nan))
+
+
+def test_no_match_falls_back_with_confidence_zero(scene_map):
+    localizer = MapLocalizer(scene_map, cfg=LocalizerConfig(refine=False, retrieval_k=2))
+    result = localizer.localize(np.zeros((H, W, 3), np.uint8))
+    assert result.stage == "retrieval" and result.confidence == 0.0 and "PnP failed" in result.note
+    assert np.all(np.isfinite(result.pose))
+
+
+def test_cli_map_build_localize_and_eval(scene, tmp_path, capsys, monkeypatch):
+    root, name = scene
+    monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "cli.map"
+    assert main(["map", "build", "--data", str(root), "--scene", name, "--out", str(out), "--every", "3"]) == 0
+    assert "keyframes" in capsys.readouterr().out
+    assert main(["map", "info", str(out), "--verify"]) == 0
+    image = next((root / name / "seq-01").glob("frame-000004.color.png"))
+    assert main(["localize", "--map", str(out), "--no-refine", str(image)]) == 0
+    row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert row["stage"] == "pnp" and len(row["pose"]) == 4
+    assert main(["eval", "--map", str(out), "--data", str(root), "--scene", name, "--split", "test", "--no-refine",
+                 "--out", str(tmp_path / "eval")]) == 0
+    metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert metrics["frames"] == 24 and sum(metrics["stages"].values()) == 24 and "total" in metrics["latency_ms"]
+    assert main(["localize", "--map", str(tmp_path / "nothing"), str(image)]) == 2
+    assert "not a photoloc map" in capsys.readouterr().err
