@@ -1,6 +1,6 @@
 """`photoloc demo`: the README's first command. Synthesise a room (or use the real 7-Scenes sample), train
-the cpu preset with the full loss L_D + L_P + L_S, evaluate on the test split, print the table and say
-where the plots are."""
+the cpu preset with the full loss L_D + L_P + L_S, evaluate on the test split, build the map of the training
+split and localize the test split against it, print both tables and say where the plots are."""
 
 from __future__ import annotations
 
@@ -63,9 +63,35 @@ def run_demo(real: bool = False, out: str | os.PathLike = "runs/demo", quick: bo
     print(f"training the cpu preset ({cfg.model.backbone}, {cfg.data.width}x{cfg.data.height}, "
           f"{cfg.optim.epochs} epochs, L_D + L_P + L_S) into {run}")
     metrics = training.train(cfg, run)
+    print("the regressor alone (test split):")
     print(training.format_table(metrics))
-    print(f"total {time.perf_counter() - started:.0f} s; metrics, predictions and plots in {run / 'eval'}: "
-          + ", ".join(metrics.get("plots", [])))
+    map_metrics = _map_localizer(root, scene, run, quick)
+    print(f"total {time.perf_counter() - started:.0f} s; metrics, predictions and plots in {run / 'eval'} "
+          f"(regressor) and {run / 'eval-map'} (map localizer): " + ", ".join(metrics.get("plots", [])))
+    metrics["map_localizer"] = map_metrics
+    return metrics
+
+
+def _map_localizer(root: Path, scene: str, run: Path, quick: bool) -> dict:
+    """Build the map of the training split and localize the test split against it, the trained regressor
+    giving the prior; print its table beside the regressor's."""
+    from photoloc.data.cache import FrameStore
+    from photoloc.data.sevenscenes import FrameSettings
+    from photoloc.evaluate import format_table
+    from photoloc.maploc import LocalizerConfig, MapLocalizer, build_scene_map
+    from photoloc.maploc.evaluate import evaluate_map
+
+    t0 = time.perf_counter()
+    checkpoint = run / "checkpoints" / "final.pt"
+    the_map = build_scene_map(root, scene, run / "map", every=2 if quick else 1)
+    print(f"map: {the_map.summary()} in {time.perf_counter() - t0:.0f} s")
+    W, H = the_map.source_size
+    store = FrameStore.open(root, scene, "test", FrameSettings(W, H))
+    metrics = evaluate_map(MapLocalizer(the_map, checkpoint, LocalizerConfig()), store, run / "eval-map")
+    print("the map localizer (regressor prior -> retrieval + PnP -> photometric refinement; test split):")
+    print(format_table(metrics))
+    print("stages: " + ", ".join(f"{k} {v}" for k, v in metrics["stages"].items() if v)
+          + f"; median {metrics['latency_ms']['total']['median_ms']:.0f} ms per query")
     return metrics
 
 

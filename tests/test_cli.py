@@ -45,7 +45,7 @@ def test_eval_writes_metrics_for_a_split(trained, capsys):
     assert metrics["frames"] == 32 and metrics["split"] == "train"
     for key in ("median_translation_m", "median_rotation_deg", "mean_translation_m", "mean_rotation_deg"):
         assert np.isfinite(metrics[key])
-    assert set(metrics["recall"]) == {"5cm_5deg", "10cm_10deg", "25cm_10deg", "50cm_10deg"}
+    assert set(metrics["recall"]) == {"2cm_2deg", "5cm_5deg", "10cm_10deg", "25cm_10deg", "50cm_10deg"}
     assert "| all | 32 |" in capsys.readouterr().out
 
 

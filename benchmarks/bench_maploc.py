@@ -1,0 +1,266 @@
+"""The map localizer (issue 9): every stage as one row, side by side in one run, on the real sample or a
+synthetic room with exact ground truth.
+
+    .venv/bin/python benchmarks/bench_maploc.py                                 # real sample: map = train, queries = test
+    .venv/bin/python benchmarks/bench_maploc.py --checkpoint RUN/checkpoints/final.pt   # + the regressor rows
+    .venv/bin/python benchmarks/bench_maploc.py --synth kinect                  # synthetic room, Kinect depth + lighting change
+    .venv/bin/python benchmarks/bench_maploc.py --tune                          # map = train minus its last sequence, queries = that one
+    .venv/bin/python benchmarks/bench_maploc.py --quick                         # every 10th query (checks the script)
+
+Rows: regressor only; retrieval top-1 pose; retrieval + PnP; regressor -> photometric refinement (no features);
+retrieval + PnP + photometric refinement (the default); and the plain classical pipeline of the issue (retrieval
+top-3 + SIFT ratio 0.8 + OpenCV EPnP RANSAC 4 px + LM) on the same map. Each row: median m / deg, recall at
+2 cm / 2 deg, 5 / 5, 10 / 10, 25 / 10, per-stage latency. The "ground-truth floor" row starts the photometric
+refinement at each query's ground truth: how far the photometric optimum against the map lies from it.
+--tune evaluates on a held-out *training* sequence: settings are chosen there, never on the test split.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import default_root, machine, write_results  # noqa: E402
+
+from photoloc.data.cache import FrameStore  # noqa: E402
+from photoloc.data.camera import load_calibration  # noqa: E402
+from photoloc.data.sevenscenes import FrameSettings, list_frames, quaternion_from_rotation  # noqa: E402
+from photoloc.evaluate import Predictions, pose_metrics  # noqa: E402
+from photoloc.maploc import LocalizerConfig, MapConfig, MapLocalizer, build_map  # noqa: E402
+from photoloc.maploc.evaluate import localize_store, stage_summary  # noqa: E402
+from photoloc.maploc.features import FeatureConfig, extract, match  # noqa: E402
+
+SYNTH = {  # the demo's room (photoloc.demo.DEMO_SYNTH), and one with Kinect-like depth and a lighting change
+    "demo": dict(width=640, height=480, sequences=6, frames=150, test_sequences=(5, 6)),
+    "kinect": dict(width=640, height=480, sequences=4, frames=150, test_sequences=(4,), kinect_depth=True,
+                   lighting_change=True),
+}
+
+
+def summary(pred: Predictions) -> dict:
+    t, r = pred.errors()
+    seqs = np.array(pred.sequences)
+    out = pose_metrics(t, r)
+    out["per_sequence"] = {s: pose_metrics(t[seqs == s], r[seqs == s]) for s in sorted(set(pred.sequences))}
+    return out
+
+
+def stores(args) -> tuple[FrameStore, FrameStore, str]:
+    calibration = load_calibration(args.root / args.scene)
+    W, H = calibration.color.size
+    settings = FrameSettings(W, H)
+    train = list_frames(args.root, args.scene, "train")
+    if args.tune:  # held-out training sequence as queries
+        last = train[-1].sequence
+        map_records = [r for r in train if r.sequence != last]
+        query_records = [r for r in train if r.sequence == last]
+        what = f"tune: map = training split without {last}, queries = {last}"
+    else:
+        map_records, query_records = train, list_frames(args.root, args.scene, "test")
+        what = "map = training split, queries = test split"
+    query_records = query_records[::args.every]
+    mk = lambda recs, name: FrameStore.from_records(recs, calibration, settings, progress=False, split=name)  # noqa: E731
+    return (mk(map_records, "train-map" if args.tune else "train"),
+            mk(query_records, f"tune-queries-{args.every}" if args.tune else f"test-every{args.every}"), what)
+
+
+def reusable_map(path: Path, store: FrameStore):
+    """The map at `path` if it was built (with today's defaults) from exactly these frames, else None."""
+    from photoloc.maploc import Map
+
+    try:
+        the_map = Map.open(path)
+    except Exception:
+        return None
+    same = (len(the_map) == len(store) and np.array_equal(the_map.poses(), store.poses())
+            and the_map.manifest["settings"]["features"] == vars(FeatureConfig()))
+    return the_map if same else None
+
+
+def classical(localizer: MapLocalizer, store: FrameStore) -> tuple[Predictions, list[float]]:
+    """The issue's plain pipeline on the same map: retrieval top-3 + SIFT ratio 0.8 + OpenCV EPnP RANSAC
+    (4 px) + Levenberg-Marquardt on the inliers."""
+    import cv2
+
+    the_map, feats_cfg = localizer.map, FeatureConfig(ratio=0.8)
+    poses, ms = [], []
+    for i in range(len(store)):
+        frame = store.frame(i)
+        start = time.perf_counter()
+        query = localizer._descriptor(frame.image[None])[0]
+        candidates = np.argsort(-(np.asarray(the_map.arrays["global"]) @ query), kind="stable")[:3]
+        feats = extract(frame.image, feats_cfg)
+        p2, p3 = [], []
+        for k in candidates:
+            _, desc, xyz = the_map.keypoints(int(k))
+            iq, idb = match(feats.descriptors, desc, 0.8)
+            p2.append(feats.keypoints[iq])
+            p3.append(xyz[idb])
+        p2, p3 = np.concatenate(p2).astype(np.float64), np.concatenate(p3).astype(np.float64)
+        pose = the_map.poses()[int(candidates[0])]
+        if len(p2) >= 6:
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(p3, p2, frame.K, None, flags=cv2.SOLVEPNP_EPNP,
+                                                     reprojectionError=4.0, iterationsCount=1000)
+            if ok and inl is not None and len(inl) >= 6:
+                rvec, tvec = cv2.solvePnPRefineLM(p3[inl[:, 0]], p2[inl[:, 0]], frame.K, None, rvec, tvec)
+                R = cv2.Rodrigues(rvec)[0]
+                pose = np.eye(4)
+                pose[:3, :3], pose[:3, 3] = R.T, (-R.T @ tvec).ravel()
+        ms.append(1000 * (time.perf_counter() - start))
+        poses.append(pose)
+    return _predictions(np.stack(poses), store), ms
+
+
+def _predictions(poses: np.ndarray, store: FrameStore) -> Predictions:
+    gt = store.poses()
+    return Predictions(poses[:, :3, 3], quaternion_from_rotation(poses[:, :3, :3]).reshape(-1, 4), gt[:, :3, 3],
+                       quaternion_from_rotation(gt[:, :3, :3]).reshape(-1, 4), [r.sequence for r in store.records],
+                       [r.frame for r in store.records])
+
+
+def floor(localizer: MapLocalizer, store: FrameStore, keyframes: int = 3) -> dict:
+    """Refinement started at each query's ground truth against its nearest keyframes: the distance of the
+    photometric optimum from the ground truth (the floor below which errors are not accuracy)."""
+    t, r = [], []
+    for i in range(len(store)):
+        frame = store.frame(i)
+        best = localizer._nearest_keyframes(frame.pose, keyframes)
+        result = localizer._refine(frame.image, frame.K, frame.pose, best)
+        dR = result.c2w[:3, :3].T @ frame.pose[:3, :3]
+        t.append(float(np.linalg.norm(result.c2w[:3, 3] - frame.pose[:3, 3])))
+        r.append(float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))))
+    t, r = np.array(t), np.array(r)
+    return {"median_translation_m": float(np.median(t)), "median_rotation_deg": float(np.median(r)),
+            "quartiles_translation_m": np.percentile(t, [25, 75]).tolist(),
+            "quartiles_rotation_deg": np.percentile(r, [25, 75]).tolist()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", type=Path, default=None, help="dataset root (default: the real sample)")
+    p.add_argument("--scene", default="redkitchen")
+    p.add_argument("--synth", choices=sorted(SYNTH), help="render this synthetic room (into --synth-dir) and use it")
+    p.add_argument("--synth-dir", type=Path, default=REPO / "runs" / "bench_maploc")
+    p.add_argument("--checkpoint", type=Path, help="a trained regressor: adds the prior rows")
+    p.add_argument("--tune", action="store_true", help="queries from the last training sequence (never the test split)")
+    p.add_argument("--every", type=int, default=1, help="every n-th query")
+    p.add_argument("--threads", type=int, default=1, help="torch / OpenCV threads (default 1)")
+    p.add_argument("--rows", default="all", help="comma-separated row keys to run (default: all)")
+    p.add_argument("--quick", action="store_true", help="every 10th query")
+    p.add_argument("--map", type=Path, help="map folder (default: SYNTH_DIR/SCENE.map); reused when it holds these frames")
+    p.add_argument("--rebuild", action="store_true", help="build the map even when a matching one exists")
+    p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
+    args = p.parse_args(argv)
+    import cv2
+
+    torch.set_num_threads(args.threads)
+    cv2.setNumThreads(args.threads)
+    if args.quick:
+        args.every = 10
+    if args.synth:
+        from photoloc.data.synth import SynthConfig, write_scene
+
+        args.scene = f"room-{args.synth}"
+        args.root = args.synth_dir
+        if not (args.root / args.scene / "TrainSplit.txt").is_file():
+            write_scene(args.root, args.scene, SynthConfig(**SYNTH[args.synth]), seed=0)
+    args.root = args.root or default_root()
+    info = {"machine": machine(), "command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]),
+            "settings": {"root": str(args.root), "scene": args.scene, "tune": args.tune, "every": args.every,
+                         "checkpoint": str(args.checkpoint) if args.checkpoint else None, "threads": args.threads},
+            "rows": {}}
+    wall = time.perf_counter()
+    map_store, queries, what = stores(args)
+    info["what"] = what
+    info["frames"] = {"map": len(map_store), "queries": len(queries)}
+    map_dir = args.map or args.synth_dir / f"{args.scene}{'-tune' if args.tune else ''}.map"
+    the_map = reusable_map(map_dir, map_store) if not args.rebuild else None
+    reused = the_map is not None
+    if the_map is None:
+        the_map = build_map(map_store, map_dir, MapConfig(), progress=False)
+    info["map"] = {"build_seconds": the_map.manifest["build_seconds"], "reused": reused, "path": str(map_dir),
+                   "keyframes": len(the_map),
+                   "points": int(len(the_map.arrays["kp_xyz"])), "bytes": the_map.nbytes(),
+                   "disk_bytes": sum(f.stat().st_size for f in map_dir.iterdir())}
+    ckpt = args.checkpoint
+    rows = {  # key -> (label, LocalizerConfig, needs a checkpoint)
+        "regressor": ("regressor only", LocalizerConfig(retrieval_k=0, prior_k=0, pnp=False, refine=False), True),
+        "retrieval": ("retrieval top-1 pose", LocalizerConfig(retrieval_k=1, prior_k=0, pnp=False, refine=False), False),
+        "pnp": ("retrieval + PnP", LocalizerConfig(refine=False), False),
+        "regressor_refine": ("regressor -> photometric refinement (no features)",
+                             LocalizerConfig(retrieval_k=0, prior_k=0, pnp=False, refine=True), True),
+        "default": ("retrieval + PnP + photometric refinement (default)", LocalizerConfig(), False),
+    }
+    wanted = set(rows) | {"classical", "floor"} if args.rows == "all" else set(args.rows.split(","))
+    for key, (label, cfg, needs) in rows.items():
+        if key not in wanted:
+            continue
+        if needs and ckpt is None:
+            info["rows"][key] = {"label": label, "skipped": "needs --checkpoint"}
+            continue
+        localizer = MapLocalizer(the_map, ckpt if (needs or key == "default") else None, cfg)
+        localizer.localize(queries.frame(0).image, queries.frame(0).K)  # warm-up (engine choice, first calls)
+        pred, results = localize_store(localizer, queries, progress=False)
+        info["rows"][key] = {"label": label, **summary(pred), **stage_summary(results)}
+        print(f"{label}: {pred.errors()[0].mean():.4f} m mean", flush=True)
+    if "classical" in wanted:
+        localizer = MapLocalizer(the_map, None, LocalizerConfig(refine=False))
+        pred, ms = classical(localizer, queries)
+        info["rows"]["classical"] = {"label": "classical: retrieval top-3 + SIFT + OpenCV EPnP RANSAC 4 px + LM",
+                                     **summary(pred), "latency_ms": {"total": {"median_ms": float(np.median(ms)),
+                                                                               "p90_ms": float(np.percentile(ms, 90))}}}
+    if "floor" in wanted:
+        info["floor"] = floor(MapLocalizer(the_map, None, LocalizerConfig()), queries)
+    info["wall_seconds"] = time.perf_counter() - wall
+    stem = "maploc" + (f"_{args.synth}" if args.synth else "") + ("_tune" if args.tune else "") + ("_quick" if args.quick else "")
+    write_results(args.out, stem, info, markdown(info))
+    return 0
+
+
+def markdown(info: dict) -> str:
+    keys = ["2cm_2deg", "5cm_5deg", "10cm_10deg", "25cm_10deg"]
+    m = info["map"]
+    lines = [f"# Map localizer: {info['settings']['scene']} ({info['what']})", "",
+             f"Map: {m['keyframes']} keyframes, {m['points']} 3D points, {m['disk_bytes'] / 1e6:.0f} MB on disk "
+             f"({m['bytes'] / 1e6:.0f} MB of arrays, memory-mapped), built in {m['build_seconds']:.1f} s. "
+             f"Queries: {info['frames']['queries']}.", "",
+             "| row | median m | median deg | " + " | ".join(k.replace("_", " / ") for k in keys)
+             + " | ms / query (median) | stages |", "|---|---:|---:|" + "---:|" * len(keys) + "---:|---|"]
+    for row in info["rows"].values():
+        if "skipped" in row:
+            lines.append(f"| {row['label']} | - | - | " + " | ".join("-" for _ in keys) + f" | - | {row['skipped']} |")
+            continue
+        rec = " | ".join(f"{100 * row['recall'][k]:.1f}%" for k in keys)
+        stages = ", ".join(f"{k} {v}" for k, v in row.get("stages", {}).items() if v)
+        lines.append(f"| {row['label']} | {row['median_translation_m']:.4f} | {row['median_rotation_deg']:.3f} | {rec} | "
+                     f"{row['latency_ms']['total']['median_ms']:.0f} | {stages} |")
+    if "floor" in info:
+        f = info["floor"]
+        lines += ["", f"Ground-truth floor (refinement started at the ground truth): the photometric optimum lies a "
+                      f"median {f['median_translation_m']:.4f} m / {f['median_rotation_deg']:.3f} deg from it (quartiles "
+                      f"{f['quartiles_translation_m'][0]:.4f}-{f['quartiles_translation_m'][1]:.4f} m, "
+                      f"{f['quartiles_rotation_deg'][0]:.3f}-{f['quartiles_rotation_deg'][1]:.3f} deg)."]
+    lat = next((r["latency_ms"] for r in info["rows"].values() if r.get("label", "").endswith("(default)")
+                and "latency_ms" in r), None)
+    if lat:
+        lines += ["", "Default row, per-stage latency (median / p90 ms): "
+                  + ", ".join(f"{k} {v['median_ms']:.1f} / {v['p90_ms']:.1f}" for k, v in lat.items())]
+    mc = info["machine"]
+    lines += ["", f"Machine: {mc['cpu']}, {mc['cores']} cores, {info['settings']['threads']} thread(s), load average at "
+              f"start {', '.join(f'{x:.2f}' for x in mc['load_average_at_start'])}. Wall time {info['wall_seconds']:.0f} s.",
+              "", f"Command: `{info['command']}`", ""]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
