@@ -1,12 +1,13 @@
 """`photoloc <command>`: the command-line interface. Each command parses its arguments here and calls the
-stage module that does the work; errors photoloc raises on purpose are printed as one line (exit 2)."""
+stage module that does the work; errors photoloc raises on purpose are printed as one line (exit 2); a
+training stopped by SIGINT/SIGTERM exits 130/143 after writing its checkpoint."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
-from photoloc.errors import PhotolocError
+from photoloc.errors import Interrupted, PhotolocError
 
 
 # --- synth -------------------------------------------------------------------------------------------
@@ -90,7 +91,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", default="cpu", help="paper | cpu (default: cpu)")
     p.add_argument("--config", help="YAML file of settings (same keys as RUN/config.yaml)")
     p.add_argument("--out", help="run folder to create")
-    p.add_argument("--resume", metavar="RUN", help="continue the killed run in RUN exactly")
+    p.add_argument("--resume", metavar="RUN", help="continue the killed or interrupted run in RUN exactly")
+    p.add_argument("--overwrite", action="store_true", help="replace the run already in --out (its files are deleted)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     p.add_argument("overrides", nargs="*", metavar="key=value")
     p.set_defaults(func=_run_train)
@@ -102,8 +104,9 @@ def _run_train(args: argparse.Namespace) -> int:
     from photoloc import train as training
 
     if args.resume:
-        if args.data or args.scene or args.out or args.config:
-            raise PhotolocError("--resume RUN takes no --data/--scene/--out/--config: the run's config.yaml is used")
+        if args.data or args.scene or args.out or args.config or args.overwrite:
+            raise PhotolocError("--resume RUN takes no --data/--scene/--out/--config/--overwrite: the run's "
+                                "config.yaml is used")
         metrics = training.resume_run(args.resume, list(args.overrides))
         run = args.resume
     else:
@@ -118,7 +121,7 @@ def _run_train(args: argparse.Namespace) -> int:
             return 0
         if not args.out:
             raise PhotolocError("--out RUN is required (the run folder to create)")
-        metrics = training.train(cfg, args.out)
+        metrics = training.train(cfg, args.out, overwrite=args.overwrite)
         run = args.out
     if metrics and "recall" in metrics:
         print(training.format_table(metrics))
@@ -221,12 +224,13 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
 def _run_export(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from photoloc.checkpoint import Checkpoint
     from photoloc.export import export_onnx
-    from photoloc.models import load_model, read_checkpoint
 
-    ckpt = Path(args.checkpoint)
-    out = Path(args.out) if args.out else ckpt.with_name(f"{ckpt.stem}.{args.precision}.onnx")
-    model = load_model(ckpt)
+    path = Path(args.checkpoint)
+    out = Path(args.out) if args.out else path.with_name(f"{path.stem}.{args.precision}.onnx")
+    ckpt = Checkpoint.read(path)
+    model = ckpt.build_model()
     calibration = None
     if args.precision == "int8":
         if args.calibration:
@@ -236,7 +240,7 @@ def _run_export(args: argparse.Namespace) -> int:
         else:
             from photoloc.evaluate import checkpoint_store, spread_images
 
-            calibration = spread_images(checkpoint_store(read_checkpoint(ckpt), "train", source=ckpt))
+            calibration = spread_images(checkpoint_store(ckpt, "train"))
     path = export_onnx(model, out, precision=args.precision, calibration_images=calibration)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {args.precision})")
     return 0
@@ -266,6 +270,9 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         return int(args.func(args) or 0)
+    except Interrupted as exc:  # a checkpoint was written; exit 128 + signal as a killed process would
+        print(f"photoloc {args.command}: interrupted by {exc}", file=sys.stderr)
+        return exc.exit_code
     except PhotolocError as exc:
         print(f"photoloc {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -20,3 +20,13 @@ class DataError(PhotolocError, ValueError):
 
 class ConfigError(PhotolocError, ValueError):
     """A bad setting, preset, override or checkpoint."""
+
+
+class Interrupted(PhotolocError):
+    """A training run stopped by SIGINT/SIGTERM after writing its checkpoint. `exit_code` is 128 + the signal
+    number (130 for SIGINT, 143 for SIGTERM), what the CLI exits with."""
+
+    def __init__(self, message: str, signum: int):
+        self.signum = signum
+        self.exit_code = 128 + signum
+        super().__init__(message)

@@ -195,25 +195,18 @@ def format_table(metrics: dict) -> str:
 
 
 
+def checkpoint_store(ckpt, split: str, root: str | None = None, scene: str | None = None):
+    """The FrameStore of `split` prepared as the photoloc.checkpoint.Checkpoint `ckpt` was trained (its data
+    settings: resolution, registration, cache); root/scene default to the checkpoint's."""
+    from dataclasses import replace
 
-def checkpoint_store(ckpt: dict, split: str, root: str | None = None, scene: str | None = None,
-                     source: object = "checkpoint"):
-    """The FrameStore of `split` prepared as the checkpoint was trained (its config's data section:
-    resolution, registration, cache); root/scene default to the checkpoint's."""
-    from photoloc.data.cache import FrameStore
-    from photoloc.data.sevenscenes import FrameSettings
     from photoloc.errors import ConfigError
 
-    data = dict((ckpt.get("config") or {}).get("data") or {})
-    root = root or data.get("root")
-    scene = scene or data.get("scene")
-    if not root or not scene:
-        raise ConfigError(f"{source}: the checkpoint does not name its data; pass --data ROOT --scene NAME")
-    input_size = (ckpt.get("model_config") or {}).get("input_size") or (240, 320)
-    settings = FrameSettings(width=int(data.get("width", input_size[1])), height=int(data.get("height", input_size[0])),
-                             register_depth=bool(data.get("register_depth", True)))
-    return FrameStore.open(root, scene, split, settings, cache_dir=data.get("cache_dir"),
-                           use_cache=bool(data.get("use_cache", True)))
+    data = replace(ckpt.data, root=root or ckpt.data.root, scene=scene or ckpt.data.scene)
+    if not data.root or not data.scene:
+        raise ConfigError(f"{ckpt.path or 'checkpoint'}: the checkpoint does not name its data; "
+                          f"pass --data ROOT --scene NAME")
+    return data.open_store(split, progress=True)
 
 
 def spread_images(store, count: int = 32) -> list[np.ndarray]:
@@ -228,16 +221,16 @@ def evaluate_checkpoint(checkpoint: str | Path, out_dir: str | Path, root: str |
     """`photoloc eval`: predict every frame of ROOT/scene's `split` with a training checkpoint and write
     the report (see write_report). Data root, scene and preprocessing default to the checkpoint's config;
     `engine` is one of photoloc.export.ENGINES (int8 and "auto" calibrate on training frames)."""
+    from photoloc.checkpoint import Checkpoint
     from photoloc.data.pairs import FrameDataset
     from photoloc.export import Localizer
-    from photoloc.models import load_model, read_checkpoint
 
-    ckpt = read_checkpoint(checkpoint)
-    store = checkpoint_store(ckpt, split, root, scene, checkpoint)
+    ckpt = Checkpoint.read(checkpoint)
+    store = checkpoint_store(ckpt, split, root, scene)
     calibration = None
     if engine in ("auto", "onnx-int8"):
-        calibration = spread_images(checkpoint_store(ckpt, "train", root, scene, checkpoint), calibration_frames)
-    localizer = Localizer(load_model(checkpoint), engine=engine, height=store.settings.height,
+        calibration = spread_images(checkpoint_store(ckpt, "train", root, scene), calibration_frames)
+    localizer = Localizer(ckpt.build_model(), engine=engine, height=store.settings.height,
                           width=store.settings.width, calibration_images=calibration)
     records = store.records
     pred = predict(localizer, FrameDataset(store), [r.sequence for r in records], [r.frame for r in records],

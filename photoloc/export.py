@@ -33,7 +33,8 @@ from torch import nn
 from photoloc.data.sevenscenes import resize_image
 from photoloc.errors import ConfigError, DataError
 from photoloc.geometry import pose_to_matrix, rotation_error_deg, translation_error
-from photoloc.models import PoseRegressor, load_model, unit_quaternion
+from photoloc.checkpoint import Checkpoint
+from photoloc.models import PoseRegressor, unit_quaternion
 
 __all__ = [
     "PRECISIONS",
@@ -54,11 +55,8 @@ __all__ = [
 PRECISIONS = ("fp32", "bf16", "int8")
 ENGINES = ("auto", "eager", "bf16", "compile", "onnx", "onnx-int8")
 # "auto" tries the engines fastest first and keeps the first that passes the accuracy check ("eager", the
-# reference, always passes). The orders are the batch-1 latencies of benchmarks/bench_inference.py at 320x240
-# on the 2-core AVX-512/AMX machine (benchmarks/results/inference.md): ResNet-50 compile 18.4 ms < onnx-int8
-# 21.6 < bf16 34.3 < onnx 50.0 < eager 82.4; EfficientNet-Lite0 onnx-int8 7.9 < compile 9.4 < onnx 11.3 < bf16
-# 16.2 < eager 26.9 (torch's eager depthwise convolutions are slow). ResNet-18/34 and GoogLeNet (not measured)
-# use the ResNet-50 order.
+# reference, always passes). The orders are the batch-1 latencies measured by benchmarks/bench_inference.py
+# (figures in benchmarks/results/inference.md); ResNet-18/34 and GoogLeNet (not measured) use ResNet-50's order.
 AUTO_ORDER = ("compile", "onnx-int8", "bf16", "onnx", "eager")
 AUTO_ORDERS = {"efficientnet_lite0": ("onnx-int8", "compile", "onnx", "bf16", "eager")}
 # Engines "auto" builds only after engine "bf16" passed its check (see Localizer._choose).
@@ -328,7 +326,7 @@ def export_checkpoint(checkpoint: str | os.PathLike, out: str | os.PathLike, pre
                       calibration_paths: Sequence[str | os.PathLike] | None = None) -> Path:
     """``photoloc export``: checkpoint file -> ONNX file (see `export_onnx`); int8 calibrates on the image files
     `calibration_paths`."""
-    model = load_model(checkpoint)
+    model = Checkpoint.read(checkpoint).build_model()
     calibration = read_images(calibration_paths) if calibration_paths else None
     return export_onnx(model, out, height, width, precision, calibration)
 
@@ -397,7 +395,7 @@ class Localizer:
     """Images -> camera-to-world poses with a chosen inference engine.
 
     Args:
-        model_or_checkpoint: a PoseRegressor or the path of a checkpoint (see photoloc.models.load_model).
+        model_or_checkpoint: a PoseRegressor or the path of a checkpoint (read with photoloc.checkpoint.Checkpoint).
         engine: one of ENGINES. "eager": torch fp32 (the reference). "bf16": torch, trunk in bfloat16 +
             channels_last, head fp32. "compile": that module through torch.compile with freezing (compiles on
             the first call of each batch size). "onnx" / "onnx-int8": ONNX Runtime CPU, fp32 / static int8 QDQ
@@ -426,7 +424,7 @@ class Localizer:
         if engine not in ENGINES:
             raise ConfigError(f"engine: unknown {engine!r}; choose one of {', '.join(ENGINES)}")
         if isinstance(model_or_checkpoint, (str, os.PathLike)):
-            model = load_model(model_or_checkpoint)
+            model = Checkpoint.read(model_or_checkpoint).build_model()
         else:
             model = _check_model(model_or_checkpoint)
         if candidates is None:

@@ -75,11 +75,9 @@ class LossConfig:
         (moving objects; "ignore the pixels with large photometric errors"); 0 = off.
     ssim: ``"kornia"`` (kornia.metrics.ssim, Gaussian sigma = 1.5, ``ssim_window`` taps) or ``"avgpool3"``
         (3x3 box window, monodepth2-style, cheaper).
-    ssim_window: kornia's window size. Default 7: with kornia's fixed sigma = 1.5 a 7-tap window keeps +-2 sigma,
-        about 95 % of each axis' Gaussian weight, so its SSIM map is within 0.003 (mean absolute difference) of
-        the classic 11-tap one on real 7-Scenes warps (L_S within ~3 %), its SSIM forward+backward is ~20 %
-        cheaper (6 pairs at 240x320, one core: ~130 vs ~158 ms), and a smaller window lets less of the
-        masked-out region's border into each valid pixel's statistics. 11 = the Wang et al. 2004 window.
+    ssim_window: kornia's window size. Default 7: with kornia's fixed sigma = 1.5 it keeps +-2 sigma (~95 % of
+        each axis' weight), so it stays close to the classic 11-tap SSIM while being cheaper and letting less of
+        the masked-out border into each pixel (figures: benchmarks/results/losses.md). 11 = Wang et al. 2004.
     z_min: points with camera-t z <= z_min (metres) are "behind camera t" and masked.
     bidirectional: when the batch has ``depth_cur``, also warp I_{t-1} onto t's grid with D_t and pool both
         directions into L_P and L_S.
@@ -168,9 +166,9 @@ def ssim_kornia(x: Tensor, y: Tensor, window: int = 7) -> Tensor:
 def _box3(t: Tensor) -> Tensor:
     """3x3 mean of ``(B, C, H, W)`` with reflect padding: a depthwise convolution with a 1/9 kernel.
 
-    Not ``avg_pool2d(3, stride=1)`` nor shifted-slice sums: on the CPU both are slower, forward+backward, than
-    oneDNN's depthwise convolution (9 moment channels of 6 images at 240x320 on one core: avg_pool2d 105 ms,
-    slice sums 87 ms, convolution 62 ms NCHW / 53 ms channels-last; kornia.filters.box_blur 75 ms).
+    Not ``avg_pool2d(3, stride=1)``, shifted-slice sums or kornia.filters.box_blur: on the CPU oneDNN's depthwise
+    convolution was the fastest of them forward+backward when measured (that comparison is not yet a benchmark;
+    the SSIM variants' timings are in benchmarks/results/losses.md).
     """
     C = t.shape[1]
     weight = torch.full((C, 1, 3, 3), 1.0 / 9.0, dtype=t.dtype, device=t.device)

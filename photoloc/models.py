@@ -34,8 +34,6 @@ from photoloc.geometry import normalize_quaternion
 __all__ = [
     "BACKBONES",
     "PoseRegressor",
-    "load_model",
-    "read_checkpoint",
     "unit_quaternion",
     "count_parameters",
     "count_gflops",
@@ -390,7 +388,7 @@ class PoseRegressor(nn.Module):
     @classmethod
     def from_config(cls, config: Mapping[str, Any], load_pretrained: bool = True) -> "PoseRegressor":
         """Build from a `config()` dict. With ``load_pretrained=False`` the recorded `pretrained` weights are not
-        loaded (use it when a state_dict will be loaded next, as `load_model` does)."""
+        loaded (use it when a state_dict will be loaded next, as photoloc.checkpoint does)."""
         if not isinstance(config, Mapping):
             raise ConfigError(f"model_config: expected a dict, got {type(config).__name__}")
         unknown = sorted(set(config) - set(_CONFIG_KEYS))
@@ -457,46 +455,17 @@ def unit_quaternion(quaternion: torch.Tensor, eps: float = 1e-12) -> torch.Tenso
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """The dict of a photoloc checkpoint file, read with torch.load(weights_only=True) on the CPU.
+    """Deprecated (benchmarks still call it): photoloc.checkpoint.Checkpoint.read(path).to_dict()."""
+    from photoloc.checkpoint import Checkpoint
 
-    It must hold "model_config" (PoseRegressor.config()) and "model" (a state_dict); ConfigError naming the file
-    for a missing, unreadable, corrupt or foreign file."""
-    obj = _torch_load(path)
-    if not isinstance(obj, Mapping) or "model_config" not in obj or "model" not in obj:
-        keys = sorted(map(str, obj))[:10] if isinstance(obj, Mapping) else type(obj).__name__
-        raise ConfigError(f"{path}: not a photoloc checkpoint (needs 'model_config' and 'model' entries; "
-                          f"found {keys})")
-    if not _is_state_dict(obj["model"]):
-        raise ConfigError(f"{path}: 'model' is not a state_dict")
-    if not isinstance(obj["model_config"], Mapping):
-        raise ConfigError(f"{path}: 'model_config' is not a dict")
-    return dict(obj)
+    return Checkpoint.read(path).to_dict()
 
 
 def load_model(checkpoint_path: str | os.PathLike) -> PoseRegressor:
-    """A PoseRegressor (eval mode, CPU) from a checkpoint {"model_config": dict, "model": state_dict, ...} saved
-    with torch.save and read with torch.load(weights_only=True). ConfigError for a missing, corrupt or
-    mismatching file.
+    """Deprecated (benchmarks still call it): photoloc.checkpoint.Checkpoint.read(path).build_model()."""
+    from photoloc.checkpoint import Checkpoint
 
-    If model_config has no input_size, the training run's image size (the checkpoint's
-    ``config["data"]["height"/"width"]``, as photoloc.train writes it) becomes the model's input_size, so
-    export and Localizer run at the size the model was trained at."""
-    obj = read_checkpoint(checkpoint_path)
-    config = dict(obj["model_config"])
-    data = obj.get("config", {}).get("data", {}) if isinstance(obj.get("config"), Mapping) else {}
-    if config.get("input_size") is None and isinstance(data, Mapping):
-        h, w = data.get("height"), data.get("width")
-        if isinstance(h, int) and isinstance(w, int):
-            config["input_size"] = [h, w]
-    obj["model_config"] = config
-    try:
-        model = PoseRegressor.from_config(obj["model_config"], load_pretrained=False)
-    except ConfigError as exc:
-        raise ConfigError(f"{checkpoint_path}: {exc}") from exc
-    except TypeError as exc:
-        raise ConfigError(f"{checkpoint_path}: bad model_config: {exc}") from exc
-    _load_strict(model, obj["model"], checkpoint_path, f"a PoseRegressor({obj['model_config']})")
-    return model.eval()
+    return Checkpoint.read(checkpoint_path).build_model()
 
 
 # --- size ---------------------------------------------------------------------------------------------

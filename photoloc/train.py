@@ -1,7 +1,8 @@
-"""Training (the paper's section IV-B): presets, the resolved config, the loop, atomic checkpoints, exact
-resume, and DistributedDataParallel under torchrun.
+"""Training (the paper's section IV-B): the loop as named steps (`Trainer`: build -> restore -> run_epoch ->
+training_step -> validate -> finish), exact resume, interrupts, and DistributedDataParallel under torchrun.
 
-A run folder holds:
+The settings are photoloc.config (TrainConfig, presets, the merge), the checkpoint photoloc.checkpoint, the run
+folder (lock, logs) photoloc.runfolder. A run folder holds:
     config.yaml            the resolved config (every setting)
     checkpoints/last.pt    the latest checkpoint (each epoch, and every `runtime.checkpoint_every_steps`)
     checkpoints/final.pt   the finished run
@@ -14,160 +15,54 @@ Mini-batch: the paper's "mini-batch size of 12" is read as 12 IMAGES = 6 (t-1, t
 network predicts the pose of every image and the photometric terms are per pair (`optim.batch_pairs`).
 Validation runs on `data.val_split` for logging only; the final model is the last epoch (no selection on
 the test split).
+
+SIGINT / SIGTERM: the run finishes the step it is in, writes last.pt and raises photoloc.errors.Interrupted
+(the CLI exits 128 + signal: 130 / 143) saying how to resume; a second signal kills at once (last.pt is
+written atomically, so it stays whole). Resuming continues bit-identically.
 """
 
 from __future__ import annotations
 
-import csv
+import contextlib
 import os
 import random
+import signal
+import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 import torch
 import torch.distributed as dist
 from omegaconf import OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 
+from photoloc.checkpoint import Checkpoint, write_atomic
+from photoloc.config import (
+    PRESETS,
+    RESUME_ALLOWED,
+    DataConfig,
+    ModelConfig,
+    OptimConfig,
+    RuntimeConfig,
+    TrainConfig,
+    changed_settings,
+    config_digest,
+    config_to_dict,
+    load_run_config,
+    resolve_config,
+)
 from photoloc.data.cache import FrameStore
 from photoloc.data.pairs import FrameDataset, PairDataset
-from photoloc.data.sevenscenes import FrameSettings
-from photoloc.errors import ConfigError
+from photoloc.errors import ConfigError, Interrupted
 from photoloc.evaluate import Predictions, format_table, pose_metrics, predict, write_report
-from photoloc.losses import GeometryAwareLoss, LossConfig
+from photoloc.losses import GeometryAwareLoss
 from photoloc.models import PoseRegressor
+from photoloc.runfolder import RunLock, RunLogs, has_run, remove_run, remove_temporaries
 
-CHECKPOINT_FORMAT = "photoloc-checkpoint-v1"
-
-
-# --- configuration -----------------------------------------------------------------------------------
-@dataclass
-class DataConfig:
-    root: str = ""  #: dataset root (ROOT/<scene>/...)
-    scene: str = ""
-    train_split: str = "train"
-    val_split: str = "test"
-    width: int = 320
-    height: int = 240
-    register_depth: bool = True  #: register 7-Scenes depth into the colour camera
-    gap: int = 1  #: pair (t - gap, t)
-    depth_fraction: float = 1.0  #: fraction of valid depth pixels kept (paper Table 3)
-    use_cache: bool = True
-    cache_dir: Optional[str] = None
-    num_workers: int = 0
-    color_jitter: float = 0.0  #: network input only: random brightness/contrast/saturation +- this (0 = off)
-
-
-@dataclass
-class ModelConfig:
-    backbone: str = "resnet50"  #: resnet18 | resnet34 | resnet50 | googlenet | efficientnet_lite0
-    pretrained: str = "imagenet"  #: imagenet | none | path to a weights file
-    center_positions: bool = False  #: regress positions centred/scaled on the training set (not in the paper)
-
-
-@dataclass
-class OptimConfig:
-    epochs: int = 50
-    batch_pairs: int = 6  #: pairs per mini-batch (2 images each)
-    lr_backbone: float = 8e-4
-    lr_head: float = 2e-4
-    adam_beta1: float = 0.9
-    adam_beta2: float = 0.99
-    eps: float = 1e-10
-    weight_decay: float = 0.0
-    poly_power: float = 0.9  #: polynomial decay per iteration
-
-
-@dataclass
-class RuntimeConfig:
-    seed: int = 0
-    device: str = "auto"  #: auto | cpu | cuda
-    bf16: bool = False  #: bf16 autocast for the network (the losses stay fp32)
-    channels_last: bool = False
-    threads: int = 0  #: torch intra-op threads (0 = torch's default)
-    val_every: int = 1  #: validate every N epochs (0 = only at the end)
-    checkpoint_every_steps: int = 0  #: also checkpoint every N steps inside an epoch (0 = off)
-    checkpoint_every_minutes: float = 10.0  #: also checkpoint when this long has passed since the last one
-    log_every_steps: int = 10
-    progress: bool = True
-    stop_after_steps: int = 0  #: end this session after N optimiser steps with a checkpoint (0 = off)
-    stop_after_minutes: float = 0.0  #: end this session after N minutes of training with a checkpoint
-
-
-@dataclass
-class TrainConfig:
-    data: DataConfig = field(default_factory=DataConfig)
-    model: ModelConfig = field(default_factory=ModelConfig)
-    loss: LossConfig = field(default_factory=LossConfig)
-    optim: OptimConfig = field(default_factory=OptimConfig)
-    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
-
-
-#: Presets: overrides of the TrainConfig defaults. `paper` is section IV-B; `cpu` trains to a useful result
-#: on a 2-core CPU within ~15 minutes (see README for the measurements behind it).
-PRESETS: dict[str, dict] = {
-    "paper": {},
-    "cpu": {
-        "data": {"width": 160, "height": 120},
-        "model": {"backbone": "efficientnet_lite0", "pretrained": "imagenet", "center_positions": True},
-        "optim": {"epochs": 16, "batch_pairs": 8, "lr_backbone": 5e-4, "lr_head": 5e-4},
-        # bf16 autocast makes EfficientNet-Lite0 slower here (depthwise convolutions): 30.8 vs 40.1 images/s at
-        # 160x120 (benchmarks/results/training.md); it pays off for ResNet-50 only (2.0x there).
-        "runtime": {"bf16": False, "channels_last": True, "val_every": 4},
-    },
-}
-
-
-def resolve_config(preset: str = "paper", config_file: str | os.PathLike | None = None,
-                   overrides: list[str] | None = None) -> TrainConfig:
-    """Defaults <- preset <- YAML config file <- `key=value` overrides (e.g. `loss.lambda_p=0.02`)."""
-    if preset not in PRESETS:
-        raise ConfigError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
-    try:
-        cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), PRESETS[preset])
-        if config_file is not None:
-            path = Path(config_file)
-            if not path.is_file():
-                raise ConfigError(f"{path}: config file not found")
-            cfg = OmegaConf.merge(cfg, OmegaConf.load(path))
-        if overrides:
-            bad = [o for o in overrides if "=" not in o]
-            if bad:
-                raise ConfigError(f"overrides must be key=value, got {bad}")
-            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
-        config: TrainConfig = OmegaConf.to_object(cfg)
-    except OmegaConfBaseException as exc:
-        raise ConfigError(f"bad setting: {str(exc).splitlines()[0]} ({_full_key(exc)})") from None
-    validate_config(config)
-    return config
-
-
-def _full_key(exc: OmegaConfBaseException) -> str:
-    return f"key {getattr(exc, 'full_key', '?')}"
-
-
-def validate_config(cfg: TrainConfig) -> None:
-    """Reject settings that cannot work, with the setting's name."""
-    checks = [
-        (cfg.data.width >= 32 and cfg.data.height >= 32, "data.width/height must be >= 32"),
-        (cfg.data.gap >= 1, "data.gap must be >= 1"),
-        (0.0 < cfg.data.depth_fraction <= 1.0, "data.depth_fraction must be in (0, 1]"),
-        (0.0 <= cfg.data.color_jitter < 1.0, "data.color_jitter must be in [0, 1)"),
-        (cfg.optim.epochs >= 1, "optim.epochs must be >= 1"),
-        (cfg.optim.batch_pairs >= 1, "optim.batch_pairs must be >= 1"),
-        (cfg.optim.lr_backbone >= 0 and cfg.optim.lr_head > 0, "learning rates must be positive"),
-        (cfg.runtime.device in ("auto", "cpu", "cuda"), "runtime.device must be auto, cpu or cuda"),
-    ]
-    for ok, message in checks:
-        if not ok:
-            raise ConfigError(message)
-
-
-def config_to_dict(cfg: TrainConfig) -> dict:
-    return OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True)
+__all__ = ["TrainConfig", "DataConfig", "ModelConfig", "OptimConfig", "RuntimeConfig", "PRESETS",
+           "Trainer", "TrainStep", "make_optimizer", "resolve_config", "train", "resume_run", "load_checkpoint",
+           "open_store", "predict_store", "format_table", "config_to_dict"]
 
 
 # --- distributed -------------------------------------------------------------------------------------
@@ -214,7 +109,7 @@ class TrainStep(torch.nn.Module):
     """Network + loss: forward(pair batch of docs/architecture.md) -> dict of loss terms (fp32 scalars).
 
     The images of both frames go through the network as one batch (channels_last if asked, under bf16
-    autocast if asked); the loss always computes in fp32. `train` runs exactly this module per step.
+    autocast if asked); the loss always computes in fp32. `Trainer.training_step` runs exactly this module.
     With `jitter` > 0 the network sees colour-jittered images (color_jitter) while the photometric terms
     compare the original ones.
     """
@@ -252,7 +147,13 @@ def make_optimizer(model: PoseRegressor, loss: GeometryAwareLoss, cfg: OptimConf
                             weight_decay=cfg.weight_decay)
 
 
-# --- checkpoints --------------------------------------------------------------------------------------
+# --- random state ---------------------------------------------------------------------------------------
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
 def _rng_state() -> dict:
     np_state = np.random.get_state()
     return {
@@ -271,90 +172,10 @@ def _set_rng_state(state: dict) -> None:
     random.setstate((py[0], tuple(py[1]), py[2]))
 
 
-def save_checkpoint(path: Path, state: dict) -> None:
-    """Atomic: write to a temporary file in the same folder, then rename over the old checkpoint."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: str | os.PathLike) -> dict:
-    """Load a training checkpoint with torch.load(weights_only=True); clear errors for bad files."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: checkpoint not found")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for truncated/corrupt/foreign files
-        raise ConfigError(f"{path}: not a readable photoloc checkpoint ({type(exc).__name__}: "
-                          f"{str(exc).splitlines()[0][:200]})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise ConfigError(f"{path}: not a photoloc checkpoint (missing format tag {CHECKPOINT_FORMAT!r})")
-    return ckpt
-
-
-# --- logging --------------------------------------------------------------------------------------------
-class _Logs:
-    """CSV + TensorBoard writers (rank 0 only)."""
-
-    def __init__(self, out: Path, enabled: bool):
-        self.enabled = enabled
-        self.out = out
-        self.tb = None
-        if enabled:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.tb = SummaryWriter(str(out / "tensorboard"))
-
-    def _append(self, name: str, row: dict) -> None:
-        path = self.out / name
-        new = not path.exists()
-        with open(path, "a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(row))
-            if new:
-                w.writeheader()
-            w.writerow(row)
-
-    def step(self, row: dict) -> None:
-        if not self.enabled:
-            return
-        self._append("log.csv", row)
-        for k, v in row.items():
-            if k not in ("epoch", "step"):
-                self.tb.add_scalar(f"train/{k}", v, row["step"])
-
-    def val(self, row: dict) -> None:
-        if not self.enabled:
-            return
-        self._append("val.csv", row)
-        for k, v in row.items():
-            if k not in ("epoch", "step"):
-                self.tb.add_scalar(f"val/{k}", v, row["step"])
-        self.tb.flush()
-
-    def close(self) -> None:
-        if self.tb is not None:
-            self.tb.close()
-
-
 # --- data ---------------------------------------------------------------------------------------------
-def _frame_settings(cfg: TrainConfig) -> FrameSettings:
-    return FrameSettings(width=cfg.data.width, height=cfg.data.height, register_depth=cfg.data.register_depth)
-
-
 def open_store(cfg: TrainConfig, split: str, progress: bool = True) -> FrameStore:
     """The frames of `split` with the config's settings and cache (a progress bar while the cache builds)."""
-    if not cfg.data.root or not cfg.data.scene:
-        raise ConfigError("data.root and data.scene must be set (--data ROOT --scene NAME)")
-    return FrameStore.open(cfg.data.root, cfg.data.scene, split, _frame_settings(cfg),
-                           cache_dir=cfg.data.cache_dir, use_cache=cfg.data.use_cache, progress=progress)
-
-
-def _seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
+    return cfg.data.open_store(split, progress=progress)
 
 
 @torch.no_grad()
@@ -375,217 +196,343 @@ def predict_store(model: PoseRegressor, store: FrameStore, device: torch.device,
     return pred
 
 
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    """Deprecated: the on-disk dict of a checkpoint; use photoloc.checkpoint.Checkpoint.read."""
+    return Checkpoint.read(path).to_dict()
+
+
 # --- the loop -----------------------------------------------------------------------------------------
-def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False) -> dict:
-    """Train `cfg` into the run folder `out_dir` (resume from its last checkpoint if `resume`).
+class Trainer:
+    """One training session of a run folder: `train()` = prepare (lock, folder, checkpoint) -> build (data,
+    model, optimiser) -> restore (from the checkpoint) -> run_epoch ... -> finish (final evaluation).
 
-    Returns the final evaluation metrics on `data.val_split` (see photoloc.evaluate.pose_metrics).
+    All loop state is on the object: epoch, step_in_epoch (the next step to run), global_step, history (the
+    validation rows), session_steps, and `interrupt` (the signal number once SIGINT/SIGTERM arrived).
     """
-    out = Path(out_dir)
-    device = _pick_device(cfg)
-    rt = cfg.runtime
-    if rt.threads > 0:
-        torch.set_num_threads(rt.threads)
-    world = _setup_distributed(device)
-    ckpt = None
-    if resume:
-        ckpt = load_checkpoint(out / "checkpoints" / "last.pt")
-        if ckpt.get("finished"):
+
+    def __init__(self, cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, overwrite: bool = False):
+        self.cfg, self.out, self.resume, self.overwrite = cfg, Path(out_dir), resume, overwrite
+        self.rt = cfg.runtime
+        self.epoch = self.step_in_epoch = self.global_step = self.session_steps = 0
+        self.history: list[dict] = []
+        self.interrupt: int | None = None
+        self.started = self.last_checkpoint = time.perf_counter()
+
+    # --- the whole session ---
+    def train(self) -> dict:
+        """Run the session; returns the final metrics, or {"stopped": True, ...} after runtime.stop_after_*."""
+        self.device = _pick_device(self.cfg)
+        if self.rt.threads > 0:
+            torch.set_num_threads(self.rt.threads)
+        self.world = _setup_distributed(self.device)
+        lock = RunLock(self.out) if self.world.main else None
+        with (lock or contextlib.nullcontext()), self._signals():
+            ckpt = self.prepare()
+            self.logs = RunLogs(self.out, self.world.main)
+            try:
+                self.build()
+                if ckpt is not None:
+                    self.restore(ckpt)
+                elif self.resume:
+                    self.logs.continue_from(0)
+                self.started = self.last_checkpoint = time.perf_counter()
+                while self.epoch < self.cfg.optim.epochs:
+                    stopped = self.run_epoch()
+                    if stopped is not None:
+                        return stopped
+                return self.finish()
+            finally:
+                self.logs.close()
+                if self.world.world > 1 and dist.is_initialized():
+                    dist.destroy_process_group()
+
+    @contextlib.contextmanager
+    def _signals(self):
+        """SIGINT/SIGTERM set `interrupt` (handled at the next step boundary); a second one kills at once."""
+        if not threading_main():
+            yield
+            return
+        previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+        def handler(signum, frame):
+            if self.interrupt is None:
+                self.interrupt = signum
+                signal.signal(signum, signal.SIG_DFL)
+                if self.world.main:
+                    print(f"\n{signal.Signals(signum).name}: stopping after this step with a checkpoint "
+                          f"(send it again to stop at once)", file=sys.stderr, flush=True)
+
+        for s in previous:
+            signal.signal(s, handler)
+        try:
+            yield
+        finally:
+            for s, h in previous.items():
+                signal.signal(s, h)
+
+    def prepare(self) -> Checkpoint | None:
+        """With the lock held: check or create the run folder; on resume read and check the checkpoint."""
+        out, last = self.out, self.out / "checkpoints" / "last.pt"
+        if not self.world.main:
+            return Checkpoint.read(last) if self.resume and last.exists() else None
+        remove_temporaries(out)
+        if not self.resume:
+            if has_run(out):
+                if not self.overwrite:
+                    raise ConfigError(f"{out}: a run already exists here; use --resume {out} to continue it, "
+                                      f"--overwrite to replace it, or another --out")
+                remove_run(out)
+            out.mkdir(parents=True, exist_ok=True)
+            write_atomic(out / "config.yaml", OmegaConf.to_yaml(OmegaConf.structured(self.cfg)).encode(),
+                         what="config")
+            return None
+        if not last.exists():  # killed before its first checkpoint: nothing was kept, so start it over
+            print(f"{out}: no checkpoint yet; starting the run from its beginning", file=sys.stderr)
+            return None
+        ckpt = Checkpoint.read(last)
+        if not ckpt.resumable:
+            raise ConfigError(f"{last}: holds no training state (optimizer, scheduler, RNG); cannot resume from it")
+        changed = changed_settings(ckpt.config, self.cfg)
+        if changed or ckpt.config_digest not in (None, config_digest(self.cfg)):
+            listed = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changed.items()) or "config digest"
+            raise ConfigError(f"{out}: resume would change settings that shape the result ({listed}); the "
+                              f"checkpoint was trained with the others. Restore {out / 'config.yaml'} / drop those "
+                              f"overrides, or start a new run. Allowed on resume: {', '.join(sorted(RESUME_ALLOWED))}")
+        if ckpt.finished:
             raise ConfigError(f"{out}: this run has already finished")
-    elif world.main:
-        if (out / "checkpoints" / "last.pt").exists():
-            raise ConfigError(f"{out}: a run already exists here; use --resume or another --out")
-        out.mkdir(parents=True, exist_ok=True)
-        OmegaConf.save(OmegaConf.structured(cfg), out / "config.yaml")
-    _seed_everything(rt.seed)
+        return ckpt
 
-    # rank 0 builds the frame caches while the other ranks wait, then they open the finished caches
-    if world.world > 1 and not world.main:
-        dist.barrier()
-    train_store = open_store(cfg, cfg.data.train_split)
-    val_store = open_store(cfg, cfg.data.val_split) if cfg.data.val_split else None
-    if world.world > 1 and world.main:
-        dist.barrier()
-    pairs = PairDataset(train_store, gap=cfg.data.gap, depth_fraction=cfg.data.depth_fraction,
-                        both_depths=cfg.loss.bidirectional, seed=rt.seed)
+    # --- build / restore ---
+    def build(self) -> None:
+        """Seed, open the frame stores (rank 0 builds the caches first), build model, loss, optimiser, schedule."""
+        cfg, rt, world, device = self.cfg, self.rt, self.world, self.device
+        _seed_everything(rt.seed)
+        if world.world > 1 and not world.main:
+            dist.barrier()
+        self.train_store = open_store(cfg, cfg.data.train_split)
+        self.val_store = open_store(cfg, cfg.data.val_split) if cfg.data.val_split else None
+        if world.world > 1 and world.main:
+            dist.barrier()
+        self.pairs = PairDataset(self.train_store, gap=cfg.data.gap, depth_fraction=cfg.data.depth_fraction,
+                                 both_depths=cfg.loss.bidirectional, seed=rt.seed)
+        self.model = PoseRegressor(backbone=cfg.model.backbone, pretrained=cfg.model.pretrained,
+                                   input_size=(cfg.data.height, cfg.data.width))
+        if cfg.model.center_positions:
+            self.model.set_position_prior(self.train_store.positions())
+        self.loss_fn = GeometryAwareLoss(cfg.loss)
+        self.model.to(device)
+        self.loss_fn.to(device)
+        if rt.channels_last:
+            self.model.to(memory_format=torch.channels_last)
+        self.step_module = TrainStep(self.model, self.loss_fn, rt.bf16, rt.channels_last, cfg.data.color_jitter)
+        if world.world > 1:
+            self.step_module = torch.nn.parallel.DistributedDataParallel(
+                self.step_module, device_ids=[device.index] if device.type == "cuda" else None)
+        B = cfg.optim.batch_pairs
+        self.sampler = torch.utils.data.DistributedSampler(self.pairs, num_replicas=world.world, rank=world.rank,
+                                                           shuffle=True, seed=rt.seed, drop_last=True)
+        self.steps_per_epoch = len(self.sampler) // B
+        if self.steps_per_epoch == 0:
+            raise ConfigError(f"{len(self.pairs)} training pairs over {world.world} process(es) make no mini-batch "
+                              f"of {B} pairs: lower optim.batch_pairs")
+        self.optimizer = make_optimizer(self.model, self.loss_fn, cfg.optim)
+        self.scheduler = torch.optim.lr_scheduler.PolynomialLR(
+            self.optimizer, total_iters=self.steps_per_epoch * cfg.optim.epochs, power=cfg.optim.poly_power)
 
-    model = PoseRegressor(backbone=cfg.model.backbone, pretrained=cfg.model.pretrained,
-                          input_size=(cfg.data.height, cfg.data.width))
-    if cfg.model.center_positions:
-        model.set_position_prior(train_store.positions())
-    loss_fn = GeometryAwareLoss(cfg.loss)
-    model.to(device)
-    loss_fn.to(device)
-    if rt.channels_last:
-        model.to(memory_format=torch.channels_last)
-    step_module = TrainStep(model, loss_fn, rt.bf16, rt.channels_last, cfg.data.color_jitter)
-    if world.world > 1:
-        step_module = torch.nn.parallel.DistributedDataParallel(
-            step_module, device_ids=[device.index] if device.type == "cuda" else None)
+    def restore(self, ckpt: Checkpoint) -> None:
+        """Weights, optimiser, schedule, RNG and position from the checkpoint; the logs continue from its step."""
+        self.model.load_state_dict(ckpt.model_state)
+        self.loss_fn.load_state_dict(ckpt.loss_state)
+        self.optimizer.load_state_dict(ckpt.optimizer_state)
+        self.scheduler.load_state_dict(ckpt.scheduler_state)
+        self.epoch, self.step_in_epoch, self.global_step = ckpt.epoch, ckpt.step_in_epoch, ckpt.global_step
+        self.history = list(ckpt.history)
+        _set_rng_state(ckpt.rng)
+        self.logs.continue_from(self.global_step)
 
-    B = cfg.optim.batch_pairs
-    sampler = torch.utils.data.DistributedSampler(pairs, num_replicas=world.world, rank=world.rank,
-                                                  shuffle=True, seed=rt.seed, drop_last=True)
-    steps_per_epoch = len(sampler) // B
-    if steps_per_epoch == 0:
-        raise ConfigError(f"{len(pairs)} training pairs over {world.world} process(es) make no mini-batch of "
-                          f"{B} pairs: lower optim.batch_pairs")
-    total_steps = steps_per_epoch * cfg.optim.epochs
-    optimizer = make_optimizer(model, loss_fn, cfg.optim)
-    scheduler = torch.optim.lr_scheduler.PolynomialLR(optimizer, total_iters=total_steps,
-                                                      power=cfg.optim.poly_power)
-    start_epoch, start_step, global_step, history = 0, 0, 0, []
-    if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        loss_fn.load_state_dict(ckpt["loss"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        start_epoch, start_step, global_step = ckpt["epoch"], ckpt["step_in_epoch"], ckpt["global_step"]
-        history = list(ckpt.get("history", []))
-        _set_rng_state(ckpt["rng"])
+    # --- one epoch ---
+    def _loader(self) -> torch.utils.data.DataLoader:
+        B = self.cfg.optim.batch_pairs
+        self.sampler.set_epoch(self.epoch)
+        indices = list(self.sampler)[self.step_in_epoch * B: self.steps_per_epoch * B]
+        # its own generator: making a loader draws a seed, which must not move the global RNG (resume exactness)
+        return torch.utils.data.DataLoader(self.pairs, batch_size=B, sampler=indices, drop_last=True,
+                                           num_workers=self.cfg.data.num_workers, persistent_workers=False,
+                                           pin_memory=self.device.type == "cuda",
+                                           generator=torch.Generator().manual_seed(self.rt.seed + self.epoch))
 
-    logs = _Logs(out, world.main)
-
-    last_checkpoint = [time.perf_counter()]
-
-    def checkpoint(epoch: int, step_in_epoch: int, name: str = "last.pt", finished: bool = False) -> None:
-        last_checkpoint[0] = time.perf_counter()
-        if not world.main:
-            return
-        save_checkpoint(out / "checkpoints" / name, {
-            "format": CHECKPOINT_FORMAT, "finished": finished,
-            "model_config": model.config(), "model": model.state_dict(), "loss": loss_fn.state_dict(),
-            "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-            "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": global_step,
-            "rng": _rng_state(), "config": config_to_dict(cfg), "history": history,
-        })
-
-    def validate(epoch: int) -> None:
-        if val_store is None or not world.main:
-            return
-        pred = predict_store(model, val_store, device, bf16=rt.bf16)
-        m = pose_metrics(*pred.errors())
-        row = {"epoch": epoch, "step": global_step, "median_translation_m": m["median_translation_m"],
-               "median_rotation_deg": m["median_rotation_deg"], "mean_translation_m": m["mean_translation_m"],
-               "mean_rotation_deg": m["mean_rotation_deg"], **{f"recall_{k}": v for k, v in m["recall"].items()}}
-        history.append(row)
-        logs.val(row)
-
-    started = time.perf_counter()
-    session_steps, stopped = 0, None
-    for epoch in range(start_epoch, cfg.optim.epochs):
-        sampler.set_epoch(epoch)
-        indices = list(sampler)[start_step * B: steps_per_epoch * B]
-        loader = torch.utils.data.DataLoader(pairs, batch_size=B, sampler=indices, drop_last=True,
-                                             num_workers=cfg.data.num_workers,
-                                             persistent_workers=False, pin_memory=device.type == "cuda")
+    def run_epoch(self) -> dict | None:
+        """Train the rest of the current epoch, then validate (if due) and checkpoint; returns the stop summary
+        when the session ends early (runtime.stop_after_*), raises Interrupted after SIGINT/SIGTERM."""
+        rt, spe, B = self.rt, self.steps_per_epoch, self.cfg.optim.batch_pairs
         bar = None
-        if world.main and rt.progress:
+        if self.world.main and rt.progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=steps_per_epoch, initial=start_step, desc=f"epoch {epoch + 1}/{cfg.optim.epochs}",
+            bar = tqdm(total=spe, initial=self.step_in_epoch, desc=f"epoch {self.epoch + 1}/{self.cfg.optim.epochs}",
                        dynamic_ncols=True, leave=False, mininterval=0.5 if os.isatty(2) else 30)
         t_images, t_last = 0, time.perf_counter()
-        for k, batch in enumerate(loader, start=start_step):
-            batch = {key: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for key, v in batch.items()}
-            terms = step_module(batch)
-            total = terms["total"]
-            if not torch.isfinite(total):
-                raise FloatingPointError(f"non-finite loss at epoch {epoch} step {k}: "
-                                         + ", ".join(f"{n}={float(v):.4g}" for n, v in terms.items() if v.numel() == 1))
-            optimizer.zero_grad(set_to_none=True)
-            total.backward()
-            optimizer.step()
-            scheduler.step()
-            global_step += 1
-            t_images += 2 * B * world.world
-            if bar is not None:
-                bar.update(1)
-            if world.main and (global_step % rt.log_every_steps == 0 or k == steps_per_epoch - 1):
-                now = time.perf_counter()
-                row = {"epoch": epoch, "step": global_step,
-                       **{n: float(v.detach()) for n, v in terms.items() if torch.is_tensor(v) and v.numel() == 1},
-                       "lr_backbone": optimizer.param_groups[0]["lr"], "lr_head": optimizer.param_groups[1]["lr"],
-                       "images_per_s": t_images / max(now - t_last, 1e-9)}
-                logs.step(row)
+        stop = False
+        try:
+            for batch in self._loader():
+                terms = self.training_step(batch)
+                k = self.step_in_epoch
+                self.step_in_epoch += 1
+                t_images += 2 * B * self.world.world
                 if bar is not None:
-                    bar.set_postfix({n: f"{row[n]:.3g}" for n in ("total", "L_D", "L_P", "L_S") if n in row}
-                                    | {"img/s": f"{row['images_per_s']:.1f}"})
-                t_images, t_last = 0, now
-            if k + 1 < steps_per_epoch and (
-                    (rt.checkpoint_every_steps and global_step % rt.checkpoint_every_steps == 0)
-                    or (rt.checkpoint_every_minutes and time.perf_counter() - last_checkpoint[0]
-                        >= 60 * rt.checkpoint_every_minutes)):
-                checkpoint(epoch, k + 1)
-            session_steps += 1
-            if (rt.stop_after_steps and session_steps >= rt.stop_after_steps) or \
-                    (rt.stop_after_minutes and time.perf_counter() - started >= 60 * rt.stop_after_minutes):
-                stopped = (epoch, k + 1) if k + 1 < steps_per_epoch else (epoch + 1, 0)
-                break
-        if stopped is not None:
+                    bar.update(1)
+                if self.world.main and (self.global_step % rt.log_every_steps == 0 or k == spe - 1):
+                    now = time.perf_counter()
+                    row = self._log_row(terms, t_images / max(now - t_last, 1e-9))
+                    self.logs.step(row)
+                    if bar is not None:
+                        bar.set_postfix({n: f"{row[n]:.3g}" for n in ("total", "L_D", "L_P", "L_S") if n in row}
+                                        | {"img/s": f"{row['images_per_s']:.1f}"})
+                    t_images, t_last = 0, now
+                self.session_steps += 1
+                over, interrupted = self._session_over(), self._interrupted()  # both: DDP ranks all-reduce
+                stop = over or interrupted
+                if self.step_in_epoch < spe:
+                    if stop or self._checkpoint_due():
+                        self.checkpoint()
+                    if stop:
+                        break
+        finally:
             if bar is not None:
                 bar.close()
-            checkpoint(*stopped)
-            break
-        if bar is not None:
-            bar.close()
-        start_step = 0
-        if rt.val_every and ((epoch + 1) % rt.val_every == 0) and epoch + 1 < cfg.optim.epochs:
-            validate(epoch + 1)
-        checkpoint(epoch + 1, 0)
-    train_seconds = time.perf_counter() - started
-    if stopped is not None:
-        logs.close()
-        if world.main:
-            print(f"stopped after {session_steps} steps ({train_seconds / 60:.1f} min) at epoch {stopped[0]} "
-                  f"step {stopped[1]}; continue with: photoloc train --resume {out}")
-        return {"stopped": True, "epoch": stopped[0], "step_in_epoch": stopped[1], "global_step": global_step,
-                "train_seconds": train_seconds}
+        if self.step_in_epoch >= spe:
+            self.end_epoch()
+            stop = stop or self._interrupted()
+        if not stop:
+            return None
+        if self.interrupt is not None:
+            name = signal.Signals(self.interrupt).name
+            raise Interrupted(f"{name} at epoch {self.epoch} step {self.step_in_epoch} (global step "
+                              f"{self.global_step}); checkpoint written to {self.out / 'checkpoints' / 'last.pt'}; "
+                              f"continue with: photoloc train --resume {self.out}", self.interrupt)
+        seconds = time.perf_counter() - self.started
+        if self.world.main:
+            print(f"stopped after {self.session_steps} steps ({seconds / 60:.1f} min) at epoch {self.epoch} "
+                  f"step {self.step_in_epoch}; continue with: photoloc train --resume {self.out}")
+        return {"stopped": True, "epoch": self.epoch, "step_in_epoch": self.step_in_epoch,
+                "global_step": self.global_step, "train_seconds": seconds}
 
-    metrics: dict = {}
-    if world.main:
-        if val_store is not None:
-            pred = predict_store(model, val_store, device, bf16=rt.bf16)
-            m = pose_metrics(*pred.errors())
-            history.append({"epoch": cfg.optim.epochs, "step": global_step,
-                            "median_translation_m": m["median_translation_m"],
-                            "median_rotation_deg": m["median_rotation_deg"],
-                            "mean_translation_m": m["mean_translation_m"], "mean_rotation_deg": m["mean_rotation_deg"],
-                            **{f"recall_{k}": v for k, v in m["recall"].items()}})
-            logs.val(history[-1])
-            metrics = write_report(pred, out / "eval", title=f"{cfg.data.scene}",
-                                   extra={"split": cfg.data.val_split, "train_seconds": train_seconds})
-        checkpoint(cfg.optim.epochs, 0, finished=True)
-        checkpoint(cfg.optim.epochs, 0, name="final.pt", finished=True)
-    logs.close()
-    if world.world > 1:
-        dist.barrier()
-        dist.destroy_process_group()
-    return metrics
+    def training_step(self, batch: dict) -> dict:
+        """One optimiser step on a pair batch -> its loss terms; FloatingPointError on a non-finite loss."""
+        batch = {k: (v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+        terms = self.step_module(batch)
+        total = terms["total"]
+        if not torch.isfinite(total):
+            raise FloatingPointError(f"non-finite loss at epoch {self.epoch} step {self.step_in_epoch}: "
+                                     + ", ".join(f"{n}={float(v):.4g}" for n, v in terms.items() if v.numel() == 1))
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        self.optimizer.step()
+        self.scheduler.step()
+        self.global_step += 1
+        return terms
+
+    def _log_row(self, terms: dict, images_per_s: float) -> dict:
+        return {"epoch": self.epoch, "step": self.global_step,
+                **{n: float(v.detach()) for n, v in terms.items() if torch.is_tensor(v) and v.numel() == 1},
+                "lr_backbone": self.optimizer.param_groups[0]["lr"], "lr_head": self.optimizer.param_groups[1]["lr"],
+                "images_per_s": images_per_s}
+
+    def _checkpoint_due(self) -> bool:
+        rt = self.rt
+        return bool((rt.checkpoint_every_steps and self.global_step % rt.checkpoint_every_steps == 0)
+                    or (rt.checkpoint_every_minutes
+                        and time.perf_counter() - self.last_checkpoint >= 60 * rt.checkpoint_every_minutes))
+
+    def _session_over(self) -> bool:
+        rt = self.rt
+        return bool((rt.stop_after_steps and self.session_steps >= rt.stop_after_steps)
+                    or (rt.stop_after_minutes and time.perf_counter() - self.started >= 60 * rt.stop_after_minutes))
+
+    def _interrupted(self) -> bool:
+        """Whether a signal arrived (on any rank, under DDP)."""
+        if self.world.world > 1:
+            flag = torch.tensor([0 if self.interrupt is None else self.interrupt], device=self.device)
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            if int(flag) and self.interrupt is None:
+                self.interrupt = int(flag)
+        return self.interrupt is not None
+
+    def end_epoch(self) -> None:
+        """After an epoch's last step: validate if due (not after the last epoch: finish does), checkpoint."""
+        self.epoch, self.step_in_epoch = self.epoch + 1, 0
+        rt = self.rt
+        if rt.val_every and self.epoch % rt.val_every == 0 and self.epoch < self.cfg.optim.epochs:
+            self.validate()
+        self.checkpoint()
+
+    # --- validation, checkpoints, the end ---
+    def validate(self) -> Predictions | None:
+        """Predict data.val_split, append the validation row to history and val.csv (rank 0)."""
+        if self.val_store is None or not self.world.main:
+            return None
+        pred = predict_store(self.model, self.val_store, self.device, bf16=self.rt.bf16)
+        m = pose_metrics(*pred.errors())
+        row = {"epoch": self.epoch, "step": self.global_step, "median_translation_m": m["median_translation_m"],
+               "median_rotation_deg": m["median_rotation_deg"], "mean_translation_m": m["mean_translation_m"],
+               "mean_rotation_deg": m["mean_rotation_deg"], **{f"recall_{k}": v for k, v in m["recall"].items()}}
+        self.history.append(row)
+        self.logs.val(row)
+        return pred
+
+    def checkpoint(self, name: str = "last.pt", finished: bool = False) -> None:
+        """Write the state to RUN/checkpoints/`name` (rank 0; atomic)."""
+        self.last_checkpoint = time.perf_counter()
+        if not self.world.main:
+            return
+        Checkpoint(
+            model_config=self.model.config(), model_state=self.model.state_dict(), config=self.cfg,
+            loss_state=self.loss_fn.state_dict(), optimizer_state=self.optimizer.state_dict(),
+            scheduler_state=self.scheduler.state_dict(), rng=_rng_state(), epoch=self.epoch,
+            step_in_epoch=self.step_in_epoch, global_step=self.global_step, history=self.history, finished=finished,
+        ).save(self.out / "checkpoints" / name)
+
+    def finish(self) -> dict:
+        """Final validation and report (RUN/eval), then last.pt and final.pt marked finished."""
+        metrics: dict = {}
+        if self.world.main:
+            pred = self.validate()
+            if pred is not None:
+                metrics = write_report(pred, self.out / "eval", title=f"{self.cfg.data.scene}",
+                                       extra={"split": self.cfg.data.val_split,
+                                              "train_seconds": time.perf_counter() - self.started})
+            self.checkpoint(finished=True)
+            self.checkpoint("final.pt", finished=True)
+        if self.world.world > 1:
+            dist.barrier()
+        return metrics
+
+
+def threading_main() -> bool:
+    """Whether this is the main thread (signal handlers can only be set there)."""
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, overwrite: bool = False) -> dict:
+    """Train `cfg` into the run folder `out_dir` (resume from its last checkpoint if `resume`; replace an existing
+    run there only with `overwrite`). Returns the final evaluation metrics on `data.val_split`
+    (photoloc.evaluate.pose_metrics), or {"stopped": True, ...} when runtime.stop_after_* ended the session."""
+    return Trainer(cfg, out_dir, resume=resume, overwrite=overwrite).train()
 
 
 def resume_run(run_dir: str | os.PathLike, overrides: list[str] | None = None) -> dict:
-    """Continue a killed or stopped run from its last checkpoint with its saved config.
+    """Continue a killed, interrupted or stopped run from its last checkpoint with its saved config.
 
-    `overrides` may change `runtime.*` settings only (e.g. runtime.stop_after_steps=0, runtime.threads=2):
-    everything that shapes the result stays as saved."""
+    `overrides` may change only RESUME_ALLOWED settings (threads, progress, logging, checkpoint and session
+    intervals, the data's location); any other change, by override or by editing config.yaml, is refused."""
     run = Path(run_dir)
     if not (run / "config.yaml").is_file():
         raise ConfigError(f"{run}: no config.yaml; not a photoloc run folder")
-    bad = [o for o in overrides or [] if not o.startswith("runtime.") or "=" not in o]
+    bad = [o for o in overrides or [] if "=" not in o or o.split("=", 1)[0].strip() not in RESUME_ALLOWED]
     if bad:
-        raise ConfigError(f"--resume accepts only runtime.key=value overrides, got {bad}")
-    try:
-        saved = OmegaConf.to_container(OmegaConf.load(run / "config.yaml"))
-        cfg = OmegaConf.merge(OmegaConf.structured(TrainConfig), saved)
-        if overrides:
-            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
-        config: TrainConfig = OmegaConf.to_object(cfg)
-    except OmegaConfBaseException as exc:
-        raise ConfigError(f"{run / 'config.yaml'}: {str(exc).splitlines()[0]}") from None
-    return train(config, run, resume=True)
-
-
-__all__ = ["TrainConfig", "DataConfig", "ModelConfig", "OptimConfig", "RuntimeConfig", "PRESETS",
-           "TrainStep", "make_optimizer", "resolve_config", "train", "resume_run", "load_checkpoint",
-           "save_checkpoint", "open_store", "predict_store", "format_table"]
+        raise ConfigError(f"--resume accepts only overrides of {', '.join(sorted(RESUME_ALLOWED))}; got {bad} "
+                          f"(the other settings shape the result and stay as saved)")
+    cfg = load_run_config(run / "config.yaml", overrides)
+    return train(cfg, run, resume=True)

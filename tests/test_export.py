@@ -7,6 +7,7 @@ import pytest
 import torch
 from PIL import Image
 
+from photoloc.checkpoint import Checkpoint
 from photoloc.errors import ConfigError, DataError
 from photoloc.export import (
     ENGINES,
@@ -20,7 +21,7 @@ from photoloc.export import (
     read_images,
 )
 from photoloc.geometry import quaternion_to_matrix, rotation_error_deg
-from photoloc.models import PoseRegressor, load_model
+from photoloc.models import PoseRegressor
 
 H, W = 64, 96
 
@@ -259,7 +260,7 @@ def test_localize_files_and_pose_matrices(tmp_path, model):
     torch.save({"model_config": model.config(), "model": model.state_dict()}, ckpt)
     rows = localize_files(ckpt, paths, engine="eager", batch_size=2)
     assert [r["image"] for r in rows] == [str(p) for p in paths] and rows[0]["engine"] == "eager"
-    expected, _ = load_model(ckpt).predict(_tensor([np.asarray(Image.open(p).convert("RGB").resize(
+    expected, _ = Checkpoint.read(ckpt).build_model().predict(_tensor([np.asarray(Image.open(p).convert("RGB").resize(
         (W, H), Image.Resampling.BILINEAR)) for p in paths]))
     for row, exp in zip(rows, expected.detach()):
         pose = np.array(row["pose"])

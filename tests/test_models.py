@@ -10,6 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from photoloc.checkpoint import Checkpoint
 from photoloc.errors import ConfigError, DataError
 from photoloc.geometry import canonical_quaternion
 from photoloc.models import (
@@ -23,9 +24,7 @@ from photoloc.models import (
     count_parameters,
     efficientnet_lite0_imagenet_classifier,
     efficientnet_lite0_imagenet_state_dict,
-    load_model,
     map_efficientnet_pytorch_keys,
-    read_checkpoint,
     unit_quaternion,
 )
 
@@ -195,9 +194,9 @@ def test_load_model_round_trip(tmp_path):
     model = PoseRegressor("resnet18", input_size=(64, 96)).eval()
     path = tmp_path / "ck.pt"
     torch.save({"model_config": model.config(), "model": model.state_dict(), "epoch": 3}, path)
-    assert read_checkpoint(path)["epoch"] == 3
+    assert Checkpoint.read(path).epoch == 3
     torch.load(path, weights_only=True)  # the format loads with weights_only
-    loaded = load_model(path)
+    loaded = Checkpoint.read(path).build_model()
     assert not loaded.training and loaded.input_size == (64, 96)
     x = torch.rand(2, 3, 64, 96)
     with torch.no_grad():
@@ -210,7 +209,7 @@ def test_load_model_takes_the_training_size(tmp_path):
     path = tmp_path / "ck.pt"
     torch.save({"model_config": model.config(), "model": model.state_dict(),
                 "config": {"data": {"height": 168, "width": 224}}}, path)
-    assert load_model(path).input_size == (168, 224)
+    assert Checkpoint.read(path).build_model().input_size == (168, 224)
 
 
 def test_load_model_from_pretrained_config_does_not_fetch_weights(tmp_path, monkeypatch):
@@ -221,36 +220,36 @@ def test_load_model_from_pretrained_config_does_not_fetch_weights(tmp_path, monk
     torch.save({"model_config": cfg, "model": model.state_dict()}, path)
     monkeypatch.setattr(torch.hub, "load_state_dict_from_url",
                         lambda *a, **k: pytest.fail("load_model tried to fetch pretrained weights"))
-    assert load_model(path).config()["pretrained"] == "imagenet"
+    assert Checkpoint.read(path).build_model().config()["pretrained"] == "imagenet"
 
 
 def test_bad_checkpoints(tmp_path):
     missing = tmp_path / "missing.pt"
     with pytest.raises(ConfigError, match="missing.pt: no such"):
-        load_model(missing)
+        Checkpoint.read(missing)
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(b"not a checkpoint at all" * 10)
     with pytest.raises(ConfigError, match="corrupt.pt: not a readable"):
-        load_model(corrupt)
+        Checkpoint.read(corrupt)
     good = tmp_path / "good.pt"
     model = PoseRegressor("resnet18")
     torch.save({"model_config": model.config(), "model": model.state_dict()}, good)
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
     with pytest.raises(ConfigError, match="truncated.pt: not a readable"):
-        load_model(truncated)
+        Checkpoint.read(truncated)
     foreign = tmp_path / "foreign.pt"
     torch.save({"weights": model.state_dict()}, foreign)
     with pytest.raises(ConfigError, match="foreign.pt: not a photoloc checkpoint"):
-        load_model(foreign)
+        Checkpoint.read(foreign)
     mismatch = tmp_path / "mismatch.pt"
     torch.save({"model_config": PoseRegressor("resnet34").config(), "model": model.state_dict()}, mismatch)
     with pytest.raises(ConfigError, match=r"mismatch.pt: weights do not match .*missing keys: .*layer1\.2"):
-        load_model(mismatch)
+        Checkpoint.read(mismatch).build_model()
     badcfg = tmp_path / "badcfg.pt"
     torch.save({"model_config": {"backbone": "alexnet"}, "model": model.state_dict()}, badcfg)
     with pytest.raises(ConfigError, match="badcfg.pt: .*unknown backbone 'alexnet'"):
-        load_model(badcfg)
+        Checkpoint.read(badcfg).build_model()
 
 
 # --- weights: local files, torchvision offline -------------------------------------------------------------

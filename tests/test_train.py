@@ -13,8 +13,8 @@ import torch
 
 from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import ConfigError
-from photoloc.models import load_model
-from photoloc.train import PRESETS, load_checkpoint, resolve_config, resume_run, train
+from photoloc.checkpoint import Checkpoint
+from photoloc.train import PRESETS, resolve_config, resume_run, train
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -102,7 +102,7 @@ def test_tiny_run_lowers_loss_and_pose_error(tiny_scene, tmp_path):
     last = np.mean([float(r["L_D"]) for r in rows if r["epoch"] == str(cfg.optim.epochs - 1)])
     assert last < 0.6 * first, (first, last)
     # pose error on the frames it trained on: far below an untrained network's
-    untrained = load_model(tmp_path / "run" / "checkpoints" / "final.pt")
+    untrained = Checkpoint.read(tmp_path / "run" / "checkpoints" / "final.pt").build_model()
     torch.manual_seed(0)
     fresh = type(untrained).from_config(untrained.config(), load_pretrained=False)
     store = open_store(cfg, "train")
@@ -122,11 +122,11 @@ def test_resume_after_interruption_gives_the_same_weights(tiny_scene, tmp_path):
     interrupted = resolve_config("paper", overrides=base + ["runtime.stop_after_steps=5"])
     out = train(interrupted, tmp_path / "resumed")
     assert out["stopped"]
-    ckpt = load_checkpoint(tmp_path / "resumed" / "checkpoints" / "last.pt")
-    assert (ckpt["epoch"], ckpt["step_in_epoch"], ckpt["global_step"]) == (0, 5, 5)
+    ckpt = Checkpoint.read(tmp_path / "resumed" / "checkpoints" / "last.pt")
+    assert (ckpt.epoch, ckpt.step_in_epoch, ckpt.global_step) == (0, 5, 5)
     assert resume_run(tmp_path / "resumed", ["runtime.stop_after_steps=8"])["stopped"]
-    ckpt = load_checkpoint(tmp_path / "resumed" / "checkpoints" / "last.pt")
-    assert (ckpt["epoch"], ckpt["step_in_epoch"], ckpt["global_step"]) == (1, 2, 13)
+    ckpt = Checkpoint.read(tmp_path / "resumed" / "checkpoints" / "last.pt")
+    assert (ckpt.epoch, ckpt.step_in_epoch, ckpt.global_step) == (1, 2, 13)
     resume_run(tmp_path / "resumed", ["runtime.stop_after_steps=0"])
     a = torch.load(tmp_path / "straight" / "checkpoints" / "final.pt", weights_only=True)
     b = torch.load(tmp_path / "resumed" / "checkpoints" / "final.pt", weights_only=True)
@@ -156,15 +156,15 @@ def test_checkpoints_load_weights_only_and_bad_files_are_clear(tiny_scene, tmp_p
     for key in ("model", "optimizer", "scheduler", "epoch", "rng", "config", "model_config"):
         assert key in ckpt
     assert ckpt["config"]["loss"]["lambda_p"] == 0.01
-    model = load_model(tmp_path / "run" / "checkpoints" / "final.pt")
+    model = Checkpoint.read(tmp_path / "run" / "checkpoints" / "final.pt").build_model()
     assert model.backbone_name == "resnet18"
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint at all")
     with pytest.raises(ConfigError, match="bad.pt"):
-        load_checkpoint(bad)
+        Checkpoint.read(bad)
     torch.save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
     with pytest.raises(ConfigError, match="not a photoloc checkpoint"):
-        load_checkpoint(tmp_path / "foreign.pt")
+        Checkpoint.read(tmp_path / "foreign.pt")
 
 
 def test_loss_terms_can_be_switched_off(tiny_scene, tmp_path):
@@ -186,9 +186,9 @@ def test_ddp_two_cpu_processes(tiny_scene, tmp_path):
            *tiny_overrides(tiny_scene, tmp_path / "cache", **{"optim.epochs": 2, "optim.batch_pairs": 2})]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    ckpt = load_checkpoint(tmp_path / "ddp" / "checkpoints" / "final.pt")
+    ckpt = Checkpoint.read(tmp_path / "ddp" / "checkpoints" / "final.pt")
     # 2 processes share the 46 training pairs: each epoch has len(sampler) // batch steps of 2 x 2 pairs
     pairs = 2 * (24 - 1)
-    assert ckpt["global_step"] == 2 * ((pairs // 2) // 2)
-    assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
+    assert ckpt.global_step == 2 * ((pairs // 2) // 2)
+    assert all(torch.isfinite(v).all() for v in ckpt.model_state.values() if v.is_floating_point())
     assert (tmp_path / "ddp" / "log.csv").is_file() and (tmp_path / "ddp" / "eval" / "metrics.json").is_file()

@@ -149,6 +149,14 @@ def resize_depth(depth_m: np.ndarray, width: int, height: int) -> np.ndarray:
     return np.ascontiguousarray(work, dtype=np.float32)
 
 
+def check_fraction(fraction: float) -> float:
+    """The contract of a depth fraction (library calls): a number in [0, 1]. Training configs are checked by
+    photoloc.config.DataConfig."""
+    if not 0.0 <= float(fraction) <= 1.0:
+        raise ConfigError(f"depth fraction must be in [0, 1], got {fraction!r}")
+    return float(fraction)
+
+
 def sparsify_depth(depth_m: np.ndarray, fraction: float, seed: int | Sequence[int]) -> np.ndarray:
     """Keep `fraction` of the VALID pixels of a depth map, chosen uniformly at random; zero the rest.
 
@@ -157,8 +165,7 @@ def sparsify_depth(depth_m: np.ndarray, fraction: float, seed: int | Sequence[in
     float32 array; invalid pixels stay 0. fraction=1 returns a copy with invalid values set to 0.
     """
     depth = _check_depth(depth_m)
-    if not 0.0 <= float(fraction) <= 1.0:
-        raise ConfigError(f"depth fraction must be in [0, 1], got {fraction}")
+    fraction = check_fraction(fraction)
     valid = _valid(depth)
     out = np.where(valid, depth, 0).astype(np.float32)
     if fraction >= 1.0:

@@ -19,7 +19,7 @@ import torch
 from torch.utils.data import Dataset
 
 from photoloc.data.cache import FrameStore
-from photoloc.data.depth import sparsify_depth
+from photoloc.data.depth import check_fraction, sparsify_depth
 from photoloc.data.sevenscenes import Frame, FrameRecord, quaternion_from_rotation
 from photoloc.errors import ConfigError, DataError
 
@@ -27,13 +27,6 @@ from photoloc.errors import ConfigError, DataError
 def frame_seed(record: FrameRecord, seed: int) -> tuple[int, int]:
     """The sparsification seed of one frame: (seed, CRC32 of "scene/seq-XX/frame-XXXXXX")."""
     return (int(seed), zlib.crc32(f"{record.scene}/{record.name}".encode()))
-
-
-def _check_fraction(depth_fraction: float) -> float:
-    fraction = float(depth_fraction)
-    if not 0.0 <= fraction <= 1.0:
-        raise ConfigError(f"depth_fraction must be in [0, 1], got {depth_fraction!r}")
-    return fraction
 
 
 def _check_store(store: FrameStore) -> None:
@@ -46,7 +39,7 @@ class _FrameTensors:
 
     def __init__(self, store: FrameStore, depth_fraction: float, seed: int):
         self.store = store
-        self.depth_fraction = _check_fraction(depth_fraction)
+        self.depth_fraction = check_fraction(depth_fraction)
         self.seed = int(seed)
 
     def frame(self, i: int, sparsify: bool = True) -> tuple[Frame, np.ndarray]:
