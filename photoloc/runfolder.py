@@ -47,11 +47,12 @@ def remove_run(out: Path) -> None:
 
 
 def remove_temporaries(out: Path) -> list[Path]:
-    """Delete the temporary files of writes a killed process never finished (`.NAME.tmp-PID`)."""
+    """Delete the temporary files of writes a killed process never finished (`.NAME.tmp-PID`; `NAME.tmp` of
+    photoloc versions before the run lock)."""
     removed = []
     for folder in (out, out / "checkpoints"):
         if folder.is_dir():
-            for path in folder.glob(".*.tmp-*"):
+            for path in [*folder.glob(".*.tmp-*"), *folder.glob("*.pt.tmp")]:
                 path.unlink(missing_ok=True)
                 removed.append(path)
     return removed

@@ -131,3 +131,10 @@ def test_the_run_lock_is_exclusive_and_released(tmp_path):
     with RunLock(tmp_path):
         pass
     assert Path(tmp_path / ".lock").exists()
+
+
+def test_a_log_write_on_a_full_disk_is_a_clear_error(tmp_path):
+    (tmp_path / "log.csv").symlink_to("/dev/full")  # every write fails with ENOSPC
+    logs = RunLogs(tmp_path, enabled=True, tensorboard=False)
+    with pytest.raises(DataError, match="log.csv: cannot write the log.csv: no space left"):
+        logs.step({"epoch": 0, "step": 1, "total": 1.0})
