@@ -197,7 +197,9 @@ def _add_localize(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("localize", help="camera pose of each image, as JSON lines",
                        description="Prints one JSON object per image: image, position [x, y, z] (m), quaternion "
                                    "[w, x, y, z] (unit, w >= 0), pose (4x4 camera-to-world), engine. Images of "
-                                   "another size are resized to the network's input size.")
+                                   "another size are resized to the network's input size. Images that cannot "
+                                   "be read (missing, corrupt, 16-bit) are reported on stderr and the exit "
+                                   "status is 2; the others are still answered.")
     p.add_argument("--checkpoint", help="training checkpoint (RUN/checkpoints/final.pt)")
     p.add_argument("--map", help="localize against this map (`photoloc map build`); --checkpoint then gives the prior")
     p.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"),
@@ -222,9 +224,18 @@ def _run_localize(args: argparse.Namespace) -> int:
         raise ConfigError("localize: give --checkpoint (the regressor), --map (the map localizer), or both")
     from photoloc.export import localize_files
 
+    failed = 0
     for row in localize_files(args.checkpoint, args.images, engine=args.engine, batch_size=args.batch_size,
-                              calibration_paths=args.calibration):
-        print(json.dumps(row))
+                              calibration_paths=args.calibration, skip_bad=True):
+        if "error" in row:  # the good images are still answered; the bad ones are reported, exit 2
+            failed += 1
+            print(f"photoloc localize: error: {row['error']}", file=sys.stderr)
+        else:
+            print(json.dumps(row), flush=True)
+    if failed:
+        print(f"photoloc localize: {failed} of {len(args.images)} images could not be read (no pose for them)",
+              file=sys.stderr)
+        return 2
     return 0
 
 

@@ -27,9 +27,10 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 import torch
 import torch.nn.functional as F
-from PIL import Image, UnidentifiedImageError
+from PIL import Image
 from torch import nn
 
+from photoloc.data.images import read_colors
 from photoloc.data.sevenscenes import resize_image
 from photoloc.errors import ConfigError, DataError
 from photoloc.geometry import pose_to_matrix, rotation_error_deg, translation_error
@@ -73,17 +74,15 @@ _BF16_REFUSAL = ("precision 'bf16': ONNX Runtime's CPU execution provider (onnxr
 
 # --- images ----------------------------------------------------------------------------------------------
 def read_images(paths: Iterable[str | os.PathLike]) -> list[np.ndarray]:
-    """Read image files -> list of HxWx3 uint8 RGB arrays. DataError naming the file if one cannot be read."""
-    out = []
-    for path in paths:
-        try:
-            with Image.open(path) as im:
-                out.append(np.asarray(im.convert("RGB"), dtype=np.uint8).copy())
-        except FileNotFoundError:
-            raise DataError("no such image file", path) from None
-        except (UnidentifiedImageError, OSError, ValueError) as exc:
-            raise DataError(f"not a readable image ({type(exc).__name__}: {exc})", path) from None
-    return out
+    """Read image files -> list of HxWx3 uint8 RGB arrays with photoloc.data.images.read_color (the training
+    reader's rules). DataError naming the first file that cannot be read (all bad files listed if several)."""
+    paths = list(paths)
+    good, bad = read_colors(paths)
+    if len(bad) == 1:
+        raise bad[0][1]
+    if bad:
+        raise DataError(f"{len(bad)} of {len(paths)} images cannot be read: " + "; ".join(str(e) for _, e in bad))
+    return [image for _, image in good]
 
 
 def _resize(x: torch.Tensor, height: int, width: int) -> torch.Tensor:
@@ -523,20 +522,33 @@ class Localizer:
 
 def localize_files(model_or_checkpoint: PoseRegressor | str | os.PathLike, paths: Sequence[str | os.PathLike],
                    engine: str = "auto", height: int | None = None, width: int | None = None,
-                   batch_size: int = 12, calibration_paths: Sequence[str | os.PathLike] | None = None
-                   ) -> list[dict[str, Any]]:
-    """``photoloc localize``: image files -> one JSON-able dict per image: {"image", "position" [x, y, z] m,
-    "quaternion" [w, x, y, z] (unit, w >= 0), "pose" 4x4 camera-to-world, "engine"}."""
-    if batch_size < 1:
-        raise ConfigError(f"batch_size: must be >= 1, got {batch_size}")
+                   batch_size: int = 12, calibration_paths: Sequence[str | os.PathLike] | None = None,
+                   skip_bad: bool = False) -> list[dict[str, Any]]:
+    """``photoloc localize``: image files -> one JSON-able dict per image, in the order of `paths`: {"image",
+    "position" [x, y, z] m, "quaternion" [w, x, y, z] (unit, w >= 0), "pose" 4x4 camera-to-world, "engine"}.
+
+    A file that cannot be read (photoloc.data.images.read_color's rules) raises DataError naming it, or with
+    skip_bad=True gives {"image", "error"} (the message) and the good images are still localised; the model is
+    not loaded when no image is good."""
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ConfigError(f"batch_size: must be an integer >= 1, got {batch_size!r}")
     calibration = read_images(calibration_paths) if calibration_paths else None
-    localizer = Localizer(model_or_checkpoint, engine, height, width, calibration)
+    paths = list(paths)
     results: list[dict[str, Any]] = []
+    localizer: Localizer | None = None
     for start in range(0, len(paths), batch_size):
-        chunk = list(paths[start:start + batch_size])
-        positions, quaternions = localizer(read_images(chunk))
-        poses = pose_matrices(positions, quaternions)
-        for path, p, q, pose in zip(chunk, positions.tolist(), quaternions.tolist(), poses.tolist()):
-            results.append({"image": str(path), "position": p, "quaternion": q, "pose": pose,
-                            "engine": localizer.engine})
+        chunk = paths[start:start + batch_size]
+        good, bad = read_colors(chunk)
+        if bad and not skip_bad:
+            raise bad[0][1]
+        rows: dict[int, dict[str, Any]] = {i: {"image": str(chunk[i]), "error": str(exc)} for i, exc in bad}
+        if good:
+            if localizer is None:
+                localizer = Localizer(model_or_checkpoint, engine, height, width, calibration)
+            positions, quaternions = localizer([image for _, image in good])
+            poses = pose_matrices(positions, quaternions)
+            for (i, _), p, q, pose in zip(good, positions.tolist(), quaternions.tolist(), poses.tolist()):
+                rows[i] = {"image": str(chunk[i]), "position": p, "quaternion": q, "pose": pose,
+                           "engine": localizer.engine}
+        results.extend(rows[i] for i in range(len(chunk)))
     return results

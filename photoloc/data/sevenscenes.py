@@ -24,6 +24,7 @@ from scipy.spatial.transform import Rotation
 
 from photoloc.data.camera import Calibration, load_calibration, validate_rigid
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, register_depth, resize_depth
+from photoloc.data.images import read_color  # noqa: F401  (the one colour reader, re-exported)
 from photoloc.errors import ConfigError, DataError
 
 Split = Literal["train", "test", "all"]
@@ -141,27 +142,6 @@ def read_pose(path: str | os.PathLike) -> np.ndarray:
         raise DataError(str(exc), path) from None
 
 
-_COLOR_MODES = {"RGB", "RGBA", "L", "P", "LA"}
-
-
-def read_color(path: str | os.PathLike) -> np.ndarray:
-    """An HxWx3 uint8 RGB image (PNG/JPEG; grey, palette and RGBA images are converted to RGB).
-
-    Missing, corrupt or truncated files, and 16-bit or other non-colour modes -> DataError naming the file.
-    """
-    path = Path(path)
-    try:
-        with Image.open(path) as img:
-            img.load()
-            if img.mode not in _COLOR_MODES:
-                raise DataError(f"not an 8-bit colour image (PIL mode {img.mode})", path)
-            return np.array(img.convert("RGB"), dtype=np.uint8)  # a writable copy
-    except FileNotFoundError:
-        raise DataError("colour image not found", path) from None
-    except (OSError, SyntaxError, ValueError) as exc:
-        raise DataError(f"corrupt or unreadable colour image ({exc})", path) from None
-
-
 def read_depth_mm(path: str | os.PathLike) -> np.ndarray:
     """An HxW uint16 depth image in millimetres, as stored (0 and 65535 mean invalid).
 
@@ -180,6 +160,8 @@ def read_depth_mm(path: str | os.PathLike) -> np.ndarray:
                     raise DataError("32-bit depth image with values outside 0..65535 mm", path)
                 return arr.astype(np.uint16)
             raise DataError(f"depth must be a 16-bit single-channel PNG in mm, got PIL mode {mode}", path)
+    except DataError:
+        raise
     except FileNotFoundError:
         raise DataError("depth image not found", path) from None
     except (OSError, SyntaxError, ValueError) as exc:
