@@ -256,8 +256,13 @@ def _run_export(args: argparse.Namespace) -> int:
     from photoloc.export import export_onnx
     from photoloc.models import load_model, read_checkpoint
 
+    from photoloc.errors import DataError
+
     ckpt = Path(args.checkpoint)
     out = Path(args.out) if args.out else ckpt.with_name(f"{ckpt.stem}.{args.precision}.onnx")
+    if args.out and not out.parent.is_dir():  # checked before the slow export; the library creates folders
+        problem = "is a file, not a folder" if out.parent.exists() else "does not exist (create it first)"
+        raise DataError(f"--out: the folder {problem}", out.parent)
     model = load_model(ckpt)
     calibration = None
     if args.precision == "int8":

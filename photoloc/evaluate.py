@@ -9,6 +9,7 @@ Poses are camera-to-world, metres; quaternions w-first. Errors: translation ||x 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import time
 from dataclasses import dataclass
@@ -17,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from photoloc.data.files import is_disk_full, space_error, write_files_atomic
+from photoloc.errors import DataError
 from photoloc.geometry import rotation_error_deg, translation_error
 
 #: (metres, degrees) thresholds of the recall figures: the usual 7-Scenes bins.
@@ -94,29 +97,46 @@ def predict(localize, dataset, sequences: list[str], frames: list[int], batch_si
     )
 
 
-def write_predictions_csv(pred: Predictions, path: Path) -> None:
-    """One row per frame: sequence, frame, predicted and true position/quaternion, both errors."""
+def predictions_csv(pred: Predictions) -> str:
+    """The predictions.csv text: one row per frame: sequence, frame, predicted and true position/quaternion,
+    both errors."""
     t_err, r_err = pred.errors()
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["sequence", "frame", "x", "y", "z", "qw", "qx", "qy", "qz",
-                    "gt_x", "gt_y", "gt_z", "gt_qw", "gt_qx", "gt_qy", "gt_qz",
-                    "translation_error_m", "rotation_error_deg"])
-        for i in range(len(t_err)):
-            w.writerow([pred.sequences[i], pred.frames[i],
-                        *(f"{v:.6f}" for v in pred.positions[i]), *(f"{v:.6f}" for v in pred.quaternions[i]),
-                        *(f"{v:.6f}" for v in pred.gt_positions[i]), *(f"{v:.6f}" for v in pred.gt_quaternions[i]),
-                        f"{t_err[i]:.6f}", f"{r_err[i]:.4f}"])
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf)
+    w.writerow(["sequence", "frame", "x", "y", "z", "qw", "qx", "qy", "qz",
+                "gt_x", "gt_y", "gt_z", "gt_qw", "gt_qx", "gt_qy", "gt_qz",
+                "translation_error_m", "rotation_error_deg"])
+    for i in range(len(t_err)):
+        w.writerow([pred.sequences[i], pred.frames[i],
+                    *(f"{v:.6f}" for v in pred.positions[i]), *(f"{v:.6f}" for v in pred.quaternions[i]),
+                    *(f"{v:.6f}" for v in pred.gt_positions[i]), *(f"{v:.6f}" for v in pred.gt_quaternions[i]),
+                    f"{t_err[i]:.6f}", f"{r_err[i]:.4f}"])
+    return buf.getvalue()
 
 
-def plot_trajectories(pred: Predictions, out_dir: Path, title: str = "") -> list[Path]:
-    """One PNG per sequence: 3D ground truth (green) vs prediction (red), as the paper's Figure 2."""
+def write_predictions_csv(pred: Predictions, path: Path) -> None:
+    """Write predictions_csv(pred) to `path` atomically (DataError naming it on a full or unwritable disk)."""
+    write_files_atomic({Path(path): predictions_csv(pred).encode()}, "predictions.csv")
+
+
+def _png(fig) -> bytes:
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def render_trajectories(pred: Predictions, title: str = "") -> dict[str, bytes]:
+    """One PNG per sequence, {"trajectory_<seq>.png": bytes}: 3D ground truth (green) vs prediction (red), as
+    the paper's Figure 2."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    paths = []
+    out = {}
     seqs = np.array(pred.sequences)
     t_err, r_err = pred.errors()
     for seq in sorted(set(pred.sequences)):
@@ -132,15 +152,12 @@ def plot_trajectories(pred: Predictions, out_dir: Path, title: str = "") -> list
         ax.set_zlabel("z (m)")
         ax.set_title(f"{title} {seq}: median {np.median(t_err[idx]):.3f} m, {np.median(r_err[idx]):.2f} deg".strip())
         ax.legend(loc="upper left")
-        path = out_dir / f"trajectory_{seq}.png"
-        fig.savefig(path, dpi=110, bbox_inches="tight")
-        plt.close(fig)
-        paths.append(path)
-    return paths
+        out[f"trajectory_{seq}.png"] = _png(fig)
+    return out
 
 
-def plot_error_cdf(pred: Predictions, path: Path, title: str = "") -> Path:
-    """Cumulative distribution of the translation and rotation errors, side by side."""
+def render_error_cdf(pred: Predictions, title: str = "") -> bytes:
+    """PNG bytes of the cumulative distribution of the translation and rotation errors, side by side."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -156,16 +173,35 @@ def plot_error_cdf(pred: Predictions, path: Path, title: str = "") -> Path:
         ax.grid(alpha=0.3)
         ax.axvline(np.median(err), color="gray", ls="--", lw=0.8)
     fig.suptitle(title or "error CDF")
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _png(fig)
+
+
+def plot_trajectories(pred: Predictions, out_dir: Path, title: str = "") -> list[Path]:
+    """Write render_trajectories' PNGs into out_dir (atomically); returns their paths."""
+    files = {Path(out_dir) / name: data for name, data in render_trajectories(pred, title).items()}
+    return write_files_atomic(files, "trajectory plots")
+
+
+def plot_error_cdf(pred: Predictions, path: Path, title: str = "") -> Path:
+    """Write render_error_cdf's PNG to `path` (atomically); returns it."""
+    return write_files_atomic({Path(path): render_error_cdf(pred, title)}, "the error CDF plot")[0]
 
 
 def write_report(pred: Predictions, out_dir: Path, title: str = "", extra: dict | None = None) -> dict:
     """Write metrics.json, predictions.csv, trajectory_<seq>.png per sequence and error_cdf.png into
-    out_dir; return the metrics dict (with a per-sequence breakdown)."""
+    out_dir; return the metrics dict (with a per-sequence breakdown).
+
+    Everything is rendered in memory first, then written together (write_files_atomic: free space checked
+    with the exact size, temporary files renamed into place), so a full or unwritable disk leaves the
+    previous report as it was and raises a DataError naming the folder and the bytes needed."""
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        if is_disk_full(exc):
+            raise space_error(out_dir, None, "the evaluation report") from None
+        raise DataError(f"cannot create the evaluation folder ({exc.strerror or exc})", exc.filename or out_dir) \
+            from None
     t_err, r_err = pred.errors()
     metrics = pose_metrics(t_err, r_err)
     seqs = np.array(pred.sequences)
@@ -173,11 +209,13 @@ def write_report(pred: Predictions, out_dir: Path, title: str = "", extra: dict 
     metrics["inference_seconds"] = pred.seconds
     if extra:
         metrics.update(extra)
-    write_predictions_csv(pred, out_dir / "predictions.csv")
-    metrics["plots"] = [p.name for p in plot_trajectories(pred, out_dir, title)]
-    metrics["plots"].append(plot_error_cdf(pred, out_dir / "error_cdf.png", title).name)
-    with open(out_dir / "metrics.json", "w") as f:
-        json.dump(metrics, f, indent=2)
+    files = {out_dir / "predictions.csv": predictions_csv(pred).encode()}
+    plots = render_trajectories(pred, title)
+    plots["error_cdf.png"] = render_error_cdf(pred, title)
+    files.update({out_dir / name: data for name, data in plots.items()})
+    metrics["plots"] = list(plots)
+    files[out_dir / "metrics.json"] = json.dumps(metrics, indent=2).encode()
+    write_files_atomic(files, f"the evaluation report in {out_dir.name}")
     return metrics
 
 

@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from PIL import Image
 from torch import nn
 
+from photoloc.data.files import is_disk_full, require_free, space_error, write_files_atomic
 from photoloc.data.images import read_colors
 from photoloc.data.sevenscenes import resize_image
 from photoloc.errors import ConfigError, DataError
@@ -303,22 +304,35 @@ def export_onnx(model: PoseRegressor, path: str | os.PathLike, height: int | Non
     path = Path(path)
     if path.is_dir():
         raise ConfigError(f"{path}: is a directory; give the .onnx file to write")
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DataError(f"cannot create the output folder ({exc.strerror or exc})", exc.filename or path.parent) \
+            from None
+    # fail before the (slow) export when the weights alone (4 bytes each in fp32, 1 in int8) cannot fit
+    weights = sum(t.numel() for t in list(model.parameters()) + list(model.buffers()))
+    require_free(path.parent, weights * (1 if precision == "int8" else 4), f"the ONNX model {path.name}")
     module = _DeployModule(copy.deepcopy(model).float().cpu().eval())
-    with tempfile.TemporaryDirectory(prefix="photoloc-onnx-") as tmp:
-        fp32 = Path(tmp) / "fp32.onnx"
-        _torch_to_onnx(module, fp32, h, w, opset)
-        result = fp32
-        if precision == "int8":
-            result = Path(tmp) / "int8.onnx"
-            _quantize_int8(fp32, result, calibration, Path(tmp))
-        proto = onnx.load(str(result))
-        meta = {"photoloc_model_config": json.dumps(model.config()), "photoloc_input_size": json.dumps([h, w]),
-                "photoloc_precision": precision}
-        for key, value in meta.items():
-            entry = proto.metadata_props.add()
-            entry.key, entry.value = key, value
-        onnx.save(proto, str(path))
+    try:
+        with tempfile.TemporaryDirectory(prefix="photoloc-onnx-") as tmp:
+            fp32 = Path(tmp) / "fp32.onnx"
+            _torch_to_onnx(module, fp32, h, w, opset)
+            result = fp32
+            if precision == "int8":
+                result = Path(tmp) / "int8.onnx"
+                _quantize_int8(fp32, result, calibration, Path(tmp))
+            proto = onnx.load(str(result))
+    except OSError as exc:  # the temporary folder (TMPDIR) is full or unwritable
+        where = Path(tempfile.gettempdir())
+        if is_disk_full(exc):
+            raise space_error(where, 2 * weights * 4, "the temporary ONNX files (set TMPDIR elsewhere)") from None
+        raise DataError(f"cannot write temporary ONNX files ({exc.strerror or exc})", where) from None
+    meta = {"photoloc_model_config": json.dumps(model.config()), "photoloc_input_size": json.dumps([h, w]),
+            "photoloc_precision": precision}
+    for key, value in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+    write_files_atomic({path: proto.SerializeToString()}, f"the ONNX model {path.name}")  # no half-file
     return path
 
 

@@ -17,13 +17,18 @@ Cache dir: `cache_dir`, else $PHOTOLOC_CACHE, else ~/.cache/photoloc. One entry 
 version, the calibration, and every source file's path, size and mtime (ns). An entry is built in a
 temporary folder and renamed into place only when complete, so a killed build never leaves an entry that
 looks valid; a valid entry is one whose manifest matches its key and whose arrays have the right shapes.
-After a build, entries of the same family with another key (stale sources) and dead builds' temporary
-folders are deleted. Deleting the cache dir is always safe.
+After a build, entries of the same family with another key (stale sources) are deleted; temporary folders
+of dead builds (their host's process is gone: SIGKILL, Bus error) are deleted before and after each build.
+The free space is checked before a build (the entry's exact size) and the files are allocated up front, so
+a full disk is a DataError naming the cache dir and the bytes needed, never a Bus error; a failed build
+removes its temporary folder. An entry whose poses or intrinsics hold NaN/inf is rebuilt. Deleting the
+cache dir is always safe.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import hashlib
 import json
 import os
@@ -38,6 +43,7 @@ from tqdm import tqdm
 
 from photoloc.data.camera import Calibration, load_calibration
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m
+from photoloc.data.files import is_disk_full, owner_alive, require_free, space_error
 from photoloc.data.sevenscenes import (Frame, FrameRecord, FrameSettings, Split, frame_pose, list_frames, load_frame,
                                       load_image, quaternion_from_rotation)
 from photoloc.errors import DataError
@@ -72,14 +78,17 @@ def _expected_shapes(n: int, settings: FrameSettings) -> dict[str, tuple[int, ..
 _DTYPES = {"images": np.uint8, "depth_mm": np.uint16, "poses": np.float64, "K": np.float64}
 
 
-def _pid_alive(pid: int) -> bool:
+def _allocate(path: Path) -> None:
+    """Reserve the whole file on disk (posix_fallocate) so that a full disk raises ENOSPC here, not SIGBUS
+    when the memory map is written. File systems without fallocate support are left as they are."""
+    fd = os.open(path, os.O_RDWR)
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+        os.posix_fallocate(fd, 0, os.fstat(fd).st_size)
+    except OSError as exc:
+        if exc.errno not in (errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
+    finally:
+        os.close(fd)
 
 
 class FrameStore:
@@ -153,11 +162,17 @@ class FrameStore:
             return final
         try:
             base.mkdir(parents=True, exist_ok=True)
+            self._prune_dead_builds(base)  # a killed build's folder (SIGKILL, Bus error) holds space
             if final.exists():  # a broken entry (e.g. a truncated array): replace it
                 shutil.rmtree(final)
+            require_free(base, self._entry_bytes(), f"the frame cache entry {final.name}")
             tmp = base / f".{prefix}-{short}.tmp-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
             tmp.mkdir()
+        except DataError:
+            raise
         except OSError as exc:
+            if is_disk_full(exc):
+                raise space_error(base, self._entry_bytes(), "the frame cache") from None
             raise DataError(f"cannot write the frame cache ({exc.strerror or exc}); set PHOTOLOC_CACHE, "
                             "pass cache_dir, or use_cache=False", base) from None
         try:
@@ -167,17 +182,34 @@ class FrameStore:
             except OSError:
                 if not self._valid_entry(final, key):  # not a concurrent build that won the race
                     raise
+        except OSError as exc:
+            if is_disk_full(exc):
+                raise space_error(base, self._entry_bytes(), f"the frame cache entry {final.name}") from None
+            raise DataError(f"cannot write the frame cache ({exc.strerror or exc}); set PHOTOLOC_CACHE, "
+                            "pass cache_dir, or use_cache=False", Path(exc.filename or tmp)) from None
         finally:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
         self._prune(base, prefix, final)
         return final
 
+    def _entry_bytes(self) -> int:
+        """Bytes a cache entry of these records takes on disk: the arrays, their .npy headers, the manifest."""
+        n = len(self.records)
+        arrays = sum(int(np.prod(shape)) * np.dtype(_DTYPES[name]).itemsize
+                     for name, shape in _expected_shapes(n, self.settings).items())
+        return arrays + 4 * 4096 + 4096 + sum(len(r.name) + 4 for r in self.records)
+
     def _build(self, tmp: Path, key: str, progress: bool, workers: int | None) -> None:
         n = len(self.records)
-        arrays = {name: np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=_DTYPES[name],
-                                                  shape=shape)
-                  for name, shape in _expected_shapes(n, self.settings).items()}
+        arrays = {}
+        for name, shape in _expected_shapes(n, self.settings).items():
+            file = tmp / f"{name}.npy"
+            # a sparse memory-mapped file on a full disk dies with SIGBUS when written: allocate it first
+            header_only = np.lib.format.open_memmap(file, mode="w+", dtype=_DTYPES[name], shape=shape)
+            del header_only  # unmapped: the file now holds the .npy header and a hole
+            _allocate(file)
+            arrays[name] = np.lib.format.open_memmap(file, mode="r+")
         workers = workers or min(4, os.cpu_count() or 1)
         desc = f"caching {self.records[0].scene}/{self.split} {self.settings.width}x{self.settings.height}"
         pool = ThreadPoolExecutor(max_workers=workers)  # PIL decoding and numpy release the GIL
@@ -218,6 +250,8 @@ class FrameStore:
                 arr = np.load(path / f"{name}.npy", mmap_mode="r")
                 if arr.shape != shape or arr.dtype != _DTYPES[name]:
                     return False
+                if name in ("poses", "K") and not np.all(np.isfinite(arr)):
+                    return False  # damaged (NaN/inf written into it): rebuilt from the source files
         except (OSError, ValueError):
             return False
         return True
@@ -225,14 +259,19 @@ class FrameStore:
     @staticmethod
     def _prune(base: Path, prefix: str, keep: Path) -> None:
         """Delete stale entries of this family and temporary folders of dead builds on this host."""
-        host = socket.gethostname()
+        for entry in base.iterdir():
+            if entry.name.startswith(prefix + "-") and entry != keep:
+                shutil.rmtree(entry, ignore_errors=True)
+        FrameStore._prune_dead_builds(base)
+
+    @staticmethod
+    def _prune_dead_builds(base: Path) -> None:
+        """Delete the temporary folders (`.<entry>.tmp-HOST-PID-XXXX`) of builds whose process is gone."""
         for entry in base.iterdir():
             name = entry.name
-            if name.startswith(prefix + "-") and entry != keep:
-                shutil.rmtree(entry, ignore_errors=True)
-            elif name.startswith(f".{prefix}-") and ".tmp-" in name:
+            if name.startswith(".") and ".tmp-" in name:
                 parts = name.rsplit(".tmp-", 1)[1].rsplit("-", 2)
-                if len(parts) == 3 and parts[0] == host and parts[1].isdigit() and not _pid_alive(int(parts[1])):
+                if len(parts) == 3 and parts[1].isdigit() and not owner_alive(parts[0], int(parts[1])):
                     shutil.rmtree(entry, ignore_errors=True)
 
     # --- access -------------------------------------------------------------------------------------

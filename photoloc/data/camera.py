@@ -41,6 +41,8 @@ CAMERA_JSON_VERSION = 1
 #: deviate by up to 3.6e-4, so a tight 1e-6 would reject real data; 1e-2 still rejects any visible scale
 #: or shear.
 RIGID_TOL = 1e-2
+#: Widest field of view accepted for a pinhole camera (degrees); the narrowest is 1 degree.
+MAX_FOV_DEG = 170.0
 
 
 def validate_rigid(matrix: object, what: str = "transform", tol: float = RIGID_TOL) -> np.ndarray:
@@ -95,6 +97,16 @@ class Intrinsics:
             object.__setattr__(self, name, int(value))
         if self.fx <= 0 or self.fy <= 0:
             raise DataError(f"intrinsics focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+        for f, c, size, axis in (("fx", "cx", self.width, "width"), ("fy", "cy", self.height, "height")):
+            value, centre = getattr(self, f), getattr(self, c)
+            # a field of view outside 1..170 degrees is a typo (e.g. focal length in mm, not pixels)
+            lo, hi = size / (2 * math.tan(math.radians(MAX_FOV_DEG / 2))), size / (2 * math.tan(math.radians(0.5)))
+            if not lo <= value <= hi:
+                raise DataError(f"intrinsics {f} = {value:g} px gives a field of view outside 1..{MAX_FOV_DEG:g} "
+                                f"degrees for {axis} {size} (expected {lo:.1f} .. {hi:.0f} px)")
+            if not -0.5 <= centre <= size - 0.5:
+                raise DataError(f"intrinsics {c} = {centre:g} lies outside the image (-0.5 .. {size - 0.5:g} for "
+                                f"{axis} {size}): the principal point must be inside it")
 
     def matrix(self) -> np.ndarray:
         """The 3x3 float64 camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]."""
@@ -240,7 +252,7 @@ def read_calibration_json(path: str | os.PathLike) -> Calibration:
     """Read one camera.json file. Unreadable, malformed or invalid -> DataError naming the file."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a UTF-8 byte-order mark is accepted
     except OSError as exc:
         raise DataError(f"cannot read camera calibration ({exc.strerror or exc})", path) from None
     try:

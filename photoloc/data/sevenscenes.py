@@ -54,7 +54,7 @@ class FrameRecord:
 def _split_sequences(split_file: Path) -> list[str]:
     """Sequence folder names listed in a TrainSplit/TestSplit file (blank lines ignored)."""
     try:
-        lines = split_file.read_text(encoding="utf-8").splitlines()
+        lines = split_file.read_text(encoding="utf-8-sig").splitlines()  # a BOM (Windows editors) is fine
     except FileNotFoundError:
         raise DataError("split file not found", split_file) from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -101,8 +101,9 @@ def list_frames(root: str | os.PathLike, scene: str, split: Split = "train") -> 
     """The frames of `split` ("train", "test" or "all" = both) of ROOT/scene, by sequence then frame.
 
     Sequences come from TrainSplit.txt / TestSplit.txt (`sequenceN` -> seq-0N), in numeric order.
-    A missing scene/split/sequence or a frame lacking a file -> DataError naming the path; a split
-    without frames -> DataError naming the split file.
+    A missing scene/split/sequence, a listed sequence folder without frames or a frame lacking a file ->
+    DataError naming the path; a split without frames -> DataError naming the split file. Split files may
+    start with a UTF-8 byte-order mark.
     """
     if split not in ("train", "test", "all"):
         raise ConfigError(f"split must be 'train', 'test' or 'all', got {split!r}")
@@ -112,7 +113,16 @@ def list_frames(root: str | os.PathLike, scene: str, split: Split = "train") -> 
     names = ("train", "test") if split == "all" else (split,)
     split_files = [scene_dir / SPLIT_FILES[n] for n in names]
     sequences = sorted({s for f in split_files for s in _split_sequences(f)}, key=lambda s: int(s[4:]))
-    records = [r for seq in sequences for r in _sequence_frames(scene, scene_dir / seq)]
+    records, empty = [], []
+    for seq in sequences:
+        frames = _sequence_frames(scene, scene_dir / seq)
+        records.extend(frames)
+        if not frames:
+            empty.append(seq)
+    if records and empty:  # not silently training on the other sequences
+        raise DataError(f"sequence folder listed in {' and '.join(f.name for f in split_files)} holds no frames "
+                        "(frame-XXXXXX.color.png/.depth.png/.pose.txt)"
+                        + (f"; also empty: {', '.join(empty[1:])}" if len(empty) > 1 else ""), scene_dir / empty[0])
     if not records:
         what = f"sequences {sequences}" if sequences else "no sequences"
         raise DataError(f"empty split '{split}': {what}, no frames",
@@ -131,7 +141,7 @@ def read_pose(path: str | os.PathLike) -> np.ndarray:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # "input contained no data": reported below
-            values = np.loadtxt(path, dtype=np.float64, ndmin=2)
+            values = np.loadtxt(path, dtype=np.float64, ndmin=2, encoding="utf-8-sig")
     except FileNotFoundError:
         raise DataError("pose file not found", path) from None
     except (OSError, ValueError) as exc:

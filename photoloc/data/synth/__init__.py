@@ -34,6 +34,7 @@ import dataclasses
 import json
 import os
 import shutil
+import socket
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -43,6 +44,7 @@ import numpy as np
 
 from photoloc.data.camera import Calibration, Intrinsics, save_calibration
 from photoloc.data.depth import depth_m_to_mm
+from photoloc.data.files import is_disk_full, owner_alive, space_error
 from photoloc.data.synth.layout import Layout, build_room, build_street
 from photoloc.data.synth.motion import handheld_trajectory, room_tour, vehicle_trajectory
 from photoloc.data.synth.png import PNG_LEVELS, write_png
@@ -312,7 +314,9 @@ def write_scene(root: str | os.PathLike, name: str, config: SynthConfig | None =
                 overwrite: bool = False, progress: Callable[[int, int], None] | None = None) -> Path:
     """Render a scene and write it as ROOT/NAME in the 7-Scenes layout (see the module docstring).
 
-    The scene is written to a temporary folder next to the target and renamed when complete.
+    The scene is written to a temporary folder next to the target (ROOT/.NAME.partial-HOST-PID, removed on
+    any failure, and by the next call when its process was killed) and renamed when complete. A full disk ->
+    DataError naming ROOT, the estimated size of the scene and the free space.
     An existing ROOT/NAME is an error unless `overwrite`; even then only a folder made by this function
     (it holds synth.json) is replaced. `progress(done, total)` is called after each frame.
     Returns the scene folder.
@@ -332,13 +336,16 @@ def write_scene(root: str | os.PathLike, name: str, config: SynthConfig | None =
     scene = SyntheticScene(config, seed)
     trajs = scene.trajectories()
     train, test = scene.split()
-    tmp = root / f".{name}.partial-{os.getpid()}"
+    tmp = root / f".{name}.partial-{socket.gethostname()}-{os.getpid()}"
     try:
         root.mkdir(parents=True, exist_ok=True)
+        _remove_dead_partials(root, name)  # a killed write_scene's folder (SIGKILL) holds space
         if tmp.exists():
             shutil.rmtree(tmp)
         tmp.mkdir()
     except OSError as exc:
+        if is_disk_full(exc):
+            raise space_error(root, None, f"the scene {name}") from None
         raise DataError(f"cannot create the scene folder ({exc.strerror or exc})", exc.filename or root) from None
     total = sum(len(t) for t in trajs)
     done = 0
@@ -385,12 +392,38 @@ def write_scene(root: str | os.PathLike, name: str, config: SynthConfig | None =
             shutil.rmtree(target) if target.is_dir() else target.unlink()
         os.replace(tmp, target)
     except OSError as exc:
+        needed = _estimate_bytes(tmp, total) if is_disk_full(exc) else None
         shutil.rmtree(tmp, ignore_errors=True)
+        if is_disk_full(exc):
+            raise space_error(root, needed, f"the scene {name} ({total} frames)") from None
         raise DataError(f"cannot write the scene ({exc.strerror or exc})", exc.filename or target) from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return target
+
+
+def _remove_dead_partials(root: Path, name: str) -> None:
+    """Delete ROOT/.NAME.partial-HOST-PID (and the older .NAME.partial-PID) folders whose process is gone."""
+    prefix = f".{name}.partial-"
+    for entry in root.iterdir():
+        if not entry.name.startswith(prefix):
+            continue
+        owner = entry.name[len(prefix):]
+        host, _, pid = owner.rpartition("-")
+        if pid.isdigit() and not owner_alive(host or socket.gethostname(), int(pid)):
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+def _estimate_bytes(tmp: Path, total_frames: int) -> int | None:
+    """Bytes the whole scene would take, extrapolated from the frames written into `tmp` so far."""
+    try:
+        files = [f for f in tmp.rglob("*") if f.is_file()]
+        written = sum(f.stat().st_size for f in files)
+        frames = sum(1 for f in files if f.name.endswith(".depth.png"))
+    except OSError:
+        return None
+    return int(written * total_frames / frames) if frames else None
 
 
 def _write_frame(stem: Path, sequence: int, rgb: np.ndarray, depth: np.ndarray, pose: np.ndarray,

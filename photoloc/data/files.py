@@ -1,0 +1,141 @@
+"""Safe writes of data files: free-space checks, atomic replacement, clear errors on a full disk.
+
+Every writer of data files (the frame cache, synth, export, eval reports) goes through these helpers so
+that a full or unwritable disk gives a DataError naming the path and the space needed and free, never a
+half-written file, a `Bus error` or a traceback, and the previous file (if any) stays as it was.
+
+- `free_bytes(path)`: free bytes (for this user) on the file system that holds `path` (or its nearest
+  existing parent).
+- `require_free(path, needed, what)`: DataError before writing when fewer than `needed` bytes are free.
+- `write_files_atomic({path: bytes})`: writes every file to a temporary file next to it, fsyncs, then renames
+  them all into place; on any failure nothing is replaced and the temporaries are removed.
+- `owner_alive(host, pid)`: whether the process that owns a temporary folder (named with its host and pid)
+  still runs, so leftovers of killed processes can be removed.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import shutil
+import socket
+import uuid
+from pathlib import Path
+from typing import Mapping
+
+from photoloc.errors import DataError
+
+__all__ = ["free_bytes", "format_bytes", "require_free", "space_error", "write_files_atomic", "owner_alive",
+           "is_disk_full"]
+
+
+
+def margin_bytes(needed: int) -> int:
+    """Bytes kept free beyond the exact size of a write (file-system metadata, rounding to blocks)."""
+    return 64 * 1024 + needed // 100
+
+
+def format_bytes(n: float) -> str:
+    """A byte count for messages: '1.5 MB' (decimal units, as df -H)."""
+    for unit in ("B", "kB", "MB", "GB", "TB"):
+        if abs(n) < 1000 or unit == "TB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.1f} TB"  # pragma: no cover
+
+
+def free_bytes(path: str | os.PathLike) -> int | None:
+    """Free bytes available to this user on the file system of `path` or its nearest existing parent
+    (None if none can be inspected)."""
+    p = Path(path).absolute()
+    for candidate in (p, *p.parents):
+        try:
+            return shutil.disk_usage(candidate).free
+        except OSError:
+            continue
+    return None
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """Whether an OSError means the disk (or quota) is full."""
+    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+def space_error(path: str | os.PathLike, needed: int | None, what: str) -> DataError:
+    """The DataError for a full disk at `path`: names what was written, the bytes needed and free."""
+    free = free_bytes(path)
+    need = f"needs {format_bytes(needed)}" if needed is not None else "needs more space"
+    have = f", {format_bytes(free)} free" if free is not None else ""
+    return DataError(f"no space left on the device for {what} ({need}{have}); free some space or write "
+                     "elsewhere", path)
+
+
+def require_free(path: str | os.PathLike, needed: int, what: str) -> None:
+    """Raise space_error before writing `needed` bytes under `path` when fewer (+ margin_bytes) are free."""
+    free = free_bytes(path)
+    if free is not None and free < needed + margin_bytes(needed):
+        raise space_error(path, needed + margin_bytes(needed), what)
+
+
+def _temp_name(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+def write_files_atomic(files: Mapping[str | os.PathLike, bytes], what: str = "output files") -> list[Path]:
+    """Write several files so that each is either its old version or its complete new one.
+
+    All contents are written to temporary files next to their targets and fsynced (the free space is
+    checked first with the exact total size), then renamed into place. On any failure the temporaries are
+    removed and no target is touched. Errors: the folder does not exist or is not a folder, not writable,
+    full disk -> DataError naming the path (and for a full disk the bytes needed and free).
+    """
+    items = [(Path(p), data) for p, data in files.items()]
+    for path, _ in items:
+        parent = path.parent
+        if not parent.is_dir():
+            problem = "is a file, not a folder" if parent.exists() else "does not exist (create it first)"
+            raise DataError(f"cannot write {path.name}: the folder {problem}", parent)
+        if path.is_dir():
+            raise DataError("is a folder; give the file to write", path)
+    by_device: dict[Path, int] = {}
+    for path, data in items:
+        by_device[path.parent] = by_device.get(path.parent, 0) + len(data)
+    for parent, size in by_device.items():
+        require_free(parent, size, what)
+    temps: list[tuple[Path, Path]] = []
+    try:
+        for path, data in items:
+            tmp = _temp_name(path)
+            temps.append((tmp, path))
+            with open(tmp, "xb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+        for tmp, path in temps:
+            os.replace(tmp, path)
+    except OSError as exc:
+        where = Path(exc.filename) if exc.filename else items[0][0]
+        target = next((p for t, p in temps if t == where), where)
+        if is_disk_full(exc):
+            raise space_error(target, sum(len(d) for _, d in items), what) from None
+        raise DataError(f"cannot write ({exc.strerror or exc})", target) from None
+    finally:
+        for tmp, _ in temps:
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
+    return [p for p, _ in items]
+
+
+def owner_alive(host: str, pid: int) -> bool:
+    """Whether process `pid` on `host` may still run: always True for another host (it cannot be checked)."""
+    if host != socket.gethostname():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
