@@ -262,7 +262,7 @@ def _run_export(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else ckpt.with_name(f"{ckpt.stem}.{args.precision}.onnx")
     if args.out and not out.parent.is_dir():  # checked before the slow export; the library creates folders
         problem = "is a file, not a folder" if out.parent.exists() else "does not exist (create it first)"
-        raise DataError(f"--out: the folder {problem}", out.parent)
+        raise DataError(f"--out folder {problem}", out.parent)
     model = load_model(ckpt)
     calibration = None
     if args.precision == "int8":

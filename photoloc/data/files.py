@@ -94,7 +94,7 @@ def write_files_atomic(files: Mapping[str | os.PathLike, bytes], what: str = "ou
         parent = path.parent
         if not parent.is_dir():
             problem = "is a file, not a folder" if parent.exists() else "does not exist (create it first)"
-            raise DataError(f"cannot write {path.name}: the folder {problem}", parent)
+            raise DataError(f"cannot write {path.name}: this folder {problem}", parent)
         if path.is_dir():
             raise DataError("is a folder; give the file to write", path)
     by_device: dict[Path, int] = {}

@@ -1,0 +1,357 @@
+"""Fault injection on the data and file paths (issue 11): full disks, killed processes, damaged caches, odd
+images, wrong split / camera / pose files. Real files and real processes: a full disk is a small tmpfs
+(mounted when the tests run as root, else skipped with the reason), kills are SIGKILL of child processes."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from photoloc.cli import main
+from photoloc.data.cache import FrameStore
+from photoloc.data.camera import load_calibration
+from photoloc.data.images import read_color, read_colors
+from photoloc.data.sevenscenes import FrameSettings, list_frames, load_frame, read_pose
+from photoloc.data.synth import SynthConfig, write_scene
+from photoloc.errors import DataError
+from photoloc.evaluate import Predictions, write_report
+from photoloc.models import PoseRegressor
+
+REPO = Path(__file__).resolve().parents[1]
+SCENE = "room"
+SETTINGS = FrameSettings(80, 60)  # a cache entry of the 24 training frames: ~0.6 MB
+ENV = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+
+
+# --- fixtures ------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def scene_template(tmp_path_factory) -> Path:
+    """A synthetic 160x120 scene: seq-01/02 train, seq-03 test, 12 frames each (photoloc synth's layout)."""
+    root = tmp_path_factory.mktemp("synth")
+    write_scene(root, SCENE, SynthConfig(width=160, height=120, sequences=3, frames=12, test_sequences=(3,)), seed=0)
+    return root
+
+
+@pytest.fixture
+def data(scene_template, tmp_path) -> Path:
+    """A private copy of the scene (tests damage it)."""
+    root = tmp_path / "data"
+    shutil.copytree(scene_template, root)
+    return root
+
+
+@contextlib.contextmanager
+def _tmpfs(path: Path, size: str):
+    if os.geteuid() != 0:
+        pytest.skip("a full disk needs a tmpfs mount: run the tests as root")
+    path.mkdir(parents=True, exist_ok=True)
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs ({done.stderr.strip() or done.returncode})")
+    try:
+        yield path
+    finally:
+        if subprocess.run(["umount", str(path)], capture_output=True).returncode != 0:
+            subprocess.run(["umount", "-l", str(path)], capture_output=True)
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 1 MiB file system (tmpfs) at tmp_path/disk."""
+    with _tmpfs(tmp_path / "disk", "1m") as path:
+        yield path
+
+
+def _run(code: str, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code, *args], env=ENV, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+_BUILD = """
+import sys
+from photoloc.data.cache import FrameStore
+from photoloc.data.sevenscenes import FrameSettings
+from photoloc.errors import DataError
+try:
+    FrameStore.open(sys.argv[1], "room", "train", FrameSettings(int(sys.argv[3]), int(sys.argv[4])),
+                    cache_dir=sys.argv[2], progress=False)
+except DataError as exc:
+    print(exc, file=sys.stderr)
+    sys.exit(3)
+"""
+
+
+def _bomb_png(path: Path, width: int = 20000, height: int = 20000) -> Path:
+    """A tiny PNG whose header claims width x height RGB pixels (a decompression bomb)."""
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+                     + chunk(b"IEND", b""))
+    return path
+
+
+def _odd_images(folder: Path, source: Path) -> dict[str, Path]:
+    """16-bit greyscale, decompression bomb and truncated versions of the colour image `source`."""
+    rgb = np.asarray(Image.open(source).convert("RGB"))
+    grey16 = folder / "grey16.png"
+    Image.fromarray((rgb.mean(axis=2) * 257).astype(np.uint16)).save(grey16)
+    assert Image.open(grey16).mode.startswith("I;16")
+    truncated = folder / "truncated.png"
+    data = source.read_bytes()
+    truncated.write_bytes(data[: len(data) // 2])
+    return {"grey16": grey16, "bomb": _bomb_png(folder / "bomb.png"), "truncated": truncated}
+
+
+# --- the one image reader ------------------------------------------------------------------------------
+def test_image_reader_rules(data, tmp_path):
+    source = data / SCENE / "seq-01" / "frame-000000.color.png"
+    good = read_color(source)
+    assert good.dtype == np.uint8 and good.shape == (120, 160, 3) and good.flags.writeable
+    odd = _odd_images(tmp_path, source)
+    for kind, word in (("grey16", "16-bit greyscale"), ("bomb", "decompression bomb"), ("truncated", "truncated")):
+        with pytest.raises(DataError, match=word) as info:
+            read_color(odd[kind])
+        assert str(info.value).startswith(str(odd[kind]))
+    # 8-bit grey and palette images are converted, not refused
+    Image.fromarray(good[..., 0]).save(tmp_path / "grey8.png")
+    np.testing.assert_array_equal(read_color(tmp_path / "grey8.png"), np.repeat(good[..., :1], 3, axis=2))
+    Image.fromarray(good).convert("P").save(tmp_path / "palette.png")
+    assert read_color(tmp_path / "palette.png").shape == good.shape
+    # a bomb just above Pillow's warning limit (not its error limit) is refused too, before decoding
+    with pytest.raises(DataError, match="decompression bomb"):
+        read_color(_bomb_png(tmp_path / "bomb2.png", 10000, 9000))
+    with pytest.raises(DataError, match="not found"):
+        read_color(tmp_path / "missing.png")
+    with pytest.raises(DataError, match="folder"):
+        read_color(tmp_path)
+    good_list, bad = read_colors([source, tmp_path / "missing.png", odd["grey16"], source])
+    assert [i for i, _ in good_list] == [0, 3] and [i for i, _ in bad] == [1, 2]
+    assert "missing.png" in str(bad[0][1]) and "grey16.png" in str(bad[1][1])
+
+
+@pytest.mark.parametrize("kind", ["grey16", "bomb", "truncated"])
+def test_training_refuses_odd_images(data, tmp_path, kind):
+    target = data / SCENE / "seq-02" / "frame-000005.color.png"
+    odd = _odd_images(tmp_path, target)
+    shutil.copyfile(odd[kind], target)
+    cache = tmp_path / "cache"
+    with pytest.raises(DataError) as info:
+        FrameStore.open(data, SCENE, "train", SETTINGS, cache_dir=cache, progress=False)
+    assert str(info.value).startswith(str(target))
+    assert not any(cache.iterdir())  # the failed build removed its temporary folder
+
+
+def test_localize_answers_good_images_and_reports_bad_ones(data, tmp_path, capsys):
+    torch.manual_seed(0)
+    net = PoseRegressor("resnet18", pretrained=None, input_size=(60, 80))
+    ckpt = tmp_path / "ck.pt"
+    torch.save({"model_config": net.config(), "model": net.state_dict()}, ckpt)
+    good = data / SCENE / "seq-03" / "frame-000000.color.png"
+    odd = _odd_images(tmp_path, good)
+    missing = tmp_path / "missing.png"
+    images = [good, missing, odd["grey16"], odd["bomb"], odd["truncated"], good]
+    rc = main(["localize", "--checkpoint", str(ckpt), "--engine", "eager", *map(str, images)])
+    out, err = capsys.readouterr()
+    assert rc == 2
+    rows = [json.loads(line) for line in out.splitlines()]
+    assert [r["image"] for r in rows] == [str(good), str(good)]
+    assert np.allclose(rows[0]["position"], rows[1]["position"]) and len(rows[0]["quaternion"]) == 4
+    for path in images[1:5]:
+        assert f"error: {path}: " in err
+    assert "4 of 6 images could not be read" in err
+
+
+# --- full disk -------------------------------------------------------------------------------------------
+def test_cache_build_on_a_full_disk_is_an_error_not_a_bus_error(data, small_disk):
+    cache = small_disk / "cache"
+    done = _run(_BUILD, str(data), str(cache), "160", "120")  # ~2.3 MB on a 1 MiB disk
+    assert done.returncode == 3, (done.returncode, done.stderr[-2000:])  # SIGBUS was -7
+    assert str(cache) in done.stderr and "needs 2." in done.stderr and "free" in done.stderr
+    assert list(cache.iterdir()) == []
+    done = _run(_BUILD, str(data), str(cache), "40", "30")  # a smaller entry still fits
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert len([p for p in cache.iterdir() if not p.name.startswith(".")]) == 1
+
+
+def test_cache_build_when_the_disk_fills_during_the_build(data, small_disk, monkeypatch):
+    """The free-space check passes (another writer fills the disk later): the up-front allocation gets ENOSPC."""
+    real = shutil.disk_usage
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=10**12))
+    cache = small_disk / "cache"
+    with pytest.raises(DataError, match="no space left") as info:
+        FrameStore.open(data, SCENE, "train", FrameSettings(160, 120), cache_dir=cache, progress=False)
+    assert str(info.value).startswith(str(cache))
+    assert list(cache.iterdir()) == []
+
+
+def test_killed_cache_build_is_pruned_by_the_next_build(data, small_disk):
+    cache = small_disk / "cache"
+    # frame 0's colour file is a FIFO: the build blocks there after allocating its files, then is killed
+    blocked = data / SCENE / "seq-01" / "frame-000000.color.png"
+    content = blocked.read_bytes()
+    blocked.unlink()
+    os.mkfifo(blocked)
+    child = subprocess.Popen([sys.executable, "-c", _BUILD, str(data), str(cache), "80", "60"], env=ENV,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        while not list(cache.glob(".*.tmp-*/K.npy")):
+            assert child.poll() is None and time.monotonic() < deadline, child.stderr.read()
+            time.sleep(0.05)
+        time.sleep(0.2)
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+    leftover = list(cache.glob(".*.tmp-*"))
+    assert len(leftover) == 1 and shutil.disk_usage(small_disk).free < 600_000  # it holds the space
+    blocked.unlink()
+    blocked.write_bytes(content)
+    store = FrameStore.open(data, SCENE, "train", SETTINGS, cache_dir=cache, progress=False)  # fits only if pruned
+    assert not leftover[0].exists() and store.cache_path.parent == cache
+    np.testing.assert_array_equal(store.frame(0).image, load_frame(store.records[0], settings=SETTINGS).image)
+
+
+def test_synth_on_a_full_disk(small_disk, capsys):
+    rc = main(["synth", str(small_disk / "d"), "--scene", SCENE, "--width", "160", "--height", "120",
+               "--sequences", "2", "--frames", "20"])
+    err = capsys.readouterr().err
+    assert rc == 2 and str(small_disk / "d") in err and "needs" in err and "free" in err
+    assert list((small_disk / "d").iterdir()) == []
+
+
+def test_killed_synth_leftover_is_removed_by_the_next_run(tmp_path):
+    root = tmp_path / "root"
+    child = subprocess.Popen([sys.executable, "-m", "photoloc.cli", "synth", str(root), "--scene", SCENE,
+                              "--width", "160", "--height", "120", "--sequences", "3", "--frames", "60"],
+                             env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while not list(root.glob(f".{SCENE}.partial-*/seq-01/*.png")) if root.exists() else True:
+            assert child.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+    leftover = list(root.glob(f".{SCENE}.partial-*"))
+    assert len(leftover) == 1 and not (root / SCENE).exists()
+    write_scene(root, SCENE, SynthConfig(width=32, height=24, sequences=2, frames=2), seed=0)
+    assert not leftover[0].exists() and len(list_frames(root, SCENE, "all")) == 4
+
+
+def test_export_out_folder_and_full_disk(tmp_path, small_disk, capsys):
+    net = PoseRegressor("resnet18", pretrained=None, input_size=(60, 80))
+    ckpt = tmp_path / "ck.pt"
+    torch.save({"model_config": net.config(), "model": net.state_dict()}, ckpt)
+    (tmp_path / "afile").write_text("")
+    for out, word in ((tmp_path / "nowhere" / "m.onnx", "does not exist"), (tmp_path / "afile" / "m.onnx", "is a file"),
+                      (small_disk / "m.onnx", "no space left")):
+        assert main(["export", "--checkpoint", str(ckpt), "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert f"error: {out.parent}: " in err and word in err, err
+    assert list(small_disk.iterdir()) == []
+
+
+def _predictions(n: int = 30) -> Predictions:
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    pos = rng.normal(size=(n, 3))
+    return Predictions(positions=pos + 0.1, quaternions=q, gt_positions=pos, gt_quaternions=q,
+                       sequences=["seq-03"] * n, frames=list(range(n)))
+
+
+def test_eval_report_on_a_full_disk_keeps_the_previous_report(small_disk, monkeypatch):
+    out = small_disk / "eval"
+    write_report(_predictions(), out, title="first")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert set(before) == {"metrics.json", "predictions.csv", "trajectory_seq-03.png", "error_cdf.png"}
+    filler = small_disk / "filler"
+    free = shutil.disk_usage(small_disk).free
+    filler.write_bytes(b"\0" * (free - 20_000))
+    with pytest.raises(DataError, match="no space left") as info:  # refused before writing (exact size known)
+        write_report(_predictions(40), out, title="second")
+    assert str(out) in str(info.value) and "needs" in str(info.value)
+    real = shutil.disk_usage
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=10**12))
+    with pytest.raises(DataError, match="no space left"):  # the check passed: ENOSPC while writing
+        write_report(_predictions(40), out, title="second")
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # old report intact, no temporaries
+    filler.unlink()
+    monkeypatch.undo()
+    (small_disk / "afile").write_text("")
+    with pytest.raises(DataError, match="afile"):
+        write_report(_predictions(), small_disk / "afile" / "eval")
+
+
+# --- silently wrong data -------------------------------------------------------------------------------
+def test_empty_or_missing_sequence_folder_is_refused(data):
+    seq = data / SCENE / "seq-02"
+    for f in seq.iterdir():
+        f.unlink()
+    with pytest.raises(DataError, match="holds no frames") as info:
+        list_frames(data, SCENE, "train")
+    assert str(info.value).startswith(str(seq))
+    seq.rmdir()
+    with pytest.raises(DataError, match="not found") as info:
+        FrameStore.open(data, SCENE, "train", SETTINGS, use_cache=False)
+    assert str(info.value).startswith(str(seq))
+
+
+@pytest.mark.parametrize("key, value, word", [("cx", -5000, "cx = -5000 lies outside the image"),
+                                              ("cy", 1e6, "cy = 1e\\+06 lies outside"),
+                                              ("fx", 0.5, "fx = 0.5 px gives a field of view"),
+                                              ("fy", 1e7, "fy = 1e\\+07 px"),
+                                              ("fx", -131.25, "positive")])
+def test_absurd_intrinsics_are_refused(data, key, value, word):
+    path = data / SCENE / "camera.json"
+    cam = json.loads(path.read_text())
+    for part in ("color", "depth"):
+        cam[part][key] = value
+    path.write_text(json.dumps(cam))
+    with pytest.raises(DataError, match=word) as info:
+        FrameStore.open(data, SCENE, "train", SETTINGS, use_cache=False)
+    assert str(info.value).startswith(f"{path}: 'color'")
+
+
+def test_byte_order_marks_are_accepted(data):
+    expected = [r.name for r in list_frames(data, SCENE, "train")]
+    for name in ("TrainSplit.txt", "camera.json", "seq-01/frame-000003.pose.txt"):
+        path = data / SCENE / name
+        path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    assert [r.name for r in list_frames(data, SCENE, "train")] == expected
+    assert load_calibration(data / SCENE).color.width == 160
+    assert np.isfinite(read_pose(data / SCENE / "seq-01" / "frame-000003.pose.txt")).all()
+
+
+def test_nan_in_cached_poses_rebuilds_the_entry_and_nan_in_a_pose_file_is_refused(data, tmp_path):
+    cache = tmp_path / "cache"
+    store = FrameStore.open(data, SCENE, "train", SETTINGS, cache_dir=cache, progress=False)
+    expected = store.poses()
+    poses = np.load(store.cache_path / "poses.npy", mmap_mode="r+")
+    poses[3] = np.nan
+    poses.flush()
+    del poses
+    again = FrameStore.open(data, SCENE, "train", SETTINGS, cache_dir=cache, progress=False)
+    np.testing.assert_array_equal(again.poses(), expected)
+    pose_file = data / SCENE / "seq-02" / "frame-000004.pose.txt"
+    pose_file.write_text(pose_file.read_text().replace(pose_file.read_text().split()[3], "inf", 1))
+    with pytest.raises(DataError, match="NaN or infinite") as info:
+        FrameStore.open(data, SCENE, "train", SETTINGS, cache_dir=cache, progress=False)
+    assert str(info.value).startswith(str(pose_file))
