@@ -169,6 +169,10 @@ def _run_eval(args: argparse.Namespace) -> int:
                                   engine=args.engine)
     print(format_table(metrics))
     print(f"wrote {out}/metrics.json, predictions.csv and plots: " + ", ".join(metrics["plots"]))
+    if metrics.get("nonfinite_predictions"):
+        print(f"photoloc eval: error: {ckpt}: the model gave NaN/inf poses for {metrics['nonfinite_predictions']} "
+              f"of {metrics['frames']} frames (a diverged training?)", file=sys.stderr)
+        return 2
     return 0
 
 

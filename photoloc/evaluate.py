@@ -207,6 +207,10 @@ def write_report(pred: Predictions, out_dir: Path, title: str = "", extra: dict 
     seqs = np.array(pred.sequences)
     metrics["per_sequence"] = {s: pose_metrics(t_err[seqs == s], r_err[seqs == s]) for s in sorted(set(pred.sequences))}
     metrics["inference_seconds"] = pred.seconds
+    # frames whose predicted pose has NaN/inf (a diverged model): counted as misses by the recalls, and
+    # `photoloc eval` exits non-zero when there are any
+    metrics["nonfinite_predictions"] = int(np.count_nonzero(
+        ~(np.isfinite(pred.positions).all(axis=1) & np.isfinite(pred.quaternions).all(axis=1))))
     if extra:
         metrics.update(extra)
     files = {out_dir / "predictions.csv": predictions_csv(pred).encode()}

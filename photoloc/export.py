@@ -543,7 +543,7 @@ def localize_files(model_or_checkpoint: PoseRegressor | str | os.PathLike, paths
 
     A file that cannot be read (photoloc.data.images.read_color's rules) raises DataError naming it, or with
     skip_bad=True gives {"image", "error"} (the message) and the good images are still localised; the model is
-    not loaded when no image is good."""
+    not loaded when no image is good. A non-finite pose from the model is such an error too."""
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ConfigError(f"batch_size: must be an integer >= 1, got {batch_size!r}")
     calibration = read_images(calibration_paths) if calibration_paths else None
@@ -561,7 +561,14 @@ def localize_files(model_or_checkpoint: PoseRegressor | str | os.PathLike, paths
                 localizer = Localizer(model_or_checkpoint, engine, height, width, calibration)
             positions, quaternions = localizer([image for _, image in good])
             poses = pose_matrices(positions, quaternions)
-            for (i, _), p, q, pose in zip(good, positions.tolist(), quaternions.tolist(), poses.tolist()):
+            finite = np.isfinite(poses).all(axis=(1, 2))
+            for (i, _), p, q, pose, ok in zip(good, positions.tolist(), quaternions.tolist(), poses.tolist(), finite):
+                if not ok:  # a diverged model: no NaN pose printed as an answer
+                    error = DataError("the model gave a non-finite pose (NaN or inf) for this image", chunk[i])
+                    if not skip_bad:
+                        raise error
+                    rows[i] = {"image": str(chunk[i]), "error": str(error)}
+                    continue
                 rows[i] = {"image": str(chunk[i]), "position": p, "quaternion": q, "pose": pose,
                            "engine": localizer.engine}
         results.extend(rows[i] for i in range(len(chunk)))

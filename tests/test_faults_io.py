@@ -96,15 +96,18 @@ except DataError as exc:
 """
 
 
-def _bomb_png(path: Path, width: int = 20000, height: int = 20000) -> Path:
-    """A tiny PNG whose header claims width x height RGB pixels (a decompression bomb)."""
+def _png(path: Path, ihdr: bytes, idat: bytes) -> Path:
+    """A PNG file written chunk by chunk (headers Pillow would not write: huge sizes, 16-bit RGB)."""
     def chunk(kind: bytes, body: bytes) -> bytes:
         return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
 
-    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64))
-                     + chunk(b"IEND", b""))
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
     return path
+
+
+def _bomb_png(path: Path, width: int = 20000, height: int = 20000) -> Path:
+    """A tiny PNG whose header claims width x height RGB pixels (a decompression bomb)."""
+    return _png(path, struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0), zlib.compress(b"\0" * 64))
 
 
 def _odd_images(folder: Path, source: Path) -> dict[str, Path]:
@@ -137,6 +140,14 @@ def test_image_reader_rules(data, tmp_path):
     # a bomb just above Pillow's warning limit (not its error limit) is refused too, before decoding
     with pytest.raises(DataError, match="decompression bomb"):
         read_color(_bomb_png(tmp_path / "bomb2.png", 10000, 9000))
+    Image.new("CMYK", (8, 6)).save(tmp_path / "cmyk.jpg")
+    with pytest.raises(DataError, match="CMYK"):
+        read_color(tmp_path / "cmyk.jpg")
+    # a 16-bit-per-channel RGB PNG is colour: Pillow keeps the high byte of each channel
+    rgb16 = (good[:4, :5].astype(np.uint16) * 257 + 3).astype(">u2")  # PNG samples are big-endian
+    rows = b"".join(b"\0" + row.tobytes() for row in rgb16)
+    _png(tmp_path / "rgb16.png", struct.pack(">IIBBBBB", 5, 4, 16, 2, 0, 0, 0), zlib.compress(rows))
+    np.testing.assert_array_equal(read_color(tmp_path / "rgb16.png"), good[:4, :5])
     with pytest.raises(DataError, match="not found"):
         read_color(tmp_path / "missing.png")
     with pytest.raises(DataError, match="folder"):
@@ -176,6 +187,12 @@ def test_localize_answers_good_images_and_reports_bad_ones(data, tmp_path, capsy
     for path in images[1:5]:
         assert f"error: {path}: " in err
     assert "4 of 6 images could not be read" in err
+    with torch.no_grad():  # a diverged model: its NaN pose is an error, not an answer
+        net.fc_position.bias.fill_(float("nan"))
+    torch.save({"model_config": net.config(), "model": net.state_dict()}, ckpt)
+    assert main(["localize", "--checkpoint", str(ckpt), "--engine", "eager", str(good)]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and f"error: {good}: the model gave a non-finite pose" in err
 
 
 # --- full disk -------------------------------------------------------------------------------------------
@@ -295,6 +312,9 @@ def test_eval_report_on_a_full_disk_keeps_the_previous_report(small_disk, monkey
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # old report intact, no temporaries
     filler.unlink()
     monkeypatch.undo()
+    diverged = _predictions(5)
+    diverged.positions[2] = np.nan
+    assert write_report(diverged, small_disk / "nan")["nonfinite_predictions"] == 1
     (small_disk / "afile").write_text("")
     with pytest.raises(DataError, match="afile"):
         write_report(_predictions(), small_disk / "afile" / "eval")
