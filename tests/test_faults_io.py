@@ -230,7 +230,9 @@ def test_killed_cache_build_is_pruned_by_the_next_build(data, small_disk):
     try:
         deadline = time.monotonic() + 60
         while not list(cache.glob(".*.tmp-*/K.npy")):
-            assert child.poll() is None and time.monotonic() < deadline, child.stderr.read()
+            if child.poll() is not None:
+                pytest.fail(f"the build ended (rc {child.returncode}) before blocking: {child.stderr.read()}")
+            assert time.monotonic() < deadline, "the build did not start within 60 s"
             time.sleep(0.05)
         time.sleep(0.2)
     finally:
@@ -260,8 +262,9 @@ def test_killed_synth_leftover_is_removed_by_the_next_run(tmp_path):
                              env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 60
-        while not list(root.glob(f".{SCENE}.partial-*/seq-01/*.png")) if root.exists() else True:
-            assert child.poll() is None and time.monotonic() < deadline
+        while not (root.exists() and list(root.glob(f".{SCENE}.partial-*/seq-01/*.png"))):
+            assert child.poll() is None, f"synth ended (rc {child.returncode}) before it was killed"
+            assert time.monotonic() < deadline, "synth wrote no frame within 60 s"
             time.sleep(0.05)
     finally:
         child.send_signal(signal.SIGKILL)

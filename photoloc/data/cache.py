@@ -168,8 +168,6 @@ class FrameStore:
             require_free(base, self._entry_bytes(), f"the frame cache entry {final.name}")
             tmp = base / f".{prefix}-{short}.tmp-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
             tmp.mkdir()
-        except DataError:
-            raise
         except OSError as exc:
             if is_disk_full(exc):
                 raise space_error(base, self._entry_bytes(), "the frame cache") from None

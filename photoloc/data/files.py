@@ -85,26 +85,28 @@ def write_files_atomic(files: Mapping[str | os.PathLike, bytes], what: str = "ou
     """Write several files so that each is either its old version or its complete new one.
 
     All contents are written to temporary files next to their targets and fsynced (the free space is
-    checked first with the exact total size), then renamed into place. On any failure the temporaries are
-    removed and no target is touched. Errors: the folder does not exist or is not a folder, not writable,
+    checked first with the exact total size), then renamed into place. On a failure while writing, the
+    temporaries are removed and no target is touched (renames need no space). Errors: the folder does not exist or is not a folder, not writable,
     full disk -> DataError naming the path (and for a full disk the bytes needed and free).
     """
     items = [(Path(p), data) for p, data in files.items()]
     for path, _ in items:
         parent = path.parent
         if not parent.is_dir():
-            problem = "is a file, not a folder" if parent.exists() else "does not exist (create it first)"
-            raise DataError(f"cannot write {path.name}: this folder {problem}", parent)
+            problem = "it is a file, not a folder" if parent.exists() else "the folder does not exist (create it first)"
+            raise DataError(f"cannot write {path.name} into it: {problem}", parent)
         if path.is_dir():
             raise DataError("is a folder; give the file to write", path)
-    by_device: dict[Path, int] = {}
+    by_folder: dict[Path, int] = {}
     for path, data in items:
-        by_device[path.parent] = by_device.get(path.parent, 0) + len(data)
-    for parent, size in by_device.items():
+        by_folder[path.parent] = by_folder.get(path.parent, 0) + len(data)
+    for parent, size in by_folder.items():
         require_free(parent, size, what)
     temps: list[tuple[Path, Path]] = []
+    current = items[0][0] if items else None
     try:
         for path, data in items:
+            current = path
             tmp = _temp_name(path)
             temps.append((tmp, path))
             with open(tmp, "xb") as fh:
@@ -112,13 +114,12 @@ def write_files_atomic(files: Mapping[str | os.PathLike, bytes], what: str = "ou
                 fh.flush()
                 os.fsync(fh.fileno())
         for tmp, path in temps:
+            current = path
             os.replace(tmp, path)
     except OSError as exc:
-        where = Path(exc.filename) if exc.filename else items[0][0]
-        target = next((p for t, p in temps if t == where), where)
         if is_disk_full(exc):
-            raise space_error(target, sum(len(d) for _, d in items), what) from None
-        raise DataError(f"cannot write ({exc.strerror or exc})", target) from None
+            raise space_error(current, sum(len(d) for _, d in items), what) from None
+        raise DataError(f"cannot write ({exc.strerror or exc})", current) from None
     finally:
         for tmp, _ in temps:
             try:
