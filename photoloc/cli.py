@@ -172,6 +172,10 @@ def _run_eval(args: argparse.Namespace) -> int:
                                   engine=args.engine)
     print(format_table(metrics))
     print(f"wrote {out}/metrics.json, predictions.csv and plots: " + ", ".join(metrics["plots"]))
+    if metrics.get("nonfinite_predictions"):
+        print(f"photoloc eval: error: {ckpt}: the model gave NaN/inf poses for {metrics['nonfinite_predictions']} "
+              f"of {metrics['frames']} frames (a diverged training?)", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -200,7 +204,9 @@ def _add_localize(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("localize", help="camera pose of each image, as JSON lines",
                        description="Prints one JSON object per image: image, position [x, y, z] (m), quaternion "
                                    "[w, x, y, z] (unit, w >= 0), pose (4x4 camera-to-world), engine. Images of "
-                                   "another size are resized to the network's input size.")
+                                   "another size are resized to the network's input size. Images that cannot "
+                                   "be read (missing, corrupt, 16-bit) are reported on stderr and the exit "
+                                   "status is 2; the others are still answered.")
     p.add_argument("--checkpoint", help="training checkpoint (RUN/checkpoints/final.pt)")
     p.add_argument("--map", help="localize against this map (`photoloc map build`); --checkpoint then gives the prior")
     p.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"),
@@ -225,9 +231,18 @@ def _run_localize(args: argparse.Namespace) -> int:
         raise ConfigError("localize: give --checkpoint (the regressor), --map (the map localizer), or both")
     from photoloc.export import localize_files
 
+    failed = 0
     for row in localize_files(args.checkpoint, args.images, engine=args.engine, batch_size=args.batch_size,
-                              calibration_paths=args.calibration):
-        print(json.dumps(row))
+                              calibration_paths=args.calibration, skip_bad=True):
+        if "error" in row:  # the good images are still answered; the bad ones are reported, exit 2
+            failed += 1
+            print(f"photoloc localize: error: {row['error']}", file=sys.stderr)
+        else:
+            print(json.dumps(row), flush=True)
+    if failed:
+        print(f"photoloc localize: {failed} of {len(args.images)} images could not be read (no pose for them)",
+              file=sys.stderr)
+        return 2
     return 0
 
 
@@ -248,8 +263,13 @@ def _run_export(args: argparse.Namespace) -> int:
     from photoloc.checkpoint import Checkpoint
     from photoloc.export import export_onnx
 
+    from photoloc.errors import DataError
+
     path = Path(args.checkpoint)
     out = Path(args.out) if args.out else path.with_name(f"{path.stem}.{args.precision}.onnx")
+    if args.out and not out.parent.is_dir():  # checked before the slow export; the library creates folders
+        problem = "is a file, not a folder" if out.parent.exists() else "does not exist (create it first)"
+        raise DataError(f"--out folder {problem}", out.parent)
     ckpt = Checkpoint.read(path)
     model = ckpt.build_model()
     calibration = None
@@ -333,7 +353,8 @@ def _run_map_localize(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from photoloc.export import read_images
+    from photoloc.data.images import read_color
+    from photoloc.errors import DataError
     from photoloc.maploc.localizer import MapLocalizer
 
     localizer = MapLocalizer(args.map, args.checkpoint, _localizer_config(args))
@@ -341,9 +362,19 @@ def _run_map_localize(args: argparse.Namespace) -> int:
     if args.intrinsics:
         fx, fy, cx, cy = args.intrinsics
         K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
-    for path in args.images:
-        (image,) = read_images([path])
-        print(json.dumps({"image": str(path), **localizer.localize(image, K).to_dict()}))
+    failed = 0
+    for path in args.images:  # as the regressor's localize: answer the good images, report the bad ones, exit 2
+        try:
+            image = read_color(path)
+        except DataError as exc:
+            failed += 1
+            print(f"photoloc localize: error: {exc}", file=sys.stderr)
+            continue
+        print(json.dumps({"image": str(path), **localizer.localize(image, K).to_dict()}), flush=True)
+    if failed:
+        print(f"photoloc localize: {failed} of {len(args.images)} images could not be read (no pose for them)",
+              file=sys.stderr)
+        return 2
     return 0
 
 

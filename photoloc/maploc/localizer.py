@@ -176,10 +176,10 @@ class MapLocalizer:
         self._model = None
         self._prior = None
         if self.checkpoint is not None:
+            from photoloc.checkpoint import Checkpoint
             from photoloc.export import Localizer
-            from photoloc.models import load_model
 
-            self._model = load_model(self.checkpoint)
+            self._model = Checkpoint.read(self.checkpoint).build_model()
             self._prior = Localizer(self._model, engine=cfg.prior_engine)
         self._descriptor = self._descriptor_model() if cfg.retrieval_k > 0 else None
         self._poses = self.map.poses()
@@ -204,9 +204,9 @@ class MapLocalizer:
             raise ConfigError(f"{path}: the map's global descriptors were computed with another checkpoint "
                               f"({spec['checkpoint']}); localize with that one or rebuild the map")
         if self._model is None:
-            from photoloc.models import load_model
+            from photoloc.checkpoint import Checkpoint
 
-            self._model = load_model(path)
+            self._model = Checkpoint.read(path).build_model()
         return DescriptorModel(self._model, size, spec)
 
     # --- steps -------------------------------------------------------------------------------------

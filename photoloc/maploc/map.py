@@ -376,9 +376,9 @@ def build_scene_map(root: str | os.PathLike, scene: str, out: str | os.PathLike,
     cfg = MapConfig(every=every, image_scale=image_scale, features=FeatureConfig(max_keypoints=max_keypoints))
     descriptor = None
     if checkpoint is not None:
-        from photoloc.models import load_model
+        from photoloc.checkpoint import Checkpoint
 
-        model = load_model(checkpoint)
+        model = Checkpoint.read(checkpoint).build_model()
         h, w = getattr(model, "input_size", None) or (cfg.descriptor_size[1], cfg.descriptor_size[0])
         descriptor = DescriptorModel.from_checkpoint(model, checkpoint, (int(w), int(h)), _sha256(Path(checkpoint)))
     return build_map(store, out, cfg, descriptor, progress)
