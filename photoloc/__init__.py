@@ -7,7 +7,7 @@ Conventions used everywhere in the package:
 - depth is z in the camera frame (not ray length), metres in tensors, 0 = invalid.
 """
 
-from photoloc.errors import PhotolocError, DataError, ConfigError
+from photoloc.errors import ConfigError, DataError, PhotolocError
 
 __version__ = "0.1.0"
 __all__ = ["PhotolocError", "DataError", "ConfigError", "__version__"]

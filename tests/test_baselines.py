@@ -243,8 +243,8 @@ def test_run_baseline_by_name(tmp_path):
 def test_real_sample_retrieval_beats_mean_pose(sample_root, model):
     """Every 8th frame of the real train/test splits at 160x120: retrieval with ImageNet EfficientNet-Lite0
     features has less than half the median translation error of the mean pose, and a smaller rotation error."""
-    from photoloc.data.sevenscenes import list_frames
     from photoloc.data.camera import load_calibration
+    from photoloc.data.sevenscenes import list_frames
 
     settings = FrameSettings(160, 120)
     calibration = load_calibration(sample_root / "redkitchen")

@@ -59,7 +59,8 @@ def registered_and_raw(sample_root):
         item = {}
         for reg in (True, False):
             settings = FrameSettings(W, H, register_depth=reg)
-            item[reg] = (to_tensors(load_frame(a, calibration, settings)), to_tensors(load_frame(b, calibration, settings)))
+            item[reg] = (to_tensors(load_frame(a, calibration, settings)),
+                         to_tensors(load_frame(b, calibration, settings)))
         out.append(item)
     assert len(out) >= 30
     return out

@@ -42,7 +42,8 @@ def test_pairs_on_real_split(sample_root):
     for i, j in pairs.pairs:
         a, b = store.records[i], store.records[j]
         assert a.sequence == b.sequence and b.frame - a.frame == 1
-    assert len(PairDataset(FrameStore.open(sample_root, SCENE, "test", use_cache=False), skip_repeated=False)) == 200 - 2
+    test_store = FrameStore.open(sample_root, SCENE, "test", use_cache=False)
+    assert len(PairDataset(test_store, skip_repeated=False)) == 200 - 2
 
 
 def test_pair_sample_keys_and_values(small_store):

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m
 from photoloc.data.camera import SEVEN_SCENES_CALIBRATION, Calibration, Intrinsics, save_calibration
+from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m
 from photoloc.data.sevenscenes import (
     FrameSettings,
     list_frames,

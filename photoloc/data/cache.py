@@ -38,8 +38,17 @@ from tqdm import tqdm
 
 from photoloc.data.camera import Calibration, load_calibration
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m
-from photoloc.data.sevenscenes import (Frame, FrameRecord, FrameSettings, Split, frame_pose, list_frames, load_frame,
-                                      load_image, quaternion_from_rotation)
+from photoloc.data.sevenscenes import (
+    Frame,
+    FrameRecord,
+    FrameSettings,
+    Split,
+    frame_pose,
+    list_frames,
+    load_frame,
+    load_image,
+    quaternion_from_rotation,
+)
 from photoloc.errors import DataError
 
 CACHE_FORMAT_VERSION = 1

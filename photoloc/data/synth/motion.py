@@ -23,6 +23,7 @@ from scipy import ndimage
 
 from photoloc.errors import ConfigError
 
+
 def rotation_ypr(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:
     """Camera-to-world rotations (N, 3, 3), OpenCV camera axes, world z up. The camera looks along
     (cos p cos y, cos p sin y, sin p); roll turns it about that viewing direction. Radians."""
