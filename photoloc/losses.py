@@ -50,7 +50,7 @@ __all__ = [
 
 STRATEGIES = ("self_supervised", "gt_current")
 ADAPTIVE = ("gt", "flow", "off")
-SSIM_KINDS = ("kornia", "avgpool3")
+SSIM_KINDS = ("kornia", "avgpool3", "kornia_nchw")
 
 
 @dataclass
@@ -73,8 +73,9 @@ class LossConfig:
         images (L1 distance).
     robust_drop_fraction: drop this fraction of each pair's masked pixels with the largest photometric error
         (moving objects; "ignore the pixels with large photometric errors"); 0 = off.
-    ssim: ``"kornia"`` (kornia.metrics.ssim, Gaussian sigma = 1.5, ``ssim_window`` taps) or ``"avgpool3"``
-        (3x3 box window, monodepth2-style, cheaper).
+    ssim: ``"kornia"`` (kornia.metrics.ssim, Gaussian sigma = 1.5, ``ssim_window`` taps), ``"avgpool3"``
+        (3x3 box window, monodepth2-style, cheaper) or ``"kornia_nchw"`` (the same kornia SSIM called on the
+        tensors as they come, NCHW, as peers call it: same values, slower on the CPU; the benchmarks' peer loop).
     ssim_window: kornia's window size. Default 7: with kornia's fixed sigma = 1.5 a 7-tap window keeps +-2 sigma,
         about 95 % of each axis' Gaussian weight, so its SSIM map is within 0.003 (mean absolute difference) of
         the classic 11-tap one on real 7-Scenes warps (L_S within ~3 %), its SSIM forward+backward is ~20 %
@@ -254,7 +255,12 @@ def ssim_loss(target: Tensor, warped: Tensor, mask: Tensor, kind: str = "kornia"
     dissimilarity, no gradient from outside the mask).
     """
     filled = torch.where(mask, warped, target)
-    ssim = ssim_kornia(target, filled, window) if kind == "kornia" else ssim_avgpool3(target, filled)
+    if kind == "kornia":
+        ssim = ssim_kornia(target, filled, window)
+    elif kind == "kornia_nchw":
+        ssim = kornia.metrics.ssim(target, filled, window, max_val=1.0)
+    else:
+        ssim = ssim_avgpool3(target, filled)
     return masked_mean(((1 - ssim) / 2).clamp(0, 1), mask)
 
 

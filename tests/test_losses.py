@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import kornia
 import numpy as np
 import pytest
 import torch
@@ -205,6 +206,26 @@ def test_ssim_loss_zero_for_identical_and_grows_with_noise(kind):
     assert 0 < small < large <= 1
 
 
+def test_kornia_nchw_ssim_is_plain_kornia_with_the_channels_last_values_and_gradients():
+    # the peers' SSIM (benchmarks' peer loop): kornia.metrics.ssim on NCHW, same numbers as "kornia"
+    gen = torch.Generator().manual_seed(4)
+    x = torch.rand(2, 3, 24, 32, generator=gen)
+    y = (x + 0.1 * torch.randn(x.shape, generator=gen)).clamp(0, 1)
+    mask = torch.rand(2, 1, 24, 32, generator=gen) > 0.3
+    losses, grads = {}, {}
+    for kind in ("kornia", "kornia_nchw"):
+        yy = y.clone().requires_grad_(True)
+        losses[kind] = ssim_loss(x, yy, mask, kind, 11)
+        losses[kind].backward()
+        grads[kind] = yy.grad
+    filled = torch.where(mask, y, x)
+    plain = ((1 - kornia.metrics.ssim(x, filled, 11, max_val=1.0)) / 2).clamp(0, 1)
+    torch.testing.assert_close(losses["kornia_nchw"], plain[mask.expand_as(plain)].mean(), atol=1e-6, rtol=0)
+    torch.testing.assert_close(losses["kornia_nchw"], losses["kornia"], atol=1e-6, rtol=0)
+    torch.testing.assert_close(grads["kornia_nchw"], grads["kornia"], atol=1e-7, rtol=1e-4)
+    assert LossConfig(ssim="kornia_nchw", ssim_window=11).ssim == "kornia_nchw"
+
+
 def test_ssim_loss_ignores_masked_out_pixels():
     gen = torch.Generator().manual_seed(3)
     x = torch.rand(1, 3, 16, 20, generator=gen)
@@ -212,7 +233,7 @@ def test_ssim_loss_ignores_masked_out_pixels():
     y[..., :, :8] = torch.rand(1, 3, 16, 8, generator=gen)  # garbage on the left, masked out
     mask = torch.zeros(1, 1, 16, 20, dtype=torch.bool)
     mask[..., :, 8:] = True
-    for kind in ("kornia", "avgpool3"):
+    for kind in ("kornia", "avgpool3", "kornia_nchw"):
         assert ssim_loss(x, y, mask, kind).item() < 1e-6
 
 
