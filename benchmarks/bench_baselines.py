@@ -15,7 +15,6 @@ reuses the same descriptors; --bf16 adds a run under bfloat16 autocast.
 from __future__ import annotations
 
 import argparse
-import shlex
 import statistics
 import sys
 import time
@@ -24,13 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from common import default_root, machine, write_results  # noqa: E402
-
-from photoloc.baselines import (  # noqa: E402
+from benchmarks.common import REPO, command_line, default_root, machine, write_results
+from photoloc.baselines import (
     BASELINE_DESCRIPTIONS,
     feature_model,
     global_features,
@@ -38,10 +32,10 @@ from photoloc.baselines import (  # noqa: E402
     nearest_position_oracle,
     retrieval_predictions,
 )
-from photoloc.data.cache import FrameStore  # noqa: E402
-from photoloc.data.camera import load_calibration  # noqa: E402
-from photoloc.data.sevenscenes import FrameSettings, list_frames  # noqa: E402
-from photoloc.evaluate import Predictions, pose_metrics  # noqa: E402
+from photoloc.data.cache import FrameStore
+from photoloc.data.camera import load_calibration
+from photoloc.data.sevenscenes import FrameSettings, list_frames
+from photoloc.evaluate import Predictions, pose_metrics
 
 
 def summary(pred: Predictions) -> dict:
@@ -98,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     top_ks = [int(k) for k in args.top_k.split(",")]
     info = {"machine": machine(), "torch_threads": torch.get_num_threads(),
-            "command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]),
+            "command": command_line(__spec__.name),
             "settings": {"root": str(args.root), "scene": args.scene, "width": args.width, "height": args.height,
                          "every": args.every, "backbone": args.backbone, "pretrained": "imagenet",
                          "batch_size": args.batch_size, "repeats": args.repeats, "top_k": top_ks,

@@ -17,7 +17,6 @@ medians. Inputs are real frames of the sample's test split (random images withou
 from __future__ import annotations
 
 import argparse
-import shlex
 import statistics
 import sys
 import time
@@ -26,15 +25,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from common import default_root, machine, write_results  # noqa: E402
-
-from photoloc.export import Localizer  # noqa: E402
-from photoloc.geometry import rotation_error_deg, translation_error  # noqa: E402
-from photoloc.models import PoseRegressor, count_gflops, count_parameters, load_model, read_checkpoint  # noqa: E402
+from benchmarks.common import REPO, command_line, default_root, machine, write_results
+from photoloc.export import Localizer
+from photoloc.geometry import rotation_error_deg, translation_error
+from photoloc.models import PoseRegressor, count_gflops, count_parameters, load_model, read_checkpoint
 
 ENGINES = ("eager", "bf16", "compile", "onnx", "onnx-int8")
 TARGET_MS, TARGET_RATIO, TARGET_DT_M, TARGET_DR_DEG = 25.0, 4.0, 1e-3, 0.05
@@ -204,7 +198,8 @@ def markdown(result: dict) -> str:
         lines += ["## Target (issue 6): ResNet-50 batch 1 <= 25 ms and >= 4x eager fp32, median error changed "
                   "by < 1 mm and < 0.05 deg", ""]
         for engine, v in t["engines"].items():
-            acc = {True: "accuracy holds", False: "accuracy does NOT hold", None: "accuracy not measured"}[v["accuracy"]]
+            acc = {True: "accuracy holds", False: "accuracy does NOT hold",
+                   None: "accuracy not measured"}[v["accuracy"]]
             lines.append(f"- {engine}: {v['batch1_ms']:.1f} ms, {v['speedup']:.2f}x eager -> speed target "
                          f"{'met' if v['speed_met'] else 'NOT met'}; {acc}")
         lines.append("")
@@ -244,14 +239,15 @@ def main(argv: list[str] | None = None) -> int:
         train = open_split(root, args.scene, "train", height, width)
         inputs = to_tensor(evenly(test, args.batch))
         calibration = to_tensor(evenly(train, args.calibration_frames))
-        source = f"real frames of {root / args.scene} (test split; int8 calibrated on {len(calibration)} training frames)"
+        source = (f"real frames of {root / args.scene} (test split; int8 calibrated on {len(calibration)} "
+                  "training frames)")
     else:
         gen = torch.Generator().manual_seed(0)
         inputs = torch.rand(args.batch, 3, height, width, generator=gen)
         calibration = torch.rand(args.calibration_frames, 3, height, width, generator=gen)
         source = "random images (real sample not found)"
 
-    result: dict = {"machine": machine(), "command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]),
+    result: dict = {"machine": machine(), "command": command_line(__spec__.name),
                     "settings": {"height": height, "width": width, "batch": args.batch, "repeats_batch1": repeats1,
                                  "repeats_batch": repeats_b, "engines": engines, "inputs": source,
                                  "quick": args.quick},

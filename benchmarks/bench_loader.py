@@ -13,7 +13,6 @@ folder (its build time is reported too) unless --cache-dir is given.
 from __future__ import annotations
 
 import argparse
-import shlex
 import statistics
 import sys
 import tempfile
@@ -24,16 +23,12 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchmarks.common import REPO, command_line, default_root, load_average, machine, write_results
+from photoloc.data.cache import FrameStore
+from photoloc.data.depth import depth_mm_to_m, register_depth, resize_depth
+from photoloc.data.pairs import PairDataset
+from photoloc.data.sevenscenes import FrameSettings, read_color, read_depth_mm, read_pose, resize_image
 
-from common import default_root, load_average, machine, write_results  # noqa: E402
-
-from photoloc.data.cache import FrameStore  # noqa: E402
-from photoloc.data.depth import depth_mm_to_m, register_depth, resize_depth  # noqa: E402
-from photoloc.data.pairs import PairDataset  # noqa: E402
-from photoloc.data.sevenscenes import FrameSettings, read_color, read_depth_mm, read_pose, resize_image  # noqa: E402
 
 def time_epoch(dataset, batch_size: int, workers: int, seed: int) -> tuple[float, int]:
     """Seconds to iterate one shuffled epoch, and the number of frames delivered."""
@@ -50,8 +45,8 @@ def time_epoch(dataset, batch_size: int, workers: int, seed: int) -> tuple[float
 def stage_breakdown(store_plain: FrameStore, store_cached: FrameStore, n: int) -> dict[str, float]:
     """Median milliseconds per frame of each preparation step, and of reading one cached frame."""
     cal, s = store_plain.calibration, store_plain.settings
-    times: dict[str, list[float]] = {k: [] for k in
-                                     ("read_color", "read_depth", "read_pose", "register_depth", "resize", "cached_frame")}
+    steps = ("read_color", "read_depth", "read_pose", "register_depth", "resize", "cached_frame")
+    times: dict[str, list[float]] = {k: [] for k in steps}
     for rec_i in np.linspace(0, len(store_plain) - 1, n).astype(int):
         rec = store_plain.records[rec_i]
         t0 = time.perf_counter()
@@ -94,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = FrameSettings(width=args.width, height=args.height)
 
     info = {
-        "command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]),
+        "command": command_line(__spec__.name),
         "machine": machine(),
         "root": str(args.root), "scene": args.scene, "split": args.split,
         "settings": {"width": settings.width, "height": settings.height,

@@ -21,7 +21,6 @@ float32 there: see GeometryAwareLoss). Pairs: consecutive real 7-Scenes frames w
 from __future__ import annotations
 
 import argparse
-import shlex
 import statistics
 import sys
 import time
@@ -32,14 +31,9 @@ import torch
 import torchvision
 from torch import nn
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from common import default_root, machine, write_results  # noqa: E402
-
-from photoloc import geometry as G  # noqa: E402
-from photoloc.losses import GeometryAwareLoss, LossConfig  # noqa: E402
+from benchmarks.common import REPO, command_line, default_root, machine, write_results
+from photoloc import geometry as G
+from photoloc.losses import GeometryAwareLoss, LossConfig
 
 LOSS_VARIANTS = {
     "L_P + L_S (kornia SSIM, window 7, default)": LossConfig(lambda_d=0, ssim="kornia", ssim_window=7),
@@ -198,7 +192,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{batch['image_prev'].shape[0]} pairs of {data} at {args.width}x{args.height}", flush=True)
 
     steps = {m: make_step(m, args.images, args.width, args.height) for m in STEP_MODES}
-    losses = {(name, bf16): make_loss(cfg, batch, bf16) for name, cfg in LOSS_VARIANTS.items() for bf16 in (False, True)}
+    losses = {(name, bf16): make_loss(cfg, batch, bf16)
+              for name, cfg in LOSS_VARIANTS.items() for bf16 in (False, True)}
     times: dict[str, list[float]] = {}
     cpu_times: dict[str, list[float]] = {}
     for r in range(warmup + repeats):
@@ -228,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
                          "meets_10_percent": loss_s / step_s <= 0.10})
     result = {
         "benchmark": "bench_losses",
-        "command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]),
+        "command": command_line(__spec__.name),
         "machine": machine(),
         "settings": {"pairs": int(batch["image_prev"].shape[0]), "images_per_step": args.images,
                      "width": args.width, "height": args.height, "repeats": repeats, "warmup": warmup,

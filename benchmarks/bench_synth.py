@@ -16,26 +16,19 @@ from __future__ import annotations
 
 import argparse
 import io
-import shlex
 import statistics
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from PIL import Image
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from common import load_average, machine, write_results  # noqa: E402
-
-from PIL import Image  # noqa: E402
-
-from photoloc.data.depth import depth_m_to_mm  # noqa: E402
-from photoloc.data.synth import SynthConfig, SyntheticScene, write_scene  # noqa: E402
-from photoloc.data.synth.png import encode_png  # noqa: E402
-from photoloc.data.synth.render import world_dirs  # noqa: E402
+from benchmarks.common import REPO, command_line, load_average, machine, write_results
+from photoloc.data.depth import depth_m_to_mm
+from photoloc.data.synth import SynthConfig, SyntheticScene, write_scene
+from photoloc.data.synth.png import encode_png
+from photoloc.data.synth.render import world_dirs
 
 VARIANTS = {
     "indoor": dict(),
@@ -174,7 +167,8 @@ def markdown(result: dict) -> str:
     lines += ["", "PNG encoding of one frame, compress level 1 (median ms, size):", "",
               "| image | photoloc writer | Pillow |", "|---|---|---|"]
     for k, v in p.items():
-        lines.append(f"| {k} | {v['photoloc_ms']} ms, {v['photoloc_kb']} kB | {v['pillow_ms']} ms, {v['pillow_kb']} kB |")
+        lines.append(f"| {k} | {v['photoloc_ms']} ms, {v['photoloc_kb']} kB | "
+                     f"{v['pillow_ms']} ms, {v['pillow_kb']} kB |")
     return "\n".join(lines) + "\n"
 
 
@@ -186,12 +180,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset of " + ", ".join(VARIANTS))
+    parser.add_argument("--variants", default=",".join(VARIANTS),
+                        help="comma-separated subset of " + ", ".join(VARIANTS))
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = parser.parse_args(argv)
     if args.quick:
         args.frames, args.runs = 8, 2
-    result = {"benchmark": "synth", "command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]),
+    result = {"benchmark": "synth", "command": command_line(__spec__.name),
               "machine": machine(), "quick": args.quick, "frames": args.frames, "runs": args.runs,
               "width": args.width, "height": args.height, "target_fps": 20, "variants": []}
     for name in args.variants.split(","):

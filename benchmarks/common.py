@@ -7,6 +7,7 @@ import csv
 import json
 import os
 import platform
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -73,6 +74,12 @@ def default_root() -> Path:
     """The real 7-Scenes sample: $PHOTOLOC_7SCENES_SAMPLE, else ../shared/data/7scenes-sample next to the repo."""
     env = os.environ.get("PHOTOLOC_7SCENES_SAMPLE")
     return Path(env) if env else REPO.parent / "shared" / "data" / "7scenes-sample"
+
+
+def command_line(module: str, argv: list[str] | None = None) -> str:
+    """The command that reruns this benchmark: `<python> -m <module> <args>` (argv None: this process's)."""
+    args = sys.argv[1:] if argv is None else list(argv)
+    return " ".join(shlex.quote(a) for a in [sys.executable, "-m", module, *args])
 
 
 def read_log(run_dir: Path, name: str) -> list[dict[str, str]]:

@@ -2,9 +2,9 @@
 (6 pairs), the paper's optimiser and 50-epoch schedule, on the real 7-Scenes sample, stopped after --minutes of
 training (or at the end of the schedule, if sooner); records images/s and the test error reached.
 
-    PHOTOLOC_7SCENES_SAMPLE=/path/to/7scenes-sample .venv/bin/python benchmarks/gpu_paper_run.py --minutes 8
-    .venv/bin/python benchmarks/gpu_paper_run.py --synthetic           # no sample there: a rendered scene
-    .venv/bin/python benchmarks/gpu_paper_run.py --allow-cpu --minutes 0.2 --set ...   # check it without a GPU
+    PHOTOLOC_7SCENES_SAMPLE=/path/to/7scenes-sample .venv/bin/python -m benchmarks.gpu_paper_run --minutes 8
+    .venv/bin/python -m benchmarks.gpu_paper_run --synthetic           # no sample there: a rendered scene
+    .venv/bin/python -m benchmarks.gpu_paper_run --allow-cpu --minutes 0.2 --set ...   # check it without a GPU
 
 It runs photoloc.train.train (runtime.stop_after_minutes = --minutes; validation on the test split after every
 epoch, for the convergence curve; the final model is the last one, no selection on the test split) and then
@@ -20,24 +20,21 @@ from __future__ import annotations
 
 import argparse
 import os
-import shlex
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import bench_training as bt  # noqa: E402
-from common import git_commit, read_log, run, write_results  # noqa: E402
-from photoloc.errors import ConfigError  # noqa: E402
-from photoloc.evaluate import pose_metrics  # noqa: E402
-from photoloc.models import load_model  # noqa: E402
-from photoloc.train import load_checkpoint, open_store, predict_store, resolve_config, train  # noqa: E402
-from gpu_training_speed import pick_device  # noqa: E402
+from benchmarks.common import command_line, default_root, git_commit, machine, read_log, run, write_results
+from benchmarks.gpu_training_speed import pick_device
+from benchmarks.training import loops
+from photoloc.data.pairs import PairDataset
+from photoloc.errors import ConfigError
+from photoloc.evaluate import pose_metrics
+from photoloc.models import load_model
+from photoloc.train import load_checkpoint, open_store, predict_store, resolve_config, train
 
 
 def imagenet_weights(backbone: str) -> tuple[str, str]:
@@ -77,7 +74,7 @@ def markdown(result: dict) -> str:
              "| images/s (median of logged intervals) | images/s (steps x images / training time) | test median m | "
              "test median deg | test mean m | test mean deg | frames |",
              "|---:|---:|---:|---:|---:|---:|---:|",
-             f"| {bt._fmt(r['images_per_s_median'], 1)} | {bt._fmt(r['images_per_s_overall'], 1)} | "
+             f"| {loops.fmt(r['images_per_s_median'], 1)} | {loops.fmt(r['images_per_s_overall'], 1)} | "
              f"{e['median_translation_m']:.3f} | {e['median_rotation_deg']:.2f} | {e['mean_translation_m']:.3f} | "
              f"{e['mean_rotation_deg']:.2f} | {e['frames']} |"]
     if result["history"]:
@@ -93,23 +90,23 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--minutes", type=float, default=8.0, help="training time budget (default 8)")
     p.add_argument("--workers", type=int, default=min(8, os.cpu_count() or 1), help="DataLoader workers")
-    p.add_argument("--root", type=Path, default=bt.default_root())
+    p.add_argument("--root", type=Path, default=default_root())
     p.add_argument("--scene", default="redkitchen")
     p.add_argument("--synthetic", action="store_true", help="render a synthetic scene instead of the sample")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="TrainConfig override (repeatable)")
     p.add_argument("--allow-cpu", action="store_true", help="run on the CPU when CUDA is absent (to check the script)")
     p.add_argument("--run-dir", type=Path, default=None, help="keep the run folder here (default: temporary)")
     p.add_argument("--cache-dir", type=Path, default=None, help="frame cache dir (default photoloc's)")
-    p.add_argument("--out", type=Path, default=bt.RESULTS)
+    p.add_argument("--out", type=Path, default=loops.RESULTS)
     args = p.parse_args(argv)
     if not args.minutes > 0:
         raise ConfigError(f"--minutes must be > 0, got {args.minutes}")
     device = pick_device(args.allow_cpu)
     started = time.perf_counter()
-    command = " ".join(shlex.quote(a) for a in [sys.executable, *(sys.argv if argv is None else [__file__, *argv])])
-    info = bt.machine()
+    command = command_line(__spec__.name, argv)
+    info = machine()
     with tempfile.TemporaryDirectory(prefix="gpu_paper_run-") as tmp:
-        root, scene, label = bt.find_data(args.root, args.scene, args.synthetic, Path(tmp), bt.SYNTH_LIKE_SAMPLE)
+        root, scene, label = loops.find_data(args.root, args.scene, args.synthetic, Path(tmp), loops.SYNTH_LIKE_SAMPLE)
         auto, reason = imagenet_weights(resolve_config("paper", overrides=args.set).model.backbone)
         base = [f"data.root={root}", f"data.scene={scene}", f"data.num_workers={args.workers}",
                 f"runtime.device={device.type}", f"runtime.stop_after_minutes={args.minutes}",
@@ -134,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
             error = {k: out[k] for k in ("frames", "median_translation_m", "median_rotation_deg", "mean_translation_m",
                                          "mean_rotation_deg", "recall")}
         B = cfg.optim.batch_pairs
-        steps_per_epoch = len(bt.PairDataset(open_store(cfg, cfg.data.train_split), gap=cfg.data.gap)) // B
+        steps_per_epoch = len(PairDataset(open_store(cfg, cfg.data.train_split), gap=cfg.data.gap)) // B
         global_step = int(ckpt["global_step"])
         logged = _log_images_per_s(run)
         history = [h for h in ckpt.get("history", []) if "median_translation_m" in h]

@@ -1,15 +1,15 @@
 """GPU variant of the training benchmark (issue 6): images/s of the paper preset (ResNet-50, 320x240, 6 pairs =
 12 images per step, full L_D + L_P + L_S step with Adam) on one CUDA device, fp32 and bf16 autocast.
 
-    PHOTOLOC_7SCENES_SAMPLE=/path/to/7scenes-sample .venv/bin/python benchmarks/gpu_training_speed.py
-    .venv/bin/python benchmarks/gpu_training_speed.py --synthetic          # no sample there: a rendered scene
-    .venv/bin/python benchmarks/gpu_training_speed.py --allow-cpu --quick  # check the script without a GPU
+    PHOTOLOC_7SCENES_SAMPLE=/path/to/7scenes-sample .venv/bin/python -m benchmarks.gpu_training_speed
+    .venv/bin/python -m benchmarks.gpu_training_speed --synthetic          # no sample there: a rendered scene
+    .venv/bin/python -m benchmarks.gpu_training_speed --allow-cpu --quick  # check the script without a GPU
 
 Modes (each its own freshly initialised model, the same seeded sample order, photoloc.train.TrainStep +
 make_optimizer as train() runs them): "fp32" (the paper preset as it is: NCHW, no autocast; cuDNN's TF32 setting
 is torch's default and recorded), "fp32 channels_last", "bf16" (autocast), "bf16 channels_last", all over our
 loader (frame cache -> PairDataset -> DataLoader with --workers, pinned memory, persistent workers), and "peer"
-(PIL decode of every frame each step, fp32, NCHW, kornia SSIM window 11; see bench_training.py) for reference.
+(PIL decode of every frame each step, fp32, NCHW, kornia SSIM window 11; see benchmarks.training.loops) for reference.
 Per mode: --warmup-steps untimed steps, then windows of --window-steps steps until --seconds-per-mode have passed
 (images/s per window, synchronised; the median is reported), then --compute-steps steps on one batch kept on
 the GPU (compute-only images/s: does the loader keep up?) and the peak GPU memory. Default budget ~8 min of
@@ -24,9 +24,7 @@ import argparse
 import dataclasses
 import gc
 import os
-import shlex
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -34,18 +32,16 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchmarks.common import command_line, default_root, git_commit, machine, run, write_results
+from benchmarks.training import loops
+from photoloc.errors import ConfigError
 
-import bench_training as bt  # noqa: E402
-from common import git_commit, run, write_results  # noqa: E402
-from photoloc.errors import ConfigError  # noqa: E402
-
-MODES: dict[str, bt.Variant] = {
-    "fp32": bt.Variant(cache=True, channels_last=False, bf16=False, our_ssim=True),
-    "fp32 channels_last": bt.Variant(cache=True, channels_last=True, bf16=False, our_ssim=True),
-    "bf16": bt.Variant(cache=True, channels_last=False, bf16=True, our_ssim=True),
-    "bf16 channels_last": bt.Variant(cache=True, channels_last=True, bf16=True, our_ssim=True),
-    "peer": bt.VARIANTS["peer"],
+MODES: dict[str, loops.Variant] = {
+    "fp32": loops.Variant(cache=True, channels_last=False, bf16=False, our_ssim=True),
+    "fp32 channels_last": loops.Variant(cache=True, channels_last=True, bf16=False, our_ssim=True),
+    "bf16": loops.Variant(cache=True, channels_last=False, bf16=True, our_ssim=True),
+    "bf16 channels_last": loops.Variant(cache=True, channels_last=True, bf16=True, our_ssim=True),
+    "peer": loops.VARIANTS["peer"],
 }
 
 
@@ -65,16 +61,16 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def run_mode(name: str, variant: bt.Variant, cfg, data: bt.PresetData, args, device: torch.device) -> dict:
+def run_mode(name: str, variant: loops.Variant, cfg, data: loops.PresetData, args, device: torch.device) -> dict:
     B = cfg.optim.batch_pairs
     spe = len(data.ours) // B
     if spe == 0:
         raise ConfigError(f"{len(data.ours)} pairs make no batch of {B} pairs: lower optim.batch_pairs")
     # enough seeded samples for the time budget at up to 1/ms steps
     n_steps = args.warmup_steps + int(args.seconds_per_mode * 1000) + args.window_steps
-    order = bt.sample_order(len(data.ours), n_steps * B, cfg.runtime.seed)
-    shared = bt.SharedModel(cfg, variant.channels_last, device, spe, data.store.positions())
-    runner = bt.Runner(variant, cfg, data, shared, order, args.workers, device)
+    order = loops.sample_order(len(data.ours), n_steps * B, cfg.runtime.seed)
+    shared = loops.SharedModel(cfg, variant.channels_last, device, spe, data.store.positions())
+    runner = loops.Runner(variant, cfg, data, shared, order, args.workers, device)
     loader = DataLoader(data.dataset(variant), batch_size=B, sampler=order, drop_last=True, num_workers=args.workers,
                         pin_memory=device.type == "cuda", persistent_workers=args.workers > 0,
                         prefetch_factor=4 if args.workers > 0 else None)
@@ -83,29 +79,28 @@ def run_mode(name: str, variant: bt.Variant, cfg, data: bt.PresetData, args, dev
     images = 2 * B
     windows, steps, window_start, last_batch = [], 0, None, None
     started = time.perf_counter()
-    with runner.context():
-        for batch in loader:
-            batch = {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
-            runner.train_step(batch)
-            steps += 1
-            last_batch = batch
-            if steps == args.warmup_steps:
-                _sync(device)
-                window_start = time.perf_counter()
-            elif window_start is not None and (steps - args.warmup_steps) % args.window_steps == 0:
-                _sync(device)
-                now = time.perf_counter()
-                windows.append(args.window_steps * images / (now - window_start))
-                window_start = now
-                if now - started >= args.seconds_per_mode:
-                    break
-        del loader
-        _sync(device)
-        t0 = time.perf_counter()
-        for _ in range(args.compute_steps):
-            runner.train_step(last_batch)
-        _sync(device)
-        compute_ips = args.compute_steps * images / (time.perf_counter() - t0)
+    for batch in loader:
+        batch = {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+        runner.train_step(batch)
+        steps += 1
+        last_batch = batch
+        if steps == args.warmup_steps:
+            _sync(device)
+            window_start = time.perf_counter()
+        elif window_start is not None and (steps - args.warmup_steps) % args.window_steps == 0:
+            _sync(device)
+            now = time.perf_counter()
+            windows.append(args.window_steps * images / (now - window_start))
+            window_start = now
+            if now - started >= args.seconds_per_mode:
+                break
+    del loader
+    _sync(device)
+    t0 = time.perf_counter()
+    for _ in range(args.compute_steps):
+        runner.train_step(last_batch)
+    _sync(device)
+    compute_ips = args.compute_steps * images / (time.perf_counter() - t0)
     peak = torch.cuda.max_memory_allocated(device) / 2**30 if device.type == "cuda" else None
     row = {"mode": name, "variant": dataclasses.asdict(variant),
            "images_per_s": statistics.median(windows) if windows else float("nan"),
@@ -134,8 +129,8 @@ def markdown(result: dict) -> str:
              "peak GPU memory (GiB) |",
              "|---|---:|---|---:|---:|"]
     for r in result["modes"]:
-        lines.append(f"| {r['mode']} | {bt._fmt(r['images_per_s'], 1)} | {len(r['windows'])} x {r['window_steps']} | "
-                     f"{bt._fmt(r['compute_only_images_per_s'], 1)} | {bt._fmt(r['peak_gpu_memory_gib'], 2)} |")
+        lines.append(f"| {r['mode']} | {loops.fmt(r['images_per_s'], 1)} | {len(r['windows'])} x {r['window_steps']} | "
+                     f"{loops.fmt(r['compute_only_images_per_s'], 1)} | {loops.fmt(r['peak_gpu_memory_gib'], 2)} |")
     by = {r["mode"]: r["images_per_s"] for r in result["modes"]}
     ratios = []
     if "fp32" in by and "bf16 channels_last" in by:
@@ -159,14 +154,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--window-steps", type=int, default=20)
     p.add_argument("--compute-steps", type=int, default=30)
     p.add_argument("--workers", type=int, default=min(8, os.cpu_count() or 1))
-    p.add_argument("--root", type=Path, default=bt.default_root())
+    p.add_argument("--root", type=Path, default=default_root())
     p.add_argument("--scene", default="redkitchen")
     p.add_argument("--synthetic", action="store_true", help="render a synthetic scene instead of the sample")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="TrainConfig override (repeatable)")
     p.add_argument("--allow-cpu", action="store_true", help="run on the CPU when CUDA is absent (to check the script)")
     p.add_argument("--quick", action="store_true", help="3 s per mode, 2 warm-up steps, windows of 2 steps")
     p.add_argument("--cache-dir", type=Path, default=None)
-    p.add_argument("--out", type=Path, default=bt.RESULTS)
+    p.add_argument("--out", type=Path, default=loops.RESULTS)
     args = p.parse_args(argv)
     if args.quick:
         args.seconds_per_mode, args.warmup_steps, args.window_steps, args.compute_steps = 3.0, 2, 2, 2
@@ -178,13 +173,13 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--warmup-steps, --window-steps and --compute-steps must be >= 1")
     device = pick_device(args.allow_cpu)
     started = time.perf_counter()
-    command = " ".join(shlex.quote(a) for a in [sys.executable, *(sys.argv if argv is None else [__file__, *argv])])
-    info = bt.machine()
+    command = command_line(__spec__.name, argv)
+    info = machine()
     rows = []
     with tempfile.TemporaryDirectory(prefix="gpu_training_speed-") as tmp:
-        root, scene, label = bt.find_data(args.root, args.scene, args.synthetic, Path(tmp), bt.SYNTH_LIKE_SAMPLE)
-        cfg = bt.preset_config("paper", root, scene, [f"runtime.device={device.type}", *args.set])
-        data = bt.preset_data(cfg, args.cache_dir, peer_register=False)
+        root, scene, label = loops.find_data(args.root, args.scene, args.synthetic, Path(tmp), loops.SYNTH_LIKE_SAMPLE)
+        cfg = loops.preset_config("paper", root, scene, [f"runtime.device={device.type}", *args.set])
+        data = loops.preset_data(cfg, args.cache_dir, peer_register=False)
         for name in modes:
             print(f"mode {name} ...", flush=True)
             rows.append(run_mode(name, MODES[name], cfg, data, args, device))

@@ -1,13 +1,11 @@
-"""Smoke tests of the training benchmarks (benchmarks/bench_training.py) and the GPU scripts
+"""Smoke tests of the training benchmarks (benchmarks/bench_training.py, benchmarks/training/) and the GPU scripts
 (benchmarks/gpu_training_speed.py, benchmarks/gpu_paper_run.py) with tiny settings on a synthetic scene: they
 run, write what they promise, and their numbers are consistent with what they claim to measure."""
 
 from __future__ import annotations
 
-import importlib
 import json
 import math
-import sys
 from pathlib import Path
 
 import kornia
@@ -15,17 +13,15 @@ import numpy as np
 import pytest
 import torch
 
+import benchmarks.bench_training as bt
+import benchmarks.gpu_paper_run as gpr
+import benchmarks.gpu_training_speed as gts
+from benchmarks.training import accuracy, loops
 from photoloc.data.cache import FrameStore
 from photoloc.data.pairs import PairDataset
 from photoloc.data.sevenscenes import FrameSettings
 from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import ConfigError
-
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "benchmarks"))
-bt = importlib.import_module("bench_training")
-gts = importlib.import_module("gpu_training_speed")
-gpr = importlib.import_module("gpu_paper_run")
 
 TINY = ["--set", "model.backbone=resnet18", "--set", "model.pretrained=none", "--set", "data.width=64",
         "--set", "data.height=48", "--set", "optim.batch_pairs=2", "--threads", "1"]
@@ -45,7 +41,7 @@ def _stores(root: Path, scene: str, cache: Path, width: int = 64, height: int = 
 
 def test_peer_loader_gives_our_samples_on_a_registered_scene(tiny_root, tmp_path):
     store, ours = _stores(tiny_root, "tiny", tmp_path / "cache")
-    peer = bt.PeerPairs(store.records, ours.pairs, store.calibration, 64, 48)
+    peer = loops.PeerPairs(store.records, ours.pairs, store.calibration, 64, 48)
     assert len(peer) == len(ours)
     for k in (0, len(ours) - 1):
         a, b = ours[k], peer[k]
@@ -68,8 +64,8 @@ def test_peer_loader_gives_our_samples_on_a_registered_scene(tiny_root, tmp_path
 def test_peer_loader_registration_matches_our_pose_on_real_frames(sample_root, tmp_path):
     store = FrameStore.open(sample_root, "redkitchen", "train", FrameSettings(80, 60), use_cache=False)
     pairs = [(0, 1)]
-    naive = bt.PeerPairs(store.records, pairs, store.calibration, 80, 60, register=False)[0]
-    registered = bt.PeerPairs(store.records, pairs, store.calibration, 80, 60, register=True)[0]
+    naive = loops.PeerPairs(store.records, pairs, store.calibration, 80, 60, register=False)[0]
+    registered = loops.PeerPairs(store.records, pairs, store.calibration, 80, 60, register=True)[0]
     ours = store.frame(0)
     # registered: the colour camera's pose, as our loader gives; naive: the depth camera's (25 mm apart)
     np.testing.assert_allclose(registered["pose_prev"].numpy(), ours.pose, atol=1e-5)
@@ -78,26 +74,26 @@ def test_peer_loader_registration_matches_our_pose_on_real_frames(sample_root, t
     assert not torch.equal(naive["depth_prev"], registered["depth_prev"])
 
 
-def test_peer_ssim_is_plain_kornia_and_is_restored():
-    import photoloc.losses as losses
+def test_peer_variants_run_the_peers_ssim_through_the_loss_config(tiny_root, tmp_path):
+    # the peers' SSIM is a LossConfig setting (kornia window 11 on NCHW); ours keeps the preset's
+    cfg = loops.preset_config("cpu", tiny_root, "tiny", [])
+    variants = loops.preset_variants(False)[0]
+    peer, ours = loops.loss_config(cfg, variants["peer"]), loops.loss_config(cfg, variants["ours"])
+    assert (peer.ssim, peer.ssim_window) == ("kornia_nchw", 11) and ours == cfg.loss
+    assert loops.loss_config(cfg, variants["ours, L_D only"]).lambda_s == 0
+    store, pairs = _stores(tiny_root, "tiny", tmp_path / "cache")
+    batch = next(iter(torch.utils.data.DataLoader(pairs, batch_size=2)))
+    x, y = batch["image_prev"], batch["image_cur"]
+    mask = torch.ones_like(batch["depth_prev"], dtype=torch.bool)
+    from photoloc.losses import ssim_loss
 
-    x, y = torch.rand(2, 3, 24, 32), torch.rand(2, 3, 24, 32)
-    original = losses.ssim_kornia
-    with bt.peer_ssim():
-        assert losses.ssim_kornia is not original
-        peer = losses.ssim_kornia(x, y, 11)
-    assert losses.ssim_kornia is original
-    torch.testing.assert_close(peer, kornia.metrics.ssim(x, y, 11, max_val=1.0), atol=0, rtol=0)
-    torch.testing.assert_close(peer, original(x, y, 11), atol=1e-6, rtol=0)  # same values, other layout
-    with pytest.raises(RuntimeError):
-        with bt.peer_ssim():
-            raise RuntimeError("boom")
-    assert losses.ssim_kornia is original
+    plain = ((1 - kornia.metrics.ssim(x, y, 11, max_val=1.0)) / 2).clamp(0, 1).mean()
+    torch.testing.assert_close(ssim_loss(x, y, mask, peer.ssim, peer.ssim_window), plain, atol=1e-6, rtol=0)
 
 
 @pytest.mark.parametrize("bf16", [True, False])
 def test_variants_differ_from_ours_by_the_factors_they_name(bf16):
-    variants, cumulative, leave_one_out = bt.preset_variants(bf16)
+    variants, cumulative, leave_one_out = loops.preset_variants(bf16)
     ours = variants["ours"]
     assert ours.bf16 == bf16 and ours.cache and ours.channels_last and ours.our_ssim
     for factor, name in leave_one_out:
@@ -114,9 +110,9 @@ def test_variants_differ_from_ours_by_the_factors_they_name(bf16):
 
 
 def test_bench_follows_the_presets_bf16_setting(tiny_root):
-    assert bt.preset_config("paper", tiny_root, "tiny", []).runtime.bf16  # measured as runtime.bf16=true
-    assert not bt.preset_config("cpu", tiny_root, "tiny", []).runtime.bf16
-    assert not bt.preset_config("paper", tiny_root, "tiny", ["runtime.bf16=false"]).runtime.bf16
+    assert loops.preset_config("paper", tiny_root, "tiny", []).runtime.bf16  # measured as runtime.bf16=true
+    assert not loops.preset_config("cpu", tiny_root, "tiny", []).runtime.bf16
+    assert not loops.preset_config("paper", tiny_root, "tiny", ["runtime.bf16=false"]).runtime.bf16
 
 
 @pytest.mark.slow
@@ -130,7 +126,7 @@ def test_bench_training_quick_tiny_writes_consistent_results(tiny_root, tmp_path
     result = json.loads((out / "training_quick.json").read_text())
     assert (out / "training_quick.md").read_text().count("ours / peer") == 1
     p = result["presets"][0]
-    assert set(p["rows"]) == set(bt.VARIANTS)
+    assert set(p["rows"]) == set(loops.VARIANTS)
     assert p["timed_rounds"] == 3  # extended from --repeats 1 (quick) up to --max-repeats within --timed-seconds
     for name, row in p["rows"].items():
         assert row["images_per_s"] > 0 and row["timed_steps"] == 3 * p["block_steps"], name
@@ -155,12 +151,12 @@ def test_bench_training_quick_tiny_writes_consistent_results(tiny_root, tmp_path
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("flag, kind, key", [("--accuracy", "bf16", "bf16"), ("--ssim-accuracy", "ssim", "ssim")])
-def test_accuracy_modes_train_twice_with_one_difference(tiny_root, tmp_path, flag, kind, key):
+@pytest.mark.parametrize("kind, key", [("bf16", "bf16"), ("ssim", "ssim")])
+def test_accuracy_modes_train_twice_with_one_difference(tiny_root, tmp_path, kind, key):
     out = tmp_path / "out"
-    rc = bt.main([flag, "--root", str(tiny_root), "--scene", "tiny", *TINY, "--set", "optim.epochs=1",
-                  "--set", "runtime.val_every=0", "--set", f"data.cache_dir={tmp_path / 'cache'}", "--quick",
-                  "--out", str(out)])
+    rc = accuracy.main(["--compare", kind, "--root", str(tiny_root), "--scene", "tiny", *TINY,
+                        "--set", "optim.epochs=1", "--set", "runtime.val_every=0",
+                        "--set", f"data.cache_dir={tmp_path / 'cache'}", "--quick", "--out", str(out)])
     assert rc == 0
     acc = json.loads((out / f"training_{kind}_accuracy_quick.json").read_text())["accuracy"]
     a, b = acc["runs"]
