@@ -1,7 +1,7 @@
 """Reference rows on the real 7-Scenes sample (issue 5): mean pose, nearest-position oracle, image retrieval.
 
-    .venv/bin/python benchmarks/bench_baselines.py            # train 650 / test 200 frames, 320x240
-    .venv/bin/python benchmarks/bench_baselines.py --quick    # every 10th frame at 160x120 (checks the script)
+    .venv/bin/python -m benchmarks.bench_baselines            # train 650 / test 200 frames, 320x240
+    .venv/bin/python -m benchmarks.bench_baselines --quick    # every 10th frame at 160x120 (checks the script)
 
 Writes benchmarks/results/baselines.json and benchmarks/results/baselines.md: for each baseline the median
 translation (m) and rotation (deg) errors, means and recall, overall and per test sequence, with the

@@ -2,9 +2,9 @@
 320x240 for ResNet-50 and EfficientNet-Lite0, as ratios to eager fp32 measured in the same run, and (with
 --checkpoint and the real sample) the change of the median pose error on the real test split per engine.
 
-    .venv/bin/python benchmarks/bench_inference.py                          # timing, 31 / 11 repeats
-    .venv/bin/python benchmarks/bench_inference.py --checkpoint RUN/checkpoints/last.pt   # + accuracy
-    .venv/bin/python benchmarks/bench_inference.py --quick                  # 120x160, 3 / 2 repeats, every
+    .venv/bin/python -m benchmarks.bench_inference                          # timing, 31 / 11 repeats
+    .venv/bin/python -m benchmarks.bench_inference --checkpoint RUN/checkpoints/last.pt   # + accuracy
+    .venv/bin/python -m benchmarks.bench_inference --quick                  # 120x160, 3 / 2 repeats, every
                                                                             # 10th test frame (checks the script)
 
 Writes benchmarks/results/inference.json and inference.md (inference_quick.* with --quick). Timing: each

@@ -1,8 +1,8 @@
 """Loader throughput: a PairDataset through a DataLoader on the real 7-Scenes sample, with the preprocessing
 cache (memory-mapped arrays) vs without it (decode + register + resize every frame, every time).
 
-    .venv/bin/python benchmarks/bench_loader.py            # full: all training pairs, 3 repeats
-    .venv/bin/python benchmarks/bench_loader.py --quick    # a 48-pair subset, 2 repeats (checks the script)
+    .venv/bin/python -m benchmarks.bench_loader            # full: all training pairs, 3 repeats
+    .venv/bin/python -m benchmarks.bench_loader --quick    # a 48-pair subset, 2 repeats (checks the script)
 
 Writes benchmarks/results/loader.json and .md (loader_quick.* with --quick). Throughput counts frames delivered
 (2 per pair); the reported number is the median over repeats, and the speed-up is the ratio of the two

@@ -1,9 +1,9 @@
 """Cost of the geometry-aware terms: forward+backward of L_P + L_S for 6 pairs at 320x240, as a fraction of a
 ResNet-50 training step on 12 images at 320x240 (issue 3 / issue 6 target: <= 10 %).
 
-    .venv/bin/python benchmarks/bench_losses.py            # full: 7 repeats after 2 warm-ups
-    .venv/bin/python benchmarks/bench_losses.py --quick    # 2 repeats after 1 warm-up (checks the script)
-    .venv/bin/python benchmarks/bench_losses.py --threads 1 # one intra-op thread (steadier on a shared CPU)
+    .venv/bin/python -m benchmarks.bench_losses            # full: 7 repeats after 2 warm-ups
+    .venv/bin/python -m benchmarks.bench_losses --quick    # 2 repeats after 1 warm-up (checks the script)
+    .venv/bin/python -m benchmarks.bench_losses --threads 1 # one intra-op thread (steadier on a shared CPU)
 
 Writes benchmarks/results/losses.json and .md (losses_quick.* with --quick). Everything is measured in one run,
 interleaved (one of each per repeat), and reported as medians; each ratio is loss median / step median.

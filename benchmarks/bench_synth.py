@@ -1,7 +1,7 @@
 """Synthetic scene generator speed: frames/s render-only and render+write at 640x480, and where the time goes.
 
-    .venv/bin/python benchmarks/bench_synth.py            # 3 runs x 60 frames per variant
-    .venv/bin/python benchmarks/bench_synth.py --quick    # 2 runs x 8 frames (checks the script)
+    .venv/bin/python -m benchmarks.bench_synth            # 3 runs x 60 frames per variant
+    .venv/bin/python -m benchmarks.bench_synth --quick    # 2 runs x 8 frames (checks the script)
 
 Writes benchmarks/results/synth.json and .md (synth_quick.* with --quick). For each variant (indoor exact
 depth, indoor Kinect-like depth, outdoor LIDAR) a run renders `--frames` consecutive frames of sequence 1
