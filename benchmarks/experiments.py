@@ -176,7 +176,6 @@ def epochs_to_reach(summary: list[dict], metric: str, target: float) -> int | No
     return None
 
 
-
 # --- the plan ---------------------------------------------------------------------------------------
 @dataclass
 class Run:
@@ -191,7 +190,6 @@ class Run:
     @property
     def name(self) -> str:
         return f"{self.data}-{self.cfg.model.backbone}-seed{self.seed}-{self.key}"
-
 
 
 def plan_runs(requests, preset: str) -> dict[str, Run]:
@@ -276,7 +274,6 @@ def finished_record(run: Run, runs_dir: Path) -> dict | None:
     except ConfigError:
         return None
     return execute(run, runs_dir, command="")
-
 
 
 def representative(records: list[dict]) -> dict:

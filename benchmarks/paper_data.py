@@ -25,7 +25,6 @@ def googlenet_weights() -> dict:
             "pretrained": "imagenet" if cached else "none"}
 
 
-
 # --- data sets ---------------------------------------------------------------------------------------
 def prepare_data(quick: bool, work: Path, needed: set[str], size: tuple[int, int],
                  render: bool = True) -> dict[str, dict]:

@@ -75,7 +75,6 @@ def cell_overrides(cell: str, seed: int, data_overrides: list[str], epochs: int,
             *extra, f"runtime.seed={seed}"]
 
 
-
 def build_plan(cells: list[str], seeds: list[int], data_overrides: dict[str, list[str]], epochs: dict[str, int],
                extra: list[str], googlenet: str) -> dict[str, Run]:
     """Unique runs (by key) of `cells` x `seeds`, each listing the cells it serves, in the order first met."""
@@ -94,7 +93,6 @@ def select_cells(patterns: list[str] | None) -> list[str]:
     if not chosen:
         raise ConfigError(f"--only {' '.join(patterns)}: matches no cell; cells: {', '.join(CELLS)}")
     return chosen
-
 
 
 # --- assembling the results ---------------------------------------------------------------------------
@@ -169,7 +167,6 @@ def convergence(cells: dict, refs: dict) -> dict:
             for name, value in targets.items()}
     out["epochs_run"] = {label: c[-1]["epoch"] for label, c in curves.items()}
     return out
-
 
 
 # --- main ------------------------------------------------------------------------------------------------------

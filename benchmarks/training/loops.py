@@ -76,7 +76,6 @@ def find_data(root: Path, scene: str, synthetic: bool, tmp: Path, synth: SynthCo
                               f"{synth.sequences} sequences x {synth.frames} frames, seed 0)")
 
 
-
 # --- the peers' loader ---------------------------------------------------------------------------------------
 class PeerPairs(Dataset):
     """The (t-1, t) pairs of a PairDataset, loaded the way public pose-regression training loops do it: every
@@ -227,7 +226,6 @@ def preset_data(cfg: TrainConfig, cache_dir: Path | None, peer_register: bool) -
                        both_depths=cfg.loss.bidirectional, seed=cfg.runtime.seed)
     peer = PeerPairs(store.records, ours.pairs, store.calibration, cfg.data.width, cfg.data.height, peer_register)
     return PresetData(store, ours, peer, opened)
-
 
 
 def sample_order(n_pairs: int, n_needed: int, seed: int) -> list[int]:
