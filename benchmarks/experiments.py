@@ -179,6 +179,9 @@ def epochs_to_reach(summary: list[dict], metric: str, target: float) -> int | No
 # --- the plan ---------------------------------------------------------------------------------------
 @dataclass
 class Run:
+    """One unique training run: its key, data set name, seed, overrides and resolved TrainConfig, its identity
+    (the config minus VOLATILE) and the cells (table entries) it serves; `name` is its folder's name."""
+
     key: str
     data: str
     seed: int

@@ -3,6 +3,7 @@ and docs/results.md with its hand-written conclusion kept verbatim."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from pathlib import Path
@@ -317,6 +318,24 @@ def report_md(results: dict, plots_rel: str | None, docs: bool) -> str:
     return "\n".join(lines)
 
 
+def _write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_reports(results: dict, out: Path, docs: Path) -> None:
+    """<out>.json, <out>.md (plots in <out>/) and the docs report, each written atomically; the table on stdout."""
+    json_path, md_path = Path(f"{out}.json"), Path(f"{out}.md")
+    _write_atomic(json_path, json.dumps(results, indent=2, default=str) + "\n")
+    md = report_md(results, os.path.relpath(out, out.parent), docs=False)
+    _write_atomic(md_path, md)
+    write_docs(docs, report_md(results, os.path.relpath(out, docs.parent), docs=True))
+    print(md)
+    print(f"wrote {json_path}, {md_path}, {docs} and plots in {out}/")
+
+
 def write_docs(path: Path, body: str) -> None:
     """Write the docs report, keeping the hand-written conclusion section of an existing file verbatim."""
     conclusion = CONCLUSION_PLACEHOLDER
@@ -327,9 +346,6 @@ def write_docs(path: Path, body: str) -> None:
             conclusion = old[i + len(CONCLUSION_BEGIN):j].strip("\n")
     text = (body.rstrip("\n") + "\n\n## Conclusion\n\n" + CONCLUSION_BEGIN + "\n" + conclusion + "\n"
             + CONCLUSION_END + "\n")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    _write_atomic(path, text)
 
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import fnmatch
-import json
 import os
 import sys
 import time
@@ -48,7 +47,7 @@ from benchmarks.experiments import (
     run_state,
 )
 from benchmarks.paper_data import data_overrides, describe_data, googlenet_weights, prepare_data, references
-from benchmarks.paper_report import make_plots, report_md, write_docs
+from benchmarks.paper_report import make_plots, write_reports
 from benchmarks.paper_settings import (
     CELL_TITLES,
     CELLS,
@@ -69,6 +68,7 @@ from photoloc.errors import ConfigError, DataError
 # --- the plan ---------------------------------------------------------------------------------------
 def cell_overrides(cell: str, seed: int, data_overrides: list[str], epochs: int, extra: list[str],
                    googlenet: str) -> list[str]:
+    """A cell's training overrides: data <- COMMON <- epochs <- network <- loss <- cell extras <- --set <- seed."""
     spec = CELLS[cell]
     net = [o.format(googlenet=googlenet) for o in NETWORKS[spec["network"]]]
     return [*data_overrides, *COMMON, f"optim.epochs={epochs}", *net, *LOSSES[spec["loss"]], *spec["extra"],
@@ -78,10 +78,13 @@ def cell_overrides(cell: str, seed: int, data_overrides: list[str], epochs: int,
 def build_plan(cells: list[str], seeds: list[int], data_overrides: dict[str, list[str]], epochs: dict[str, int],
                extra: list[str], googlenet: str) -> dict[str, Run]:
     """Unique runs (by key) of `cells` x `seeds`, each listing the cells it serves, in the order first met."""
-    return plan_runs(((cell, CELLS[cell]["data"], seed,
-                       cell_overrides(cell, seed, data_overrides[CELLS[cell]["data"]], epochs[CELLS[cell]["data"]],
-                                      extra, googlenet))
-                      for cell in cells for seed in seeds), PRESET)
+    requests = []
+    for cell in cells:
+        data = CELLS[cell]["data"]
+        for seed in seeds:
+            overrides = cell_overrides(cell, seed, data_overrides[data], epochs[data], extra, googlenet)
+            requests.append((cell, data, seed, overrides))
+    return plan_runs(requests, PRESET)
 
 
 def select_cells(patterns: list[str] | None) -> list[str]:
@@ -93,6 +96,34 @@ def select_cells(patterns: list[str] | None) -> list[str]:
     if not chosen:
         raise ConfigError(f"--only {' '.join(patterns)}: matches no cell; cells: {', '.join(CELLS)}")
     return chosen
+
+
+# --- training -----------------------------------------------------------------------------------------
+def train_runs(plan: dict[str, Run], keys: list[str], runs_dir: Path, command: str) -> tuple[dict, dict]:
+    """Train, resume or reuse the runs `keys` of the plan, then collect every other finished run of the plan:
+    (records by key, failures by key). One failing run is reported and the suite goes on."""
+    records: dict[str, dict] = {}
+    failed: dict[str, str] = {}
+    for i, k in enumerate(keys, 1):
+        r = plan[k]
+        t0 = time.perf_counter()
+        print(f"[{i}/{len(keys)}] {r.name} ({', '.join(r.cells)}) ...", flush=True)
+        try:
+            rec = execute(r, runs_dir, command)
+        except Exception as exc:  # one bad run (e.g. a non-finite loss) must not end a 2-hour suite
+            failed[k] = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+            print(f"    FAILED: {failed[k]} (its cells report the seed as missing; rerun to retry)", flush=True)
+            continue
+        records[k] = rec
+        m = rec["metrics"]
+        print(f"    {rec['status']} in {time.perf_counter() - t0:.0f} s: {m['median_translation_m']:.3f} m, "
+              f"{m['median_rotation_deg']:.2f} deg", flush=True)
+    for k, r in plan.items():  # finished runs of the cells not trained now
+        if k not in records:
+            rec = finished_record(r, runs_dir)
+            if rec is not None:
+                records[k] = rec
+    return records, failed
 
 
 # --- assembling the results ---------------------------------------------------------------------------
@@ -267,28 +298,8 @@ def _main(argv: list[str] | None) -> int:
     ours_cfg = {d: next(r.cfg for r in plan.values() if r.data == d and r.cfg.model.backbone != "googlenet")
                 for d in data}
     data_info = {d: describe_data(d, data[d], ours_cfg[d]) for d in data}
-    records: dict[str, dict] = {}
-    failed: dict[str, str] = {}
     trained_order = [] if args.report_only else to_train
-    for i, k in enumerate(trained_order, 1):
-        r = plan[k]
-        t0 = time.perf_counter()
-        print(f"[{i}/{len(trained_order)}] {r.name} ({', '.join(r.cells)}) ...", flush=True)
-        try:
-            rec = execute(r, runs_dir, command)
-        except Exception as exc:  # one bad run (e.g. a non-finite loss) must not end a 2-hour suite
-            failed[k] = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-            print(f"    FAILED: {failed[k]} (its cells report the seed as missing; rerun to retry)", flush=True)
-            continue
-        records[k] = rec
-        m = rec["metrics"]
-        print(f"    {rec['status']} in {time.perf_counter() - t0:.0f} s: {m['median_translation_m']:.3f} m, "
-              f"{m['median_rotation_deg']:.2f} deg", flush=True)
-    for k, r in plan.items():  # finished runs of the cells not trained now
-        if k not in records:
-            rec = finished_record(r, runs_dir)
-            if rec is not None:
-                records[k] = rec
+    records, failed = train_runs(plan, trained_order, runs_dir, command)
 
     used = {plan[k].data for k in records} | ({CELLS[c]["data"] for c in selected} if not args.report_only else set())
     refs = {d: references(ours_cfg[d], args.work, d) for d in sorted(used)}
@@ -326,17 +337,7 @@ def _main(argv: list[str] | None) -> int:
     results["plots"] = make_plots(results, args.out)
     results["wall_seconds"] = time.perf_counter() - wall
 
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    json_path = Path(f"{args.out}.json")
-    tmp = json_path.with_name(json_path.name + ".tmp")
-    tmp.write_text(json.dumps(results, indent=2, default=str) + "\n")
-    os.replace(tmp, json_path)
-    rel_md = os.path.relpath(args.out, args.out.parent)
-    md = report_md(results, rel_md, docs=False)
-    Path(f"{args.out}.md").write_text(md)
-    write_docs(args.docs, report_md(results, os.path.relpath(args.out, args.docs.parent), docs=True))
-    print(md)
-    print(f"wrote {json_path}, {args.out}.md, {args.docs} and plots in {args.out}/")
+    write_reports(results, args.out, args.docs)
     if failed:
         print(f"{len(failed)} run(s) failed: " + "; ".join(f"{plan[k].name}: {e}" for k, e in failed.items()),
               file=sys.stderr)
