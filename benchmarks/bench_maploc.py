@@ -1,11 +1,11 @@
 """The map localizer (issue 9): every stage as one row, side by side in one run, on the real sample or a
 synthetic room with exact ground truth.
 
-    .venv/bin/python benchmarks/bench_maploc.py                                 # real sample: map = train, queries = test
-    .venv/bin/python benchmarks/bench_maploc.py --checkpoint RUN/checkpoints/final.pt   # + the regressor rows
-    .venv/bin/python benchmarks/bench_maploc.py --synth kinect                  # synthetic room, Kinect depth + lighting change
-    .venv/bin/python benchmarks/bench_maploc.py --tune                          # map = train minus its last sequence, queries = that one
-    .venv/bin/python benchmarks/bench_maploc.py --quick                         # every 10th query (checks the script)
+    .venv/bin/python -m benchmarks.bench_maploc              # real sample: map = train, queries = test
+    .venv/bin/python -m benchmarks.bench_maploc --checkpoint RUN/checkpoints/final.pt   # + the regressor rows
+    .venv/bin/python -m benchmarks.bench_maploc --synth kinect   # synthetic room, Kinect depth + lighting change
+    .venv/bin/python -m benchmarks.bench_maploc --tune       # map = train minus its last sequence, queries = it
+    .venv/bin/python -m benchmarks.bench_maploc --quick      # every 10th query (checks the script)
 
 Rows: regressor only; retrieval top-1 pose; retrieval + PnP; regressor -> photometric refinement (no features);
 retrieval + PnP + photometric refinement (the default); and the plain classical pipeline of the issue (retrieval
@@ -18,7 +18,6 @@ refinement at each query's ground truth: how far the photometric optimum against
 from __future__ import annotations
 
 import argparse
-import shlex
 import sys
 import time
 from pathlib import Path
@@ -26,19 +25,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from common import default_root, machine, write_results  # noqa: E402
-
-from photoloc.data.cache import FrameStore  # noqa: E402
-from photoloc.data.camera import load_calibration  # noqa: E402
-from photoloc.data.sevenscenes import FrameSettings, list_frames, quaternion_from_rotation  # noqa: E402
-from photoloc.evaluate import Predictions, pose_metrics  # noqa: E402
-from photoloc.maploc import LocalizerConfig, MapConfig, MapLocalizer, build_map  # noqa: E402
-from photoloc.maploc.evaluate import localize_store, stage_summary  # noqa: E402
-from photoloc.maploc.features import FeatureConfig, extract, match  # noqa: E402
+from benchmarks.common import REPO, command_line, default_root, machine, write_results
+from photoloc.data.cache import FrameStore
+from photoloc.data.camera import load_calibration
+from photoloc.data.sevenscenes import FrameSettings, list_frames, quaternion_from_rotation
+from photoloc.evaluate import Predictions, pose_metrics
+from photoloc.maploc import LocalizerConfig, MapConfig, MapLocalizer, build_map
+from photoloc.maploc.evaluate import localize_store, stage_summary
+from photoloc.maploc.features import FeatureConfig, extract, match
 
 SYNTH = {  # the demo's room (photoloc.demo.DEMO_SYNTH), and one with Kinect-like depth and a lighting change
     "demo": dict(width=640, height=480, sequences=6, frames=150, test_sequences=(5, 6)),
@@ -157,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1, help="torch / OpenCV threads (default 1)")
     p.add_argument("--rows", default="all", help="comma-separated row keys to run (default: all)")
     p.add_argument("--quick", action="store_true", help="every 10th query")
-    p.add_argument("--map", type=Path, help="map folder (default: SYNTH_DIR/SCENE.map); reused when it holds these frames")
+    p.add_argument("--map", type=Path, 
+                   help="map folder (default: SYNTH_DIR/SCENE.map); reused when it holds these frames")
     p.add_argument("--rebuild", action="store_true", help="build the map even when a matching one exists")
     p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = p.parse_args(argv)
@@ -175,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         if not (args.root / args.scene / "TrainSplit.txt").is_file():
             write_scene(args.root, args.scene, SynthConfig(**SYNTH[args.synth]), seed=0)
     args.root = args.root or default_root()
-    info = {"machine": machine(), "command": " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]),
+    info = {"machine": machine(), "command": command_line("benchmarks.bench_maploc"),
             "settings": {"root": str(args.root), "scene": args.scene, "tune": args.tune, "every": args.every,
                          "checkpoint": str(args.checkpoint) if args.checkpoint else None, "threads": args.threads},
             "rows": {}}
@@ -195,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     ckpt = args.checkpoint
     rows = {  # key -> (label, LocalizerConfig, needs a checkpoint)
         "regressor": ("regressor only", LocalizerConfig(retrieval_k=0, prior_k=0, pnp=False, refine=False), True),
-        "retrieval": ("retrieval top-1 pose", LocalizerConfig(retrieval_k=1, prior_k=0, pnp=False, refine=False), False),
+        "retrieval": ("retrieval top-1 pose", LocalizerConfig(retrieval_k=1, prior_k=0, pnp=False, refine=False),
+                      False),
         "pnp": ("retrieval + PnP", LocalizerConfig(refine=False), False),
         "regressor_refine": ("regressor -> photometric refinement (no features)",
                              LocalizerConfig(retrieval_k=0, prior_k=0, pnp=False, refine=True), True),
@@ -222,7 +218,8 @@ def main(argv: list[str] | None = None) -> int:
     if "floor" in wanted:
         info["floor"] = floor(MapLocalizer(the_map, None, LocalizerConfig()), queries)
     info["wall_seconds"] = time.perf_counter() - wall
-    stem = "maploc" + (f"_{args.synth}" if args.synth else "") + ("_tune" if args.tune else "") + ("_quick" if args.quick else "")
+    stem = ("maploc" + (f"_{args.synth}" if args.synth else "") + ("_tune" if args.tune else "")
+            + ("_quick" if args.quick else ""))
     write_results(args.out, stem, info, markdown(info))
     return 0
 
@@ -242,12 +239,14 @@ def markdown(info: dict) -> str:
             continue
         rec = " | ".join(f"{100 * row['recall'][k]:.1f}%" for k in keys)
         stages = ", ".join(f"{k} {v}" for k, v in row.get("stages", {}).items() if v)
-        lines.append(f"| {row['label']} | {row['median_translation_m']:.4f} | {row['median_rotation_deg']:.3f} | {rec} | "
+        lines.append(f"| {row['label']} | {row['median_translation_m']:.4f} | {row['median_rotation_deg']:.3f} | "
+                     f"{rec} | "
                      f"{row['latency_ms']['total']['median_ms']:.0f} | {stages} |")
     if "floor" in info:
         f = info["floor"]
         lines += ["", f"Ground-truth floor (refinement started at the ground truth): the photometric optimum lies a "
-                      f"median {f['median_translation_m']:.4f} m / {f['median_rotation_deg']:.3f} deg from it (quartiles "
+                      f"median {f['median_translation_m']:.4f} m / {f['median_rotation_deg']:.3f} deg from it "
+                      "(quartiles "
                       f"{f['quartiles_translation_m'][0]:.4f}-{f['quartiles_translation_m'][1]:.4f} m, "
                       f"{f['quartiles_rotation_deg'][0]:.3f}-{f['quartiles_rotation_deg'][1]:.3f} deg)."]
     lat = next((r["latency_ms"] for r in info["rows"].values() if r.get("label", "").endswith("(default)")
@@ -256,8 +255,9 @@ def markdown(info: dict) -> str:
         lines += ["", "Default row, per-stage latency (median / p90 ms): "
                   + ", ".join(f"{k} {v['median_ms']:.1f} / {v['p90_ms']:.1f}" for k, v in lat.items())]
     mc = info["machine"]
-    lines += ["", f"Machine: {mc['cpu']}, {mc['cores']} cores, {info['settings']['threads']} thread(s), load average at "
-              f"start {', '.join(f'{x:.2f}' for x in mc['load_average_at_start'])}. Wall time {info['wall_seconds']:.0f} s.",
+    load = ", ".join(f"{x:.2f}" for x in mc["load_average_at_start"])
+    lines += ["", f"Machine: {mc['cpu']}, {mc['cores']} cores, {info['settings']['threads']} thread(s), load average "
+              f"at start {load}. Wall time {info['wall_seconds']:.0f} s.",
               "", f"Command: `{info['command']}`", ""]
     return "\n".join(lines)
 

@@ -261,9 +261,8 @@ def _run_export(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from photoloc.checkpoint import Checkpoint
-    from photoloc.export import export_onnx
-
     from photoloc.errors import DataError
+    from photoloc.export import export_onnx
 
     path = Path(args.checkpoint)
     out = Path(args.out) if args.out else path.with_name(f"{path.stem}.{args.precision}.onnx")

@@ -23,7 +23,8 @@ from photoloc.errors import DataError
 from photoloc.geometry import rotation_error_deg, translation_error
 
 #: (metres, degrees) thresholds of the recall figures: the usual 7-Scenes bins, and 2 cm / 2 deg for map localizers.
-RECALL_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.02, 2.0), (0.05, 5.0), (0.10, 10.0), (0.25, 10.0), (0.50, 10.0))
+RECALL_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.02, 2.0), (0.05, 5.0), (0.10, 10.0), (0.25, 10.0),
+                                                      (0.50, 10.0))
 
 
 @dataclass

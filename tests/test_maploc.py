@@ -25,7 +25,8 @@ W, H = 320, 240
 def pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     """(translation m, rotation deg) between two camera-to-world poses."""
     dR = a[:3, :3].T @ b[:3, :3]
-    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+    angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), float(angle)
 
 
 @pytest.fixture(scope="module")

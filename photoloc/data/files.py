@@ -86,8 +86,9 @@ def write_files_atomic(files: Mapping[str | os.PathLike, bytes], what: str = "ou
 
     All contents are written to temporary files next to their targets and fsynced (the free space is
     checked first with the exact total size), then renamed into place. On a failure while writing, the
-    temporaries are removed and no target is touched (renames need no space). Errors: the folder does not exist or is not a folder, not writable,
-    full disk -> DataError naming the path (and for a full disk the bytes needed and free).
+    temporaries are removed and no target is touched (renames need no space). Errors: the folder does not
+    exist or is not a folder, not writable, full disk -> DataError naming the path (and for a full disk the
+    bytes needed and free).
     """
     items = [(Path(p), data) for p, data in files.items()]
     for path, _ in items:

@@ -3,7 +3,7 @@
 (localizer, refine) and its evaluation (evaluate). See docs/maploc.md."""
 
 from photoloc.maploc.features import FeatureConfig
-from photoloc.maploc.localizer import LocalizeResult, LocalizerConfig, MapLocalizer
+from photoloc.maploc.localizer import LocalizerConfig, LocalizeResult, MapLocalizer
 from photoloc.maploc.map import Map, MapConfig, build_map, build_scene_map
 
 __all__ = ["FeatureConfig", "LocalizeResult", "LocalizerConfig", "Map", "MapConfig", "MapLocalizer", "build_map",

@@ -29,7 +29,7 @@ import torch
 
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, extract, match
-from photoloc.maploc.map import DescriptorModel, Map, _scaled_K
+from photoloc.maploc.map import DescriptorModel, Map
 
 __all__ = ["LocalizerConfig", "LocalizeResult", "MapLocalizer", "STAGES", "solve_pnp"]
 
@@ -78,7 +78,8 @@ class LocalizerConfig:
         from photoloc.export import ENGINES
 
         if self.prior_engine not in ENGINES:
-            raise ConfigError(f"localizer.prior_engine: unknown {self.prior_engine!r}; choose one of {', '.join(ENGINES)}")
+            raise ConfigError(f"localizer.prior_engine: unknown {self.prior_engine!r}; "
+                              f"choose one of {', '.join(ENGINES)}")
 
 
 @dataclass
@@ -219,7 +220,8 @@ class MapLocalizer:
         if K is not None:
             K = np.asarray(K, np.float64)
             if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-                raise DataError(f"query intrinsics must be a finite 3x3 matrix with positive focal lengths, got {K.tolist()}")
+                raise DataError("query intrinsics must be a finite 3x3 matrix with positive focal lengths, "
+                                f"got {K.tolist()}")
             return image, K, image.shape[1] / W
         if image.shape[:2] != (H, W):  # the map's camera, resized: scale its intrinsics
             from photoloc.data.sevenscenes import resize_image

@@ -70,7 +70,8 @@ class MapConfig:
             raise ConfigError(f"map.image_scale: must be in (0, 1], got {self.image_scale!r}")
         size = tuple(self.descriptor_size)
         if len(size) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 32 for s in size):
-            raise ConfigError(f"map.descriptor_size: must be (width, height), integers >= 32, got {self.descriptor_size!r}")
+            raise ConfigError("map.descriptor_size: must be (width, height), integers >= 32, "
+                              f"got {self.descriptor_size!r}")
         object.__setattr__(self, "descriptor_size", size)
         if isinstance(self.features, dict):
             object.__setattr__(self, "features", FeatureConfig(**self.features))
@@ -142,8 +143,8 @@ class Map:
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise DataError(f"unreadable map manifest ({exc})", manifest_path) from None
         if not isinstance(manifest, dict) or manifest.get("format") != MAP_FORMAT:
-            raise DataError(f"not a photoloc map manifest (format {manifest.get('format') if isinstance(manifest, dict) else None!r})",
-                            manifest_path)
+            tag = manifest.get("format") if isinstance(manifest, dict) else None
+            raise DataError(f"not a photoloc map manifest (format {tag!r})", manifest_path)
         if manifest.get("version") != MAP_VERSION:
             raise DataError(f"map format version {manifest.get('version')!r}; this photoloc reads version "
                             f"{MAP_VERSION}: rebuild the map with `photoloc map build`", manifest_path)
