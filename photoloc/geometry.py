@@ -164,21 +164,23 @@ def project(points: Tensor, K: Tensor, z_min: float = 1e-3) -> tuple[Tensor, Ten
 
 # --- the warp (eq. 1) -------------------------------------------------------------------------------------
 def reproject(depth_dst: Tensor, dst_to_src: Tensor, K: Tensor, size_src: tuple[int, int] | torch.Size,
-              z_min: float = 1e-3, points_dst: Tensor | None = None) -> tuple[Tensor, Tensor]:
+              z_min: float = 1e-3, points_dst: Tensor | None = None,
+              K_src: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Where the pixels of the destination frame land in the source frame: ``u_src = K T D(u) K^-1 u``.
 
     depth_dst ``(B, 1, H, W)`` (z, metres; 0 or non-finite = invalid), dst_to_src ``(B, 4, 4)``, K ``(B, 3, 3)``
     (shared), size_src = (H_s, W_s). Returns pixels ``(B, H, W, 2)`` (u, v) and valid ``(B, 1, H, W)``: valid
     depth, ``z > z_min`` in the source camera and ``0 <= u <= W_s - 1``, ``0 <= v <= H_s - 1`` (all four
     bilinear neighbours are real pixels). ``points_dst`` ``(B, H, W, 3)``: ``backproject(depth_dst, K)`` if
-    already computed (several poses, one depth map), with invalid depths as 0.
+    already computed (several poses, one depth map), with invalid depths as 0. ``K_src`` ``(B, 3, 3)``: the
+    source camera's intrinsics when they differ from the destination's ``K`` (default: ``K`` for both).
     """
     Hs, Ws = int(size_src[0]), int(size_src[1])
     depth_ok = (depth_dst > 0) & (depth_dst < math.inf)  # NaN fails both; cheaper than isfinite
     if points_dst is None:
         points_dst = backproject(torch.where(depth_ok, depth_dst, torch.zeros_like(depth_dst)), K)
     points_src = transform_points(dst_to_src, points_dst)
-    pixels, front = project(points_src, K, z_min)
+    pixels, front = project(points_src, K if K_src is None else K_src, z_min)
     u, v = pixels[..., 0], pixels[..., 1]
     inside = (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
     return pixels, depth_ok & (front & inside).unsqueeze(1)
@@ -198,13 +200,15 @@ class WarpResult(NamedTuple):
 
 
 def warp(image_src: Tensor, depth_dst: Tensor, dst_to_src: Tensor, K: Tensor, z_min: float = 1e-3,
-         points_dst: Tensor | None = None) -> WarpResult:
+         points_dst: Tensor | None = None, K_src: Tensor | None = None) -> WarpResult:
     """Synthesise the destination view from the source image (inverse warping, eq. 1).
 
     Each destination pixel ``u_dst`` is back-projected with its depth ``depth_dst`` ``(B, 1, H, W)`` (z, metres,
     0 or non-finite = invalid) and intrinsics ``K`` ``(B, 3, 3)``, moved by ``dst_to_src`` ``(B, 4, 4)`` (maps
     destination-camera points to source-camera points), projected to ``u_src = K T D(u_dst) K^-1 u_dst``, and
-    ``image_src`` ``(B, C, H_s, W_s)`` is sampled there bilinearly. Both cameras share ``K``.
+    ``image_src`` ``(B, C, H_s, W_s)`` is sampled there bilinearly. Both cameras share ``K`` unless ``K_src``
+    ``(B, 3, 3)`` gives the source camera's own intrinsics (e.g. a query image of another size than the
+    keyframe holding the depth; the projection then uses ``K_src``).
 
     For the paper's pair, destination = t-1 (the frame with depth), source = t, ``dst_to_src = T_{t-1 -> t}``:
     the result is ``warped_{t-1}``, I_t seen from camera t-1, to compare with ``I_{t-1}``. This is the only
@@ -220,7 +224,7 @@ def warp(image_src: Tensor, depth_dst: Tensor, dst_to_src: Tensor, K: Tensor, z_
     the monodepth2 pitfall). A pixel is inside when ``0 <= u <= W_s - 1`` and ``0 <= v <= H_s - 1``, so all
     four bilinear neighbours are real pixels. ``points_dst``: see :func:`reproject`.
     """
-    pixels, valid = reproject(depth_dst, dst_to_src, K, image_src.shape[-2:], z_min, points_dst)
+    pixels, valid = reproject(depth_dst, dst_to_src, K, image_src.shape[-2:], z_min, points_dst, K_src)
     Hs, Ws = image_src.shape[-2:]
     grid = normalize_pixel_coordinates(pixels, Hs, Ws)
     sampled = torch.nn.functional.grid_sample(

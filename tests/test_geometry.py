@@ -317,3 +317,26 @@ def test_rotation_only_warp_is_depth_independent():
     p1 = G.reproject(d1, T, K, (H, W))[0]
     p2 = G.reproject(5 * d1, T, K, (H, W))[0]
     assert torch.allclose(p1, p2, atol=1e-10)
+
+
+def test_warp_with_separate_source_intrinsics():
+    # a destination camera at 8x10 and a source camera at twice the resolution (same pose): each destination
+    # pixel u lands at (u + 0.5) * 2 - 0.5 in the source, and a source image that is the 2x upsampling of a ramp
+    # is sampled back to the ramp; K_src=None keeps the shared-K behaviour
+    H, W, f, s = 8, 10, 12.0, 2
+    K = intrinsics(f, H, W)
+    K_src = K.clone()
+    K_src[:, :2] *= s
+    K_src[:, 0, 2] = (K[:, 0, 2] + 0.5) * s - 0.5
+    K_src[:, 1, 2] = (K[:, 1, 2] + 0.5) * s - 0.5
+    depth = torch.full((1, 1, H, W), 2.0, dtype=torch.float64)
+    T = torch.eye(4, dtype=torch.float64)[None]
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    image_src = ramp_image(H * s, W * s)
+    res = G.warp(image_src, depth, T, K, K_src=K_src)
+    assert res.valid[0, 0, :, :].all()
+    assert torch.allclose(res.pixels[0, ..., 0], (u + 0.5) * s - 0.5, atol=1e-9)
+    assert torch.allclose(res.pixels[0, ..., 1], (v + 0.5) * s - 0.5, atol=1e-9)
+    assert torch.allclose(res.image[0, 0], ((u + 0.5) * s - 0.5) / (W * s - 1), atol=1e-9)
+    shared = G.warp(image_src, depth, T, K)
+    assert torch.allclose(shared.pixels[0, ..., 0], u, atol=1e-9)
