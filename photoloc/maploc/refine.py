@@ -1,0 +1,605 @@
+"""Photometric refinement of a query pose against RGB-D keyframes: the paper's L_P + L_S (eq. 5, 7) at test time.
+
+Each keyframe holds the depth, so it plays t-1's part and the query t's (photoloc.geometry.warp): the keyframe's
+pixels are back-projected with its depth, moved by ``T = inv(c2w_query) @ c2w_keyframe``, projected with the
+query's K, the query image is sampled there and compared with the keyframe image on the valid mask:
+``cost = lambda_p * L_P + lambda_s * L_S`` (photoloc.losses), L_P and L_S pooled over all keyframes' valid pixels.
+
+Pose update: a right (query-camera-frame) perturbation ``c2w = c2w_current @ Exp(xi)``, ``xi = (rho, omega)``,
+rho a translation in metres along the query camera's axes, omega a rotation vector in radians;
+``Exp(xi) = [R(omega), rho]`` (the SO(3) x R^3 retraction, first-order equal to se(3)'s exponential).
+
+Optimisers (``RefineConfig.method``): ``"lm"`` Levenberg-Marquardt on the per-element costs written as squared
+residuals (``c_i = r_i^2``, IRLS weights ``1 / (2 max(c_i, cost_floor))``): the warped image's Jacobian is
+analytic (query image gradients at the warped pixels times the projection's derivative), the SSIM map's by
+forward-mode AD (``torch.func.jvp`` over the 6 tangents); ``"adam"`` a fixed number of Adam steps on the same
+cost by reverse-mode autograd. Both coarse to fine over ``scales``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from kornia.filters import spatial_gradient
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix, normalize_pixel_coordinates
+from torch import Tensor
+
+from photoloc.errors import ConfigError, DataError
+from photoloc.geometry import backproject, invert_pose, transform_points, warp
+from photoloc.losses import _box3, photometric_loss, ssim_loss
+
+__all__ = ["RefineConfig", "RefineView", "RefineResult", "refine_pose", "METHODS"]
+
+METHODS = ("lm", "adam")
+GRADIENTS = ("bilinear", "central")
+_DEFAULT_ITERATIONS = {"lm": 10, "adam": 100}
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Settings of :func:`refine_pose`.
+
+    lambda_p, lambda_s: weights of L_P (mean L1 colour error, colours in [0, 1]) and L_S (mean (1 - SSIM) / 2).
+    scales: coarse-to-fine pyramid, fractions of the (first) keyframe's resolution, increasing; the query is
+        resized to the same pixel size at each level (its K scaled with it).
+    iterations: per level (one int for all, or one per scale); None = the method's default (lm 10, adam 100).
+        For lm an iteration is one Jacobian evaluation; for adam one step.
+    method: ``"lm"`` or ``"adam"`` (see the module docstring).
+    max_keyframes: at most this many views are used (the first ones: order them best first).
+    gradients: the query image derivative in lm's Jacobian: ``"bilinear"`` (the exact derivative of the bilinear
+        sampling, so lm's fixed point is the cost's minimum) or ``"central"`` (central differences sampled
+        bilinearly, smoother). L_S uses photoloc.losses' 3x3-window SSIM (``ssim="avgpool3"``).
+    affine_brightness: compare each keyframe with ``a * warped + b`` (per keyframe and channel, least-squares
+        fit on the valid pixels at each evaluation) instead of ``warped``: a gain/offset change of the lighting.
+    damping: initial Levenberg-Marquardt damping, relative to diag(H).
+    cost_floor: floor of a pixel's L1 error / SSIM dissimilarity in the IRLS weights (colour units).
+    adam_lr_m, adam_lr_rad: Adam learning rates of the translation (m) and rotation (rad) parameters at the
+        coarsest level; at level ``scale`` times ``(scales[0] / scale) ** adam_lr_decay`` (0: the same rates at
+        every level, 1: the same step in pixels).
+    tolerance_m, tolerance_rad: lm stops a level when a step is below both.
+    min_valid_fraction: fewer keyframe pixels landing inside the query at the initial pose -> no refinement.
+    max_depth_step: when a depth block is averaged down, it is dropped (0) if its range exceeds this fraction of
+        its mean (an object edge: the mean would be a floating point).
+    z_min: points closer than this (m) to the query camera are masked.
+    """
+
+    lambda_p: float = 0.1
+    lambda_s: float = 0.9
+    scales: tuple[float, ...] = (0.125, 0.25, 0.5)
+    iterations: int | tuple[int, ...] | None = None
+    method: str = "lm"
+    max_keyframes: int = 3
+    gradients: str = "bilinear"
+    affine_brightness: bool = False
+    damping: float = 1e-3
+    cost_floor: float = 0.01
+    adam_lr_m: float = 2e-3
+    adam_lr_rad: float = 2e-3
+    adam_lr_decay: float = 0.0
+    tolerance_m: float = 1e-5
+    tolerance_rad: float = 1e-5
+    min_valid_fraction: float = 0.05
+    max_depth_step: float = 0.05
+    z_min: float = 1e-3
+
+    def __post_init__(self) -> None:
+        for name in ("lambda_p", "lambda_s", "damping", "cost_floor", "adam_lr_m", "adam_lr_rad", "adam_lr_decay",
+                     "tolerance_m",
+                     "tolerance_rad", "min_valid_fraction", "max_depth_step", "z_min"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ConfigError(f"refine setting {name}={value!r}: must be a finite number")
+            if value < 0:
+                raise ConfigError(f"refine setting {name}={value!r}: must be >= 0")
+        if self.lambda_p + self.lambda_s <= 0:
+            raise ConfigError(f"refine settings lambda_p={self.lambda_p!r}, lambda_s={self.lambda_s!r}: "
+                              "at least one must be > 0")
+        for name in ("cost_floor", "z_min", "adam_lr_m", "adam_lr_rad", "max_depth_step"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"refine setting {name}={getattr(self, name)!r}: must be > 0")
+        if not 0 <= self.min_valid_fraction < 1:
+            raise ConfigError(f"refine setting min_valid_fraction={self.min_valid_fraction!r}: must be in [0, 1)")
+        scales = self.scales
+        if not isinstance(scales, tuple) or not scales or any(
+                isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s) or not 0 < s <= 1
+                for s in scales):
+            raise ConfigError(f"refine setting scales={scales!r}: must be a non-empty tuple of numbers in (0, 1]")
+        if any(b <= a for a, b in zip(scales, scales[1:])):
+            raise ConfigError(f"refine setting scales={scales!r}: must increase (coarse to fine)")
+        its = self.iterations
+        if its is not None:
+            items = its if isinstance(its, tuple) else (its,)
+            if any(isinstance(i, bool) or not isinstance(i, int) or i < 1 for i in items) or not items:
+                raise ConfigError(f"refine setting iterations={its!r}: must be a positive int or a tuple of them")
+            if isinstance(its, tuple) and len(its) != len(scales):
+                raise ConfigError(f"refine setting iterations={its!r}: needs one entry per scale ({len(scales)})")
+        if self.method not in METHODS:
+            raise ConfigError(f"refine setting method={self.method!r}: must be one of {', '.join(METHODS)}")
+        if isinstance(self.max_keyframes, bool) or not isinstance(self.max_keyframes, int) or self.max_keyframes < 1:
+            raise ConfigError(f"refine setting max_keyframes={self.max_keyframes!r}: must be a positive integer")
+        if self.gradients not in GRADIENTS:
+            raise ConfigError(f"refine setting gradients={self.gradients!r}: must be one of {', '.join(GRADIENTS)}")
+        if not isinstance(self.affine_brightness, bool):
+            raise ConfigError(f"refine setting affine_brightness={self.affine_brightness!r}: must be a bool")
+
+    def iterations_per_scale(self) -> tuple[int, ...]:
+        """The number of iterations of each level."""
+        its = self.iterations if self.iterations is not None else _DEFAULT_ITERATIONS[self.method]
+        return its if isinstance(its, tuple) else (its,) * len(self.scales)
+
+
+class RefineView(NamedTuple):
+    """One keyframe: image ``3xHxW`` float32 RGB in [0, 1]; depth ``1xHxW`` float32 metres (z, 0 = invalid,
+    registered to the image); K ``3x3`` intrinsics at HxW; c2w ``4x4`` float64 camera-to-world."""
+
+    image: Tensor
+    depth: Tensor
+    K: Tensor
+    c2w: Tensor
+
+
+class RefineResult(NamedTuple):
+    """Output of :func:`refine_pose`.
+
+    c2w: 4x4 float64 refined query pose (camera-to-world); equal to the initial pose when refinement did not
+    lower the cost. cost_init / cost: lambda_p L_P + lambda_s L_S at the initial / returned pose, at the finest
+    level. valid_fraction: share of the keyframes' pixels (finest level) that land inside the query at the
+    returned pose. iterations: total over the levels. converged: the finest level stopped on its tolerance (or
+    at a minimum no step improves) rather than on the iteration limit or a degenerate input. seconds: wall time.
+    """
+
+    c2w: np.ndarray
+    cost_init: float
+    cost: float
+    valid_fraction: float
+    iterations: int
+    converged: bool
+    seconds: float
+
+
+# --- pyramids ----------------------------------------------------------------------------------------------
+def _integer_factor(size: tuple[int, int], out: tuple[int, int]) -> int | None:
+    """The integer block size f when ``out == size / f`` exactly, else None."""
+    (H, W), (h, w) = size, out
+    if h > 0 and H % h == 0 and W % w == 0 and H // h == W // w:
+        return H // h
+    return None
+
+
+def _resize_image(image: Tensor, out: tuple[int, int]) -> Tensor:
+    """``(1, C, H, W)`` -> ``(1, C, h, w)``: block means for an integer factor (matches the depth's), else
+    antialiased bilinear (both keep pixel centres at ``(u + 0.5) s - 0.5``)."""
+    f = _integer_factor(tuple(image.shape[-2:]), out)
+    if f == 1:
+        return image
+    if f is not None:
+        return F.avg_pool2d(image, f)
+    return F.interpolate(image, size=out, mode="bilinear", align_corners=False, antialias=True)
+
+
+def _resize_depth(depth: Tensor, out: tuple[int, int], max_step: float) -> Tensor:
+    """``(1, 1, H, W)`` metres -> ``(1, 1, h, w)``: the mean of each block's valid depths (integer factor),
+    dropped where under half the block is valid or its range exceeds ``max_step`` of the mean (an edge);
+    else the nearest pixel's depth."""
+    valid = (depth > 0) & (depth < math.inf)
+    d0 = torch.where(valid, depth, torch.zeros_like(depth))
+    f = _integer_factor(tuple(depth.shape[-2:]), out)
+    if f == 1:
+        return d0
+    if f is None:
+        return F.interpolate(d0, size=out, mode="nearest-exact")
+    count = F.avg_pool2d(valid.to(depth.dtype), f)
+    mean = F.avg_pool2d(d0, f) / count.clamp_min(1e-6)
+    dmax = F.max_pool2d(d0, f)
+    dmin = -F.max_pool2d(torch.where(valid, -depth, torch.full_like(depth, -math.inf)), f)
+    keep = (count >= 0.5) & (dmax - dmin <= max_step * mean)
+    return torch.where(keep, mean, torch.zeros_like(mean))
+
+
+def _scale_K(K: Tensor, size: tuple[int, int], out: tuple[int, int]) -> Tensor:
+    """Intrinsics at ``out`` of ``K`` at ``size`` (pixel centres: ``u -> (u + 0.5) s - 0.5``)."""
+    sy, sx = out[0] / size[0], out[1] / size[1]
+    K = K.clone()
+    K[0, 0], K[0, 1], K[0, 2] = K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx - 0.5
+    K[1, 1], K[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5
+    return K
+
+
+class _KeyLevel(NamedTuple):
+    """Keyframes of one size at one level, batched: B = number of keyframes."""
+
+    target: Tensor  # (B, 3, h, w) keyframe images
+    depth: Tensor  # (B, 1, h, w) metres
+    points: Tensor  # (B, h, w, 3) keyframe-camera points (0 where invalid)
+    K: Tensor  # (B, 3, 3)
+    c2w: Tensor  # (B, 4, 4) float64
+
+
+class _QueryLevel(NamedTuple):
+    image: Tensor  # (1, 3, h, w)
+    grad: Tensor  # "central": (1, 6, h, w) d/du and d/dv; "bilinear": (1, 3, h, w - 1) forward differences in u
+    grad_v: Tensor | None  # "bilinear": (1, 3, h - 1, w) forward differences in v
+    K: Tensor  # (1, 3, 3)
+
+
+def _key_levels(views: Sequence[RefineView], scale: float, cfg: RefineConfig) -> list[_KeyLevel]:
+    """The keyframes at ``scale`` of their resolution, batched by size."""
+    groups: dict[tuple[int, int], list] = {}
+    for view in views:
+        H, W = view.image.shape[-2:]
+        out = (max(2, round(H * scale)), max(2, round(W * scale)))
+        K = _scale_K(view.K, (H, W), out)
+        groups.setdefault(out, []).append((_resize_image(view.image[None], out),
+                                           _resize_depth(view.depth[None], out, cfg.max_depth_step), K, view.c2w))
+    levels = []
+    for items in groups.values():
+        target, depth = torch.cat([i[0] for i in items]), torch.cat([i[1] for i in items])
+        K = torch.stack([i[2] for i in items])
+        levels.append(_KeyLevel(target, depth, backproject(depth, K), K, torch.stack([i[3] for i in items])))
+    return levels
+
+
+def _query_level(query: Tensor, K_query: Tensor, out: tuple[int, int], cfg: RefineConfig) -> _QueryLevel:
+    image = _resize_image(query[None], out)
+    K = _scale_K(K_query, tuple(query.shape[-2:]), out)[None]
+    if cfg.gradients == "central":
+        g = spatial_gradient(image, mode="diff", normalized=True)  # (1, 3, 2, h, w): (I[u+1] - I[u-1]) / 2
+        return _QueryLevel(image, torch.cat([g[:, :, 0], g[:, :, 1]], dim=1), None, K)
+    return _QueryLevel(image, image[..., 1:] - image[..., :-1], image[..., 1:, :] - image[..., :-1, :], K)
+
+
+# --- the cost and its Gauss-Newton system --------------------------------------------------------------------
+def _affine(target: Tensor, warped: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Per-keyframe, per-channel gain a ``(B, 3, 1, 1)`` and offset b of the least-squares fit
+    ``target ~ a warped + b`` on ``mask``; the gain is kept within [0.25, 4], (1, 0) without contrast."""
+    m = mask.to(warped.dtype)
+    n = m.sum(dim=(2, 3), keepdim=True).clamp_min(1)
+    mw = (warped * m).sum(dim=(2, 3), keepdim=True) / n
+    mt = (target * m).sum(dim=(2, 3), keepdim=True) / n
+    var = (((warped - mw) * m) ** 2).sum(dim=(2, 3), keepdim=True) / n
+    cov = ((warped - mw) * (target - mt) * m).sum(dim=(2, 3), keepdim=True) / n
+    ok = (var > 1e-6) & (n >= 16)
+    a = torch.where(ok, cov / var.clamp_min(1e-6), torch.ones_like(var)).clamp(0.25, 4.0)
+    b = torch.where(ok, mt - a * mw, torch.zeros_like(mt))
+    return a, b
+
+
+class _Eval(NamedTuple):
+    cost: float
+    valid_fraction: float
+    H: np.ndarray | None  # (6, 6) Gauss-Newton matrix
+    g: np.ndarray | None  # (6,) gradient
+
+
+def _transform(c2w_query: Tensor, key: _KeyLevel) -> Tensor:
+    """``T = inv(c2w_query) @ c2w_keyframe`` ``(B, 4, 4)`` float32 (keyframe camera -> query camera)."""
+    return (invert_pose(c2w_query)[None] @ key.c2w).to(torch.float32)
+
+
+def _warp(query: _QueryLevel, key: _KeyLevel, T: Tensor, cfg: RefineConfig):
+    B = key.target.shape[0]
+    return warp(query.image.expand(B, -1, -1, -1), key.depth, T, key.K, cfg.z_min, key.points,
+                query.K.expand(B, 3, 3))
+
+
+def _cost_terms(c2w_query: Tensor, query: _QueryLevel, keys: Sequence[_KeyLevel], cfg: RefineConfig):
+    """(cost tensor, valid pixels, all pixels): lambda_p L_P + lambda_s L_S pooled over the keyframes' valid
+    pixels (photoloc.losses, SSIM with the 3x3 window), differentiable in ``c2w_query`` ``(4, 4)`` float64."""
+    lp_sum = ls_sum = query.image.new_zeros(())
+    n_valid, n_all = 0, 0
+    for key in keys:
+        res = _warp(query, key, _transform(c2w_query, key), cfg)
+        n = int(res.valid.sum())
+        n_valid, n_all = n_valid + n, n_all + res.valid.numel()
+        if n == 0:
+            continue
+        warped = res.image
+        if cfg.affine_brightness:
+            a, b = _affine(key.target, warped.detach(), res.valid)
+            warped = a * warped + b
+        if cfg.lambda_p > 0:
+            lp_sum = lp_sum + photometric_loss(key.target, warped, res.valid) * n
+        if cfg.lambda_s > 0:
+            ls_sum = ls_sum + ssim_loss(key.target, warped, res.valid, "avgpool3") * n
+    cost = (cfg.lambda_p * lp_sum + cfg.lambda_s * ls_sum) / max(n_valid, 1)
+    return cost, n_valid, n_all
+
+
+def _image_jacobian(query: _QueryLevel, key: _KeyLevel, T: Tensor, pixels: Tensor, mask: Tensor) -> Tensor:
+    """d warped / d xi ``(6, B, 3, h, w)`` (0 outside ``mask``): the query image's derivative at the warped
+    pixels times d(u, v)/d xi of the right perturbation (X' = R(omega)^T (X - rho), dX'/dxi = [-I, [X]_x])."""
+    h, w = query.image.shape[-2:]
+    B = key.target.shape[0]
+    u, v = pixels[..., 0], pixels[..., 1]
+    if query.grad_v is None:  # central differences sampled bilinearly
+        g = F.grid_sample(query.grad.expand(B, -1, -1, -1), normalize_pixel_coordinates(pixels, h, w),
+                          mode="bilinear", padding_mode="border", align_corners=True)
+        gu, gv = g[:, :3], g[:, 3:]
+    else:  # the exact derivative of bilinear interpolation: forward differences at the cell's corner column/row
+        u0 = u.floor().clamp(0, w - 2)
+        v0 = v.floor().clamp(0, h - 2)
+        grid_u = normalize_pixel_coordinates(torch.stack([u0, v], dim=-1), h, w - 1)
+        grid_v = normalize_pixel_coordinates(torch.stack([u, v0], dim=-1), h - 1, w)
+        gu = F.grid_sample(query.grad.expand(B, -1, -1, -1), grid_u, mode="bilinear", padding_mode="border",
+                           align_corners=True)
+        gv = F.grid_sample(query.grad_v.expand(B, -1, -1, -1), grid_v, mode="bilinear", padding_mode="border",
+                           align_corners=True)
+    X = transform_points(T, key.points)  # (B, h, w, 3) query-camera points
+    x, y = X[..., 0], X[..., 1]
+    iz = 1.0 / torch.where(mask[:, 0], X[..., 2], torch.ones_like(X[..., 2]))
+    fx, fy = query.K[0, 0, 0], query.K[0, 1, 1]
+    xz, yz = x * iz, y * iz
+    zero = torch.zeros_like(iz)
+    du = torch.stack([-fx * iz, zero, fx * xz * iz, fx * xz * yz, -fx * (1 + xz * xz), fx * yz])  # (6, B, h, w)
+    dv = torch.stack([zero, -fy * iz, fy * yz * iz, fy * (1 + yz * yz), -fy * xz * yz, -fy * xz])
+    J = gu[None] * du[:, :, None] + gv[None] * dv[:, :, None]
+    return torch.where(mask[None], J, torch.zeros_like(J))
+
+
+def _ssim_linearised(x: Tensor, y: Tensor, tangents: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The 3x3-window SSIM map S of photoloc.losses.ssim_avgpool3 ``(B, C, h, w)``, its directional
+    derivatives dS ``(6, B, C, h, w)`` along ``tangents`` ``(6, B, C, h, w)`` of ``y`` (0 outside ``mask``), and
+    the Gauss-Newton matrix ``(6, 6)`` of ``sum over masked pixels and channels of (1 - S) / 2``.
+
+    Written out because forward-mode AD (torch.func.jvp) would recompute the primal once per direction and
+    torch.func.vmap cannot batch the channels-last filters. S depends on y through the box means mu_y, E[y^2],
+    E[xy], so ``dS = A box(t) + B box(2 y t) + C box(x t)`` with per-pixel A, B, C. The Gauss-Newton matrix
+    uses SSIM's second-order expansion ``(1 - S) / 2 ~ m^2 / (2 q1) + v / (2 q2)`` in the window's mean m and
+    variance v of ``y - x`` (q1, q2 the denominators of the luminance and contrast-structure terms): a sum of
+    squares whose Jacobian gives ``sum_i m_J m_J^T (1/q1 - 1/q2) + sum_j J_j J_j^T box(mask / q2)_j`` (m_J =
+    box(t)), positive semi-definite; the plain ``J_d J_d^T / d`` form would vanish at SSIM's minimum.
+    """
+    c1, c2 = 0.01**2, 0.03**2
+    mu_x, e_xx = _box3(torch.cat([x, x * x], dim=1)).chunk(2, dim=1)
+    mu_y, e_yy, e_xy = _box3(torch.cat([y, y * y, x * y], dim=1)).chunk(3, dim=1)
+    p1 = 2 * mu_x * mu_y + c1
+    p2 = 2 * (e_xy - mu_x * mu_y) + c2
+    q1 = mu_x * mu_x + mu_y * mu_y + c1
+    q2 = ((e_xx - mu_x * mu_x) + (e_yy - mu_y * mu_y)).clamp_min(0) + c2
+    inv_q = 1.0 / (q1 * q2)
+    S = p1 * p2 * inv_q
+    A = 2 * mu_x * (p2 - p1) * inv_q - 2 * mu_y * S * (1.0 / q1 - 1.0 / q2)
+    Bc = -S / q2
+    C = 2 * p1 * inv_q
+    n, B, ch, h, w = tangents.shape
+    t = tangents.reshape(n * B, ch, h, w)
+    yy, xx = y.repeat(n, 1, 1, 1), x.repeat(n, 1, 1, 1)
+    m_t, m_yt, m_xt = _box3(torch.cat([t, 2 * yy * t, xx * t], dim=1)).chunk(3, dim=1)
+    dS = A.repeat(n, 1, 1, 1) * m_t + Bc.repeat(n, 1, 1, 1) * m_yt + C.repeat(n, 1, 1, 1) * m_xt
+    m = mask.expand(B, ch, h, w)
+    weight_j = _box3(torch.where(m, 1.0 / q2, torch.zeros_like(q2)))  # (B, C, h, w)
+    Jt = tangents.reshape(n, -1)
+    m_t = m_t.reshape(n, B, ch, h, w)[:, m]  # (6, masked elements)
+    w_i = (1.0 / q1 - 1.0 / q2)[m]
+    H = (Jt * weight_j.reshape(1, -1)).double() @ Jt.double().T + (m_t * w_i).double() @ m_t.double().T
+    return S, dS.reshape(n, B, ch, h, w), H
+
+
+def _evaluate(c2w_query: Tensor, query: _QueryLevel, keys: Sequence[_KeyLevel], cfg: RefineConfig,
+              jacobian: bool) -> _Eval:
+    """The cost at ``c2w_query`` and, with ``jacobian``, the Gauss-Newton matrix and gradient over xi."""
+    if not jacobian:
+        with torch.no_grad():
+            cost, n_valid, n_all = _cost_terms(c2w_query, query, keys, cfg)
+        return _Eval(float(cost), n_valid / max(n_all, 1), None, None)
+    H = torch.zeros(6, 6, dtype=torch.float64)
+    g = torch.zeros(6, dtype=torch.float64)
+    total_l1 = total_ssim = 0.0
+    n_valid, n_all = 0, 0
+    per_key = []
+    for key in keys:  # first pass: the valid pixel counts, which normalise both terms
+        T = _transform(c2w_query, key)
+        res = _warp(query, key, T, cfg)
+        n = int(res.valid.sum())
+        n_valid, n_all = n_valid + n, n_all + res.valid.numel()
+        per_key.append((key, T, res, n))
+    if n_valid == 0:
+        return _Eval(0.0, 0.0, H.numpy(), g.numpy())
+    for key, T, res, n in per_key:
+        if n == 0:
+            continue
+        mask = res.valid  # (B, 1, h, w)
+        warped = res.image
+        J_w = _image_jacobian(query, key, T, res.pixels, mask)  # (6, B, 3, h, w)
+        if cfg.affine_brightness:
+            a, b = _affine(key.target, warped, mask)
+            warped = a * warped + b
+            J_w = a[None] * J_w
+        m = mask[:, 0]  # (B, h, w)
+        if cfg.lambda_p > 0:
+            e = key.target - warped
+            pe = e.abs().mean(dim=1)  # (B, h, w): photometric_error
+            J_pe = -(torch.sign(e)[None] * J_w).mean(dim=2)  # (6, B, h, w)
+            Jm, c = J_pe[:, m].double(), pe[m].double()
+            s = cfg.lambda_p / n_valid
+            H += s * (Jm / (2 * c.clamp_min(cfg.cost_floor))) @ Jm.T
+            g += s * Jm.sum(dim=1)
+            total_l1 += float(c.sum())
+        if cfg.lambda_s > 0:
+            filled = torch.where(mask, warped, key.target)  # as photoloc.losses.ssim_loss
+            S, dS, H_s = _ssim_linearised(key.target, filled, J_w, mask)
+            d = ((1 - S) / 2).clamp(0, 1).permute(1, 0, 2, 3)[:, m].reshape(-1).double()  # (3 * valid)
+            s = cfg.lambda_s / (3 * n_valid)
+            H += s * H_s
+            g += s * (-0.5 * dS).permute(0, 2, 1, 3, 4)[:, :, m].reshape(6, -1).double().sum(dim=1)
+            total_ssim += float(d.sum()) / 3
+    cost = (cfg.lambda_p * total_l1 + cfg.lambda_s * total_ssim) / n_valid
+    return _Eval(cost, n_valid / max(n_all, 1), H.numpy(), g.numpy())
+
+
+# --- pose updates -------------------------------------------------------------------------------------------
+def _retract(c2w: Tensor, xi: Tensor) -> Tensor:
+    """``c2w @ [R(omega), rho]`` for ``xi = (rho, omega)`` ``(6,)`` (float64, differentiable)."""
+    R = axis_angle_to_rotation_matrix(xi[None, 3:])[0]
+    top = torch.cat([R, xi[:3, None]], dim=1)
+    delta = torch.cat([top, torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=xi.dtype)], dim=0)
+    return c2w @ delta
+
+
+def _lm_level(c2w: Tensor, query: _QueryLevel, keys: Sequence[_KeyLevel], cfg: RefineConfig, iterations: int,
+              first: _Eval | None = None) -> tuple[Tensor, _Eval, int, bool]:
+    """Levenberg-Marquardt on one level from ``c2w``: (pose, its evaluation, iterations, converged)."""
+    cur = first if first is not None and first.H is not None else _evaluate(c2w, query, keys, cfg, True)
+    mu = cfg.damping
+    used = 0
+    while used < iterations:
+        Hm, g = cur.H, cur.g
+        diag = np.diag(Hm)
+        if not (np.isfinite(Hm).all() and np.isfinite(g).all()) or diag.max(initial=0.0) <= 1e-18:
+            return c2w, cur, used, False  # no texture or no valid pixel: nothing to follow
+        A = Hm + mu * np.diag(diag) + 1e-12 * diag.max() * np.eye(6)
+        try:
+            delta = -np.linalg.solve(A, g)
+        except np.linalg.LinAlgError:
+            return c2w, cur, used, False
+        used += 1
+        c2w_new = _retract(c2w, torch.from_numpy(delta))
+        new = _evaluate(c2w_new, query, keys, cfg, True)
+        small = np.linalg.norm(delta[:3]) < cfg.tolerance_m and np.linalg.norm(delta[3:]) < cfg.tolerance_rad
+        if new.cost < cur.cost and new.valid_fraction > 0:
+            c2w, cur = c2w_new, new
+            mu = max(mu / 10, 1e-9)
+            if small:
+                return c2w, cur, used, True
+        else:
+            if small:  # even a negligible step does not lower the cost: at the minimum
+                return c2w, cur, used, True
+            mu *= 10
+            if mu > 1e6:
+                return c2w, cur, used, True
+    return c2w, cur, used, False
+
+
+def _adam_level(c2w: Tensor, query: _QueryLevel, keys: Sequence[_KeyLevel], cfg: RefineConfig,
+                iterations: int, lr_scale: float) -> tuple[Tensor, _Eval, int, bool]:
+    """``iterations`` Adam steps on xi from ``c2w`` (learning rates times ``lr_scale``); returns the best pose
+    seen."""
+    rho = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+    omega = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.Adam([{"params": [rho], "lr": cfg.adam_lr_m * lr_scale},
+                            {"params": [omega], "lr": cfg.adam_lr_rad * lr_scale}])
+    best_cost, best_xi, best_valid = math.inf, torch.zeros(6, dtype=torch.float64), 0.0
+    for _ in range(iterations):
+        opt.zero_grad()
+        xi = torch.cat([rho, omega])
+        cost, n_valid, n_all = _cost_terms(_retract(c2w, xi), query, keys, cfg)
+        value = float(cost.detach())
+        if n_valid > 0 and value < best_cost:
+            best_cost, best_xi, best_valid = value, xi.detach().clone(), n_valid / max(n_all, 1)
+        if n_valid == 0 or not cost.requires_grad:
+            break
+        cost.backward()
+        if not (torch.isfinite(rho.grad).all() and torch.isfinite(omega.grad).all()):
+            break
+        opt.step()
+    with torch.no_grad():
+        c2w_best = _retract(c2w, best_xi)
+    return c2w_best, _Eval(best_cost if math.isfinite(best_cost) else 0.0, best_valid, None, None), iterations, False
+
+
+# --- entry point -------------------------------------------------------------------------------------------
+def _as_image(t: Tensor, what: str) -> Tensor:
+    if not isinstance(t, Tensor) or t.dim() != 3 or t.shape[0] != 3 or min(t.shape[1:]) < 2:
+        raise DataError(f"{what} must be a 3xHxW tensor (RGB in [0, 1]); got "
+                        f"{tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__}")
+    t = t.detach().to(torch.float32)
+    if not bool(torch.isfinite(t.sum())):
+        raise DataError(f"{what} has NaN or Inf values")
+    return t
+
+
+def _as_K(K, what: str) -> Tensor:
+    K = torch.as_tensor(K).detach().to(torch.float32)
+    if K.shape != (3, 3) or not bool(torch.isfinite(K).all()) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise DataError(f"{what} must be a finite 3x3 intrinsics matrix with positive focal lengths")
+    return K
+
+
+def _as_pose(c2w, what: str) -> Tensor:
+    c2w = torch.as_tensor(np.asarray(c2w, dtype=np.float64) if not isinstance(c2w, Tensor) else c2w)
+    c2w = c2w.detach().to(torch.float64)
+    if c2w.shape != (4, 4) or not bool(torch.isfinite(c2w).all()):
+        raise DataError(f"{what} must be a finite 4x4 camera-to-world matrix; got shape {tuple(c2w.shape)}")
+    R = c2w[:3, :3]
+    if float((R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max()) > 1e-4:
+        raise DataError(f"{what} is not a rigid transform (its rotation is not orthonormal)")
+    return c2w
+
+
+def _check_view(view: RefineView, i: int) -> RefineView:
+    what = f"keyframe {i}"
+    image = _as_image(view.image, f"{what} image")
+    depth = view.depth
+    if not isinstance(depth, Tensor) or depth.shape != (1, *image.shape[1:]):
+        raise DataError(f"{what} depth must be a 1xHxW tensor matching its image {tuple(image.shape[1:])}; got "
+                        f"{tuple(depth.shape) if isinstance(depth, Tensor) else type(depth).__name__}")
+    depth = depth.detach().to(torch.float32)
+    return RefineView(image, depth, _as_K(view.K, f"{what} K"), _as_pose(view.c2w, f"{what} c2w"))
+
+
+def _textured(image: Tensor) -> bool:
+    return float(image.std()) > 1e-3
+
+
+def refine_pose(query: Tensor, K_query: Tensor, views: Sequence[RefineView], c2w_init: np.ndarray,
+                cfg: RefineConfig = RefineConfig()) -> RefineResult:
+    """Refine the query's camera-to-world pose by minimising ``lambda_p L_P + lambda_s L_S`` against ``views``.
+
+    query: ``3xHqxWq`` float32 RGB in [0, 1]; K_query: its ``3x3`` intrinsics; views: keyframes (best first, at
+    most ``cfg.max_keyframes`` used); c2w_init: ``4x4`` float64 initial pose. Degenerate input (no keyframe,
+    no valid pixel, a texture-less image, too little overlap) returns ``c2w_init`` with ``converged=False``;
+    the returned pose never has a higher cost (finest level) than ``c2w_init``. Malformed tensors (shapes, NaN,
+    a non-rigid pose) raise DataError.
+    """
+    start = time.perf_counter()
+    query = _as_image(query, "query image")
+    K_query = _as_K(K_query, "query K")
+    c2w0 = _as_pose(c2w_init, "initial pose c2w_init")
+    views = [_check_view(v, i) for i, v in enumerate(list(views)[: cfg.max_keyframes])]
+    init = c2w0.numpy().copy()
+
+    def give_up(cost: float = 0.0, valid: float = 0.0, iterations: int = 0) -> RefineResult:
+        return RefineResult(init, cost, cost, valid, iterations, False, time.perf_counter() - start)
+
+    views = [v for v in views if _textured(v.image) and int((v.depth > 0).sum()) >= 16]
+    if not views:
+        return give_up()
+    with torch.no_grad():
+        ref_h, ref_w = views[0].image.shape[-2:]
+        Hq, Wq = query.shape[-2:]
+        levels = []
+        for scale in cfg.scales:
+            keys = _key_levels(views, scale, cfg)
+            s = scale * ref_w / Wq
+            out = (max(2, round(Hq * s)), max(2, round(Wq * s)))
+            levels.append((_query_level(query, K_query, out, cfg), keys))
+        finest_query, finest_keys = levels[-1]
+        first = _evaluate(c2w0, finest_query, finest_keys, cfg, cfg.method == "lm" and len(levels) == 1)
+    if first.valid_fraction < max(cfg.min_valid_fraction, 1e-9) or not _textured(query):
+        return give_up(first.cost, first.valid_fraction)
+    c2w, total, converged = c2w0, 0, False
+    last: _Eval | None = None
+    for (qlevel, keys), iterations, scale in zip(levels, cfg.iterations_per_scale(), cfg.scales):
+        if cfg.method == "lm":
+            with torch.no_grad():
+                start_eval = first if qlevel is finest_query else None
+                c2w, last, used, converged = _lm_level(c2w, qlevel, keys, cfg, iterations, start_eval)
+        else:
+            # a step of the same size in pixels at every level: learning rates proportional to the pixel size
+            lr_scale = (cfg.scales[0] / scale) ** cfg.adam_lr_decay
+            c2w, last, used, converged = _adam_level(c2w, qlevel, keys, cfg, iterations, lr_scale)
+        total += used
+    final = _evaluate(c2w, finest_query, finest_keys, cfg, False)
+    if not final.cost < first.cost or not np.isfinite(c2w.numpy()).all():
+        # refinement did not help: the initial pose back
+        return RefineResult(init, first.cost, first.cost, first.valid_fraction, total, converged and
+                            final.cost == first.cost, time.perf_counter() - start)
+    return RefineResult(c2w.numpy().copy(), first.cost, final.cost, final.valid_fraction, total, converged,
+                        time.perf_counter() - start)
