@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -31,6 +31,7 @@ from kornia.filters import spatial_gradient
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix, normalize_pixel_coordinates
 from torch import Tensor
 
+from photoloc.data.camera import RIGID_TOL
 from photoloc.errors import ConfigError, DataError
 from photoloc.geometry import backproject, invert_pose, transform_points, warp
 from photoloc.losses import _box3, photometric_loss, ssim_loss
@@ -528,7 +529,7 @@ def _as_pose(c2w, what: str) -> Tensor:
     if c2w.shape != (4, 4) or not bool(torch.isfinite(c2w).all()):
         raise DataError(f"{what} must be a finite 4x4 camera-to-world matrix; got shape {tuple(c2w.shape)}")
     R = c2w[:3, :3]
-    if float((R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max()) > 1e-4:
+    if float((R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max()) > RIGID_TOL:  # the data layer's bound
         raise DataError(f"{what} is not a rigid transform (its rotation is not orthonormal)")
     return c2w
 
