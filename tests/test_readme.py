@@ -4,6 +4,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from photoloc.data.synth import SynthConfig, write_scene
@@ -40,3 +41,8 @@ def test_readme_python_example_runs(tmp_path, monkeypatch):
     assert set(terms) >= {"total", "L_D", "L_P", "L_S"}
     assert positions.shape == (4, 3) and quaternions.shape == (4, 4)
     assert (tmp_path / "runs" / "r1" / "checkpoints" / "final.pt").is_file()
+    from photoloc.maploc.localizer import STAGES
+
+    result = namespace["result"]
+    assert (tmp_path / "maps" / "room.map" / "manifest.json").is_file()
+    assert result.stage in STAGES and result.pose.shape == (4, 4) and np.isfinite(result.pose).all()

@@ -267,15 +267,15 @@ class MapLocalizer:
         if i not in self._keyframe_cache:
             image, depth, K, c2w = self.map.keyframe(i)
             self._keyframe_cache[i] = RefineView(
-                image=torch.from_numpy(image).permute(2, 0, 1).float().div_(255.0),
-                depth=torch.from_numpy(depth)[None], K=torch.from_numpy(K).float(),
+                image=torch.from_numpy(np.array(image)).permute(2, 0, 1).float().div_(255.0),
+                depth=torch.from_numpy(np.array(depth))[None], K=torch.from_numpy(K).float(),
                 c2w=torch.from_numpy(c2w).double())
         return self._keyframe_cache[i]
 
     def _refine(self, image: np.ndarray, K: np.ndarray, c2w: np.ndarray, keyframes: Sequence[int]):
         from photoloc.maploc.refine import refine_pose
 
-        query = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+        query = torch.from_numpy(np.array(image)).permute(2, 0, 1).float().div_(255.0)
         views = [self._view(i) for i in keyframes]
         return refine_pose(query, torch.from_numpy(K).float(), views, c2w, self._refine_cfg)
 
