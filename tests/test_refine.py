@@ -1,5 +1,5 @@
 """photoloc.maploc.refine: photometric pose refinement converges on a synthetic room with exact ground truth,
-its Jacobian is the cost's gradient, degenerate input gives the initial pose back, and settings are validated."""
+its gradient matches finite differences, degenerate input gives the initial pose back, and settings are validated."""
 
 from __future__ import annotations
 
@@ -102,20 +102,6 @@ def test_lm_gradient_matches_finite_differences(scene):
     assert np.linalg.eigvalsh(ev.H).min() > 0  # positive definite Gauss-Newton matrix
 
 
-def test_ssim_linearisation_matches_forward_mode_autodiff():
-    gen = torch.Generator().manual_seed(0)
-    x, y = torch.rand(2, 3, 9, 11, generator=gen), torch.rand(2, 3, 9, 11, generator=gen)
-    tangents = torch.randn(6, 2, 3, 9, 11, generator=gen)
-    mask = torch.ones(2, 1, 9, 11, dtype=torch.bool)
-    S, dS, _ = R._ssim_linearised(x, y, tangents, mask)
-    from photoloc.losses import ssim_avgpool3
-
-    assert torch.allclose(S, ssim_avgpool3(x, y), atol=1e-5)
-    for k in (0, 5):
-        _, jvp = torch.func.jvp(lambda v: ssim_avgpool3(x.double(), v), (y.double(),), (tangents[k].double(),))
-        assert torch.allclose(dS[k].double(), jvp, atol=1e-3)
-
-
 def test_degenerate_inputs_return_the_initial_pose(scene):
     query, K, views, gt = scene
     init = perturb(gt, 0.05, 2.0, 4)
@@ -152,7 +138,7 @@ def test_keyframes_of_another_size_than_the_query(scene):
     for v in views:
         K2 = R._scale_K(v.K, (H, W), (H // 2, W // 2))
         small.append(RefineView(torch.nn.functional.avg_pool2d(v.image[None], 2)[0],
-                                R._resize_depth(v.depth[None], (H // 2, W // 2), 0.05)[0], K2, v.c2w))
+                                R._resize_depth(v.depth[None], (H // 2, W // 2))[0], K2, v.c2w))
     res = refine_pose(query, K, small, perturb(gt, 0.03, 1.5, 5), RefineConfig(scales=(0.5, 1.0), iterations=10))
     t, r = pose_error(res.c2w, gt)
     assert t < 0.01 and r < 0.5, (t, r)

@@ -9,11 +9,10 @@ Pose update: a right (query-camera-frame) perturbation ``c2w = c2w_current @ Exp
 rho a translation in metres along the query camera's axes, omega a rotation vector in radians;
 ``Exp(xi) = [R(omega), rho]`` (the SO(3) x R^3 retraction, first-order equal to se(3)'s exponential).
 
-Optimisers (``RefineConfig.method``): ``"lm"`` Levenberg-Marquardt on the per-element costs written as squared
-residuals (``c_i = r_i^2``, IRLS weights ``1 / (2 max(c_i, cost_floor))``): the warped image's Jacobian is
-analytic (query image gradients at the warped pixels times the projection's derivative), the SSIM map's by
-forward-mode AD (``torch.func.jvp`` over the 6 tangents); ``"adam"`` a fixed number of Adam steps on the same
-cost by reverse-mode autograd. Both coarse to fine over ``scales``.
+Optimisers (``RefineConfig.method``): ``"lm"`` Levenberg-Marquardt with the exact gradient (reverse-mode autograd
+through the warp and the losses) and a Gauss-Newton matrix built from the query image's derivatives at the warped
+pixels (see :func:`_evaluate`); ``"adam"`` a fixed number of Adam steps on the same cost. Both coarse to fine
+over ``scales``; the returned pose is the initial one unless the cost at the finest level went down.
 """
 
 from __future__ import annotations
@@ -39,7 +38,7 @@ __all__ = ["RefineConfig", "RefineView", "RefineResult", "refine_pose", "METHODS
 
 METHODS = ("lm", "adam")
 GRADIENTS = ("bilinear", "central")
-_DEFAULT_ITERATIONS = {"lm": 10, "adam": 100}
+_DEFAULT_ITERATIONS = {"lm": (8, 6, 4), "adam": (100, 60, 30)}
 
 
 @dataclass(frozen=True)
@@ -49,7 +48,8 @@ class RefineConfig:
     lambda_p, lambda_s: weights of L_P (mean L1 colour error, colours in [0, 1]) and L_S (mean (1 - SSIM) / 2).
     scales: coarse-to-fine pyramid, fractions of the (first) keyframe's resolution, increasing; the query is
         resized to the same pixel size at each level (its K scaled with it).
-    iterations: per level (one int for all, or one per scale); None = the method's default (lm 10, adam 100).
+    iterations: per level (one int for all, or one per scale); None = the method's default for the default
+        scales (lm (8, 6, 4), adam (100, 60, 30)); with other scales, None means 6 (lm) or 60 (adam) per level.
         For lm an iteration is one Jacobian evaluation; for adam one step.
     method: ``"lm"`` or ``"adam"`` (see the module docstring).
     max_keyframes: at most this many views are used (the first ones: order them best first).
@@ -65,17 +65,17 @@ class RefineConfig:
         every level, 1: the same step in pixels).
     tolerance_m, tolerance_rad: lm stops a level when a step is below both.
     min_valid_fraction: fewer keyframe pixels landing inside the query at the initial pose -> no refinement.
-    max_depth_step: when a depth block is averaged down, it is dropped (0) if its range exceeds this fraction of
-        its mean (an object edge: the mean would be a floating point).
+    max_depth_step: a depth jump between neighbouring pixels above this fraction of the depth is an object edge;
+        edge pixels are left out (see ``_clean_depth``).
     z_min: points closer than this (m) to the query camera are masked.
     """
 
     lambda_p: float = 0.1
     lambda_s: float = 0.9
-    scales: tuple[float, ...] = (0.125, 0.25, 0.5)
+    scales: tuple[float, ...] = (0.0625, 0.125, 0.25)
     iterations: int | tuple[int, ...] | None = None
     method: str = "lm"
-    max_keyframes: int = 3
+    max_keyframes: int = 2
     gradients: str = "bilinear"
     affine_brightness: bool = False
     damping: float = 1e-3
@@ -86,7 +86,7 @@ class RefineConfig:
     tolerance_m: float = 1e-5
     tolerance_rad: float = 1e-5
     min_valid_fraction: float = 0.05
-    max_depth_step: float = 0.05
+    max_depth_step: float = 0.01
     z_min: float = 1e-3
 
     def __post_init__(self) -> None:
@@ -131,7 +131,11 @@ class RefineConfig:
 
     def iterations_per_scale(self) -> tuple[int, ...]:
         """The number of iterations of each level."""
-        its = self.iterations if self.iterations is not None else _DEFAULT_ITERATIONS[self.method]
+        its = self.iterations
+        if its is None:
+            its = _DEFAULT_ITERATIONS[self.method]
+            if len(its) != len(self.scales):
+                its = 6 if self.method == "lm" else 60
         return its if isinstance(its, tuple) else (its,) * len(self.scales)
 
 
@@ -184,23 +188,39 @@ def _resize_image(image: Tensor, out: tuple[int, int]) -> Tensor:
     return F.interpolate(image, size=out, mode="bilinear", align_corners=False, antialias=True)
 
 
-def _resize_depth(depth: Tensor, out: tuple[int, int], max_step: float) -> Tensor:
-    """``(1, 1, H, W)`` metres -> ``(1, 1, h, w)``: the mean of each block's valid depths (integer factor),
-    dropped where under half the block is valid or its range exceeds ``max_step`` of the mean (an edge);
-    else the nearest pixel's depth."""
+def _clean_depth(depth: Tensor, max_step: float) -> Tensor:
+    """``(1, 1, H, W)`` metres with object edges and non-finite values set to 0 (invalid).
+
+    A pixel is on an edge when its depth and a 4-neighbour's differ by more than ``max_step`` of the depth (a
+    slanted surface changes by well under 1 % between neighbours); edge pixels and their 8 neighbours are
+    dropped: their colours mix two surfaces, and an averaged depth there would be a floating point.
+    """
     valid = (depth > 0) & (depth < math.inf)
     d0 = torch.where(valid, depth, torch.zeros_like(depth))
+    jump_u = (d0[..., :, 1:] - d0[..., :, :-1]).abs() > max_step * torch.minimum(d0[..., :, 1:], d0[..., :, :-1])
+    jump_v = (d0[..., 1:, :] - d0[..., :-1, :]).abs() > max_step * torch.minimum(d0[..., 1:, :], d0[..., :-1, :])
+    edge = torch.zeros_like(valid)
+    edge[..., :, 1:] |= jump_u
+    edge[..., :, :-1] |= jump_u
+    edge[..., 1:, :] |= jump_v
+    edge[..., :-1, :] |= jump_v
+    edge = F.max_pool2d(edge.to(depth.dtype), 3, stride=1, padding=1) > 0
+    return torch.where(valid & ~edge, d0, torch.zeros_like(d0))
+
+
+def _resize_depth(depth: Tensor, out: tuple[int, int]) -> Tensor:
+    """Cleaned depth ``(1, 1, H, W)`` (0 = invalid, see :func:`_clean_depth`) -> ``(1, 1, h, w)``: for an
+    integer factor each block's mean of its valid depths, kept where >= 3/4 of the block is valid; any other
+    size samples the nearest pixel."""
     f = _integer_factor(tuple(depth.shape[-2:]), out)
     if f == 1:
-        return d0
+        return depth
     if f is None:
-        return F.interpolate(d0, size=out, mode="nearest-exact")
-    count = F.avg_pool2d(valid.to(depth.dtype), f)
-    mean = F.avg_pool2d(d0, f) / count.clamp_min(1e-6)
-    dmax = F.max_pool2d(d0, f)
-    dmin = -F.max_pool2d(torch.where(valid, -depth, torch.full_like(depth, -math.inf)), f)
-    keep = (count >= 0.5) & (dmax - dmin <= max_step * mean)
-    return torch.where(keep, mean, torch.zeros_like(mean))
+        return F.interpolate(depth, size=out, mode="nearest-exact")
+    valid = (depth > 0).to(depth.dtype)
+    count = F.avg_pool2d(valid, f)
+    mean = F.avg_pool2d(depth, f) / count.clamp_min(1e-6)
+    return torch.where(count >= 0.75, mean, torch.zeros_like(mean))
 
 
 def _scale_K(K: Tensor, size: tuple[int, int], out: tuple[int, int]) -> Tensor:
@@ -230,14 +250,14 @@ class _QueryLevel(NamedTuple):
 
 
 def _key_levels(views: Sequence[RefineView], scale: float, cfg: RefineConfig) -> list[_KeyLevel]:
-    """The keyframes at ``scale`` of their resolution, batched by size."""
+    """The keyframes (depth cleaned by :func:`_clean_depth`) at ``scale`` of their resolution, batched by size."""
     groups: dict[tuple[int, int], list] = {}
     for view in views:
         H, W = view.image.shape[-2:]
         out = (max(2, round(H * scale)), max(2, round(W * scale)))
         K = _scale_K(view.K, (H, W), out)
         groups.setdefault(out, []).append((_resize_image(view.image[None], out),
-                                           _resize_depth(view.depth[None], out, cfg.max_depth_step), K, view.c2w))
+                                           _resize_depth(view.depth[None], out), K, view.c2w))
     levels = []
     for items in groups.values():
         target, depth = torch.cat([i[0] for i in items]), torch.cat([i[1] for i in items])
@@ -290,12 +310,14 @@ def _warp(query: _QueryLevel, key: _KeyLevel, T: Tensor, cfg: RefineConfig):
 
 
 def _cost_terms(c2w_query: Tensor, query: _QueryLevel, keys: Sequence[_KeyLevel], cfg: RefineConfig):
-    """(cost tensor, valid pixels, all pixels): lambda_p L_P + lambda_s L_S pooled over the keyframes' valid
+    """(cost tensor, valid pixels, all pixels, WarpResult per keyframe group): lambda_p L_P + lambda_s L_S pooled over the keyframes' valid
     pixels (photoloc.losses, SSIM with the 3x3 window), differentiable in ``c2w_query`` ``(4, 4)`` float64."""
     lp_sum = ls_sum = query.image.new_zeros(())
     n_valid, n_all = 0, 0
+    warps = []
     for key in keys:
         res = _warp(query, key, _transform(c2w_query, key), cfg)
+        warps.append(res)
         n = int(res.valid.sum())
         n_valid, n_all = n_valid + n, n_all + res.valid.numel()
         if n == 0:
@@ -309,129 +331,128 @@ def _cost_terms(c2w_query: Tensor, query: _QueryLevel, keys: Sequence[_KeyLevel]
         if cfg.lambda_s > 0:
             ls_sum = ls_sum + ssim_loss(key.target, warped, res.valid, "avgpool3") * n
     cost = (cfg.lambda_p * lp_sum + cfg.lambda_s * ls_sum) / max(n_valid, 1)
-    return cost, n_valid, n_all
+    return cost, n_valid, n_all, warps
 
 
-def _image_jacobian(query: _QueryLevel, key: _KeyLevel, T: Tensor, pixels: Tensor, mask: Tensor) -> Tensor:
-    """d warped / d xi ``(6, B, 3, h, w)`` (0 outside ``mask``): the query image's derivative at the warped
-    pixels times d(u, v)/d xi of the right perturbation (X' = R(omega)^T (X - rho), dX'/dxi = [-I, [X]_x])."""
+def _image_derivatives(query: _QueryLevel, pixels: Tensor, B: int) -> tuple[Tensor, Tensor]:
+    """d I_query / du and d I_query / dv ``(B, 3, h, w)`` at the warped ``pixels`` ``(B, h, w, 2)``."""
     h, w = query.image.shape[-2:]
-    B = key.target.shape[0]
     u, v = pixels[..., 0], pixels[..., 1]
     if query.grad_v is None:  # central differences sampled bilinearly
         g = F.grid_sample(query.grad.expand(B, -1, -1, -1), normalize_pixel_coordinates(pixels, h, w),
                           mode="bilinear", padding_mode="border", align_corners=True)
-        gu, gv = g[:, :3], g[:, 3:]
-    else:  # the exact derivative of bilinear interpolation: forward differences at the cell's corner column/row
-        u0 = u.floor().clamp(0, w - 2)
-        v0 = v.floor().clamp(0, h - 2)
-        grid_u = normalize_pixel_coordinates(torch.stack([u0, v], dim=-1), h, w - 1)
-        grid_v = normalize_pixel_coordinates(torch.stack([u, v0], dim=-1), h - 1, w)
-        gu = F.grid_sample(query.grad.expand(B, -1, -1, -1), grid_u, mode="bilinear", padding_mode="border",
-                           align_corners=True)
-        gv = F.grid_sample(query.grad_v.expand(B, -1, -1, -1), grid_v, mode="bilinear", padding_mode="border",
-                           align_corners=True)
+        return g[:, :3], g[:, 3:]
+    # the exact derivative of bilinear interpolation: forward differences at the cell's corner column / row
+    u0 = u.floor().clamp(0, w - 2)
+    v0 = v.floor().clamp(0, h - 2)
+    grid_u = normalize_pixel_coordinates(torch.stack([u0, v], dim=-1), h, w - 1)
+    grid_v = normalize_pixel_coordinates(torch.stack([u, v0], dim=-1), h - 1, w)
+    gu = F.grid_sample(query.grad.expand(B, -1, -1, -1), grid_u, mode="bilinear", padding_mode="border",
+                       align_corners=True)
+    gv = F.grid_sample(query.grad_v.expand(B, -1, -1, -1), grid_v, mode="bilinear", padding_mode="border",
+                       align_corners=True)
+    return gu, gv
+
+
+def _pixel_jacobian(query: _QueryLevel, key: _KeyLevel, T: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """d u / d xi and d v / d xi ``(6, B, h, w)`` (0 outside ``mask``) of the right perturbation
+    (``X' = R(omega)^T (X - rho)``, so ``dX'/dxi = [-I, [X]_x]``)."""
     X = transform_points(T, key.points)  # (B, h, w, 3) query-camera points
     x, y = X[..., 0], X[..., 1]
-    iz = 1.0 / torch.where(mask[:, 0], X[..., 2], torch.ones_like(X[..., 2]))
+    m = mask[:, 0]
+    iz = torch.where(m, 1.0 / torch.where(m, X[..., 2], torch.ones_like(X[..., 2])), torch.zeros_like(x))
     fx, fy = query.K[0, 0, 0], query.K[0, 1, 1]
     xz, yz = x * iz, y * iz
+    on = m.to(x.dtype)
     zero = torch.zeros_like(iz)
-    du = torch.stack([-fx * iz, zero, fx * xz * iz, fx * xz * yz, -fx * (1 + xz * xz), fx * yz])  # (6, B, h, w)
-    dv = torch.stack([zero, -fy * iz, fy * yz * iz, fy * (1 + yz * yz), -fy * xz * yz, -fy * xz])
-    J = gu[None] * du[:, :, None] + gv[None] * dv[:, :, None]
-    return torch.where(mask[None], J, torch.zeros_like(J))
+    du = torch.stack([-fx * iz, zero, fx * xz * iz, fx * xz * yz, -fx * (1 + xz * xz) * on, fx * yz])
+    dv = torch.stack([zero, -fy * iz, fy * yz * iz, fy * (1 + yz * yz) * on, -fy * xz * yz, -fy * xz])
+    return du, dv
 
 
-def _ssim_linearised(x: Tensor, y: Tensor, tangents: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """The 3x3-window SSIM map S of photoloc.losses.ssim_avgpool3 ``(B, C, h, w)``, its directional
-    derivatives dS ``(6, B, C, h, w)`` along ``tangents`` ``(6, B, C, h, w)`` of ``y`` (0 outside ``mask``), and
-    the Gauss-Newton matrix ``(6, 6)`` of ``sum over masked pixels and channels of (1 - S) / 2``.
-
-    Written out because forward-mode AD (torch.func.jvp) would recompute the primal once per direction and
-    torch.func.vmap cannot batch the channels-last filters. S depends on y through the box means mu_y, E[y^2],
-    E[xy], so ``dS = A box(t) + B box(2 y t) + C box(x t)`` with per-pixel A, B, C. The Gauss-Newton matrix
-    uses SSIM's second-order expansion ``(1 - S) / 2 ~ m^2 / (2 q1) + v / (2 q2)`` in the window's mean m and
-    variance v of ``y - x`` (q1, q2 the denominators of the luminance and contrast-structure terms): a sum of
-    squares whose Jacobian gives ``sum_i m_J m_J^T (1/q1 - 1/q2) + sum_j J_j J_j^T box(mask / q2)_j`` (m_J =
-    box(t)), positive semi-definite; the plain ``J_d J_d^T / d`` form would vanish at SSIM's minimum.
-    """
+def _ssim_denominators(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    """q1 = mu_x^2 + mu_y^2 + C1 and q2 = sigma_x^2 + sigma_y^2 + C2 ``(B, C, h, w)`` of
+    photoloc.losses.ssim_avgpool3's 3x3 windows."""
     c1, c2 = 0.01**2, 0.03**2
-    mu_x, e_xx = _box3(torch.cat([x, x * x], dim=1)).chunk(2, dim=1)
-    mu_y, e_yy, e_xy = _box3(torch.cat([y, y * y, x * y], dim=1)).chunk(3, dim=1)
-    p1 = 2 * mu_x * mu_y + c1
-    p2 = 2 * (e_xy - mu_x * mu_y) + c2
+    mu_x, mu_y, e_xx, e_yy = _box3(torch.cat([x, y, x * x, y * y], dim=1)).chunk(4, dim=1)
     q1 = mu_x * mu_x + mu_y * mu_y + c1
     q2 = ((e_xx - mu_x * mu_x) + (e_yy - mu_y * mu_y)).clamp_min(0) + c2
-    inv_q = 1.0 / (q1 * q2)
-    S = p1 * p2 * inv_q
-    A = 2 * mu_x * (p2 - p1) * inv_q - 2 * mu_y * S * (1.0 / q1 - 1.0 / q2)
-    Bc = -S / q2
-    C = 2 * p1 * inv_q
-    n, B, ch, h, w = tangents.shape
-    t = tangents.reshape(n * B, ch, h, w)
-    yy, xx = y.repeat(n, 1, 1, 1), x.repeat(n, 1, 1, 1)
-    m_t, m_yt, m_xt = _box3(torch.cat([t, 2 * yy * t, xx * t], dim=1)).chunk(3, dim=1)
-    dS = A.repeat(n, 1, 1, 1) * m_t + Bc.repeat(n, 1, 1, 1) * m_yt + C.repeat(n, 1, 1, 1) * m_xt
-    m = mask.expand(B, ch, h, w)
-    weight_j = _box3(torch.where(m, 1.0 / q2, torch.zeros_like(q2)))  # (B, C, h, w)
-    Jt = tangents.reshape(n, -1)
-    m_t = m_t.reshape(n, B, ch, h, w)[:, m]  # (6, masked elements)
-    w_i = (1.0 / q1 - 1.0 / q2)[m]
-    H = (Jt * weight_j.reshape(1, -1)).double() @ Jt.double().T + (m_t * w_i).double() @ m_t.double().T
-    return S, dS.reshape(n, B, ch, h, w), H
+    return q1, q2
+
+
+def _linear_retract(c2w: Tensor, xi: Tensor) -> Tensor:
+    """``c2w @ [I + [omega]_x, rho]``: the first-order retraction, for the gradient at ``xi = 0`` (kornia's
+    Rodrigues formula has no finite gradient at a zero angle)."""
+    zero = xi.new_zeros(())
+    wx, wy, wz = xi[3], xi[4], xi[5]
+    top = torch.stack([torch.stack([zero, -wz, wy, xi[0]]), torch.stack([wz, zero, -wx, xi[1]]),
+                       torch.stack([-wy, wx, zero, xi[2]])])
+    delta = torch.eye(4, dtype=xi.dtype) + torch.cat([top, xi.new_zeros(1, 4)])
+    return c2w @ delta
 
 
 def _evaluate(c2w_query: Tensor, query: _QueryLevel, keys: Sequence[_KeyLevel], cfg: RefineConfig,
               jacobian: bool) -> _Eval:
-    """The cost at ``c2w_query`` and, with ``jacobian``, the Gauss-Newton matrix and gradient over xi."""
+    """The cost at ``c2w_query`` and, with ``jacobian``, its gradient over xi and a Gauss-Newton matrix.
+
+    The gradient is exact (reverse-mode autograd through the warp and photoloc.losses). The Gauss-Newton
+    matrix is ``sum_j D_j M_j D_j^T`` with D_j = d(u, v)/d xi ``(6, 2)`` at keyframe pixel j and M_j a 2x2
+    metric from the query image's derivatives there: L1 with IRLS weights ``1 / (2 max(|e|, cost_floor))``,
+    SSIM from its second-order expansion ``(1 - S) / 2 ~ m^2 / (2 q1) + v / (2 q2)`` in the window's mean m
+    and variance v of ``warped - target`` (q1, q2 its luminance and contrast denominators), whose Jacobian gives
+    ``sum_j t_j t_j^T box(mask / q2)_j + sum_i box(t)_i box(t)_i^T (1/q1 - 1/q2)_i`` for a tangent image t,
+    with ``box(t) ~ D box(grad I)`` (D varies slowly across a 3x3 window). PSD by construction, unlike the
+    ``J_d J_d^T / d`` form, which vanishes at SSIM's minimum.
+    """
     if not jacobian:
         with torch.no_grad():
-            cost, n_valid, n_all = _cost_terms(c2w_query, query, keys, cfg)
+            cost, n_valid, n_all, _ = _cost_terms(c2w_query, query, keys, cfg)
         return _Eval(float(cost), n_valid / max(n_all, 1), None, None)
+    xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    with torch.enable_grad():
+        c2w_xi = _linear_retract(c2w_query, xi)
+        cost, n_valid, n_all, warps = _cost_terms(c2w_xi, query, keys, cfg)
+        if n_valid == 0 or not cost.requires_grad:
+            return _Eval(float(cost.detach()), 0.0, np.zeros((6, 6)), np.zeros(6))
+        (g,) = torch.autograd.grad(cost, xi)
     H = torch.zeros(6, 6, dtype=torch.float64)
-    g = torch.zeros(6, dtype=torch.float64)
-    total_l1 = total_ssim = 0.0
-    n_valid, n_all = 0, 0
-    per_key = []
-    for key in keys:  # first pass: the valid pixel counts, which normalise both terms
-        T = _transform(c2w_query, key)
-        res = _warp(query, key, T, cfg)
-        n = int(res.valid.sum())
-        n_valid, n_all = n_valid + n, n_all + res.valid.numel()
-        per_key.append((key, T, res, n))
-    if n_valid == 0:
-        return _Eval(0.0, 0.0, H.numpy(), g.numpy())
-    for key, T, res, n in per_key:
-        if n == 0:
-            continue
-        mask = res.valid  # (B, 1, h, w)
-        warped = res.image
-        J_w = _image_jacobian(query, key, T, res.pixels, mask)  # (6, B, 3, h, w)
-        if cfg.affine_brightness:
-            a, b = _affine(key.target, warped, mask)
-            warped = a * warped + b
-            J_w = a[None] * J_w
-        m = mask[:, 0]  # (B, h, w)
-        if cfg.lambda_p > 0:
-            e = key.target - warped
-            pe = e.abs().mean(dim=1)  # (B, h, w): photometric_error
-            J_pe = -(torch.sign(e)[None] * J_w).mean(dim=2)  # (6, B, h, w)
-            Jm, c = J_pe[:, m].double(), pe[m].double()
-            s = cfg.lambda_p / n_valid
-            H += s * (Jm / (2 * c.clamp_min(cfg.cost_floor))) @ Jm.T
-            g += s * Jm.sum(dim=1)
-            total_l1 += float(c.sum())
-        if cfg.lambda_s > 0:
-            filled = torch.where(mask, warped, key.target)  # as photoloc.losses.ssim_loss
-            S, dS, H_s = _ssim_linearised(key.target, filled, J_w, mask)
-            d = ((1 - S) / 2).clamp(0, 1).permute(1, 0, 2, 3)[:, m].reshape(-1).double()  # (3 * valid)
-            s = cfg.lambda_s / (3 * n_valid)
-            H += s * H_s
-            g += s * (-0.5 * dS).permute(0, 2, 1, 3, 4)[:, :, m].reshape(6, -1).double().sum(dim=1)
-            total_ssim += float(d.sum()) / 3
-    cost = (cfg.lambda_p * total_l1 + cfg.lambda_s * total_ssim) / n_valid
-    return _Eval(cost, n_valid / max(n_all, 1), H.numpy(), g.numpy())
+    with torch.no_grad():
+        for key, res in zip(keys, warps):
+            T = _transform(c2w_query, key)
+            mask = res.valid
+            if not bool(mask.any()):
+                continue
+            B = key.target.shape[0]
+            gu, gv = _image_derivatives(query, res.pixels, B)
+            warped = res.image.detach()
+            if cfg.affine_brightness:
+                a, b = _affine(key.target, warped, mask)
+                warped, gu, gv = a * warped + b, a * gu, a * gv
+            on = mask.to(gu.dtype)
+            gu, gv = gu * on, gv * on
+            m00 = m01 = m11 = torch.zeros_like(gu[:, 0])
+            if cfg.lambda_p > 0:
+                e = key.target - warped
+                sg = -torch.sign(e)
+                pu, pv = (sg * gu).mean(dim=1), (sg * gv).mean(dim=1)  # d pe / d(u, v), pe = mean_c |e|
+                w = (cfg.lambda_p / n_valid) / (2 * e.abs().mean(dim=1).clamp_min(cfg.cost_floor))
+                m00, m01, m11 = m00 + w * pu * pu, m01 + w * pu * pv, m11 + w * pv * pv
+            if cfg.lambda_s > 0:
+                filled = torch.where(mask, warped, key.target)  # as photoloc.losses.ssim_loss
+                q1, q2 = _ssim_denominators(key.target, filled)
+                s = cfg.lambda_s / (3 * n_valid)
+                w_j = s * _box3(on.expand_as(q2) / q2)
+                w_i = s * on * (1.0 / q1 - 1.0 / q2)
+                bu, bv = _box3(torch.cat([gu, gv], dim=1)).chunk(2, dim=1)
+                m00 = m00 + (w_j * gu * gu + w_i * bu * bu).sum(dim=1)
+                m01 = m01 + (w_j * gu * gv + w_i * bu * bv).sum(dim=1)
+                m11 = m11 + (w_j * gv * gv + w_i * bv * bv).sum(dim=1)
+            du, dv = _pixel_jacobian(query, key, T, mask)
+            du, dv = du.reshape(6, -1).double(), dv.reshape(6, -1).double()
+            m00, m01, m11 = m00.reshape(-1).double(), m01.reshape(-1).double(), m11.reshape(-1).double()
+            cross = (du * m01) @ dv.T
+            H += (du * m00) @ du.T + cross + cross.T + (dv * m11) @ dv.T
+    return _Eval(float(cost.detach()), n_valid / max(n_all, 1), H.numpy(), g.numpy())
 
 
 # --- pose updates -------------------------------------------------------------------------------------------
@@ -489,7 +510,7 @@ def _adam_level(c2w: Tensor, query: _QueryLevel, keys: Sequence[_KeyLevel], cfg:
     for _ in range(iterations):
         opt.zero_grad()
         xi = torch.cat([rho, omega])
-        cost, n_valid, n_all = _cost_terms(_retract(c2w, xi), query, keys, cfg)
+        cost, n_valid, n_all, _ = _cost_terms(_retract(c2w, xi), query, keys, cfg)
         value = float(cost.detach())
         if n_valid > 0 and value < best_cost:
             best_cost, best_xi, best_valid = value, xi.detach().clone(), n_valid / max(n_all, 1)
@@ -568,6 +589,8 @@ def refine_pose(query: Tensor, K_query: Tensor, views: Sequence[RefineView], c2w
     def give_up(cost: float = 0.0, valid: float = 0.0, iterations: int = 0) -> RefineResult:
         return RefineResult(init, cost, cost, valid, iterations, False, time.perf_counter() - start)
 
+    with torch.no_grad():
+        views = [v._replace(depth=_clean_depth(v.depth[None], cfg.max_depth_step)[0]) for v in views]
     views = [v for v in views if _textured(v.image) and int((v.depth > 0).sum()) >= 16]
     if not views:
         return give_up()
