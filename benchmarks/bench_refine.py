@@ -152,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", default="", help="comma-separated variant names to run (default all)")
     parser.add_argument("--quick", action="store_true", help="3 queries, 2 variants: checks the script")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-real", action="store_true", help="skip the real sample's ground-truth floor")
+    parser.add_argument("--stem", default="refine", help="result file name: OUT/STEM.json and OUT/STEM.md")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -192,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
             print(lines[-2], lines[-1], sep="\n", flush=True)
         result["synthetic"][scene_name] = {"root": str(root), "queries": queries, "variants": per_variant}
         lines.append("")
-    if (args.root / "redkitchen" / "TrainSplit.txt").is_file():
+    if not args.no_real and (args.root / "redkitchen" / "TrainSplit.txt").is_file():
         train = FrameStore.open(args.root, "redkitchen", "train", settings, progress=False)
         test = FrameStore.open(args.root, "redkitchen", "test", settings, progress=False)
         queries = list(range(0, len(test), args.every))[: 3 if args.quick else None]
@@ -209,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"| rotation | {fmt(r['median'], 'deg')} | {fmt(r['p25'], 'deg')} | {fmt(r['p75'], 'deg')} | "
                   f"{fmt(r['max'], 'deg')} |",
                   f"| ms wall (CPU) | {floor['wall_ms']['median']:.0f} ({floor['cpu_ms']['median']:.0f}) | | | |", ""]
-    write_results(args.out, "refine_quick" if args.quick else "refine", result, "\n".join(lines))
+    write_results(args.out, args.stem + ("_quick" if args.quick else ""), result, "\n".join(lines))
     return 0
 
 

@@ -68,6 +68,7 @@ def test_refinement_from_10cm_5deg_converges_to_1cm_half_degree(scene):
         assert 0 < res.valid_fraction <= 1 and res.iterations > 0 and res.seconds > 0
 
 
+@pytest.mark.slow
 def test_adam_from_10cm_5deg_at_least_halves_the_error(scene):
     """Adam (the slower alternative, measured in benchmarks/bench_refine.py) on the same cost."""
     query, K, views, gt = scene

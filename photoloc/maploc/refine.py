@@ -17,10 +17,11 @@ over ``scales``; the returned pose is the initial one unless the cost at the fin
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -111,7 +112,7 @@ class RefineConfig:
                 isinstance(s, bool) or not isinstance(s, (int, float)) or not math.isfinite(s) or not 0 < s <= 1
                 for s in scales):
             raise ConfigError(f"refine setting scales={scales!r}: must be a non-empty tuple of numbers in (0, 1]")
-        if any(b <= a for a, b in zip(scales, scales[1:])):
+        if any(b <= a for a, b in itertools.pairwise(scales)):
             raise ConfigError(f"refine setting scales={scales!r}: must increase (coarse to fine)")
         its = self.iterations
         if its is not None:
@@ -595,7 +596,7 @@ def refine_pose(query: Tensor, K_query: Tensor, views: Sequence[RefineView], c2w
     if not views:
         return give_up()
     with torch.no_grad():
-        ref_h, ref_w = views[0].image.shape[-2:]
+        ref_w = views[0].image.shape[-1]
         Hq, Wq = query.shape[-2:]
         levels = []
         for scale in cfg.scales:
@@ -608,7 +609,7 @@ def refine_pose(query: Tensor, K_query: Tensor, views: Sequence[RefineView], c2w
     if first.valid_fraction < max(cfg.min_valid_fraction, 1e-9) or not _textured(query):
         return give_up(first.cost, first.valid_fraction)
     c2w, total, converged = c2w0, 0, False
-    last: _Eval | None = None
+    last = first
     for (qlevel, keys), iterations, scale in zip(levels, cfg.iterations_per_scale(), cfg.scales):
         if cfg.method == "lm":
             with torch.no_grad():
@@ -619,7 +620,8 @@ def refine_pose(query: Tensor, K_query: Tensor, views: Sequence[RefineView], c2w
             lr_scale = (cfg.scales[0] / scale) ** cfg.adam_lr_decay
             c2w, last, used, converged = _adam_level(c2w, qlevel, keys, cfg, iterations, lr_scale)
         total += used
-    final = _evaluate(c2w, finest_query, finest_keys, cfg, False)
+    # lm's last evaluation is the returned pose's on the finest level
+    final = last if cfg.method == "lm" else _evaluate(c2w, finest_query, finest_keys, cfg, False)
     if not final.cost < first.cost or not np.isfinite(c2w.numpy()).all():
         # refinement did not help: the initial pose back
         return RefineResult(init, first.cost, first.cost, first.valid_fraction, total, converged and
