@@ -103,10 +103,16 @@ def test_the_installed_entry_point_runs():
 
 @pytest.mark.slow
 def test_demo_quick_end_to_end(tmp_path, capsys, monkeypatch):
-    """The README's first command at toy size: synthesise, train the cpu preset, evaluate, print the table."""
+    """The README's first command at toy size: synthesise, train the cpu preset, evaluate, build the map and
+    localize against it, print both tables."""
     monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
     assert main(["demo", "--quick", "--out", str(tmp_path / "demo"), "runtime.threads=1"]) == 0
     out = capsys.readouterr().out
     assert "| all |" in out and "error_cdf.png" in out
     metrics = json.loads((tmp_path / "demo" / "run" / "eval" / "metrics.json").read_text())
     assert metrics["frames"] == 30 and np.isfinite(metrics["median_translation_m"])
+    # the map localizer's table beside the regressor's
+    assert "the map localizer" in out and "stages:" in out
+    map_metrics = json.loads((tmp_path / "demo" / "run" / "eval-map" / "metrics.json").read_text())
+    assert map_metrics["frames"] == 30 and sum(map_metrics["stages"].values()) == 30
+    assert np.isfinite(map_metrics["median_translation_m"])
