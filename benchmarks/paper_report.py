@@ -337,15 +337,17 @@ def write_reports(results: dict, out: Path, docs: Path) -> None:
 
 
 def write_docs(path: Path, body: str) -> None:
-    """Write the docs report, keeping the hand-written conclusion section of an existing file verbatim."""
-    conclusion = CONCLUSION_PLACEHOLDER
+    """Write the docs report, keeping the hand-written conclusion section of an existing file verbatim, and the
+    sections other benchmarks keep after it (the map localizer, novel views) as they are."""
+    conclusion, after = CONCLUSION_PLACEHOLDER, ""
     if path.is_file():
         old = path.read_text()
         i, j = old.find(CONCLUSION_BEGIN), old.find(CONCLUSION_END)
         if i >= 0 and j > i:
             conclusion = old[i + len(CONCLUSION_BEGIN):j].strip("\n")
+            after = old[j + len(CONCLUSION_END):].strip("\n")
     text = (body.rstrip("\n") + "\n\n## Conclusion\n\n" + CONCLUSION_BEGIN + "\n" + conclusion + "\n"
-            + CONCLUSION_END + "\n")
+            + CONCLUSION_END + "\n" + ("\n" + after + "\n" if after else ""))
     _write_atomic(path, text)
 
 

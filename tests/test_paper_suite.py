@@ -229,6 +229,12 @@ def test_write_docs_keeps_the_hand_written_conclusion(tmp_path):
     assert "new numbers" in text and "first numbers" not in text
     assert mine in text and settings.CONCLUSION_PLACEHOLDER not in text
     assert text.count(settings.CONCLUSION_BEGIN) == 1 and text.count(settings.CONCLUSION_END) == 1
+    # sections other benchmarks keep after the conclusion survive a regeneration
+    path.write_text(text + "\n## Map localizer\n\nits table\n")
+    report.write_docs(path, "# Results\n\nthird numbers\n")
+    text = path.read_text()
+    assert "third numbers" in text and mine in text
+    assert text.index(settings.CONCLUSION_END) < text.index("## Map localizer\n\nits table")
 
 
 def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
