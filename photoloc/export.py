@@ -30,10 +30,10 @@ import torch.nn.functional as F
 from PIL import Image, UnidentifiedImageError
 from torch import nn
 
+from photoloc.checkpoint import Checkpoint
 from photoloc.data.sevenscenes import resize_image
 from photoloc.errors import ConfigError, DataError
 from photoloc.geometry import pose_to_matrix, rotation_error_deg, translation_error
-from photoloc.checkpoint import Checkpoint
 from photoloc.models import PoseRegressor, unit_quaternion
 
 __all__ = [

@@ -286,6 +286,8 @@ class Trainer:
             write_atomic(out / "config.yaml", OmegaConf.to_yaml(OmegaConf.structured(self.cfg)).encode(),
                          what="config")
             return None
+        if not last.exists() and (out / "checkpoints" / "final.pt").exists():
+            raise ConfigError(f"{out}: this run has already finished (checkpoints/final.pt)")
         if not last.exists():  # killed before its first checkpoint: nothing was kept, so start it over
             print(f"{out}: no checkpoint yet; starting the run from its beginning", file=sys.stderr)
             return None

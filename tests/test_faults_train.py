@@ -225,3 +225,17 @@ def test_full_disk_keeps_the_last_good_checkpoint(runs, scene, tmp_path, capsys)
         assert not [p for p in (disk / "run").rglob("*") if ".tmp-" in p.name]
     finally:
         subprocess.run(["umount", "-l", str(disk)])
+
+
+def test_resume_before_the_first_checkpoint_starts_over_and_a_finished_run_stays(runs, capsys, tmp_path):
+    run = tmp_path / "run"  # a run killed before its first checkpoint: config.yaml and a few log rows
+    run.mkdir()
+    shutil.copy(runs["straight"] / "config.yaml", run / "config.yaml")
+    shutil.copy(runs["straight"] / "log.csv", run / "log.csv")
+    assert main(["train", "--resume", str(run), "runtime.stop_after_steps=1"]) == 0
+    assert "starting the run from its beginning" in capsys.readouterr().err
+    assert Checkpoint.read(run / "checkpoints" / "last.pt").global_step == 1 and _logged_steps(run) == [1]
+    (run / "checkpoints" / "last.pt").unlink()  # a finished run whose last.pt was removed (paper_suite does)
+    shutil.copy(runs["straight"] / "checkpoints" / "final.pt", run / "checkpoints" / "final.pt")
+    assert main(["train", "--resume", str(run)]) == 2
+    assert "already finished" in capsys.readouterr().err

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
+from photoloc.checkpoint import Checkpoint
 from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import ConfigError
-from photoloc.checkpoint import Checkpoint
 from photoloc.train import PRESETS, resolve_config, resume_run, train
 
 REPO = Path(__file__).resolve().parents[1]
