@@ -249,7 +249,7 @@ class Trainer:
     @contextlib.contextmanager
     def _signals(self):
         """SIGINT/SIGTERM set `interrupt` (handled at the next step boundary); a second one kills at once."""
-        if not threading_main():
+        if not _main_thread():
             yield
             return
         previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -510,7 +510,7 @@ class Trainer:
         return metrics
 
 
-def threading_main() -> bool:
+def _main_thread() -> bool:
     """Whether this is the main thread (signal handlers can only be set there)."""
     import threading
 
