@@ -45,7 +45,7 @@ def test_eval_writes_metrics_for_a_split(trained, capsys):
     assert metrics["frames"] == 32 and metrics["split"] == "train"
     for key in ("median_translation_m", "median_rotation_deg", "mean_translation_m", "mean_rotation_deg"):
         assert np.isfinite(metrics[key])
-    assert set(metrics["recall"]) == {"5cm_5deg", "10cm_10deg", "25cm_10deg", "50cm_10deg"}
+    assert set(metrics["recall"]) == {"2cm_2deg", "5cm_5deg", "10cm_10deg", "25cm_10deg", "50cm_10deg"}
     assert "| all | 32 |" in capsys.readouterr().out
 
 
@@ -103,10 +103,16 @@ def test_the_installed_entry_point_runs():
 
 @pytest.mark.slow
 def test_demo_quick_end_to_end(tmp_path, capsys, monkeypatch):
-    """The README's first command at toy size: synthesise, train the cpu preset, evaluate, print the table."""
+    """The README's first command at toy size: synthesise, train the cpu preset, evaluate, build the map and
+    localize against it, print both tables."""
     monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
     assert main(["demo", "--quick", "--out", str(tmp_path / "demo"), "runtime.threads=1"]) == 0
     out = capsys.readouterr().out
     assert "| all |" in out and "error_cdf.png" in out
     metrics = json.loads((tmp_path / "demo" / "run" / "eval" / "metrics.json").read_text())
     assert metrics["frames"] == 30 and np.isfinite(metrics["median_translation_m"])
+    # the map localizer's table beside the regressor's
+    assert "the map localizer" in out and "stages:" in out
+    map_metrics = json.loads((tmp_path / "demo" / "run" / "eval-map" / "metrics.json").read_text())
+    assert map_metrics["frames"] == 30 and sum(map_metrics["stages"].values()) == 30
+    assert np.isfinite(map_metrics["median_translation_m"])
