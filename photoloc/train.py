@@ -249,7 +249,7 @@ class Trainer:
     @contextlib.contextmanager
     def _signals(self):
         """SIGINT/SIGTERM set `interrupt` (handled at the next step boundary); a second one kills at once."""
-        if not threading_main():
+        if not _main_thread():
             yield
             return
         previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -286,6 +286,8 @@ class Trainer:
             write_atomic(out / "config.yaml", OmegaConf.to_yaml(OmegaConf.structured(self.cfg)).encode(),
                          what="config")
             return None
+        if not last.exists() and (out / "checkpoints" / "final.pt").exists():
+            raise ConfigError(f"{out}: this run has already finished (checkpoints/final.pt)")
         if not last.exists():  # killed before its first checkpoint: nothing was kept, so start it over
             print(f"{out}: no checkpoint yet; starting the run from its beginning", file=sys.stderr)
             return None
@@ -508,7 +510,7 @@ class Trainer:
         return metrics
 
 
-def threading_main() -> bool:
+def _main_thread() -> bool:
     """Whether this is the main thread (signal handlers can only be set there)."""
     import threading
 
