@@ -117,9 +117,9 @@ def run_state(run_dir: Path, key: str) -> str:
         return "finished"
     if (ckpt / "last.pt").is_file():
         if (run_dir / "eval" / "metrics.json").is_file():  # killed between the two final checkpoints
-            from photoloc.train import load_checkpoint
+            from photoloc.checkpoint import Checkpoint
 
-            if load_checkpoint(ckpt / "last.pt").get("finished"):
+            if Checkpoint.read(ckpt / "last.pt").finished:
                 shutil.copyfile(ckpt / "last.pt", ckpt / "final.pt")
                 return "finished"
         return "partial"

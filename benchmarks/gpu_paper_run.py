@@ -30,11 +30,11 @@ import torch
 from benchmarks.common import command_line, default_root, git_commit, machine, read_log, run, write_results
 from benchmarks.gpu_training_speed import pick_device
 from benchmarks.training import loops
+from photoloc.checkpoint import Checkpoint
 from photoloc.data.pairs import PairDataset
 from photoloc.errors import ConfigError
 from photoloc.evaluate import pose_metrics
-from photoloc.models import load_model
-from photoloc.train import load_checkpoint, open_store, predict_store, resolve_config, train
+from photoloc.train import open_store, predict_store, resolve_config, train
 
 
 def imagenet_weights(backbone: str) -> tuple[str, str]:
@@ -120,11 +120,11 @@ def main(argv: list[str] | None = None) -> int:
         run = args.run_dir or Path(tmp) / "run"
         print(f"training the paper preset on {label} for up to {args.minutes} min on {device} -> {run}", flush=True)
         out = train(cfg, run)
-        ckpt = load_checkpoint(run / "checkpoints" / "last.pt")
+        ckpt = Checkpoint.read(run / "checkpoints" / "last.pt")
         train_seconds = out.get("train_seconds", float("nan"))
         if out.get("stopped"):
             # evaluate the checkpoint the time limit left (train() evaluates only a finished schedule)
-            model = load_model(run / "checkpoints" / "last.pt").to(device)
+            model = ckpt.build_model().to(device)
             pred = predict_store(model, open_store(cfg, cfg.data.val_split), device, bf16=cfg.runtime.bf16)
             error = pose_metrics(*pred.errors())
         else:
@@ -132,9 +132,9 @@ def main(argv: list[str] | None = None) -> int:
                                          "mean_rotation_deg", "recall")}
         B = cfg.optim.batch_pairs
         steps_per_epoch = len(PairDataset(open_store(cfg, cfg.data.train_split), gap=cfg.data.gap)) // B
-        global_step = int(ckpt["global_step"])
+        global_step = int(ckpt.global_step)
         logged = _log_images_per_s(run)
-        history = [h for h in ckpt.get("history", []) if "median_translation_m" in h]
+        history = [h for h in ckpt.history if "median_translation_m" in h]
     result = {
         "benchmark": "gpu_paper_run", "command": command, "machine": info, "device": str(device), "data": label,
         "git_commit": git_commit(),

@@ -454,20 +454,6 @@ def unit_quaternion(quaternion: torch.Tensor, eps: float = 1e-12) -> torch.Tenso
     return q * (1.0 - 2.0 * (q[..., :1] < 0).to(q.dtype))
 
 
-def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """Deprecated (benchmarks still call it): photoloc.checkpoint.Checkpoint.read(path).to_dict()."""
-    from photoloc.checkpoint import Checkpoint
-
-    return Checkpoint.read(path).to_dict()
-
-
-def load_model(checkpoint_path: str | os.PathLike) -> PoseRegressor:
-    """Deprecated (benchmarks still call it): photoloc.checkpoint.Checkpoint.read(path).build_model()."""
-    from photoloc.checkpoint import Checkpoint
-
-    return Checkpoint.read(checkpoint_path).build_model()
-
-
 # --- size ---------------------------------------------------------------------------------------------
 def count_parameters(model: nn.Module) -> int:
     """Number of parameters (buffers excluded)."""

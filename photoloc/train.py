@@ -61,7 +61,7 @@ from photoloc.models import PoseRegressor
 from photoloc.runfolder import RunLock, RunLogs, has_run, remove_run, remove_temporaries
 
 __all__ = ["TrainConfig", "DataConfig", "ModelConfig", "OptimConfig", "RuntimeConfig", "PRESETS",
-           "Trainer", "TrainStep", "make_optimizer", "resolve_config", "train", "resume_run", "load_checkpoint",
+           "Trainer", "TrainStep", "make_optimizer", "resolve_config", "train", "resume_run",
            "open_store", "predict_store", "format_table", "config_to_dict"]
 
 
@@ -194,11 +194,6 @@ def predict_store(model: PoseRegressor, store: FrameStore, device: torch.device,
                    [r.sequence for r in records], [r.frame for r in records], batch_size=batch_size)
     model.train(was_training)
     return pred
-
-
-def load_checkpoint(path: str | os.PathLike) -> dict:
-    """Deprecated: the on-disk dict of a checkpoint; use photoloc.checkpoint.Checkpoint.read."""
-    return Checkpoint.read(path).to_dict()
 
 
 # --- the loop -----------------------------------------------------------------------------------------
