@@ -378,3 +378,14 @@ def test_nan_in_cached_poses_rebuilds_the_entry_and_nan_in_a_pose_file_is_refuse
     with pytest.raises(DataError, match="NaN or infinite") as info:
         FrameStore.open(data, SCENE, "train", SETTINGS, cache_dir=cache, progress=False)
     assert str(info.value).startswith(str(pose_file))
+
+
+def test_map_build_on_a_full_disk(data, tmp_path, capsys, monkeypatch):
+    """4 keyframes: their images and depth (96 kB) pass the free-space check, the keypoints then fill the disk."""
+    monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
+    with _tmpfs(tmp_path / "disk", "200k") as disk:
+        out = disk / "room.map"
+        assert main(["map", "build", "--data", str(data), "--scene", SCENE, "--out", str(out), "--every", "6"]) == 2
+        err = capsys.readouterr().err
+        assert f"error: {disk}: no space left on the device for the map room.map" in err, err
+        assert list(disk.iterdir()) == []  # its partial folder removed

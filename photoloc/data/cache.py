@@ -28,7 +28,6 @@ cache dir is always safe.
 from __future__ import annotations
 
 import dataclasses
-import errno
 import hashlib
 import json
 import os
@@ -43,7 +42,7 @@ from tqdm import tqdm
 
 from photoloc.data.camera import Calibration, load_calibration
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m
-from photoloc.data.files import is_disk_full, owner_alive, require_free, space_error
+from photoloc.data.files import is_disk_full, open_memmap_allocated, owner_alive, require_free, space_error
 from photoloc.data.sevenscenes import (
     Frame,
     FrameRecord,
@@ -85,19 +84,6 @@ def _expected_shapes(n: int, settings: FrameSettings) -> dict[str, tuple[int, ..
 
 
 _DTYPES = {"images": np.uint8, "depth_mm": np.uint16, "poses": np.float64, "K": np.float64}
-
-
-def _allocate(path: Path) -> None:
-    """Reserve the whole file on disk (posix_fallocate) so that a full disk raises ENOSPC here, not SIGBUS
-    when the memory map is written. File systems without fallocate support are left as they are."""
-    fd = os.open(path, os.O_RDWR)
-    try:
-        os.posix_fallocate(fd, 0, os.fstat(fd).st_size)
-    except OSError as exc:
-        if exc.errno not in (errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
-            raise OSError(exc.errno, exc.strerror, str(path)) from None
-    finally:
-        os.close(fd)
 
 
 class FrameStore:
@@ -209,14 +195,9 @@ class FrameStore:
 
     def _build(self, tmp: Path, key: str, progress: bool, workers: int | None) -> None:
         n = len(self.records)
-        arrays = {}
-        for name, shape in _expected_shapes(n, self.settings).items():
-            file = tmp / f"{name}.npy"
-            # a sparse memory-mapped file on a full disk dies with SIGBUS when written: allocate it first
-            header_only = np.lib.format.open_memmap(file, mode="w+", dtype=_DTYPES[name], shape=shape)
-            del header_only  # unmapped: the file now holds the .npy header and a hole
-            _allocate(file)
-            arrays[name] = np.lib.format.open_memmap(file, mode="r+")
+        # allocated up front: a sparse memory-mapped file on a full disk dies with SIGBUS when written
+        arrays = {name: open_memmap_allocated(tmp / f"{name}.npy", _DTYPES[name], shape)
+                  for name, shape in _expected_shapes(n, self.settings).items()}
         workers = workers or min(4, os.cpu_count() or 1)
         desc = f"caching {self.records[0].scene}/{self.split} {self.settings.width}x{self.settings.height}"
         pool = ThreadPoolExecutor(max_workers=workers)  # PIL decoding and numpy release the GIL

@@ -9,6 +9,8 @@ half-written file, a `Bus error` or a traceback, and the previous file (if any) 
 - `require_free(path, needed, what)`: DataError before writing when fewer than `needed` bytes are free.
 - `write_files_atomic({path: bytes})`: writes every file to a temporary file next to it, fsyncs, then renames
   them all into place; on any failure nothing is replaced and the temporaries are removed.
+- `open_memmap_allocated(path, dtype, shape)`: a new writable .npy memory map whose blocks are allocated on
+  disk first, so a full disk raises ENOSPC (an OSError) instead of killing the process with SIGBUS.
 - `owner_alive(host, pid)`: whether the process that owns a temporary folder (named with its host and pid)
   still runs, so leftovers of killed processes can be removed.
 """
@@ -23,10 +25,12 @@ import uuid
 from pathlib import Path
 from typing import Mapping
 
+import numpy as np
+
 from photoloc.errors import DataError
 
 __all__ = ["free_bytes", "format_bytes", "require_free", "space_error", "write_files_atomic", "owner_alive",
-           "is_disk_full"]
+           "is_disk_full", "open_memmap_allocated"]
 
 
 
@@ -57,8 +61,12 @@ def free_bytes(path: str | os.PathLike) -> int | None:
 
 
 def is_disk_full(exc: BaseException) -> bool:
-    """Whether an OSError means the disk (or quota) is full."""
-    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+    """Whether an OSError means the disk (or quota) is full: ENOSPC / EDQUOT, or numpy's short write
+    (`ndarray.tofile`, used by np.save, raises "N requested and M written" without an errno)."""
+    if not isinstance(exc, OSError):
+        return False
+    return exc.errno in (errno.ENOSPC, errno.EDQUOT) or (exc.errno is None and "requested and" in str(exc)
+                                                        and "written" in str(exc))
 
 
 def space_error(path: str | os.PathLike, needed: int | None, what: str) -> DataError:
@@ -128,6 +136,23 @@ def write_files_atomic(files: Mapping[str | os.PathLike, bytes], what: str = "ou
             except OSError:
                 pass
     return [p for p, _ in items]
+
+
+def open_memmap_allocated(path: str | os.PathLike, dtype: object, shape: tuple[int, ...]) -> np.memmap:
+    """np.lib.format.open_memmap(path, "w+", dtype, shape) with the whole file allocated first
+    (posix_fallocate): writing a sparse memory-mapped file on a full disk dies with SIGBUS, an allocation
+    fails with ENOSPC (OSError naming `path`). File systems without fallocate support are used as they are."""
+    header_only = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
+    del header_only  # unmapped: the file holds the .npy header and a hole
+    fd = os.open(path, os.O_RDWR)
+    try:
+        os.posix_fallocate(fd, 0, os.fstat(fd).st_size)
+    except OSError as exc:
+        if exc.errno not in (errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
+    finally:
+        os.close(fd)
+    return np.lib.format.open_memmap(path, mode="r+")
 
 
 def owner_alive(host: str, pid: int) -> bool:

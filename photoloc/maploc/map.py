@@ -36,6 +36,7 @@ import torch
 
 from photoloc.data.cache import FrameStore
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, resize_depth
+from photoloc.data.files import is_disk_full, open_memmap_allocated, require_free, space_error
 from photoloc.data.sevenscenes import resize_image
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, LocalFeatures, extract, lift
@@ -256,6 +257,11 @@ def _save_atomic(out: Path, write: Callable[[Path], None]) -> None:
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, out)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if is_disk_full(exc):
+            raise space_error(out.parent, None, f"the map {out.name}") from None
+        raise DataError(f"cannot write the map ({exc.strerror or exc})", exc.filename or out) from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -292,8 +298,10 @@ def build_map(store: FrameStore, out: str | os.PathLike, cfg: MapConfig = MapCon
 
     def write(tmp: Path) -> None:
         n = len(keep)
-        images = np.lib.format.open_memmap(tmp / "images.npy", "w+", np.uint8, (n, h, w, 3))
-        depth_mm = np.lib.format.open_memmap(tmp / "depth_mm.npy", "w+", np.uint16, (n, h, w))
+        require_free(tmp, n * h * w * 5, f"the map {out.name}")  # the images and depth arrays; the rest is small
+        # allocated up front: a sparse memory-mapped file on a full disk dies with SIGBUS when written
+        images = open_memmap_allocated(tmp / "images.npy", np.uint8, (n, h, w, 3))
+        depth_mm = open_memmap_allocated(tmp / "depth_mm.npy", np.uint16, (n, h, w))
         Ks, poses, names = np.zeros((n, 3, 3)), np.zeros((n, 4, 4)), []
         uv, desc, xyz, offsets = [], [], [], [0]
         globals_, batch = [], []
