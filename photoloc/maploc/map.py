@@ -298,7 +298,7 @@ def build_map(store: FrameStore, out: str | os.PathLike, cfg: MapConfig = MapCon
 
     def write(tmp: Path) -> None:
         n = len(keep)
-        require_free(tmp, n * h * w * 5, f"the map {out.name}")  # the images and depth arrays; the rest is small
+        require_free(tmp.parent, n * h * w * 5, f"the map {out.name}")  # the images and depth arrays; the rest is small
         # allocated up front: a sparse memory-mapped file on a full disk dies with SIGBUS when written
         images = open_memmap_allocated(tmp / "images.npy", np.uint8, (n, h, w, 3))
         depth_mm = open_memmap_allocated(tmp / "depth_mm.npy", np.uint16, (n, h, w))
