@@ -25,7 +25,7 @@ from photoloc.cli import main
 from photoloc.data.cache import FrameStore
 from photoloc.data.camera import load_calibration
 from photoloc.data.images import read_color, read_colors
-from photoloc.data.sevenscenes import FrameSettings, list_frames, load_frame, read_pose
+from photoloc.data.sevenscenes import FrameSettings, list_frames, load_frame, read_depth_mm, read_pose
 from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import DataError
 from photoloc.evaluate import Predictions, write_report
@@ -123,6 +123,7 @@ def _odd_images(folder: Path, source: Path) -> dict[str, Path]:
 
 
 # --- the one image reader ------------------------------------------------------------------------------
+@pytest.mark.filterwarnings("ignore::PIL.Image.DecompressionBombWarning")  # Pillow warns, read_color refuses
 def test_image_reader_rules(data, tmp_path):
     source = data / SCENE / "seq-01" / "frame-000000.color.png"
     good = read_color(source)
@@ -132,6 +133,10 @@ def test_image_reader_rules(data, tmp_path):
         with pytest.raises(DataError, match=word) as info:
             read_color(odd[kind])
         assert str(info.value).startswith(str(odd[kind]))
+    depth = _png(tmp_path / "depth-bomb.png", struct.pack(">IIBBBBB", 20000, 20000, 16, 0, 0, 0, 0), b"")
+    with pytest.raises(DataError, match="decompression bomb") as info:  # the depth reader too
+        read_depth_mm(depth)
+    assert str(info.value).startswith(str(depth))
     # 8-bit grey and palette images are converted, not refused
     Image.fromarray(good[..., 0]).save(tmp_path / "grey8.png")
     np.testing.assert_array_equal(read_color(tmp_path / "grey8.png"), np.repeat(good[..., :1], 3, axis=2))
@@ -205,6 +210,15 @@ def test_cache_build_on_a_full_disk_is_an_error_not_a_bus_error(data, small_disk
     done = _run(_BUILD, str(data), str(cache), "40", "30")  # a smaller entry still fits
     assert done.returncode == 0, done.stderr[-2000:]
     assert len([p for p in cache.iterdir() if not p.name.startswith(".")]) == 1
+
+
+def test_stale_entry_gives_way_when_the_disk_is_short(data, small_disk):
+    cache = small_disk / "cache"
+    old = FrameStore.open(data, SCENE, "train", SETTINGS, cache_dir=cache, progress=False).cache_path  # 0.6 MB
+    pose = data / SCENE / "seq-01" / "frame-000002.pose.txt"
+    pose.write_text(pose.read_text())  # a new mtime: the entry is stale; a new one does not fit beside it
+    new = FrameStore.open(data, SCENE, "train", SETTINGS, cache_dir=cache, progress=False).cache_path
+    assert new != old and not old.exists() and [p for p in cache.iterdir()] == [new]
 
 
 def test_cache_build_when_the_disk_fills_during_the_build(data, small_disk, monkeypatch):

@@ -17,7 +17,8 @@ Cache dir: `cache_dir`, else $PHOTOLOC_CACHE, else ~/.cache/photoloc. One entry 
 version, the calibration, and every source file's path, size and mtime (ns). An entry is built in a
 temporary folder and renamed into place only when complete, so a killed build never leaves an entry that
 looks valid; a valid entry is one whose manifest matches its key and whose arrays have the right shapes.
-After a build, entries of the same family with another key (stale sources) are deleted; temporary folders
+After a build (or before it when the disk lacks the space), entries of the same family with another key
+(stale sources) are deleted; temporary folders
 of dead builds (their host's process is gone: SIGKILL, Bus error) are deleted before and after each build.
 The free space is checked before a build (the entry's exact size) and the files are allocated up front, so
 a full disk is a DataError naming the cache dir and the bytes needed, never a Bus error; a failed build
@@ -160,7 +161,11 @@ class FrameStore:
             self._prune_dead_builds(base)  # a killed build's folder (SIGKILL, Bus error) holds space
             if final.exists():  # a broken entry (e.g. a truncated array): replace it
                 shutil.rmtree(final)
-            require_free(base, self._entry_bytes(), f"the frame cache entry {final.name}")
+            try:
+                require_free(base, self._entry_bytes(), f"the frame cache entry {final.name}")
+            except DataError:  # stale entries of this family (older sources) would go after the build anyway
+                self._prune(base, prefix, final)
+                require_free(base, self._entry_bytes(), f"the frame cache entry {final.name}")
             tmp = base / f".{prefix}-{short}.tmp-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
             tmp.mkdir()
         except OSError as exc:

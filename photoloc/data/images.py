@@ -3,7 +3,8 @@
 `read_color(path)` -> HxWx3 uint8 RGB. 8-bit grey, palette and RGBA/LA images are converted to RGB; anything
 else (16-bit greyscale such as a depth map, 32-bit integer or float, CMYK, bilevel) is refused, because a
 conversion would clip or invert it into a valid-looking picture and give a confident wrong pose. Images with
-more than `MAX_PIXELS` pixels (Pillow's decompression-bomb limit) are refused before decoding. Missing,
+more than `MAX_PIXELS` pixels (Pillow's decompression-bomb limit) are refused before decoding (`open_image`,
+also used by the depth reader). Missing,
 unreadable, corrupt and truncated files -> DataError naming the file.
 
 `read_colors(paths)` reads several files and returns the good images and the errors of the bad ones, so a
@@ -12,23 +13,55 @@ caller can answer for the good images and report the bad ones.
 
 from __future__ import annotations
 
+import contextlib
 import os
-import warnings
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Iterator
 
 import numpy as np
 from PIL import Image
 
 from photoloc.errors import DataError
 
-__all__ = ["COLOR_MODES", "MAX_PIXELS", "read_color", "read_colors"]
+__all__ = ["COLOR_MODES", "MAX_PIXELS", "open_image", "read_color", "read_colors"]
 
 # PIL modes that convert to 8-bit RGB without loss of meaning.
 COLOR_MODES = frozenset({"RGB", "RGBA", "L", "LA", "P", "PA"})
 _MODE_NAMES = {"I": "32-bit integer", "F": "32-bit float", "1": "1-bit bilevel", "CMYK": "CMYK"}
 # Pillow's own decompression-bomb threshold (it only warns between 1x and 2x this): ~89 Mpixel, 268 MB as RGB.
 MAX_PIXELS = Image.MAX_IMAGE_PIXELS or 89_478_485
+
+
+@contextlib.contextmanager
+def open_image(path: str | os.PathLike, kind: str = "image") -> Iterator[Image.Image]:
+    """`with open_image(path) as img:` Image.open with the rules every image file of photoloc follows.
+
+    More than MAX_PIXELS pixels is refused before decoding (Pillow itself only warns up to twice that); a
+    missing, unreadable, corrupt or truncated file -> DataError naming it, also when raised in the body
+    (img.load()). `kind` names the file in messages ("colour image", "depth image").
+    """
+    path = Path(path)
+    try:
+        with Image.open(path) as img:
+            width, height = img.size
+            if width * height > MAX_PIXELS:
+                raise DataError(f"{kind} claims {width}x{height} = {width * height} pixels, more than the limit "
+                                f"{MAX_PIXELS} (a possible decompression bomb); refused before decoding", path)
+            yield img
+    except DataError:
+        raise
+    except FileNotFoundError:
+        raise DataError(f"no such {kind} file (not found)", path) from None
+    except IsADirectoryError:
+        raise DataError(f"is a folder, not an {kind} file" if kind[0] in "aeiou" else
+                        f"is a folder, not a {kind} file", path) from None
+    except Image.DecompressionBombError as exc:
+        raise DataError(f"refused as a possible decompression bomb ({exc})", path) from None
+    except PermissionError as exc:
+        raise DataError(f"cannot read {kind} file ({exc.strerror})", path) from None
+    except (OSError, SyntaxError, ValueError, EOFError) as exc:  # UnidentifiedImageError is an OSError
+        raise DataError(f"not a readable {kind}: corrupt, truncated or not an image ({type(exc).__name__}: {exc})",
+                        path) from None
 
 
 def read_color(path: str | os.PathLike) -> np.ndarray:
@@ -38,36 +71,15 @@ def read_color(path: str | os.PathLike) -> np.ndarray:
     16-bit / 32-bit / float / CMYK / bilevel image (`COLOR_MODES` are accepted), more than `MAX_PIXELS` pixels.
     """
     path = Path(path)
-    try:
-        with warnings.catch_warnings():
-            # Pillow warns above MAX_IMAGE_PIXELS and raises above twice that: refuse both, before decoding.
-            warnings.simplefilter("error", Image.DecompressionBombWarning)
-            with Image.open(path) as img:
-                width, height = img.size
-                if width * height > MAX_PIXELS:
-                    raise DataError(f"image claims {width}x{height} = {width * height} pixels, more than the limit "
-                                    f"{MAX_PIXELS} (a possible decompression bomb); refused before decoding", path)
-                if img.mode not in COLOR_MODES:
-                    what = ("16-bit greyscale (a depth map?)" if img.mode.startswith("I;16")
-                            else _MODE_NAMES.get(img.mode, img.mode))
-                    raise DataError(f"not an 8-bit colour image: {what} (PIL mode {img.mode}); save it as 8-bit "
-                                    "RGB or greyscale", path)
-                img.load()
-                rgb = img if img.mode == "RGB" else img.convert("RGB")
-                return np.array(rgb, dtype=np.uint8)
-    except DataError:
-        raise
-    except FileNotFoundError:
-        raise DataError("no such image file (not found)", path) from None
-    except IsADirectoryError:
-        raise DataError("is a folder, not an image file", path) from None
-    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
-        raise DataError(f"refused as a possible decompression bomb ({exc})", path) from None
-    except PermissionError as exc:
-        raise DataError(f"cannot read image file ({exc.strerror})", path) from None
-    except (OSError, SyntaxError, ValueError, EOFError) as exc:  # UnidentifiedImageError is an OSError
-        raise DataError(f"not a readable image: corrupt, truncated or not an image ({type(exc).__name__}: {exc})",
-                        path) from None
+    with open_image(path) as img:
+        if img.mode not in COLOR_MODES:
+            what = ("16-bit greyscale (a depth map?)" if img.mode.startswith("I;16")
+                    else _MODE_NAMES.get(img.mode, img.mode))
+            raise DataError(f"not an 8-bit colour image: {what} (PIL mode {img.mode}); save it as 8-bit "
+                            "RGB or greyscale", path)
+        img.load()
+        rgb = img if img.mode == "RGB" else img.convert("RGB")
+        return np.array(rgb, dtype=np.uint8)
 
 
 def read_colors(paths: Iterable[str | os.PathLike]) -> tuple[list[tuple[int, np.ndarray]], list[tuple[int, DataError]]]:

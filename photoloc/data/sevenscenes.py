@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 
 from photoloc.data.camera import Calibration, load_calibration, validate_rigid
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, register_depth, resize_depth
-from photoloc.data.images import read_color  # noqa: F401  (the one colour reader, re-exported)
+from photoloc.data.images import open_image, read_color  # noqa: F401  (read_color: re-exported)
 from photoloc.errors import ConfigError, DataError
 
 Split = Literal["train", "test", "all"]
@@ -158,24 +158,18 @@ def read_depth_mm(path: str | os.PathLike) -> np.ndarray:
     Must be a single-channel 16-bit PNG; missing, corrupt or 8-bit/colour files -> DataError naming it.
     """
     path = Path(path)
-    try:
-        with Image.open(path) as img:
+    with open_image(path, "depth image") as img:
+        mode = img.mode
+        if mode in ("I;16", "I;16L", "I;16B", "I;16N"):
             img.load()
-            mode = img.mode
-            if mode in ("I;16", "I;16L", "I;16B", "I;16N"):
-                return np.array(img, dtype=np.uint16)
-            if mode == "I":
-                arr = np.asarray(img)
-                if arr.min(initial=0) < 0 or arr.max(initial=0) > 65535:
-                    raise DataError("32-bit depth image with values outside 0..65535 mm", path)
-                return arr.astype(np.uint16)
-            raise DataError(f"depth must be a 16-bit single-channel PNG in mm, got PIL mode {mode}", path)
-    except DataError:
-        raise
-    except FileNotFoundError:
-        raise DataError("depth image not found", path) from None
-    except (OSError, SyntaxError, ValueError) as exc:
-        raise DataError(f"corrupt or unreadable depth image ({exc})", path) from None
+            return np.array(img, dtype=np.uint16)
+        if mode == "I":
+            img.load()
+            arr = np.asarray(img)
+            if arr.min(initial=0) < 0 or arr.max(initial=0) > 65535:
+                raise DataError("32-bit depth image with values outside 0..65535 mm", path)
+            return arr.astype(np.uint16)
+        raise DataError(f"depth must be a 16-bit single-channel PNG in mm, got PIL mode {mode}", path)
 
 
 # --- poses as position + quaternion -------------------------------------------------------------------
