@@ -3,9 +3,9 @@
 `read_color(path)` -> HxWx3 uint8 RGB. 8-bit grey, palette and RGBA/LA images are converted to RGB; anything
 else (16-bit greyscale such as a depth map, 32-bit integer or float, CMYK, bilevel) is refused, because a
 conversion would clip or invert it into a valid-looking picture and give a confident wrong pose. Images with
-more than `MAX_PIXELS` pixels (Pillow's decompression-bomb limit) are refused before decoding (`open_image`,
-also used by the depth reader). Missing,
-unreadable, corrupt and truncated files -> DataError naming the file.
+more than `MAX_PIXELS` pixels (Pillow's decompression-bomb limit) are refused before decoding. Missing,
+unreadable, corrupt and truncated files -> DataError naming the file. `open_image` holds these rules for
+every image file (the depth reader uses it too).
 
 `read_colors(paths)` reads several files and returns the good images and the errors of the bad ones, so a
 caller can answer for the good images and report the bad ones.
