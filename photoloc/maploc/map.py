@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import socket
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -35,8 +36,9 @@ import numpy as np
 import torch
 
 from photoloc.data.cache import FrameStore
+from photoloc.data.camera import Intrinsics
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, resize_depth
-from photoloc.data.files import is_disk_full, open_memmap_allocated, require_free, space_error
+from photoloc.data.files import is_disk_full, open_memmap_allocated, owner_alive, require_free, space_error
 from photoloc.data.sevenscenes import resize_image
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, LocalFeatures, extract, lift
@@ -241,7 +243,7 @@ def _save_atomic(out: Path, write: Callable[[Path], None]) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     for stale in out.parent.glob(f"{out.name}.partial-*"):
         pid = stale.name.rsplit("-", 1)[-1]
-        if not pid.isdigit() or not _pid_alive(int(pid)):
+        if not pid.isdigit() or not owner_alive(socket.gethostname(), int(pid)):
             shutil.rmtree(stale, ignore_errors=True)
     tmp = out.parent / f"{out.name}.partial-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -265,16 +267,6 @@ def _save_atomic(out: Path, write: Callable[[Path], None]) -> None:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def build_map(store: FrameStore, out: str | os.PathLike, cfg: MapConfig = MapConfig(),
@@ -317,7 +309,7 @@ def build_map(store: FrameStore, out: str | os.PathLike, cfg: MapConfig = MapCon
             offsets.append(offsets[-1] + int(ok.sum()))
             images[j] = resize_image(frame.image, w, h)
             depth_mm[j] = depth_m_to_mm(resize_depth(frame.depth, w, h))
-            Ks[j] = _scaled_K(frame.K, W, H, w, h)
+            Ks[j] = Intrinsics(frame.K[0, 0], frame.K[1, 1], frame.K[0, 2], frame.K[1, 2], W, H).scaled(w, h).matrix()
             poses[j] = frame.pose
             rec = store.records[i]
             names.append(f"{rec.sequence}/{rec.name}")
@@ -356,17 +348,6 @@ def build_map(store: FrameStore, out: str | os.PathLike, cfg: MapConfig = MapCon
 
     _save_atomic(out, write)
     return Map.open(out)
-
-
-def _scaled_K(K: np.ndarray, W: int, H: int, w: int, h: int) -> np.ndarray:
-    """Intrinsics at W x H -> at w x h (pixel centres as docs/architecture.md: u -> (u + 0.5) s - 0.5)."""
-    sx, sy = w / W, h / H
-    out = np.array(K, dtype=np.float64)
-    out[0, 0] *= sx
-    out[1, 1] *= sy
-    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-    return out
 
 
 def build_scene_map(root: str | os.PathLike, scene: str, out: str | os.PathLike, split: str = "train",
