@@ -95,9 +95,9 @@ def prepare_images(images: Any, height: int, width: int) -> torch.Tensor:
     """Images -> Bx3xHxW float32 RGB in [0, 1] at (height, width), contiguous, on the CPU.
 
     Accepts a Bx3xhxw (or 3xhxw) float tensor in [0, 1] or uint8 tensor, a BxHxWx3 uint8 array, or a list of
-    HxWx3 uint8 arrays (or PIL images / 3xhxw float tensors). Other sizes are resized, aspect ratio not kept, as the training frames
-    were: uint8 arrays with photoloc.data.sevenscenes.resize_image (PIL bilinear), tensors with antialiased
-    bilinear interpolation. DataError for a wrong shape, dtype, NaN or range."""
+    HxWx3 uint8 arrays (or PIL images / 3xhxw float tensors). Other sizes are resized, aspect ratio not kept, as
+    the training frames were: uint8 arrays with photoloc.data.sevenscenes.resize_image (PIL bilinear), tensors
+    with antialiased bilinear interpolation. DataError for a wrong shape, dtype, NaN or range."""
     if isinstance(images, torch.Tensor):
         x = images.detach().cpu()
         if x.ndim == 3:
@@ -444,7 +444,8 @@ class Localizer:
             candidates = AUTO_ORDERS.get(model.backbone_name, AUTO_ORDER)
         bad = [c for c in candidates if c not in ENGINES or c == "auto"]
         if bad or not candidates:
-            raise ConfigError(f"candidates: must be a non-empty list of {', '.join(ENGINES[1:])}, got {list(candidates)}")
+            raise ConfigError(f"candidates: must be a non-empty list of {', '.join(ENGINES[1:])}, "
+                              f"got {list(candidates)}")
         self.candidates = tuple(candidates)
         self.model = model.float().cpu().eval()
         self.height, self.width = _resolve_size(self.model, height, width)
