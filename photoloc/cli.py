@@ -30,6 +30,9 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lighting-change", action="store_true", help="a different lighting per sequence")
     p.add_argument("--outdoor", action="store_true",
                    help="street loop driven by a car, sparse LIDAR depth (< 5 %% of pixels, < 20 m)")
+    p.add_argument("--layout", choices=["7scenes", "robotcar"], default="7scenes",
+                   help="robotcar (with --outdoor): write --sequences traversals ROOT/NAME-01, ... in the Oxford "
+                        "RobotCar layout (raw Bayer images, INS, VO, LIDAR scans, models/, extrinsics/)")
     p.add_argument("--no-mipmap", action="store_true",
                    help="plain bilinear textures (exactly view-independent colour, aliases at low resolution)")
     p.add_argument("--png-level", type=int, default=1, help="deflate level of the PNG files, 0-3 (default 1)")
@@ -43,6 +46,8 @@ def _run_synth(args: argparse.Namespace) -> int:
     from photoloc.data.synth import SynthConfig, read_synth_info, write_scene
     from photoloc.errors import ConfigError
 
+    if args.layout == "robotcar":
+        return _run_synth_robotcar(args)
     try:
         test = tuple(int(x) for x in args.test_sequences.split(",") if x.strip())
     except ValueError:
@@ -79,6 +84,28 @@ def _run_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_synth_robotcar(args: argparse.Namespace) -> int:
+    import time
+
+    from photoloc.data.synth.robotcar import RobotCarSynthConfig, write_robotcar
+    from photoloc.errors import ConfigError
+
+    if not args.outdoor:
+        raise ConfigError("--layout robotcar renders the outdoor street: add --outdoor")
+    config = RobotCarSynthConfig(width=args.width, height=args.height, frames=args.frames)
+    start = time.perf_counter()
+    names = [f"{args.scene}-{k + 1:02d}" for k in range(args.sequences)]
+    for k, name in enumerate(names):  # one street (the seed), each traversal from its own start on the loop
+        path = write_robotcar(args.root, name, config, seed=args.seed, start=None if k == 0 else 37.0 * k,
+                              overwrite=args.overwrite)
+        print(f"photoloc synth: wrote {path.resolve()} ({args.frames} images {args.width}x{args.height})")
+    print(f"  models/ and extrinsics/ in {args.root}; {time.perf_counter() - start:.1f} s")
+    if len(names) > 1:
+        print(f"  train: photoloc train --data {args.root} --dataset robotcar data.train_split={','.join(names[:-1])} "
+              f"data.val_split={names[-1]} --out RUN")
+    return 0
+
+
 # --- train -------------------------------------------------------------------------------------------
 def _add_train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train a pose regressor (the paper's recipe or the cpu preset)",
@@ -87,6 +114,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                                    "The resolved config is saved as RUN/config.yaml.")
     p.add_argument("--data", help="dataset root (ROOT/NAME/...)")
     p.add_argument("--scene", help="scene name")
+    p.add_argument("--dataset", choices=["7scenes", "robotcar"],
+                   help="data.dataset: robotcar reads RobotCar traversals, named by data.train_split=A[,B] "
+                        "data.val_split=C (docs/robotcar.md)")
     p.add_argument("--preset", default="cpu", help="paper | cpu (default: cpu)")
     p.add_argument("--config", help="YAML file of settings (same keys as RUN/config.yaml)")
     p.add_argument("--out", help="run folder to create")
@@ -112,6 +142,8 @@ def _run_train(args: argparse.Namespace) -> int:
             overrides.append(f"data.root={args.data}")
         if args.scene:
             overrides.append(f"data.scene={args.scene}")
+        if args.dataset:
+            overrides.append(f"data.dataset={args.dataset}")
         cfg = training.resolve_config(args.preset, args.config, overrides)
         if args.print_config:
             print(OmegaConf.to_yaml(OmegaConf.structured(cfg)))

@@ -205,6 +205,10 @@ def checkpoint_store(ckpt: dict, split: str, root: str | None = None, scene: str
     from photoloc.errors import ConfigError
 
     data = dict((ckpt.get("config") or {}).get("data") or {})
+    if data.get("dataset") == "robotcar":  # photoloc.data.robotcar: "train" / "test" are its traversal lists
+        from photoloc.data.robotcar import open_from_config
+
+        return open_from_config(data, split, root=root)
     root = root or data.get("root")
     scene = scene or data.get("scene")
     if not root or not scene:

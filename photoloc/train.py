@@ -34,6 +34,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from photoloc.data.cache import FrameStore
 from photoloc.data.pairs import FrameDataset, PairDataset
+from photoloc.data.robotcar import RobotCarSettings
 from photoloc.data.sevenscenes import FrameSettings
 from photoloc.errors import ConfigError
 from photoloc.evaluate import Predictions, format_table, pose_metrics, predict, write_report
@@ -59,6 +60,8 @@ class DataConfig:
     cache_dir: Optional[str] = None
     num_workers: int = 0
     color_jitter: float = 0.0  #: network input only: random brightness/contrast/saturation +- this (0 = off)
+    dataset: str = "7scenes"  #: 7scenes | robotcar (then train_split / val_split name traversals, docs/robotcar.md)
+    robotcar: RobotCarSettings = field(default_factory=RobotCarSettings)  #: photoloc.data.robotcar settings
 
 
 @dataclass
@@ -154,6 +157,7 @@ def validate_config(cfg: TrainConfig) -> None:
     checks = [
         (cfg.data.width >= 32 and cfg.data.height >= 32, "data.width/height must be >= 32"),
         (cfg.data.gap >= 1, "data.gap must be >= 1"),
+        (cfg.data.dataset in ("7scenes", "robotcar"), "data.dataset must be 7scenes or robotcar"),
         (0.0 < cfg.data.depth_fraction <= 1.0, "data.depth_fraction must be in (0, 1]"),
         (0.0 <= cfg.data.color_jitter < 1.0, "data.color_jitter must be in [0, 1)"),
         (cfg.optim.epochs >= 1, "optim.epochs must be >= 1"),
@@ -345,6 +349,10 @@ def _frame_settings(cfg: TrainConfig) -> FrameSettings:
 
 def open_store(cfg: TrainConfig, split: str, progress: bool = True) -> FrameStore:
     """The frames of `split` with the config's settings and cache (a progress bar while the cache builds)."""
+    if cfg.data.dataset == "robotcar":  # photoloc.data.robotcar: the split names traversals
+        from photoloc.data.robotcar import open_from_config
+
+        return open_from_config(cfg.data, split, progress=progress)
     if not cfg.data.root or not cfg.data.scene:
         raise ConfigError("data.root and data.scene must be set (--data ROOT --scene NAME)")
     return FrameStore.open(cfg.data.root, cfg.data.scene, split, _frame_settings(cfg),

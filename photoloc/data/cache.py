@@ -140,11 +140,24 @@ class FrameStore:
     def _keys(self, scene: str, split: str) -> tuple[str, str, str]:
         family = _digest({"scene_dir": str(self.scene_dir), "split": split,
                           "settings": dataclasses.asdict(self.settings)})[:12]
-        sources = [[r.name] + _stat(r.color_path) + _stat(r.depth_path) + _stat(r.pose_path)
-                   for r in self.records]
         key = _digest({"version": CACHE_FORMAT_VERSION, "calibration": self.calibration.to_dict(),
-                       "sources": sources})
+                       "sources": self._source_key()})
         return f"{scene}-{split}-{family}", key[:16], key
+
+    # --- how one frame is prepared: the 7-Scenes reader (photoloc.data.robotcar.RobotCarStore overrides these)
+    def _source_key(self) -> list:
+        """What the cache key hashes besides the format version and calibration: each source file's path, size
+        and mtime."""
+        return [[r.name] + _stat(r.color_path) + _stat(r.depth_path) + _stat(r.pose_path) for r in self.records]
+
+    def _load_frame(self, record: FrameRecord) -> Frame:
+        return load_frame(record, self.calibration, self.settings)
+
+    def _load_image(self, record: FrameRecord) -> np.ndarray:
+        return load_image(record, self.calibration, self.settings)
+
+    def _frame_pose(self, record: FrameRecord) -> np.ndarray:
+        return frame_pose(record, self.calibration, self.settings)
 
     def _ensure_cache(self, base: Path, scene: str, split: str, progress: bool, workers: int | None) -> Path:
         prefix, short, key = self._keys(scene, split)
@@ -183,7 +196,7 @@ class FrameStore:
         pool = ThreadPoolExecutor(max_workers=workers)  # PIL decoding and numpy release the GIL
         try:
             with tqdm(total=n, desc=desc, unit="frame", disable=not progress) as bar:
-                frames = pool.map(lambda r: load_frame(r, self.calibration, self.settings), self.records)
+                frames = pool.map(self._load_frame, self.records)
                 for i, frame in enumerate(frames):
                     arrays["images"][i] = frame.image
                     arrays["depth_mm"][i] = depth_m_to_mm(frame.depth)
@@ -253,7 +266,7 @@ class FrameStore:
         self._check_index(i)
         arrays = self.arrays
         if arrays is None:
-            return load_frame(self.records[i], self.calibration, self.settings)
+            return self._load_frame(self.records[i])
         return Frame(image=np.array(arrays["images"][i]), depth=depth_mm_to_m(arrays["depth_mm"][i]),
                      pose=np.array(arrays["poses"][i]), K=np.array(arrays["K"][i]))
 
@@ -262,7 +275,7 @@ class FrameStore:
         self._check_index(i)
         arrays = self.arrays
         if arrays is None:
-            return load_image(self.records[i], self.calibration, self.settings)
+            return self._load_image(self.records[i])
         return np.array(arrays["images"][i])
 
     def poses(self) -> np.ndarray:
@@ -272,7 +285,7 @@ class FrameStore:
         if self.arrays is not None:
             return np.array(self.arrays["poses"], dtype=np.float64)
         if self._poses is None:
-            poses = np.stack([frame_pose(r, self.calibration, self.settings) for r in self.records])
+            poses = np.stack([self._frame_pose(r) for r in self.records])
             poses.setflags(write=False)
             self._poses = poses
         return self._poses.copy()
