@@ -473,12 +473,19 @@ class Traversal:
             out[lidar] = st[sel]
         return out
 
+    def camera_points(self, i: int) -> np.ndarray:
+        """(N, 3) float64: the scans around image i in its optical camera frame (x right, y down, z forward),
+        nearer than max_range_m and in front of the camera (before projection)."""
+        pts = [self._scan(lidar, int(t)) for lidar, ts in self.scan_times(i).items() for t in ts]
+        cloud = np.concatenate(pts) if pts else np.zeros((0, 3))
+        w2c = np.linalg.inv(self.source_vehicle(self.times[i:i + 1])[0] @ self.G_vehicle_optical)
+        cam = cloud @ w2c[:3, :3].T + w2c[:3, 3]
+        return cam[(cam[:, 2] > 0) & (np.linalg.norm(cam, axis=1) < self.options.max_range_m)]
+
     def depth(self, i: int, K: np.ndarray, width: int, height: int) -> np.ndarray:
         """HxW float32 z (m, 0 = none) of the scans around image i, seen by the camera with intrinsics K."""
-        pts = [self._scan(lidar, int(t)) for lidar, ts in self.scan_times(i).items() for t in ts]
-        cam = self.source_vehicle(self.times[i:i + 1])[0] @ self.G_vehicle_optical
-        cloud = np.concatenate(pts) if pts else np.zeros((0, 3))
-        return project_points_to_depth(cloud, cam, K, width, height, max_range_m=self.options.max_range_m)
+        return project_points_to_depth(self.camera_points(i), np.eye(4), K, width, height,
+                                       max_range_m=self.options.max_range_m)
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -564,6 +571,9 @@ def open_robotcar(root: str | os.PathLike, traversals: str | list[str], settings
         raise DataError("RobotCar root folder not found", root)
     models = Path(options.models_dir) if options.models_dir else root / "models"
     extr = Path(options.extrinsics_dir) if options.extrinsics_dir else root / "extrinsics"
+    for n in names + ([origin_traversal] if origin_traversal else []):
+        if not (root / n).is_dir():
+            raise DataError("traversal folder not found", root / n)
     origin = options.origin
     if origin is None:
         origin = read_ins(root / (origin_traversal or names[0]) / "gps" / "ins.csv").poses[0, :3, 3]

@@ -187,6 +187,17 @@ def footprint_depth_range(scene: SyntheticScene, pose: np.ndarray, K: np.ndarray
     return lo.astype(np.float32), hi.astype(np.float32)
 
 
+def surface_distance(scene: SyntheticScene, points: np.ndarray) -> np.ndarray:
+    """(N,) metres from each world point (N, 3) to the nearest box surface of the scene (inside or outside)."""
+    box = scene.layout.scene
+    lo, hi = box.LO[None], box.HI[None]
+    p = np.asarray(points, np.float64)[:, None]
+    out = np.maximum(lo - p, 0) + np.maximum(p - hi, 0)
+    outside = np.linalg.norm(out, axis=2)
+    inside = np.minimum(p - lo, hi - p).min(axis=2)  # > 0 only inside the box
+    return np.where(inside > 0, inside, outside).min(axis=1)
+
+
 def _csv(path: Path, header: str, rows: list[str]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(header + "\n" + "\n".join(rows) + "\n")
