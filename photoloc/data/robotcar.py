@@ -473,19 +473,24 @@ class Traversal:
             out[lidar] = st[sel]
         return out
 
-    def camera_points(self, i: int) -> np.ndarray:
-        """(N, 3) float64: the scans around image i in its optical camera frame (x right, y down, z forward),
-        nearer than max_range_m and in front of the camera (before projection)."""
+    def _cloud(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """The scans around image i in the pose source's frame (N, 3), and the camera's pose in that frame."""
         pts = [self._scan(lidar, int(t)) for lidar, ts in self.scan_times(i).items() for t in ts]
         cloud = np.concatenate(pts) if pts else np.zeros((0, 3))
-        w2c = np.linalg.inv(self.source_vehicle(self.times[i:i + 1])[0] @ self.G_vehicle_optical)
-        cam = cloud @ w2c[:3, :3].T + w2c[:3, 3]
-        return cam[(cam[:, 2] > 0) & (np.linalg.norm(cam, axis=1) < self.options.max_range_m)]
+        return cloud, self.source_vehicle(self.times[i:i + 1])[0] @ self.G_vehicle_optical
+
+    def camera_points(self, i: int) -> np.ndarray:
+        """(N, 3) float64: the scans around image i in its optical camera frame (x right, y down, z forward),
+        nearer than max_range_m and in front of the camera (what `depth` projects)."""
+        cloud, cam = self._cloud(i)
+        w2c = np.linalg.inv(cam)
+        pts = cloud @ w2c[:3, :3].T + w2c[:3, 3]
+        return pts[(pts[:, 2] > 0) & (np.linalg.norm(pts, axis=1) < self.options.max_range_m)]
 
     def depth(self, i: int, K: np.ndarray, width: int, height: int) -> np.ndarray:
         """HxW float32 z (m, 0 = none) of the scans around image i, seen by the camera with intrinsics K."""
-        return project_points_to_depth(self.camera_points(i), np.eye(4), K, width, height,
-                                       max_range_m=self.options.max_range_m)
+        cloud, cam = self._cloud(i)
+        return project_points_to_depth(cloud, cam, K, width, height, max_range_m=self.options.max_range_m)
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
