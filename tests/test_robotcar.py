@@ -315,3 +315,44 @@ def test_photoloc_train_and_eval_on_robotcar(root, tmp_path):
         from photoloc.train import resolve_config
 
         resolve_config("paper", overrides=["data.dataset=kitti"])
+
+
+# --- the GPU script (benchmarks/gpu_robotcar.py): parses, and fails clearly without data or CUDA ---------------
+def _gpu_script():
+    import importlib
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    return importlib.import_module("gpu_robotcar")
+
+
+def test_gpu_robotcar_script_fails_clearly_without_data(root, tmp_path, monkeypatch):
+    import torch
+
+    gr = _gpu_script()
+    monkeypatch.delenv("PHOTOLOC_ROBOTCAR", raising=False)
+    with pytest.raises(DataError, match="no RobotCar root"):
+        gr.main([])
+    with pytest.raises(DataError, match="traversal 2014-05-14-13-59-05 not found"):
+        gr.main(["--root", str(tmp_path / "nothing")])
+    with pytest.raises(ConfigError, match="--variants"):
+        gr.main(["--root", str(root), "--variants", "posenet"])
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="no CUDA device"):
+            gr.main(["--root", str(root), "--train", NAME, "--test", OTHER])
+
+
+@pytest.mark.slow
+def test_gpu_robotcar_script_runs_on_cpu_tiny(root, tmp_path):
+    import json
+
+    gr = _gpu_script()
+    rc = gr.main(["--root", str(root), "--train", NAME, "--test", OTHER, "--allow-cpu", "--minutes", "5",
+                  "--variants", "LD", "--workers", "0", "--cache-dir", str(tmp_path / "cache"), "--out", str(tmp_path),
+                  "--set", "model.backbone=resnet18", "--set", "model.pretrained=none", "--set", "data.width=64",
+                  "--set", "data.height=48", "--set", "optim.batch_pairs=4", "--set", "optim.epochs=1",
+                  "--set", "runtime.threads=1"])
+    assert rc == 0
+    result = json.loads((tmp_path / "gpu_robotcar.json").read_text())
+    assert result["variants"]["LD"]["test_error"]["frames"] == 12 and result["train_frames"] == 24
+    assert 0 < result["train_depth"]["density_mean"] < 1
