@@ -55,10 +55,10 @@ def speed(root: Path, native: tuple[int, int], out: tuple[int, int], frames: int
         store = open_robotcar(root, ["speed"], settings, use_cache=False, progress=False)
         timings = []
         for warm in (False, True):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             for i in range(len(store)):
                 store.frame(i)
-            timings.append(len(store) / (time.perf_counter() - t))
+            timings += [len(store) / (time.perf_counter() - t), len(store) / (time.process_time() - c)]
         runs.append(timings)
     # stages, warm
     tr = store.traversals["speed"]
@@ -85,7 +85,9 @@ def speed(root: Path, native: tuple[int, int], out: tuple[int, int], frames: int
     return {"native": list(native), "output": list(out), "frames": len(store), "passes": passes,
             "generate_s": round(made, 1),
             "images_per_s_cold": round(statistics.median(r[0] for r in runs), 1),
-            "images_per_s_warm": round(statistics.median(r[1] for r in runs), 1),
+            "images_per_s_warm": round(statistics.median(r[2] for r in runs), 1),
+            "images_per_cpu_s_cold": round(statistics.median(r[1] for r in runs), 1),
+            "images_per_cpu_s_warm": round(statistics.median(r[3] for r in runs), 1),
             "stage_ms_median": {k: round(1e3 * statistics.median(v), 2) for k, v in st.items()},
             "lidar_points_per_image_median": int(statistics.median(len(tr._cloud(i)[0]) for i in range(len(store))))}
 
@@ -153,8 +155,10 @@ def markdown(r: dict) -> str:
              f"{s['native'][0]}x{s['native'][1]} raw GBRG PNGs -> {s['output'][0]}x{s['output'][1]}, {s['frames']} images, "
              f"median of {s['passes']} passes, no frame cache (what the cache build does once per frame); "
              f"median {s['lidar_points_per_image_median']} LIDAR points per image.", "",
-             "| cold (scans read from disk) | warm (scans in the reader's cache) |", "|---:|---:|",
-             f"| {s['images_per_s_cold']} images/s | {s['images_per_s_warm']} images/s |", "",
+             "| | cold (scans read from disk) | warm (scans in the reader's cache) |", "|---|---:|---:|",
+             f"| images per wall-clock second | {s['images_per_s_cold']} | {s['images_per_s_warm']} |",
+             f"| images per CPU second of this process | {s['images_per_cpu_s_cold']} | {s['images_per_cpu_s_warm']} |", "",
+             "The machine is shared (see the load average): the CPU-time rate is what one free core gives.", "",
              "Median ms per image by stage: " + ", ".join(f"{k} {v}" for k, v in s["stage_ms_median"].items()) + ".", "",
              f"## Accuracy ({a['native'][0]}x{a['native'][1]} native, {a['frames']} images, {pe['path_m']} m driven)", "",
              f"- camera poses vs the generator (INS at 50 Hz, images at 16 Hz, unsynchronised; target 1 mm / 0.01 deg): "

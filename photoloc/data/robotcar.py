@@ -211,6 +211,7 @@ class PoseTrack:
             k = int(np.flatnonzero(np.diff(self.times) <= 0)[0])
             raise DataError(f"timestamps not increasing (row {k + 2}: {self.times[k + 1]} after {self.times[k]})", path)
         self._slerp = Slerp(self._t(self.times), Rotation.from_matrix(self.poses[:, :3, :3]))
+        self.status: dict[str, int] = {}
         self.arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.poses[:, :3, 3], axis=0), axis=1))])
 
     def _t(self, t: np.ndarray) -> np.ndarray:
@@ -238,36 +239,56 @@ class PoseTrack:
         return np.interp(self._t(t), self._t(self.times), self.arc)
 
 
-def _read_csv(path: Path, columns: tuple[int, ...], what: str) -> np.ndarray:
+def _read_csv(path: Path, names: tuple[str, ...], what: str) -> tuple[np.ndarray, list[str], list[str]]:
+    """The named columns (float64, rows x len(names)) of a SDK csv file, its header and its text lines."""
     if not path.is_file():
         raise DataError(f"{what} not found", path)
     try:
-        with open(path, encoding="utf-8") as fh:
-            header = fh.readline()
-            data = np.loadtxt(fh, delimiter=",", usecols=columns, dtype=np.float64, ndmin=2)
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise DataError(f"cannot parse {what} ({str(exc).splitlines()[0][:200]})", path) from None
-    if "," not in header or data.shape[0] < 2:
+        lines = [ln for ln in path.read_text(encoding="utf-8").splitlines() if ln.strip()]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataError(f"cannot read {what} ({exc})", path) from None
+    header = [h.strip() for h in lines[0].split(",")] if lines else []
+    missing = [n for n in names if n not in header]
+    if missing:
+        raise DataError(f"{what}: the header lacks {missing} (got {header[:16]})", path)
+    if len(lines) < 3:
         raise DataError(f"{what}: needs a header line and at least 2 rows", path)
+    try:
+        data = np.loadtxt(lines[1:], delimiter=",", usecols=[header.index(n) for n in names], dtype=np.float64,
+                          ndmin=2)
+    except ValueError as exc:
+        raise DataError(f"cannot parse {what} ({str(exc).splitlines()[0][:200]})", path) from None
     if not np.isfinite(data).all():
         raise DataError(f"{what}: NaN or infinite values", path)
-    return data
+    return data, header, lines
 
 
 def read_ins(path: str | os.PathLike) -> PoseTrack:
-    """gps/ins.csv -> the INS's poses in absolute (northing, easting, down) metres. Duplicate rows are dropped."""
+    """gps/ins.csv -> the INS's poses in absolute (northing, easting, down) metres, columns found by name.
+    Rows repeating the previous timestamp are dropped; `track.status` counts the ins_status values."""
     path = Path(path)
-    data = _read_csv(path, (0, 5, 6, 7, 12, 13, 14), "INS file (gps/ins.csv)")
+    data, header, lines = _read_csv(path, ("timestamp", "northing", "easting", "down", "roll", "pitch", "yaw"),
+                                    "INS file (gps/ins.csv)")
     times = data[:, 0].astype(np.int64)
     keep = np.r_[True, np.diff(times) != 0]
-    return PoseTrack(times[keep], se3_from_xyzrpy(data[keep, 1:]), path)
+    track = PoseTrack(times[keep], se3_from_xyzrpy(data[keep, 1:]), path)
+    status: dict[str, int] = {}
+    if "ins_status" in header:
+        k = header.index("ins_status")
+        for ln in lines[1:]:
+            parts = ln.split(",")
+            value = parts[k].strip() if k < len(parts) else "?"
+            status[value] = status.get(value, 0) + 1
+    track.status = status
+    return track
 
 
 def read_vo(path: str | os.PathLike) -> PoseTrack:
     """vo/vo.csv -> vehicle poses in the VO frame: each row is the source frame's pose in the destination
     (previous) frame, chained from the identity at the first row's destination timestamp (as the SDK)."""
     path = Path(path)
-    data = _read_csv(path, (0, 1, 2, 3, 4, 5, 6, 7), "VO file (vo/vo.csv)")
+    data, _, _ = _read_csv(path, ("source_timestamp", "destination_timestamp", "x", "y", "z", "roll", "pitch", "yaw"),
+                           "VO file (vo/vo.csv)")
     rel = se3_from_xyzrpy(data[:, 2:])
     poses = np.empty((len(data) + 1, 4, 4))
     poses[0] = np.eye(4)
@@ -386,6 +407,7 @@ class Traversal:
         if not inside.any():
             raise DataError(f"no image timestamp within the INS range {self.ins.times[0]}..{self.ins.times[-1]} "
                             f"(images {times[0]}..{times[-1]})", self.ins.path)
+        self.summary["ins_status"] = dict(self.ins.status)
         self.summary.update(images_listed=int(len(times) + absent), images_absent=absent,
                             images_outside_ins=int((~inside).sum()))
         times = times[inside]
