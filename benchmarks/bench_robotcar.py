@@ -151,7 +151,7 @@ def markdown(r: dict) -> str:
              f"Machine: {m['cpu']}, {m['cores']} cores ({m['usable_cores']} usable), load average at start "
              f"{m['load_average_at_start']}, at end {m.get('load_average_at_end')}; one thread (OpenCV, numpy).",
              f"Command: `{r['command']}`", "",
-             f"## Preprocessing speed (target >= 20 images/s)", "",
+             "## Preprocessing speed (target >= 20 images/s)", "",
              f"{s['native'][0]}x{s['native'][1]} raw GBRG PNGs -> {s['output'][0]}x{s['output'][1]}, {s['frames']} images, "
              f"median of {s['passes']} passes, no frame cache (what the cache build does once per frame); "
              f"median {s['lidar_points_per_image_median']} LIDAR points per image.", "",
