@@ -66,20 +66,20 @@ def speed(root: Path, native: tuple[int, int], out: tuple[int, int], frames: int
     st = {k: [] for k in ("decode", "demosaic", "shrink", "undistort", "lidar_gather", "project_zbuffer")}
     for i in range(len(store)):
         path = store.records[i].color_path
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         raw = read_bayer(path)
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         rgb = cv2.cvtColor(raw, BAYER_TO_RGB)
-        t2 = time.perf_counter()
+        t2 = time.process_time()
         small = cv2.resize(rgb, out, interpolation=cv2.INTER_AREA) if out != native else rgb
-        t3 = time.perf_counter()
+        t3 = time.process_time()
         m1, m2 = tr.model.maps(*out)
         cv2.remap(small, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        t4 = time.perf_counter()
+        t4 = time.process_time()
         cloud, cam = tr._cloud(i)
-        t5 = time.perf_counter()
+        t5 = time.process_time()
         project_points_to_depth(cloud, cam, K, *out, max_range_m=20.0)
-        t6 = time.perf_counter()
+        t6 = time.process_time()
         for k, a, b in zip(st, (t0, t1, t2, t3, t4, t5), (t1, t2, t3, t4, t5, t6)):
             st[k].append(b - a)
     return {"native": list(native), "output": list(out), "frames": len(store), "passes": passes,
@@ -88,7 +88,7 @@ def speed(root: Path, native: tuple[int, int], out: tuple[int, int], frames: int
             "images_per_s_warm": round(statistics.median(r[2] for r in runs), 1),
             "images_per_cpu_s_cold": round(statistics.median(r[1] for r in runs), 1),
             "images_per_cpu_s_warm": round(statistics.median(r[3] for r in runs), 1),
-            "stage_ms_median": {k: round(1e3 * statistics.median(v), 2) for k, v in st.items()},
+            "stage_cpu_ms_median": {k: round(1e3 * statistics.median(v), 2) for k, v in st.items()},
             "lidar_points_per_image_median": int(statistics.median(len(tr._cloud(i)[0]) for i in range(len(store))))}
 
 
@@ -159,7 +159,8 @@ def markdown(r: dict) -> str:
              f"| images per wall-clock second | {s['images_per_s_cold']} | {s['images_per_s_warm']} |",
              f"| images per CPU second of this process | {s['images_per_cpu_s_cold']} | {s['images_per_cpu_s_warm']} |", "",
              "The machine is shared (see the load average): the CPU-time rate is what one free core gives.", "",
-             "Median ms per image by stage: " + ", ".join(f"{k} {v}" for k, v in s["stage_ms_median"].items()) + ".", "",
+             "Median CPU ms per image by stage (warm): " + ", ".join(f"{k} {v}" for k, v in s["stage_cpu_ms_median"].items())
+             + ".", "",
              f"## Accuracy ({a['native'][0]}x{a['native'][1]} native, {a['frames']} images, {pe['path_m']} m driven)", "",
              f"- camera poses vs the generator (INS at 50 Hz, images at 16 Hz, unsynchronised; target 1 mm / 0.01 deg): "
              f"max {pe['translation_mm_max']} mm / {pe['rotation_deg_max']} deg, median {pe['translation_mm_median']} mm "
