@@ -356,3 +356,18 @@ def test_gpu_robotcar_script_runs_on_cpu_tiny(root, tmp_path):
     result = json.loads((tmp_path / "gpu_robotcar.json").read_text())
     assert result["variants"]["LD"]["test_error"]["frames"] == 12 and result["train_frames"] == 24
     assert 0 < result["train_depth"]["density_mean"] < 1
+
+
+def test_ins_columns_by_name_else_by_the_sdks_positions(root, tmp_path):
+    from photoloc.data.robotcar import read_ins
+
+    src = root / NAME / "gps" / "ins.csv"
+    ref = read_ins(src)
+    lines = src.read_text().splitlines()
+    renamed = tmp_path / "ins.csv"
+    renamed.write_text("\n".join([",".join(f"c{k}" for k in range(15))] + lines[1:]) + "\n")
+    np.testing.assert_array_equal(read_ins(renamed).poses, ref.poses)
+    short = tmp_path / "short.csv"
+    short.write_text("a,b,c\n1,2,3\n4,5,6\n")
+    with pytest.raises(DataError, match=r"short\.csv: INS file .* header lacks"):
+        read_ins(short)

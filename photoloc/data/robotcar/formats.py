@@ -196,8 +196,10 @@ class PoseTrack:
         return np.interp(self._t(t), self._t(self.times), self.arc)
 
 
-def _read_csv(path: Path, names: tuple[str, ...], what: str) -> tuple[np.ndarray, list[str], list[str]]:
-    """The named columns (float64, rows x len(names)) of a SDK csv file, its header and its text lines."""
+def _read_csv(path: Path, names: tuple[str, ...], what: str,
+              positions: tuple[int, ...]) -> tuple[np.ndarray, list[str], list[str]]:
+    """The named columns (float64, rows x len(names)) of a SDK csv file, its header and its text lines. A header
+    without those names but with at least max(positions) + 1 columns: the SDK's column positions."""
     if not path.is_file():
         raise DataError(f"{what} not found", path)
     try:
@@ -206,12 +208,13 @@ def _read_csv(path: Path, names: tuple[str, ...], what: str) -> tuple[np.ndarray
         raise DataError(f"cannot read {what} ({exc})", path) from None
     header = [h.strip() for h in lines[0].split(",")] if lines else []
     missing = [n for n in names if n not in header]
-    if missing:
+    if missing and len(header) <= max(positions):
         raise DataError(f"{what}: the header lacks {missing} (got {header[:16]})", path)
+    columns = [p % len(header) for p in positions] if missing else [header.index(n) for n in names]
     if len(lines) < 3:
         raise DataError(f"{what}: needs a header line and at least 2 rows", path)
     try:
-        data = np.loadtxt(lines[1:], delimiter=",", usecols=[header.index(n) for n in names], dtype=np.float64,
+        data = np.loadtxt(lines[1:], delimiter=",", usecols=columns, dtype=np.float64,
                           ndmin=2)
     except ValueError as exc:
         raise DataError(f"cannot parse {what} ({str(exc).splitlines()[0][:200]})", path) from None
@@ -225,7 +228,7 @@ def read_ins(path: str | os.PathLike) -> PoseTrack:
     Rows repeating the previous timestamp are dropped; `track.status` counts the ins_status values."""
     path = Path(path)
     data, header, lines = _read_csv(path, ("timestamp", "northing", "easting", "down", "roll", "pitch", "yaw"),
-                                    "INS file (gps/ins.csv)")
+                                    "INS file (gps/ins.csv)", (0, 5, 6, 7, -3, -2, -1))
     times = data[:, 0].astype(np.int64)
     keep = np.r_[True, np.diff(times) != 0]
     track = PoseTrack(times[keep], se3_from_xyzrpy(data[keep, 1:]), path)
@@ -245,7 +248,7 @@ def read_vo(path: str | os.PathLike) -> PoseTrack:
     (previous) frame, chained from the identity at the first row's destination timestamp (as the SDK)."""
     path = Path(path)
     data, _, _ = _read_csv(path, ("source_timestamp", "destination_timestamp", "x", "y", "z", "roll", "pitch", "yaw"),
-                           "VO file (vo/vo.csv)")
+                           "VO file (vo/vo.csv)", (0, 1, 2, 3, 4, 5, 6, 7))
     rel = se3_from_xyzrpy(data[:, 2:])
     poses = np.empty((len(data) + 1, 4, 4))
     poses[0] = np.eye(4)
