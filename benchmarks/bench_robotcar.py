@@ -1,7 +1,7 @@
 """RobotCar reader (issue 13): preprocessing speed at the real image size and accuracy on synthetic traversals.
 
-    .venv/bin/python benchmarks/bench_robotcar.py           # speed: 1280x960 traversal; accuracy: 320x240
-    .venv/bin/python benchmarks/bench_robotcar.py --quick   # small sizes (checks the script)
+    .venv/bin/python -m benchmarks.bench_robotcar           # speed: 1280x960 traversal; accuracy: 320x240
+    .venv/bin/python -m benchmarks.bench_robotcar --quick   # small sizes (checks the script)
 
 Speed: a synthetic traversal in the RobotCar layout at the centre camera's real size (1280x960 raw Bayer PNGs,
 LMS scans at 50 Hz) is prepared frame by frame without the cache (photoloc.data.robotcar: PNG decode, OpenCV
@@ -19,29 +19,28 @@ Writes benchmarks/results/robotcar.json and .md (robotcar_quick.* with --quick).
 from __future__ import annotations
 
 import argparse
-import shlex
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from common import load_average, machine, write_results  # noqa: E402
-
-import cv2  # noqa: E402
-from scipy.spatial.transform import Rotation  # noqa: E402
-
-from photoloc.data.depth import project_points_to_depth  # noqa: E402
-from photoloc.data.robotcar import BAYER_TO_RGB, RobotCarSettings, open_robotcar, read_bayer  # noqa: E402
-from photoloc.data.sevenscenes import FrameSettings  # noqa: E402
-from photoloc.data.synth.robotcar import (NED_FROM_SYNTH, RobotCarSynth, RobotCarSynthConfig,  # noqa: E402
-                                          footprint_depth_range, read_truth, surface_distance, write_robotcar)
+from benchmarks.common import REPO, command_line, load_average, machine, write_results
+from photoloc.data.depth import project_points_to_depth
+from photoloc.data.robotcar import BAYER_TO_RGB, RobotCarSettings, open_robotcar, read_bayer
+from photoloc.data.sevenscenes import FrameSettings
+from photoloc.data.synth.robotcar import (
+    NED_FROM_SYNTH,
+    RobotCarSynth,
+    RobotCarSynthConfig,
+    footprint_depth_range,
+    read_truth,
+    surface_distance,
+    write_robotcar,
+)
 
 
 def speed(root: Path, native: tuple[int, int], out: tuple[int, int], frames: int, passes: int) -> dict:
@@ -82,18 +81,24 @@ def speed(root: Path, native: tuple[int, int], out: tuple[int, int], frames: int
         t6 = time.process_time()
         for k, a, b in zip(st, (t0, t1, t2, t3, t4, t5), (t1, t2, t3, t4, t5, t6)):
             st[k].append(b - a)
-    return {"native": list(native), "output": list(out), "frames": len(store), "passes": passes,
-            "generate_s": round(made, 1),
-            "images_per_s_cold": round(statistics.median(r[0] for r in runs), 1),
-            "images_per_s_warm": round(statistics.median(r[2] for r in runs), 1),
-            "images_per_cpu_s_cold": round(statistics.median(r[1] for r in runs), 1),
-            "images_per_cpu_s_warm": round(statistics.median(r[3] for r in runs), 1),
-            "stage_cpu_ms_median": {k: round(1e3 * statistics.median(v), 2) for k, v in st.items()},
-            "lidar_points_per_image_median": int(statistics.median(len(tr._cloud(i)[0]) for i in range(len(store))))}
+    return {
+        "native": list(native),
+        "output": list(out),
+        "frames": len(store),
+        "passes": passes,
+        "generate_s": round(made, 1),
+        "images_per_s_cold": round(statistics.median(r[0] for r in runs), 1),
+        "images_per_s_warm": round(statistics.median(r[2] for r in runs), 1),
+        "images_per_cpu_s_cold": round(statistics.median(r[1] for r in runs), 1),
+        "images_per_cpu_s_warm": round(statistics.median(r[3] for r in runs), 1),
+        "stage_cpu_ms_median": {k: round(1e3 * statistics.median(v), 2) for k, v in st.items()},
+        "lidar_points_per_image_median": int(statistics.median(len(tr._cloud(i)[0]) for i in range(len(store)))),
+    }
 
 
-def accuracy(root: Path, native: tuple[int, int], variants: list[tuple[str, tuple[int, int], float]], frames: int,
-             every: int) -> dict:
+def accuracy(
+    root: Path, native: tuple[int, int], variants: list[tuple[str, tuple[int, int], float]], frames: int, every: int
+) -> dict:
     """variants: (lidar, output size, ahead_m) rows of the depth table."""
     cfg = RobotCarSynthConfig(width=native[0], height=native[1], frames=frames, ldmrs=True)
     write_robotcar(root, "acc", cfg, seed=0, start=20.0)
@@ -107,20 +112,34 @@ def accuracy(root: Path, native: tuple[int, int], variants: list[tuple[str, tupl
     P = store.poses()
     dt = np.linalg.norm(P[:, :3, 3] - T[:, :3, 3], axis=1) * 1e3
     dr = np.degrees((Rotation.from_matrix(P[:, :3, :3]).inv() * Rotation.from_matrix(T[:, :3, :3])).magnitude())
-    result["pose_error"] = {"translation_mm_max": round(float(dt.max()), 4), "translation_mm_median": round(float(np.median(dt)), 4),
-                            "rotation_deg_max": round(float(dr.max()), 6), "rotation_deg_median": round(float(np.median(dr)), 6),
-                            "path_m": round(float(np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1).sum()), 2)}
+    result["pose_error"] = {
+        "translation_mm_max": round(float(dt.max()), 4),
+        "translation_mm_median": round(float(np.median(dt)), 4),
+        "rotation_deg_max": round(float(dr.max()), 6),
+        "rotation_deg_median": round(float(np.median(dr)), 6),
+        "path_m": round(float(np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1).sum()), 2),
+    }
     dist = []
     for i in range(0, frames, every):
         pose = np.linalg.inv(NED_FROM_SYNTH) @ truth["camera_poses_ned"][i]
         pts = tr.camera_points(i)
         dist.append(surface_distance(synth.scene, pts @ pose[:3, :3].T + pose[:3, 3]))
     d = np.concatenate(dist)
-    result["lidar_alignment"] = {"points": int(d.size), "within_2cm": round(float((d < 0.02).mean()), 5),
-                                 "median_mm": round(float(np.median(d) * 1e3), 4), "p99_mm": round(float(np.percentile(d, 99) * 1e3), 4)}
+    result["lidar_alignment"] = {
+        "points": int(d.size),
+        "within_2cm": round(float((d < 0.02).mean()), 5),
+        "median_mm": round(float(np.median(d) * 1e3), 4),
+        "p99_mm": round(float(np.percentile(d, 99) * 1e3), 4),
+    }
     for lidar, out, ahead in variants:
-        s = open_robotcar(root, ["acc"], FrameSettings(*out), RobotCarSettings(lidar=lidar, ahead_m=ahead),
-                          use_cache=False, progress=False)
+        s = open_robotcar(
+            root,
+            ["acc"],
+            FrameSettings(*out),
+            RobotCarSettings(lidar=lidar, ahead_m=ahead),
+            use_cache=False,
+            progress=False,
+        )
         ok = n = 0
         dens, vals = [], []
         for i in range(0, frames, every):
@@ -135,10 +154,18 @@ def accuracy(root: Path, native: tuple[int, int], variants: list[tuple[str, tupl
             dens.append(float(m.mean()))
             vals.append(z)
         v = np.concatenate(vals)
-        row = {"lidar": lidar, "output": list(out), "ahead_m": ahead, "visible_within_2cm": round(ok / n, 4),
-               "density_mean": round(float(np.mean(dens)), 4), "density_min": round(float(np.min(dens)), 4),
-               "density_max": round(float(np.max(dens)), 4), "depth_min_m": round(float(v.min()), 3),
-               "depth_median_m": round(float(np.median(v)), 3), "depth_max_m": round(float(v.max()), 3)}
+        row = {
+            "lidar": lidar,
+            "output": list(out),
+            "ahead_m": ahead,
+            "visible_within_2cm": round(ok / n, 4),
+            "density_mean": round(float(np.mean(dens)), 4),
+            "density_min": round(float(np.min(dens)), 4),
+            "density_max": round(float(np.max(dens)), 4),
+            "depth_min_m": round(float(v.min()), 3),
+            "depth_median_m": round(float(np.median(v)), 3),
+            "depth_max_m": round(float(v.max()), 3),
+        }
         print(row, flush=True)
         result["rows"].append(row)
     return result
@@ -147,38 +174,57 @@ def accuracy(root: Path, native: tuple[int, int], variants: list[tuple[str, tupl
 def markdown(r: dict) -> str:
     m, s, a = r["machine"], r["speed"], r["accuracy"]
     pe, al = a["pose_error"], a["lidar_alignment"]
-    lines = ["# bench_robotcar: the RobotCar reader on synthetic traversals in the dataset's layout", "",
-             f"Machine: {m['cpu']}, {m['cores']} cores ({m['usable_cores']} usable), load average at start "
-             f"{m['load_average_at_start']}, at end {m.get('load_average_at_end')}; one thread (OpenCV, numpy).",
-             f"Command: `{r['command']}`", "",
-             "## Preprocessing speed (target >= 20 images/s)", "",
-             f"{s['native'][0]}x{s['native'][1]} raw GBRG PNGs -> {s['output'][0]}x{s['output'][1]}, {s['frames']} images, "
-             f"median of {s['passes']} passes, no frame cache (what the cache build does once per frame); "
-             f"median {s['lidar_points_per_image_median']} LIDAR points per image.", "",
-             "| | cold (scans read from disk) | warm (scans in the reader's cache) |", "|---|---:|---:|",
-             f"| images per wall-clock second | {s['images_per_s_cold']} | {s['images_per_s_warm']} |",
-             f"| images per CPU second of this process | {s['images_per_cpu_s_cold']} | {s['images_per_cpu_s_warm']} |", "",
-             "The machine is shared (see the load average): the CPU-time rate is what one free core gives.", "",
-             "Median CPU ms per image by stage (warm): " + ", ".join(f"{k} {v}" for k, v in s["stage_cpu_ms_median"].items())
-             + ".", "",
-             f"## Accuracy ({a['native'][0]}x{a['native'][1]} native, {a['frames']} images, {pe['path_m']} m driven)", "",
-             f"- camera poses vs the generator (INS at 50 Hz, images at 16 Hz, unsynchronised; target 1 mm / 0.01 deg): "
-             f"max {pe['translation_mm_max']} mm / {pe['rotation_deg_max']} deg, median {pe['translation_mm_median']} mm "
-             f"/ {pe['rotation_deg_median']} deg",
-             f"- LIDAR alignment: {al['points']} accumulated points (camera frame, range < 20 m) vs the scene's surfaces: "
-             f"{100 * al['within_2cm']:.2f} % within 2 cm, median {al['median_mm']} mm, p99 {al['p99_mm']} mm", "",
-             "Depth maps (per depth pixel: within 2 cm of the surfaces the camera sees in its footprint; target 95 %):", "",
-             "| lidar | output | ahead_m | on visible surface | density mean (min-max) | depth min / median / max m |",
-             "|---|---|---:|---:|---|---|"]
+    lines = [
+        "# bench_robotcar: the RobotCar reader on synthetic traversals in the dataset's layout",
+        "",
+        f"Machine: {m['cpu']}, {m['cores']} cores ({m['usable_cores']} usable), load average at start "
+        f"{m['load_average_at_start']}, at end {m.get('load_average_at_end')}; one thread (OpenCV, numpy).",
+        f"Command: `{r['command']}`",
+        "",
+        "## Preprocessing speed (target >= 20 images/s)",
+        "",
+        f"{s['native'][0]}x{s['native'][1]} raw GBRG PNGs -> {s['output'][0]}x{s['output'][1]}, {s['frames']} images, "
+        f"median of {s['passes']} passes, no frame cache (what the cache build does once per frame); "
+        f"median {s['lidar_points_per_image_median']} LIDAR points per image.",
+        "",
+        "| | cold (scans read from disk) | warm (scans in the reader's cache) |",
+        "|---|---:|---:|",
+        f"| images per wall-clock second | {s['images_per_s_cold']} | {s['images_per_s_warm']} |",
+        f"| images per CPU second of this process | {s['images_per_cpu_s_cold']} | {s['images_per_cpu_s_warm']} |",
+        "",
+        "The machine is shared (see the load average): the CPU-time rate is what one free core gives.",
+        "",
+        "Median CPU ms per image by stage (warm): "
+        + ", ".join(f"{k} {v}" for k, v in s["stage_cpu_ms_median"].items())
+        + ".",
+        "",
+        f"## Accuracy ({a['native'][0]}x{a['native'][1]} native, {a['frames']} images, {pe['path_m']} m driven)",
+        "",
+        f"- camera poses vs the generator (INS at 50 Hz, images at 16 Hz, unsynchronised; target 1 mm / 0.01 deg): "
+        f"max {pe['translation_mm_max']} mm / {pe['rotation_deg_max']} deg, median {pe['translation_mm_median']} mm "
+        f"/ {pe['rotation_deg_median']} deg",
+        f"- LIDAR alignment: {al['points']} accumulated points (camera frame, range < 20 m) vs the scene's surfaces: "
+        f"{100 * al['within_2cm']:.2f} % within 2 cm, median {al['median_mm']} mm, p99 {al['p99_mm']} mm",
+        "",
+        "Depth maps (per depth pixel: within 2 cm of the surfaces the camera sees in its footprint; target 95 %):",
+        "",
+        "| lidar | output | ahead_m | on visible surface | density mean (min-max) | depth min / median / max m |",
+        "|---|---|---:|---:|---|---|",
+    ]
     for row in a["rows"]:
-        lines.append(f"| {row['lidar']} | {row['output'][0]}x{row['output'][1]} | {row['ahead_m']} | "
-                     f"{100 * row['visible_within_2cm']:.1f} % | {100 * row['density_mean']:.1f} % "
-                     f"({100 * row['density_min']:.1f}-{100 * row['density_max']:.1f}) | "
-                     f"{row['depth_min_m']} / {row['depth_median_m']} / {row['depth_max_m']} |")
-    lines += ["", "The points that miss the visible surface are real LIDAR hits (alignment above) on surfaces the camera "
-              "cannot see: the push-broom scanner never measures faces looking along the road (the front of a tree "
-              "canopy, of a building at a corner), so points scanned later behind them show through. A shorter window "
-              "(data.robotcar.ahead_m) trades density for fewer of them."]
+        lines.append(
+            f"| {row['lidar']} | {row['output'][0]}x{row['output'][1]} | {row['ahead_m']} | "
+            f"{100 * row['visible_within_2cm']:.1f} % | {100 * row['density_mean']:.1f} % "
+            f"({100 * row['density_min']:.1f}-{100 * row['density_max']:.1f}) | "
+            f"{row['depth_min_m']} / {row['depth_median_m']} / {row['depth_max_m']} |"
+        )
+    lines += [
+        "",
+        "The points that miss the visible surface are real LIDAR hits (alignment above) on surfaces the camera "
+        "cannot see: the push-broom scanner never measures faces looking along the road (the front of a tree "
+        "canopy, of a building at a corner), so points scanned later behind them show through. A shorter window "
+        "(data.robotcar.ahead_m) trades density for fewer of them.",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -194,24 +240,40 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(1)
     except ImportError:
         pass
-    result = {"benchmark": "robotcar", "command": " ".join(shlex.quote(x) for x in [sys.executable, *sys.argv]),
-              "machine": machine(), "quick": args.quick, "target_images_per_s": 20}
+    result = {
+        "benchmark": "robotcar",
+        "command": command_line(__spec__.name, argv),
+        "machine": machine(),
+        "quick": args.quick,
+        "target_images_per_s": 20,
+    }
     with tempfile.TemporaryDirectory() as tmp:
         if args.quick:
             result["speed"] = speed(Path(tmp) / "s", (160, 120), (80, 60), 4, 1)
-            result["accuracy"] = accuracy(Path(tmp) / "a", (160, 120), [("lms_front", (80, 60), 20.0),
-                                                                         ("lms_front,ldmrs", (80, 60), 20.0)], 8, 4)
+            result["accuracy"] = accuracy(
+                Path(tmp) / "a", (160, 120), [("lms_front", (80, 60), 20.0), ("lms_front,ldmrs", (80, 60), 20.0)], 8, 4
+            )
         else:
             result["speed"] = speed(Path(tmp) / "s", (1280, 960), (320, 240), 16, 3)
             print(result["speed"], flush=True)
             lms = "lms_front"
-            result["accuracy"] = accuracy(Path(tmp) / "a", (320, 240),
-                                          [(lms, (320, 240), 20.0), (lms, (160, 120), 20.0), (lms, (160, 120), 10.0),
-                                           (lms, (160, 120), 5.0), ("lms_front,ldmrs", (160, 120), 20.0)], 40, 8)
+            result["accuracy"] = accuracy(
+                Path(tmp) / "a",
+                (320, 240),
+                [
+                    (lms, (320, 240), 20.0),
+                    (lms, (160, 120), 20.0),
+                    (lms, (160, 120), 10.0),
+                    (lms, (160, 120), 5.0),
+                    ("lms_front,ldmrs", (160, 120), 20.0),
+                ],
+                40,
+                8,
+            )
     result["machine"]["load_average_at_end"] = load_average()
     write_results(args.out, "robotcar_quick" if args.quick else "robotcar", result, markdown(result))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

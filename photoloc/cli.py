@@ -1,12 +1,13 @@
 """`photoloc <command>`: the command-line interface. Each command parses its arguments here and calls the
-stage module that does the work; errors photoloc raises on purpose are printed as one line (exit 2)."""
+stage module that does the work; errors photoloc raises on purpose are printed as one line (exit 2); a
+training stopped by SIGINT/SIGTERM exits 130/143 after writing its checkpoint."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
-from photoloc.errors import PhotolocError
+from photoloc.errors import Interrupted, PhotolocError
 
 
 # --- synth -------------------------------------------------------------------------------------------
@@ -120,7 +121,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", default="cpu", help="paper | cpu (default: cpu)")
     p.add_argument("--config", help="YAML file of settings (same keys as RUN/config.yaml)")
     p.add_argument("--out", help="run folder to create")
-    p.add_argument("--resume", metavar="RUN", help="continue the killed run in RUN exactly")
+    p.add_argument("--resume", metavar="RUN", help="continue the killed or interrupted run in RUN exactly")
+    p.add_argument("--overwrite", action="store_true", help="replace the run already in --out (its files are deleted)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     p.add_argument("overrides", nargs="*", metavar="key=value")
     p.set_defaults(func=_run_train)
@@ -132,8 +134,9 @@ def _run_train(args: argparse.Namespace) -> int:
     from photoloc import train as training
 
     if args.resume:
-        if args.data or args.scene or args.out or args.config:
-            raise PhotolocError("--resume RUN takes no --data/--scene/--out/--config: the run's config.yaml is used")
+        if args.data or args.scene or args.out or args.config or args.overwrite:
+            raise PhotolocError("--resume RUN takes no --data/--scene/--out/--config/--overwrite: the run's "
+                                "config.yaml is used")
         metrics = training.resume_run(args.resume, list(args.overrides))
         run = args.resume
     else:
@@ -150,7 +153,7 @@ def _run_train(args: argparse.Namespace) -> int:
             return 0
         if not args.out:
             raise PhotolocError("--out RUN is required (the run folder to create)")
-        metrics = training.train(cfg, args.out)
+        metrics = training.train(cfg, args.out, overwrite=args.overwrite)
         run = args.out
     if metrics and "recall" in metrics:
         print(training.format_table(metrics))
@@ -161,14 +164,16 @@ def _run_train(args: argparse.Namespace) -> int:
 # --- eval --------------------------------------------------------------------------------------------
 def _add_eval(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="evaluate a trained model on a split: metrics.json, CSV, plots")
-    g = p.add_mutually_exclusive_group(required=True)
+    g = p.add_mutually_exclusive_group()
     g.add_argument("--run", help="run folder (uses RUN/checkpoints/final.pt, else last.pt)")
     g.add_argument("--checkpoint", help="checkpoint file")
+    p.add_argument("--map", help="evaluate the map localizer against this map (with --run/--checkpoint: its prior)")
     p.add_argument("--data", help="dataset root (default: the run's)")
     p.add_argument("--scene", help="scene name (default: the run's)")
     p.add_argument("--split", default="test", help="train | test | all (default: test)")
     p.add_argument("--out", help="output folder (default: RUN/eval-SPLIT or next to the checkpoint)")
     p.add_argument("--engine", default="eager", help="inference engine (see `photoloc localize --help`)")
+    _add_localizer_options(p)
     p.set_defaults(func=_run_eval)
 
 
@@ -183,13 +188,26 @@ def _run_eval(args: argparse.Namespace) -> int:
         if not ckpt.is_file():
             ckpt = run / "checkpoints" / "last.pt"
         out = Path(args.out) if args.out else run / f"eval-{args.split}"
-    else:
+    elif args.checkpoint:
         ckpt = Path(args.checkpoint)
         out = Path(args.out) if args.out else ckpt.parent / f"eval-{args.split}"
+    else:
+        ckpt = None
+    if args.map:
+        args.checkpoint = str(ckpt) if ckpt else None
+        return _run_map_eval(args)
+    if ckpt is None:
+        from photoloc.errors import ConfigError
+
+        raise ConfigError("eval: give --run or --checkpoint (the regressor), or --map (the map localizer)")
     metrics = evaluate_checkpoint(ckpt, out, root=args.data, scene=args.scene, split=args.split,
                                   engine=args.engine)
     print(format_table(metrics))
     print(f"wrote {out}/metrics.json, predictions.csv and plots: " + ", ".join(metrics["plots"]))
+    if metrics.get("nonfinite_predictions"):
+        print(f"photoloc eval: error: {ckpt}: the model gave NaN/inf poses for {metrics['nonfinite_predictions']} "
+              f"of {metrics['frames']} frames (a diverged training?)", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -218,24 +236,45 @@ def _add_localize(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("localize", help="camera pose of each image, as JSON lines",
                        description="Prints one JSON object per image: image, position [x, y, z] (m), quaternion "
                                    "[w, x, y, z] (unit, w >= 0), pose (4x4 camera-to-world), engine. Images of "
-                                   "another size are resized to the network's input size.")
-    p.add_argument("--checkpoint", required=True, help="training checkpoint (RUN/checkpoints/final.pt)")
+                                   "another size are resized to the network's input size. Images that cannot "
+                                   "be read (missing, corrupt, 16-bit) are reported on stderr and the exit "
+                                   "status is 2; the others are still answered.")
+    p.add_argument("--checkpoint", help="training checkpoint (RUN/checkpoints/final.pt)")
+    p.add_argument("--map", help="localize against this map (`photoloc map build`); --checkpoint then gives the prior")
+    p.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"),
+                   help="with --map: the query camera's intrinsics at the image's size (default: the map's camera)")
     p.add_argument("images", nargs="+", metavar="IMAGE")
     p.add_argument("--engine", default="auto", choices=ENGINES,
                    help="inference engine; auto = the fastest whose poses match eager fp32 (default)")
     p.add_argument("--batch-size", type=int, default=12)
     p.add_argument("--calibration", nargs="*", metavar="IMAGE", help="images for int8 calibration / the auto check")
+    _add_localizer_options(p)
     p.set_defaults(func=_run_localize)
 
 
 def _run_localize(args: argparse.Namespace) -> int:
     import json
 
+    if args.map:
+        return _run_map_localize(args)
+    if not args.checkpoint:
+        from photoloc.errors import ConfigError
+
+        raise ConfigError("localize: give --checkpoint (the regressor), --map (the map localizer), or both")
     from photoloc.export import localize_files
 
+    failed = 0
     for row in localize_files(args.checkpoint, args.images, engine=args.engine, batch_size=args.batch_size,
-                              calibration_paths=args.calibration):
-        print(json.dumps(row))
+                              calibration_paths=args.calibration, skip_bad=True):
+        if "error" in row:  # the good images are still answered; the bad ones are reported, exit 2
+            failed += 1
+            print(f"photoloc localize: error: {row['error']}", file=sys.stderr)
+        else:
+            print(json.dumps(row), flush=True)
+    if failed:
+        print(f"photoloc localize: {failed} of {len(args.images)} images could not be read (no pose for them)",
+              file=sys.stderr)
+        return 2
     return 0
 
 
@@ -253,12 +292,17 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
 def _run_export(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from photoloc.checkpoint import Checkpoint
+    from photoloc.errors import DataError
     from photoloc.export import export_onnx
-    from photoloc.models import load_model, read_checkpoint
 
-    ckpt = Path(args.checkpoint)
-    out = Path(args.out) if args.out else ckpt.with_name(f"{ckpt.stem}.{args.precision}.onnx")
-    model = load_model(ckpt)
+    path = Path(args.checkpoint)
+    out = Path(args.out) if args.out else path.with_name(f"{path.stem}.{args.precision}.onnx")
+    if args.out and not out.parent.is_dir():  # checked before the slow export; the library creates folders
+        problem = "is a file, not a folder" if out.parent.exists() else "does not exist (create it first)"
+        raise DataError(f"--out folder {problem}", out.parent)
+    ckpt = Checkpoint.read(path)
+    model = ckpt.build_model()
     calibration = None
     if args.precision == "int8":
         if args.calibration:
@@ -268,9 +312,128 @@ def _run_export(args: argparse.Namespace) -> int:
         else:
             from photoloc.evaluate import checkpoint_store, spread_images
 
-            calibration = spread_images(checkpoint_store(read_checkpoint(ckpt), "train", source=ckpt))
+            calibration = spread_images(checkpoint_store(ckpt, "train"))
     path = export_onnx(model, out, precision=args.precision, calibration_images=calibration)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {args.precision})")
+    return 0
+
+
+# --- map (photoloc.maploc) ---------------------------------------------------------------------------
+def _add_map(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("map", help="build or inspect an RGB-D map for `localize --map` / `eval --map`")
+    msub = p.add_subparsers(dest="map_command", required=True)
+    b = msub.add_parser("build", help="keyframes, global descriptors and 3D keypoints of a split",
+                        description="Builds MAP from a split of a 7-Scenes-layout scene (7-Scenes, `photoloc synth`, "
+                                    "or your own recording with camera.json): keyframe colour, registered depth, "
+                                    "poses, intrinsics, a global descriptor per keyframe and SIFT keypoints with "
+                                    "their 3D world points. Format: docs/maploc.md.")
+    b.add_argument("--data", required=True, help="dataset root")
+    b.add_argument("--scene", required=True, help="scene name")
+    b.add_argument("--split", default="train", help="train | test | all (default: train)")
+    b.add_argument("--out", required=True, help="map folder to write")
+    b.add_argument("--checkpoint", help="global descriptors from this trained regressor (default: ImageNet Lite0)")
+    b.add_argument("--every", type=int, default=1, help="keep every N-th frame as a keyframe (default: 1)")
+    b.add_argument("--image-scale", type=float, default=0.5,
+                   help="stored keyframe image/depth size relative to the frames, for refinement (default: 0.5)")
+    b.add_argument("--max-keypoints", type=int, default=2000, help="SIFT keypoints per keyframe (default: 2000)")
+    b.set_defaults(func=_run_map_build)
+    i = msub.add_parser("info", help="print a map's summary (and check its digests with --verify)")
+    i.add_argument("map")
+    i.add_argument("--verify", action="store_true", help="check every array against its SHA-256")
+    i.set_defaults(func=_run_map_info)
+
+
+def _run_map_build(args: argparse.Namespace) -> int:
+    from photoloc.maploc.map import build_scene_map
+
+    built = build_scene_map(args.data, args.scene, args.out, split=args.split, checkpoint=args.checkpoint,
+                            every=args.every, image_scale=args.image_scale, max_keypoints=args.max_keypoints)
+    print(built.summary())
+    print(f"built in {built.manifest['build_seconds']:.1f} s")
+    return 0
+
+
+def _run_map_info(args: argparse.Namespace) -> int:
+    from photoloc.maploc.map import Map
+
+    print(Map.open(args.map, verify=args.verify).summary())
+    return 0
+
+
+def _add_localizer_options(p: argparse.ArgumentParser) -> None:
+    """The stage switches of photoloc.maploc.LocalizerConfig, for `localize --map` and `eval --map`."""
+    g = p.add_argument_group("map localizer (with --map)")
+    g.add_argument("--retrieval-k", type=int, default=5, help="keyframes by global descriptor (0: off; default 5)")
+    g.add_argument("--prior-k", type=int, default=3, help="keyframes nearest the regressed pose (default 3)")
+    g.add_argument("--no-pnp", action="store_true", help="skip matching + PnP")
+    g.add_argument("--no-refine", action="store_true", help="skip the photometric refinement")
+    g.add_argument("--min-inliers", type=int, default=20, help="PnP inliers needed (default 20)")
+
+
+def _localizer_config(args: argparse.Namespace):
+    from photoloc.maploc.localizer import LocalizerConfig
+
+    return LocalizerConfig(retrieval_k=args.retrieval_k, prior_k=args.prior_k if args.checkpoint else 0,
+                           pnp=not args.no_pnp, refine=not args.no_refine, min_inliers=args.min_inliers,
+                           prior_engine=getattr(args, "engine", "auto") or "auto")
+
+
+
+def _run_map_localize(args: argparse.Namespace) -> int:
+    import json
+
+    import numpy as np
+
+    from photoloc.data.images import read_color
+    from photoloc.errors import DataError
+    from photoloc.maploc.localizer import MapLocalizer
+
+    localizer = MapLocalizer(args.map, args.checkpoint, _localizer_config(args))
+    K = None
+    if args.intrinsics:
+        fx, fy, cx, cy = args.intrinsics
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    failed = 0
+    for path in args.images:  # as the regressor's localize: answer the good images, report the bad ones, exit 2
+        try:
+            image = read_color(path)
+        except DataError as exc:
+            failed += 1
+            print(f"photoloc localize: error: {exc}", file=sys.stderr)
+            continue
+        print(json.dumps({"image": str(path), **localizer.localize(image, K).to_dict()}), flush=True)
+    if failed:
+        print(f"photoloc localize: {failed} of {len(args.images)} images could not be read (no pose for them)",
+              file=sys.stderr)
+        return 2
+    return 0
+
+
+def _run_map_eval(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from photoloc.data.cache import FrameStore
+    from photoloc.errors import ConfigError
+    from photoloc.evaluate import format_table
+    from photoloc.maploc.evaluate import evaluate_map
+    from photoloc.maploc.localizer import MapLocalizer
+    from photoloc.maploc.map import Map
+
+    the_map = Map.open(args.map)
+    source = the_map.manifest["source"]
+    root, scene = args.data, args.scene
+    if not root or not scene:
+        raise ConfigError("eval --map: give --data ROOT --scene NAME (the frames to localize)")
+    from photoloc.data.sevenscenes import FrameSettings
+
+    W, H = source["size"]
+    store = FrameStore.open(root, scene, args.split, FrameSettings(int(W), int(H), register_depth=True))
+    out = Path(args.out) if args.out else Path(args.map) / f"eval-{args.split}"
+    metrics = evaluate_map(MapLocalizer(the_map, args.checkpoint, _localizer_config(args)), store, out)
+    print(format_table(metrics))
+    print("stages: " + ", ".join(f"{k} {v}" for k, v in metrics["stages"].items() if v)
+          + f"; median latency {metrics['latency_ms']['total']['median_ms']:.0f} ms per query")
+    print(f"wrote {out}/metrics.json, predictions.csv and plots: " + ", ".join(metrics["plots"]))
     return 0
 
 
@@ -284,6 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_demo(sub)
     _add_localize(sub)
     _add_export(sub)
+    _add_map(sub)
     return parser
 
 
@@ -298,6 +462,9 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         return int(args.func(args) or 0)
+    except Interrupted as exc:  # a checkpoint was written; exit 128 + signal as a killed process would
+        print(f"photoloc {args.command}: interrupted by {exc}", file=sys.stderr)
+        return exc.exit_code
     except PhotolocError as exc:
         print(f"photoloc {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -9,6 +9,7 @@ Poses are camera-to-world, metres; quaternions w-first. Errors: translation ||x 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import time
 from dataclasses import dataclass
@@ -17,10 +18,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from photoloc.data.files import is_disk_full, space_error, write_files_atomic
+from photoloc.errors import DataError
 from photoloc.geometry import rotation_error_deg, translation_error
 
-#: (metres, degrees) thresholds of the recall figures: the usual 7-Scenes bins.
-RECALL_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.05, 5.0), (0.10, 10.0), (0.25, 10.0), (0.50, 10.0))
+#: (metres, degrees) thresholds of the recall figures: the usual 7-Scenes bins, and 2 cm / 2 deg for map localizers.
+RECALL_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.02, 2.0), (0.05, 5.0), (0.10, 10.0), (0.25, 10.0),
+                                                      (0.50, 10.0))
 
 
 @dataclass
@@ -94,29 +98,46 @@ def predict(localize, dataset, sequences: list[str], frames: list[int], batch_si
     )
 
 
-def write_predictions_csv(pred: Predictions, path: Path) -> None:
-    """One row per frame: sequence, frame, predicted and true position/quaternion, both errors."""
+def predictions_csv(pred: Predictions) -> str:
+    """The predictions.csv text: one row per frame: sequence, frame, predicted and true position/quaternion,
+    both errors."""
     t_err, r_err = pred.errors()
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["sequence", "frame", "x", "y", "z", "qw", "qx", "qy", "qz",
-                    "gt_x", "gt_y", "gt_z", "gt_qw", "gt_qx", "gt_qy", "gt_qz",
-                    "translation_error_m", "rotation_error_deg"])
-        for i in range(len(t_err)):
-            w.writerow([pred.sequences[i], pred.frames[i],
-                        *(f"{v:.6f}" for v in pred.positions[i]), *(f"{v:.6f}" for v in pred.quaternions[i]),
-                        *(f"{v:.6f}" for v in pred.gt_positions[i]), *(f"{v:.6f}" for v in pred.gt_quaternions[i]),
-                        f"{t_err[i]:.6f}", f"{r_err[i]:.4f}"])
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf)
+    w.writerow(["sequence", "frame", "x", "y", "z", "qw", "qx", "qy", "qz",
+                "gt_x", "gt_y", "gt_z", "gt_qw", "gt_qx", "gt_qy", "gt_qz",
+                "translation_error_m", "rotation_error_deg"])
+    for i in range(len(t_err)):
+        w.writerow([pred.sequences[i], pred.frames[i],
+                    *(f"{v:.6f}" for v in pred.positions[i]), *(f"{v:.6f}" for v in pred.quaternions[i]),
+                    *(f"{v:.6f}" for v in pred.gt_positions[i]), *(f"{v:.6f}" for v in pred.gt_quaternions[i]),
+                    f"{t_err[i]:.6f}", f"{r_err[i]:.4f}"])
+    return buf.getvalue()
 
 
-def plot_trajectories(pred: Predictions, out_dir: Path, title: str = "") -> list[Path]:
-    """One PNG per sequence: 3D ground truth (green) vs prediction (red), as the paper's Figure 2."""
+def write_predictions_csv(pred: Predictions, path: Path) -> None:
+    """Write predictions_csv(pred) to `path` atomically (DataError naming it on a full or unwritable disk)."""
+    write_files_atomic({Path(path): predictions_csv(pred).encode()}, "predictions.csv")
+
+
+def _png(fig) -> bytes:
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def render_trajectories(pred: Predictions, title: str = "") -> dict[str, bytes]:
+    """One PNG per sequence, {"trajectory_<seq>.png": bytes}: 3D ground truth (green) vs prediction (red), as
+    the paper's Figure 2."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    paths = []
+    out = {}
     seqs = np.array(pred.sequences)
     t_err, r_err = pred.errors()
     for seq in sorted(set(pred.sequences)):
@@ -132,15 +153,12 @@ def plot_trajectories(pred: Predictions, out_dir: Path, title: str = "") -> list
         ax.set_zlabel("z (m)")
         ax.set_title(f"{title} {seq}: median {np.median(t_err[idx]):.3f} m, {np.median(r_err[idx]):.2f} deg".strip())
         ax.legend(loc="upper left")
-        path = out_dir / f"trajectory_{seq}.png"
-        fig.savefig(path, dpi=110, bbox_inches="tight")
-        plt.close(fig)
-        paths.append(path)
-    return paths
+        out[f"trajectory_{seq}.png"] = _png(fig)
+    return out
 
 
-def plot_error_cdf(pred: Predictions, path: Path, title: str = "") -> Path:
-    """Cumulative distribution of the translation and rotation errors, side by side."""
+def render_error_cdf(pred: Predictions, title: str = "") -> bytes:
+    """PNG bytes of the cumulative distribution of the translation and rotation errors, side by side."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -156,28 +174,53 @@ def plot_error_cdf(pred: Predictions, path: Path, title: str = "") -> Path:
         ax.grid(alpha=0.3)
         ax.axvline(np.median(err), color="gray", ls="--", lw=0.8)
     fig.suptitle(title or "error CDF")
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _png(fig)
+
+
+def plot_trajectories(pred: Predictions, out_dir: Path, title: str = "") -> list[Path]:
+    """Write render_trajectories' PNGs into out_dir (atomically); returns their paths."""
+    files = {Path(out_dir) / name: data for name, data in render_trajectories(pred, title).items()}
+    return write_files_atomic(files, "trajectory plots")
+
+
+def plot_error_cdf(pred: Predictions, path: Path, title: str = "") -> Path:
+    """Write render_error_cdf's PNG to `path` (atomically); returns it."""
+    return write_files_atomic({Path(path): render_error_cdf(pred, title)}, "the error CDF plot")[0]
 
 
 def write_report(pred: Predictions, out_dir: Path, title: str = "", extra: dict | None = None) -> dict:
     """Write metrics.json, predictions.csv, trajectory_<seq>.png per sequence and error_cdf.png into
-    out_dir; return the metrics dict (with a per-sequence breakdown)."""
+    out_dir; return the metrics dict (with a per-sequence breakdown).
+
+    Everything is rendered in memory first, then written together (write_files_atomic: free space checked
+    with the exact size, temporary files renamed into place), so a full or unwritable disk leaves the
+    previous report as it was and raises a DataError naming the folder and the bytes needed."""
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        if is_disk_full(exc):
+            raise space_error(out_dir, None, "the evaluation report") from None
+        raise DataError(f"cannot create the evaluation folder ({exc.strerror or exc})", exc.filename or out_dir) \
+            from None
     t_err, r_err = pred.errors()
     metrics = pose_metrics(t_err, r_err)
     seqs = np.array(pred.sequences)
     metrics["per_sequence"] = {s: pose_metrics(t_err[seqs == s], r_err[seqs == s]) for s in sorted(set(pred.sequences))}
     metrics["inference_seconds"] = pred.seconds
+    # frames whose predicted pose has NaN/inf (a diverged model): counted as misses by the recalls, and
+    # `photoloc eval` exits non-zero when there are any
+    metrics["nonfinite_predictions"] = int(np.count_nonzero(
+        ~(np.isfinite(pred.positions).all(axis=1) & np.isfinite(pred.quaternions).all(axis=1))))
     if extra:
         metrics.update(extra)
-    write_predictions_csv(pred, out_dir / "predictions.csv")
-    metrics["plots"] = [p.name for p in plot_trajectories(pred, out_dir, title)]
-    metrics["plots"].append(plot_error_cdf(pred, out_dir / "error_cdf.png", title).name)
-    with open(out_dir / "metrics.json", "w") as f:
-        json.dump(metrics, f, indent=2)
+    files = {out_dir / "predictions.csv": predictions_csv(pred).encode()}
+    plots = render_trajectories(pred, title)
+    plots["error_cdf.png"] = render_error_cdf(pred, title)
+    files.update({out_dir / name: data for name, data in plots.items()})
+    metrics["plots"] = list(plots)
+    files[out_dir / "metrics.json"] = json.dumps(metrics, indent=2).encode()
+    write_files_atomic(files, f"the evaluation report in {out_dir.name}")
     return metrics
 
 
@@ -195,29 +238,18 @@ def format_table(metrics: dict) -> str:
 
 
 
+def checkpoint_store(ckpt, split: str, root: str | None = None, scene: str | None = None):
+    """The FrameStore of `split` prepared as the photoloc.checkpoint.Checkpoint `ckpt` was trained (its data
+    settings: resolution, registration, cache); root/scene default to the checkpoint's."""
+    from dataclasses import replace
 
-def checkpoint_store(ckpt: dict, split: str, root: str | None = None, scene: str | None = None,
-                     source: object = "checkpoint"):
-    """The FrameStore of `split` prepared as the checkpoint was trained (its config's data section:
-    resolution, registration, cache); root/scene default to the checkpoint's."""
-    from photoloc.data.cache import FrameStore
-    from photoloc.data.sevenscenes import FrameSettings
     from photoloc.errors import ConfigError
 
-    data = dict((ckpt.get("config") or {}).get("data") or {})
-    if data.get("dataset") == "robotcar":  # photoloc.data.robotcar: "train" / "test" are its traversal lists
-        from photoloc.data.robotcar import open_from_config
-
-        return open_from_config(data, split, root=root)
-    root = root or data.get("root")
-    scene = scene or data.get("scene")
-    if not root or not scene:
-        raise ConfigError(f"{source}: the checkpoint does not name its data; pass --data ROOT --scene NAME")
-    input_size = (ckpt.get("model_config") or {}).get("input_size") or (240, 320)
-    settings = FrameSettings(width=int(data.get("width", input_size[1])), height=int(data.get("height", input_size[0])),
-                             register_depth=bool(data.get("register_depth", True)))
-    return FrameStore.open(root, scene, split, settings, cache_dir=data.get("cache_dir"),
-                           use_cache=bool(data.get("use_cache", True)))
+    data = replace(ckpt.data, root=root or ckpt.data.root, scene=scene or ckpt.data.scene)
+    if not data.root or not (data.scene or data.dataset == "robotcar"):
+        raise ConfigError(f"{ckpt.path or 'checkpoint'}: the checkpoint does not name its data; "
+                          f"pass --data ROOT --scene NAME")
+    return data.open_store(split, progress=True)
 
 
 def spread_images(store, count: int = 32) -> list[np.ndarray]:
@@ -232,16 +264,16 @@ def evaluate_checkpoint(checkpoint: str | Path, out_dir: str | Path, root: str |
     """`photoloc eval`: predict every frame of ROOT/scene's `split` with a training checkpoint and write
     the report (see write_report). Data root, scene and preprocessing default to the checkpoint's config;
     `engine` is one of photoloc.export.ENGINES (int8 and "auto" calibrate on training frames)."""
+    from photoloc.checkpoint import Checkpoint
     from photoloc.data.pairs import FrameDataset
     from photoloc.export import Localizer
-    from photoloc.models import load_model, read_checkpoint
 
-    ckpt = read_checkpoint(checkpoint)
-    store = checkpoint_store(ckpt, split, root, scene, checkpoint)
+    ckpt = Checkpoint.read(checkpoint)
+    store = checkpoint_store(ckpt, split, root, scene)
     calibration = None
     if engine in ("auto", "onnx-int8"):
-        calibration = spread_images(checkpoint_store(ckpt, "train", root, scene, checkpoint), calibration_frames)
-    localizer = Localizer(load_model(checkpoint), engine=engine, height=store.settings.height,
+        calibration = spread_images(checkpoint_store(ckpt, "train", root, scene), calibration_frames)
+    localizer = Localizer(ckpt.build_model(), engine=engine, height=store.settings.height,
                           width=store.settings.width, calibration_images=calibration)
     records = store.records
     pred = predict(localizer, FrameDataset(store), [r.sequence for r in records], [r.frame for r in records],

@@ -50,7 +50,7 @@ __all__ = [
 
 STRATEGIES = ("self_supervised", "gt_current")
 ADAPTIVE = ("gt", "flow", "off")
-SSIM_KINDS = ("kornia", "avgpool3")
+SSIM_KINDS = ("kornia", "avgpool3", "kornia_nchw")
 
 
 @dataclass
@@ -73,13 +73,12 @@ class LossConfig:
         images (L1 distance).
     robust_drop_fraction: drop this fraction of each pair's masked pixels with the largest photometric error
         (moving objects; "ignore the pixels with large photometric errors"); 0 = off.
-    ssim: ``"kornia"`` (kornia.metrics.ssim, Gaussian sigma = 1.5, ``ssim_window`` taps) or ``"avgpool3"``
-        (3x3 box window, monodepth2-style, cheaper).
-    ssim_window: kornia's window size. Default 7: with kornia's fixed sigma = 1.5 a 7-tap window keeps +-2 sigma,
-        about 95 % of each axis' Gaussian weight, so its SSIM map is within 0.003 (mean absolute difference) of
-        the classic 11-tap one on real 7-Scenes warps (L_S within ~3 %), its SSIM forward+backward is ~20 %
-        cheaper (6 pairs at 240x320, one core: ~130 vs ~158 ms), and a smaller window lets less of the
-        masked-out region's border into each valid pixel's statistics. 11 = the Wang et al. 2004 window.
+    ssim: ``"kornia"`` (kornia.metrics.ssim, Gaussian sigma = 1.5, ``ssim_window`` taps), ``"avgpool3"``
+        (3x3 box window, monodepth2-style, cheaper) or ``"kornia_nchw"`` (the same kornia SSIM called on the
+        tensors as they come, NCHW, as peers call it: same values, slower on the CPU; the benchmarks' peer loop).
+    ssim_window: kornia's window size. Default 7: with kornia's fixed sigma = 1.5 it keeps +-2 sigma (~95 % of
+        each axis' weight), so it stays close to the classic 11-tap SSIM while being cheaper and letting less of
+        the masked-out border into each pixel (figures: benchmarks/results/losses.md). 11 = Wang et al. 2004.
     z_min: points with camera-t z <= z_min (metres) are "behind camera t" and masked.
     bidirectional: when the batch has ``depth_cur``, also warp I_{t-1} onto t's grid with D_t and pool both
         directions into L_P and L_S.
@@ -168,9 +167,9 @@ def ssim_kornia(x: Tensor, y: Tensor, window: int = 7) -> Tensor:
 def _box3(t: Tensor) -> Tensor:
     """3x3 mean of ``(B, C, H, W)`` with reflect padding: a depthwise convolution with a 1/9 kernel.
 
-    Not ``avg_pool2d(3, stride=1)`` nor shifted-slice sums: on the CPU both are slower, forward+backward, than
-    oneDNN's depthwise convolution (9 moment channels of 6 images at 240x320 on one core: avg_pool2d 105 ms,
-    slice sums 87 ms, convolution 62 ms NCHW / 53 ms channels-last; kornia.filters.box_blur 75 ms).
+    Not ``avg_pool2d(3, stride=1)``, shifted-slice sums or kornia.filters.box_blur: on the CPU oneDNN's depthwise
+    convolution was the fastest of them forward+backward when measured (that comparison is not yet a benchmark;
+    the SSIM variants' timings are in benchmarks/results/losses.md).
     """
     C = t.shape[1]
     weight = torch.full((C, 1, 3, 3), 1.0 / 9.0, dtype=t.dtype, device=t.device)
@@ -254,7 +253,12 @@ def ssim_loss(target: Tensor, warped: Tensor, mask: Tensor, kind: str = "kornia"
     dissimilarity, no gradient from outside the mask).
     """
     filled = torch.where(mask, warped, target)
-    ssim = ssim_kornia(target, filled, window) if kind == "kornia" else ssim_avgpool3(target, filled)
+    if kind == "kornia":
+        ssim = ssim_kornia(target, filled, window)
+    elif kind == "kornia_nchw":
+        ssim = kornia.metrics.ssim(target, filled, window, max_val=1.0)
+    else:
+        ssim = ssim_avgpool3(target, filled)
     return masked_mean(((1 - ssim) / 2).clamp(0, 1), mask)
 
 

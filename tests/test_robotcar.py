@@ -13,11 +13,25 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from photoloc.data.pairs import PairDataset
-from photoloc.data.robotcar import (BAYER_TO_RGB, RobotCarSettings, open_robotcar, prepare_image, read_vo,
-                                    se3_from_xyzrpy, xyzrpy_from_se3)
+from photoloc.data.robotcar import (
+    BAYER_TO_RGB,
+    RobotCarSettings,
+    open_robotcar,
+    prepare_image,
+    read_vo,
+    se3_from_xyzrpy,
+    xyzrpy_from_se3,
+)
 from photoloc.data.sevenscenes import FrameSettings
-from photoloc.data.synth.robotcar import (NED_FROM_SYNTH, RobotCarSynth, RobotCarSynthConfig, footprint_depth_range,
-                                          read_truth, surface_distance, write_robotcar)
+from photoloc.data.synth.robotcar import (
+    NED_FROM_SYNTH,
+    RobotCarSynth,
+    RobotCarSynthConfig,
+    footprint_depth_range,
+    read_truth,
+    surface_distance,
+    write_robotcar,
+)
 from photoloc.errors import ConfigError, DataError
 
 CFG = RobotCarSynthConfig(width=160, height=120, frames=24, ldmrs=True)
@@ -33,8 +47,9 @@ def root(tmp_path_factory) -> Path:
 
 
 def _open(root: Path, names=(NAME,), size=(160, 120), **options) -> object:
-    return open_robotcar(root, list(names), FrameSettings(*size), RobotCarSettings(**options), use_cache=False,
-                         progress=False)
+    return open_robotcar(
+        root, list(names), FrameSettings(*size), RobotCarSettings(**options), use_cache=False, progress=False
+    )
 
 
 def _copy(root: Path, tmp_path: Path) -> Path:
@@ -73,8 +88,12 @@ def test_demosaicing_uses_the_stereo_cameras_gbrg_pattern():
     errors = {}
     for name, (a, b, c, d) in mosaic.items():
         m = np.empty((96, 128), np.uint8)
-        m[0::2, 0::2], m[0::2, 1::2], m[1::2, 0::2], m[1::2, 1::2] = (rgb[0::2, 0::2, a], rgb[0::2, 1::2, b],
-                                                                      rgb[1::2, 0::2, c], rgb[1::2, 1::2, d])
+        m[0::2, 0::2], m[0::2, 1::2], m[1::2, 0::2], m[1::2, 1::2] = (
+            rgb[0::2, 0::2, a],
+            rgb[0::2, 1::2, b],
+            rgb[1::2, 0::2, c],
+            rgb[1::2, 1::2, d],
+        )
         errors[name] = np.abs(cv2.cvtColor(m, BAYER_TO_RGB)[4:-4, 4:-4].astype(int) - rgb[4:-4, 4:-4]).mean()
     assert errors["GBRG"] < 1.5 and min(v for k, v in errors.items() if k != "GBRG") > 3 * errors["GBRG"], errors
 
@@ -211,8 +230,9 @@ def test_two_traversals_share_one_world_frame(root):
     assert [len(both.traversals[n].times) for n in (NAME, OTHER)] == [24, 12]
     dt, _ = _pose_errors(both, root / OTHER)  # the second traversal in the first one's frame
     assert dt.max() < 1e-3
-    test_only = open_robotcar(root, [OTHER], FrameSettings(160, 120), origin_traversal=NAME, use_cache=False,
-                              progress=False)
+    test_only = open_robotcar(
+        root, [OTHER], FrameSettings(160, 120), origin_traversal=NAME, use_cache=False, progress=False
+    )
     np.testing.assert_allclose(test_only.poses(), both.poses()[24:])
 
 
@@ -299,11 +319,30 @@ def test_photoloc_train_and_eval_on_robotcar(root, tmp_path):
     from photoloc.cli import main
 
     run = tmp_path / "run"
-    args = ["train", "--data", str(root), "--dataset", "robotcar", "--preset", "paper", "--out", str(run),
-            f"data.train_split={NAME}", f"data.val_split={OTHER}", "data.width=64", "data.height=48",
-            f"data.cache_dir={tmp_path / 'cache'}", "data.robotcar.stride=2", "model.backbone=resnet18",
-            "model.pretrained=none", "optim.epochs=1", "optim.batch_pairs=4", "runtime.val_every=0",
-            "runtime.progress=false", "runtime.threads=1"]
+    args = [
+        "train",
+        "--data",
+        str(root),
+        "--dataset",
+        "robotcar",
+        "--preset",
+        "paper",
+        "--out",
+        str(run),
+        f"data.train_split={NAME}",
+        f"data.val_split={OTHER}",
+        "data.width=64",
+        "data.height=48",
+        f"data.cache_dir={tmp_path / 'cache'}",
+        "data.robotcar.stride=2",
+        "model.backbone=resnet18",
+        "model.pretrained=none",
+        "optim.epochs=1",
+        "optim.batch_pairs=4",
+        "runtime.val_every=0",
+        "runtime.progress=false",
+        "runtime.threads=1",
+    ]
     assert main(args) == 0
     import json
 
@@ -319,11 +358,9 @@ def test_photoloc_train_and_eval_on_robotcar(root, tmp_path):
 
 # --- the GPU script (benchmarks/gpu_robotcar.py): parses, and fails clearly without data or CUDA ---------------
 def _gpu_script():
-    import importlib
-    import sys
+    import benchmarks.gpu_robotcar as gr
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    return importlib.import_module("gpu_robotcar")
+    return gr
 
 
 def test_gpu_robotcar_script_fails_clearly_without_data(root, tmp_path, monkeypatch):
@@ -347,11 +384,41 @@ def test_gpu_robotcar_script_runs_on_cpu_tiny(root, tmp_path):
     import json
 
     gr = _gpu_script()
-    rc = gr.main(["--root", str(root), "--train", NAME, "--test", OTHER, "--allow-cpu", "--minutes", "5",
-                  "--variants", "LD", "--workers", "0", "--cache-dir", str(tmp_path / "cache"), "--out", str(tmp_path),
-                  "--set", "model.backbone=resnet18", "--set", "model.pretrained=none", "--set", "data.width=64",
-                  "--set", "data.height=48", "--set", "optim.batch_pairs=4", "--set", "optim.epochs=1",
-                  "--set", "runtime.threads=1"])
+    rc = gr.main(
+        [
+            "--root",
+            str(root),
+            "--train",
+            NAME,
+            "--test",
+            OTHER,
+            "--allow-cpu",
+            "--minutes",
+            "5",
+            "--variants",
+            "LD",
+            "--workers",
+            "0",
+            "--cache-dir",
+            str(tmp_path / "cache"),
+            "--out",
+            str(tmp_path),
+            "--set",
+            "model.backbone=resnet18",
+            "--set",
+            "model.pretrained=none",
+            "--set",
+            "data.width=64",
+            "--set",
+            "data.height=48",
+            "--set",
+            "optim.batch_pairs=4",
+            "--set",
+            "optim.epochs=1",
+            "--set",
+            "runtime.threads=1",
+        ]
+    )
     assert rc == 0
     result = json.loads((tmp_path / "gpu_robotcar.json").read_text())
     assert result["variants"]["LD"]["test_error"]["frames"] == 12 and result["train_frames"] == 24

@@ -51,9 +51,23 @@ import numpy as np
 from photoloc.data.cache import FrameStore, _stat, default_cache_dir
 from photoloc.data.camera import Calibration
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m
-from photoloc.data.robotcar.formats import (BAYER_TO_RGB, CAMERA_FOLDER, CAMERA_MODEL, LIDARS, SCENE, CameraModel,
-                                            PoseTrack, prepare_image, read_bayer, read_camera_model, read_extrinsics,
-                                            read_ins, read_vo, se3_from_xyzrpy, xyzrpy_from_se3)
+from photoloc.data.robotcar.formats import (
+    BAYER_TO_RGB,
+    CAMERA_FOLDER,
+    CAMERA_MODEL,
+    LIDARS,
+    SCENE,
+    CameraModel,
+    PoseTrack,
+    prepare_image,
+    read_bayer,
+    read_camera_model,
+    read_extrinsics,
+    read_ins,
+    read_vo,
+    se3_from_xyzrpy,
+    xyzrpy_from_se3,
+)
 from photoloc.data.robotcar.traversal import RobotCarRecord, RobotCarSettings, Traversal
 from photoloc.data.sevenscenes import Frame, FrameSettings
 from photoloc.errors import ConfigError, DataError
@@ -68,12 +82,21 @@ class RobotCarStore(FrameStore):
     options: RobotCarSettings
 
     def _source_key(self) -> list:
-        files = sorted({str(p) for tr in self.traversals.values() for p in
-                        [tr.ins.path, *tr.model_files, *tr.extrinsics_files] + ([tr.track.path])})
+        files = sorted(
+            {
+                str(p)
+                for tr in self.traversals.values()
+                for p in [tr.ins.path, *tr.model_files, *tr.extrinsics_files] + ([tr.track.path])
+            }
+        )
         return [[r.name, r.timestamp] + _stat(r.color_path) for r in self.records] + [
-            [_stat(Path(f)) for f in files], [tr.scan_stats for tr in self.traversals.values()],
-            {"robotcar": dataclasses.asdict(self.options),
-             "origin": [float(x) for x in next(iter(self.traversals.values())).origin]}]
+            [_stat(Path(f)) for f in files],
+            [tr.scan_stats for tr in self.traversals.values()],
+            {
+                "robotcar": dataclasses.asdict(self.options),
+                "origin": [float(x) for x in next(iter(self.traversals.values())).origin],
+            },
+        ]
 
     def _where(self, record: RobotCarRecord) -> tuple[Traversal, int]:
         return self.traversals[record.sequence], record.frame
@@ -90,8 +113,12 @@ class RobotCarStore(FrameStore):
         tr, i = self._where(record)
         K = self.calibration.color.scaled(self.settings.width, self.settings.height).matrix()
         depth = tr.depth(i, K, self.settings.width, self.settings.height)
-        return Frame(image=self._load_image(record), depth=depth_mm_to_m(depth_m_to_mm(depth)),
-                     pose=self._frame_pose(record), K=K)
+        return Frame(
+            image=self._load_image(record),
+            depth=depth_mm_to_m(depth_m_to_mm(depth)),
+            pose=self._frame_pose(record),
+            K=K,
+        )
 
     @property
     def summary(self) -> list[dict]:
@@ -105,10 +132,18 @@ def parse_traversals(value: str | list) -> list[str]:
     return names
 
 
-def open_robotcar(root: str | os.PathLike, traversals: str | list[str], settings: FrameSettings = FrameSettings(),
-                  options: RobotCarSettings | None = None, origin_traversal: str | None = None,
-                  cache_dir: str | os.PathLike | None = None, use_cache: bool = True, progress: bool = True,
-                  workers: int | None = None, split: str | None = None) -> RobotCarStore:
+def open_robotcar(
+    root: str | os.PathLike,
+    traversals: str | list[str],
+    settings: FrameSettings = FrameSettings(),
+    options: RobotCarSettings | None = None,
+    origin_traversal: str | None = None,
+    cache_dir: str | os.PathLike | None = None,
+    use_cache: bool = True,
+    progress: bool = True,
+    workers: int | None = None,
+    split: str | None = None,
+) -> RobotCarStore:
     """The frames of ROOT/<traversal> for each traversal (names or a comma-separated string), in the world
     frame of `options.origin`, else of the first INS position of `origin_traversal` (default: the first one)."""
     options = options or RobotCarSettings()
@@ -129,10 +164,16 @@ def open_robotcar(root: str | os.PathLike, traversals: str | list[str], settings
     first = loaded[names[0]].model.intrinsics
     for n, tr in loaded.items():
         if tr.model.intrinsics != first:
-            raise DataError(f"images are {tr.model.intrinsics.width}x{tr.model.intrinsics.height}, those of "
-                            f"{names[0]} {first.width}x{first.height}", tr.image_dir)
-    records = [RobotCarRecord(SCENE, n, i, tr.image_dir / f"{t}.png", tr.folder / options.lidars()[0], tr.ins.path,
-                              int(t)) for n, tr in loaded.items() for i, t in enumerate(tr.times.tolist())]
+            raise DataError(
+                f"images are {tr.model.intrinsics.width}x{tr.model.intrinsics.height}, those of "
+                f"{names[0]} {first.width}x{first.height}",
+                tr.image_dir,
+            )
+    records = [
+        RobotCarRecord(SCENE, n, i, tr.image_dir / f"{t}.png", tr.folder / options.lidars()[0], tr.ins.path, int(t))
+        for n, tr in loaded.items()
+        for i, t in enumerate(tr.times.tolist())
+    ]
     if not records:
         raise DataError(f"no frames kept in {names} (see the subsampling settings)", root)
     split = split or ",".join(names)
@@ -140,8 +181,10 @@ def open_robotcar(root: str | os.PathLike, traversals: str | list[str], settings
     store.traversals, store.options = loaded, options
     if progress:
         for s in store.summary:
-            print("robotcar " + ", ".join(f"{k} {v}" for k, v in s.items() if k != "traversal") + f" ({s['traversal']})",
-                  file=sys.stderr)
+            print(
+                "robotcar " + ", ".join(f"{k} {v}" for k, v in s.items() if k != "traversal") + f" ({s['traversal']})",
+                file=sys.stderr,
+            )
     if use_cache:
         base = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         store.cache_path = store._ensure_cache(base, SCENE, split, progress, workers)
@@ -154,7 +197,9 @@ def open_from_config(data: object, split: str, root: str | None = None, progress
     d = dataclasses.asdict(data) if dataclasses.is_dataclass(data) else dict(data or {})
     root = root or d.get("root")
     if not root:
-        raise ConfigError("data.root must be set (--data ROOT: the folder holding the traversals, models/, extrinsics/)")
+        raise ConfigError(
+            "data.root must be set (--data ROOT: the folder holding the traversals, models/, extrinsics/)"
+        )
     train, test = d.get("train_split") or "", d.get("val_split") or ""
     names = {"train": train, "test": test, "all": ",".join(x for x in (train, test) if x)}.get(split, split)
     raw = dict(d.get("robotcar") or {})
@@ -164,8 +209,17 @@ def open_from_config(data: object, split: str, root: str | None = None, progress
         raise ConfigError(f"bad data.robotcar settings: {exc}") from None
     settings = FrameSettings(width=int(d.get("width", 320)), height=int(d.get("height", 240)))
     origin_from = parse_traversals(train)[0] if train and train not in ("train", "test") else None
-    return open_robotcar(root, names, settings, options, origin_traversal=origin_from, cache_dir=d.get("cache_dir"),
-                         use_cache=bool(d.get("use_cache", True)), progress=progress, split=names)
+    return open_robotcar(
+        root,
+        names,
+        settings,
+        options,
+        origin_traversal=origin_from,
+        cache_dir=d.get("cache_dir"),
+        use_cache=bool(d.get("use_cache", True)),
+        progress=progress,
+        split=names,
+    )
 
 
 def depth_stats(store: FrameStore) -> dict:
@@ -176,13 +230,43 @@ def depth_stats(store: FrameStore) -> dict:
         dens.append(float((d > 0).mean()))
         vals.append(d[d > 0])
     v = np.concatenate(vals) if vals else np.zeros(0)
-    return {"density_mean": float(np.mean(dens)), "density_min": float(np.min(dens)),
-            "density_max": float(np.max(dens)),
-            "depth_m": {k: (float(f(v)) if v.size else None) for k, f in
-                        (("min", np.min), ("median", np.median), ("p95", lambda a: np.percentile(a, 95)), ("max", np.max))}}
+    return {
+        "density_mean": float(np.mean(dens)),
+        "density_min": float(np.min(dens)),
+        "density_max": float(np.max(dens)),
+        "depth_m": {
+            k: (float(f(v)) if v.size else None)
+            for k, f in (
+                ("min", np.min),
+                ("median", np.median),
+                ("p95", lambda a: np.percentile(a, 95)),
+                ("max", np.max),
+            )
+        },
+    }
 
 
-__all__ = ["RobotCarSettings", "RobotCarStore", "RobotCarRecord", "Traversal", "CameraModel", "PoseTrack",
-           "open_robotcar", "open_from_config", "read_ins", "read_vo", "read_extrinsics", "read_camera_model",
-           "read_bayer", "prepare_image", "se3_from_xyzrpy", "xyzrpy_from_se3", "depth_stats", "BAYER_TO_RGB",
-           "CAMERA_FOLDER", "CAMERA_MODEL", "LIDARS", "SCENE"]
+__all__ = [
+    "RobotCarSettings",
+    "RobotCarStore",
+    "RobotCarRecord",
+    "Traversal",
+    "CameraModel",
+    "PoseTrack",
+    "open_robotcar",
+    "open_from_config",
+    "read_ins",
+    "read_vo",
+    "read_extrinsics",
+    "read_camera_model",
+    "read_bayer",
+    "prepare_image",
+    "se3_from_xyzrpy",
+    "xyzrpy_from_se3",
+    "depth_stats",
+    "BAYER_TO_RGB",
+    "CAMERA_FOLDER",
+    "CAMERA_MODEL",
+    "LIDARS",
+    "SCENE",
+]

@@ -122,8 +122,10 @@ def read_camera_model(models_dir: str | os.PathLike, width: int, height: int, na
     except OSError as exc:
         raise DataError(f"cannot read the undistortion LUT ({exc})", lut_path) from None
     if lut.size != 2 * width * height:
-        raise DataError(f"undistortion LUT has {lut.size} values, expected 2 x {width} x {height} for the "
-                        f"{width}x{height} images", lut_path)
+        raise DataError(
+            f"undistortion LUT has {lut.size} values, expected 2 x {width} x {height} for the {width}x{height} images",
+            lut_path,
+        )
     if not np.isfinite(lut).all():
         raise DataError("undistortion LUT holds NaN or infinite values", lut_path)
     lut = lut.reshape(2, height, width).astype(np.float32)
@@ -139,8 +141,11 @@ def read_bayer(path: str | os.PathLike) -> np.ndarray:
         raise DataError(what, path)
     if raw.ndim != 2 or raw.dtype != np.uint8:
         shape = f"{raw.shape[2]} channels" if raw.ndim == 3 else f"dtype {raw.dtype}"
-        raise DataError(f"not a raw Bayer image ({shape}; stereo/centre holds the 8-bit single-channel GBRG "
-                        "mosaic as downloaded, not demosaiced images)", path)
+        raise DataError(
+            f"not a raw Bayer image ({shape}; stereo/centre holds the 8-bit single-channel GBRG "
+            "mosaic as downloaded, not demosaiced images)",
+            path,
+        )
     return raw
 
 
@@ -196,8 +201,9 @@ class PoseTrack:
         return np.interp(self._t(t), self._t(self.times), self.arc)
 
 
-def _read_csv(path: Path, names: tuple[str, ...], what: str,
-              positions: tuple[int, ...]) -> tuple[np.ndarray, list[str], list[str]]:
+def _read_csv(
+    path: Path, names: tuple[str, ...], what: str, positions: tuple[int, ...]
+) -> tuple[np.ndarray, list[str], list[str]]:
     """The named columns (float64, rows x len(names)) of a SDK csv file, its header and its text lines. A header
     without those names but with at least max(positions) + 1 columns: the SDK's column positions."""
     if not path.is_file():
@@ -214,8 +220,7 @@ def _read_csv(path: Path, names: tuple[str, ...], what: str,
     if len(lines) < 3:
         raise DataError(f"{what}: needs a header line and at least 2 rows", path)
     try:
-        data = np.loadtxt(lines[1:], delimiter=",", usecols=columns, dtype=np.float64,
-                          ndmin=2)
+        data = np.loadtxt(lines[1:], delimiter=",", usecols=columns, dtype=np.float64, ndmin=2)
     except ValueError as exc:
         raise DataError(f"cannot parse {what} ({str(exc).splitlines()[0][:200]})", path) from None
     if not np.isfinite(data).all():
@@ -227,8 +232,12 @@ def read_ins(path: str | os.PathLike) -> PoseTrack:
     """gps/ins.csv -> the INS's poses in absolute (northing, easting, down) metres, columns found by name.
     Rows repeating the previous timestamp are dropped; `track.status` counts the ins_status values."""
     path = Path(path)
-    data, header, lines = _read_csv(path, ("timestamp", "northing", "easting", "down", "roll", "pitch", "yaw"),
-                                    "INS file (gps/ins.csv)", (0, 5, 6, 7, -3, -2, -1))
+    data, header, lines = _read_csv(
+        path,
+        ("timestamp", "northing", "easting", "down", "roll", "pitch", "yaw"),
+        "INS file (gps/ins.csv)",
+        (0, 5, 6, 7, -3, -2, -1),
+    )
     times = data[:, 0].astype(np.int64)
     keep = np.r_[True, np.diff(times) != 0]
     track = PoseTrack(times[keep], se3_from_xyzrpy(data[keep, 1:]), path)
@@ -247,8 +256,12 @@ def read_vo(path: str | os.PathLike) -> PoseTrack:
     """vo/vo.csv -> vehicle poses in the VO frame: each row is the source frame's pose in the destination
     (previous) frame, chained from the identity at the first row's destination timestamp (as the SDK)."""
     path = Path(path)
-    data, _, _ = _read_csv(path, ("source_timestamp", "destination_timestamp", "x", "y", "z", "roll", "pitch", "yaw"),
-                           "VO file (vo/vo.csv)", (0, 1, 2, 3, 4, 5, 6, 7))
+    data, _, _ = _read_csv(
+        path,
+        ("source_timestamp", "destination_timestamp", "x", "y", "z", "roll", "pitch", "yaw"),
+        "VO file (vo/vo.csv)",
+        (0, 1, 2, 3, 4, 5, 6, 7),
+    )
     rel = se3_from_xyzrpy(data[:, 2:])
     poses = np.empty((len(data) + 1, 4, 4))
     poses[0] = np.eye(4)

@@ -13,10 +13,20 @@ import numpy as np
 
 from photoloc.data.cache import _stat
 from photoloc.data.depth import project_points_to_depth
-from photoloc.data.robotcar.formats import (CAMERA_FOLDER, CAMERA_MODEL, LIDARS, prepare_image, read_bayer,
-                                            read_camera_model, read_extrinsics, read_ins, read_vo)
+from photoloc.data.robotcar.formats import (
+    CAMERA_FOLDER,
+    CAMERA_MODEL,
+    LIDARS,
+    prepare_image,
+    read_bayer,
+    read_camera_model,
+    read_extrinsics,
+    read_ins,
+    read_vo,
+)
 from photoloc.data.sevenscenes import FrameRecord
 from photoloc.errors import ConfigError, DataError
+
 
 # --- a traversal -------------------------------------------------------------------------------------------
 @dataclass
@@ -48,7 +58,9 @@ class RobotCarSettings:
         names = [n.strip() for n in self.lidar.split(",") if n.strip()]
         bad = [n for n in names if n not in LIDARS]
         if not names or bad:
-            raise ConfigError(f"data.robotcar.lidar must be lms_front, ldmrs or both (comma-separated), got {self.lidar!r}")
+            raise ConfigError(
+                f"data.robotcar.lidar must be lms_front, ldmrs or both (comma-separated), got {self.lidar!r}"
+            )
         return names
 
     def validate(self) -> None:
@@ -98,8 +110,15 @@ class Traversal:
     """One traversal folder read for frames: the kept image timestamps and camera poses (world frame of
     `origin`), and the scans that make each image's depth. Picklable (the scan cache is not carried)."""
 
-    def __init__(self, root: Path, name: str, options: RobotCarSettings, origin: np.ndarray | None,
-                 models_dir: Path, extrinsics_dir: Path):
+    def __init__(
+        self,
+        root: Path,
+        name: str,
+        options: RobotCarSettings,
+        origin: np.ndarray | None,
+        models_dir: Path,
+        extrinsics_dir: Path,
+    ):
         folder = root / name
         if not folder.is_dir():
             raise DataError("traversal folder not found", folder)
@@ -116,7 +135,9 @@ class Traversal:
         image_dir = folder / CAMERA_FOLDER
         if not image_dir.is_dir():
             raise DataError("camera folder not found", image_dir)
-        times, absent = _listed(image_dir, "png", [folder / "stereo.timestamps", folder / "stereo" / "stereo.timestamps"])
+        times, absent = _listed(
+            image_dir, "png", [folder / "stereo.timestamps", folder / "stereo" / "stereo.timestamps"]
+        )
         if len(times) == 0:
             raise DataError("no images (<timestamp>.png)", image_dir)
         first = read_bayer(image_dir / f"{times[0]}.png")
@@ -125,11 +146,15 @@ class Traversal:
         self.G_vehicle_optical = G_vehicle_camera @ self.model.G_camera_image
         inside = self.ins.covers(times)
         if not inside.any():
-            raise DataError(f"no image timestamp within the INS range {self.ins.times[0]}..{self.ins.times[-1]} "
-                            f"(images {times[0]}..{times[-1]})", self.ins.path)
+            raise DataError(
+                f"no image timestamp within the INS range {self.ins.times[0]}..{self.ins.times[-1]} "
+                f"(images {times[0]}..{times[-1]})",
+                self.ins.path,
+            )
         self.summary["ins_status"] = dict(self.ins.status)
-        self.summary.update(images_listed=int(len(times) + absent), images_absent=absent,
-                            images_outside_ins=int((~inside).sum()))
+        self.summary.update(
+            images_listed=int(len(times) + absent), images_absent=absent, images_outside_ins=int((~inside).sum())
+        )
         times = times[inside]
         poses = self.world_vehicle(times) @ self.G_vehicle_optical
         keep = _subsample(poses[:, :3, 3], options.step_m, options.stride)
@@ -147,8 +172,9 @@ class Traversal:
                 raise DataError(f"LIDAR folder not found (data.robotcar.lidar={options.lidar})", ldir)
             st, _ = _listed(ldir, "bin", [])
             sizes = np.array([os.stat(ldir / f"{t}.bin").st_size for t in st.tolist()], np.int64)
-            self.scan_stats.append([lidar, hashlib.sha256(np.stack([st, sizes]).tobytes()).hexdigest()[:16],
-                                    _stat(ldir)[1:]])
+            self.scan_stats.append(
+                [lidar, hashlib.sha256(np.stack([st, sizes]).tobytes()).hexdigest()[:16], _stat(ldir)[1:]]
+            )
             corrupt = (sizes == 0) | (sizes % 24 != 0)
             covered = self.track.covers(st) & self.ins.covers(st)
             ok = ~corrupt & covered
@@ -176,8 +202,11 @@ class Traversal:
     def image(self, i: int, width: int, height: int) -> np.ndarray:
         raw = read_bayer(self.image_dir / f"{self.times[i]}.png")
         if raw.shape != (self.model.intrinsics.height, self.model.intrinsics.width):
-            raise DataError(f"image is {raw.shape[1]}x{raw.shape[0]}, the traversal's first image "
-                            f"{self.model.intrinsics.width}x{self.model.intrinsics.height}", self.image_dir / f"{self.times[i]}.png")
+            raise DataError(
+                f"image is {raw.shape[1]}x{raw.shape[0]}, the traversal's first image "
+                f"{self.model.intrinsics.width}x{self.model.intrinsics.height}",
+                self.image_dir / f"{self.times[i]}.png",
+            )
         return prepare_image(raw, self.model, width, height)
 
     def _scan(self, lidar: str, t: int) -> np.ndarray:
@@ -219,7 +248,7 @@ class Traversal:
         """The scans around image i in the pose source's frame (N, 3), and the camera's pose in that frame."""
         pts = [self._scan(lidar, int(t)) for lidar, ts in self.scan_times(i).items() for t in ts]
         cloud = np.concatenate(pts) if pts else np.zeros((0, 3))
-        return cloud, self.source_vehicle(self.times[i:i + 1])[0] @ self.G_vehicle_optical
+        return cloud, self.source_vehicle(self.times[i : i + 1])[0] @ self.G_vehicle_optical
 
     def camera_points(self, i: int) -> np.ndarray:
         """(N, 3) float64: the scans around image i in its optical camera frame (x right, y down, z forward),

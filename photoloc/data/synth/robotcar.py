@@ -34,9 +34,12 @@ from photoloc.data.synth.motion import poses_from, rotation_ypr
 from photoloc.errors import ConfigError, DataError
 
 #: the SDK's extrinsics (x y z roll pitch yaw, sensor in the vehicle frame) and centre camera axes
-SDK_EXTRINSICS = {"stereo": (0, 0, 0, 0, 0, 0), "ins": (-1.7132, 0.1181, 1.1948, -0.0125, 0.0400, 0.0050),
-                  "lms_front": (1.7589, 0.2268, 1.0411, -0.0437, -1.4572, 0.0356),
-                  "ldmrs": (1.5349, 0.0090, 1.3777, 0.0205, 0.0767, -0.0299)}
+SDK_EXTRINSICS = {
+    "stereo": (0, 0, 0, 0, 0, 0),
+    "ins": (-1.7132, 0.1181, 1.1948, -0.0125, 0.0400, 0.0050),
+    "lms_front": (1.7589, 0.2268, 1.0411, -0.0437, -1.4572, 0.0356),
+    "ldmrs": (1.5349, 0.0090, 1.3777, 0.0205, 0.0767, -0.0299),
+}
 G_CAMERA_IMAGE = np.array([[0, 0, 1, 0], [1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1]], np.float64)
 #: synth world (x east, y north, z up) -> absolute north-east-down
 NED_FROM_SYNTH = np.array([[0, 1, 0, 5735000.0], [1, 0, 0, 620000.0], [0, 0, -1, -60.0], [0, 0, 0, 1]])
@@ -79,8 +82,9 @@ class RobotCarSynth:
     def __init__(self, config: RobotCarSynthConfig = RobotCarSynthConfig(), seed: int = 0, start: float | None = None):
         self.config = c = config
         self.focal = c.width * 964.828979 / 1280.0  # the centre camera's field of view
-        self.scene = SyntheticScene(SynthConfig(width=c.width, height=c.height, focal_px=self.focal, outdoor=True,
-                                                sequences=2, frames=2), seed)
+        self.scene = SyntheticScene(
+            SynthConfig(width=c.width, height=c.height, focal_px=self.focal, outdoor=True, sequences=2, frames=2), seed
+        )
         route = self.scene.layout.route
         closed = np.concatenate([route, route[:1]])
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
@@ -92,8 +96,9 @@ class RobotCarSynth:
         self.K = self.scene.K.copy()
         self.dist = np.array([c.k1, c.k2, 0.0, 0.0, 0.0])
         self.G_vehicle_optical = se3_from_xyzrpy(SDK_EXTRINSICS["stereo"]) @ G_CAMERA_IMAGE
-        self.image_times = (T0_US + round(c.lead_s * 1e6) + 1234
-                            + np.round(np.arange(c.frames) * 1e6 / c.camera_hz).astype(np.int64))
+        self.image_times = (
+            T0_US + round(c.lead_s * 1e6) + 1234 + np.round(np.arange(c.frames) * 1e6 / c.camera_hz).astype(np.int64)
+        )
         self.end_time = int(self.image_times[-1] + c.tail_s * 1e6)
 
     def _arc(self, t_s: np.ndarray) -> np.ndarray:
@@ -166,8 +171,9 @@ class RobotCarSynth:
         return np.where((hits.face >= 0) & (r > 0.5) & (r < max_range), r, 0.0)
 
 
-def footprint_depth_range(scene: SyntheticScene, pose: np.ndarray, K: np.ndarray, width: int, height: int,
-                          ss: int = 4) -> tuple[np.ndarray, np.ndarray]:
+def footprint_depth_range(
+    scene: SyntheticScene, pose: np.ndarray, K: np.ndarray, width: int, height: int, ss: int = 4
+) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi) HxW float32: the min and max rendered z over each pixel's footprint (sub-pixel offsets up to
     +-(0.5 + 0.5 / ss) px, ss x ss samples per pixel plus a ring), 0 where nothing is hit. `pose`: optical
     camera-to-world in the synth world; K: the intrinsics of the width x height image."""
@@ -203,8 +209,14 @@ def _csv(path: Path, header: str, rows: list[str]) -> None:
     path.write_text(header + "\n" + "\n".join(rows) + "\n")
 
 
-def write_robotcar(root: str | os.PathLike, name: str, config: RobotCarSynthConfig = RobotCarSynthConfig(),
-                   seed: int = 0, start: float | None = None, overwrite: bool = False) -> Path:
+def write_robotcar(
+    root: str | os.PathLike,
+    name: str,
+    config: RobotCarSynthConfig = RobotCarSynthConfig(),
+    seed: int = 0,
+    start: float | None = None,
+    overwrite: bool = False,
+) -> Path:
     """Write one synthetic traversal ROOT/<name> (and ROOT/models, ROOT/extrinsics) in the RobotCar layout;
     built in a temporary folder and renamed when complete. Returns the traversal folder."""
     root = Path(root)
@@ -234,41 +246,76 @@ def write_robotcar(root: str | os.PathLike, name: str, config: RobotCarSynthConf
         (tmp / "stereo.timestamps").write_text("".join(f"{t} 1\n" for t in synth.image_times.tolist()))
         # INS (the INS's own pose, absolute NED), 50 Hz from T0
         G_vehicle_ins = se3_from_xyzrpy(SDK_EXTRINSICS["ins"])
-        ins_t = T0_US + 3000 + np.round(np.arange(0, (synth.end_time - T0_US) * 1e-6, 1 / c.ins_hz) * 1e6).astype(np.int64)
+        ins_t = (
+            T0_US + 3000 + np.round(np.arange(0, (synth.end_time - T0_US) * 1e-6, 1 / c.ins_hz) * 1e6).astype(np.int64)
+        )
         ned = NED_FROM_SYNTH @ synth.vehicle_pose(ins_t) @ G_vehicle_ins
         x = xyzrpy_from_se3(ned)
         vel = np.gradient(ned[:, :3, 3], (ins_t - ins_t[0]) * 1e-6, axis=0)
-        rows = [f"{t},INS_SOLUTION_GOOD,51.7600000,-1.2600000,{-p[2]:.6f},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f},30U,"
-                f"{vv[0]:.6f},{vv[1]:.6f},{vv[2]:.6f},{p[3]:.10f},{p[4]:.10f},{p[5]:.10f}"
-                for t, p, vv in zip(ins_t.tolist(), x, vel)]
-        _csv(tmp / "gps" / "ins.csv", "timestamp,ins_status,latitude,longitude,altitude,northing,easting,down,utm_zone,"
-             "velocity_north,velocity_east,velocity_down,roll,pitch,yaw", rows)
+        rows = [
+            f"{t},INS_SOLUTION_GOOD,51.7600000,-1.2600000,{-p[2]:.6f},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f},30U,"
+            f"{vv[0]:.6f},{vv[1]:.6f},{vv[2]:.6f},{p[3]:.10f},{p[4]:.10f},{p[5]:.10f}"
+            for t, p, vv in zip(ins_t.tolist(), x, vel)
+        ]
+        _csv(
+            tmp / "gps" / "ins.csv",
+            "timestamp,ins_status,latitude,longitude,altitude,northing,easting,down,utm_zone,"
+            "velocity_north,velocity_east,velocity_down,roll,pitch,yaw",
+            rows,
+        )
         # VO at the camera rate over the whole recording: row = source pose in the destination (previous) frame
-        vo_t = T0_US + 1234 + np.round(np.arange(0, (synth.end_time - T0_US) * 1e-6, 1 / c.camera_hz) * 1e6).astype(np.int64)
+        vo_t = (
+            T0_US
+            + 1234
+            + np.round(np.arange(0, (synth.end_time - T0_US) * 1e-6, 1 / c.camera_hz) * 1e6).astype(np.int64)
+        )
         V = synth.vehicle_pose(vo_t)
         rel = xyzrpy_from_se3(np.linalg.inv(V[:-1]) @ V[1:])
-        _csv(tmp / "vo" / "vo.csv", "source_timestamp,destination_timestamp,x,y,z,roll,pitch,yaw",
-             [f"{vo_t[k + 1]},{vo_t[k]}," + ",".join(f"{a:.10f}" for a in rel[k]) for k in range(len(rel))])
+        _csv(
+            tmp / "vo" / "vo.csv",
+            "source_timestamp,destination_timestamp,x,y,z,roll,pitch,yaw",
+            [f"{vo_t[k + 1]},{vo_t[k]}," + ",".join(f"{a:.10f}" for a in rel[k]) for k in range(len(rel))],
+        )
         # LIDAR
         lidars = [("lms_front", c.lms_hz, synth.lms_scan, 7000)] + (
-            [("ldmrs", 12.5, synth.ldmrs_scan, 11000)] if c.ldmrs else [])
+            [("ldmrs", 12.5, synth.ldmrs_scan, 11000)] if c.ldmrs else []
+        )
         for lidar, hz, scan, offset in lidars:
             (tmp / lidar).mkdir()
-            times = T0_US + offset + np.round(np.arange(0, (synth.end_time - T0_US) * 1e-6, 1 / hz) * 1e6).astype(np.int64)
+            times = (
+                T0_US + offset + np.round(np.arange(0, (synth.end_time - T0_US) * 1e-6, 1 / hz) * 1e6).astype(np.int64)
+            )
             for t in times.tolist():
                 scan(t, rng).astype("<f8").tofile(tmp / lidar / f"{t}.bin")
             (tmp / f"{lidar}.timestamps").write_text("".join(f"{t} 1\n" for t in times.tolist()))
-        np.savez(tmp / TRUTH, image_times=synth.image_times, camera_poses_ned=NED_FROM_SYNTH @ poses,
-                 ned_from_synth=NED_FROM_SYNTH, K=synth.K, dist=synth.dist)
-        (tmp / "synth_robotcar.json").write_text(json.dumps({"generator": "photoloc.data.synth.robotcar", "seed": seed,
-                                                            "start_m": synth.start, "config": asdict(c)}, indent=2) + "\n")
+        np.savez(
+            tmp / TRUTH,
+            image_times=synth.image_times,
+            camera_poses_ned=NED_FROM_SYNTH @ poses,
+            ned_from_synth=NED_FROM_SYNTH,
+            K=synth.K,
+            dist=synth.dist,
+        )
+        (tmp / "synth_robotcar.json").write_text(
+            json.dumps(
+                {
+                    "generator": "photoloc.data.synth.robotcar",
+                    "seed": seed,
+                    "start_m": synth.start,
+                    "config": asdict(c),
+                },
+                indent=2,
+            )
+            + "\n"
+        )
         # models and extrinsics, shared by the traversals of ROOT
         models, extr = root / "models", root / "extrinsics"
         models.mkdir(parents=True, exist_ok=True)
         extr.mkdir(parents=True, exist_ok=True)
         f, cx, cy = synth.K[0, 0], synth.K[0, 2], synth.K[1, 2]
         text = f"{f:.6f} {f:.6f} {cx:.6f} {cy:.6f}\n" + "".join(
-            " ".join(f"{v:.6f}" for v in row) + "\n" for row in G_CAMERA_IMAGE)
+            " ".join(f"{v:.6f}" for v in row) + "\n" for row in G_CAMERA_IMAGE
+        )
         _atomic_write(models / f"{CAMERA_MODEL}.txt", text.encode())
         _atomic_write(models / f"{CAMERA_MODEL}_distortion_lut.bin", synth.lut().astype("<f8").tobytes())
         for sensor, values in SDK_EXTRINSICS.items():
