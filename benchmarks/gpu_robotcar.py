@@ -98,10 +98,10 @@ def main(argv: list[str] | None = None) -> int:
             if not (args.root / name / "gps" / "ins.csv").is_file():
                 raise DataError(f"traversal {name} not found (needs {name}/gps/ins.csv; docs/robotcar.md)", args.root)
     device = pick_device(args.allow_cpu)
+    from photoloc.checkpoint import Checkpoint
     from photoloc.data.pairs import PairDataset
     from photoloc.data.robotcar import depth_stats
     from photoloc.evaluate import pose_metrics
-    from photoloc.models import load_model
     from photoloc.train import open_store, predict_store, resolve_config, train
 
     command = command_line(__spec__.name, argv)
@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
             )
             out = train(cfg, run_dir)
             if out.get("stopped"):
-                model = load_model(run_dir / "checkpoints" / "last.pt").to(device)
+                model = Checkpoint.read(run_dir / "checkpoints" / "last.pt").build_model().to(device)
                 pred = predict_store(model, open_store(cfg, cfg.data.val_split), device, bf16=cfg.runtime.bf16)
                 error = pose_metrics(*pred.errors())
             else:

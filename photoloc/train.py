@@ -61,7 +61,7 @@ from photoloc.models import PoseRegressor
 from photoloc.runfolder import RunLock, RunLogs, has_run, remove_run, remove_temporaries
 
 __all__ = ["TrainConfig", "DataConfig", "ModelConfig", "OptimConfig", "RuntimeConfig", "PRESETS",
-           "Trainer", "TrainStep", "make_optimizer", "resolve_config", "train", "resume_run", "load_checkpoint",
+           "Trainer", "TrainStep", "make_optimizer", "resolve_config", "train", "resume_run",
            "open_store", "predict_store", "format_table", "config_to_dict"]
 
 
@@ -196,11 +196,6 @@ def predict_store(model: PoseRegressor, store: FrameStore, device: torch.device,
     return pred
 
 
-def load_checkpoint(path: str | os.PathLike) -> dict:
-    """Deprecated: the on-disk dict of a checkpoint; use photoloc.checkpoint.Checkpoint.read."""
-    return Checkpoint.read(path).to_dict()
-
-
 # --- the loop -----------------------------------------------------------------------------------------
 class Trainer:
     """One training session of a run folder: `train()` = prepare (lock, folder, checkpoint) -> build (data,
@@ -249,7 +244,7 @@ class Trainer:
     @contextlib.contextmanager
     def _signals(self):
         """SIGINT/SIGTERM set `interrupt` (handled at the next step boundary); a second one kills at once."""
-        if not threading_main():
+        if not _main_thread():
             yield
             return
         previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -286,6 +281,8 @@ class Trainer:
             write_atomic(out / "config.yaml", OmegaConf.to_yaml(OmegaConf.structured(self.cfg)).encode(),
                          what="config")
             return None
+        if not last.exists() and (out / "checkpoints" / "final.pt").exists():
+            raise ConfigError(f"{out}: this run has already finished (checkpoints/final.pt)")
         if not last.exists():  # killed before its first checkpoint: nothing was kept, so start it over
             print(f"{out}: no checkpoint yet; starting the run from its beginning", file=sys.stderr)
             return None
@@ -508,7 +505,7 @@ class Trainer:
         return metrics
 
 
-def threading_main() -> bool:
+def _main_thread() -> bool:
     """Whether this is the main thread (signal handlers can only be set there)."""
     import threading
 

@@ -17,7 +17,8 @@ Cache dir: `cache_dir`, else $PHOTOLOC_CACHE, else ~/.cache/photoloc. One entry 
 version, the calibration, and every source file's path, size and mtime (ns). An entry is built in a
 temporary folder and renamed into place only when complete, so a killed build never leaves an entry that
 looks valid; a valid entry is one whose manifest matches its key and whose arrays have the right shapes.
-After a build, entries of the same family with another key (stale sources) are deleted; temporary folders
+After a build (or before it when the disk lacks the space), entries of the same family with another key
+(stale sources) are deleted; temporary folders
 of dead builds (their host's process is gone: SIGKILL, Bus error) are deleted before and after each build.
 The free space is checked before a build (the entry's exact size) and the files are allocated up front, so
 a full disk is a DataError naming the cache dir and the bytes needed, never a Bus error; a failed build
@@ -28,7 +29,6 @@ cache dir is always safe.
 from __future__ import annotations
 
 import dataclasses
-import errno
 import hashlib
 import json
 import os
@@ -43,7 +43,7 @@ from tqdm import tqdm
 
 from photoloc.data.camera import Calibration, load_calibration
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m
-from photoloc.data.files import is_disk_full, owner_alive, require_free, space_error
+from photoloc.data.files import is_disk_full, open_memmap_allocated, owner_alive, require_free, space_error
 from photoloc.data.sevenscenes import (
     Frame,
     FrameRecord,
@@ -85,19 +85,6 @@ def _expected_shapes(n: int, settings: FrameSettings) -> dict[str, tuple[int, ..
 
 
 _DTYPES = {"images": np.uint8, "depth_mm": np.uint16, "poses": np.float64, "K": np.float64}
-
-
-def _allocate(path: Path) -> None:
-    """Reserve the whole file on disk (posix_fallocate) so that a full disk raises ENOSPC here, not SIGBUS
-    when the memory map is written. File systems without fallocate support are left as they are."""
-    fd = os.open(path, os.O_RDWR)
-    try:
-        os.posix_fallocate(fd, 0, os.fstat(fd).st_size)
-    except OSError as exc:
-        if exc.errno not in (errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL):
-            raise OSError(exc.errno, exc.strerror, str(path)) from None
-    finally:
-        os.close(fd)
 
 
 class FrameStore:
@@ -187,7 +174,11 @@ class FrameStore:
             self._prune_dead_builds(base)  # a killed build's folder (SIGKILL, Bus error) holds space
             if final.exists():  # a broken entry (e.g. a truncated array): replace it
                 shutil.rmtree(final)
-            require_free(base, self._entry_bytes(), f"the frame cache entry {final.name}")
+            try:
+                require_free(base, self._entry_bytes(), f"the frame cache entry {final.name}")
+            except DataError:  # stale entries of this family (older sources) would go after the build anyway
+                self._prune(base, prefix, final)
+                require_free(base, self._entry_bytes(), f"the frame cache entry {final.name}")
             tmp = base / f".{prefix}-{short}.tmp-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
             tmp.mkdir()
         except OSError as exc:
@@ -222,14 +213,9 @@ class FrameStore:
 
     def _build(self, tmp: Path, key: str, progress: bool, workers: int | None) -> None:
         n = len(self.records)
-        arrays = {}
-        for name, shape in _expected_shapes(n, self.settings).items():
-            file = tmp / f"{name}.npy"
-            # a sparse memory-mapped file on a full disk dies with SIGBUS when written: allocate it first
-            header_only = np.lib.format.open_memmap(file, mode="w+", dtype=_DTYPES[name], shape=shape)
-            del header_only  # unmapped: the file now holds the .npy header and a hole
-            _allocate(file)
-            arrays[name] = np.lib.format.open_memmap(file, mode="r+")
+        # allocated up front: a sparse memory-mapped file on a full disk dies with SIGBUS when written
+        arrays = {name: open_memmap_allocated(tmp / f"{name}.npy", _DTYPES[name], shape)
+                  for name, shape in _expected_shapes(n, self.settings).items()}
         workers = workers or min(4, os.cpu_count() or 1)
         desc = f"caching {self.records[0].scene}/{self.split} {self.settings.width}x{self.settings.height}"
         pool = ThreadPoolExecutor(max_workers=workers)  # PIL decoding and numpy release the GIL
