@@ -19,6 +19,7 @@ from typing import Any, Iterable, Optional
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from photoloc.data.robotcar import RobotCarSettings
 from photoloc.data.sevenscenes import FrameSettings
 from photoloc.errors import ConfigError
 from photoloc.losses import LossConfig
@@ -59,6 +60,8 @@ class DataConfig:
     cache_dir: Optional[str] = None
     num_workers: int = 0
     color_jitter: float = 0.0  #: network input only: random brightness/contrast/saturation +- this (0 = off)
+    dataset: str = "7scenes"  #: 7scenes | robotcar (then train_split / val_split name traversals, docs/robotcar.md)
+    robotcar: RobotCarSettings = field(default_factory=RobotCarSettings)  #: photoloc.data.robotcar settings
 
     def __post_init__(self) -> None:
         for name in ("width", "height"):
@@ -73,6 +76,9 @@ class DataConfig:
         _require(_is_int(self.num_workers) and self.num_workers >= 0, "data.num_workers", self.num_workers,
                  "must be an integer >= 0")
         _require(bool(self.train_split), "data.train_split", self.train_split, "must name a split")
+        _require(self.dataset in ("7scenes", "robotcar"), "data.dataset", self.dataset, "must be 7scenes or robotcar")
+        if isinstance(self.robotcar, RobotCarSettings):
+            self.robotcar.validate()
 
     def frame_settings(self) -> FrameSettings:
         """How the frames of this config are prepared (resolution, depth registration)."""
@@ -83,6 +89,10 @@ class DataConfig:
         the cache builds)."""
         from photoloc.data.cache import FrameStore
 
+        if self.dataset == "robotcar":  # photoloc.data.robotcar: the split names traversals
+            from photoloc.data.robotcar import open_from_config
+
+            return open_from_config(self, split, progress=progress)
         if not self.root or not self.scene:
             raise ConfigError("data.root and data.scene must be set (--data ROOT --scene NAME)")
         return FrameStore.open(self.root, self.scene, split, self.frame_settings(), cache_dir=self.cache_dir,

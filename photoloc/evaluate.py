@@ -246,7 +246,7 @@ def checkpoint_store(ckpt, split: str, root: str | None = None, scene: str | Non
     from photoloc.errors import ConfigError
 
     data = replace(ckpt.data, root=root or ckpt.data.root, scene=scene or ckpt.data.scene)
-    if not data.root or not data.scene:
+    if not data.root or not (data.scene or data.dataset == "robotcar"):
         raise ConfigError(f"{ckpt.path or 'checkpoint'}: the checkpoint does not name its data; "
                           f"pass --data ROOT --scene NAME")
     return data.open_store(split, progress=True)
