@@ -40,22 +40,31 @@ from photoloc.data.sevenscenes import FrameSettings  # noqa: E402
 from photoloc.maploc.refine import RefineConfig, RefineView, refine_pose  # noqa: E402
 
 STARTS = {"pnp_1cm_0.5deg": (0.01, 0.5), "regressor_10cm_5deg": (0.10, 5.0)}
+#: the variants also run from the regressor's start (the others only from PnP's, to keep the run short)
+BOTH_STARTS = ("default", "adam")
 
 
 def variants(quick: bool) -> dict[str, RefineConfig]:
-    """The settings compared (name -> config); the first is the default."""
+    """The settings compared (name -> config). "default" is RefineConfig(); the "lm ..." rows below the old
+    defaults' line vary that earlier setting (40x30 -> 160x120, 2 keyframes, 8/6/4 iterations)."""
     base = RefineConfig()
+    old = RefineConfig(scales=(0.0625, 0.125, 0.25), iterations=(8, 6, 4), max_keyframes=2)
     out = {
         "default": base,
-        "lm 1 keyframe": dataclasses.replace(base, max_keyframes=1),
-        "lm 3 keyframes": dataclasses.replace(base, max_keyframes=3),
-        "lm + 320x240 level": dataclasses.replace(base, scales=base.scales + (0.5,),
-                                                  iterations=base.iterations_per_scale() + (3,)),
-        "lm to 80x60 only": dataclasses.replace(base, scales=base.scales[:2], iterations=base.iterations_per_scale()[:2]),
-        "lm lambda_p=0.5 lambda_s=0.5": dataclasses.replace(base, lambda_p=0.5, lambda_s=0.5),
-        "lm SSIM only": dataclasses.replace(base, lambda_p=0.0, lambda_s=1.0),
-        "lm affine brightness": dataclasses.replace(base, affine_brightness=True),
-        "adam": dataclasses.replace(base, method="adam"),
+        "default with 2 keyframes": dataclasses.replace(base, max_keyframes=2),
+        "default with lambda_p=0.5 lambda_s=0.5": dataclasses.replace(base, lambda_p=0.5, lambda_s=0.5),
+        "default with SSIM only": dataclasses.replace(base, lambda_p=0.0, lambda_s=1.0),
+        "default with affine brightness": dataclasses.replace(base, affine_brightness=True),
+        "lm 40x30 to 160x120 2 keyframes 8/6/4": old,
+        "lm 3 keyframes": dataclasses.replace(old, max_keyframes=3),
+        "lm + 320x240 level": dataclasses.replace(old, scales=old.scales + (0.5,), iterations=(8, 6, 4, 3)),
+        "lm to 80x60 only": dataclasses.replace(old, scales=old.scales[:2], iterations=(8, 6)),
+        "lm after PnP: 80x60 + 160x120 1 keyframe": dataclasses.replace(
+            old, scales=(0.125, 0.25), iterations=(4, 3), max_keyframes=1),
+        "lm after PnP: 80x60 + 160x120 2 keyframes": dataclasses.replace(old, scales=(0.125, 0.25), iterations=(4, 3)),
+        "lm after PnP: 80x60 to 320x240 1 keyframe": dataclasses.replace(
+            old, scales=(0.125, 0.25, 0.5), iterations=(4, 3, 2), max_keyframes=1),
+        "adam": dataclasses.replace(old, method="adam", iterations=None),
     }
     if quick:
         out = {k: out[k] for k in ("default", "adam")}
@@ -153,14 +162,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="3 queries, 2 variants: checks the script")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-real", action="store_true", help="skip the real sample's ground-truth floor")
+    parser.add_argument("--no-synth", action="store_true", help="only the real sample's ground-truth floor")
     parser.add_argument("--stem", default="refine", help="result file name: OUT/STEM.json and OUT/STEM.md")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     info = machine()
     settings = FrameSettings(640, 480)
-    plain = args.plain or ensure_synth(args.work / "plain", False)
-    kinect = args.kinect or ensure_synth(args.work / "kinect", True)
+    rooms = []
+    if not args.no_synth:
+        rooms = [("room (exact depth)", args.plain or ensure_synth(args.work / "plain", False)),
+                 ("room (--kinect-depth --lighting-change)", args.kinect or ensure_synth(args.work / "kinect", True))]
     configs = variants(args.quick)
     if args.only:
         configs = {k: v for k, v in configs.items() if k in args.only.split(",")}
@@ -175,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
              "truth offset by exactly 1 cm / 0.5° and 10 cm / 5° in a random direction. Median (75th percentile) "
              "errors after refinement; improved = both errors went down; ms per query: wall (CPU) median on one "
              "thread, on a 2-core machine shared with other jobs (wall times vary with the load)." % args.every, ""]
-    for scene_name, root in (("room (exact depth)", plain), ("room (--kinect-depth --lighting-change)", kinect)):
+    for scene_name, root in rooms:
         train = FrameStore.open(root, "room", "train", settings, progress=False)
         test = FrameStore.open(root, "room", "test", settings, progress=False)
         queries = list(range(0, len(test), args.every))[: 3 if args.quick else None]
@@ -184,14 +196,15 @@ def main(argv: list[str] | None = None) -> int:
                   "|---|---|---|---|---|---|---|"]
         per_variant = {}
         for name, cfg in configs.items():
-            per_variant[name] = run_queries(train, test, queries, cfg, STARTS, args.seed)
+            starts = STARTS if name in BOTH_STARTS else {k: v for k, v in STARTS.items() if k.startswith("pnp")}
+            per_variant[name] = run_queries(train, test, queries, cfg, starts, args.seed)
             for start, r in per_variant[name].items():
                 lines.append(f"| {name} | {start} | {fmt(r['translation_m']['median'], 'm')} "
                              f"({fmt(r['translation_m']['p75'], 'm')}) | {fmt(r['rotation_deg']['median'], 'deg')} "
                              f"({fmt(r['rotation_deg']['p75'], 'deg')}) | {100 * r['improved_fraction']:.0f} % | "
                              f"{r['wall_ms']['median']:.0f} ({r['cpu_ms']['median']:.0f}) | "
                              f"{r['iterations']['median']:.0f} |")
-            print(lines[-2], lines[-1], sep="\n", flush=True)
+            print("\n".join(lines[-len(starts):]), flush=True)
         result["synthetic"][scene_name] = {"root": str(root), "queries": queries, "variants": per_variant}
         lines.append("")
     if not args.no_real and (args.root / "redkitchen" / "TrainSplit.txt").is_file():

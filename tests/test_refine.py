@@ -155,8 +155,13 @@ def test_bad_tensors_raise_data_errors(scene):
         refine_pose(query, K, views, np.full((4, 4), np.nan))
     with pytest.raises(DataError, match="not a rigid"):
         refine_pose(query, K, views, 2 * np.eye(4))
+    nearly = gt.copy()
+    nearly[:3, :3] *= 1.0005  # a pose stored as text: accepted, projected onto a rotation
+    res = refine_pose(query, K, views, nearly, RefineConfig(scales=(1.0,), iterations=1))
+    assert np.isfinite(res.c2w).all()
     with pytest.raises(DataError, match="keyframe 1 depth"):
-        refine_pose(query, K, [views[0], views[1]._replace(depth=views[1].depth[:, :10])], gt)
+        refine_pose(query, K, [views[0], views[1]._replace(depth=views[1].depth[:, :10])], gt,
+                    RefineConfig(max_keyframes=2))
     with pytest.raises(DataError, match="query K"):
         refine_pose(query, torch.zeros(3, 3), views, gt)
 

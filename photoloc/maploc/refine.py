@@ -39,18 +39,21 @@ __all__ = ["RefineConfig", "RefineView", "RefineResult", "refine_pose", "METHODS
 
 METHODS = ("lm", "adam")
 GRADIENTS = ("bilinear", "central")
-_DEFAULT_ITERATIONS = {"lm": (8, 6, 4), "adam": (100, 60, 30)}
+_DEFAULT_ITERATIONS = {"lm": (4, 3, 2), "adam": (100, 60, 30)}
 
 
 @dataclass(frozen=True)
 class RefineConfig:
-    """Settings of :func:`refine_pose`.
+    """Settings of :func:`refine_pose`. The defaults are for a start within ~1 cm / 0.5 deg (after PnP) and
+    640x480 keyframes, chosen by benchmarks/bench_refine.py (results/refine*.md): SSIM-dominated weights
+    (the L1 term suffers from lighting changes), one keyframe, 80x60 -> 320x240 with 4/3/2 iterations (the
+    320x240 level is what brings the error under a millimetre; more keyframes cost time for little gain).
 
     lambda_p, lambda_s: weights of L_P (mean L1 colour error, colours in [0, 1]) and L_S (mean (1 - SSIM) / 2).
     scales: coarse-to-fine pyramid, fractions of the (first) keyframe's resolution, increasing; the query is
         resized to the same pixel size at each level (its K scaled with it).
     iterations: per level (one int for all, or one per scale); None = the method's default for the default
-        scales (lm (8, 6, 4), adam (100, 60, 30)); with other scales, None means 6 (lm) or 60 (adam) per level.
+        scales (lm (4, 3, 2), adam (100, 60, 30)); with other scales, None means 6 (lm) or 60 (adam) per level.
         For lm an iteration is one Jacobian evaluation; for adam one step.
     method: ``"lm"`` or ``"adam"`` (see the module docstring).
     max_keyframes: at most this many views are used (the first ones: order them best first).
@@ -64,7 +67,8 @@ class RefineConfig:
     adam_lr_m, adam_lr_rad: Adam learning rates of the translation (m) and rotation (rad) parameters at the
         coarsest level; at level ``scale`` times ``(scales[0] / scale) ** adam_lr_decay`` (0: the same rates at
         every level, 1: the same step in pixels).
-    tolerance_m, tolerance_rad: lm stops a level when a step is below both.
+    tolerance_m, tolerance_rad, tolerance_cost: lm stops a level when a step is below both tolerances or lowers
+        the cost by less than ``tolerance_cost`` of its value.
     min_valid_fraction: fewer keyframe pixels landing inside the query at the initial pose -> no refinement.
     max_depth_step: a depth jump between neighbouring pixels above this fraction of the depth is an object edge;
         edge pixels are left out (see ``_clean_depth``).
@@ -73,10 +77,10 @@ class RefineConfig:
 
     lambda_p: float = 0.1
     lambda_s: float = 0.9
-    scales: tuple[float, ...] = (0.0625, 0.125, 0.25)
+    scales: tuple[float, ...] = (0.125, 0.25, 0.5)
     iterations: int | tuple[int, ...] | None = None
     method: str = "lm"
-    max_keyframes: int = 2
+    max_keyframes: int = 1
     gradients: str = "bilinear"
     affine_brightness: bool = False
     damping: float = 1e-3
@@ -86,13 +90,14 @@ class RefineConfig:
     adam_lr_decay: float = 0.0
     tolerance_m: float = 1e-5
     tolerance_rad: float = 1e-5
+    tolerance_cost: float = 1e-4
     min_valid_fraction: float = 0.05
     max_depth_step: float = 0.01
     z_min: float = 1e-3
 
     def __post_init__(self) -> None:
         for name in ("lambda_p", "lambda_s", "damping", "cost_floor", "adam_lr_m", "adam_lr_rad", "adam_lr_decay",
-                     "tolerance_m",
+                     "tolerance_m", "tolerance_cost",
                      "tolerance_rad", "min_valid_fraction", "max_depth_step", "z_min"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -486,9 +491,10 @@ def _lm_level(c2w: Tensor, query: _QueryLevel, keys: Sequence[_KeyLevel], cfg: R
         new = _evaluate(c2w_new, query, keys, cfg, True)
         small = np.linalg.norm(delta[:3]) < cfg.tolerance_m and np.linalg.norm(delta[3:]) < cfg.tolerance_rad
         if new.cost < cur.cost and new.valid_fraction > 0:
+            gain = (cur.cost - new.cost) / max(cur.cost, 1e-12)
             c2w, cur = c2w_new, new
             mu = max(mu / 10, 1e-9)
-            if small:
+            if small or gain < cfg.tolerance_cost:
                 return c2w, cur, used, True
         else:
             if small:  # even a negligible step does not lower the cost: at the minimum
@@ -545,13 +551,18 @@ def _as_K(K, what: str) -> Tensor:
 
 
 def _as_pose(c2w, what: str) -> Tensor:
+    """A finite 4x4 rigid transform as float64; a rotation off orthonormal by up to 1e-2 (poses stored as text,
+    e.g. 7-Scenes') is projected onto SO(3) (SVD), more is a DataError."""
     c2w = torch.as_tensor(np.asarray(c2w, dtype=np.float64) if not isinstance(c2w, Tensor) else c2w)
-    c2w = c2w.detach().to(torch.float64)
+    c2w = c2w.detach().to(torch.float64).clone()
     if c2w.shape != (4, 4) or not bool(torch.isfinite(c2w).all()):
         raise DataError(f"{what} must be a finite 4x4 camera-to-world matrix; got shape {tuple(c2w.shape)}")
     R = c2w[:3, :3]
-    if float((R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max()) > 1e-4:
+    if float((R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max()) > 1e-2 or float(torch.det(R)) <= 0:
         raise DataError(f"{what} is not a rigid transform (its rotation is not orthonormal)")
+    U, _, Vh = torch.linalg.svd(R)
+    c2w[:3, :3] = U @ Vh
+    c2w[3] = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)
     return c2w
 
 
@@ -585,7 +596,7 @@ def refine_pose(query: Tensor, K_query: Tensor, views: Sequence[RefineView], c2w
     K_query = _as_K(K_query, "query K")
     c2w0 = _as_pose(c2w_init, "initial pose c2w_init")
     views = [_check_view(v, i) for i, v in enumerate(list(views)[: cfg.max_keyframes])]
-    init = c2w0.numpy().copy()
+    init = np.array(c2w_init, dtype=np.float64)  # given up: exactly the caller's pose back
 
     def give_up(cost: float = 0.0, valid: float = 0.0, iterations: int = 0) -> RefineResult:
         return RefineResult(init, cost, cost, valid, iterations, False, time.perf_counter() - start)
