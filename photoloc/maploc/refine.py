@@ -47,7 +47,8 @@ class RefineConfig:
     """Settings of :func:`refine_pose`. The defaults are for a start within ~1 cm / 0.5 deg (after PnP) and
     640x480 keyframes, chosen by benchmarks/bench_refine.py (results/refine*.md): SSIM-dominated weights
     (the L1 term suffers from lighting changes), one keyframe, 80x60 -> 320x240 with 4/3/2 iterations (the
-    320x240 level is what brings the error under a millimetre; more keyframes cost time for little gain).
+    320x240 level is what brings the error under a millimetre; a second keyframe costs 1.8x the time and
+    makes the worst quarter of queries more robust). From a 10 cm / 5 deg start it does not converge reliably.
 
     lambda_p, lambda_s: weights of L_P (mean L1 colour error, colours in [0, 1]) and L_S (mean (1 - SSIM) / 2).
     scales: coarse-to-fine pyramid, fractions of the (first) keyframe's resolution, increasing; the query is
@@ -59,7 +60,7 @@ class RefineConfig:
     max_keyframes: at most this many views are used (the first ones: order them best first).
     gradients: the query image derivative in lm's Jacobian: ``"bilinear"`` (the exact derivative of the bilinear
         sampling, so lm's fixed point is the cost's minimum) or ``"central"`` (central differences sampled
-        bilinearly, smoother). L_S uses photoloc.losses' 3x3-window SSIM (``ssim="avgpool3"``).
+        bilinearly, smoother; not benchmarked). L_S uses photoloc.losses' 3x3-window SSIM (``ssim="avgpool3"``).
     affine_brightness: compare each keyframe with ``a * warped + b`` (per keyframe and channel, least-squares
         fit on the valid pixels at each evaluation) instead of ``warped``: a gain/offset change of the lighting.
     damping: initial Levenberg-Marquardt damping, relative to diag(H).
