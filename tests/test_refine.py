@@ -17,7 +17,7 @@ from photoloc.maploc.refine import RefineConfig, RefineView, refine_pose
 
 W, H = 160, 120
 #: scales relative to 160x120: 20x15 (the basin of a 10 cm / 5 deg start), 40x30, 80x60, 160x120
-CFG = RefineConfig(scales=(0.125, 0.25, 0.5, 1.0), iterations=(10, 10, 8, 5))
+CFG = RefineConfig(scales=(0.125, 0.25, 0.5, 1.0), iterations=(10, 10, 8, 5), max_keyframes=2)
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +72,7 @@ def test_refinement_from_10cm_5deg_converges_to_1cm_half_degree(scene):
 def test_adam_from_10cm_5deg_at_least_halves_the_error(scene):
     """Adam (the slower alternative, measured in benchmarks/bench_refine.py) on the same cost."""
     query, K, views, gt = scene
-    cfg = RefineConfig(scales=CFG.scales, method="adam", iterations=(100, 60, 30, 10))
+    cfg = RefineConfig(scales=CFG.scales, method="adam", iterations=(100, 60, 30, 10), max_keyframes=2)
     for seed in (0, 1):
         res = refine_pose(query, K, views, perturb(gt, 0.10, 5.0, seed), cfg)
         t, r = pose_error(res.c2w, gt)
