@@ -8,7 +8,8 @@ synthetic room with exact ground truth.
     .venv/bin/python -m benchmarks.bench_maploc --quick      # every 10th query (checks the script)
 
 Rows: regressor only; retrieval top-1 pose; retrieval + PnP; regressor -> photometric refinement (no features);
-retrieval + PnP + photometric refinement (the default); and the plain classical pipeline of the issue (retrieval
+retrieval + PnP + photometric refinement of every pose; the default (retrieval + PnP, refinement from the prior
+where PnP fails); and the plain classical pipeline of the issue (retrieval
 top-3 + SIFT ratio 0.8 + OpenCV EPnP RANSAC 4 px + LM) on the same map. Each row: median m / deg, recall at
 2 cm / 2 deg, 5 / 5, 10 / 10, 25 / 10, per-stage latency. The "ground-truth floor" row starts the photometric
 refinement at each query's ground truth: how far the photometric optimum against the map lies from it.
@@ -189,15 +190,19 @@ def main(argv: list[str] | None = None) -> int:
                    "disk_bytes": sum(f.stat().st_size for f in map_dir.iterdir())}
     ckpt = args.checkpoint
     rows = {  # key -> (label, LocalizerConfig, needs a checkpoint)
-        "regressor": ("regressor only", LocalizerConfig(retrieval_k=0, prior_k=0, pnp=False, refine=False), True),
-        "retrieval": ("retrieval top-1 pose", LocalizerConfig(retrieval_k=1, prior_k=0, pnp=False, refine=False),
+        "regressor": ("regressor only", LocalizerConfig(retrieval_k=0, prior_k=0, pnp=False, refine="off"), True),
+        "retrieval": ("retrieval top-1 pose", LocalizerConfig(retrieval_k=1, prior_k=0, pnp=False, refine="off"),
                       False),
-        "pnp": ("retrieval + PnP", LocalizerConfig(refine=False), False),
+        "pnp": ("retrieval + PnP", LocalizerConfig(refine="off"), False),
         "regressor_refine": ("regressor -> photometric refinement (no features)",
-                             LocalizerConfig(retrieval_k=0, prior_k=0, pnp=False, refine=True), True),
-        "default": ("retrieval + PnP + photometric refinement (default)", LocalizerConfig(), False),
+                             LocalizerConfig(retrieval_k=0, prior_k=0, pnp=False, refine="always"), True),
+        "pnp_refine": ("retrieval + PnP + photometric refinement", LocalizerConfig(refine="always"), False),
+        "default": ("default: retrieval + PnP, refinement where PnP fails", LocalizerConfig(), False),
     }
     wanted = set(rows) | {"classical", "floor"} if args.rows == "all" else set(args.rows.split(","))
+    unknown = wanted - set(rows) - {"classical", "floor"}
+    if unknown:
+        p.error(f"--rows: unknown {sorted(unknown)}; choose from {sorted(rows) + ['classical', 'floor']}")
     for key, (label, cfg, needs) in rows.items():
         if key not in wanted:
             continue
@@ -210,13 +215,13 @@ def main(argv: list[str] | None = None) -> int:
         info["rows"][key] = {"label": label, **summary(pred), **stage_summary(results)}
         print(f"{label}: {pred.errors()[0].mean():.4f} m mean", flush=True)
     if "classical" in wanted:
-        localizer = MapLocalizer(the_map, None, LocalizerConfig(refine=False))
+        localizer = MapLocalizer(the_map, None, LocalizerConfig(refine="off"))
         pred, ms = classical(localizer, queries)
         info["rows"]["classical"] = {"label": "classical: retrieval top-3 + SIFT + OpenCV EPnP RANSAC 4 px + LM",
                                      **summary(pred), "latency_ms": {"total": {"median_ms": float(np.median(ms)),
                                                                                "p90_ms": float(np.percentile(ms, 90))}}}
     if "floor" in wanted:
-        info["floor"] = floor(MapLocalizer(the_map, None, LocalizerConfig()), queries)
+        info["floor"] = floor(MapLocalizer(the_map, None, LocalizerConfig(refine="always")), queries)
     info["wall_seconds"] = time.perf_counter() - wall
     stem = ("maploc" + (f"_{args.synth}" if args.synth else "") + ("_tune" if args.tune else "")
             + ("_quick" if args.quick else ""))
@@ -249,7 +254,7 @@ def markdown(info: dict) -> str:
                       "(quartiles "
                       f"{f['quartiles_translation_m'][0]:.4f}-{f['quartiles_translation_m'][1]:.4f} m, "
                       f"{f['quartiles_rotation_deg'][0]:.3f}-{f['quartiles_rotation_deg'][1]:.3f} deg)."]
-    lat = next((r["latency_ms"] for r in info["rows"].values() if r.get("label", "").endswith("(default)")
+    lat = next((r["latency_ms"] for r in info["rows"].values() if r.get("label", "").startswith("default")
                 and "latency_ms" in r), None)
     if lat:
         lines += ["", "Default row, per-stage latency (median / p90 ms): "

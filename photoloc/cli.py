@@ -366,7 +366,8 @@ def _add_localizer_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--retrieval-k", type=int, default=5, help="keyframes by global descriptor (0: off; default 5)")
     g.add_argument("--prior-k", type=int, default=3, help="keyframes nearest the regressed pose (default 3)")
     g.add_argument("--no-pnp", action="store_true", help="skip matching + PnP")
-    g.add_argument("--no-refine", action="store_true", help="skip the photometric refinement")
+    g.add_argument("--refine", default="fallback", choices=["off", "fallback", "always"],
+                   help="photometric refinement: off, only where PnP failed (default), or of every pose")
     g.add_argument("--min-inliers", type=int, default=20, help="PnP inliers needed (default 20)")
 
 
@@ -374,7 +375,7 @@ def _localizer_config(args: argparse.Namespace):
     from photoloc.maploc.localizer import LocalizerConfig
 
     return LocalizerConfig(retrieval_k=args.retrieval_k, prior_k=args.prior_k if args.checkpoint else 0,
-                           pnp=not args.no_pnp, refine=not args.no_refine, min_inliers=args.min_inliers,
+                           pnp=not args.no_pnp, refine=args.refine, min_inliers=args.min_inliers,
                            prior_engine=getattr(args, "engine", "auto") or "auto")
 
 

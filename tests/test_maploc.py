@@ -172,7 +172,7 @@ def test_settings_are_validated():
 
 # --- localization ---------------------------------------------------------------------------------------
 def test_pnp_localizes_unseen_frames_to_centimetres(scene_map, train_store):
-    localizer = MapLocalizer(scene_map, cfg=LocalizerConfig(refine=False, retrieval_k=4))
+    localizer = MapLocalizer(scene_map, cfg=LocalizerConfig(refine="off", retrieval_k=4))
     errors = []
     for i in range(1, len(train_store), 6):  # odd frames: between keyframes
         frame = train_store.frame(i)
@@ -187,7 +187,7 @@ def test_pnp_localizes_unseen_frames_to_centimetres(scene_map, train_store):
 def test_query_of_another_size_is_resized_with_the_map_intrinsics(scene_map, train_store):
     from photoloc.data.sevenscenes import resize_image
 
-    localizer = MapLocalizer(scene_map, cfg=LocalizerConfig(refine=False, retrieval_k=4))
+    localizer = MapLocalizer(scene_map, cfg=LocalizerConfig(refine="off", retrieval_k=4))
     frame = train_store.frame(5)
     small = resize_image(frame.image, W * 3 // 4, H * 3 // 4)
     result = localizer.localize(small)  # no K: the map's camera, resized
@@ -200,7 +200,7 @@ def test_query_of_another_size_is_resized_with_the_map_intrinsics(scene_map, tra
 
 
 def test_no_match_falls_back_with_confidence_zero(scene_map):
-    localizer = MapLocalizer(scene_map, cfg=LocalizerConfig(refine=False, retrieval_k=2))
+    localizer = MapLocalizer(scene_map, cfg=LocalizerConfig(refine="off", retrieval_k=2))
     result = localizer.localize(np.zeros((H, W, 3), np.uint8))
     assert result.stage == "retrieval" and result.confidence == 0.0 and "PnP failed" in result.note
     assert np.all(np.isfinite(result.pose))
@@ -214,12 +214,39 @@ def test_cli_map_build_localize_and_eval(scene, tmp_path, capsys, monkeypatch):
     assert "keyframes" in capsys.readouterr().out
     assert main(["map", "info", str(out), "--verify"]) == 0
     image = next((root / name / "seq-01").glob("frame-000004.color.png"))
-    assert main(["localize", "--map", str(out), "--no-refine", str(image)]) == 0
+    assert main(["localize", "--map", str(out), "--refine", "off", str(image)]) == 0
     row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert row["stage"] == "pnp" and len(row["pose"]) == 4
-    assert main(["eval", "--map", str(out), "--data", str(root), "--scene", name, "--split", "test", "--no-refine",
+    assert main(["eval", "--map", str(out), "--data", str(root), "--scene", name, "--split", "test", "--refine", "off",
                  "--out", str(tmp_path / "eval")]) == 0
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert metrics["frames"] == 24 and sum(metrics["stages"].values()) == 24 and "total" in metrics["latency_ms"]
     assert main(["localize", "--map", str(tmp_path / "nothing"), str(image)]) == 2
     assert "not a photoloc map" in capsys.readouterr().err
+
+
+def test_refine_modes_and_the_fallback_chain_with_a_prior(scene_map, train_store, tmp_path):
+    """With a regressor prior, a query PnP cannot place falls back to refinement from the prior (confidence 0);
+    refine="always" refines PnP poses too and never returns a pose of higher photometric cost."""
+    import torch
+
+    from photoloc.models import PoseRegressor
+
+    torch.manual_seed(0)
+    model = PoseRegressor("resnet18", input_size=(48, 64)).eval()
+    checkpoint = tmp_path / "prior.pt"
+    torch.save({"model_config": model.config(), "model": model.state_dict()}, checkpoint)
+    fallback = MapLocalizer(scene_map, checkpoint, LocalizerConfig(retrieval_k=2, prior_k=2, prior_engine="eager"))
+    black = fallback.localize(np.zeros((H, W, 3), np.uint8))
+    assert black.stage in ("prior+refine", "prior") and black.confidence == 0.0 and np.isfinite(black.pose).all()
+    assert "prior" in black.timings_ms and "PnP failed" in black.note
+    frame = train_store.frame(7)
+    plain = fallback.localize(frame.image, frame.K)
+    assert plain.stage == "pnp" and "refine" not in plain.timings_ms  # the default leaves PnP poses alone
+    always = MapLocalizer(scene_map, None, LocalizerConfig(retrieval_k=4, refine="always")).localize(frame.image, frame.K)
+    assert always.stage in ("pnp+refine", "pnp") and "refine" in always.timings_ms
+    assert always.photometric_error is not None and np.isfinite(always.photometric_error)
+    t, r = pose_error(always.pose, frame.pose)
+    assert t < 0.01 and r < 0.5
+    with pytest.raises(ConfigError, match="localizer.refine"):
+        LocalizerConfig(refine=True)

@@ -7,8 +7,9 @@
     refine    the paper's constraint at test time: λ_P·L_P + λ_S·L_S between the query and its best keyframes
               warped through their depth, minimised over the query pose (photoloc.maploc.refine)
 
-Each stage can be switched off (LocalizerConfig). When PnP fails (fewer than min_inliers inliers) the answer
-falls back to refinement from the prior, then to the prior itself, then to the top retrieved keyframe's pose,
+Each stage can be switched off (LocalizerConfig); refinement runs by default only where PnP failed. When PnP
+fails (fewer than min_inliers inliers) the answer falls back to refinement from the prior, then to the prior
+itself, then to the top retrieved keyframe's pose,
 and `stage` says which; `confidence` is 0 for a fallback that no geometric check supports. Never a NaN.
 Poses are camera-to-world 4x4 float64, metres.
 """
@@ -31,10 +32,12 @@ from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, extract, match
 from photoloc.maploc.map import DescriptorModel, Map
 
-__all__ = ["LocalizerConfig", "LocalizeResult", "MapLocalizer", "STAGES", "solve_pnp"]
+__all__ = ["LocalizerConfig", "LocalizeResult", "MapLocalizer", "REFINE_MODES", "STAGES", "solve_pnp"]
 
 #: What produced a pose, best first.
 STAGES = ("pnp+refine", "pnp", "prior+refine", "prior", "retrieval")
+#: When the photometric refinement runs: never, only when PnP gave no pose (from the prior), or on every pose.
+REFINE_MODES = ("off", "fallback", "always")
 
 
 @dataclass(frozen=True)
@@ -42,7 +45,9 @@ class LocalizerConfig:
     """Settings of MapLocalizer; each stage can be switched off.
 
     retrieval_k: keyframes taken by global descriptor (0: none); prior_k: keyframes nearest the regressed
-    pose (needs a checkpoint; 0: none); pnp / refine: run those stages; min_inliers: PnP inliers needed to
+    pose (needs a checkpoint; 0: none); pnp: run PnP; refine: one of REFINE_MODES, "fallback" by default
+    (refining PnP poses moved them away from the ground truth on held-out training data and costs ~10x the
+    rest of the query: benchmarks/results/maploc_tune.md); min_inliers: PnP inliers needed to
     accept its pose; max_reproj_error_px: RANSAC inlier threshold at the map's source resolution (scaled with
     the query's size); refine_keyframes: keyframes the photometric refinement compares with; features: the
     matching settings (None: the map's); refine_config: photoloc.maploc.refine.RefineConfig (None: defaults);
@@ -51,7 +56,7 @@ class LocalizerConfig:
     retrieval_k: int = 5
     prior_k: int = 3
     pnp: bool = True
-    refine: bool = True
+    refine: str = "fallback"
     min_inliers: int = 20
     max_reproj_error_px: float = 4.0
     refine_keyframes: int = 3
@@ -66,11 +71,12 @@ class LocalizerConfig:
                 raise ConfigError(f"localizer.{name}: must be a non-negative integer, got {value!r}")
         if self.min_inliers < 4:
             raise ConfigError(f"localizer.min_inliers: must be >= 4 (PnP needs 4 points), got {self.min_inliers}")
-        if self.refine and self.refine_keyframes < 1:
+        if self.refine not in REFINE_MODES:
+            raise ConfigError(f"localizer.refine: must be one of {', '.join(REFINE_MODES)}, got {self.refine!r}")
+        if self.refine != "off" and self.refine_keyframes < 1:
             raise ConfigError("localizer.refine_keyframes: must be >= 1 when refine is on")
-        for name in ("pnp", "refine"):
-            if not isinstance(getattr(self, name), bool):
-                raise ConfigError(f"localizer.{name}: must be a bool, got {getattr(self, name)!r}")
+        if not isinstance(self.pnp, bool):
+            raise ConfigError(f"localizer.pnp: must be a bool, got {self.pnp!r}")
         if not (math.isfinite(self.max_reproj_error_px) and self.max_reproj_error_px > 0):
             raise ConfigError(f"localizer.max_reproj_error_px: must be positive, got {self.max_reproj_error_px!r}")
         if self.pnp and self.retrieval_k == 0 and self.prior_k == 0:
@@ -187,7 +193,7 @@ class MapLocalizer:
         self._global = np.asarray(self.map.arrays["global"], np.float32)
         self._keyframe_cache: dict[int, Any] = {}
         self._refine_cfg = None
-        if cfg.refine:
+        if cfg.refine != "off":
             from photoloc.maploc.refine import RefineConfig
 
             self._refine_cfg = cfg.refine_config if cfg.refine_config is not None else RefineConfig()
@@ -318,7 +324,7 @@ class MapLocalizer:
         if pose is None and prior is not None:
             pose, stage = prior, "prior"
         photometric = None
-        if cfg.refine and pose is not None:
+        if pose is not None and (cfg.refine == "always" or (cfg.refine == "fallback" and stage == "prior")):
             if stage == "pnp" and per_keyframe:
                 best = sorted(per_keyframe, key=lambda i: (-per_keyframe[i], i))[:cfg.refine_keyframes]
             else:
