@@ -9,6 +9,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import struct
 import subprocess
 import sys
@@ -403,3 +404,18 @@ def test_map_build_on_a_full_disk(data, tmp_path, capsys, monkeypatch):
         err = capsys.readouterr().err
         assert f"error: {disk}: no space left on the device for the map room.map" in err, err
         assert list(disk.iterdir()) == []  # its partial folder removed
+
+
+def test_robotcar_synth_on_a_full_disk_and_a_dead_partial(small_disk):
+    from photoloc.data.synth.robotcar import RobotCarSynthConfig, write_robotcar
+
+    root = small_disk / "rc"
+    root.mkdir()
+    gone = subprocess.Popen(["true"])
+    gone.wait()  # its pid is no longer alive: the folder below is a killed writer's leftover
+    leftover = root / f".street-01.partial-{socket.gethostname()}-{gone.pid}"
+    leftover.mkdir()
+    (leftover / "big.bin").write_bytes(b"\0" * 100_000)
+    with pytest.raises(DataError, match="no space left on the device for the traversal street-01") as info:
+        write_robotcar(root, "street-01", RobotCarSynthConfig(frames=4))  # ~3.7 MB of LIDAR scans
+    assert str(info.value).startswith(str(root)) and list(root.iterdir()) == []

@@ -18,9 +18,11 @@ z = up, offset to Oxford-like UTM coordinates.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
+import socket
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -28,8 +30,9 @@ import cv2
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from photoloc.data.files import free_bytes, is_disk_full, space_error, write_files_atomic
 from photoloc.data.robotcar import CAMERA_MODEL, se3_from_xyzrpy, xyzrpy_from_se3
-from photoloc.data.synth import SynthConfig, SyntheticScene
+from photoloc.data.synth import SynthConfig, SyntheticScene, _remove_dead_partials
 from photoloc.data.synth.motion import poses_from, rotation_ypr
 from photoloc.errors import ConfigError, DataError
 
@@ -218,7 +221,8 @@ def write_robotcar(
     overwrite: bool = False,
 ) -> Path:
     """Write one synthetic traversal ROOT/<name> (and ROOT/models, ROOT/extrinsics) in the RobotCar layout;
-    built in a temporary folder and renamed when complete. Returns the traversal folder."""
+    built in a temporary folder (ROOT/.NAME.partial-HOST-PID, removed on a failure and, after a kill, by the next
+    write) and renamed when complete. A full disk -> DataError naming ROOT. Returns the traversal folder."""
     root = Path(root)
     target = root / name
     if target.exists() and not overwrite:
@@ -227,7 +231,9 @@ def write_robotcar(
         raise DataError(f"exists and was not made by the RobotCar synthesiser (no {TRUTH}); not replacing it", target)
     synth = RobotCarSynth(config, seed, start)
     c = config
-    tmp = root / f".{name}.partial-{os.getpid()}"
+    tmp = root / f".{name}.partial-{socket.gethostname()}-{os.getpid()}"
+    if root.is_dir():
+        _remove_dead_partials(root, name)  # a killed write's folder (SIGKILL) holds space
     shutil.rmtree(tmp, ignore_errors=True)
     rng = np.random.default_rng([seed, 78])
     try:
@@ -241,8 +247,10 @@ def write_robotcar(
             bayer[0::2, 1::2] = rgb[0::2, 1::2, 2]
             bayer[1::2, 0::2] = rgb[1::2, 0::2, 0]
             bayer[1::2, 1::2] = rgb[1::2, 1::2, 1]
-            if not cv2.imwrite(str(tmp / "stereo" / "centre" / f"{t}.png"), bayer):
-                raise DataError("cannot write image", tmp)
+            image = tmp / "stereo" / "centre" / f"{t}.png"
+            if not cv2.imwrite(str(image), bayer):  # OpenCV gives no reason: a full disk is the usual one
+                full = (free_bytes(tmp) or 0) < 2 * bayer.nbytes + (1 << 16)
+                raise OSError(errno.ENOSPC if full else errno.EIO, "cannot write the image", str(image))
         (tmp / "stereo.timestamps").write_text("".join(f"{t} 1\n" for t in synth.image_times.tolist()))
         # INS (the INS's own pose, absolute NED), 50 Hz from T0
         G_vehicle_ins = se3_from_xyzrpy(SDK_EXTRINSICS["ins"])
@@ -323,6 +331,11 @@ def write_robotcar(
         if target.exists():
             shutil.rmtree(target)
         os.replace(tmp, target)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if is_disk_full(exc):
+            raise space_error(root, None, f"the traversal {name}") from None
+        raise DataError(f"cannot write the traversal ({exc.strerror or exc})", exc.filename or target) from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -330,9 +343,7 @@ def write_robotcar(
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    write_files_atomic({path: data}, path.name)
 
 
 def read_truth(traversal_dir: str | os.PathLike) -> dict[str, np.ndarray]:
