@@ -66,9 +66,14 @@ def _tmpfs(path: Path, size: str):
         pytest.skip(f"cannot mount a tmpfs ({done.stderr.strip() or done.returncode})")
     try:
         yield path
-    finally:
-        if subprocess.run(["umount", str(path)], capture_output=True).returncode != 0:
-            subprocess.run(["umount", "-l", str(path)], capture_output=True)
+    finally:  # a scanner of /tmp may hold the mount busy for a moment: retry, then detach it lazily
+        for attempt in range(5):
+            if not os.path.ismount(path):
+                break
+            subprocess.run(["umount", str(path)] if attempt < 3 else ["umount", "-l", str(path)],
+                           capture_output=True)
+            time.sleep(0.1 * attempt)
+        assert not os.path.ismount(path), f"cannot unmount the test tmpfs {path}"
 
 
 @pytest.fixture
