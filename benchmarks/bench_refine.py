@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import shlex
 import subprocess
 import sys
 import time
@@ -29,15 +28,10 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from common import default_root, machine, write_results  # noqa: E402
-
-from photoloc.data.cache import FrameStore  # noqa: E402
-from photoloc.data.sevenscenes import FrameSettings  # noqa: E402
-from photoloc.maploc.refine import RefineConfig, RefineView, refine_pose  # noqa: E402
+from benchmarks.common import REPO, command_line, default_root, machine, write_results
+from photoloc.data.cache import FrameStore
+from photoloc.data.sevenscenes import FrameSettings
+from photoloc.maploc.refine import RefineConfig, RefineView, refine_pose
 
 STARTS = {"pnp_1cm_0.5deg": (0.01, 0.5), "regressor_10cm_5deg": (0.10, 5.0)}
 #: the variants also run from the regressor's start (the others only from PnP's, to keep the run short)
@@ -179,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     configs = variants(args.quick)
     if args.only:
         configs = {k: v for k, v in configs.items() if k in args.only.split(",")}
-    result = {"machine": info, "command": "benchmarks/bench_refine.py " + shlex.join(argv or sys.argv[1:]),
+    result = {"machine": info, "command": command_line("benchmarks.bench_refine", argv),
               "settings": "640x480 queries and keyframes", "starts": STARTS,
               "variants": {k: dataclasses.asdict(v) for k, v in configs.items()}, "synthetic": {}, "real": None}
     lines = ["# bench_refine: photometric pose refinement (photoloc.maploc.refine)", "",

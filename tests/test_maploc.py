@@ -243,7 +243,8 @@ def test_refine_modes_and_the_fallback_chain_with_a_prior(scene_map, train_store
     frame = train_store.frame(7)
     plain = fallback.localize(frame.image, frame.K)
     assert plain.stage == "pnp" and "refine" not in plain.timings_ms  # the default leaves PnP poses alone
-    always = MapLocalizer(scene_map, None, LocalizerConfig(retrieval_k=4, refine="always")).localize(frame.image, frame.K)
+    always = MapLocalizer(scene_map, None, LocalizerConfig(retrieval_k=4, refine="always"))
+    always = always.localize(frame.image, frame.K)
     assert always.stage in ("pnp+refine", "pnp") and "refine" in always.timings_ms
     assert always.photometric_error is not None and np.isfinite(always.photometric_error)
     t, r = pose_error(always.pose, frame.pose)
