@@ -319,8 +319,8 @@ def _warp(query: _QueryLevel, key: _KeyLevel, T: Tensor, cfg: RefineConfig):
 
 def _cost_terms(c2w_query: Tensor, query: _QueryLevel, keys: Sequence[_KeyLevel], cfg: RefineConfig):
     """(cost tensor, valid pixels, all pixels, WarpResult per keyframe group): lambda_p L_P + lambda_s L_S pooled
-    over the keyframes' valid
-    pixels (photoloc.losses, SSIM with the 3x3 window), differentiable in ``c2w_query`` ``(4, 4)`` float64."""
+    over the keyframes' valid pixels (photoloc.losses, SSIM with the 3x3 window), differentiable in
+    ``c2w_query`` ``(4, 4)`` float64."""
     lp_sum = ls_sum = query.image.new_zeros(())
     n_valid, n_all = 0, 0
     warps = []
