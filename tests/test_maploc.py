@@ -251,3 +251,18 @@ def test_refine_modes_and_the_fallback_chain_with_a_prior(scene_map, train_store
     assert t < 0.01 and r < 0.5
     with pytest.raises(ConfigError, match="localizer.refine"):
         LocalizerConfig(refine=True)
+
+
+def test_a_map_needs_registered_depth(sample_root, tmp_path):
+    """7-Scenes depth is not registered to colour: with registration off its 3D points would sit 10-20 px off
+    the keypoints, so build_map refuses before doing any work."""
+    from photoloc.data.camera import load_calibration
+    from photoloc.data.sevenscenes import list_frames
+
+    records = list_frames(sample_root, "redkitchen", "train")[:3]
+    calibration = load_calibration(sample_root / "redkitchen")
+    store = FrameStore.from_records(records, calibration, FrameSettings(640, 480, register_depth=False),
+                                    use_cache=False, progress=False)
+    with pytest.raises(ConfigError, match="not registered"):
+        build_map(store, tmp_path / "m", progress=False)
+    assert not (tmp_path / "m").exists()
