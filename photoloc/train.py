@@ -59,6 +59,14 @@ class DataConfig:
     cache_dir: Optional[str] = None
     num_workers: int = 0
     color_jitter: float = 0.0  #: network input only: random brightness/contrast/saturation +- this (0 = off)
+    # issue 10 (photoloc.data.augment, photoloc.data.views)
+    jitter_hue: float = 0.0  #: network input only: random hue shift +- this fraction of the circle (0 = off)
+    crop_scale: float = 1.0  #: random zoom in [1, this] + crop per pair, K adjusted (1 = off)
+    views_share: float = 0.0  #: share of each mini-batch's pairs that are rendered novel views (0 = off)
+    views_per_pair: int = 1  #: novel view pairs rendered per training pair
+    views_max_translation_m: float = 0.2  #: new poses: translation up to this from the training pair
+    views_max_rotation_deg: float = 10.0  #: new poses: rotation up to this about a random axis
+    views_sources: int = 3  #: nearest training frames each view is rendered from
 
 
 @dataclass
@@ -156,6 +164,13 @@ def validate_config(cfg: TrainConfig) -> None:
         (cfg.data.gap >= 1, "data.gap must be >= 1"),
         (0.0 < cfg.data.depth_fraction <= 1.0, "data.depth_fraction must be in (0, 1]"),
         (0.0 <= cfg.data.color_jitter < 1.0, "data.color_jitter must be in [0, 1)"),
+        (0.0 <= cfg.data.jitter_hue <= 0.5, "data.jitter_hue must be in [0, 0.5]"),
+        (1.0 <= cfg.data.crop_scale <= 4.0, "data.crop_scale must be in [1, 4]"),
+        (0.0 <= cfg.data.views_share <= 1.0, "data.views_share must be in [0, 1]"),
+        (cfg.data.views_per_pair >= 1, "data.views_per_pair must be >= 1"),
+        (cfg.data.views_max_translation_m >= 0, "data.views_max_translation_m must be >= 0"),
+        (0.0 <= cfg.data.views_max_rotation_deg <= 90.0, "data.views_max_rotation_deg must be in [0, 90]"),
+        (cfg.data.views_sources >= 1, "data.views_sources must be >= 1"),
         (cfg.optim.epochs >= 1, "optim.epochs must be >= 1"),
         (cfg.optim.batch_pairs >= 1, "optim.batch_pairs must be >= 1"),
         (cfg.optim.lr_backbone >= 0 and cfg.optim.lr_head > 0, "learning rates must be positive"),
@@ -202,12 +217,12 @@ def _pick_device(cfg: TrainConfig) -> torch.device:
 
 
 # --- the model and its loss, as one module so that DDP syncs every trained parameter ------------------
-def color_jitter(strength: float) -> torch.nn.Module:
-    """kornia's per-image random brightness, contrast and saturation in [1 - strength, 1 + strength]
-    (no hue change, no geometric change: pose-safe). Bx3xHxW RGB in [0, 1] -> same."""
-    import kornia.augmentation as KA
+def color_jitter(strength: float, hue: float = 0.0) -> torch.nn.Module:
+    """kornia's per-image random brightness, contrast and saturation in [1 - strength, 1 + strength] and
+    hue shift in [-hue, hue] (no geometric change: pose-safe). Bx3xHxW RGB in [0, 1] -> same."""
+    from photoloc.data.augment import photometric_jitter
 
-    return KA.ColorJiggle(brightness=strength, contrast=strength, saturation=strength, hue=0.0, p=1.0)
+    return photometric_jitter(strength, hue)
 
 
 class TrainStep(torch.nn.Module):
@@ -220,12 +235,17 @@ class TrainStep(torch.nn.Module):
     """
 
     def __init__(self, model: PoseRegressor, loss: GeometryAwareLoss, bf16: bool, channels_last: bool,
-                 jitter: float = 0.0):
+                 jitter: float = 0.0, hue: float = 0.0, crop_scale: float = 1.0):
         super().__init__()
         self.model, self.loss, self.bf16, self.channels_last = model, loss, bf16, channels_last
-        self.jitter = color_jitter(jitter) if jitter > 0 else None
+        self.jitter = color_jitter(jitter, hue) if jitter > 0 or hue > 0 else None
+        from photoloc.data.augment import RandomZoomCrop
+
+        self.crop = RandomZoomCrop(crop_scale) if crop_scale > 1 else None
 
     def forward(self, batch: dict) -> dict:
+        if self.crop is not None and self.training:
+            batch = self.crop(batch)
         b = batch["image_prev"].shape[0]
         images = torch.cat([batch["image_prev"], batch["image_cur"]])
         if self.jitter is not None and self.training:
@@ -409,6 +429,19 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False) ->
     pairs = PairDataset(train_store, gap=cfg.data.gap, depth_fraction=cfg.data.depth_fraction,
                         both_depths=cfg.loss.bidirectional, seed=rt.seed)
 
+    n_real, n_views, train_pairs = len(pairs), 0, pairs
+    if cfg.data.views_share > 0:  # issue 10: rendered novel views, mixed into every batch by mix_indices below
+        from photoloc.data.views import ViewPairs, ViewSettings
+
+        views = ViewPairs(pairs, ViewSettings(per_pair=cfg.data.views_per_pair,
+                                              max_translation_m=cfg.data.views_max_translation_m,
+                                              max_rotation_deg=cfg.data.views_max_rotation_deg,
+                                              sources=cfg.data.views_sources, seed=rt.seed),
+                          both_depths=cfg.loss.bidirectional, progress=world.main and rt.progress)
+        n_views, train_pairs = len(views), torch.utils.data.ConcatDataset([pairs, views])
+        if world.main:
+            print(f"novel views: {n_views} pairs, rendered in {views.render_seconds:.1f} s")
+
     model = PoseRegressor(backbone=cfg.model.backbone, pretrained=cfg.model.pretrained,
                           input_size=(cfg.data.height, cfg.data.width))
     if cfg.model.center_positions:
@@ -418,7 +451,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False) ->
     loss_fn.to(device)
     if rt.channels_last:
         model.to(memory_format=torch.channels_last)
-    step_module = TrainStep(model, loss_fn, rt.bf16, rt.channels_last, cfg.data.color_jitter)
+    step_module = TrainStep(model, loss_fn, rt.bf16, rt.channels_last, cfg.data.color_jitter, cfg.data.jitter_hue,
+                            cfg.data.crop_scale)
     if world.world > 1:
         step_module = torch.nn.parallel.DistributedDataParallel(
             step_module, device_ids=[device.index] if device.type == "cuda" else None)
@@ -475,8 +509,14 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False) ->
     session_steps, stopped = 0, None
     for epoch in range(start_epoch, cfg.optim.epochs):
         sampler.set_epoch(epoch)
-        indices = list(sampler)[start_step * B: steps_per_epoch * B]
-        loader = torch.utils.data.DataLoader(pairs, batch_size=B, sampler=indices, drop_last=True,
+        indices = list(sampler)
+        if n_views:
+            from photoloc.data.views import mix_indices
+
+            indices = mix_indices(indices, B, n_views, n_real, cfg.data.views_share, rt.seed + 1000 * world.rank,
+                                  epoch)
+        indices = indices[start_step * B: steps_per_epoch * B]
+        loader = torch.utils.data.DataLoader(train_pairs, batch_size=B, sampler=indices, drop_last=True,
                                              num_workers=cfg.data.num_workers,
                                              persistent_workers=False, pin_memory=device.type == "cuda")
         bar = None
