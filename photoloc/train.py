@@ -516,7 +516,10 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False) ->
             indices = mix_indices(indices, B, n_views, n_real, cfg.data.views_share, rt.seed + 1000 * world.rank,
                                   epoch)
         indices = indices[start_step * B: steps_per_epoch * B]
+        # its own generator: a loader seeds its iterator from the global RNG, which would shift the stream of
+        # dropout and augmentations after a resume (the checkpoint saves the global RNG mid-epoch)
         loader = torch.utils.data.DataLoader(train_pairs, batch_size=B, sampler=indices, drop_last=True,
+                                             generator=torch.Generator().manual_seed(rt.seed * 100003 + epoch),
                                              num_workers=cfg.data.num_workers,
                                              persistent_workers=False, pin_memory=device.type == "cuda")
         bar = None

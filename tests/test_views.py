@@ -171,3 +171,25 @@ def test_view_pairs_dataset_collates_with_real_pairs(tmp_path):
     assert float(batch["depth_prev"][2:].gt(0).float().mean()) > 0.5
     with pytest.raises(ConfigError):
         ViewSettings(max_rotation_deg=120.0)
+
+
+@pytest.mark.slow
+def test_training_with_views_and_crops_resumes_exactly(tmp_path):
+    from photoloc.train import resolve_config, resume_run, train
+
+    write_scene(tmp_path / "data", "tiny", SynthConfig(width=96, height=72, sequences=2, frames=14), seed=3)
+    base = [f"data.root={tmp_path / 'data'}", "data.scene=tiny", "data.width=64", "data.height=48",
+            f"data.cache_dir={tmp_path / 'cache'}", "model.backbone=resnet18", "model.pretrained=none",
+            "optim.epochs=1", "optim.batch_pairs=4", "runtime.val_every=0", "runtime.progress=false",
+            "runtime.threads=1", "data.views_share=0.5", "data.crop_scale=1.2", "data.color_jitter=0.2",
+            "data.jitter_hue=0.05", "data.views_max_translation_m=0.05", "data.views_max_rotation_deg=3"]
+    train(resolve_config("paper", overrides=base), tmp_path / "straight")
+    assert train(resolve_config("paper", overrides=base + ["runtime.stop_after_steps=2"]), tmp_path / "resumed")["stopped"]
+    resume_run(tmp_path / "resumed", ["runtime.stop_after_steps=0"])
+    a = torch.load(tmp_path / "straight" / "checkpoints" / "final.pt", weights_only=True)
+    b = torch.load(tmp_path / "resumed" / "checkpoints" / "final.pt", weights_only=True)
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+    for bad in ("data.views_share=1.5", "data.crop_scale=0.9", "data.jitter_hue=0.6", "data.views_per_pair=0"):
+        with pytest.raises(ConfigError, match=bad.split("=")[0]):
+            resolve_config("paper", overrides=base + [bad])
