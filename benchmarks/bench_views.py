@@ -12,6 +12,8 @@ Cost: rendering the view pairs of every training pair (ViewPairs, the cpu preset
     .venv/bin/python benchmarks/bench_views.py [--root R] [--frames 40] [--quick]
 
 Writes benchmarks/results/views.{json,md} (views_quick.* with --quick) and docs/views_real_vs_rendered.png.
+The TSDF comparison needs open3d (not a project dependency: `pip install open3d-cpu`; its import also wants
+plotly and dash), and costs one fusion of the training frames per held-out frame.
 """
 
 from __future__ import annotations
@@ -70,6 +72,47 @@ def held_out(store: FrameStore, frames: list, poses: np.ndarray, i: int, gap: in
             "nearest_source_deg": _angle_deg(poses[src[0]][:3, :3], poses[i][:3, :3]), "ms": ms}, image, valid
 
 
+def tsdf_held_out(store: FrameStore, frames: list, poses: np.ndarray, i: int, gap: int, voxel_m: float = 0.01):
+    """The alternative of issue 10: fuse the training frames except frame i and its `gap` neighbours into an
+    Open3D TSDF voxel-block grid and ray-cast it at frame i's pose (colour and depth of the zero crossing).
+    Returns (row dict like held_out, image, valid), or None without open3d."""
+    try:
+        import open3d as o3d
+        import open3d.core as o3c
+    except ImportError:
+        return None
+    rec = store.records
+    H, W = frames[0].depth.shape
+    K = o3c.Tensor(frames[0].K, o3c.float64)
+    t0 = time.perf_counter()
+    vbg = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight", "color"),
+                                        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+                                        attr_channels=((1), (1), (3)), voxel_size=voxel_m, block_resolution=16,
+                                        block_count=60000, device=o3c.Device("CPU:0"))
+    for j in range(len(store)):
+        if rec[j].sequence == rec[i].sequence and abs(rec[j].frame - rec[i].frame) <= gap:
+            continue
+        ext = o3c.Tensor(np.linalg.inv(poses[j]), o3c.float64)
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(frames[j].depth, dtype=np.float32)))
+        color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(frames[j].image, dtype=np.float32) / 255.0))
+        blocks = vbg.compute_unique_block_coordinates(depth, K, ext, 1.0, 6.0)
+        vbg.integrate(blocks, depth, color, K, K, ext, 1.0, 6.0)
+    fuse_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    out = vbg.ray_cast(vbg.hashmap().key_tensor(), K, o3c.Tensor(np.linalg.inv(poses[i]), o3c.float64), W, H,
+                       render_attributes=["depth", "color"], depth_scale=1.0, depth_min=0.1, depth_max=6.0,
+                       weight_threshold=1.0)
+    depth = out["depth"].numpy().reshape(H, W)
+    valid = depth > 0
+    image = np.clip(255 * out["color"].numpy().reshape(H, W, 3) + 0.5, 0, 255).astype(np.uint8)
+    image[~valid] = 0
+    ms = 1000 * (time.perf_counter() - t0)
+    real = frames[i].image.astype(np.float64)
+    l1 = float(np.abs(image.astype(np.float64) - real)[valid].mean() / 255.0) if valid.any() else float("nan")
+    return {"frame": int(i), "gap": gap, "l1_valid": l1, "coverage": float(valid.mean()), "fuse_seconds": fuse_s,
+            "raycast_ms": ms, "voxel_m": voxel_m}, image, valid
+
+
 def picture(rows: list[tuple[np.ndarray, ...]], path: Path, labels: list[str]) -> None:
     """A grid of HxWx3 uint8 images (each row: real, rendered, mask, ...), 2x upscaled, written atomically."""
     from PIL import Image, ImageDraw
@@ -96,6 +139,9 @@ def main() -> int:
     ap.add_argument("--scene", default="redkitchen")
     ap.add_argument("--frames", type=int, default=40, help="held-out frames per setting")
     ap.add_argument("--quick", action="store_true", help="few frames, no full rendering pass")
+    ap.add_argument("--tsdf-frames", type=int, default=None,
+                    help="held-out frames for the Open3D TSDF comparison (each fuses ~640 frames; default 4 with "
+                         "--quick, else 10; 0 = skip; skipped anyway without open3d)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     started = time.perf_counter()
@@ -117,6 +163,26 @@ def main() -> int:
             rows.append(row)
             if k == 3 and gap == 15 and len(shots) < 3:
                 shots[int(i)] = (image, valid)
+    tsdf_rows, tsdf_shots = [], {}
+    n_tsdf = args.tsdf_frames if args.tsdf_frames is not None else (4 if args.quick else 10)
+    for i in chosen[: min(len(chosen), n_tsdf)]:
+        out = tsdf_held_out(store, frames, poses, int(i), 15)
+        if out is None:
+            break
+        tsdf_rows.append(out[0])
+        if int(i) in shots:
+            tsdf_shots[int(i)] = out[1]
+    tsdf = None
+    if tsdf_rows:
+        ids = {r["frame"] for r in tsdf_rows}
+        splat = [r for r in rows if r["gap"] == 15 and r["sources"] == 3 and r["frame"] in ids]
+        tsdf = {"frames": len(tsdf_rows), "median_l1_valid": float(np.nanmedian([r["l1_valid"] for r in tsdf_rows])),
+                "median_coverage": float(np.median([r["coverage"] for r in tsdf_rows])),
+                "median_fuse_seconds": float(np.median([r["fuse_seconds"] for r in tsdf_rows])),
+                "median_raycast_ms": float(np.median([r["raycast_ms"] for r in tsdf_rows])),
+                "splat_same_frames_l1_valid": float(np.nanmedian([r["l1_valid"] for r in splat])),
+                "splat_same_frames_coverage": float(np.median([r["coverage"] for r in splat])),
+                "splat_same_frames_ms": float(np.median([r["ms"] for r in splat])), "rows": tsdf_rows}
     summary = []
     for gap, k in setups:
         sel = [r for r in rows if r["gap"] == gap and r["sources"] == k]
@@ -154,14 +220,17 @@ def main() -> int:
         novel, _, novel_valid = render_view(new, frames[i].K, [frames[j].image for j in src],
                                             [frames[j].depth for j in src], [poses[j] for j in src])
         mask = np.repeat((valid * 255).astype(np.uint8)[..., None], 3, axis=2)
-        pics.append((frames[i].image, image, mask, novel))
+        pics.append((frames[i].image, image, mask, novel) + ((tsdf_shots[i],) if i in tsdf_shots else ()))
     pic_path = REPO / "docs" / ("views_real_vs_rendered_quick.png" if args.quick else "views_real_vs_rendered.png")
-    picture(pics, pic_path, ["real (held out)", "rendered, gap 15", "seen by a source", "novel pose (0.2 m, 10 deg)"])
+    picture(pics, pic_path, ["real (held out)", "rendered, gap 15", "seen by a source", "novel pose (0.2 m, 10 deg)"]
+            + (["TSDF (Open3D), gap 15"] if tsdf_shots else []))
 
-    command = "PYTHONPATH=. .venv/bin/python benchmarks/bench_views.py" + (" --quick" if args.quick else "")
+    command = ("PYTHONPATH=." + (":<open3d>" if tsdf else "") + " .venv/bin/python benchmarks/bench_views.py"
+               + (" --quick" if args.quick else "") + (f" --frames {args.frames}" if not args.quick else "")
+               + (f" --tsdf-frames {args.tsdf_frames}" if args.tsdf_frames is not None else ""))
     result = {"command": command, "machine": info, "commit": git_commit(), "root": str(args.root),
               "resolution": [settings.width, settings.height], "held_out_frames": n,
-              "gt_warp_l1": level, "summary": summary, "by_distance": by_distance, "rendering_cost": cost,
+              "gt_warp_l1": level, "summary": summary, "tsdf": tsdf, "by_distance": by_distance, "rendering_cost": cost,
               "rows": rows, "picture": str(pic_path.relative_to(REPO)),
               "wall_seconds": time.perf_counter() - started}
     md = [f"# Novel views from the training RGB-D frames (photoloc.data.views)", "",
@@ -180,6 +249,15 @@ def main() -> int:
     for b in by_distance:
         md.append(f"| {b['nearest_source_m']} m | {b['frames']} | {b['median_l1_valid']:.4f} | "
                   f"{100 * b['median_coverage']:.1f} % |")
+    if tsdf:
+        md += ["", f"Against a fused reconstruction (Open3D {__import__('open3d').__version__} VoxelBlockGrid TSDF, "
+               f"{tsdf_rows[0]['voxel_m'] * 100:.0f} cm voxels, all training frames except the held-out one and 15 "
+               f"neighbours each side, ray-cast at the held-out pose), {tsdf['frames']} of the same frames:", "",
+               "| renderer | L1 on seen pixels | pixels seen | cost |", "|---|---|---|---|",
+               f"| splatting, 3 nearest sources (photoloc.data.views) | {tsdf['splat_same_frames_l1_valid']:.4f} | "
+               f"{100 * tsdf['splat_same_frames_coverage']:.1f} % | {tsdf['splat_same_frames_ms']:.0f} ms per view |",
+               f"| TSDF ray-cast (Open3D) | {tsdf['median_l1_valid']:.4f} | {100 * tsdf['median_coverage']:.1f} % | "
+               f"{tsdf['median_fuse_seconds']:.1f} s fusion + {tsdf['median_raycast_ms']:.0f} ms per view |"]
     if cost:
         md += ["", f"Rendering the view pairs of all {cost['pairs']} training pairs ({cost['views']} views, default "
                f"settings): **{cost['seconds']:.1f} s** ({cost['ms_per_view']:.0f} ms per view, one thread), "
