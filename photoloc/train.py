@@ -119,7 +119,9 @@ class TrainConfig:
 PRESETS: dict[str, dict] = {
     "paper": {},
     "cpu": {
-        "data": {"width": 160, "height": 120},
+        # half of every batch is novel views rendered from the training RGB-D frames (issue 10; the runs that
+        # chose it: docs/results.md, "Novel views and augmentations")
+        "data": {"width": 160, "height": 120, "views_share": 0.5},
         "model": {"backbone": "efficientnet_lite0", "pretrained": "imagenet", "center_positions": True},
         "optim": {"epochs": 16, "batch_pairs": 8, "lr_backbone": 5e-4, "lr_head": 5e-4},
         # bf16 autocast makes EfficientNet-Lite0 slower here (depthwise convolutions): 30.8 vs 40.1 images/s at
