@@ -97,12 +97,12 @@ def _pick_device(cfg: TrainConfig) -> torch.device:
 
 
 # --- the model and its loss, as one module so that DDP syncs every trained parameter ------------------
-def color_jitter(strength: float) -> torch.nn.Module:
-    """kornia's per-image random brightness, contrast and saturation in [1 - strength, 1 + strength]
-    (no hue change, no geometric change: pose-safe). Bx3xHxW RGB in [0, 1] -> same."""
-    import kornia.augmentation as KA
+def color_jitter(strength: float, hue: float = 0.0) -> torch.nn.Module:
+    """kornia's per-image random brightness, contrast and saturation in [1 - strength, 1 + strength] and
+    hue shift in [-hue, hue] (no geometric change: pose-safe). Bx3xHxW RGB in [0, 1] -> same."""
+    from photoloc.data.augment import photometric_jitter
 
-    return KA.ColorJiggle(brightness=strength, contrast=strength, saturation=strength, hue=0.0, p=1.0)
+    return photometric_jitter(strength, hue)
 
 
 class TrainStep(torch.nn.Module):
@@ -110,17 +110,23 @@ class TrainStep(torch.nn.Module):
 
     The images of both frames go through the network as one batch (channels_last if asked, under bf16
     autocast if asked); the loss always computes in fp32. `Trainer.training_step` runs exactly this module.
-    With `jitter` > 0 the network sees colour-jittered images (color_jitter) while the photometric terms
-    compare the original ones.
+    With `jitter` or `hue` > 0 the network sees colour-jittered images (color_jitter) while the photometric
+    terms compare the original ones; with `crop_scale` > 1 each pair is zoom-cropped first, K adjusted
+    (photoloc.data.augment.RandomZoomCrop). Both only in training mode.
     """
 
     def __init__(self, model: PoseRegressor, loss: GeometryAwareLoss, bf16: bool, channels_last: bool,
-                 jitter: float = 0.0):
+                 jitter: float = 0.0, hue: float = 0.0, crop_scale: float = 1.0):
         super().__init__()
         self.model, self.loss, self.bf16, self.channels_last = model, loss, bf16, channels_last
-        self.jitter = color_jitter(jitter) if jitter > 0 else None
+        self.jitter = color_jitter(jitter, hue) if jitter > 0 or hue > 0 else None
+        from photoloc.data.augment import RandomZoomCrop
+
+        self.crop = RandomZoomCrop(crop_scale) if crop_scale > 1 else None
 
     def forward(self, batch: dict) -> dict:
+        if self.crop is not None and self.training:
+            batch = self.crop(batch)
         b = batch["image_prev"].shape[0]
         images = torch.cat([batch["image_prev"], batch["image_cur"]])
         if self.jitter is not None and self.training:
@@ -312,6 +318,18 @@ class Trainer:
             dist.barrier()
         self.pairs = PairDataset(self.train_store, gap=cfg.data.gap, depth_fraction=cfg.data.depth_fraction,
                                  both_depths=cfg.loss.bidirectional, seed=rt.seed)
+        self.n_views, self.train_pairs = 0, self.pairs
+        if cfg.data.views_share > 0:  # issue 10: rendered novel views, mixed into every batch by _loader
+            from photoloc.data.views import ViewPairs, ViewSettings
+
+            views = ViewPairs(self.pairs, ViewSettings(per_pair=cfg.data.views_per_pair,
+                                                       max_translation_m=cfg.data.views_max_translation_m,
+                                                       max_rotation_deg=cfg.data.views_max_rotation_deg,
+                                                       sources=cfg.data.views_sources, seed=rt.seed),
+                              both_depths=cfg.loss.bidirectional, progress=world.main and rt.progress)
+            self.n_views, self.train_pairs = len(views), torch.utils.data.ConcatDataset([self.pairs, views])
+            if world.main:
+                print(f"novel views: {self.n_views} pairs, rendered in {views.render_seconds:.1f} s")
         self.model = PoseRegressor(backbone=cfg.model.backbone, pretrained=cfg.model.pretrained,
                                    input_size=(cfg.data.height, cfg.data.width))
         if cfg.model.center_positions:
@@ -321,7 +339,8 @@ class Trainer:
         self.loss_fn.to(device)
         if rt.channels_last:
             self.model.to(memory_format=torch.channels_last)
-        self.step_module = TrainStep(self.model, self.loss_fn, rt.bf16, rt.channels_last, cfg.data.color_jitter)
+        self.step_module = TrainStep(self.model, self.loss_fn, rt.bf16, rt.channels_last, cfg.data.color_jitter,
+                                     cfg.data.jitter_hue, cfg.data.crop_scale)
         if world.world > 1:
             self.step_module = torch.nn.parallel.DistributedDataParallel(
                 self.step_module, device_ids=[device.index] if device.type == "cuda" else None)
@@ -351,9 +370,15 @@ class Trainer:
     def _loader(self) -> torch.utils.data.DataLoader:
         B = self.cfg.optim.batch_pairs
         self.sampler.set_epoch(self.epoch)
-        indices = list(self.sampler)[self.step_in_epoch * B: self.steps_per_epoch * B]
+        indices = list(self.sampler)
+        if self.n_views:  # views_share of every mini-batch's pairs become rendered views (ConcatDataset indices)
+            from photoloc.data.views import mix_indices
+
+            indices = mix_indices(indices, B, self.n_views, len(self.pairs), self.cfg.data.views_share,
+                                  self.rt.seed + 1000 * self.world.rank, self.epoch)
+        indices = indices[self.step_in_epoch * B: self.steps_per_epoch * B]
         # its own generator: making a loader draws a seed, which must not move the global RNG (resume exactness)
-        return torch.utils.data.DataLoader(self.pairs, batch_size=B, sampler=indices, drop_last=True,
+        return torch.utils.data.DataLoader(self.train_pairs, batch_size=B, sampler=indices, drop_last=True,
                                            num_workers=self.cfg.data.num_workers, persistent_workers=False,
                                            pin_memory=self.device.type == "cuda",
                                            generator=torch.Generator().manual_seed(self.rt.seed + self.epoch))
