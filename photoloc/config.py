@@ -60,6 +60,14 @@ class DataConfig:
     cache_dir: Optional[str] = None
     num_workers: int = 0
     color_jitter: float = 0.0  #: network input only: random brightness/contrast/saturation +- this (0 = off)
+    # issue 10 (photoloc.data.augment, photoloc.data.views)
+    jitter_hue: float = 0.0  #: network input only: random hue shift +- this fraction of the circle (0 = off)
+    crop_scale: float = 1.0  #: random zoom in [1, this] + crop per pair, K adjusted (1 = off)
+    views_share: float = 0.0  #: share of each mini-batch's pairs that are rendered novel views (0 = off)
+    views_per_pair: int = 1  #: novel view pairs rendered per training pair
+    views_max_translation_m: float = 0.2  #: new poses: translation up to this from the training pair
+    views_max_rotation_deg: float = 10.0  #: new poses: rotation up to this about a random axis
+    views_sources: int = 3  #: nearest training frames each view is rendered from
     dataset: str = "7scenes"  #: 7scenes | robotcar (then train_split / val_split name traversals, docs/robotcar.md)
     robotcar: RobotCarSettings = field(default_factory=RobotCarSettings)  #: photoloc.data.robotcar settings
 
@@ -73,6 +81,19 @@ class DataConfig:
                  self.depth_fraction, "must be in (0, 1]")
         _require(_is_number(self.color_jitter) and 0.0 <= self.color_jitter < 1.0, "data.color_jitter",
                  self.color_jitter, "must be in [0, 1)")
+        _require(_is_number(self.jitter_hue) and 0.0 <= self.jitter_hue <= 0.5, "data.jitter_hue", self.jitter_hue,
+                 "must be in [0, 0.5]")
+        _require(_is_number(self.crop_scale) and 1.0 <= self.crop_scale <= 4.0, "data.crop_scale", self.crop_scale,
+                 "must be in [1, 4]")
+        _require(_is_number(self.views_share) and 0.0 <= self.views_share <= 1.0, "data.views_share",
+                 self.views_share, "must be in [0, 1]")
+        for name in ("views_per_pair", "views_sources"):
+            value = getattr(self, name)
+            _require(_is_int(value) and value >= 1, f"data.{name}", value, "must be an integer >= 1")
+        _require(_is_number(self.views_max_translation_m) and self.views_max_translation_m >= 0,
+                 "data.views_max_translation_m", self.views_max_translation_m, "must be finite and >= 0 (metres)")
+        _require(_is_number(self.views_max_rotation_deg) and 0.0 <= self.views_max_rotation_deg <= 90.0,
+                 "data.views_max_rotation_deg", self.views_max_rotation_deg, "must be in [0, 90] (degrees)")
         _require(_is_int(self.num_workers) and self.num_workers >= 0, "data.num_workers", self.num_workers,
                  "must be an integer >= 0")
         _require(bool(self.train_split), "data.train_split", self.train_split, "must name a split")
@@ -181,7 +202,8 @@ class TrainConfig:
 PRESETS: dict[str, dict] = {
     "paper": {},
     "cpu": {
-        "data": {"width": 160, "height": 120},
+        # half of every batch is novel views rendered from the training RGB-D frames (issue 10, photoloc.data.views)
+        "data": {"width": 160, "height": 120, "views_share": 0.5},
         "model": {"backbone": "efficientnet_lite0", "pretrained": "imagenet", "center_positions": True},
         "optim": {"epochs": 16, "batch_pairs": 8, "lr_backbone": 5e-4, "lr_head": 5e-4},
         # no bf16: it slows EfficientNet-Lite0's depthwise convolutions on CPU (benchmarks/results/training.md)
