@@ -155,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--map", type=Path, 
                    help="map folder (default: SYNTH_DIR/SCENE.map); reused when it holds these frames")
     p.add_argument("--rebuild", action="store_true", help="build the map even when a matching one exists")
+    p.add_argument("--stem", help="result file name (default: maploc[_SYNTH][_tune][_quick])")
     p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = p.parse_args(argv)
     import cv2
@@ -223,8 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     if "floor" in wanted:
         info["floor"] = floor(MapLocalizer(the_map, None, LocalizerConfig(refine="always")), queries)
     info["wall_seconds"] = time.perf_counter() - wall
-    stem = ("maploc" + (f"_{args.synth}" if args.synth else "") + ("_tune" if args.tune else "")
-            + ("_quick" if args.quick else ""))
+    stem = args.stem or ("maploc" + (f"_{args.synth}" if args.synth else "") + ("_tune" if args.tune else "")
+                         + ("_quick" if args.quick else ""))
     write_results(args.out, stem, info, markdown(info))
     return 0
 
