@@ -271,9 +271,13 @@ def _run_localize(args: argparse.Namespace) -> int:
             print(f"photoloc localize: error: {row['error']}", file=sys.stderr)
         else:
             print(json.dumps(row), flush=True)
+    return _localize_exit(failed, len(args.images))
+
+
+def _localize_exit(failed: int, total: int) -> int:
+    """`localize`'s exit status: 0, or 2 with a summary when some images had no pose."""
     if failed:
-        print(f"photoloc localize: {failed} of {len(args.images)} images could not be read (no pose for them)",
-              file=sys.stderr)
+        print(f"photoloc localize: {failed} of {total} images could not be read (no pose for them)", file=sys.stderr)
         return 2
     return 0
 
@@ -403,11 +407,7 @@ def _run_map_localize(args: argparse.Namespace) -> int:
             print(f"photoloc localize: error: {exc}", file=sys.stderr)
             continue
         print(json.dumps({"image": str(path), **localizer.localize(image, K).to_dict()}), flush=True)
-    if failed:
-        print(f"photoloc localize: {failed} of {len(args.images)} images could not be read (no pose for them)",
-              file=sys.stderr)
-        return 2
-    return 0
+    return _localize_exit(failed, len(args.images))
 
 
 def _run_map_eval(args: argparse.Namespace) -> int:
