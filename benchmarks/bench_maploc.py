@@ -69,7 +69,7 @@ def stores(args) -> tuple[FrameStore, FrameStore, str]:
             mk(query_records, f"tune-queries-{args.every}" if args.tune else f"test-every{args.every}"), what)
 
 
-def reusable_map(path: Path, store: FrameStore):
+def reusable_map(path: Path, store: FrameStore, descriptor_size: tuple[int, int] | None = None):
     """The map at `path` if it was built (with today's defaults) from exactly these frames, else None."""
     from photoloc.maploc import Map
 
@@ -78,7 +78,8 @@ def reusable_map(path: Path, store: FrameStore):
     except Exception:
         return None
     same = (len(the_map) == len(store) and np.array_equal(the_map.poses(), store.poses())
-            and the_map.manifest["settings"]["features"] == vars(FeatureConfig()))
+            and the_map.manifest["settings"]["features"] == vars(FeatureConfig())
+            and (descriptor_size is None or the_map.manifest["descriptor"]["size"] == list(descriptor_size)))
     return the_map if same else None
 
 
@@ -156,6 +157,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="map folder (default: SYNTH_DIR/SCENE.map); reused when it holds these frames")
     p.add_argument("--rebuild", action="store_true", help="build the map even when a matching one exists")
     p.add_argument("--stem", help="result file name (default: maploc[_SYNTH][_tune][_quick])")
+    p.add_argument("--descriptor-size", type=int, nargs=2, metavar=("W", "H"), default=list(MapConfig().descriptor_size),
+                   help="global descriptor input size of a map built here (default: MapConfig's)")
     p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = p.parse_args(argv)
     import cv2
@@ -181,10 +184,10 @@ def main(argv: list[str] | None = None) -> int:
     info["what"] = what
     info["frames"] = {"map": len(map_store), "queries": len(queries)}
     map_dir = args.map or args.synth_dir / f"{args.scene}{'-tune' if args.tune else ''}.map"
-    the_map = reusable_map(map_dir, map_store) if not args.rebuild else None
+    the_map = reusable_map(map_dir, map_store, tuple(args.descriptor_size)) if not args.rebuild else None
     reused = the_map is not None
     if the_map is None:
-        the_map = build_map(map_store, map_dir, MapConfig(), progress=False)
+        the_map = build_map(map_store, map_dir, MapConfig(descriptor_size=tuple(args.descriptor_size)), progress=False)
     info["map"] = {"build_seconds": the_map.manifest["build_seconds"], "reused": reused, "path": str(map_dir),
                    "keyframes": len(the_map),
                    "points": int(len(the_map.arrays["kp_xyz"])), "bytes": the_map.nbytes(),
