@@ -173,7 +173,6 @@ def test_view_pairs_dataset_collates_with_real_pairs(tmp_path):
         ViewSettings(max_rotation_deg=120.0)
 
 
-@pytest.mark.slow
 def test_training_with_views_and_crops_resumes_exactly(tmp_path):
     from photoloc.train import resolve_config, resume_run, train
 
