@@ -119,9 +119,10 @@ class TrainConfig:
 PRESETS: dict[str, dict] = {
     "paper": {},
     "cpu": {
-        # half of every batch is novel views rendered from the training RGB-D frames (issue 10; the runs that
-        # chose it: docs/results.md, "Novel views and augmentations")
-        "data": {"width": 160, "height": 120, "views_share": 0.5},
+        # half of every batch is novel views rendered from the training RGB-D frames, plus colour jitter and
+        # zoom-crops (issue 10; the runs that chose them: docs/results.md, "Novel views and augmentations")
+        "data": {"width": 160, "height": 120, "views_share": 0.5, "color_jitter": 0.3, "jitter_hue": 0.05,
+                 "crop_scale": 1.15},
         "model": {"backbone": "efficientnet_lite0", "pretrained": "imagenet", "center_positions": True},
         "optim": {"epochs": 16, "batch_pairs": 8, "lr_backbone": 5e-4, "lr_head": 5e-4},
         # bf16 autocast makes EfficientNet-Lite0 slower here (depthwise convolutions): 30.8 vs 40.1 images/s at
