@@ -11,7 +11,10 @@ from photoloc.data.synth import SynthConfig
 PRESET = "cpu"  #: "ours" = this preset's backbone, resolution, optimiser (read from photoloc.train.PRESETS)
 SEEDS = 3  #: seeds per trained cell (--seeds)
 EPOCHS = {"real": 7, "outdoor": 7}  #: epochs of every trained run per data set (--epochs overrides both)
-COMMON = ["runtime.progress=false", "runtime.log_every_steps=5", "runtime.val_every=0"]
+COMMON = ["runtime.progress=false", "runtime.log_every_steps=5", "runtime.val_every=0",
+          # the reproduction as measured (docs/results.md): without the cpu preset's novel views and augmentation
+          # of issue 10, so that its cells keep their run keys and stay the paper's recipe on the cpu backbone
+          "data.views_share=0", "data.color_jitter=0", "data.jitter_hue=0", "data.crop_scale=1"]
 CURVES = ["runtime.val_every=1"]  #: validate after every epoch: the convergence curves (val.csv)
 NETWORKS = {
     "ours": [],  # the preset's backbone (efficientnet_lite0 ImageNet at the time of writing)
