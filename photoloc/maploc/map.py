@@ -297,12 +297,23 @@ def build_map(store: FrameStore, out: str | os.PathLike, cfg: MapConfig = MapCon
         Ks, poses, names = np.zeros((n, 3, 3)), np.zeros((n, 4, 4)), []
         uv, desc, xyz, offsets = [], [], [], [0]
         globals_, batch = [], []
+        from concurrent.futures import ThreadPoolExecutor
+
         from tqdm import tqdm
 
-        for j, i in enumerate(tqdm(keep, desc="map", unit="kf", disable=not progress)):
+        def local(i: int):  # OpenCV's SIFT releases the GIL: one frame per core (~2x on the 2-core machine)
             frame = store.frame(i)
             feats: LocalFeatures = extract(frame.image, cfg.features)
-            ok, points = lift(feats.keypoints, frame.depth, frame.K, frame.pose, cfg.features.edge_tolerance)
+            return frame, feats, *lift(feats.keypoints, frame.depth, frame.K, frame.pose, cfg.features.edge_tolerance)
+
+        def chunks():  # 16 frames at a time: bounded memory, in order, a worker's error raised here
+            with ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
+                for start in range(0, len(keep), 16):
+                    yield from pool.map(local, keep[start:start + 16])
+
+        results = chunks()
+        for j, i in enumerate(tqdm(keep, desc="map", unit="kf", disable=not progress)):
+            frame, feats, ok, points = next(results)
             uv.append(feats.keypoints[ok])
             desc.append(feats.descriptors[ok].astype(np.float16))
             xyz.append(points)
