@@ -157,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="map folder (default: SYNTH_DIR/SCENE.map); reused when it holds these frames")
     p.add_argument("--rebuild", action="store_true", help="build the map even when a matching one exists")
     p.add_argument("--stem", help="result file name (default: maploc[_SYNTH][_tune][_quick])")
-    p.add_argument("--descriptor-size", type=int, nargs=2, metavar=("W", "H"), default=list(MapConfig().descriptor_size),
+    p.add_argument("--descriptor-size", type=int, nargs=2, metavar=("W", "H"),
+                   default=list(MapConfig().descriptor_size),
                    help="global descriptor input size of a map built here (default: MapConfig's)")
     p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = p.parse_args(argv)
