@@ -160,7 +160,7 @@ def global_features(store: FrameStore, model: PoseRegressor | None = None, batch
     out = []
     try:
         for batch in _image_batches(store, batch_size):
-            images = torch.from_numpy(batch).to(dev).permute(0, 3, 1, 2).float().div_(255.0)
+            images = torch.from_numpy(np.array(batch)).to(dev).permute(0, 3, 1, 2).float().div_(255.0)
             with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bool(bf16)):
                 feats = model.features(images)
             out.append(torch.nn.functional.normalize(feats.float(), dim=1).cpu())
