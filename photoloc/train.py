@@ -47,7 +47,6 @@ from photoloc.config import (
     RuntimeConfig,
     TrainConfig,
     changed_settings,
-    config_digest,
     config_to_dict,
     load_run_config,
     resolve_config,
@@ -295,9 +294,11 @@ class Trainer:
         ckpt = Checkpoint.read(last)
         if not ckpt.resumable:
             raise ConfigError(f"{last}: holds no training state (optimizer, scheduler, RNG); cannot resume from it")
+        # key by key: the checkpoint's settings (settings a newer photoloc added take their defaults) against
+        # config.yaml + overrides. The digest alone would refuse every run saved before a setting was added.
         changed = changed_settings(ckpt.config, self.cfg)
-        if changed or ckpt.config_digest not in (None, config_digest(self.cfg)):
-            listed = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changed.items()) or "config digest"
+        if changed:
+            listed = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changed.items())
             raise ConfigError(f"{out}: resume would change settings that shape the result ({listed}); the "
                               f"checkpoint was trained with the others. Restore {out / 'config.yaml'} / drop those "
                               f"overrides, or start a new run. Allowed on resume: {', '.join(sorted(RESUME_ALLOWED))}")
