@@ -149,6 +149,31 @@ def test_resume_refuses_other_settings_and_finished_runs(tiny_scene, tmp_path):
         resume_run(tmp_path / "nothing")
 
 
+def test_resume_of_a_run_saved_before_a_setting_existed(tiny_scene, tmp_path):
+    """A run written by a photoloc that lacked a setting (here data.views_sources, added by issue 10) resumes:
+    settings are compared key by key, the missing one taking its default; a changed one is still refused."""
+    import yaml
+
+    from photoloc.checkpoint import payload_digest
+
+    cfg = resolve_config("paper", overrides=tiny_overrides(tiny_scene, tmp_path / "cache",
+                                                           **{"runtime.stop_after_steps": 2}))
+    assert train(cfg, tmp_path / "run")["stopped"]
+    last = tmp_path / "run" / "checkpoints" / "last.pt"
+    raw = torch.load(last, weights_only=True)
+    del raw["config"]["data"]["views_sources"]
+    raw["config_digest"] = "digest of the older, smaller config"
+    raw["digest"] = payload_digest({k: v for k, v in raw.items() if k != "digest"})
+    torch.save(raw, last)
+    saved = yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())
+    del saved["data"]["views_sources"]
+    (tmp_path / "run" / "config.yaml").write_text(yaml.safe_dump(saved))
+    with pytest.raises(ConfigError, match="optim.lr_head"):
+        resume_run(tmp_path / "run", ["optim.lr_head=0.001"])
+    metrics = resume_run(tmp_path / "run", ["runtime.stop_after_steps=0"])
+    assert not metrics.get("stopped") and (tmp_path / "run" / "checkpoints" / "final.pt").is_file()
+
+
 def test_checkpoints_load_weights_only_and_bad_files_are_clear(tiny_scene, tmp_path):
     cfg = resolve_config("paper", overrides=tiny_overrides(tiny_scene, tmp_path / "cache", **{"optim.epochs": 1}))
     train(cfg, tmp_path / "run")
