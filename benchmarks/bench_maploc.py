@@ -89,12 +89,13 @@ def classical(localizer: MapLocalizer, store: FrameStore) -> tuple[Predictions, 
     import cv2
 
     the_map, feats_cfg = localizer.map, FeatureConfig(ratio=0.8)
+    database, map_poses = np.asarray(the_map.arrays["global"]), the_map.poses()
     poses, ms = [], []
     for i in range(len(store)):
         frame = store.frame(i)
         start = time.perf_counter()
         query = localizer._descriptor(frame.image[None])[0]
-        candidates = np.argsort(-(np.asarray(the_map.arrays["global"]) @ query), kind="stable")[:3]
+        candidates = np.argsort(-(database @ query), kind="stable")[:3]
         feats = extract(frame.image, feats_cfg)
         p2, p3 = [], []
         for k in candidates:
@@ -103,7 +104,7 @@ def classical(localizer: MapLocalizer, store: FrameStore) -> tuple[Predictions, 
             p2.append(feats.keypoints[iq])
             p3.append(xyz[idb])
         p2, p3 = np.concatenate(p2).astype(np.float64), np.concatenate(p3).astype(np.float64)
-        pose = the_map.poses()[int(candidates[0])]
+        pose = map_poses[int(candidates[0])]
         if len(p2) >= 6:
             ok, rvec, tvec, inl = cv2.solvePnPRansac(p3, p2, frame.K, None, flags=cv2.SOLVEPNP_EPNP,
                                                      reprojectionError=4.0, iterationsCount=1000)

@@ -24,7 +24,16 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.common import command_line, default_root, git_commit, load_average, machine, run, write_results
+from benchmarks.common import (
+    comma_ints,
+    command_line,
+    default_root,
+    git_commit,
+    load_average,
+    machine,
+    run,
+    write_results,
+)
 from benchmarks.training import memory, scaling, throughput
 from benchmarks.training.loops import RESULTS, VARIANTS, find_data, preset_config, preset_data
 from photoloc.data.synth import SynthConfig
@@ -65,12 +74,6 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def _ints(text: str) -> list[int]:
-    try:
-        return [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-
 
 def parse_args(argv: list[str] | None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -99,8 +102,8 @@ def parse_args(argv: list[str] | None):
     p.add_argument("--no-memory", action="store_true", help="skip the peak-RSS measurement")
     p.add_argument("--memory-variants", default="peer,ours", help="variants whose paper-preset step RSS is measured")
     p.add_argument("--no-scaling", action="store_true", help="skip the frames-count study")
-    p.add_argument("--scaling-frames", type=_ints, default=None, help="training frames (default 200,800,3200; quick "
-                   "20,40)")
+    p.add_argument("--scaling-frames", type=comma_ints, default=None,
+                   help="training frames (default 200,800,3200; quick 20,40)")
     p.add_argument("--scaling-render", type=_size, default=(320, 240), help="render size of the scaling scene")
     p.add_argument("--scaling-preset", default="cpu")
     p.add_argument("--epoch-steps", type=int, default=None,

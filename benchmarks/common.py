@@ -3,6 +3,7 @@ JSON + Markdown result files."""
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import os
@@ -74,6 +75,14 @@ def default_root() -> Path:
     """The real 7-Scenes sample: $PHOTOLOC_7SCENES_SAMPLE, else ../shared/data/7scenes-sample next to the repo."""
     env = os.environ.get("PHOTOLOC_7SCENES_SAMPLE")
     return Path(env) if env else REPO.parent / "shared" / "data" / "7scenes-sample"
+
+
+def comma_ints(text: str) -> list[int]:
+    """argparse type: "1,2,4" -> [1, 2, 4]."""
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
 def command_line(module: str, argv: list[str] | None = None) -> str:

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from benchmarks.common import (
+    comma_ints,
     command_line,
     default_root,
     git_commit,
@@ -106,12 +107,6 @@ def accuracy_markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _ints(text: str) -> list[int]:
-    try:
-        return [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-
 
 def parse_args(argv: list[str] | None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -125,7 +120,7 @@ def parse_args(argv: list[str] | None):
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="TrainConfig override for every training (repeatable), e.g. model.backbone=resnet50")
     p.add_argument("--threads", type=int, default=0, help="runtime.threads of every training (0 = the preset's)")
-    p.add_argument("--seeds", type=_ints, default=[0], help="seeds (default 0)")
+    p.add_argument("--seeds", type=comma_ints, default=[0], help="seeds (default 0)")
     p.add_argument("--runs-dir", type=Path, default=None, help="keep the run folders here "
                    "(default: a temporary folder, deleted)")
     p.add_argument("--out", type=Path, default=RESULTS)

@@ -16,7 +16,6 @@ Poses are camera-to-world 4x4 float64, metres.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import os
 import time
@@ -30,7 +29,7 @@ import torch
 
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, extract, match
-from photoloc.maploc.map import DescriptorModel, Map
+from photoloc.maploc.map import DescriptorModel, Map, file_sha256
 
 __all__ = ["LocalizerConfig", "LocalizeResult", "MapLocalizer", "REFINE_MODES", "STAGES", "solve_pnp"]
 
@@ -121,14 +120,6 @@ class LocalizeResult:
                 "timings_ms": self.timings_ms, "note": self.note}
 
 
-def _file_sha256(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 22), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _rotation_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
     """Angles (deg) between rotations ...x3x3 (broadcast)."""
     cos = (np.einsum("...ij,...ij->...", Ra, Rb) - 1.0) / 2.0
@@ -207,7 +198,7 @@ class MapLocalizer:
         if not path.is_file():
             raise DataError(f"the map's global descriptors come from checkpoint {spec['checkpoint']}; it is not there: "
                             "pass it with --checkpoint", self.map.path)
-        if _file_sha256(path) != spec["sha256"]:
+        if file_sha256(path) != spec["sha256"]:
             raise ConfigError(f"{path}: the map's global descriptors were computed with another checkpoint "
                               f"({spec['checkpoint']}); localize with that one or rebuild the map")
         if self._model is None:

@@ -114,7 +114,8 @@ class DescriptorModel:
         return out
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes (the map's arrays, the checkpoint its descriptors came from)."""
     import hashlib
 
     h = hashlib.sha256()
@@ -166,7 +167,7 @@ class Map:
                                 f"{expected.get('shape')} {expected.get('dtype')}", file)
             if dtype is not None and str(arr.dtype) != dtype:
                 raise DataError(f"map array has dtype {arr.dtype}, expected {dtype}", file)
-            if verify and _sha256(file) != (manifest.get("sha256") or {}).get(name):
+            if verify and file_sha256(file) != (manifest.get("sha256") or {}).get(name):
                 raise DataError("map array does not match its SHA-256 in the manifest (damaged)", file)
             arrays[name] = arr
         self = cls(path, manifest, arrays)
@@ -353,7 +354,7 @@ def build_map(store: FrameStore, out: str | os.PathLike, cfg: MapConfig = MapCon
             "counts": {"keyframes": n, "points": int(offsets[-1])},
             "build_seconds": round(time.perf_counter() - started, 2),
             "arrays": meta,
-            "sha256": {name: _sha256(tmp / f"{name}.npy") for name in _ARRAYS},
+            "sha256": {name: file_sha256(tmp / f"{name}.npy") for name in _ARRAYS},
         }
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
 
@@ -381,5 +382,5 @@ def build_scene_map(root: str | os.PathLike, scene: str, out: str | os.PathLike,
 
         model = Checkpoint.read(checkpoint).build_model()
         h, w = getattr(model, "input_size", None) or (cfg.descriptor_size[1], cfg.descriptor_size[0])
-        descriptor = DescriptorModel.from_checkpoint(model, checkpoint, (int(w), int(h)), _sha256(Path(checkpoint)))
+        descriptor = DescriptorModel.from_checkpoint(model, checkpoint, (int(w), int(h)), file_sha256(checkpoint))
     return build_map(store, out, cfg, descriptor, progress)
