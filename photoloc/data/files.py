@@ -166,3 +166,20 @@ def owner_alive(host: str, pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def partial_folder(root: str | os.PathLike, name: str) -> Path:
+    """ROOT/.NAME.partial-HOST-PID: where a folder NAME is written before its rename into place."""
+    return Path(root) / f".{name}.partial-{socket.gethostname()}-{os.getpid()}"
+
+
+def remove_dead_partials(root: str | os.PathLike, name: str) -> None:
+    """Delete ROOT/.NAME.partial-HOST-PID (and the older .NAME.partial-PID) folders whose process is gone."""
+    prefix = f".{name}.partial-"
+    for entry in Path(root).iterdir():
+        if not entry.name.startswith(prefix):
+            continue
+        owner = entry.name[len(prefix):]
+        host, _, pid = owner.rpartition("-")
+        if pid.isdigit() and not owner_alive(host or socket.gethostname(), int(pid)):
+            shutil.rmtree(entry, ignore_errors=True)

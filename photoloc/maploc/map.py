@@ -18,7 +18,7 @@ On-disk format (version 1), a folder:
       names       N   unicode           "seq-01/frame-000000"
 
 Only keypoints whose depth is valid are stored (a keypoint without a 3D point cannot give a 2D-3D match).
-The folder is written as MAP.partial-PID and renamed when complete, so a map on disk is always whole.
+The folder is written as .MAP.partial-HOST-PID and renamed when complete, so a map on disk is always whole.
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -38,7 +37,14 @@ import torch
 from photoloc.data.cache import FrameStore
 from photoloc.data.camera import Intrinsics
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, resize_depth
-from photoloc.data.files import is_disk_full, open_memmap_allocated, owner_alive, require_free, space_error
+from photoloc.data.files import (
+    is_disk_full,
+    open_memmap_allocated,
+    partial_folder,
+    remove_dead_partials,
+    require_free,
+    space_error,
+)
 from photoloc.data.sevenscenes import resize_image
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, LocalFeatures, extract, lift
@@ -240,13 +246,10 @@ class Map:
 
 # --- building ----------------------------------------------------------------------------------------
 def _save_atomic(out: Path, write: Callable[[Path], None]) -> None:
-    """Write into OUT.partial-PID, then replace OUT; leftovers of dead builds are removed first."""
+    """Write into .OUT.partial-HOST-PID, then replace OUT; leftovers of dead builds are removed first."""
     out.parent.mkdir(parents=True, exist_ok=True)
-    for stale in out.parent.glob(f"{out.name}.partial-*"):
-        pid = stale.name.rsplit("-", 1)[-1]
-        if not pid.isdigit() or not owner_alive(socket.gethostname(), int(pid)):
-            shutil.rmtree(stale, ignore_errors=True)
-    tmp = out.parent / f"{out.name}.partial-{os.getpid()}"
+    remove_dead_partials(out.parent, out.name)
+    tmp = partial_folder(out.parent, out.name)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     try:

@@ -34,7 +34,6 @@ import dataclasses
 import json
 import os
 import shutil
-import socket
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -44,7 +43,7 @@ import numpy as np
 
 from photoloc.data.camera import Calibration, Intrinsics, save_calibration
 from photoloc.data.depth import depth_m_to_mm
-from photoloc.data.files import is_disk_full, owner_alive, space_error
+from photoloc.data.files import is_disk_full, partial_folder, remove_dead_partials, space_error
 from photoloc.data.synth.layout import Layout, build_room, build_street
 from photoloc.data.synth.motion import handheld_trajectory, room_tour, vehicle_trajectory
 from photoloc.data.synth.png import PNG_LEVELS, write_png
@@ -336,10 +335,10 @@ def write_scene(root: str | os.PathLike, name: str, config: SynthConfig | None =
     scene = SyntheticScene(config, seed)
     trajs = scene.trajectories()
     train, test = scene.split()
-    tmp = root / f".{name}.partial-{socket.gethostname()}-{os.getpid()}"
+    tmp = partial_folder(root, name)
     try:
         root.mkdir(parents=True, exist_ok=True)
-        _remove_dead_partials(root, name)  # a killed write_scene's folder (SIGKILL) holds space
+        remove_dead_partials(root, name)  # a killed write_scene's folder (SIGKILL) holds space
         if tmp.exists():
             shutil.rmtree(tmp)
         tmp.mkdir()
@@ -401,18 +400,6 @@ def write_scene(root: str | os.PathLike, name: str, config: SynthConfig | None =
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return target
-
-
-def _remove_dead_partials(root: Path, name: str) -> None:
-    """Delete ROOT/.NAME.partial-HOST-PID (and the older .NAME.partial-PID) folders whose process is gone."""
-    prefix = f".{name}.partial-"
-    for entry in root.iterdir():
-        if not entry.name.startswith(prefix):
-            continue
-        owner = entry.name[len(prefix):]
-        host, _, pid = owner.rpartition("-")
-        if pid.isdigit() and not owner_alive(host or socket.gethostname(), int(pid)):
-            shutil.rmtree(entry, ignore_errors=True)
 
 
 def _estimate_bytes(tmp: Path, total_frames: int) -> int | None:

@@ -22,7 +22,6 @@ import errno
 import json
 import os
 import shutil
-import socket
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -30,9 +29,16 @@ import cv2
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from photoloc.data.files import free_bytes, is_disk_full, space_error, write_files_atomic
+from photoloc.data.files import (
+    free_bytes,
+    is_disk_full,
+    partial_folder,
+    remove_dead_partials,
+    space_error,
+    write_files_atomic,
+)
 from photoloc.data.robotcar import CAMERA_MODEL, se3_from_xyzrpy, xyzrpy_from_se3
-from photoloc.data.synth import SynthConfig, SyntheticScene, _remove_dead_partials
+from photoloc.data.synth import SynthConfig, SyntheticScene
 from photoloc.data.synth.motion import poses_from, rotation_ypr
 from photoloc.errors import ConfigError, DataError
 
@@ -231,9 +237,9 @@ def write_robotcar(
         raise DataError(f"exists and was not made by the RobotCar synthesiser (no {TRUTH}); not replacing it", target)
     synth = RobotCarSynth(config, seed, start)
     c = config
-    tmp = root / f".{name}.partial-{socket.gethostname()}-{os.getpid()}"
+    tmp = partial_folder(root, name)
     if root.is_dir():
-        _remove_dead_partials(root, name)  # a killed write's folder (SIGKILL) holds space
+        remove_dead_partials(root, name)  # a killed write's folder (SIGKILL) holds space
     shutil.rmtree(tmp, ignore_errors=True)
     rng = np.random.default_rng([seed, 78])
     try:
