@@ -424,3 +424,24 @@ def test_robotcar_synth_on_a_full_disk_and_a_dead_partial(small_disk):
     with pytest.raises(DataError, match="no space left on the device for the traversal street-01") as info:
         write_robotcar(root, "street-01", RobotCarSynthConfig(frames=4))  # ~3.7 MB of LIDAR scans
     assert str(info.value).startswith(str(root)) and list(root.iterdir()) == []
+
+
+def test_image_reader_keeps_stored_pixels_and_warns_on_exif_orientation(tmp_path):
+    """A rotated phone picture is read as stored (the sensor grid, as COLMAP) but never silently: a warning names it."""
+    import warnings
+
+    stored = np.random.default_rng(0).integers(0, 256, (6, 10, 3), dtype=np.uint8)
+    for orientation in (2, 3, 6, 8):
+        exif = Image.Exif()
+        exif[0x0112] = orientation
+        Image.fromarray(stored).save(tmp_path / f"o{orientation}.png", exif=exif)
+        with pytest.warns(UserWarning, match=f"o{orientation}.png: EXIF orientation {orientation} ignored"):
+            np.testing.assert_array_equal(read_color(tmp_path / f"o{orientation}.png"), stored)
+    exif = Image.Exif()
+    exif[0x0112] = 1
+    Image.fromarray(stored).save(tmp_path / "upright.png", exif=exif)
+    Image.fromarray(stored).save(tmp_path / "plain.png")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for name in ("upright.png", "plain.png"):
+            np.testing.assert_array_equal(read_color(tmp_path / name), stored)

@@ -5,7 +5,9 @@ else (16-bit greyscale such as a depth map, 32-bit integer or float, CMYK, bilev
 conversion would clip or invert it into a valid-looking picture and give a confident wrong pose. Images with
 more than `MAX_PIXELS` pixels (Pillow's decompression-bomb limit) are refused before decoding. Missing,
 unreadable, corrupt and truncated files -> DataError naming the file. `open_image` holds these rules for
-every image file (the depth reader uses it too).
+every image file (the depth reader uses it too). An EXIF orientation tag is not applied: the pixels are used
+as stored (the sensor's grid, as COLMAP reads them and camera intrinsics are calibrated), with a warning naming
+the file, since a phone's portrait photo then reaches the network lying on its side.
 
 `read_colors(paths)` reads several files and returns the good images and the errors of the bad ones, so a
 caller can answer for the good images and report the bad ones.
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import warnings
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -23,13 +26,23 @@ from PIL import Image
 
 from photoloc.errors import DataError
 
-__all__ = ["COLOR_MODES", "MAX_PIXELS", "open_image", "read_color", "read_colors"]
+__all__ = ["COLOR_MODES", "MAX_PIXELS", "exif_orientation", "open_image", "read_color", "read_colors"]
 
 # PIL modes that convert to 8-bit RGB without loss of meaning.
 COLOR_MODES = frozenset({"RGB", "RGBA", "L", "LA", "P", "PA"})
 _MODE_NAMES = {"I": "32-bit integer", "F": "32-bit float", "1": "1-bit bilevel", "CMYK": "CMYK"}
 # Pillow's own decompression-bomb threshold (it only warns between 1x and 2x this): ~89 Mpixel, 268 MB as RGB.
 MAX_PIXELS = Image.MAX_IMAGE_PIXELS or 89_478_485
+_ORIENTATION = 0x0112  # EXIF tag: 1 = upright, 2-8 = mirrored and/or rotated by 90/180/270 degrees
+
+
+def exif_orientation(img: Image.Image) -> int:
+    """The EXIF orientation of an open image (1-8; 1 when absent or unreadable)."""
+    try:
+        value = img.getexif().get(_ORIENTATION, 1)
+    except Exception:  # a broken EXIF block must not make a readable picture unreadable
+        return 1
+    return value if isinstance(value, int) and 1 <= value <= 8 else 1
 
 
 @contextlib.contextmanager
@@ -69,6 +82,7 @@ def read_color(path: str | os.PathLike) -> np.ndarray:
 
     DataError naming the file for: a missing or unreadable file, a corrupt/truncated/non-image file, a
     16-bit / 32-bit / float / CMYK / bilevel image (`COLOR_MODES` are accepted), more than `MAX_PIXELS` pixels.
+    An EXIF orientation 2-8 is not applied (pixels as stored) and warns (UserWarning naming the file).
     """
     path = Path(path)
     with open_image(path) as img:
@@ -78,6 +92,11 @@ def read_color(path: str | os.PathLike) -> np.ndarray:
             raise DataError(f"not an 8-bit colour image: {what} (PIL mode {img.mode}); save it as 8-bit "
                             "RGB or greyscale", path)
         img.load()
+        orientation = exif_orientation(img)
+        if orientation != 1:
+            warnings.warn(f"{path}: EXIF orientation {orientation} ignored, pixels used as stored (the sensor's "
+                          "grid); rotate the file itself if its intrinsics describe the displayed picture",
+                          stacklevel=2)
         rgb = img if img.mode == "RGB" else img.convert("RGB")
         return np.array(rgb, dtype=np.uint8)
 
