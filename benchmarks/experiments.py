@@ -24,13 +24,16 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import read_log
+from photoloc.config import RESUME_ALLOWED
 from photoloc.errors import ConfigError, DataError
 
 METRICS = ("median_translation_m", "median_rotation_deg")
-#: Settings that cannot change a run's result; left out of its identity key.
-VOLATILE = {"data": ("cache_dir", "use_cache", "num_workers"),
-            "runtime": ("progress", "log_every_steps", "checkpoint_every_steps", "checkpoint_every_minutes",
-                        "stop_after_steps", "stop_after_minutes", "threads")}
+#: Settings that cannot change a run's result, left out of its identity key: photoloc.config.RESUME_ALLOWED (the
+#: one list) except data.root, which stays in the key (a suite's runs are told apart by their data's location too).
+VOLATILE: dict[str, tuple[str, ...]] = {}
+for _dotted in sorted(RESUME_ALLOWED - {"data.root"}):
+    _section, _key = _dotted.split(".", 1)
+    VOLATILE[_section] = VOLATILE.get(_section, ()) + (_key,)
 
 
 # --- aggregation and the no-difference rule --------------------------------------------------------
