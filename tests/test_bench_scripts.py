@@ -213,3 +213,31 @@ def test_gpu_paper_run_on_cpu_tiny(tiny_root, tmp_path, minutes, stopped):
     if not stopped:
         assert run["global_step"] == run["steps_per_epoch"] == (2 * 11) // 4
     assert (tmp_path / "run" / "checkpoints" / "last.pt").is_file()
+
+
+def test_views_cells_trains_missing_cells_then_reuses_them(tiny_root, tmp_path):
+    """benchmarks.views_cells: every cell trained once (the cpu preset's views + augmentation switched as named),
+    compared with the suite's rule, and a second call reuses the runs by their config key."""
+    from benchmarks import views_cells
+
+    args = ["--runs", str(tmp_path / "runs"), "--data", str(tiny_root), "--scene", "tiny", "--epochs", "1",
+            "--seeds", "0", "--set", "data.width=64", "--set", "data.height=48", "--set", "optim.batch_pairs=4",
+            "--set", "runtime.threads=1", "--set", f"data.cache_dir={tmp_path / 'cache'}", "--out", str(tmp_path)]
+    assert views_cells.main(args) == 0
+    first = json.loads((tmp_path / "views_cells.json").read_text())
+    runs = sorted((tmp_path / "runs").iterdir())
+    assert len(runs) == len(views_cells.CELLS) == 4
+    for cell in views_cells.CELLS:
+        c = first["cells"][cell]
+        assert c["seeds"] == [0] and c["median_translation_m"]["n"] == 1
+        cfg = (Path(c["runs"][0]) / "config.yaml").read_text()
+        assert "views_share: 0.5" in cfg  # every cell trains with views
+        assert ("color_jitter: 0.3" in cfg) == ("aug" in cell) and ("lambda_p: 0.0\n" in cfg) == cell.endswith("LD")
+    assert first["cells"]["none_full"]["median_translation_m"]["n"] == 3  # the paper suite's cells, read
+    verdicts = {(c["a"], c["b"], c["metric"]): c["verdict"] for c in first["comparisons"]}
+    assert verdicts[("views_aug_full", "views_aug_LD", "median_translation_m")] == "one seed: no spread"
+    assert views_cells.main([*args, "--no-train"]) == 0
+    second = json.loads((tmp_path / "views_cells.json").read_text())
+    assert sorted((tmp_path / "runs").iterdir()) == runs
+    for cell in views_cells.CELLS:
+        assert second["cells"][cell]["median_translation_m"] == first["cells"][cell]["median_translation_m"]
