@@ -241,3 +241,17 @@ def test_views_cells_trains_missing_cells_then_reuses_them(tiny_root, tmp_path):
     assert sorted((tmp_path / "runs").iterdir()) == runs
     for cell in views_cells.CELLS:
         assert second["cells"][cell]["median_translation_m"] == first["cells"][cell]["median_translation_m"]
+    # benchmarks.run_report on one of them: the rebuilt command resolves to the same result-shaping settings
+    import shlex
+
+    from benchmarks import run_report
+    from photoloc.config import changed_settings, load_run_config, resolve_config
+
+    run_dir = Path(first["cells"]["views_LD"]["runs"][0])
+    assert run_report.main(["--run", str(run_dir), "--stem", "r", "--preset", "cpu", "--out", str(tmp_path)]) == 0
+    rep = json.loads((tmp_path / "r.json").read_text())
+    words = shlex.split(rep["train_command"])
+    assert words[:4] == ["photoloc", "train", "--preset", "cpu"] and "loss.lambda_p=0.0" in words
+    again = resolve_config("cpu", overrides=[f"data.root={words[5]}", f"data.scene={words[7]}", *words[10:]])
+    assert changed_settings(load_run_config(run_dir / "config.yaml"), again) == {}
+    assert rep["test"]["frames"] == 12 and rep["images_per_s_median"] > 0
