@@ -3,9 +3,9 @@
     .venv/bin/python -m benchmarks.views_cells --runs RUNS [--seeds 0,1,2] [--epochs 7] [--data ROOT] [--no-train]
                                                 [--set key=value ...]   # appended to every cell (a smoke test)
 
-Each cell is the `cpu` preset (which trains with views + colour/hue jitter + zoom-crops) at the paper suite's
-length (7 epochs, validation only at the end), with the views and/or augmentations switched off and L_D only or
-the full loss; seeds 0-2. Missing runs are trained (in this process, photoloc.train), finished ones reused by
+Each cell is the `cpu` preset (which trains with views) at the paper suite's length (7 epochs, validation only
+at the end), with colour/hue jitter + zoom-crops on or off (stated for every cell) and L_D only or the full loss;
+seeds 0-2. Missing runs are trained (in this process, photoloc.train), finished ones reused by
 their config key (benchmarks.experiments: a folder with another config is refused, never reused). The cells
 without views are the paper suite's own (`t2_ours_LD`, `t2_ours_full` from benchmarks/results/paper_suite.json,
 same preset, epochs and seeds), and image retrieval is its reference row. Differences use the suite's rule
@@ -27,14 +27,16 @@ from photoloc.errors import DataError
 
 RESULTS = REPO / "benchmarks" / "results"
 COMMON = ["runtime.progress=false", "runtime.log_every_steps=5", "runtime.val_every=0"]
+VIEWS = ["data.views_share=0.5"]
+AUG = ["data.color_jitter=0.3", "data.jitter_hue=0.05", "data.crop_scale=1.15"]  # MapNet/AtLoc-like, PoseNet's crop
 NO_AUG = ["data.color_jitter=0", "data.jitter_hue=0", "data.crop_scale=1"]
 L_D = ["loss.lambda_p=0", "loss.lambda_s=0"]
 #: cell -> (data, loss, overrides beyond the cpu preset)
 CELLS = {
-    "views_aug_full": ("views + jitter + crops", "L_D + L_P + L_S", []),
-    "views_aug_LD": ("views + jitter + crops", "L_D", L_D),
-    "views_full": ("views", "L_D + L_P + L_S", NO_AUG),
-    "views_LD": ("views", "L_D", NO_AUG + L_D),
+    "views_aug_full": ("views + jitter + crops", "L_D + L_P + L_S", VIEWS + AUG),
+    "views_aug_LD": ("views + jitter + crops", "L_D", VIEWS + AUG + L_D),
+    "views_full": ("views", "L_D + L_P + L_S", VIEWS + NO_AUG),
+    "views_LD": ("views", "L_D", VIEWS + NO_AUG + L_D),
 }
 BASELINES = {"none_full": ("t2_ours_full", "real frames only", "L_D + L_P + L_S"),
              "none_LD": ("t2_ours_LD", "real frames only", "L_D")}
@@ -45,9 +47,10 @@ QUESTIONS = [
     ("views_aug_LD", "views_LD", "augmentation on top of views, L_D only"),
     ("views_aug_full", "views_aug_LD", "the constraint, with views + augmentation"),
     ("views_full", "views_LD", "the constraint, with views"), ("none_full", "none_LD", "the constraint, real only"),
-    ("views_aug_full", "none_full", "the cpu preset vs the paper suite's"),
-    ("views_aug_full", "retrieval", "the cpu preset vs image retrieval"),
-    ("views_aug_LD", "retrieval", "views + augmentation, L_D only vs image retrieval"),
+    ("views_full", "none_full", "the cpu preset (views, full loss) vs the paper suite's"),
+    ("views_full", "retrieval", "the cpu preset vs image retrieval"),
+    ("views_LD", "retrieval", "views, L_D only vs image retrieval"),
+    ("views_aug_full", "retrieval", "views + augmentation, full loss vs image retrieval"),
 ]
 
 

@@ -202,10 +202,10 @@ class TrainConfig:
 PRESETS: dict[str, dict] = {
     "paper": {},
     "cpu": {
-        # half of every batch is novel views rendered from the training RGB-D frames, plus colour/hue jitter and
-        # zoom-crops (issue 10: photoloc.data.views / augment; the runs that chose them: docs/results.md)
-        "data": {"width": 160, "height": 120, "views_share": 0.5, "color_jitter": 0.3, "jitter_hue": 0.05,
-                 "crop_scale": 1.15},
+        # half of every batch is novel views rendered from the training RGB-D frames (issue 10, photoloc.data.views:
+        # 0.21 vs 0.34-0.36 m over 3 seeds); colour/hue jitter and zoom-crops (photoloc.data.augment) stay off, they
+        # made no difference on top of the views (benchmarks/results/views_cells.md)
+        "data": {"width": 160, "height": 120, "views_share": 0.5},
         "model": {"backbone": "efficientnet_lite0", "pretrained": "imagenet", "center_positions": True},
         "optim": {"epochs": 16, "batch_pairs": 8, "lr_backbone": 5e-4, "lr_head": 5e-4},
         # no bf16: it slows EfficientNet-Lite0's depthwise convolutions on CPU (benchmarks/results/training.md)
