@@ -5,6 +5,7 @@ images, wrong split / camera / pose files. Real files and real processes: a full
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import shutil
@@ -445,3 +446,43 @@ def test_image_reader_keeps_stored_pixels_and_warns_on_exif_orientation(tmp_path
         warnings.simplefilter("error")
         for name in ("upright.png", "plain.png"):
             np.testing.assert_array_equal(read_color(tmp_path / name), stored)
+
+
+def test_write_folder_atomic_is_whole_or_nothing(tmp_path):
+    """photoloc.data.files.write_folder_atomic (synth, the RobotCar synth and the map build use it): a failed
+    write leaves the old folder and no partial one; a dead writer's partial folder is removed; success replaces."""
+    from photoloc.data.files import partial_folder, write_folder_atomic
+
+    target = tmp_path / "out"
+    target.mkdir()
+    (target / "old.txt").write_text("old")
+
+    def failing(tmp):
+        (tmp / "half.txt").write_text("half")
+        raise RuntimeError("killed half-way")
+
+    with pytest.raises(RuntimeError, match="half-way"):
+        write_folder_atomic(target, failing, "the test folder")
+    assert [p.name for p in tmp_path.iterdir()] == ["out"] and (target / "old.txt").read_text() == "old"
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    dead = tmp_path / f".out.partial-{socket.gethostname()}-{gone.pid}"
+    dead.mkdir()
+    alive = partial_folder(tmp_path, "other")  # another name's folder of a live process: left alone
+    alive.mkdir()
+
+    def ok(tmp):
+        assert tmp == partial_folder(tmp_path, "out") and not any(tmp.iterdir())
+        (tmp / "new.txt").write_text("new")
+
+    assert write_folder_atomic(target, ok, "the test folder") == target
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["out", alive.name])
+    assert [p.name for p in target.iterdir()] == ["new.txt"]
+
+    def no_space(tmp):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp / "x"))
+
+    with pytest.raises(DataError, match="no space left on the device for the test folder") as info:
+        write_folder_atomic(target, no_space, "the test folder", needed=lambda tmp: 12345)
+    assert "12.3 kB" in str(info.value) and str(info.value).startswith(str(tmp_path))
+    assert [p.name for p in target.iterdir()] == ["new.txt"]

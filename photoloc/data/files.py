@@ -13,6 +13,8 @@ half-written file, a `Bus error` or a traceback, and the previous file (if any) 
   disk first, so a full disk raises ENOSPC (an OSError) instead of killing the process with SIGBUS.
 - `owner_alive(host, pid)`: whether the process that owns a temporary folder (named with its host and pid)
   still runs, so leftovers of killed processes can be removed.
+- `write_folder_atomic(target, write, what)`: a whole folder (a synthetic scene, a traversal, a map) written into
+  `.NAME.partial-HOST-PID` next to it and renamed into place, so a folder on disk is always whole.
 """
 
 from __future__ import annotations
@@ -23,14 +25,14 @@ import shutil
 import socket
 import uuid
 from pathlib import Path
-from typing import Mapping
+from typing import Callable, Mapping
 
 import numpy as np
 
 from photoloc.errors import DataError
 
 __all__ = ["free_bytes", "format_bytes", "require_free", "space_error", "write_files_atomic", "owner_alive",
-           "is_disk_full", "open_memmap_allocated"]
+           "is_disk_full", "open_memmap_allocated", "partial_folder", "remove_dead_partials", "write_folder_atomic"]
 
 
 
@@ -183,3 +185,49 @@ def remove_dead_partials(root: str | os.PathLike, name: str) -> None:
         host, _, pid = owner.rpartition("-")
         if pid.isdigit() and not owner_alive(host or socket.gethostname(), int(pid)):
             shutil.rmtree(entry, ignore_errors=True)
+
+
+def write_folder_atomic(target: str | os.PathLike, write: Callable[[Path], None], what: str,
+                        needed: Callable[[Path], int | None] | None = None) -> Path:
+    """Write the folder `target` whole or not at all; returns `target`.
+
+    `write(tmp)` fills tmp = partial_folder(parent, name) (an empty folder; leftovers of dead writers of the same
+    name are removed first). Then tmp replaces `target`: an old `target` is moved aside and deleted only once
+    the new one is in place. Callers check before calling whether an existing `target` may be replaced. A full
+    disk -> space_error naming the parent and `what` (with `needed(tmp)` bytes when given, called before tmp is
+    removed); another OSError -> DataError naming the file; on any failure tmp is removed and `target` is as it was.
+    """
+    target = Path(target)
+    parent = target.parent
+    tmp = partial_folder(parent, target.name)
+    try:
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+            remove_dead_partials(parent, target.name)  # a killed writer's folder (SIGKILL) holds space
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir()
+            write(tmp)
+            if target.exists() or target.is_symlink():
+                old = parent / f".{target.name}.old-{socket.gethostname()}-{os.getpid()}"
+                os.replace(target, old)
+                try:
+                    os.replace(tmp, target)
+                except OSError:
+                    os.replace(old, target)  # put the old one back
+                    raise
+                if old.is_dir() and not old.is_symlink():
+                    shutil.rmtree(old, ignore_errors=True)
+                else:
+                    old.unlink()
+            else:
+                os.replace(tmp, target)
+        except OSError as exc:
+            full = is_disk_full(exc)
+            size = needed(tmp) if full and needed is not None else None
+            if full:
+                raise space_error(parent, size, what) from None
+            raise DataError(f"cannot write {what} ({exc.strerror or exc})", exc.filename or target) from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return target

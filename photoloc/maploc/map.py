@@ -25,11 +25,10 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -37,14 +36,7 @@ import torch
 from photoloc.data.cache import FrameStore
 from photoloc.data.camera import Intrinsics
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, resize_depth
-from photoloc.data.files import (
-    is_disk_full,
-    open_memmap_allocated,
-    partial_folder,
-    remove_dead_partials,
-    require_free,
-    space_error,
-)
+from photoloc.data.files import open_memmap_allocated, require_free, write_folder_atomic
 from photoloc.data.sevenscenes import resize_image
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, LocalFeatures, extract, lift
@@ -245,34 +237,6 @@ class Map:
 
 
 # --- building ----------------------------------------------------------------------------------------
-def _save_atomic(out: Path, write: Callable[[Path], None]) -> None:
-    """Write into .OUT.partial-HOST-PID, then replace OUT; leftovers of dead builds are removed first."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    remove_dead_partials(out.parent, out.name)
-    tmp = partial_folder(out.parent, out.name)
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    try:
-        write(tmp)
-        if out.exists():
-            if not (out / "manifest.json").is_file():
-                raise DataError("exists and is not a photoloc map: refusing to replace it", out)
-            old = out.parent / f"{out.name}.old-{os.getpid()}"
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-    except OSError as exc:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if is_disk_full(exc):
-            raise space_error(out.parent, None, f"the map {out.name}") from None
-        raise DataError(f"cannot write the map ({exc.strerror or exc})", exc.filename or out) from None
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
 def build_map(store: FrameStore, out: str | os.PathLike, cfg: MapConfig = MapConfig(),
               descriptor: DescriptorModel | None = None, progress: bool = True) -> Map:
     """Build a map of every `cfg.every`-th frame of `store` into the folder `out` and open it.
@@ -286,6 +250,8 @@ def build_map(store: FrameStore, out: str | os.PathLike, cfg: MapConfig = MapCon
         raise ConfigError(f"{store.scene_dir}: the depth of this scene is not registered to its colour images and "
                           "registration is off (register_depth=false); a map needs registered depth")
     out = Path(out)
+    if out.exists() and not (out / "manifest.json").is_file():  # checked before an hour of building, not after
+        raise DataError("exists and is not a photoloc map: refusing to replace it", out)
     descriptor = descriptor or DescriptorModel.imagenet(cfg.descriptor_size)
     keep = list(range(0, len(store), cfg.every))
     W, H = store.settings.width, store.settings.height
@@ -361,7 +327,7 @@ def build_map(store: FrameStore, out: str | os.PathLike, cfg: MapConfig = MapCon
         }
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
 
-    _save_atomic(out, write)
+    write_folder_atomic(out, write, f"the map {out.name}")
     return Map.open(out)
 
 

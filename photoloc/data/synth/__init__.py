@@ -33,7 +33,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -43,7 +42,7 @@ import numpy as np
 
 from photoloc.data.camera import Calibration, Intrinsics, save_calibration
 from photoloc.data.depth import depth_m_to_mm
-from photoloc.data.files import is_disk_full, partial_folder, remove_dead_partials, space_error
+from photoloc.data.files import write_folder_atomic
 from photoloc.data.synth.layout import Layout, build_room, build_street
 from photoloc.data.synth.motion import handheld_trajectory, room_tour, vehicle_trajectory
 from photoloc.data.synth.png import PNG_LEVELS, write_png
@@ -335,25 +334,14 @@ def write_scene(root: str | os.PathLike, name: str, config: SynthConfig | None =
     scene = SyntheticScene(config, seed)
     trajs = scene.trajectories()
     train, test = scene.split()
-    tmp = partial_folder(root, name)
-    try:
-        root.mkdir(parents=True, exist_ok=True)
-        remove_dead_partials(root, name)  # a killed write_scene's folder (SIGKILL) holds space
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir()
-    except OSError as exc:
-        if is_disk_full(exc):
-            raise space_error(root, None, f"the scene {name}") from None
-        raise DataError(f"cannot create the scene folder ({exc.strerror or exc})", exc.filename or root) from None
     total = sum(len(t) for t in trajs)
-    done = 0
-    stats = []
     level = config.png_compress_level
-    try:
+
+    def write(tmp: Path) -> None:
         (tmp / "TrainSplit.txt").write_text("".join(f"sequence{s}\n" for s in train))
         (tmp / "TestSplit.txt").write_text("".join(f"sequence{s}\n" for s in test))
         save_calibration(scene.calibration, tmp)
+        done = 0
         # depth conversion, PNG encoding and file writes run in a writer thread while the next frame
         # renders (zlib and numpy's loops release the GIL); at most 2 frames wait in the queue
         with ThreadPoolExecutor(max_workers=1) as pool:
@@ -378,28 +366,18 @@ def write_scene(root: str | os.PathLike, name: str, config: SynthConfig | None =
                         progress(done, total)
             for future in pending:
                 collect(future)
-        for k, traj in enumerate(trajs):
-            stats.append({"sequence": f"sequence{k + 1}", "folder": f"seq-{k + 1:02d}",
-                          "split": "test" if (k + 1) in test else "train", "frames": len(traj),
-                          "depth_coverage": round(valid[k] / (len(traj) * config.width * config.height), 6)})
+        stats = [{"sequence": f"sequence{k + 1}", "folder": f"seq-{k + 1:02d}",
+                  "split": "test" if (k + 1) in test else "train", "frames": len(traj),
+                  "depth_coverage": round(valid[k] / (len(traj) * config.width * config.height), 6)}
+                 for k, traj in enumerate(trajs)]
         info = {"generator": "photoloc.data.synth", "format": 1, "seed": scene.seed,
                 "config": config.to_dict(), "intrinsics": scene.intrinsics.to_dict(),
                 "world": "metres, z up; poses camera-to-world, OpenCV camera axes",
                 "sequences": stats}
         (tmp / SYNTH_JSON).write_text(json.dumps(info, indent=2) + "\n")
-        if target.exists():
-            shutil.rmtree(target) if target.is_dir() else target.unlink()
-        os.replace(tmp, target)
-    except OSError as exc:
-        needed = _estimate_bytes(tmp, total) if is_disk_full(exc) else None
-        shutil.rmtree(tmp, ignore_errors=True)
-        if is_disk_full(exc):
-            raise space_error(root, needed, f"the scene {name} ({total} frames)") from None
-        raise DataError(f"cannot write the scene ({exc.strerror or exc})", exc.filename or target) from None
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return target
+
+    return write_folder_atomic(target, write, f"the scene {name} ({total} frames)",
+                               needed=lambda tmp: _estimate_bytes(tmp, total))
 
 
 def _estimate_bytes(tmp: Path, total_frames: int) -> int | None:

@@ -21,7 +21,6 @@ from __future__ import annotations
 import errno
 import json
 import os
-import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -29,14 +28,7 @@ import cv2
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from photoloc.data.files import (
-    free_bytes,
-    is_disk_full,
-    partial_folder,
-    remove_dead_partials,
-    space_error,
-    write_files_atomic,
-)
+from photoloc.data.files import free_bytes, write_files_atomic, write_folder_atomic
 from photoloc.data.robotcar import CAMERA_MODEL, se3_from_xyzrpy, xyzrpy_from_se3
 from photoloc.data.synth import SynthConfig, SyntheticScene
 from photoloc.data.synth.motion import poses_from, rotation_ypr
@@ -237,12 +229,9 @@ def write_robotcar(
         raise DataError(f"exists and was not made by the RobotCar synthesiser (no {TRUTH}); not replacing it", target)
     synth = RobotCarSynth(config, seed, start)
     c = config
-    tmp = partial_folder(root, name)
-    if root.is_dir():
-        remove_dead_partials(root, name)  # a killed write's folder (SIGKILL) holds space
-    shutil.rmtree(tmp, ignore_errors=True)
     rng = np.random.default_rng([seed, 78])
-    try:
+
+    def write(tmp: Path) -> None:
         (tmp / "stereo" / "centre").mkdir(parents=True)
         # camera
         poses = synth.camera_pose(synth.image_times)
@@ -334,18 +323,8 @@ def write_robotcar(
         _atomic_write(models / f"{CAMERA_MODEL}_distortion_lut.bin", synth.lut().astype("<f8").tobytes())
         for sensor, values in SDK_EXTRINSICS.items():
             _atomic_write(extr / f"{sensor}.txt", (" ".join(f"{v:g}" for v in values) + "\n").encode())
-        if target.exists():
-            shutil.rmtree(target)
-        os.replace(tmp, target)
-    except OSError as exc:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if is_disk_full(exc):
-            raise space_error(root, None, f"the traversal {name}") from None
-        raise DataError(f"cannot write the traversal ({exc.strerror or exc})", exc.filename or target) from None
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return target
+
+    return write_folder_atomic(target, write, f"the traversal {name}")
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
