@@ -100,6 +100,14 @@ def read_log(run_dir: Path, name: str) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def logged_images_per_s(run_dir: Path) -> float | None:
+    """Median images/s of a training run's log.csv intervals, the first (its warm-up) left out; None without rows."""
+    import statistics
+
+    logged = [float(row["images_per_s"]) for row in read_log(run_dir, "log.csv")]
+    return statistics.median(logged[1:] or logged) if logged else None
+
+
 def write_results(out: Path, stem: str, result: dict, markdown: str) -> None:
     """out/<stem>.json and out/<stem>.md, and the table on stdout."""
     out = Path(out)

@@ -20,14 +20,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-from benchmarks.common import command_line, default_root, git_commit, machine, read_log, run, write_results
+from benchmarks.common import command_line, default_root, git_commit, logged_images_per_s, machine, run, write_results
 from benchmarks.gpu_training_speed import pick_device
 from benchmarks.training import loops
 from photoloc.checkpoint import Checkpoint
@@ -51,10 +50,6 @@ def imagenet_weights(backbone: str) -> tuple[str, str]:
     if path.is_file():
         return "imagenet", f"torchvision {weights} found in the torch hub cache ({path})"
     return "none", f"torchvision {weights} not in the torch hub cache ({path}) and the machine is offline: random init"
-
-
-def _log_images_per_s(run: Path) -> list[float]:
-    return [float(row["images_per_s"]) for row in read_log(run, "log.csv")]
 
 
 def markdown(result: dict) -> str:
@@ -133,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         B = cfg.optim.batch_pairs
         steps_per_epoch = len(PairDataset(open_store(cfg, cfg.data.train_split), gap=cfg.data.gap)) // B
         global_step = int(ckpt.global_step)
-        logged = _log_images_per_s(run)
+        logged = logged_images_per_s(run)
         history = [h for h in ckpt.history if "median_translation_m" in h]
     result = {
         "benchmark": "gpu_paper_run", "command": command, "machine": info, "device": str(device), "data": label,
@@ -145,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
                 "stopped": bool(out.get("stopped")), "train_seconds": train_seconds, "global_step": global_step,
                 "steps_per_epoch": steps_per_epoch, "epochs_done": global_step / max(1, steps_per_epoch),
                 "epochs_scheduled": cfg.optim.epochs, "workers": args.workers, "set": args.set,
-                "images_per_s_median": statistics.median(logged[1:] or logged) if logged else float("nan"),
+                "images_per_s_median": logged if logged is not None else float("nan"),
                 "images_per_s_overall": global_step * 2 * B / train_seconds if train_seconds > 0 else float("nan")},
         "test_error": error, "history": history,
     }

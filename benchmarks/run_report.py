@@ -17,10 +17,9 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
-import statistics
 from pathlib import Path
 
-from benchmarks.common import REPO, command_line, git_commit, machine, read_log, run, write_results
+from benchmarks.common import REPO, command_line, git_commit, logged_images_per_s, machine, read_log, run, write_results
 from photoloc.config import changed_settings, config_to_dict, load_run_config, resolve_config
 from photoloc.errors import DataError
 
@@ -51,14 +50,14 @@ def main(argv: list[str] | None = None) -> int:
         raise DataError("the run has not finished (no eval/metrics.json)", metrics_path)
     cfg = load_run_config(args.run / "config.yaml")
     metrics = json.loads(metrics_path.read_text())
-    logged = [float(r["images_per_s"]) for r in read_log(args.run, "log.csv")]
+    log = read_log(args.run, "log.csv")
     curve = [{k: float(v) for k, v in r.items()} for r in read_log(args.run, "val.csv")]
-    steps = int(float(read_log(args.run, "log.csv")[-1]["step"])) if logged else None
+    steps = int(float(log[-1]["step"])) if log else None
     result = {"command": command_line("benchmarks.run_report", argv), "machine": machine(), "git": git_commit(),
               "train_command": rebuild_command(cfg, args.preset, args.run), "run": str(args.run),
               "config": config_to_dict(cfg), "note": args.note, "global_steps": steps,
               "images_per_step": 2 * cfg.optim.batch_pairs,
-              "images_per_s_median": statistics.median(logged[1:] or logged) if logged else None,
+              "images_per_s_median": logged_images_per_s(args.run),
               "train_seconds": metrics.get("train_seconds"), "curve": curve,
               "test": {k: metrics[k] for k in ("split", "frames", "median_translation_m", "median_rotation_deg",
                                                "mean_translation_m", "mean_rotation_deg", "recall", "per_sequence")
