@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     top_ks = [int(k) for k in args.top_k.split(",")]
     info = {"machine": machine(), "torch_threads": torch.get_num_threads(),
-            "command": command_line(__spec__.name),
+            "command": command_line(__spec__.name, argv),
             "settings": {"root": str(args.root), "scene": args.scene, "width": args.width, "height": args.height,
                          "every": args.every, "backbone": args.backbone, "pretrained": "imagenet",
                          "batch_size": args.batch_size, "repeats": args.repeats, "top_k": top_ks,

@@ -246,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
         calibration = torch.rand(args.calibration_frames, 3, height, width, generator=gen)
         source = "random images (real sample not found)"
 
-    result: dict = {"machine": machine(), "command": command_line(__spec__.name),
+    result: dict = {"machine": machine(), "command": command_line(__spec__.name, argv),
                     "settings": {"height": height, "width": width, "batch": args.batch, "repeats_batch1": repeats1,
                                  "repeats_batch": repeats_b, "engines": engines, "inputs": source,
                                  "quick": args.quick},

@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = FrameSettings(width=args.width, height=args.height)
 
     info = {
-        "command": command_line(__spec__.name),
+        "command": command_line(__spec__.name, argv),
         "machine": machine(),
         "root": str(args.root), "scene": args.scene, "split": args.split,
         "settings": {"width": settings.width, "height": settings.height,

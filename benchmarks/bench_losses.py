@@ -223,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
                          "meets_10_percent": loss_s / step_s <= 0.10})
     result = {
         "benchmark": "bench_losses",
-        "command": command_line(__spec__.name),
+        "command": command_line(__spec__.name, argv),
         "machine": machine(),
         "settings": {"pairs": int(batch["image_prev"].shape[0]), "images_per_step": args.images,
                      "width": args.width, "height": args.height, "repeats": repeats, "warmup": warmup,

@@ -177,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
         if not (args.root / args.scene / "TrainSplit.txt").is_file():
             write_scene(args.root, args.scene, SynthConfig(**SYNTH[args.synth]), seed=0)
     args.root = args.root or default_root()
-    info = {"machine": machine(), "command": command_line("benchmarks.bench_maploc"),
+    info = {"machine": machine(), "command": command_line("benchmarks.bench_maploc", argv),
             "settings": {"root": str(args.root), "scene": args.scene, "tune": args.tune, "every": args.every,
                          "checkpoint": str(args.checkpoint) if args.checkpoint else None, "threads": args.threads},
             "rows": {}}

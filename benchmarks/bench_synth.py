@@ -186,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.quick:
         args.frames, args.runs = 8, 2
-    result = {"benchmark": "synth", "command": command_line(__spec__.name),
+    result = {"benchmark": "synth", "command": command_line(__spec__.name, argv),
               "machine": machine(), "quick": args.quick, "frames": args.frames, "runs": args.runs,
               "width": args.width, "height": args.height, "target_fps": 20, "variants": []}
     for name in args.variants.split(","):

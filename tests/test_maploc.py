@@ -266,3 +266,53 @@ def test_a_map_needs_registered_depth(sample_root, tmp_path):
     with pytest.raises(ConfigError, match="not registered"):
         build_map(store, tmp_path / "m", progress=False)
     assert not (tmp_path / "m").exists()
+
+
+# --- the benchmark script ---------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def wide_scene(tmp_path_factory) -> tuple[Path, str]:
+    """Three sequences walking the room's whole tour (0.3 m per frame), so the test sequence (3) passes where
+    the map's two training sequences did: the bench's map = train, queries = test."""
+    root = tmp_path_factory.mktemp("maploc-wide") / "data"
+    write_scene(root, "room", SynthConfig(width=W, height=H, sequences=3, frames=16, step_m=0.3,
+                                          test_sequences=(3,)), seed=0)
+    return root, "room"
+
+
+def test_bench_maploc_writes_its_rows_and_reuses_the_map(wide_scene, tmp_path, capsys):
+    """benchmarks.bench_maploc (every 4th test frame as a query): every row it promises is there with the
+    numbers a working localizer gives (PnP through exact depth to millimetres, far ahead of retrieval's
+    pose), the prior rows say why they are skipped, the Markdown carries the table and the command it was
+    given, and a second run reuses the map it built."""
+    import cv2
+    import torch
+
+    from benchmarks import bench_maploc
+
+    root, name = wide_scene
+    args = ["--root", str(root), "--scene", name, "--every", "4", "--synth-dir", str(tmp_path),
+            "--out", str(tmp_path / "results"), "--stem", "smoke", "--threads", str(torch.get_num_threads())]
+    cv_threads = cv2.getNumThreads()
+    try:
+        assert bench_maploc.main(args + ["--rows", "regressor,retrieval,pnp,default,classical,floor"]) == 0
+        info = json.loads((tmp_path / "results" / "smoke.json").read_text())
+        assert info["frames"] == {"map": 32, "queries": 4} and not info["map"]["reused"]
+        rows = info["rows"]
+        assert rows["regressor"] == {"label": "regressor only", "skipped": "needs --checkpoint"}
+        for key in ("pnp", "default", "classical"):
+            assert rows[key]["median_translation_m"] < 0.01 and rows[key]["median_rotation_deg"] < 0.5, key
+        assert rows["retrieval"]["median_translation_m"] > 10 * rows["pnp"]["median_translation_m"]
+        assert rows["pnp"]["stages"]["pnp"] == 4 and rows["pnp"]["latency_ms"]["total"]["median_ms"] > 0
+        assert info["floor"]["median_translation_m"] < 0.01
+        md = (tmp_path / "results" / "smoke.md").read_text()
+        assert "| retrieval + PnP |" in md and "needs --checkpoint" in md and "Ground-truth floor" in md
+        assert "--stem smoke" in md
+        assert bench_maploc.main(args + ["--rows", "pnp"]) == 0
+        again = json.loads((tmp_path / "results" / "smoke.json").read_text())
+        assert again["map"]["reused"] and set(again["rows"]) == {"pnp"}
+        assert again["rows"]["pnp"]["median_translation_m"] == rows["pnp"]["median_translation_m"]
+        with pytest.raises(SystemExit):
+            bench_maploc.main(args + ["--rows", "pnp,nonsense"])
+        assert "unknown ['nonsense']" in capsys.readouterr().err
+    finally:
+        cv2.setNumThreads(cv_threads)  # the script sets both libraries' thread counts process-wide
