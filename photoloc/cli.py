@@ -1,6 +1,7 @@
 """`photoloc <command>`: the command-line interface. Each command parses its arguments here and calls the
 stage module that does the work; errors photoloc raises on purpose are printed as one line (exit 2); a
-training stopped by SIGINT/SIGTERM exits 130/143 after writing its checkpoint."""
+training stopped by SIGINT/SIGTERM exits 130/143 after writing its checkpoint; Ctrl-C in any other command
+exits 130 with one line (every writer removes its partial files on the way out)."""
 
 from __future__ import annotations
 
@@ -469,6 +470,9 @@ def main(argv: list[str] | None = None) -> int:
     except PhotolocError as exc:
         print(f"photoloc {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # training catches its signals itself; elsewhere no output is kept half-written
+        print(f"photoloc {args.command}: interrupted (SIGINT); no partial output was left", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -486,3 +486,34 @@ def test_write_folder_atomic_is_whole_or_nothing(tmp_path):
         write_folder_atomic(target, no_space, "the test folder", needed=lambda tmp: 12345)
     assert "12.3 kB" in str(info.value) and str(info.value).startswith(str(tmp_path))
     assert [p.name for p in target.iterdir()] == ["new.txt"]
+
+
+def test_sigint_during_map_build_leaves_the_old_map_and_no_partial(data, tmp_path, capsys, monkeypatch):
+    """Ctrl-C half-way through `photoloc map build` over an existing map: a one-line message, exit 130, no
+    traceback, no partial folder, and the previous map still opens with its own keyframes."""
+    from photoloc.maploc import Map
+
+    monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "maps" / "room.map"
+    assert main(["map", "build", "--data", str(data), "--scene", SCENE, "--out", str(out), "--every", "6"]) == 0
+    capsys.readouterr()
+    before = len(Map.open(out))
+    child = subprocess.Popen([sys.executable, "-m", "photoloc.cli", "map", "build", "--data", str(data), "--scene",
+                              SCENE, "--out", str(out), "--every", "1"],
+                             env={**ENV, "PHOTOLOC_CACHE": str(tmp_path / "cache")}, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not list(out.parent.glob(".room.map.partial-*/*")):
+            assert child.poll() is None, f"map build ended (rc {child.returncode}) before the signal"
+            assert time.monotonic() < deadline, "map build wrote nothing within 120 s"
+            time.sleep(0.01)
+        child.send_signal(signal.SIGINT)
+        _, err = child.communicate(timeout=60)
+    finally:
+        child.kill()
+    assert child.returncode == 130, err
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1] == "photoloc map: interrupted (SIGINT); no partial output was left", err
+    assert sorted(p.name for p in out.parent.iterdir()) == ["room.map"]
+    assert len(Map.open(out, verify=True)) == before

@@ -265,9 +265,11 @@ class ViewPairs(Dataset):
             path.parent.mkdir(parents=True, exist_ok=True)
             np.savez(tmp, **arrays)
             os.replace(tmp, path)
-        except OSError as exc:
+        except BaseException as exc:  # Ctrl-C included: no temporary left behind
             tmp.unlink(missing_ok=True)
-            raise DataError(f"cannot write the rendered views ({exc.strerror or exc})", path) from None
+            if isinstance(exc, OSError):
+                raise DataError(f"cannot write the rendered views ({exc.strerror or exc})", path) from None
+            raise
 
     def __len__(self) -> int:
         return len(self.images)
