@@ -20,9 +20,11 @@ import fcntl
 import io
 import os
 import shutil
+import threading
 from pathlib import Path
 
 from photoloc.checkpoint import write_atomic
+from photoloc.data.files import format_bytes, free_bytes
 from photoloc.errors import ConfigError, DataError
 
 __all__ = ["RunLock", "RunLogs", "RUN_FILES", "has_run", "remove_run", "remove_temporaries"]
@@ -96,10 +98,26 @@ class RunLock:
 
 def _full_disk(path: Path, exc: OSError, what: str) -> DataError:
     if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-        free = shutil.disk_usage(path.parent).free
-        return DataError(f"cannot write the {what}: no space left on the device ({free / 1e6:.1f} MB free; a few "
-                         f"MB more are needed); free some space and resume the run", path)
+        free = free_bytes(path)  # the file system of `path` itself (RUN/tensorboard may be another mount)
+        have = f"{format_bytes(free)} free; " if free is not None else ""
+        return DataError(f"cannot write the {what}: no space left on the device ({have}a few MB more are "
+                         "needed); free some space and resume the run", path)
     return DataError(f"cannot write the {what}: {exc.strerror or exc}", path)
+
+
+def _quiet_tensorboard_thread() -> None:
+    """TensorBoard's writer thread stores its OSError for the next call (where RunLogs raises it as a DataError)
+    and then re-raises it, which prints a second, raw traceback: keep that one off stderr."""
+    previous = threading.excepthook
+    if getattr(previous, "photoloc_tensorboard", False):
+        return
+
+    def hook(args: threading.ExceptHookArgs) -> None:
+        if not (type(args.thread).__name__ == "_AsyncWriterThread" and isinstance(args.exc_value, OSError)):
+            previous(args)
+
+    hook.photoloc_tensorboard = True  # type: ignore[attr-defined]
+    threading.excepthook = hook
 
 
 class RunLogs:
@@ -113,6 +131,7 @@ class RunLogs:
         if self.tb is None and self._tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
+            _quiet_tensorboard_thread()
             try:
                 self.tb = SummaryWriter(str(self.out / "tensorboard"))
             except OSError as exc:

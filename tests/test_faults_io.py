@@ -517,3 +517,33 @@ def test_sigint_during_map_build_leaves_the_old_map_and_no_partial(data, tmp_pat
     assert err.strip().splitlines()[-1] == "photoloc map: interrupted (SIGINT); no partial output was left", err
     assert sorted(p.name for p in out.parent.iterdir()) == ["room.map"]
     assert len(Map.open(out, verify=True)) == before
+
+
+_TENSORBOARD_FULL = """
+import sys
+from pathlib import Path
+from photoloc.errors import DataError
+from photoloc.runfolder import RunLogs
+logs = RunLogs(Path(sys.argv[1]), enabled=True)
+try:
+    for step in range(1, 20_000):
+        logs.step({"epoch": 0, "step": step, **{f"loss{k}": 0.5 for k in range(12)}})
+        if step % 50 == 0:
+            logs.val({"epoch": 0, "step": step, "median_translation_m": 0.1})  # flushes
+except DataError as exc:
+    print(exc)
+logs.close()
+"""
+
+
+def test_tensorboard_on_a_full_disk_is_one_clear_error(tmp_path):
+    """RUN/tensorboard on its own 64 kB file system (log.csv keeps room): the writer thread's ENOSPC comes back
+    as a DataError naming RUN/tensorboard with that file system's free space, and no raw thread traceback."""
+    run = tmp_path / "run"
+    with _tmpfs(run / "tensorboard", "64k"):
+        done = _run(_TENSORBOARD_FULL, str(run))
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr
+    assert done.stdout.startswith(f"{run / 'tensorboard'}: cannot write the TensorBoard events: no space left")
+    assert "(0 B free;" in done.stdout, done.stdout
+    rows = (run / "log.csv").read_text().splitlines()
+    assert len(rows) >= 2 and rows[-1].startswith("0,")  # the CSV log is whole
