@@ -4,6 +4,7 @@ PairDataset path and `photoloc train/eval`; bad input gives DataErrors naming th
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -354,6 +355,26 @@ def test_photoloc_train_and_eval_on_robotcar(root, tmp_path):
         from photoloc.train import resolve_config
 
         resolve_config("paper", overrides=["data.dataset=kitti"])
+
+
+def test_the_cpu_preset_trains_on_robotcar_with_views_from_lidar_depth(root, tmp_path, capsys):
+    """The cpu preset renders novel views (data.views_share=0.5) from whatever depth the frames have: on a
+    traversal that is sparse LIDAR, so training says how much of each view a source saw (the rest is inpainted),
+    and the run trains and evaluates."""
+    import re
+
+    from photoloc.cli import main
+
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(root), "--dataset", "robotcar", "--preset", "cpu", "--out", str(run),
+                 f"data.train_split={NAME}", f"data.val_split={OTHER}", "data.width=64", "data.height=48",
+                 f"data.cache_dir={tmp_path / 'cache'}", "optim.epochs=1", "optim.batch_pairs=4",
+                 "runtime.val_every=0", "runtime.progress=false", "runtime.threads=1"]) == 0
+    out = capsys.readouterr().out
+    seen = re.search(r"novel views: (\d+) pairs, rendered in [\d.]+ s; median (\d+) % of a view's pixels seen", out)
+    assert seen, out
+    assert int(seen.group(1)) == 23 and 5 <= int(seen.group(2)) <= 95  # 24 frames -> 23 pairs; partly seen
+    assert json.loads((run / "eval" / "metrics.json").read_text())["frames"] == 12  # the other traversal
 
 
 # --- the GPU script (benchmarks/gpu_robotcar.py): parses, and fails clearly without data or CUDA ---------------
