@@ -330,9 +330,9 @@ class Trainer:
                               both_depths=cfg.loss.bidirectional, progress=world.main and rt.progress)
             self.n_views, self.train_pairs = len(views), torch.utils.data.ConcatDataset([self.pairs, views])
             if world.main:
-                seen = float(np.median(views.valid.mean(axis=(2, 3))))  # sparse (LIDAR) depth: far fewer
                 print(f"novel views: {self.n_views} pairs, rendered in {views.render_seconds:.1f} s; median "
-                      f"{100 * seen:.0f} % of a view's pixels seen by a source frame (the rest inpainted)")
+                      f"{100 * views.seen_share():.0f} % of a view's pixels seen by a source frame "
+                      "(the rest inpainted)")
         self.model = PoseRegressor(backbone=cfg.model.backbone, pretrained=cfg.model.pretrained,
                                    input_size=(cfg.data.height, cfg.data.width))
         if cfg.model.center_positions:

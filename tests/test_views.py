@@ -167,6 +167,8 @@ def test_view_pairs_dataset_collates_with_real_pairs(tmp_path):
     again = ViewPairs(pairs, settings, progress=False)  # from the cache
     assert again.render_seconds == 0 and np.array_equal(again.images, views.images)
     assert len(list((tmp_path / "cache").glob("views-*.npz"))) == 1
+    seen = [views.valid[j, side].mean() for j in range(len(views)) for side in range(2)]
+    assert 0.5 < views.seen_share() <= 1.0 and views.seen_share() == pytest.approx(float(np.median(seen)))
     sample, real = views[0], pairs[0]
     assert set(sample) == set(real)
     for key in sample:

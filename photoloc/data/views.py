@@ -271,6 +271,12 @@ class ViewPairs(Dataset):
                 raise DataError(f"cannot write the rendered views ({exc.strerror or exc})", path) from None
             raise
 
+    def seen_share(self) -> float:
+        """Median share of a rendered view's pixels that a source frame saw (the rest is inpainted): ~0.7 on
+        7-Scenes, less from sparse (LIDAR) depth. Counted per view, without a float copy of `valid`."""
+        per_view = self.valid.reshape(-1, self.valid.shape[-2] * self.valid.shape[-1])
+        return float(np.median(np.count_nonzero(per_view, axis=1) / per_view.shape[1]))
+
     def __len__(self) -> int:
         return len(self.images)
 
