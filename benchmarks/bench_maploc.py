@@ -30,11 +30,12 @@ import torch
 from benchmarks.common import REPO, command_line, default_root, machine, write_results
 from photoloc.data.cache import FrameStore
 from photoloc.data.camera import load_calibration
-from photoloc.data.sevenscenes import FrameSettings, list_frames, quaternion_from_rotation
+from photoloc.data.sevenscenes import FrameSettings, list_frames
 from photoloc.evaluate import Predictions, pose_metrics
 from photoloc.maploc import LocalizerConfig, MapConfig, MapLocalizer, build_map
 from photoloc.maploc.evaluate import localize_store, stage_summary
 from photoloc.maploc.features import FeatureConfig, extract, match
+from photoloc.poses import quaternion_from_rotation
 
 SYNTH = {  # the demo's room (photoloc.demo.DEMO_SYNTH), and one with Kinect-like depth and a lighting change
     "demo": dict(width=640, height=480, sequences=6, frames=150, test_sequences=(5, 6)),
@@ -116,7 +117,7 @@ def classical(localizer: MapLocalizer, store: FrameStore) -> tuple[Predictions, 
     for i in range(len(store)):
         frame = store.frame(i)
         start = time.perf_counter()
-        query = localizer._descriptor(frame.image[None])[0]
+        query = localizer.describe(frame.image[None])[0]
         candidates = np.argsort(-(database @ query), kind="stable")[:3]
         feats = extract(frame.image, feats_cfg)
         p2, p3 = [], []
@@ -153,8 +154,8 @@ def floor(localizer: MapLocalizer, store: FrameStore, keyframes: int = 3) -> dic
     t, r = [], []
     for i in range(len(store)):
         frame = store.frame(i)
-        best = localizer._nearest_keyframes(frame.pose, keyframes)
-        result = localizer._refine(frame.image, frame.K, frame.pose, best)
+        best = localizer.nearest_keyframes(frame.pose, keyframes)
+        result = localizer.refine(frame.image, frame.K, frame.pose, best)
         dR = result.c2w[:3, :3].T @ frame.pose[:3, :3]
         t.append(float(np.linalg.norm(result.c2w[:3, 3] - frame.pose[:3, 3])))
         r.append(float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))))

@@ -344,7 +344,7 @@ def test_features_beside_retrieval_and_the_onnx_descriptor_give_the_same_answers
     assert a.timings_ms["features"] > 0 and a.timings_ms["total"] > 0
     given = fast.localize(frame.image, frame.K, features=extract(frame.image, fast.features))  # a tracker's SIFT
     assert np.allclose(given.pose, a.pose, atol=1e-9) and "features" not in given.timings_ms
-    assert np.allclose(fast._descriptor(frame.image[None]), plain._descriptor(frame.image[None]), atol=1e-5)
+    assert np.allclose(fast.describe(frame.image[None]), plain.describe(frame.image[None]), atol=1e-5)
     assert len(a.points2d) == len(a.points3d) >= a.inliers >= 20 and "points2d" not in a.to_dict()
     w2c = np.linalg.inv(a.pose)
     cam = a.points3d @ w2c[:3, :3].T + w2c[:3, 3]

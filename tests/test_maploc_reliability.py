@@ -172,7 +172,7 @@ def test_case04_other_aspect_ratio_refused_without_K(localizer):
 def test_case15_big_query_with_K_is_downscaled_to_the_map(localizer):
     big = np.zeros((1500, 2000, 3), np.uint8)
     K = np.array([[1600.0, 0, 999.5], [0, 1600.0, 749.5], [0, 0, 1]])
-    image, Kq, scale = localizer._query(big, K)
+    image, Kq, scale = localizer.prepare_query(big, K)
     assert image.shape[1] == W and Kq[0, 0] == pytest.approx(1600 * W / 2000) and scale == pytest.approx(1.0)
 
 
@@ -249,7 +249,7 @@ def test_case06_refinement_without_pixels_is_no_success(localizer, store, monkey
     def nothing(image, K, c2w, keyframes):  # what refine_pose returns when no keyframe pixel is valid
         return RefineResult(np.array(c2w), 0.0, 0.0, 0.0, 0, False, 0.0)
 
-    monkeypatch.setattr(always, "_refine", nothing)
+    monkeypatch.setattr(always, "refine", nothing)
     result = always.localize(frame.image, frame.K)
     assert result.stage == "pnp" and result.photometric_error is None
     assert "no pixels to compare" in result.note

@@ -12,19 +12,14 @@ from PIL import Image
 
 from photoloc.data.camera import SEVEN_SCENES_CALIBRATION, Calibration, Intrinsics, save_calibration
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m
-from photoloc.data.sevenscenes import (
-    FrameSettings,
-    list_frames,
-    load_frame,
+from photoloc.data.sevenscenes import FrameSettings, list_frames, load_frame, read_color, read_depth_mm, read_pose
+from photoloc.errors import ConfigError, DataError
+from photoloc.poses import (
     pose_from_position_quaternion,
     pose_to_position_quaternion,
     quaternion_from_rotation,
-    read_color,
-    read_depth_mm,
-    read_pose,
     rotation_from_quaternion,
 )
-from photoloc.errors import ConfigError, DataError
 
 pytestmark = pytest.mark.real_data
 SCENE = "redkitchen"

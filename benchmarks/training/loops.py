@@ -32,7 +32,6 @@ from photoloc.data.sevenscenes import (
     FrameRecord,
     FrameSettings,
     frame_pose,
-    quaternion_from_rotation,
     read_color,
     read_depth_mm,
     registers_depth,
@@ -42,6 +41,7 @@ from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import ConfigError
 from photoloc.losses import GeometryAwareLoss
 from photoloc.models import PoseRegressor
+from photoloc.poses import quaternion_from_rotation
 from photoloc.train import TrainConfig, TrainStep, make_optimizer, open_store, resolve_config
 
 RESULTS = REPO / "benchmarks" / "results"

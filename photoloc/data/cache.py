@@ -54,9 +54,9 @@ from photoloc.data.sevenscenes import (
     list_frames,
     load_frame,
     load_image,
-    quaternion_from_rotation,
 )
 from photoloc.errors import DataError
+from photoloc.poses import quaternion_from_rotation
 
 CACHE_FORMAT_VERSION = 1
 _ARRAYS = ("images", "depth_mm", "poses", "K")

@@ -20,8 +20,9 @@ from torch.utils.data import Dataset
 
 from photoloc.data.cache import FrameStore
 from photoloc.data.depth import check_fraction, sparsify_depth
-from photoloc.data.sevenscenes import Frame, FrameRecord, quaternion_from_rotation
+from photoloc.data.sevenscenes import Frame, FrameRecord
 from photoloc.errors import ConfigError, DataError
+from photoloc.poses import quaternion_from_rotation
 
 
 def frame_seed(record: FrameRecord, seed: int) -> tuple[int, int]:

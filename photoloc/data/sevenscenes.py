@@ -20,12 +20,12 @@ from typing import Literal
 
 import numpy as np
 from PIL import Image
-from scipy.spatial.transform import Rotation
 
 from photoloc.data.camera import Calibration, load_calibration, validate_rigid
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, register_depth, resize_depth
 from photoloc.data.images import fast_png, open_image, read_color  # noqa: F401  (read_color: re-exported)
 from photoloc.errors import ConfigError, DataError
+from photoloc.poses import quaternion_from_rotation
 
 Split = Literal["train", "test", "all"]
 SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
@@ -173,34 +173,6 @@ def read_depth_mm(path: str | os.PathLike) -> np.ndarray:
                 raise DataError("32-bit depth image with values outside 0..65535 mm", path)
             return arr.astype(np.uint16)
         raise DataError(f"depth must be a 16-bit single-channel PNG in mm, got PIL mode {mode}", path)
-
-
-# --- poses as position + quaternion -------------------------------------------------------------------
-def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
-    """3x3 rotation (or ...x3x3) -> unit quaternion (w, x, y, z), w >= 0, float64 (scipy)."""
-    return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat(canonical=True, scalar_first=True)
-
-
-def rotation_from_quaternion(q: np.ndarray) -> np.ndarray:
-    """Quaternion (w, x, y, z) (normalised here; ...x4) -> 3x3 rotation matrix, float64 (scipy)."""
-    q = np.asarray(q, dtype=np.float64)
-    if not np.all(np.isfinite(q)) or np.any(np.linalg.norm(q, axis=-1) < 1e-12):
-        raise DataError(f"quaternion must be finite and non-zero, got {q.tolist()}")
-    return Rotation.from_quat(q, scalar_first=True).as_matrix()
-
-
-def pose_to_position_quaternion(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-to-world 4x4 -> (position (3,) metres = camera centre in the world, quaternion (4,) w-first, w >= 0)."""
-    pose = np.asarray(pose, dtype=np.float64)
-    return pose[..., :3, 3].copy(), quaternion_from_rotation(pose[..., :3, :3])
-
-
-def pose_from_position_quaternion(position: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
-    """(position (3,), quaternion (4,) w-first) -> camera-to-world 4x4 float64."""
-    pose = np.eye(4)
-    pose[:3, :3] = rotation_from_quaternion(quaternion)
-    pose[:3, 3] = np.asarray(position, dtype=np.float64)
-    return pose
 
 
 # --- frames --------------------------------------------------------------------------------------------

@@ -40,6 +40,7 @@ from photoloc.data.recording import (
 )
 from photoloc.data.sevenscenes import FrameSettings
 from photoloc.errors import ConfigError, DataError
+from photoloc.poses import interpolate_poses as _interpolate
 
 __all__ = ["read_trajectory", "write_trajectory", "trajectory_text", "poses_from_tum", "tum_from_poses",
            "QUATERNION_NORM_TOL", "TUM_CALIBRATIONS", "TUM_DEPTH_FACTOR", "read_file_list", "associate",
@@ -200,29 +201,8 @@ def associate(first: np.ndarray, second: np.ndarray, offset: float = 0.0, max_di
 
 def interpolate_poses(times: np.ndarray, poses: np.ndarray, query: np.ndarray, max_diff_s: float = 0.02
                       ) -> tuple[np.ndarray, np.ndarray]:
-    """Poses at `query` times from a trajectory (times N increasing, Nx4x4 camera-to-world): position linear,
-    rotation Slerp (scipy) between the two samples around each query time. Returns (ok M bool, Mx4x4 poses):
-    ok is False where the query lies outside the trajectory or a neighbouring sample is more than `max_diff_s`
-    away (then the pose is NaN)."""
-    from scipy.spatial.transform import Slerp
-
-    times = np.asarray(times, np.float64)
-    query = np.asarray(query, np.float64)
-    out = np.full((len(query), 4, 4), np.nan)
-    n = len(times)
-    j = np.searchsorted(times, query, side="left")  # times[j-1] < q <= times[j]
-    exact = (j < n) & (times[np.clip(j, 0, n - 1)] == query)
-    j0 = np.where(exact, j, j - 1).clip(0, n - 1)
-    j1 = np.clip(j, 0, n - 1)
-    ok = exact | ((j >= 1) & (j < n))
-    ok &= (query - times[j0] <= max_diff_s) & (times[j1] - query <= max_diff_s)
-    if np.any(ok):
-        slerp = Slerp(times, Rotation.from_matrix(poses[:, :3, :3]))
-        a = np.where(ok, (query - times[j0]) / np.maximum(times[j1] - times[j0], 1e-12), 0.0)
-        out[ok] = np.eye(4)
-        out[ok, :3, :3] = slerp(query[ok]).as_matrix()
-        out[ok, :3, 3] = (1 - a[ok, None]) * poses[j0[ok], :3, 3] + a[ok, None] * poses[j1[ok], :3, 3]
-    return ok, out
+    """photoloc.poses.interpolate_poses with the TUM association's 20 ms default for `max_diff_s`."""
+    return _interpolate(times, poses, query, max_diff_s)
 
 
 def parse_calibration(spec: str, folder: Path) -> tuple[Intrinsics, tuple[float, ...] | None, str]:

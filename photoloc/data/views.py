@@ -39,8 +39,8 @@ from tqdm import tqdm
 
 from photoloc.data.cache import FrameStore, default_cache_dir
 from photoloc.data.depth import zbuffer
-from photoloc.data.sevenscenes import quaternion_from_rotation
 from photoloc.errors import ConfigError, DataError
+from photoloc.poses import quaternion_from_rotation
 
 VIEWS_FORMAT_VERSION = 1
 

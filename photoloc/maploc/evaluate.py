@@ -11,9 +11,9 @@ from typing import Callable
 import numpy as np
 
 from photoloc.data.cache import FrameStore
-from photoloc.data.sevenscenes import quaternion_from_rotation
 from photoloc.evaluate import Predictions, prepare_report_dir, record_timestamps, write_report
 from photoloc.maploc.localizer import STAGES, LocalizeResult, MapLocalizer
+from photoloc.poses import quaternion_from_rotation
 
 __all__ = ["localize_store", "stage_summary", "evaluate_map"]
 

@@ -22,7 +22,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 import poselib
@@ -31,9 +31,10 @@ import torch
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, LocalFeatures, extract, match
 from photoloc.maploc.map import DescriptorModel, Map, file_sha256
+from photoloc.poses import nearest_poses
 
-__all__ = ["LocalizerConfig", "LocalizeResult", "MapLocalizer", "PnPEvidence", "REFINE_MODES", "STAGES",
-           "one_per_keypoint", "pnp_evidence", "solve_pnp"]
+__all__ = ["Correspondences", "LocalizerConfig", "LocalizeResult", "MapLocalizer", "PnPAnswer", "PnPEvidence", "Query",
+           "REFINE_MODES", "STAGES", "no_points", "one_per_keypoint", "pnp_evidence", "solve_pnp"]
 
 #: What produced a pose, best first.
 STAGES = ("pnp+refine", "pnp", "prior+refine", "prior", "retrieval")
@@ -171,7 +172,7 @@ class LocalizeResult:
 
     @property
     def quaternion(self) -> np.ndarray:
-        from photoloc.data.sevenscenes import quaternion_from_rotation
+        from photoloc.poses import quaternion_from_rotation
 
         return quaternion_from_rotation(self.pose[:3, :3])
 
@@ -183,15 +184,49 @@ class LocalizeResult:
                 "timings_ms": self.timings_ms, "note": self.note}
 
 
-def _rotation_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
-    """Angles (deg) between rotations ...x3x3 (broadcast)."""
-    cos = (np.einsum("...ij,...ij->...", Ra, Rb) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-
-
-def _no_points() -> tuple[np.ndarray, np.ndarray]:
+def no_points() -> tuple[np.ndarray, np.ndarray]:
     """No 2D-3D correspondences: (0x2 float32 px, 0x3 float32 m)."""
     return np.zeros((0, 2), np.float32), np.zeros((0, 3), np.float32)
+
+
+class Query(NamedTuple):
+    """A query as it is matched (MapLocalizer.prepare_query): image HxWx3 uint8 RGB, K 3x3 at that size, scale:
+    its width over the map's source width (the RANSAC threshold scales with it)."""
+
+    image: np.ndarray
+    K: np.ndarray
+    scale: float
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) px."""
+        return self.image.shape[1], self.image.shape[0]
+
+
+class Correspondences(NamedTuple):
+    """2D-3D matches of a query against keyframes: points2d Nx2 float32 px, points3d Nx3 float32 world m,
+    keyframe N int64 (the map index each match came from)."""
+
+    points2d: np.ndarray
+    points3d: np.ndarray
+    keyframe: np.ndarray
+
+
+@dataclass(frozen=True)
+class PnPAnswer:
+    """MapLocalizer.accept_pnp's verdict: pose 4x4 camera-to-world, or None when PnP failed or was rejected;
+    inliers N bool over the correspondences; evidence: PnPEvidence of the inliers (None when PnP gave no pose);
+    note: why there is no pose ("" when there is one)."""
+
+    pose: np.ndarray | None
+    inliers: np.ndarray
+    evidence: PnPEvidence | None
+    note: str
+
+    @property
+    def count(self) -> int:
+        """Distinct inliers."""
+        return int(self.inliers.sum())
 
 
 def one_per_keypoint(points2d: np.ndarray, points3d: np.ndarray, agree_m: float = 0.05) -> np.ndarray:
@@ -323,11 +358,6 @@ class MapLocalizer:
         self._global = np.asarray(self.map.arrays["global"], np.float32)
         self._keyframe_cache: dict[int, Any] = {}
         self._pool = None
-        self._refine_cfg = None
-        if cfg.refine != "off":
-            from photoloc.maploc.refine import RefineConfig
-
-            self._refine_cfg = cfg.refine_config if cfg.refine_config is not None else RefineConfig()
 
     def _descriptor_model(self) -> DescriptorModel:
         spec = self.map.manifest["descriptor"]
@@ -348,21 +378,9 @@ class MapLocalizer:
             self._model = Checkpoint.read(path).build_model()
         return DescriptorModel(self._model, size, spec, self.cfg.descriptor_engine)
 
-    # --- steps -------------------------------------------------------------------------------------
-    def _worker(self):
-        if self._pool is None:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="photoloc-features")
-        return self._pool
-
-    def _timed_extract(self, image: np.ndarray) -> tuple[LocalFeatures, float]:
-        start = time.perf_counter()
-        feats = extract(image, self.features)
-        return feats, round(1000 * (time.perf_counter() - start), 2)
-
-    def _query(self, image: np.ndarray, K: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, float]:
-        """The query at the size it is matched at: (image HxWx3 uint8, K 3x3, scale vs the map's source).
+    # --- steps (public: the tracker and the mapper compose them too) ------------------------------
+    def prepare_query(self, image: np.ndarray, K: np.ndarray | None = None) -> Query:
+        """The query at the size it is matched at (Query: image HxWx3 uint8, K 3x3, scale vs the map's source).
 
         K is checked by the camera.json rules (photoloc.data.camera.Intrinsics: principal point inside the
         image, field of view 1-170 deg) plus a [0 0 1] last row and no skew; a query more than twice the map's
@@ -392,52 +410,84 @@ class MapLocalizer:
             if w > 2 * W:  # matching at the map's resolution; a 12-MP query would take GBs and find nothing more
                 small = (W, max(8, round(h * W / w)))
                 image, intrinsics = resize_image(image, *small), intrinsics.scaled(*small)
-            return image, intrinsics.matrix(), image.shape[1] / W
+            return Query(image, intrinsics.matrix(), image.shape[1] / W)
         if abs(w / h - W / H) > 0.01 * (W / H):
             raise DataError(f"query is {w}x{h} (aspect {w / h:.3f}), the map's camera {W}x{H} ({W / H:.3f}): "
                             "resizing would stretch it; give the query's intrinsics (--intrinsics FX FY CX CY)")
         if (h, w) != (H, W):  # the map's camera, resized: scale its intrinsics
             image = resize_image(image, W, H)
-        return image, self.map.source_K, 1.0
+        return Query(image, self.map.source_K, 1.0)
 
-    def _prior_pose(self, image: np.ndarray) -> np.ndarray:
+    def prior(self, image: np.ndarray) -> np.ndarray | None:
+        """The regressor's camera-to-world 4x4 pose of a query image (None without a checkpoint)."""
+        if self._prior is None:
+            return None
         from photoloc.export import pose_matrices
 
         position, quaternion = self._prior([image])
         return pose_matrices(position, quaternion)[0].astype(np.float64)
 
-    def _nearest_keyframes(self, c2w: np.ndarray, k: int, max_angle_deg: float = 45.0) -> list[int]:
+    def describe(self, images: np.ndarray) -> np.ndarray:
+        """Global descriptors (NxD float32, unit norm) of N HxWx3 uint8 images, as the map's keyframes have."""
+        if self._descriptor is None:
+            raise ConfigError("localizer: retrieval is off (retrieval_k = 0): no global descriptor model")
+        return self._descriptor(images)
+
+    def retrieve(self, image: np.ndarray, k: int | None = None) -> list[int]:
+        """The k (default cfg.retrieval_k) keyframes whose global descriptors are nearest the query's, best first."""
+        order = np.argsort(-(self._global @ self.describe(image[None])[0]), kind="stable")
+        return [int(i) for i in order[:self.cfg.retrieval_k if k is None else k]]
+
+    def nearest_keyframes(self, c2w: np.ndarray, k: int, max_angle_deg: float = 45.0) -> list[int]:
         """k keyframes nearest a pose by position, among those looking within max_angle_deg of it (all if none)."""
-        dist = np.linalg.norm(self._poses[:, :3, 3] - c2w[:3, 3], axis=1)
-        angle = _rotation_deg(self._poses[:, :3, :3], c2w[None, :3, :3])
-        dist = np.where(angle <= max_angle_deg, dist, dist + 1e3)
-        return [int(i) for i in np.argsort(dist, kind="stable")[:k]]
+        return nearest_poses(self._poses, c2w, k, max_angle_deg)
 
-    def _pnp(self, feats, K: np.ndarray, size: tuple[int, int], candidates: Sequence[int], scale: float
-             ) -> tuple[np.ndarray | None, int, dict[int, int], PnPEvidence | None, tuple[np.ndarray, np.ndarray]]:
-        """2D-3D matches against the candidates, then solve_pnp -> (c2w or None, distinct inliers, inliers per
-        keyframe, their PnPEvidence or None, the inlier correspondences (Nx2 px, Nx3 m))."""
+    def extract(self, image: np.ndarray) -> LocalFeatures:
+        """The query's local features (SIFT with the localizer's settings) of HxWx3 uint8 RGB or HxW grey."""
+        return extract(image, self.features)
+
+    def correspondences(self, keypoints: np.ndarray, descriptors: np.ndarray, keyframes: Sequence[int],
+                        database: Callable[[int], tuple[np.ndarray, np.ndarray]] | None = None,
+                        matcher: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
+                        ) -> Correspondences:
+        """The query's keypoints (Nx2 px) / descriptors matched against each keyframe, lifted to 2D-3D through
+        its map points. database(i) -> (descriptors, Mx3 world points) of keyframe i (default: the map's SIFT);
+        matcher(query, database) -> (query indices, database indices) (default: features.match with the
+        localizer's ratio and mutual settings)."""
         p2d, p3d, owner = [], [], []
-        for i in candidates:
-            _, desc, xyz = self.map.keypoints(i)
-            iq, idb = match(feats.descriptors, desc, self.features.ratio, self.features.mutual)
-            p2d.append(feats.keypoints[iq])
+        for i in keyframes:
+            desc, xyz = database(i) if database is not None else self.map.keypoints(i)[1:]
+            iq, idb = (matcher(descriptors, desc) if matcher is not None
+                       else match(descriptors, desc, self.features.ratio, self.features.mutual))
+            p2d.append(keypoints[iq])
             p3d.append(xyz[idb])
-            owner.append(np.full(len(iq), i))
-        none = _no_points()
+            owner.append(np.full(len(iq), i, np.int64))
         if not p2d:
-            return None, 0, {}, None, none
-        p2d, p3d, owner = np.concatenate(p2d), np.concatenate(p3d), np.concatenate(owner)
-        threshold = self.cfg.max_reproj_error_px * scale
-        near, far = self.map.depth_range
-        c2w, inliers = solve_pnp(p2d, p3d, K, size, threshold, self.cfg.min_inliers, (near / 2, far * 2))
-        if c2w is None:
-            return None, int(inliers.sum()), {}, None, none
-        per_keyframe = {int(i): int(c) for i, c in zip(*np.unique(owner[inliers], return_counts=True))}
-        evidence = pnp_evidence(p2d[inliers], p3d[inliers], K, size, c2w, threshold)
-        return c2w, int(inliers.sum()), per_keyframe, evidence, (p2d[inliers], p3d[inliers])
+            return Correspondences(*no_points(), np.zeros(0, np.int64))
+        return Correspondences(np.concatenate(p2d).astype(np.float32), np.concatenate(p3d).astype(np.float32),
+                               np.concatenate(owner))
 
-    def _view(self, i: int):
+    def accept_pnp(self, points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, size: tuple[int, int],
+                   scale: float = 1.0, min_inliers: int | None = None) -> PnPAnswer:
+        """The localizer's PnP acceptance: solve_pnp with the RANSAC threshold max_reproj_error_px * scale, the
+        map's depth range (halved / doubled), min_inliers (default cfg.min_inliers) distinct inliers, then their
+        PnPEvidence; a pose whose inliers cover less than cfg.min_coverage of the image is rejected."""
+        cfg = self.cfg
+        need = cfg.min_inliers if min_inliers is None else min_inliers
+        threshold = cfg.max_reproj_error_px * scale
+        near, far = self.map.depth_range
+        c2w, inliers = solve_pnp(points2d, points3d, K, size, threshold, need, (near / 2, far * 2))
+        if c2w is None:
+            return PnPAnswer(None, inliers, None, f"PnP failed ({int(inliers.sum())} distinct inliers of "
+                                                  f"{len(points2d)} matches < {need})")
+        evidence = pnp_evidence(points2d[inliers], points3d[inliers], K, size, c2w, threshold)
+        if evidence.coverage < cfg.min_coverage:
+            return PnPAnswer(None, inliers, evidence, f"PnP rejected: its {evidence.inliers} inliers cover "
+                             f"{evidence.coverage:.0%} of the image (< {cfg.min_coverage:.0%})")
+        return PnPAnswer(c2w, inliers, evidence, "")
+
+    def keyframe_view(self, i: int):
+        """Keyframe i as a photoloc.maploc.refine.RefineView (image 3xHxW [0, 1], depth 1xHxW m, K, c2w), cached."""
         from photoloc.maploc.refine import RefineView
 
         if i not in self._keyframe_cache:
@@ -448,77 +498,85 @@ class MapLocalizer:
                 c2w=torch.from_numpy(c2w).double())
         return self._keyframe_cache[i]
 
-    def _refine(self, image: np.ndarray, K: np.ndarray, c2w: np.ndarray, keyframes: Sequence[int]):
-        from photoloc.maploc.refine import refine_pose
+    def refine(self, image: np.ndarray, K: np.ndarray, c2w: np.ndarray, keyframes: Sequence[int]):
+        """The paper's λ_P·L_P + λ_S·L_S between the query (HxWx3 uint8, K at its size) and the keyframes warped
+        through their depth, minimised over the query pose from c2w -> photoloc.maploc.refine.RefineResult
+        (cfg.refine_config, else RefineConfig's defaults)."""
+        from photoloc.maploc.refine import RefineConfig, refine_pose
 
         query = torch.from_numpy(np.array(image)).permute(2, 0, 1).float().div_(255.0)
-        views = [self._view(i) for i in keyframes]
-        return refine_pose(query, torch.from_numpy(K).float(), views, c2w, self._refine_cfg)
+        views = [self.keyframe_view(i) for i in keyframes]
+        config = self.cfg.refine_config if self.cfg.refine_config is not None else RefineConfig()
+        return refine_pose(query, torch.from_numpy(K).float(), views, c2w, config)
 
     # --- the pipeline ------------------------------------------------------------------------------
+    def _worker(self):
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="photoloc-features")
+        return self._pool
+
+    def _timed_extract(self, image: np.ndarray) -> tuple[LocalFeatures, float]:
+        start = time.perf_counter()
+        feats = self.extract(image)
+        return feats, round(1000 * (time.perf_counter() - start), 2)
+
     def localize(self, image: np.ndarray, K: np.ndarray | None = None, features: LocalFeatures | None = None
                  ) -> LocalizeResult:
         """One HxWx3 uint8 RGB query -> LocalizeResult. K: the query's own 3x3 intrinsics at its size;
         without it the query is taken to be the map's camera (resized to the map's source size if needed).
-        features: the query's SIFT LocalFeatures already extracted (pixels of the image as matched, see _query),
-        e.g. by a tracker's anchor."""
-        cfg, clock = self.cfg, {}
-        started = time.perf_counter()
+        features: the query's SIFT LocalFeatures already extracted (pixels of the image as matched, see
+        prepare_query), e.g. by a tracker's anchor.
 
-        def tick(name: str, t0: float) -> float:
-            now = time.perf_counter()
-            clock[name] = round(1000 * (now - t0), 2)
-            return now
-
-        t = time.perf_counter()
-        image, K, scale = self._query(image, K)
+        prepare_query -> (extract, on a second thread) | prior -> retrieve + nearest_keyframes(prior) ->
+        correspondences -> accept_pnp -> refine (cfg.refine) -> the fallbacks (prior, top keyframe)."""
+        cfg, clock = self.cfg, _Clock()
+        query = self.prepare_query(image, K)
         pending = None
         if cfg.pnp and cfg.overlap and features is None:  # SIFT releases the GIL: a second core, beside retrieval
-            pending = self._worker().submit(self._timed_extract, image)
-        prior = None
-        if self._prior is not None:
-            prior = self._prior_pose(image)
-            t = tick("prior", t)
-        candidates: list[int] = []
+            pending = self._worker().submit(self._timed_extract, query.image)
+        prior = self.prior(query.image)
+        if prior is not None:
+            clock.tick("prior")
+        candidates = self.retrieve(query.image) if cfg.retrieval_k > 0 else []
         if cfg.retrieval_k > 0:
-            query_global = self._descriptor(image[None])[0]
-            order = np.argsort(-(self._global @ query_global), kind="stable")[:cfg.retrieval_k]
-            candidates = [int(i) for i in order]
-            t = tick("retrieval", t)
+            clock.tick("retrieval")
         if prior is not None and cfg.prior_k > 0:
-            candidates += [i for i in self._nearest_keyframes(prior, cfg.prior_k) if i not in candidates]
-        pose, inliers, per_keyframe, note, evidence = None, 0, {}, "", None
-        matched = _no_points()
+            candidates += [i for i in self.nearest_keyframes(prior, cfg.prior_k) if i not in candidates]
+        answer, corr = None, None
         if cfg.pnp:
-            if features is not None:
-                feats = features
-            elif pending is not None:
-                feats, clock["features"] = pending.result()
-                t = time.perf_counter()
-            else:
-                feats = extract(image, self.features)
-                t = tick("features", t)
-            pose, inliers, per_keyframe, evidence, matched = self._pnp(feats, K, (image.shape[1], image.shape[0]),
-                                                                       candidates, scale)
-            t = tick("pnp", t)
-            if pose is None:
-                note = f"PnP failed ({inliers} distinct inliers < {cfg.min_inliers})"
-            elif evidence.coverage < cfg.min_coverage:
-                note = (f"PnP rejected: its {inliers} inliers cover {evidence.coverage:.0%} of the image "
-                        f"(< {cfg.min_coverage:.0%})")
-                pose, per_keyframe = None, {}
+            if features is None and pending is not None:
+                features, clock["features"] = pending.result()
+                clock.restart()
+            elif features is None:
+                features = self.extract(query.image)
+                clock.tick("features")
+            corr = self.correspondences(features.keypoints, features.descriptors, candidates)
+            answer = self.accept_pnp(corr.points2d, corr.points3d, query.K, query.size, query.scale)
+            clock.tick("pnp")
+        return self._answer(query, prior, candidates, answer, corr, clock)
+
+    def _answer(self, query: Query, prior: np.ndarray | None, candidates: list[int], answer: PnPAnswer | None,
+                corr: Correspondences | None, clock: "_Clock") -> LocalizeResult:
+        """PnP's pose, else the prior; refined by cfg.refine; else the top keyframe's pose -> LocalizeResult."""
+        cfg = self.cfg
+        pose = answer.pose if answer is not None else None
+        note = answer.note if answer is not None else ""
         stage = "pnp" if pose is not None else None
-        confidence = cfg.confidence(evidence) if pose is not None else 0.0
+        confidence = cfg.confidence(answer.evidence) if pose is not None else 0.0
         if pose is None and prior is not None:
             pose, stage = prior, "prior"
         photometric = None
         if pose is not None and (cfg.refine == "always" or (cfg.refine == "fallback" and stage == "prior")):
-            if stage == "pnp" and per_keyframe:
-                best = sorted(per_keyframe, key=lambda i: (-per_keyframe[i], i))[:cfg.refine_keyframes]
+            if stage == "pnp":
+                owners, counts = np.unique(corr.keyframe[answer.inliers], return_counts=True)
+                best = [int(owners[j]) for j in sorted(range(len(owners)), key=lambda j: (-counts[j], owners[j]))]
+                best = best[:cfg.refine_keyframes]
             else:
-                best = self._nearest_keyframes(pose, cfg.refine_keyframes)
-            result = self._refine(image, K, pose, best)
-            t = tick("refine", t)
+                best = self.nearest_keyframes(pose, cfg.refine_keyframes)
+            result = self.refine(query.image, query.K, pose, best)
+            clock.tick("refine")
             compared = result.valid_fraction > 0 and result.iterations > 0 and math.isfinite(result.cost_init)
             if not compared:  # no keyframe pixel landed in the query (no depth, tiny keyframes): nothing measured
                 note = (note + "; " if note else "") + ("refinement had no pixels to compare (no valid keyframe "
@@ -537,15 +595,37 @@ class MapLocalizer:
                 raise DataError("no pose: retrieval and prior are both off")  # pragma: no cover - config forbids
             pose, stage, confidence = self._poses[candidates[0]].copy(), "retrieval", 0.0
             note = (note + "; " if note else "") + "answer is the top retrieved keyframe's pose"
-        clock["total"] = round(1000 * (time.perf_counter() - started), 2)
-        supported = stage.startswith("pnp") and evidence is not None
-        return LocalizeResult(pose=pose, stage=stage, confidence=float(confidence), inliers=int(inliers),
-                              photometric_error=photometric, keyframes=candidates, timings_ms=clock, note=note,
+        supported = stage.startswith("pnp")
+        evidence = answer.evidence if supported else None
+        matched = (corr.points2d[answer.inliers], corr.points3d[answer.inliers]) if supported else no_points()
+        return LocalizeResult(pose=pose, stage=stage, confidence=float(confidence),
+                              inliers=answer.count if answer is not None else 0,
+                              photometric_error=photometric, keyframes=candidates, timings_ms=clock.done(), note=note,
                               unsure=bool(confidence == 0.0 or confidence < cfg.unsure_below),
                               coverage=evidence.coverage if supported else 0.0,
                               residual=evidence.residual if supported else None,
-                              points2d=matched[0] if supported else matched[0][:0],
-                              points3d=matched[1] if supported else matched[1][:0])
+                              points2d=matched[0], points3d=matched[1])
 
     def __call__(self, images: Sequence[np.ndarray], K: np.ndarray | None = None) -> list[LocalizeResult]:
         return [self.localize(image, K) for image in images]
+
+
+class _Clock(dict):
+    """Milliseconds per stage (a dict name -> ms): tick(name) books the time since the last tick; done() adds
+    "total" (since the clock started) and returns the dict."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._start = self._last = time.perf_counter()
+
+    def restart(self) -> None:
+        self._last = time.perf_counter()
+
+    def tick(self, name: str) -> None:
+        now = time.perf_counter()
+        self[name] = round(1000 * (now - self._last), 2)
+        self._last = now
+
+    def done(self) -> dict[str, float]:
+        self["total"] = round(1000 * (time.perf_counter() - self._start), 2)
+        return dict(self)

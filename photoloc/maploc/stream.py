@@ -157,8 +157,8 @@ def track_summary(results) -> dict:
 def track_store(tracker, store, fps: float = 30.0, progress: bool = False):
     """Track each sequence of `store` in order (the tracker reset between sequences) -> (Predictions against the
     store's ground truth, the TrackResults, {sequence: (timestamps N, poses Nx4x4, ground truth Nx4x4)})."""
-    from photoloc.data.sevenscenes import quaternion_from_rotation
     from photoloc.evaluate import Predictions
+    from photoloc.poses import quaternion_from_rotation
 
     results, sequences, frames_idx, gts, trajectories = [], [], [], [], {}
     started = time.perf_counter()

@@ -38,7 +38,8 @@ import numpy as np
 
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, XFeatDetector, detect, extract, lift, match
-from photoloc.maploc.localizer import MapLocalizer, PnPEvidence, _no_points, _rotation_deg, pnp_evidence, solve_pnp
+from photoloc.maploc.localizer import MapLocalizer, PnPAnswer, PnPEvidence, no_points
+from photoloc.poses import rotation_angle_deg
 
 __all__ = ["FEATURES", "METHODS", "MOTIONS", "STATES", "TrackerConfig", "TrackResult", "Tracker"]
 
@@ -128,7 +129,7 @@ class TrackResult:
     note: str = ""
 
     def to_dict(self) -> dict[str, Any]:
-        from photoloc.data.sevenscenes import quaternion_from_rotation
+        from photoloc.poses import quaternion_from_rotation
 
         return {"timestamp": self.timestamp, "state": self.state, "confidence": self.confidence,
                 "method": self.method, "position": self.pose[:3, 3].tolist(),
@@ -234,7 +235,7 @@ class Tracker:
     def _choose_keyframes(self, pose: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> list[int]:
         """The cfg.keyframes keyframes with the most map points inside the view of `pose` (among the
         cfg.candidates nearest by position that look within 45 deg of it)."""
-        candidates = self.localizer._nearest_keyframes(pose, self.cfg.candidates)
+        candidates = self.localizer.nearest_keyframes(pose, self.cfg.candidates)
         w2c = np.linalg.inv(pose)
         offsets = self.map.arrays["kp_offsets"]
         scores = []
@@ -250,19 +251,9 @@ class Tracker:
         return [candidates[j] for j in order[: self.cfg.keyframes]]
 
     def _pnp(self, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, size: tuple[int, int], scale: float
-             ) -> tuple[np.ndarray | None, np.ndarray, PnPEvidence | None, str]:
-        """solve_pnp with the localizer's acceptance (its threshold scaled to the frame, the map's depth range,
-        min_coverage) and the tracker's min_inliers -> (c2w or None, inlier mask, PnPEvidence or None, why not)."""
-        cfg = self.localizer.cfg
-        threshold = cfg.max_reproj_error_px * scale
-        near, far = self.map.depth_range
-        c2w, inliers = solve_pnp(p2d, p3d, K, size, threshold, self.cfg.min_inliers, (near / 2, far * 2))
-        if c2w is None:
-            return None, inliers, None, f"PnP failed ({int(inliers.sum())} of {len(p2d)} points inliers)"
-        evidence = pnp_evidence(p2d[inliers], p3d[inliers], K, size, c2w, threshold)
-        if evidence.coverage < cfg.min_coverage:
-            return None, inliers, None, f"PnP rejected: inliers cover {evidence.coverage:.0%} of the image"
-        return c2w, inliers, evidence, ""
+             ) -> PnPAnswer:
+        """The localizer's PnP acceptance (MapLocalizer.accept_pnp) with the tracker's min_inliers."""
+        return self.localizer.accept_pnp(p2d, p3d, K, size, scale, self.cfg.min_inliers)
 
     def _keyframe_features(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Keyframe i's (descriptors, world points) for the configured feature kind."""
@@ -302,24 +293,18 @@ class Tracker:
         t = self._tick(clock, "keyframes", t)
         keypoints, desc = self._frame_features(grey)
         t = self._tick(clock, "features", t)
-        p2d, p3d = [], []
-        for i in keyframes:
-            kdesc, kxyz = self._keyframe_features(i)
-            iq, idb = self._match(desc, kdesc)
-            p2d.append(keypoints[iq])
-            p3d.append(kxyz[idb])
-        p2d = np.concatenate(p2d).astype(np.float32) if p2d else np.zeros((0, 2), np.float32)
-        p3d = np.concatenate(p3d).astype(np.float32) if p3d else np.zeros((0, 3), np.float32)
+        p2d, p3d, _ = self.localizer.correspondences(keypoints, desc, keyframes, self._keyframe_features, self._match)
         t = self._tick(clock, "match", t)
-        pose, inliers, evidence, why = self._pnp(p2d, p3d, K, size, scale)
+        answer = self._pnp(p2d, p3d, K, size, scale)
         t = self._tick(clock, "pnp", t)
-        return _Estimate(pose, int(inliers.sum()), p2d[inliers], p3d[inliers], keyframes, None, evidence,
-                         why and "features: " + why), t
+        return _Estimate(answer.pose, answer.count, p2d[answer.inliers], p3d[answer.inliers], keyframes, None,
+                         answer.evidence if answer.pose is not None else None,
+                         answer.note and "features: " + answer.note), t
 
     def _flow(self, grey, K, size, scale, clock, t) -> tuple[_Estimate, float]:
         cfg = self.cfg
         if self._grey is None or len(self._points2d) < 4:
-            return _Estimate(None, 0, *_no_points(), list(self._keyframes), None, None, "flow: no points to follow"), t
+            return _Estimate(None, 0, *no_points(), list(self._keyframes), None, None, "flow: no points to follow"), t
         # from the reference frame (the last anchor), started at the last positions: no drift accumulates
         moved, status, _ = cv2.calcOpticalFlowPyrLK(
             self._grey, grey, self._ref2d.reshape(-1, 1, 2), self._points2d.reshape(-1, 1, 2).copy(),
@@ -330,19 +315,17 @@ class Tracker:
         ok &= (moved[:, 0] >= 0) & (moved[:, 0] <= size[0] - 1) & (moved[:, 1] >= 0) & (moved[:, 1] <= size[1] - 1)
         p2d, p3d = moved[ok].astype(np.float32), self._points3d[ok]
         t = self._tick(clock, "flow", t)
-        pose, inliers, evidence, why = self._pnp(p2d, p3d, K, size, scale)
+        answer = self._pnp(p2d, p3d, K, size, scale)
         t = self._tick(clock, "pnp", t)
-        return _Estimate(pose, int(inliers.sum()), p2d[inliers], p3d[inliers], list(self._keyframes), None,
-                         evidence, why and "flow: " + why, self._ref2d[ok][inliers]), t
+        inliers = answer.inliers
+        return _Estimate(answer.pose, answer.count, p2d[inliers], p3d[inliers], list(self._keyframes), None,
+                         answer.evidence if answer.pose is not None else None, answer.note and "flow: " + answer.note,
+                         self._ref2d[ok][inliers]), t
 
     def _photometric(self, image, K, prediction, size, clock, t) -> tuple[_Estimate, float]:
         keyframes = self._choose_keyframes(prediction, K, size)
         t = self._tick(clock, "keyframes", t)
-        if self.localizer._refine_cfg is None:
-            from photoloc.maploc.refine import RefineConfig
-
-            self.localizer._refine_cfg = RefineConfig()
-        result = self.localizer._refine(image, K, prediction, keyframes)
+        result = self.localizer.refine(image, K, prediction, keyframes)
         t = self._tick(clock, "refine", t)
         cost = float(result.cost)
         pose = np.asarray(result.c2w, np.float64) if np.all(np.isfinite(result.c2w)) else None
@@ -352,7 +335,7 @@ class Tracker:
         elif len(self._costs) >= 5 and cost > self.cfg.max_cost_ratio * statistics.median(self._costs):
             pose, note = None, (f"photometric: error {cost:.4f} above {self.cfg.max_cost_ratio} x the running median "
                                 f"{statistics.median(self._costs):.4f}")
-        return _Estimate(pose, 0, *_no_points(), keyframes, cost, None, note), t
+        return _Estimate(pose, 0, *no_points(), keyframes, cost, None, note), t
 
     @staticmethod
     def _tick(clock: dict, name: str, t0: float) -> float:
@@ -363,7 +346,7 @@ class Tracker:
     def _jump(self, pose: np.ndarray, prediction: np.ndarray) -> str:
         """Why `pose` is too far from the prediction ("" when it is not)."""
         dist = float(np.linalg.norm(pose[:3, 3] - prediction[:3, 3]))
-        angle = float(_rotation_deg(pose[:3, :3], prediction[:3, :3]))
+        angle = float(rotation_angle_deg(pose[:3, :3], prediction[:3, :3]))
         if dist > self.cfg.max_jump_m or angle > self.cfg.max_jump_deg:
             return f"{dist:.3f} m / {angle:.1f} deg from the prediction"
         return ""
@@ -375,7 +358,7 @@ class Tracker:
         cfg, clock = self.cfg, {}
         started = t = time.perf_counter()
         grey_full = self._check(image, timestamp)
-        query, K, scale = self.localizer._query(image, K)
+        query, K, scale = self.localizer.prepare_query(image, K)
         grey = grey_full if query is image else cv2.cvtColor(query, cv2.COLOR_RGB2GRAY)
         size = (query.shape[1], query.shape[0])
         dt = None if timestamp is None or self._last_time is None else float(timestamp) - self._last_time
@@ -482,7 +465,7 @@ class Tracker:
         """Forget the motion and the flow points (the last good pose stays the answer)."""
         self._good: list[np.ndarray] = []  # the last two accepted poses, oldest first
         self._grey: np.ndarray | None = None  # the flow's reference frame (grey)
-        self._points2d, self._points3d = _no_points()  # the flow points' last pixels, their world points
+        self._points2d, self._points3d = no_points()  # the flow points' last pixels, their world points
         self._ref2d = self._points2d  # their pixels in the reference frame
         self._costs.clear()
 

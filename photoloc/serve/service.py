@@ -219,7 +219,7 @@ class LocalizationService:
         the map's camera (size, K). Computed once."""
         if self._summary is not None:
             return self._summary
-        from photoloc.data.sevenscenes import quaternion_from_rotation
+        from photoloc.poses import quaternion_from_rotation
 
         m = self.localizer.map
         poses = m.poses()

@@ -9,10 +9,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from photoloc.data.camera import Intrinsics
 from photoloc.errors import DataError
+from photoloc.poses import interpolate_poses
 
 CAMERA_FOLDER = "stereo/centre"
 CAMERA_MODEL = "stereo_narrow_left"  #: the SDK's model of the centre camera (the narrow pair's left)
@@ -172,7 +173,6 @@ class PoseTrack:
         if np.any(np.diff(self.times) <= 0):
             k = int(np.flatnonzero(np.diff(self.times) <= 0)[0])
             raise DataError(f"timestamps not increasing (row {k + 2}: {self.times[k + 1]} after {self.times[k]})", path)
-        self._slerp = Slerp(self._t(self.times), Rotation.from_matrix(self.poses[:, :3, :3]))
         self.status: dict[str, int] = {}
         self.arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.poses[:, :3, 3], axis=0), axis=1))])
 
@@ -189,12 +189,8 @@ class PoseTrack:
         if not self.covers(t).all():
             bad = int(t[~self.covers(t)][0])
             raise DataError(f"timestamp {bad} outside the pose range {self.times[0]}..{self.times[-1]}", self.path)
-        s = self._t(t)
-        T = np.zeros((len(t), 4, 4))
-        T[:, :3, :3] = self._slerp(s).as_matrix()
-        st = self._t(self.times)
-        T[:, :3, 3] = np.stack([np.interp(s, st, self.poses[:, i, 3]) for i in range(3)], axis=1)
-        T[:, 3, 3] = 1.0
+        ok, T = interpolate_poses(self._t(self.times), self.poses, self._t(t))
+        assert ok.all()  # covered above
         return T
 
     def arc_at(self, t: np.ndarray) -> np.ndarray:
