@@ -33,7 +33,7 @@ import torch
 from photoloc.config import DataConfig, TrainConfig, config_digest, config_from_dict, config_to_dict
 from photoloc.data.sevenscenes import FrameSettings
 from photoloc.errors import ConfigError, DataError
-from photoloc.models import PoseRegressor, _is_state_dict, _load_strict
+from photoloc.models import PoseRegressor, is_state_dict, load_strict
 
 __all__ = ["CHECKPOINT_FORMAT", "Checkpoint", "build_pretrained_regressor", "payload_digest", "write_atomic"]
 
@@ -165,7 +165,7 @@ class Checkpoint:
             if obj.get("digest") != payload_digest(obj):
                 raise ConfigError(f"{source}: damaged checkpoint: its content does not match the sha256 digest "
                                   f"stored with it (changed bytes or a partial copy); use another checkpoint")
-        if not _is_state_dict(obj["model"]):
+        if not is_state_dict(obj["model"]):
             raise ConfigError(f"{source}: 'model' is not a state_dict")
         if not isinstance(obj["model_config"], Mapping):
             raise ConfigError(f"{source}: 'model_config' is not a dict")
@@ -236,7 +236,7 @@ class Checkpoint:
             raise ConfigError(f"{source}: {exc}") from None
         except TypeError as exc:
             raise ConfigError(f"{source}: bad model_config: {exc}") from None
-        _load_strict(model, self.model_state, source, f"a PoseRegressor({config})")
+        load_strict(model, self.model_state, source, f"a PoseRegressor({config})")
         return model.eval()
 
     def with_changes(self, **changes: Any) -> "Checkpoint":
@@ -264,6 +264,6 @@ def build_pretrained_regressor(backbone: str, pretrained: str | os.PathLike | No
         raise ConfigError(f"{path}: checkpoint is for backbone {checkpoint.model_config.get('backbone')!r}, "
                           f"not {backbone!r}")
     model = PoseRegressor(backbone=backbone, pretrained=None, **kwargs)
-    _load_strict(model, checkpoint.model_state, path, f"a PoseRegressor({backbone!r})")
+    load_strict(model, checkpoint.model_state, path, f"a PoseRegressor({backbone!r})")
     model.pretrained = str(path)
     return model

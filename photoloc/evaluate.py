@@ -246,11 +246,6 @@ def predictions_csv(pred: Predictions) -> str:
     return buf.getvalue()
 
 
-def write_predictions_csv(pred: Predictions, path: Path) -> None:
-    """Write predictions_csv(pred) to `path` atomically (DataError naming it on a full or unwritable disk)."""
-    write_files_atomic({Path(path): predictions_csv(pred).encode()}, "predictions.csv")
-
-
 def _png(fig) -> bytes:
     import matplotlib.pyplot as plt
 
@@ -306,17 +301,6 @@ def render_error_cdf(pred: Predictions, title: str = "") -> bytes:
         ax.axvline(np.median(err), color="gray", ls="--", lw=0.8)
     fig.suptitle(title or "error CDF")
     return _png(fig)
-
-
-def plot_trajectories(pred: Predictions, out_dir: Path, title: str = "") -> list[Path]:
-    """Write render_trajectories' PNGs into out_dir (atomically); returns their paths."""
-    files = {Path(out_dir) / name: data for name, data in render_trajectories(pred, title).items()}
-    return write_files_atomic(files, "trajectory plots")
-
-
-def plot_error_cdf(pred: Predictions, path: Path, title: str = "") -> Path:
-    """Write render_error_cdf's PNG to `path` (atomically); returns it."""
-    return write_files_atomic({Path(path): render_error_cdf(pred, title)}, "the error CDF plot")[0]
 
 
 def prepare_report_dir(out_dir: str | os.PathLike) -> Path:

@@ -164,7 +164,7 @@ def ssim_kornia(x: Tensor, y: Tensor, window: int = 7) -> Tensor:
     return kornia.metrics.ssim(x, y, window, max_val=1.0)
 
 
-def _box3(t: Tensor) -> Tensor:
+def box3(t: Tensor) -> Tensor:
     """3x3 mean of ``(B, C, H, W)`` with reflect padding: a depthwise convolution with a 1/9 kernel.
 
     Not ``avg_pool2d(3, stride=1)``, shifted-slice sums or kornia.filters.box_blur: on the CPU oneDNN's depthwise
@@ -188,8 +188,8 @@ def ssim_avgpool3(x: Tensor, y: Tensor) -> Tensor:
     image) the backward pass skips ``x``'s moments.
     """
     c1, c2 = 0.01**2, 0.03**2
-    mu_x, e_xx = _box3(torch.cat([x, x * x], dim=1)).chunk(2, dim=1)
-    mu_y, e_yy, e_xy = _box3(torch.cat([y, y * y, x * y], dim=1)).chunk(3, dim=1)
+    mu_x, e_xx = box3(torch.cat([x, x * x], dim=1)).chunk(2, dim=1)
+    mu_y, e_yy, e_xy = box3(torch.cat([y, y * y, x * y], dim=1)).chunk(3, dim=1)
     mu_xx, mu_yy, mu_xy = mu_x * mu_x, mu_y * mu_y, mu_x * mu_y
     num = (2 * mu_xy + c1) * (2 * (e_xy - mu_xy) + c2)
     den = (mu_xx + mu_yy + c1) * ((e_xx - mu_xx) + (e_yy - mu_yy) + c2)

@@ -224,12 +224,12 @@ def _torch_load(path: str | os.PathLike) -> Any:
                           f"(torch.load(weights_only=True) failed: {type(exc).__name__}: {str(exc)[:200]})") from exc
 
 
-def _is_state_dict(obj: Any) -> bool:
+def is_state_dict(obj: Any) -> bool:
     return isinstance(obj, Mapping) and len(obj) > 0 and all(
         isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in obj.items())
 
 
-def _load_strict(module: nn.Module, state: Mapping[str, torch.Tensor], source: object, what: str) -> None:
+def load_strict(module: nn.Module, state: Mapping[str, torch.Tensor], source: object, what: str) -> None:
     """load_state_dict(strict=True) with a readable ConfigError naming `source` and the offending keys."""
     own = module.state_dict()
     missing = [k for k in own if k not in state]
@@ -414,7 +414,7 @@ class PoseRegressor(nn.Module):
             state = _torchvision_imagenet_state_dict(self.backbone_name)
             source = f"torchvision {self.backbone_name} IMAGENET1K_V1"
         state = {k: v for k, v in state.items() if not k.startswith(_CLASSIFIER_PREFIXES)}
-        _load_strict(self.backbone, state, source, f"the {self.backbone_name} backbone")
+        load_strict(self.backbone, state, source, f"the {self.backbone_name} backbone")
 
     def load_weights(self, path: str | os.PathLike) -> None:
         """Load a local weights file: a state_dict of the backbone (torchvision / timm names, or EfficientNet-PyTorch
@@ -424,27 +424,27 @@ class PoseRegressor(nn.Module):
         if isinstance(obj, Mapping) and "model_config" in obj and ("digest" in obj or "format" in obj):
             raise ConfigError(f"{path}: a photoloc checkpoint: read it with photoloc.checkpoint.Checkpoint.read "
                               "(which checks its digest; training's model.pretrained=FILE does)")
-        if isinstance(obj, Mapping) and not _is_state_dict(obj):
+        if isinstance(obj, Mapping) and not is_state_dict(obj):
             for key in ("model", "state_dict"):
-                if key in obj and _is_state_dict(obj[key]):
+                if key in obj and is_state_dict(obj[key]):
                     cfg = obj.get("model_config")
                     if isinstance(cfg, Mapping) and cfg.get("backbone") not in (None, self.backbone_name):
                         raise ConfigError(f"{path}: checkpoint is for backbone {cfg.get('backbone')!r}, "
                                           f"not {self.backbone_name!r}")
                     obj = obj[key]
                     break
-        if not _is_state_dict(obj):
+        if not is_state_dict(obj):
             raise ConfigError(f"{path}: not a state_dict (a dict of name -> tensor) nor a checkpoint with one")
         state = dict(obj)
         if any(k.startswith("module.") for k in state):  # saved from DistributedDataParallel
             state = {k[len("module."):] if k.startswith("module.") else k: v for k, v in state.items()}
         if any(k.startswith("backbone.") for k in state):
-            _load_strict(self, state, path, f"a PoseRegressor({self.backbone_name!r}, hidden={self.hidden})")
+            load_strict(self, state, path, f"a PoseRegressor({self.backbone_name!r}, hidden={self.hidden})")
             return
         if self.backbone_name == "efficientnet_lite0" and any(k.startswith("_conv_stem") for k in state):
             state = map_efficientnet_pytorch_keys(state, _efficientnet_lite0(num_classes=1000), source=path)
         state = {k: v for k, v in state.items() if not k.startswith(_CLASSIFIER_PREFIXES)}
-        _load_strict(self.backbone, state, path, f"the {self.backbone_name} backbone")
+        load_strict(self.backbone, state, path, f"the {self.backbone_name} backbone")
 
 
 def unit_quaternion(quaternion: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:

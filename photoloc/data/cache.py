@@ -73,7 +73,8 @@ def _digest(obj: object) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()
 
 
-def _stat(path: Path) -> list:
+def file_stat(path: Path) -> list:
+    """[path, size bytes, mtime ns] of a source file (what cache keys hash); DataError naming it when missing."""
     try:
         st = path.stat()
     except OSError as exc:
@@ -155,7 +156,8 @@ class FrameStore:
     def _source_key(self) -> list:
         """What the cache key hashes besides the format version and calibration: each source file's path, size
         and mtime."""
-        return [[r.name] + _stat(r.color_path) + _stat(r.depth_path) + _stat(r.pose_path) for r in self.records]
+        return [[r.name] + file_stat(r.color_path) + file_stat(r.depth_path) + file_stat(r.pose_path)
+                for r in self.records]
 
     def _load_frame(self, record: FrameRecord) -> Frame:
         return load_frame(record, self.calibration, self.settings)

@@ -34,7 +34,7 @@ from typing import Optional
 
 import numpy as np
 
-from photoloc.data.cache import FrameStore, _stat, default_cache_dir
+from photoloc.data.cache import FrameStore, default_cache_dir, file_stat
 from photoloc.data.camera import Calibration, Intrinsics
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, resize_depth, resize_depth_units
 from photoloc.data.images import fast_png, open_image, read_color
@@ -218,11 +218,11 @@ class RecordingStore(FrameStore):
         return f"{prefix}{hashlib.sha256(repr(camera).encode()).hexdigest()[:6]}", short, key
 
     def _source_key(self) -> list:
-        per_recording = [[r.name, r.format, r.depth_scale, list(r.distortion or []), [_stat(p) for p in r.sources],
+        per_recording = [[r.name, r.format, r.depth_scale, list(r.distortion or []), [file_stat(p) for p in r.sources],
                           hashlib.sha256(np.ascontiguousarray(r.poses).tobytes()).hexdigest(),
                           r.frames.key if r.frames is not None else None]
                          for r in self.recordings.values()]
-        return [[f.name, f.timestamp] + _stat(f.color_path) + _stat(f.depth_path) for f in self.records] + [
+        return [[f.name, f.timestamp] + file_stat(f.color_path) + file_stat(f.depth_path) for f in self.records] + [
             per_recording]
 
     def _where(self, record: RecordingFrame) -> tuple[Recording, int]:

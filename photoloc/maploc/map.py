@@ -405,6 +405,37 @@ class Map:
                 f"{len(self.arrays['kp_xyz'])} 3D points, {self.nbytes() / 1e6:.1f} MB, "
                 f"keyframes {self.image_size[0]}x{self.image_size[1]}, descriptor {m['descriptor']['kind']}")
 
+    def overview(self, max_points: int) -> dict[str, Any]:
+        """What a viewer draws (GET /map): keyframe positions and quaternions (w-first, camera-to-world), a
+        deterministic subsample of at most max_points 3D points (metres) with their colours (0-255 RGB from the
+        decoded keyframe images), the bounds, and the map's camera (size, K)."""
+        from photoloc.poses import quaternion_from_rotation
+
+        poses = self.poses()
+        xyz = np.asarray(self.arrays["kp_xyz"], np.float32)
+        take = np.linspace(0, len(xyz) - 1, min(len(xyz), max_points)).astype(np.int64) if len(xyz) else []
+        offsets = np.asarray(self.arrays["kp_offsets"])
+        owner = np.searchsorted(offsets, take, side="right") - 1
+        uv = np.asarray(self.arrays["kp_uv"])[take]
+        scale = np.array(self.image_size, np.float64) / np.array(self.source_size, np.float64)
+        col = np.clip(np.round((uv + 0.5) * scale - 0.5), 0, np.array(self.image_size) - 1).astype(np.int64)
+        colours = np.zeros((len(col), 3), np.uint8)
+        for k in np.unique(owner):  # each owning keyframe decoded once (~1 ms each)
+            rows = np.nonzero(owner == k)[0]
+            colours[rows] = self.image(int(k))[col[rows, 1], col[rows, 0]]
+        points = np.round(xyz[take].astype(np.float64), 4)
+        positions = np.round(poses[:, :3, 3], 5)
+        everything = np.concatenate([positions, points]) if len(points) else positions
+        return {
+            "keyframes": len(self), "names": [str(n) for n in self.arrays["names"]],
+            "positions": positions.tolist(),
+            "quaternions": np.round([quaternion_from_rotation(p[:3, :3]) for p in poses], 6).tolist(),
+            "points": points.tolist(), "colors": colours.tolist(), "points_total": int(len(xyz)),
+            "bounds": {"min": everything.min(0).tolist(), "max": everything.max(0).tolist()},
+            "camera": {"width": self.source_size[0], "height": self.source_size[1], "K": self.source_K.tolist()},
+            "scene": self.manifest["source"].get("scene"),
+        }
+
     def __repr__(self) -> str:
         return f"Map({self.summary()})"
 

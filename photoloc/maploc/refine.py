@@ -34,7 +34,7 @@ from torch import Tensor
 from photoloc.data.camera import RIGID_TOL
 from photoloc.errors import ConfigError, DataError
 from photoloc.geometry import backproject, invert_pose, transform_points, warp
-from photoloc.losses import _box3, photometric_loss, ssim_loss
+from photoloc.losses import box3, photometric_loss, ssim_loss
 
 __all__ = ["RefineConfig", "RefineView", "RefineResult", "refine_pose", "METHODS"]
 
@@ -383,7 +383,7 @@ def _ssim_denominators(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
     """q1 = mu_x^2 + mu_y^2 + C1 and q2 = sigma_x^2 + sigma_y^2 + C2 ``(B, C, h, w)`` of
     photoloc.losses.ssim_avgpool3's 3x3 windows."""
     c1, c2 = 0.01**2, 0.03**2
-    mu_x, mu_y, e_xx, e_yy = _box3(torch.cat([x, y, x * x, y * y], dim=1)).chunk(4, dim=1)
+    mu_x, mu_y, e_xx, e_yy = box3(torch.cat([x, y, x * x, y * y], dim=1)).chunk(4, dim=1)
     q1 = mu_x * mu_x + mu_y * mu_y + c1
     q2 = ((e_xx - mu_x * mu_x) + (e_yy - mu_y * mu_y)).clamp_min(0) + c2
     return q1, q2
@@ -450,9 +450,9 @@ def _evaluate(c2w_query: Tensor, query: _QueryLevel, keys: Sequence[_KeyLevel], 
                 filled = torch.where(mask, warped, key.target)  # as photoloc.losses.ssim_loss
                 q1, q2 = _ssim_denominators(key.target, filled)
                 s = cfg.lambda_s / (3 * n_valid)
-                w_j = s * _box3(on.expand_as(q2) / q2)
+                w_j = s * box3(on.expand_as(q2) / q2)
                 w_i = s * on * (1.0 / q1 - 1.0 / q2)
-                bu, bv = _box3(torch.cat([gu, gv], dim=1)).chunk(2, dim=1)
+                bu, bv = box3(torch.cat([gu, gv], dim=1)).chunk(2, dim=1)
                 m00 = m00 + (w_j * gu * gu + w_i * bu * bu).sum(dim=1)
                 m01 = m01 + (w_j * gu * gv + w_i * bu * bv).sum(dim=1)
                 m11 = m11 + (w_j * gv * gv + w_i * bv * bv).sum(dim=1)

@@ -219,33 +219,7 @@ class LocalizationService:
         the map's camera (size, K). Computed once."""
         if self._summary is not None:
             return self._summary
-        from photoloc.poses import quaternion_from_rotation
-
-        m = self.localizer.map
-        poses = m.poses()
-        xyz = np.asarray(m.arrays["kp_xyz"], np.float32)
-        take = np.linspace(0, len(xyz) - 1, min(len(xyz), self.limits.map_points)).astype(np.int64) if len(xyz) else []
-        offsets = np.asarray(m.arrays["kp_offsets"])
-        owner = np.searchsorted(offsets, take, side="right") - 1
-        uv = np.asarray(m.arrays["kp_uv"])[take]
-        scale = np.array(m.image_size, np.float64) / np.array(m.source_size, np.float64)
-        col = np.clip(np.round((uv + 0.5) * scale - 0.5), 0, np.array(m.image_size) - 1).astype(np.int64)
-        colours = np.zeros((len(col), 3), np.uint8)
-        for k in np.unique(owner):  # each owning keyframe decoded once (~1 ms each)
-            rows = np.nonzero(owner == k)[0]
-            colours[rows] = m.image(int(k))[col[rows, 1], col[rows, 0]]
-        points = np.round(xyz[take].astype(np.float64), 4)
-        positions = np.round(poses[:, :3, 3], 5)
-        everything = np.concatenate([positions, points]) if len(points) else positions
-        self._summary = {
-            "keyframes": len(m), "names": [str(n) for n in m.arrays["names"]],
-            "positions": positions.tolist(),
-            "quaternions": np.round([quaternion_from_rotation(p[:3, :3]) for p in poses], 6).tolist(),
-            "points": points.tolist(), "colors": colours.tolist(), "points_total": int(len(xyz)),
-            "bounds": {"min": everything.min(0).tolist(), "max": everything.max(0).tolist()},
-            "camera": {"width": m.source_size[0], "height": m.source_size[1], "K": m.source_K.tolist()},
-            "scene": m.manifest["source"].get("scene"),
-        }
+        self._summary = self.localizer.map.overview(self.limits.map_points)
         return self._summary
 
     def health(self) -> dict[str, Any]:

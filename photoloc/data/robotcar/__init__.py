@@ -48,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-from photoloc.data.cache import FrameStore, _stat, default_cache_dir
+from photoloc.data.cache import FrameStore, default_cache_dir, file_stat
 from photoloc.data.camera import Calibration
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m
 from photoloc.data.robotcar.formats import (
@@ -89,8 +89,8 @@ class RobotCarStore(FrameStore):
                 for p in [tr.ins.path, *tr.model_files, *tr.extrinsics_files] + ([tr.track.path])
             }
         )
-        return [[r.name, r.timestamp] + _stat(r.color_path) for r in self.records] + [
-            [_stat(Path(f)) for f in files],
+        return [[r.name, r.timestamp] + file_stat(r.color_path) for r in self.records] + [
+            [file_stat(Path(f)) for f in files],
             [tr.scan_stats for tr in self.traversals.values()],
             {
                 "robotcar": dataclasses.asdict(self.options),

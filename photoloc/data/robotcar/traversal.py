@@ -11,7 +11,7 @@ from typing import List, Optional
 
 import numpy as np
 
-from photoloc.data.cache import _stat
+from photoloc.data.cache import file_stat
 from photoloc.data.depth import project_points_to_depth
 from photoloc.data.robotcar.formats import (
     CAMERA_FOLDER,
@@ -173,7 +173,7 @@ class Traversal:
             st, _ = _listed(ldir, "bin", [])
             sizes = np.array([os.stat(ldir / f"{t}.bin").st_size for t in st.tolist()], np.int64)
             self.scan_stats.append(
-                [lidar, hashlib.sha256(np.stack([st, sizes]).tobytes()).hexdigest()[:16], _stat(ldir)[1:]]
+                [lidar, hashlib.sha256(np.stack([st, sizes]).tobytes()).hexdigest()[:16], file_stat(ldir)[1:]]
             )
             corrupt = (sizes == 0) | (sizes % 24 != 0)
             covered = self.track.covers(st) & self.ins.covers(st)
