@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 
 from photoloc.data.depth import MAX_DEPTH_MM, depth_m_to_mm, resize_depth, resize_depth_units
-from photoloc.data.images import fast_png, read_color
+from photoloc.data.images import decode_color, fast_png, read_color
 from photoloc.data.recording import RecordingSettings, read_depth_units
 from photoloc.data.sevenscenes import FrameSettings, read_depth_mm
 from photoloc.data.tum import TUM_CALIBRATIONS, open_tum
@@ -35,7 +35,9 @@ def test_fast_png_pixels_are_pillows(tmp_path):
         for reader in (fast_png, read_depth_units, read_depth_mm):
             got = reader(tmp_path / f"d{level}.png")
             assert got.dtype == np.uint16 and np.array_equal(got, depth), reader
-    # everything else goes through Pillow (None here), with Pillow's results and errors
+    # one PNG rule from disk and from bytes (images.png_pixels): any 8-bit colour-mode PNG (palette, alpha, a
+    # transparency key) is decoded by OpenCV with Pillow's convert("RGB") pixels; everything else goes through
+    # Pillow (None here), with Pillow's results and errors
     Image.fromarray(rgb).convert("P").save(tmp_path / "p.png")
     Image.fromarray(np.dstack([rgb, rgb[..., :1]])).save(tmp_path / "rgba.png")
     Image.fromarray(rgb).save(tmp_path / "trns.png", transparency=(1, 2, 3))
@@ -43,7 +45,11 @@ def test_fast_png_pixels_are_pillows(tmp_path):
     exif = Image.Exif()
     exif[0x0112] = 6
     Image.fromarray(rgb).save(tmp_path / "exif.png", exif=exif)
-    for name in ("p.png", "rgba.png", "trns.png", "c.jpg", "exif.png", "absent.png"):
+    for name in ("p.png", "rgba.png", "trns.png"):
+        want = np.array(Image.open(tmp_path / name).convert("RGB"))
+        assert np.array_equal(fast_png(tmp_path / name), want), name
+        assert np.array_equal(decode_color((tmp_path / name).read_bytes()), want), name
+    for name in ("c.jpg", "exif.png", "absent.png"):
         assert fast_png(tmp_path / name) is None, name
     assert np.array_equal(read_color(tmp_path / "trns.png"), rgb)
     assert np.array_equal(read_color(tmp_path / "rgba.png"), rgb)

@@ -37,8 +37,8 @@ def test_readme_python_example_runs(tmp_path, monkeypatch):
                       '"optim.batch_pairs=4", "runtime.val_every=0"]')
     namespace: dict = {}
     exec(compile(code, str(README), "exec"), namespace)
-    terms, positions, quaternions = namespace["terms"], namespace["positions"], namespace["quaternions"]
-    assert set(terms) >= {"total", "L_D", "L_P", "L_S"}
+    positions, quaternions = namespace["positions"], namespace["quaternions"]
+    assert len(namespace["images"]) == 4 and namespace["frame"].state in ("tracking", "relocalized", "lost")
     assert positions.shape == (4, 3) and quaternions.shape == (4, 4)
     assert (tmp_path / "runs" / "r1" / "checkpoints" / "final.pt").is_file()
     from photoloc.maploc.localizer import STAGES

@@ -106,33 +106,73 @@ _FAST_PNG = {"RGB": 3, "I;16B": 0}
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def fast_png(path: str | os.PathLike) -> np.ndarray | None:
-    """An 8-bit RGB PNG as HxWx3 uint8 RGB, or a 16-bit greyscale PNG as HxW uint16, decoded by OpenCV; None for
-    any other file (another format or sample layout, an EXIF block, more than MAX_PIXELS, unreadable, corrupt):
-    the caller's Pillow path then reads it, or raises its DataError. Pillow parses the header (mode, size);
-    OpenCV's imdecode (IMREAD_UNCHANGED: no conversion, no EXIF rotation; it releases the GIL) the pixels."""
-    try:
-        data = Path(path).read_bytes()
-    except OSError:
-        return None
+def png_pixels(data: bytes, max_pixels: int = MAX_PIXELS) -> np.ndarray | None:
+    """The one PNG rule, for files and uploads alike: an 8-bit PNG in a COLOR_MODES mode as HxWx3 uint8 RGB
+    (palette and grey expanded, alpha dropped: the same pixels as Pillow's convert("RGB")), a 16-bit greyscale
+    PNG as HxW uint16, both decoded by OpenCV's libpng (no EXIF rotation; it releases the GIL); None for anything
+    else (another format or layout, an EXIF block, more than max_pixels, corrupt or truncated data): the caller's
+    Pillow path then reads it or raises its DataError. Pillow parses the header (mode, size, bit depth)."""
     if not data.startswith(_PNG_SIGNATURE) or b"eXIf" in data:  # EXIF: Pillow's path warns about orientation
         return None
     try:
         with Image.open(io.BytesIO(data), formats=["PNG"]) as img:
-            width, height = img.size
+            width, height, mode = img.size[0], img.size[1], img.mode
             raw = img.tile[0][3] if len(img.tile) == 1 else None
+            exif = "exif" in img.info
     except Exception:  # anything Pillow cannot parse: its own path says why
         return None
-    if raw not in _FAST_PNG or width * height > MAX_PIXELS:
+    if exif or width * height > max_pixels:
         return None
     import cv2
 
-    pixels = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    channels = _FAST_PNG[raw]
-    if pixels is None or pixels.shape != ((height, width, channels) if channels else (height, width)) \
-            or pixels.dtype != (np.uint8 if channels else np.uint16):
-        return None  # e.g. a transparency key expanded to alpha, or truncated data
-    return cv2.cvtColor(pixels, cv2.COLOR_BGR2RGB) if channels else pixels
+    buffer = np.frombuffer(data, np.uint8)
+    if raw == "I;16B":
+        pixels = cv2.imdecode(buffer, cv2.IMREAD_UNCHANGED)
+        ok = pixels is not None and pixels.shape == (height, width) and pixels.dtype == np.uint16
+        return pixels if ok else None
+    if mode not in COLOR_MODES or data[24:25] != b"\x08":  # IHDR bit depth 8
+        return None
+    bgr = cv2.imdecode(buffer, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if bgr is None or bgr.shape != (height, width, 3):
+        return None
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def fast_png(path: str | os.PathLike) -> np.ndarray | None:
+    """png_pixels of a file (None when it cannot be read: the caller's Pillow path names the problem)."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError:
+        return None
+    return png_pixels(data)
+
+
+def read_depth_png(source: str | os.PathLike | bytes, label: object = None) -> np.ndarray:
+    """The one depth-image reader: a 16-bit single-channel PNG (or a 32-bit integer image within 0..65535) as
+    HxW uint16 units, as stored; from a file path or encoded bytes (label names them in errors). Colour, 8-bit,
+    float, more than MAX_PIXELS, corrupt or missing -> DataError naming the source."""
+    if isinstance(source, (bytes, bytearray, memoryview)):
+        data, label = bytes(source), label or "depth image data"
+        pixels = png_pixels(data)
+        opened = _opened(io.BytesIO(data), label, "depth image", None, MAX_PIXELS)
+    else:
+        label = label or Path(source)
+        pixels = fast_png(source)
+        opened = None
+    if pixels is not None and pixels.ndim == 2:
+        return pixels
+    with (opened if opened is not None else open_image(source, "depth image")) as img:
+        if img.mode in ("I;16", "I;16L", "I;16B", "I;16N"):
+            img.load()
+            return np.array(img, dtype=np.uint16)
+        if img.mode == "I":
+            img.load()
+            arr = np.asarray(img)
+            if arr.min(initial=0) < 0 or arr.max(initial=0) > 65535:
+                raise DataError("32-bit depth image with values outside 0..65535", label)
+            return arr.astype(np.uint16)
+        raise DataError(f"depth must be a 16-bit single-channel PNG, got PIL mode {img.mode} (a colour, 8-bit or "
+                        "float image is not depth in units)", label)
 
 
 def read_color(path: str | os.PathLike) -> np.ndarray:
@@ -158,23 +198,13 @@ def decode_color(data: bytes, name: str = "upload", formats: tuple[str, ...] | N
     `max_pixels` pixels (at most MAX_PIXELS) is refused before decoding."""
     if not data:
         raise DataError("empty image data (0 bytes)", name)
-    with _opened(io.BytesIO(data), name, "image", formats, min(int(max_pixels), MAX_PIXELS)) as img:
-        if img.format == "PNG" and img.mode in COLOR_MODES and data[24:25] == b"\x08" and "exif" not in img.info:
-            pixels = _png_pixels(data)
-            if pixels is not None:
-                return pixels
+    max_pixels = min(int(max_pixels), MAX_PIXELS)
+    if formats is None or "PNG" in formats:
+        pixels = png_pixels(data, max_pixels)
+        if pixels is not None and pixels.ndim == 3:
+            return pixels
+    with _opened(io.BytesIO(data), name, "image", formats, max_pixels) as img:
         return _color_pixels(img, name)
-
-
-def _png_pixels(data: bytes) -> np.ndarray | None:
-    """An 8-bit PNG (IHDR bit depth 8, a COLOR_MODES mode: checked by the caller from the header) decoded by
-    OpenCV's libpng: the same pixels as Pillow's open + convert("RGB") (lossless; alpha dropped, palette and
-    grey expanded), ~1.5x faster (640x480: 17 vs 26 ms on a 2-core Xeon). None when libpng refuses the data
-    (truncated, bad CRC): the caller then lets Pillow decode it and name the problem."""
-    import cv2
-
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-    return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def _color_pixels(img: Image.Image, label: object) -> np.ndarray:

@@ -37,7 +37,7 @@ import numpy as np
 from photoloc.data.cache import FrameStore, default_cache_dir, file_stat
 from photoloc.data.camera import Calibration, Intrinsics
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, resize_depth, resize_depth_units
-from photoloc.data.images import fast_png, open_image, read_color
+from photoloc.data.images import read_color, read_depth_png
 from photoloc.data.sevenscenes import Frame, FrameRecord, FrameSettings, resize_image
 from photoloc.errors import ConfigError, DataError
 
@@ -166,15 +166,7 @@ def read_depth_units(path: str | os.PathLike) -> np.ndarray:
         if arr.ndim != 2 or arr.dtype.kind not in "fiu":
             raise DataError(f"depth array must be HxW numbers, got {arr.shape} {arr.dtype}", path)
         return arr
-    pixels = fast_png(path)  # 16-bit greyscale PNG by OpenCV (same values); anything else by Pillow below
-    if pixels is not None and pixels.ndim == 2:
-        return pixels
-    with open_image(path, "depth image") as img:
-        if img.mode in ("I;16", "I;16L", "I;16B", "I;16N"):
-            img.load()
-            return np.array(img, dtype=np.uint16)
-        raise DataError(f"depth must be a 16-bit single-channel PNG of depth units, got PIL mode {img.mode} "
-                        "(a 32-bit float or 8-bit image is not this layout's depth)", path)
+    return read_depth_png(path)
 
 
 _MAPS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}

@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from photoloc.data.camera import Intrinsics
+from photoloc.data.images import read_depth_png
 from photoloc.data.recording import Recording, RecordingSettings, find_folders
 from photoloc.errors import ConfigError, DataError
 
@@ -173,14 +174,11 @@ def decode_depth(msg, where: str) -> np.ndarray:
     """A depth message -> HxW as stored: uint16 units (mm) or float32 metres (NaN kept: the store zeroes it)."""
     kind, _ = _depth_kind(msg, where)
     if kind == COMPRESSED_DEPTH_PNG:
-        import cv2
-
         data = np.asarray(msg.data, np.uint8).tobytes()
         png = data.find(b"\x89PNG")  # after image_transport's 12-byte ConfigHeader (format, depthQuantA, B)
-        image = cv2.imdecode(np.frombuffer(data[png:], np.uint8), cv2.IMREAD_UNCHANGED) if png >= 0 else None
-        if image is None or image.dtype != np.uint16 or image.ndim != 2:
-            raise DataError(f"{where}: compressedDepth data is not a 16-bit single-channel PNG")
-        return image
+        if png < 0:
+            raise DataError(f"{where}: compressedDepth data holds no PNG")
+        return read_depth_png(data[png:], f"{where}: compressedDepth")
     return _rows(msg, DEPTH_ENCODINGS[kind][0], 1, where)[..., 0].astype(
         np.uint16 if kind != "32FC1" else np.float32)
 

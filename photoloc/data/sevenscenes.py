@@ -23,7 +23,7 @@ from PIL import Image
 
 from photoloc.data.camera import Calibration, load_calibration, validate_rigid
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, register_depth, resize_depth
-from photoloc.data.images import fast_png, open_image, read_color  # noqa: F401  (read_color: re-exported)
+from photoloc.data.images import fast_png, open_image, read_color, read_depth_png  # noqa: F401  (read_color: re-exported)
 from photoloc.errors import ConfigError, DataError
 from photoloc.poses import quaternion_from_rotation
 
@@ -157,22 +157,7 @@ def read_depth_mm(path: str | os.PathLike) -> np.ndarray:
 
     Must be a single-channel 16-bit PNG; missing, corrupt or 8-bit/colour files -> DataError naming it.
     """
-    path = Path(path)
-    pixels = fast_png(path)  # 16-bit greyscale PNG by OpenCV (same values); anything else by Pillow below
-    if pixels is not None and pixels.ndim == 2:
-        return pixels
-    with open_image(path, "depth image") as img:
-        mode = img.mode
-        if mode in ("I;16", "I;16L", "I;16B", "I;16N"):
-            img.load()
-            return np.array(img, dtype=np.uint16)
-        if mode == "I":
-            img.load()
-            arr = np.asarray(img)
-            if arr.min(initial=0) < 0 or arr.max(initial=0) > 65535:
-                raise DataError("32-bit depth image with values outside 0..65535 mm", path)
-            return arr.astype(np.uint16)
-        raise DataError(f"depth must be a 16-bit single-channel PNG in mm, got PIL mode {mode}", path)
+    return read_depth_png(path)
 
 
 # --- frames --------------------------------------------------------------------------------------------
