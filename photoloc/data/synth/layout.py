@@ -89,14 +89,13 @@ def _six(default: Material, **faces: Material) -> list[Material]:
     return [faces.get(n, default) for n in names]
 
 
-def build_room(rng: np.random.Generator) -> Layout:
-    """The indoor scene (see the module docstring)."""
-    atlas = tx.TextureAtlas()
-    kit = _Kit(rng, atlas)
-    scene = BoxScene(atlas)
-    j = lambda s=0.05: float(rng.uniform(-s, s))  # noqa: E731  small placement jitter
+def _jitter(rng: np.random.Generator):
+    """Small placement jitter: j(s) is uniform in [-s, s] (s = 0.05 m by default), drawn from rng."""
+    return lambda s=0.05: float(rng.uniform(-s, s))
 
-    # --- textures --------------------------------------------------------------------------------
+
+def _room_textures(rng: np.random.Generator, kit: _Kit) -> dict:
+    """The room's textures by name, added to the atlas in a fixed order (the layout is a function of the seed)."""
     paint = kit.add(tx.plain_texture(rng, _pastel(rng)))                       # weak: one wall
     ceiling = kit.add(tx.plain_texture(rng, np.array([0.93, 0.93, 0.9], np.float32)))
     wallpaper = kit.add(tx.stripes_texture(rng, [_pastel(rng), _pastel(rng) * 0.9, _pastel(rng)]))
@@ -118,7 +117,16 @@ def build_room(rng: np.random.Generator) -> Layout:
     book_tex = [kit.add(tx.plain_texture(rng, _colour(rng, 0.1, 0.9), amount=0.05)) for _ in range(6)]
     book_tex += [kit.add(tx.stripes_texture(rng, [_colour(rng), _colour(rng)], size=64, stripes=4))
                  for _ in range(3)]
+    return {"paint": paint, "ceiling": ceiling, "wallpaper": wallpaper, "brick": brick, "plaster": plaster,
+            "floor": floor, "wood_dark": wood_dark, "wood_light": wood_light, "granite": granite, "splash": splash,
+            "cabinet": cabinet, "fridge": fridge, "black": black, "rug": rug, "gravel": gravel, "leaves": leaves,
+            "book_tex": book_tex}
 
+
+def _room_shell(scene: BoxScene, kit: _Kit, rng: np.random.Generator, t: dict) -> None:
+    """The room's six faces (-x, +x, -y, +y, floor, ceiling); one wall plain paint (weakly textured)."""
+    paint, ceiling, wallpaper, brick, plaster, floor = (t[n] for n in ("paint", "ceiling", "wallpaper", "brick",
+                                                                    "plaster", "floor"))
     M = Material
     walls = [wallpaper, brick, plaster]
     rng.shuffle(walls)
@@ -127,7 +135,13 @@ def build_room(rng: np.random.Generator) -> Layout:
         M(walls[0], 200.0), M(paint, 60.0), M(walls[1], 200.0), M(walls[2], 200.0),
         M(floor, 220.0), M(ceiling, 60.0)])
 
-    # --- kitchen counter, top, splash-back, wall cabinets (along the +y wall) ---------------------
+
+def _room_kitchen(scene: BoxScene, kit: _Kit, rng: np.random.Generator, t: dict) -> None:
+    """The kitchen counter, its top, splash-back and wall cabinets along the +y wall, things on it."""
+    wood_dark, granite, splash, cabinet, book_tex = (t[n] for n in ("wood_dark", "granite", "splash", "cabinet",
+                                                                   "book_tex"))
+    M = Material
+    j = _jitter(rng)
     cx1 = 0.6 + j(0.15)
     scene.add_box([-1.95, 0.95, 0.0], [cx1, 1.5, 0.88], _six(M(wood_dark, 256.0), my=M(wood_dark, 256.0)))
     scene.add_box([-1.97, 0.9, 0.88], [cx1 + 0.03, 1.5, 0.92], M(granite, 300.0))
@@ -147,12 +161,22 @@ def build_room(rng: np.random.Generator) -> Layout:
         scene.add_box([jx, 1.1 + j(0.05), 0.92], [jx + 0.12, 1.22 + j(0.05), 0.92 + h],
                       M(book_tex[int(rng.integers(len(book_tex)))], 300.0))
 
-    # --- fridge in the +x/+y corner, with a photo magnet/poster --------------------------------------
+
+def _room_fridge(scene: BoxScene, kit: _Kit, rng: np.random.Generator, t: dict) -> None:
+    """The fridge in the +x/+y corner, with a photo magnet / poster."""
+    fridge = t["fridge"]
+    M = Material
+    j = _jitter(rng)
     fx0 = 1.25 + j(0.05)
     scene.add_box([fx0, 0.85, 0.0], [1.95, 1.5, 1.85], M(fridge, 60.0))
     scene.add_box([fx0 + 0.15, 0.83, 1.1], [fx0 + 0.5, 0.85, 1.55], _six(M(fridge, 60.0), my=M(kit.photo(), None)))
 
-    # --- bookshelf on the -x wall --------------------------------------------------------------------
+
+def _room_bookshelf(scene: BoxScene, kit: _Kit, rng: np.random.Generator, t: dict) -> None:
+    """The bookshelf on the -x wall, its shelves filled with books."""
+    wood_light, gravel, book_tex = t["wood_light"], t["gravel"], t["book_tex"]
+    M = Material
+    j = _jitter(rng)
     y0, y1 = -1.0 + j(0.1), 0.4 + j(0.1)
     x0, x1, top = -2.0, -1.62, 1.95 + j(0.05)
     wl = M(wood_light, 256.0)
@@ -175,7 +199,12 @@ def build_room(rng: np.random.Generator) -> Layout:
             scene.add_box([x0 + 0.02, y, zlo + 0.025], [x0 + 0.02 + depth, y + w, zlo + 0.025 + h], spine)
             y += w + (float(rng.uniform(0.05, 0.2)) if rng.random() < 0.1 else 0.002)
 
-    # --- desk with monitor and keyboard, chair (along the -y wall) -------------------------------------
+
+def _room_desk(scene: BoxScene, kit: _Kit, rng: np.random.Generator, t: dict) -> None:
+    """The desk with a monitor and a keyboard, and a chair, along the -y wall."""
+    wood_light, black, rug = t["wood_light"], t["black"], t["rug"]
+    M = Material
+    j = _jitter(rng)
     dx0, dx1 = -0.8 + j(0.1), 0.8 + j(0.1)
     scene.add_box([dx0, -1.5, 0.72], [dx1, -0.9, 0.76], M(wood_light, 256.0))
     for lx in (dx0, dx1 - 0.05):
@@ -192,7 +221,12 @@ def build_room(rng: np.random.Generator) -> Layout:
         for ly in (-1.0, -0.64):
             scene.add_box([lx, ly, 0.0], [lx + 0.04, ly + 0.04, 0.42], M(black, 100.0))
 
-    # --- posters (real photographs, sized to their aspect) on the walls, door, rug, plant ------------
+
+def _room_decor(scene: BoxScene, kit: _Kit, rng: np.random.Generator, t: dict) -> None:
+    """Posters (real photographs, sized to their aspect) on the walls, the door, the rug, the plant."""
+    wood_dark, granite, black, rug, leaves = t["wood_dark"], t["granite"], t["black"], t["rug"], t["leaves"]
+    M = Material
+    j = _jitter(rng)
     def poster(tid: int, height: float) -> tuple[float, float]:
         return min(0.9, height * kit.aspect[tid]), height
 
@@ -213,6 +247,17 @@ def build_room(rng: np.random.Generator) -> Layout:
     scene.add_box([-2.0, -1.5, 0.35], [-1.55, -1.05, 1.2 + j(0.1)], M(leaves, 300.0))   # foliage
     scene.add_box([-1.4, -1.5, 1.5], [-0.9, -1.48, 2.1], _six(M(black, 100.0), py=M(kit.grey_photo(), None)))
 
+
+def build_room(rng: np.random.Generator) -> Layout:
+    """The indoor scene (see the module docstring): its textures, then the shell, kitchen, fridge, bookshelf,
+    desk and decor, each drawn from rng in that order."""
+    atlas = tx.TextureAtlas()
+    kit = _Kit(rng, atlas)
+    scene = BoxScene(atlas)
+    t = _room_textures(rng, kit)
+    for step in (_room_shell, _room_kitchen, _room_fridge, _room_bookshelf, _room_desk, _room_decor):
+        step(scene, kit, rng, t)
+
     atlas.freeze()
     scene.freeze()
     lighting = Lighting(ambient=0.5, sun_dir=(-0.4, 0.3, -0.6), sun_power=0.25,
@@ -222,18 +267,14 @@ def build_room(rng: np.random.Generator) -> Layout:
     return Layout(scene=scene, lighting=lighting, region=region)
 
 
-def build_street(rng: np.random.Generator) -> Layout:
-    """The outdoor scene (see the module docstring): a 60 x 36 m loop road (centre line, corner radius
-    7 m, ~180 m long) around a block, buildings on both sides, street furniture, parked cars."""
-    from photoloc.data.synth.motion import rounded_rectangle
+#: The street loop: half extents of its centre line (m), corner radius, road half-width, sidewalk width.
+_HX, _HY, _RC, _ROAD_HALF, _WALK = 30.0, 18.0, 7.0, 4.0, 3.5
+#: Road edges outside and inside the loop (m).
+_OUTER_X, _OUTER_Y, _INNER_X, _INNER_Y = _HX + _ROAD_HALF, _HY + _ROAD_HALF, _HX - _ROAD_HALF, _HY - _ROAD_HALF
 
-    atlas = tx.TextureAtlas()
-    kit = _Kit(rng, atlas)
-    scene = BoxScene(atlas)
-    M = Material
-    hx, hy, rc = 30.0, 18.0, 7.0
-    road_half, walk = 4.0, 3.5
 
+def _street_textures(rng: np.random.Generator, kit: _Kit) -> dict:
+    """The street's textures by name, added to the atlas in a fixed order."""
     asphalt = kit.add(tx.noise_texture(rng, [0.22, 0.22, 0.23], [0.42, 0.41, 0.4], beta=1.2, amount=1.4))
     paving = kit.add(tx.tiles_texture(rng, [0.6, 0.58, 0.55], [0.35, 0.34, 0.33], tiles=8))
     white = kit.add(tx.plain_texture(rng, np.array([0.9, 0.9, 0.88], np.float32), amount=0.05))
@@ -248,12 +289,17 @@ def build_street(rng: np.random.Generator) -> Layout:
     metal = kit.add(tx.plain_texture(rng, np.array([0.35, 0.37, 0.4], np.float32), amount=0.05))
     glass = kit.add(tx.plain_texture(rng, np.array([0.12, 0.15, 0.2], np.float32), amount=0.1))
     car_paint = [kit.add(tx.plain_texture(rng, _colour(rng, 0.1, 0.9), amount=0.04)) for _ in range(6)]
+    return {"asphalt": asphalt, "paving": paving, "white": white, "facades": facades, "roofs": roofs,
+            "leaves": leaves, "bark": bark, "metal": metal, "glass": glass, "car_paint": car_paint}
 
-    # ground plane and sidewalks (kerbs 12 cm high)
+
+def _street_ground(scene: BoxScene, kit: _Kit, rng: np.random.Generator, t: dict) -> None:
+    """The ground plane, sidewalks (kerbs 12 cm high) and the dashed centre line on the straight parts."""
+    asphalt, paving, white = t["asphalt"], t["paving"], t["white"]
+    M = Material
+    hx, hy, rc, ow = _HX, _HY, _RC, _WALK
+    outer_x, outer_y, inner_x, inner_y = _OUTER_X, _OUTER_Y, _INNER_X, _INNER_Y
     scene.add_box([-150.0, -150.0, -1.0], [150.0, 150.0, 0.0], M(asphalt, 48.0))
-    outer_x, outer_y = hx + road_half, hy + road_half   # road edge, outside
-    inner_x, inner_y = hx - road_half, hy - road_half   # road edge, inside
-    ow = walk
     for sx in (-1, 1):   # outer sidewalks along x = +-, and along y = +-
         x0, x1 = sorted((sx * outer_x, sx * (outer_x + ow)))
         scene.add_box([x0, -outer_y - ow, 0.0], [x1, outer_y + ow, 0.12], M(paving, 64.0))
@@ -268,6 +314,13 @@ def build_street(rng: np.random.Generator) -> Layout:
     for y in np.arange(-hy + rc + 1.0, hy - rc - 3.0, 6.0):
         for x in (-hx, hx):
             scene.add_box([x - 0.08, y, 0.0], [x + 0.08, y + 3.0, 0.01], M(white, 64.0))
+
+
+def _street_buildings(scene: BoxScene, kit: _Kit, rng: np.random.Generator, t: dict) -> None:
+    """Rows of buildings on both sides of the road, shop posters (real photographs) on some facades."""
+    facades, roofs, metal = t["facades"], t["roofs"], t["metal"]
+    M = Material
+    outer_x, outer_y, inner_x, inner_y, ow = _OUTER_X, _OUTER_Y, _INNER_X, _INNER_Y, _WALK
 
     def building(x0, y0, x1, y1, h):
         f = M(facades[int(rng.integers(len(facades)))], 24.0, (float(rng.uniform(0, 256)), 0.0))
@@ -312,7 +365,12 @@ def build_street(rng: np.random.Generator) -> Layout:
     row(-fi_y + 7.0, fi_y - 7.0, False, fi_x, fi_x - 7.0)
     row(-fi_y + 7.0, fi_y - 7.0, False, -fi_x, -fi_x + 7.0)
 
-    # street furniture on the sidewalks and parked cars at the kerbs
+
+def _street_furniture(scene: BoxScene, kit: _Kit, rng: np.random.Generator, t: dict) -> None:
+    """Street furniture on the sidewalks (trees, signs, bins) and cars parked at the kerbs."""
+    leaves, bark, metal, glass, car_paint = t["leaves"], t["bark"], t["metal"], t["glass"], t["car_paint"]
+    M = Material
+    outer_x, outer_y, inner_y = _OUTER_X, _OUTER_Y, _INNER_Y
     def car(x, y, along_x):
         L, Wd = float(rng.uniform(3.9, 4.7)), float(rng.uniform(1.7, 1.9))
         paint = M(car_paint[int(rng.integers(len(car_paint)))], 64.0)
@@ -346,6 +404,21 @@ def build_street(rng: np.random.Generator) -> Layout:
             furniture(side * (outer_x + 1.0), float(y + rng.uniform(-1, 1)))
             if rng.random() < 0.35:
                 car(side * (outer_x - 0.95), float(y + 3.0), False)
+
+
+def build_street(rng: np.random.Generator) -> Layout:
+    """The outdoor scene (see the module docstring): a 60 x 36 m loop road (centre line, corner radius
+    7 m, ~180 m long) around a block, buildings on both sides, street furniture, parked cars; each part drawn
+    from rng in that order."""
+    from photoloc.data.synth.motion import rounded_rectangle
+
+    atlas = tx.TextureAtlas()
+    kit = _Kit(rng, atlas)
+    scene = BoxScene(atlas)
+    t = _street_textures(rng, kit)
+    for step in (_street_ground, _street_buildings, _street_furniture):
+        step(scene, kit, rng, t)
+    hx, hy, rc = _HX, _HY, _RC
 
     atlas.freeze()
     scene.freeze()
