@@ -210,6 +210,117 @@ def _csv(path: Path, header: str, rows: list[str]) -> None:
     path.write_text(header + "\n" + "\n".join(rows) + "\n")
 
 
+def _write_camera(tmp: Path, synth: RobotCarSynth) -> np.ndarray:
+    """The centre camera's raw GBRG Bayer PNGs and stereo.timestamps -> the camera poses (Nx4x4, synth frame)."""
+    (tmp / "stereo" / "centre").mkdir(parents=True)
+    poses = synth.camera_pose(synth.image_times)
+    for t, pose in zip(synth.image_times.tolist(), poses):
+        rgb = synth.distorted_image(pose)
+        bayer = np.empty(rgb.shape[:2], np.uint8)  # GBRG: row 0 G B, row 1 R G
+        bayer[0::2, 0::2] = rgb[0::2, 0::2, 1]
+        bayer[0::2, 1::2] = rgb[0::2, 1::2, 2]
+        bayer[1::2, 0::2] = rgb[1::2, 0::2, 0]
+        bayer[1::2, 1::2] = rgb[1::2, 1::2, 1]
+        image = tmp / "stereo" / "centre" / f"{t}.png"
+        if not cv2.imwrite(str(image), bayer):  # OpenCV gives no reason: a full disk is the usual one
+            full = (free_bytes(tmp) or 0) < 2 * bayer.nbytes + (1 << 16)
+            raise OSError(errno.ENOSPC if full else errno.EIO, "cannot write the image", str(image))
+    (tmp / "stereo.timestamps").write_text("".join(f"{t} 1\n" for t in synth.image_times.tolist()))
+    return poses
+
+
+def _write_ins(tmp: Path, synth: RobotCarSynth, c: RobotCarSynthConfig) -> None:
+    """gps/ins.csv: the INS's own pose (absolute NED) at c.ins_hz from T0."""
+    G_vehicle_ins = se3_from_xyzrpy(SDK_EXTRINSICS["ins"])
+    ins_t = (
+        T0_US + 3000 + np.round(np.arange(0, (synth.end_time - T0_US) * 1e-6, 1 / c.ins_hz) * 1e6).astype(np.int64)
+    )
+    ned = NED_FROM_SYNTH @ synth.vehicle_pose(ins_t) @ G_vehicle_ins
+    x = xyzrpy_from_se3(ned)
+    vel = np.gradient(ned[:, :3, 3], (ins_t - ins_t[0]) * 1e-6, axis=0)
+    rows = [
+        f"{t},INS_SOLUTION_GOOD,51.7600000,-1.2600000,{-p[2]:.6f},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f},30U,"
+        f"{vv[0]:.6f},{vv[1]:.6f},{vv[2]:.6f},{p[3]:.10f},{p[4]:.10f},{p[5]:.10f}"
+        for t, p, vv in zip(ins_t.tolist(), x, vel)
+    ]
+    _csv(
+        tmp / "gps" / "ins.csv",
+        "timestamp,ins_status,latitude,longitude,altitude,northing,easting,down,utm_zone,"
+        "velocity_north,velocity_east,velocity_down,roll,pitch,yaw",
+        rows,
+    )
+
+
+def _write_vo(tmp: Path, synth: RobotCarSynth, c: RobotCarSynthConfig) -> None:
+    """vo/vo.csv at the camera rate over the whole recording: row = source pose in the destination (previous) frame."""
+    vo_t = (
+        T0_US
+        + 1234
+        + np.round(np.arange(0, (synth.end_time - T0_US) * 1e-6, 1 / c.camera_hz) * 1e6).astype(np.int64)
+    )
+    V = synth.vehicle_pose(vo_t)
+    rel = xyzrpy_from_se3(np.linalg.inv(V[:-1]) @ V[1:])
+    _csv(
+        tmp / "vo" / "vo.csv",
+        "source_timestamp,destination_timestamp,x,y,z,roll,pitch,yaw",
+        [f"{vo_t[k + 1]},{vo_t[k]}," + ",".join(f"{a:.10f}" for a in rel[k]) for k in range(len(rel))],
+    )
+
+
+def _write_lidar(tmp: Path, synth: RobotCarSynth, c: RobotCarSynthConfig, rng: np.random.Generator) -> None:
+    """The LMS (and LD-MRS) scans as .bin files with their timestamps files."""
+    lidars = [("lms_front", c.lms_hz, synth.lms_scan, 7000)] + (
+        [("ldmrs", 12.5, synth.ldmrs_scan, 11000)] if c.ldmrs else []
+    )
+    for lidar, hz, scan, offset in lidars:
+        (tmp / lidar).mkdir()
+        times = (
+            T0_US + offset + np.round(np.arange(0, (synth.end_time - T0_US) * 1e-6, 1 / hz) * 1e6).astype(np.int64)
+        )
+        for t in times.tolist():
+            scan(t, rng).astype("<f8").tofile(tmp / lidar / f"{t}.bin")
+        (tmp / f"{lidar}.timestamps").write_text("".join(f"{t} 1\n" for t in times.tolist()))
+
+
+def _write_truth(tmp: Path, synth: RobotCarSynth, c: RobotCarSynthConfig, poses: np.ndarray, seed: int) -> None:
+    """The generator's ground truth (TRUTH .npz) and its settings (synth_robotcar.json)."""
+    np.savez(
+        tmp / TRUTH,
+        image_times=synth.image_times,
+        camera_poses_ned=NED_FROM_SYNTH @ poses,
+        ned_from_synth=NED_FROM_SYNTH,
+        K=synth.K,
+        dist=synth.dist,
+    )
+    (tmp / "synth_robotcar.json").write_text(
+        json.dumps(
+            {
+                "generator": "photoloc.data.synth.robotcar",
+                "seed": seed,
+                "start_m": synth.start,
+                "config": asdict(c),
+            },
+            indent=2,
+        )
+        + "\n"
+    )
+
+
+def _write_models(root: Path, synth: RobotCarSynth) -> None:
+    """The camera model, its distortion LUT and the SDK extrinsics, shared by the traversals of ROOT."""
+    models, extr = root / "models", root / "extrinsics"
+    models.mkdir(parents=True, exist_ok=True)
+    extr.mkdir(parents=True, exist_ok=True)
+    f, cx, cy = synth.K[0, 0], synth.K[0, 2], synth.K[1, 2]
+    text = f"{f:.6f} {f:.6f} {cx:.6f} {cy:.6f}\n" + "".join(
+        " ".join(f"{v:.6f}" for v in row) + "\n" for row in G_CAMERA_IMAGE
+    )
+    _atomic_write(models / f"{CAMERA_MODEL}.txt", text.encode())
+    _atomic_write(models / f"{CAMERA_MODEL}_distortion_lut.bin", synth.lut().astype("<f8").tobytes())
+    for sensor, values in SDK_EXTRINSICS.items():
+        _atomic_write(extr / f"{sensor}.txt", (" ".join(f"{v:g}" for v in values) + "\n").encode())
+
+
 def write_robotcar(
     root: str | os.PathLike,
     name: str,
@@ -232,97 +343,12 @@ def write_robotcar(
     rng = np.random.default_rng([seed, 78])
 
     def write(tmp: Path) -> None:
-        (tmp / "stereo" / "centre").mkdir(parents=True)
-        # camera
-        poses = synth.camera_pose(synth.image_times)
-        for t, pose in zip(synth.image_times.tolist(), poses):
-            rgb = synth.distorted_image(pose)
-            bayer = np.empty(rgb.shape[:2], np.uint8)  # GBRG: row 0 G B, row 1 R G
-            bayer[0::2, 0::2] = rgb[0::2, 0::2, 1]
-            bayer[0::2, 1::2] = rgb[0::2, 1::2, 2]
-            bayer[1::2, 0::2] = rgb[1::2, 0::2, 0]
-            bayer[1::2, 1::2] = rgb[1::2, 1::2, 1]
-            image = tmp / "stereo" / "centre" / f"{t}.png"
-            if not cv2.imwrite(str(image), bayer):  # OpenCV gives no reason: a full disk is the usual one
-                full = (free_bytes(tmp) or 0) < 2 * bayer.nbytes + (1 << 16)
-                raise OSError(errno.ENOSPC if full else errno.EIO, "cannot write the image", str(image))
-        (tmp / "stereo.timestamps").write_text("".join(f"{t} 1\n" for t in synth.image_times.tolist()))
-        # INS (the INS's own pose, absolute NED), 50 Hz from T0
-        G_vehicle_ins = se3_from_xyzrpy(SDK_EXTRINSICS["ins"])
-        ins_t = (
-            T0_US + 3000 + np.round(np.arange(0, (synth.end_time - T0_US) * 1e-6, 1 / c.ins_hz) * 1e6).astype(np.int64)
-        )
-        ned = NED_FROM_SYNTH @ synth.vehicle_pose(ins_t) @ G_vehicle_ins
-        x = xyzrpy_from_se3(ned)
-        vel = np.gradient(ned[:, :3, 3], (ins_t - ins_t[0]) * 1e-6, axis=0)
-        rows = [
-            f"{t},INS_SOLUTION_GOOD,51.7600000,-1.2600000,{-p[2]:.6f},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f},30U,"
-            f"{vv[0]:.6f},{vv[1]:.6f},{vv[2]:.6f},{p[3]:.10f},{p[4]:.10f},{p[5]:.10f}"
-            for t, p, vv in zip(ins_t.tolist(), x, vel)
-        ]
-        _csv(
-            tmp / "gps" / "ins.csv",
-            "timestamp,ins_status,latitude,longitude,altitude,northing,easting,down,utm_zone,"
-            "velocity_north,velocity_east,velocity_down,roll,pitch,yaw",
-            rows,
-        )
-        # VO at the camera rate over the whole recording: row = source pose in the destination (previous) frame
-        vo_t = (
-            T0_US
-            + 1234
-            + np.round(np.arange(0, (synth.end_time - T0_US) * 1e-6, 1 / c.camera_hz) * 1e6).astype(np.int64)
-        )
-        V = synth.vehicle_pose(vo_t)
-        rel = xyzrpy_from_se3(np.linalg.inv(V[:-1]) @ V[1:])
-        _csv(
-            tmp / "vo" / "vo.csv",
-            "source_timestamp,destination_timestamp,x,y,z,roll,pitch,yaw",
-            [f"{vo_t[k + 1]},{vo_t[k]}," + ",".join(f"{a:.10f}" for a in rel[k]) for k in range(len(rel))],
-        )
-        # LIDAR
-        lidars = [("lms_front", c.lms_hz, synth.lms_scan, 7000)] + (
-            [("ldmrs", 12.5, synth.ldmrs_scan, 11000)] if c.ldmrs else []
-        )
-        for lidar, hz, scan, offset in lidars:
-            (tmp / lidar).mkdir()
-            times = (
-                T0_US + offset + np.round(np.arange(0, (synth.end_time - T0_US) * 1e-6, 1 / hz) * 1e6).astype(np.int64)
-            )
-            for t in times.tolist():
-                scan(t, rng).astype("<f8").tofile(tmp / lidar / f"{t}.bin")
-            (tmp / f"{lidar}.timestamps").write_text("".join(f"{t} 1\n" for t in times.tolist()))
-        np.savez(
-            tmp / TRUTH,
-            image_times=synth.image_times,
-            camera_poses_ned=NED_FROM_SYNTH @ poses,
-            ned_from_synth=NED_FROM_SYNTH,
-            K=synth.K,
-            dist=synth.dist,
-        )
-        (tmp / "synth_robotcar.json").write_text(
-            json.dumps(
-                {
-                    "generator": "photoloc.data.synth.robotcar",
-                    "seed": seed,
-                    "start_m": synth.start,
-                    "config": asdict(c),
-                },
-                indent=2,
-            )
-            + "\n"
-        )
-        # models and extrinsics, shared by the traversals of ROOT
-        models, extr = root / "models", root / "extrinsics"
-        models.mkdir(parents=True, exist_ok=True)
-        extr.mkdir(parents=True, exist_ok=True)
-        f, cx, cy = synth.K[0, 0], synth.K[0, 2], synth.K[1, 2]
-        text = f"{f:.6f} {f:.6f} {cx:.6f} {cy:.6f}\n" + "".join(
-            " ".join(f"{v:.6f}" for v in row) + "\n" for row in G_CAMERA_IMAGE
-        )
-        _atomic_write(models / f"{CAMERA_MODEL}.txt", text.encode())
-        _atomic_write(models / f"{CAMERA_MODEL}_distortion_lut.bin", synth.lut().astype("<f8").tobytes())
-        for sensor, values in SDK_EXTRINSICS.items():
-            _atomic_write(extr / f"{sensor}.txt", (" ".join(f"{v:g}" for v in values) + "\n").encode())
+        poses = _write_camera(tmp, synth)
+        _write_ins(tmp, synth, c)
+        _write_vo(tmp, synth, c)
+        _write_lidar(tmp, synth, c, rng)
+        _write_truth(tmp, synth, c, poses, seed)
+        _write_models(root, synth)
 
     return write_folder_atomic(target, write, f"the traversal {name}")
 
