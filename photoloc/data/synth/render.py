@@ -209,6 +209,42 @@ class BoxScene:
         out[none, 1] = out[none, 0]
         return out
 
+    def _room_exit(self, o: np.ndarray, inv: np.ndarray, max_t: float | None) -> tuple[np.ndarray, np.ndarray]:
+        """Where each ray leaves the room box (box 0, seen from inside): (t float32, face int64; -1 beyond max_t)."""
+        lo = (self.LO[0] - o).astype(np.float32)
+        hi = (self.HI[0] - o).astype(np.float32)
+        texit = None
+        for k in range(3):
+            tk = np.maximum(inv[k] * lo[k], inv[k] * hi[k])
+            side = inv[k] > 0  # leaving through the high plane when moving up the axis
+            fk = 2 * k + side.astype(np.int64)
+            if texit is None:
+                texit, face = tk, fk
+            else:
+                better = tk < texit
+                texit = np.where(better, tk, texit)
+                face = np.where(better, fk, face)
+        t_best = texit.astype(np.float32)
+        if max_t is not None:
+            far = t_best > max_t
+            face = np.where(far, -1, face)
+            t_best[far] = max_t
+        return t_best, face
+
+    def _candidate_boxes(self, o: np.ndarray, shape: tuple, first: int, crops: np.ndarray | None, row0: int,
+                         max_t: float | None) -> np.ndarray:
+        """The boxes (indices from `first`) a cast must test: those whose crop rectangle meets rows row0 ..
+        row0 + shape[0] (with crops), else all within max_t of the origin."""
+        if crops is None:
+            boxes = np.arange(first, self.n_boxes)
+            if max_t is not None:  # distance from the origin to each box
+                gap = np.maximum(np.maximum(self.LO[first:] - o, o - self.HI[first:]), 0.0)
+                boxes = boxes[np.linalg.norm(gap, axis=1) < max_t]
+            return boxes
+        act = (crops[:, 0] < crops[:, 1]) & (crops[:, 2] < row0 + shape[0]) & (crops[:, 3] > row0)
+        act[:first] = False
+        return np.flatnonzero(act)
+
     def cast(self, origin: np.ndarray, dirs: np.ndarray, crops: np.ndarray | None = None,
              row0: int = 0, max_t: float | None = None) -> Hits:
         """Cast rays from `origin` (3,) along `dirs` (3 x ... float32 world directions). The hit depth
@@ -226,35 +262,8 @@ class BoxScene:
         first = 0
         if self.has_room:
             first = 1
-            lo = (self.LO[0] - o).astype(np.float32)
-            hi = (self.HI[0] - o).astype(np.float32)
-            texit = None
-            for k in range(3):
-                tk = np.maximum(inv[k] * lo[k], inv[k] * hi[k])
-                side = inv[k] > 0  # leaving through the high plane when moving up the axis
-                fk = 2 * k + side.astype(np.int64)
-                if texit is None:
-                    texit, face = tk, fk
-                else:
-                    better = tk < texit
-                    texit = np.where(better, tk, texit)
-                    face = np.where(better, fk, face)
-            t_best = texit.astype(np.float32)
-            if max_t is not None:
-                far = t_best > max_t
-                face = np.where(far, -1, face)
-                t_best[far] = max_t
-        if crops is None:
-            boxes = np.arange(first, self.n_boxes)
-            if max_t is not None:  # distance from the origin to each box
-                gap = np.maximum(np.maximum(self.LO[first:] - o, o - self.HI[first:]), 0.0)
-                boxes = boxes[np.linalg.norm(gap, axis=1) < max_t]
-        else:
-            h = shape[0]
-            c = crops
-            act = (c[:, 0] < c[:, 1]) & (c[:, 2] < row0 + h) & (c[:, 3] > row0)
-            act[:first] = False
-            boxes = np.flatnonzero(act)
+            t_best, face = self._room_exit(o, inv, max_t)
+        boxes = self._candidate_boxes(o, shape, first, crops, row0, max_t)
         full = (slice(None),) * len(shape)
         for b in boxes:
             lo = (self.LO[b] - o).astype(np.float32)
