@@ -79,12 +79,44 @@ def pose_metrics(translation_m: np.ndarray, rotation_deg: np.ndarray) -> dict:
     }
 
 
+def project_to_so3(R: np.ndarray) -> np.ndarray:
+    """The nearest rotation (Frobenius norm) to each 3x3 matrix of ...x3x3 `R`: U diag(1, 1, det(U V^T)) V^T of
+    its SVD. Recorded rotations (7-Scenes' KinectFusion files, 4-decimal quaternions) are orthonormal only to
+    ~1e-6, which evo refuses (LieAlgebraException); the projection moves them by that much and no more."""
+    R = np.asarray(R, dtype=np.float64)
+    U, _, Vt = np.linalg.svd(R)
+    d = np.sign(np.linalg.det(U @ Vt))
+    d = np.where(d == 0, 1.0, d)
+    return (U * np.stack([np.ones_like(d), np.ones_like(d), d], axis=-1)[..., None, :]) @ Vt
+
+
+def _se3(poses: np.ndarray, what: str) -> np.ndarray:
+    """Nx4x4 poses as evo accepts them: rotation projected onto SO(3), last row exactly (0, 0, 0, 1). DataError
+    for a non-finite pose or a rotation part that is no rotation at all (det <= 0 or far from orthonormal)."""
+    poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
+    if not np.all(np.isfinite(poses)):
+        bad = int(np.flatnonzero(~np.isfinite(poses).all(axis=(1, 2)))[0])
+        raise DataError(f"the {what} pose {bad} holds NaN or inf")
+    R = poses[:, :3, :3]
+    off = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2)) if len(R) else np.zeros(0)
+    det = np.linalg.det(R) if len(R) else np.zeros(0)
+    bad = np.flatnonzero((off > 1e-2) | (det <= 0))
+    if len(bad):
+        raise DataError(f"the {what} pose {int(bad[0])} has no rotation part (R^T R off I by {off[bad[0]]:.3g}, "
+                        f"det {det[bad[0]]:.3g})")
+    out = poses.copy()
+    out[:, :3, :3] = project_to_so3(R)
+    out[:, 3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
 def trajectory_metrics(est_times: np.ndarray, est_poses: np.ndarray, ref_times: np.ndarray, ref_poses: np.ndarray,
                        max_diff_s: float = 0.02, align: bool = False, rpe_delta: float = 1.0,
                        rpe_unit: str = "frames") -> dict:
     """APE and RPE of an estimated trajectory against a reference, computed by the `evo` package.
 
-    est_times / ref_times: N / M float64 seconds; est_poses / ref_poses: Nx4x4 / Mx4x4 camera-to-world (metres).
+    est_times / ref_times: N / M float64 seconds; est_poses / ref_poses: Nx4x4 / Mx4x4 camera-to-world (metres),
+    their rotations projected onto SO(3) first (project_to_so3: evo refuses rotations orthonormal only to ~1e-6).
     Poses are paired by nearest timestamp within `max_diff_s` (evo.core.sync.associate_trajectories, as
     `evo_ape --t_max_diff`). align=True first applies evo's SE(3) Umeyama alignment of the estimate to the
     reference (for odometry / SLAM; a relocalizer shares the reference's frame and is scored as is). RPE pairs
@@ -104,9 +136,10 @@ def trajectory_metrics(est_times: np.ndarray, est_poses: np.ndarray, ref_times: 
     units = {"frames": Unit.frames, "m": Unit.meters}
     if rpe_unit not in units:
         raise ValueError(f"rpe_unit must be 'frames' or 'm', got {rpe_unit!r}")
-    ref = PoseTrajectory3D(poses_se3=list(np.asarray(ref_poses, np.float64)), timestamps=np.asarray(ref_times),
+    # evo checks each pose is in SE(3) to 1e-6: recorded rotations are only that orthonormal (project_to_so3)
+    ref = PoseTrajectory3D(poses_se3=list(_se3(ref_poses, "reference")), timestamps=np.asarray(ref_times),
                            name="reference")
-    est = PoseTrajectory3D(poses_se3=list(np.asarray(est_poses, np.float64)), timestamps=np.asarray(est_times),
+    est = PoseTrajectory3D(poses_se3=list(_se3(est_poses, "estimated")), timestamps=np.asarray(est_times),
                            name="estimate")
     try:
         ref, est = sync.associate_trajectories(ref, est, max_diff=max_diff_s)
