@@ -96,8 +96,11 @@ class FrameStore:
     `records[i]` is the source of `frame(i)`; `settings` and `calibration` say how frames were prepared;
     `cache_path` is the cache entry in use (None when uncached). Picklable (DataLoader workers reopen
     the memory maps lazily instead of copying them). `poses()`, `positions()`, `quaternions()` give all
-    frames' ground truth at once and `image(i)` one image, without decoding anything else.
+    frames' ground truth at once and `image(i)` one image, without decoding anything else. `has_poses` is False
+    for a recording without poses (photoloc.data.recording.RecordingStore: the poses are identity placeholders).
     """
+
+    has_poses: bool = True
 
     def __init__(self, records: list[FrameRecord], calibration: Calibration, settings: FrameSettings,
                  cache_path: Path | None = None, scene_dir: Path | None = None, split: str | None = None):

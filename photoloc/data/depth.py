@@ -106,6 +106,23 @@ def register_depth(depth_m: np.ndarray, calibration: Calibration) -> np.ndarray:
     return zbuffer(uc, vc, zc, c_in.width, c_in.height)
 
 
+def register_depth_filled(depth_m: np.ndarray, calibration: Calibration) -> np.ndarray:
+    """register_depth for a depth camera wider than the colour one (a RealSense D4xx: fx 390 px against 613):
+    each depth pixel covers more than one colour pixel there, and one splat per pixel leaves holes between them.
+    Each depth pixel is split into k x k sub-pixels of its depth (k = ceil(colour fx / depth fx), nearest),
+    projected and z-buffered as register_depth does, so every colour pixel its footprint covers gets a value (the
+    footprint rule of librealsense's rs2::align, through the same z-buffer). k = 1: register_depth itself."""
+    depth = _check_depth(depth_m)
+    c, d = calibration.color, calibration.depth
+    k = int(np.ceil(max(c.fx / d.fx, c.fy / d.fy) - 1e-9))
+    if k <= 1 or calibration.depth_registered:
+        return register_depth(depth, calibration)
+    if depth.shape != (d.height, d.width):
+        raise DataError(f"depth map is {depth.shape[1]}x{depth.shape[0]} but the depth camera is {d.width}x{d.height}")
+    fine = Calibration(color=c, depth=d.scaled(d.width * k, d.height * k), depth_to_color=calibration.depth_to_color)
+    return register_depth(np.repeat(np.repeat(depth, k, axis=0), k, axis=1), fine)
+
+
 def _resize_axis(depth: np.ndarray, n_out: int, axis: int) -> np.ndarray:
     """Resize along one axis: min-pool when shrinking, nearest when enlarging. Invalid is +inf here."""
     n_in = depth.shape[axis]

@@ -20,7 +20,7 @@ from PIL import Image
 from photoloc.data.camera import CAMERA_JSON, Calibration
 from photoloc.data.depth import depth_m_to_mm
 from photoloc.data.files import write_folder_atomic
-from photoloc.data.formats import data_folder, find
+from photoloc.data.formats import data_folder, find, require_poses_of
 from photoloc.data.recording import (
     DEPTH_MEDIAN_RANGE_M,
     RecordingSettings,
@@ -99,8 +99,9 @@ def format_description(info: dict) -> str:
             f"skipped: {skipped}",
             f"    pairs at gap {p['gap']}: {p['kept']} kept, {p['skipped_identical_colour']} skipped (identical colour"
             f" files), {p['spanning_skipped_frames']} spanning skipped frames",
-            f"    time span {s['time_span_s']:.2f} s (frame interval {1000 * s['frame_interval_s']:.1f} ms), path "
-            f"length {s['path_length_m']:.3f} m",
+            f"    time span {s['time_span_s']:.2f} s (frame interval {1000 * s['frame_interval_s']:.1f} ms), "
+            + (f"path length {s['path_length_m']:.3f} m" if s["path_length_m"] is not None else
+               "no poses (estimate them: photoloc map build ... --poses estimate)"),
             f"    intrinsics {k['width']}x{k['height']} fx {k['fx']:g} fy {k['fy']:g} cx {k['cx']:g} cy {k['cy']:g}"
             + (f", distortion {s['distortion']} (undistorted)" if s["distortion"] else ", no distortion")
             + f"; depth {s['depth_scale_m_per_unit']:g} m per unit",
@@ -109,6 +110,17 @@ def format_description(info: dict) -> str:
             + (f"{dep['min_m']:.2f}-{dep['max_m']:.2f} m, median {dep['median_m']:.2f} m" if dep["median_m"] else "-")
             + f"; unit check: {dep['unit_check']}",
         ]
+        if s.get("depth_time_gap_s"):
+            gap = s["depth_time_gap_s"]
+            lines.append(f"    colour-depth time gap: median {1000 * gap['median']:.1f} ms, max "
+                         f"{1000 * gap['max']:.1f} ms")
+        if s.get("realsense"):
+            rs, dk = s["realsense"], s["realsense"]["depth_intrinsics"]
+            shift = np.round(np.asarray(rs["depth_to_color"])[:3, 3], 4).tolist()
+            lines.append(f"    RealSense SDK bag ({rs['device'] or 'device not named'}): colour "
+                         f"{rs['fps']['color']:g} Hz, depth {rs['fps']['depth']:g} Hz in its own camera "
+                         f"{dk['width']}x{dk['height']} fx {dk['fx']:g} (registered to colour), depth unit "
+                         f"{rs['depth_unit_m']:g} m, depth-to-colour translation {shift} m")
     return "\n".join(lines)
 
 
@@ -140,6 +152,7 @@ def import_recordings(data: object, out: str | Path, overwrite: bool = False) ->
             raise DataError("exists and was not written by photoloc import (no import.json): not replaced", out)
     options, _ = settings_from_config(d)
     recordings = find(d)
+    require_poses_of(recordings, d.get("dataset", ""), "photoloc import")
     folder = data_folder(d)
     w, h = recordings[0].intrinsics.size
     store = open_recordings(recordings, "all", options, FrameSettings(w, h), scene=folder.name, scene_dir=folder,

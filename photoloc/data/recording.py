@@ -42,7 +42,7 @@ from photoloc.data.sevenscenes import Frame, FrameRecord, FrameSettings, resize_
 from photoloc.errors import ConfigError, DataError
 
 __all__ = ["RecordingSettings", "Recording", "RecordingFrame", "RecordingStore", "open_recordings", "select",
-           "read_text", "find_folders",
+           "read_text", "find_folders", "apply_pose_file",
            "read_depth_units", "check_depth_scale", "depth_coverage", "DEPTH_MEDIAN_RANGE_M"]
 
 #: plausible median depth of an RGB-D recording (m): outside it the depth unit is almost surely wrong
@@ -55,7 +55,9 @@ class RecordingSettings:
 
     calibration: str = "auto"  #: tum: auto | ros | fr1 | fr2 | fr3 | "fx fy cx cy [k1 k2 p1 p2 k3]" | FILE (.json/.txt)
     depth_factor: float = 0.0  #: depth units per metre (0: the format's: TUM 5000, ScanNet 1000)
-    max_diff_s: float = 0.02  #: tum: colour-depth association limit (the benchmark's associate.py)
+    #: colour-depth association limit (s); None: the format's (0.02 s as the TUM benchmark's associate.py; a
+    #: RealSense SDK bag: one frame period of its slower stream, whose depth and colour run on their own clocks)
+    max_diff_s: Optional[float] = None
     offset_s: float = 0.0  #: tum: time offset added to the depth timestamps before associating
     gt_max_diff_s: float = 0.02  #: tum: ground truth needed within this of the colour time on both sides
     block_s: float = 10.0  #: train/test split: time blocks of this length (seconds)
@@ -71,10 +73,15 @@ class RecordingSettings:
     tf_parent: Optional[str] = None  #: rosbag: poses from /tf (+ /tf_static): the world frame ...
     tf_child: Optional[str] = None  #: rosbag: ... and the camera frame (None: the colour images' frame_id)
     pose_file: Optional[str] = None  #: rosbag: a TUM trajectory file (relative to the bag's folder) for the poses
+    #: any format: the poses from this TUM trajectory file (e.g. MAP/trajectory.txt of `photoloc map build --poses
+    #: estimate`), interpolated at each frame's timestamp, instead of the recording's own (photoloc.data.formats)
+    poses: Optional[str] = None
 
     def validate(self) -> None:
         for name in ("max_diff_s", "gt_max_diff_s", "block_s"):
             value = getattr(self, name)
+            if name == "max_diff_s" and value is None:
+                continue
             if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
                 raise ConfigError(f"data.recording.{name}={value!r}: must be a positive number (seconds)")
         if not (isinstance(self.depth_factor, (int, float)) and np.isfinite(self.depth_factor)
@@ -84,15 +91,19 @@ class RecordingSettings:
             raise ConfigError(f"data.recording.test_share={self.test_share!r}: must be in (0, 1)")
         if not (isinstance(self.offset_s, (int, float)) and np.isfinite(self.offset_s)):
             raise ConfigError(f"data.recording.offset_s={self.offset_s!r}: must be a finite number (seconds)")
-        given = [k for k in ("pose_topic", "tf_parent", "pose_file") if getattr(self, k)]
+        given = [k for k in ("pose_topic", "tf_parent", "pose_file", "poses") if getattr(self, k)]
         if len(given) > 1:
             raise ConfigError(f"data.recording: {' and '.join(given)} both set; the poses come from one of "
-                              "pose_topic, tf_parent (/tf), pose_file")
+                              "pose_topic, tf_parent (/tf), pose_file, poses")
         if self.tf_child and not self.tf_parent:
             raise ConfigError("data.recording.tf_child needs data.recording.tf_parent (the world frame of /tf)")
 
     def __post_init__(self) -> None:
         self.validate()
+
+    def association_s(self, default: float = 0.02) -> float:
+        """The colour-depth association limit (s): max_diff_s, or the format's `default` when it is None."""
+        return float(default if self.max_diff_s is None else self.max_diff_s)
 
 
 @dataclass(frozen=True)
@@ -106,7 +117,10 @@ class RecordingFrame(FrameRecord):
 
 @dataclass
 class Recording:
-    """One recording's kept frames. poses: Nx4x4 float64 camera-to-world of the colour camera (metres);
+    """One recording's kept frames. poses: Nx4x4 float64 camera-to-world of the colour camera (metres), or, with
+    has_poses False (a recording without poses: no groundtruth.txt, a bag without a pose source), identity
+    placeholders that nothing may use as poses (photoloc.data.formats.open_dataset refuses such a store unless asked
+    for frames only, e.g. by the mapper that estimates them);
     timestamps: N float64 s; intrinsics: the colour camera at its native size; distortion: OpenCV (k1, k2, p1,
     p2, k3) or None; depth_scale: metres per stored depth unit; skipped: {reason: count}; sources: files the
     listing read (for the cache key)."""
@@ -129,6 +143,12 @@ class Recording:
     #: frames held as messages, not files (photoloc.data.rosbag.BagFrames): .color(i) HxWx3 uint8 RGB,
     #: .depth_units(i) HxW as stored, .digest(i), .key (for the cache key); None: color_paths / depth_paths
     frames: object | None = None
+    has_poses: bool = True
+    #: depth in its own camera (a RealSense bag): the depth camera and depth-to-colour transform; the store
+    #: registers each depth image into the colour camera (photoloc.data.depth.register_depth, as 7-Scenes). None:
+    #: the depth is registered to colour already (1:1 pixels)
+    calibration: Calibration | None = None
+    extra: dict = field(default_factory=dict)  #: more facts for `photoloc info` (e.g. a RealSense bag's streams)
 
     def __post_init__(self) -> None:
         n = len(self.color_paths)
@@ -137,15 +157,26 @@ class Recording:
         if not self.names:
             self.names = [p.name for p in self.color_paths]
 
+    def subset(self, keep: np.ndarray) -> "Recording":
+        """The recording with only frames `keep` (indices, increasing); a bag's frames follow (BagFrames.subset)."""
+        keep = np.asarray(keep, dtype=np.int64)
+        return dataclasses.replace(
+            self, color_paths=[self.color_paths[k] for k in keep], depth_paths=[self.depth_paths[k] for k in keep],
+            timestamps=self.timestamps[keep], poses=self.poses[keep], names=[self.names[k] for k in keep],
+            frames=self.frames.subset(keep) if self.frames is not None else None, skipped=dict(self.skipped),
+            sources=list(self.sources), extra=dict(self.extra))
+
     @property
     def summary(self) -> dict:
-        """What was kept and skipped, the time span and path length (m), for `photoloc info`."""
+        """What was kept and skipped, the time span and path length (m; None without poses), for `photoloc info`."""
         steps = np.linalg.norm(np.diff(self.poses[:, :3, 3], axis=0), axis=1) if len(self.poses) > 1 else [0.0]
         span = float(self.timestamps[-1] - self.timestamps[0]) if len(self.timestamps) else 0.0
         return {"recording": self.name, "format": self.format, "frames": len(self.color_paths),
-                "skipped": dict(self.skipped), "time_span_s": span, "path_length_m": float(np.sum(steps)),
+                "skipped": dict(self.skipped), "time_span_s": span,
+                "path_length_m": float(np.sum(steps)) if self.has_poses else None,
+                "poses": str(self.pose_path) if self.has_poses else None,
                 "intrinsics": self.intrinsics.to_dict(), "distortion": list(self.distortion or []),
-                "depth_scale_m_per_unit": self.depth_scale}
+                "depth_scale_m_per_unit": self.depth_scale, **self.extra}
 
 
 # --- reading one frame ----------------------------------------------------------------------------------
@@ -208,13 +239,19 @@ class RecordingStore(FrameStore):
 
     recordings: dict[str, Recording]
 
+    @property
+    def has_poses(self) -> bool:
+        """Whether every recording of the store has poses (False: identity placeholders, Recording.has_poses)."""
+        return all(r.has_poses for r in self.recordings.values())
+
     def _keys(self, scene: str, split: str) -> tuple[str, str, str]:
         """As FrameStore's, with the camera (intrinsics, distortion, depth unit) and a bag's topics in the family:
         stores of one recording read with two calibrations (or topics) are two entries side by side, neither
         pruning the other."""
         prefix, short, key = super()._keys(scene, split)
         camera = [[r.intrinsics.to_dict(), list(r.distortion or []), r.depth_scale]
-                  + ([r.frames.topics] if r.frames is not None else []) for r in self.recordings.values()]
+                  + ([r.frames.topics] if r.frames is not None else [])
+                  + ([r.calibration.to_dict()] if r.calibration is not None else []) for r in self.recordings.values()]
         return f"{prefix}{hashlib.sha256(repr(camera).encode()).hexdigest()[:6]}", short, key
 
     def _source_key(self) -> list:
@@ -254,7 +291,24 @@ class RecordingStore(FrameStore):
     def depth_m(self, rec: Recording, i: int) -> np.ndarray:
         """Frame i of `rec`: its depth at the colour camera's native size, float32 metres, 0 = invalid."""
         raw = rec.frames.depth_units(i) if rec.frames is not None else read_depth_units(rec.depth_paths[i])
+        if rec.calibration is not None:
+            return self._registered_m(rec, raw)
         return self._depth_native(rec, raw) * np.float32(rec.depth_scale)
+
+    @staticmethod
+    def _registered_m(rec: Recording, raw: np.ndarray) -> np.ndarray:
+        """Depth as stored in its own camera (rec.calibration) -> float32 metres in the colour camera at its native
+        size (register_depth_filled: back-projected, moved by depth_to_color, z-buffered, no holes where the depth
+        camera is the wider; the pinhole colour K, so it fits the undistorted colour image), 0 = invalid."""
+        from photoloc.data.depth import register_depth_filled
+
+        with np.errstate(invalid="ignore"):
+            metres = np.where(np.isfinite(raw) & (raw > 0), raw, 0).astype(np.float32) * np.float32(rec.depth_scale)
+        d = rec.calibration.depth
+        if metres.shape != (d.height, d.width):
+            raise DataError(f"depth image is {metres.shape[1]}x{metres.shape[0]}, the depth camera's calibration "
+                            f"says {d.width}x{d.height}", rec.depth_paths[0])
+        return register_depth_filled(metres, rec.calibration)
 
     def _depth_mm(self, rec: Recording, i: int) -> np.ndarray:
         """Frame i of `rec` as the cache stores its depth: HxW uint16 mm at the settings' size, 0 = invalid.
@@ -264,8 +318,9 @@ class RecordingStore(FrameStore):
         minimum of values, and units -> float32 m -> rounded mm, with max_depth_m, is monotone), ~4x faster."""
         raw = rec.frames.depth_units(i) if rec.frames is not None else read_depth_units(rec.depth_paths[i])
         w, h = self.settings.width, self.settings.height
-        if raw.dtype != np.uint16:  # float metres (.npy, a bag's 32FC1)
-            depth = resize_depth(self._depth_native(rec, raw) * np.float32(rec.depth_scale), w, h)
+        if raw.dtype != np.uint16 or rec.calibration is not None:  # float metres (.npy, 32FC1), or registered here
+            depth = resize_depth(self._registered_m(rec, raw) if rec.calibration is not None else
+                                 self._depth_native(rec, raw) * np.float32(rec.depth_scale), w, h)
             if self.settings.max_depth_m is not None:
                 depth[depth > self.settings.max_depth_m] = 0.0
             return depth_m_to_mm(depth)
@@ -325,6 +380,37 @@ def find_folders(root: str | os.PathLike, is_recording, what: str) -> list[Path]
     if not found:
         raise DataError(f"no {what} here, nor in a sub-folder", root)
     return found
+
+
+# --- poses from a trajectory file -------------------------------------------------------------------------
+def apply_pose_file(rec: Recording, path: str | os.PathLike, max_diff_s: float = 0.02) -> Recording:
+    """`rec` with the poses of the TUM trajectory file `path` (photoloc.data.tum.read_trajectory: a bad line is a
+    DataError naming the file and line), interpolated at each frame's timestamp (tum.interpolate_poses: linear +
+    Slerp, a sample within max_diff_s on both sides; a frame at a sample's time takes it as is). Frames outside the
+    file's time span or between samples farther apart are left out and counted in `skipped`; DataError naming the
+    file when no frame is covered (e.g. the trajectory of another recording, or other timestamps)."""
+    from photoloc.data.tum import interpolate_poses, read_trajectory
+
+    path = Path(path).absolute()
+    times, poses = read_trajectory(path)
+    ok, out = interpolate_poses(times, poses, rec.timestamps, max_diff_s)
+    t = rec.timestamps
+    outside = (t < times[0] - 1e-9) | (t > times[-1] + 1e-9)
+    if not np.any(ok):
+        raise DataError(f"no frame of {rec.name} lies within its poses' time span with a pose within "
+                        f"{max_diff_s:g} s (frames {t.min():.3f}-{t.max():.3f} s, {len(t)} frames; poses "
+                        f"{times[0]:.3f}-{times[-1]:.3f} s, {len(times)} poses): not this recording's trajectory?",
+                        path)
+    keep = np.flatnonzero(ok)
+    new = rec.subset(keep) if len(keep) < len(t) else dataclasses.replace(rec, skipped=dict(rec.skipped),
+                                                                          sources=list(rec.sources))
+    new.poses = out[keep]
+    new.has_poses = True
+    new.pose_path = path
+    new.sources = new.sources + [path]
+    new.skipped[f"outside the poses' time span ({path.name})"] = int(np.count_nonzero(outside))
+    new.skipped[f"no pose within {max_diff_s:g} s in {path.name}"] = int(np.count_nonzero(~ok & ~outside))
+    return new
 
 
 # --- checks -----------------------------------------------------------------------------------------------
@@ -429,8 +515,9 @@ def open_recordings(recordings: list[Recording], split: str, options: RecordingS
     if progress:
         for s in store.summary:
             skipped = ", ".join(f"{v} {k}" for k, v in s["skipped"].items() if v) or "none"
+            path = f"path {s['path_length_m']:.2f} m" if s["path_length_m"] is not None else "no poses"
             print(f"{s['format']} {s['recording']}: {s['frames']} frames kept, skipped: {skipped}; "
-                  f"{s['time_span_s']:.1f} s, path {s['path_length_m']:.2f} m", file=sys.stderr)
+                  f"{s['time_span_s']:.1f} s, {path}", file=sys.stderr)
     if use_cache:
         base = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         store.cache_path = store._ensure_cache(base, records[0].scene, split.replace(",", "+"), progress, workers)

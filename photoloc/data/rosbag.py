@@ -36,6 +36,7 @@ import collections
 import functools
 import hashlib
 import os
+import re
 import threading
 import weakref
 from pathlib import Path
@@ -47,7 +48,7 @@ from photoloc.data.recording import Recording, RecordingSettings, find_folders
 from photoloc.errors import ConfigError, DataError
 
 __all__ = ["recordings", "read_bag", "find_bags", "BagFrames", "COLOR_ENCODINGS", "DEPTH_ENCODINGS",
-           "POSE_TYPES", "write_bag"]
+           "POSE_TYPES", "write_bag", "write_realsense_bag"]
 
 IMAGE, COMPRESSED, INFO = "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo"
 TF = "tf2_msgs/msg/TFMessage"
@@ -243,6 +244,12 @@ class BagFrames:
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_state": None}
 
+    def subset(self, keep: np.ndarray) -> "BagFrames":
+        """These frames' `keep` (indices) only, as a new BagFrames of the same bag and topics."""
+        keep = np.asarray(keep, dtype=np.int64)
+        return BagFrames(self.bag, self.color_topic, self.depth_topic, self.color_index[keep], self.depth_index[keep],
+                         self.times_ns[self.color_topic], self.times_ns[self.depth_topic])
+
     def _open(self):
         with _OPEN_LOCK:  # the cache's threads: one reader per process
             state = self._state
@@ -366,6 +373,16 @@ def _camera(reader, topics: dict, options: RecordingSettings, color_topic: str, 
     if topic is None:
         raise DataError("no CameraInfo topic: give data.recording.calibration=\"fx fy cx cy [k1 k2 p1 p2 k3]\" (or "
                         f"a camera.json); its topics: {_topics_text(topics)}", bag)
+    return (*_camera_info(reader, topics, topic, size, bag), topic)
+
+
+#: CameraInfo distortion models read as OpenCV's k1 k2 p1 p2 k3 ("Brown Conrady": the RealSense SDK's name for it)
+PLUMB_BOB_MODELS = ("plumb_bob", "rational_polynomial", "Brown Conrady")
+
+
+def _camera_info(reader, topics: dict, topic: str, size: tuple[int, int], bag: Path
+                 ) -> tuple[Intrinsics, tuple[float, ...] | None]:
+    """(intrinsics, distortion or None) of a CameraInfo topic whose every message agrees, at the image `size`."""
     seen = set()
     for _, msg in _stream(reader, topics, topic, bag, (INFO,)):
         k = tuple(float(v) for v in getattr(msg, "k", getattr(msg, "K", ())))
@@ -385,12 +402,107 @@ def _camera(reader, topics: dict, options: RecordingSettings, color_topic: str, 
     except DataError as exc:
         raise DataError(f"topic {topic}: {exc}", bag) from None
     if not any(d):
-        return intr, None, topic
-    if model in ("plumb_bob", "rational_polynomial") and len(d) >= 5 and not any(d[5:]):
-        return intr, d[:5], topic
-    raise DataError(f"topic {topic}: distortion model {model!r} with D = {list(d)} is not supported (plumb_bob: "
-                    "k1 k2 p1 p2 k3; rational_polynomial only with k4-k6 = 0; fisheye images must be undistorted "
-                    "first)", bag)
+        return intr, None
+    if model in PLUMB_BOB_MODELS and len(d) >= 5 and not any(d[5:]):
+        return intr, d[:5]
+    raise DataError(f"topic {topic}: distortion model {model!r} with D = {list(d)} is not supported (plumb_bob / "
+                    "Brown Conrady: k1 k2 p1 p2 k3; rational_polynomial only with k4-k6 = 0; fisheye or inverse "
+                    "Brown Conrady images must be undistorted first)", bag)
+
+
+# --- the RealSense SDK's own bags (realsense-viewer, rs-record) -----------------------------------------------
+_RS_IMAGE = re.compile(r"^(/device_\d+/sensor_\d+)/(Color|Depth)_\d+/image/data$")
+
+
+def _realsense_topics(topics: dict) -> tuple[list[str], list[str]]:
+    """(Color_N, Depth_N) image topics of the RealSense SDK layout /device_D/sensor_S/<Stream>_N/image/data."""
+    found: dict[str, list[str]] = {"Color": [], "Depth": []}
+    for name in sorted(topics):
+        m = _RS_IMAGE.match(name)
+        if m and topics[name].msgtype == IMAGE and topics[name].msgcount:
+            found[m.group(2)].append(name)
+    return found["Color"], found["Depth"]
+
+
+def _last(reader, topics: dict, topic: str, bag: Path):
+    msg = None
+    for con, _, raw in reader.messages(connections=topics[topic].connections):
+        msg = _deserialize(reader, raw, con.msgtype, bag, topic)
+    return msg
+
+
+def _rs_extrinsics(reader, topics: dict, stream: str, bag: Path) -> tuple[str, np.ndarray]:
+    """(reference group, 4x4 reference-to-stream transform) of a RealSense stream from its `<stream>/tf/<group>`
+    geometry_msgs/Transform: librealsense's extrinsics from the group's reference stream (the depth sensor) to this
+    stream, p_stream = R p_ref + t, R the quaternion's rotation (as librealsense's own reader, quat2rot, reads it)."""
+    from scipy.spatial.transform import Rotation
+
+    tf = sorted(t for t in topics if t.startswith(f"{stream}/tf/"))
+    if len(tf) != 1:
+        raise DataError(f"RealSense bag: {len(tf)} extrinsics topics {stream}/tf/N (one expected): the depth cannot "
+                        "be registered to the colour camera without them", bag)
+    msg = _last(reader, topics, tf[0], bag)
+    q = np.array([msg.rotation.x, msg.rotation.y, msg.rotation.z, msg.rotation.w], np.float64)
+    t = np.array([msg.translation.x, msg.translation.y, msg.translation.z], np.float64)
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(t)) and abs(np.linalg.norm(q) - 1) < 1e-3):
+        raise DataError(f"topic {tf[0]}: not a rigid transform (translation {t.tolist()}, quaternion {q.tolist()})",
+                        bag)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(q).as_matrix()
+    T[:3, 3] = t
+    return tf[0].rsplit("/", 1)[1], T
+
+
+def _rs_value(reader, topics: dict, topic: str, bag: Path):
+    return _last(reader, topics, topic, bag) if topic in topics else None
+
+
+def _realsense(reader, topics: dict, color_topic: str, depth_topic: str, color: dict, depth: dict, bag: Path
+               ) -> dict:
+    """What a RealSense SDK bag says of its two streams: the colour and depth cameras (`<stream>/info/camera_info`,
+    "Brown Conrady" = OpenCV k1 k2 p1 p2 k3), depth_to_color (4x4, from the `<stream>/tf/<group>` extrinsics),
+    the depth unit (m per unit, `<depth sensor>/option/Depth Units/value`, else 1 mm) and each stream's frame rate
+    (`<stream>/info` StreamInfo.fps, else from the stamps)."""
+    from photoloc.data.camera import Calibration
+
+    streams = {"color": color_topic[: -len("/image/data")], "depth": depth_topic[: -len("/image/data")]}
+    info = {}
+    for key, stream in streams.items():
+        topic = f"{stream}/info/camera_info"
+        if topic not in topics:
+            raise DataError(f"RealSense bag: no {topic} (the {key} stream's intrinsics); its topics: "
+                            f"{_topics_text(topics)}", bag)
+        size = (color if key == "color" else depth)["size"]
+        info[key] = _camera_info(reader, topics, topic, size, bag)
+    if info["depth"][1] is not None:
+        raise DataError(f"RealSense bag: the depth stream {streams['depth']} has lens distortion {info['depth'][1]}; "
+                        "photoloc registers rectified depth only", bag)
+    (g_c, T_c), (g_d, T_d) = (_rs_extrinsics(reader, topics, streams[k], bag) for k in ("color", "depth"))
+    if g_c != g_d:
+        raise DataError(f"RealSense bag: the colour and depth extrinsics are of two reference groups ({g_c}, {g_d})",
+                        bag)
+    depth_to_color = T_c @ np.linalg.inv(T_d)
+    calibration = Calibration(color=info["color"][0], depth=info["depth"][0], depth_to_color=depth_to_color)
+    unit_msg = _rs_value(reader, topics, f"{streams['depth'].rsplit('/', 1)[0]}/option/Depth Units/value", bag)
+    unit = float(unit_msg.data) if unit_msg is not None else 1e-3
+    if not (np.isfinite(unit) and 0 < unit < 1):
+        raise DataError(f"RealSense bag: depth unit {unit!r} m is not plausible", bag)
+    fps = {}
+    for key, stream in streams.items():
+        msg = _rs_value(reader, topics, f"{stream}/info", bag)
+        stamps = (color if key == "color" else depth)["stamps"]
+        rate = float(getattr(msg, "fps", 0) or 0)
+        if rate <= 0 and len(stamps) > 1:
+            rate = 1.0 / float(np.median(np.diff(np.sort(stamps))))
+        fps[key] = rate if rate > 0 else 30.0
+    device = None
+    if "/device_0/info" in topics:
+        for con, _, raw in reader.messages(connections=topics["/device_0/info"].connections):
+            kv = _deserialize(reader, raw, con.msgtype, bag, "/device_0/info")
+            if getattr(kv, "key", "") == "Name":
+                device = kv.value
+    return {"calibration": calibration, "distortion": info["color"][1], "depth_unit_m": unit, "fps": fps,
+            "device": device, "streams": streams}
 
 
 def _pose_rows(msg, path: tuple[str, ...]) -> list[float]:
@@ -511,10 +623,8 @@ def _poses(reader, topics: dict, options: RecordingSettings, query: np.ndarray, 
         topic = _choose(topics, options.pose_topic, [], "pose", "pose_topic", bag)
     else:
         candidates = sorted(n for n, i in topics.items() if i.msgtype in POSE_TYPES) + [str(f) for f in _beside(bag)]
-        if not candidates:
-            raise DataError("no poses: no PoseStamped / Odometry / TransformStamped topic and no "
-                            "<bag>-groundtruth.txt beside it; set data.recording.pose_topic, tf_parent (+ tf_child) "
-                            f"or pose_file; its topics: {_topics_text(topics)}", bag)
+        if not candidates:  # no poses (yet): identity placeholders, the Recording's has_poses False
+            return np.ones(len(query), bool), np.tile(np.eye(4), (len(query), 1, 1)), 0, bag, ""
         choice = _choose(topics, None, candidates, "pose", "pose_topic (or pose_file)", bag)
         topic, file = (choice, None) if choice in topics else (None, Path(choice))
     if topic is None:
@@ -535,20 +645,33 @@ def _poses(reader, topics: dict, options: RecordingSettings, query: np.ndarray, 
 
 def read_bag(bag: str | os.PathLike, options: RecordingSettings = RecordingSettings()) -> Recording:
     """One bag -> its kept frames (module docstring): colour stamps paired with depth (tum.associate), poses
-    interpolated at them, intrinsics from CameraInfo; frames decoded later by the Recording's BagFrames."""
+    interpolated at them, intrinsics from CameraInfo; frames decoded later by the Recording's BagFrames. A bag
+    without a pose source (or with data.recording.poses, applied by photoloc.data.formats) gives its frames with
+    has_poses False. A RealSense SDK bag (/device_D/sensor_S/{Color,Depth}_N/...) is found by its topics: depth in
+    its own camera, registered to colour by the store (Recording.calibration), see _realsense."""
     from photoloc.data.tum import associate
 
     bag = Path(bag).absolute()
     reader = _open_reader(bag)
     try:
         topics = reader.topics
-        color_found, depth_found = ([], []) if options.color_topic and options.depth_topic else \
-            _classify(reader, topics, bag)
+        rs_color, rs_depth = _realsense_topics(topics)
+        realsense = bool(rs_color and rs_depth)
+        if realsense:  # the SDK's streams; an infrared stream (mono8) is not a colour candidate
+            color_found, depth_found = rs_color, rs_depth
+        else:
+            color_found, depth_found = ([], []) if options.color_topic and options.depth_topic else \
+                _classify(reader, topics, bag)
         color_topic = _choose(topics, options.color_topic, color_found, "colour image", "color_topic", bag)
         depth_topic = _choose(topics, options.depth_topic, depth_found, "depth image", "depth_topic", bag)
+        realsense = realsense and color_topic in rs_color and depth_topic in rs_depth
         color = _image_list(reader, topics, color_topic, bag, depth=False)
         depth = _image_list(reader, topics, depth_topic, bag, depth=True)
-        intr, dist, _ = _camera(reader, topics, options, color_topic, color["size"], bag)
+        rs = _realsense(reader, topics, color_topic, depth_topic, color, depth, bag) if realsense else None
+        if rs is not None and not (options.calibration and options.calibration != "auto"):
+            intr, dist = rs["calibration"].color, rs["distortion"]
+        else:
+            intr, dist, _ = _camera(reader, topics, options, color_topic, color["size"], bag)
         if dist is not None and not options.undistort:
             raise ConfigError(f"{bag}: the camera has distortion {dist} and data.recording.undistort is off")
         # colour frames in stamp order, a repeated stamp once
@@ -556,31 +679,55 @@ def read_bag(bag: str | os.PathLike, options: RecordingSettings = RecordingSetti
         unique = np.concatenate([[True], np.diff(color["stamps"][order]) > 0])
         ci = order[unique]
         skipped = {"colour messages with a repeated stamp": int(np.count_nonzero(~unique))}
-        pairs = associate(color["stamps"][ci], depth["stamps"], options.offset_s, options.max_diff_s)
-        skipped[f"without depth within {options.max_diff_s:g} s"] = len(ci) - len(pairs)
+        # a RealSense bag's streams run at their own rates: a colour frame takes the depth frame nearest in time
+        # within one frame period of the slower stream (unless data.recording.max_diff_s says otherwise)
+        max_diff = options.association_s(1.0 / min(rs["fps"].values()) if rs is not None else 0.02)
+        pairs = associate(color["stamps"][ci], depth["stamps"], options.offset_s, max_diff)
+        skipped[f"without depth within {max_diff:g} s"] = len(ci) - len(pairs)
         if not pairs:
             raise DataError(f"no colour message of {color_topic} has a depth message of {depth_topic} within "
-                            f"{options.max_diff_s:g} s (data.recording.max_diff_s / offset_s)", bag)
+                            f"{max_diff:g} s (data.recording.max_diff_s / offset_s)", bag)
         ci, di = ci[[i for i, _ in pairs]], np.array([j for _, j in pairs], np.int64)
         stamps = color["stamps"][ci]
-        ok, poses, dropped, pose_path, source = _poses(reader, topics, options, stamps, color["frame_id"], bag)
+        if options.poses:  # the poses come from that file (photoloc.data.formats.apply_pose_file)
+            ok, poses, dropped, pose_path, source = np.ones(len(ci), bool), np.tile(np.eye(4), (len(ci), 1, 1)), \
+                0, bag, ""
+        else:
+            ok, poses, dropped, pose_path, source = _poses(reader, topics, options, stamps, color["frame_id"], bag)
     finally:
         reader.close()
-    skipped[f"without ground truth within {options.gt_max_diff_s:g} s"] = int(np.count_nonzero(~ok))
+    has_poses = bool(source)
+    if has_poses:
+        skipped[f"without ground truth within {options.gt_max_diff_s:g} s"] = int(np.count_nonzero(~ok))
     if dropped:
         skipped["pose samples dropped (NaN or not a unit quaternion)"] = dropped
     if not np.any(ok):
         raise DataError(f"no pose from {source} within {options.gt_max_diff_s:g} s of any of the {len(stamps)} "
                         f"colour frames of {color_topic} (images {stamps.min():.3f}-{stamps.max():.3f} s)", bag)
+    gaps = np.abs(stamps - depth["stamps"][di] - options.offset_s)
     ci, di, stamps, poses = ci[ok], di[ok], stamps[ok], poses[ok]
-    scale = 1.0 / options.depth_factor if options.depth_factor else depth["kind"][1]
+    unit = rs["depth_unit_m"] if rs is not None else depth["kind"][1]
+    scale = 1.0 / options.depth_factor if options.depth_factor else unit
     frames = BagFrames(bag, color_topic, depth_topic, ci, di, color["times"], depth["times"])
     n = len(ci)
+    extra = {"depth_time_gap_s": {"median": float(np.median(gaps)), "max": float(np.max(gaps))}}
+    calibration = None
+    if rs is not None:
+        calibration = rs["calibration"]
+        if (calibration.color.fx, calibration.color.fy, calibration.color.cx, calibration.color.cy) != (
+                intr.fx, intr.fy, intr.cx, intr.cy):  # data.recording.calibration given for the colour camera
+            from photoloc.data.camera import Calibration
+
+            calibration = Calibration(color=intr, depth=calibration.depth, depth_to_color=calibration.depth_to_color)
+        extra["realsense"] = {"device": rs["device"], "fps": rs["fps"], "depth_unit_m": rs["depth_unit_m"],
+                              "depth_intrinsics": calibration.depth.to_dict(),
+                              "depth_to_color": calibration.depth_to_color.tolist(), "streams": rs["streams"]}
     return Recording(name=bag.stem if bag.is_file() else bag.name, folder=bag, color_paths=[bag] * n,
                      depth_paths=[bag] * n, timestamps=stamps, poses=poses, intrinsics=intr, depth_scale=scale,
                      pose_path=pose_path, distortion=dist, skipped=skipped,
                      sources=_sources(bag) + ([pose_path] if pose_path != bag else []),
-                     names=[f"{color_topic}#{int(i)}" for i in ci], format="rosbag", frames=frames)
+                     names=[f"{color_topic}#{int(i)}" for i in ci], format="rosbag", frames=frames,
+                     has_poses=has_poses, calibration=calibration, extra=extra)
 
 
 def recordings(root: str | os.PathLike, options: RecordingSettings | None = None) -> list[Recording]:
@@ -712,4 +859,87 @@ def write_bag(path: str | os.PathLike, images: list[np.ndarray], depths_m: list[
                 moving = T["geometry_msgs/msg/TransformStamped"](header(t, world, i), "base_link", pose_fields(
                     pose @ np.linalg.inv(base_T_camera), True))
                 put("/tf", TF, T[TF]([moving]), t)
+    return path
+
+
+def write_realsense_bag(path: str | os.PathLike, images: list[np.ndarray], color_stamps: np.ndarray,
+                        K_color: np.ndarray, depth_units: list[np.ndarray], depth_stamps: np.ndarray,
+                        K_depth: np.ndarray, depth_to_color: np.ndarray, *, depth_unit_m: float = 1e-3,
+                        fps: tuple[int, int] = (30, 30), color_distortion: tuple[float, ...] | None = None,
+                        infrared: bool = False, extrinsics: bool = True) -> Path:
+    """Write a ROS 1 bag in the RealSense SDK's layout (what realsense-viewer / rs-record write, file version 3),
+    for tests: /device_0/info (Name), per stream /device_0/sensor_S/<Stream>_N/{info (realsense_msgs/StreamInfo),
+    info/camera_info ("Brown Conrady"), tf/0 (geometry_msgs/Transform: the extrinsics from the depth stream, the
+    reference, to this stream: p_stream = R p_depth + t), image/data}, the depth sensor's option/Depth Units/value.
+
+    images: HxWx3 uint8 RGB (rgb8) at color_stamps (s); depth_units: hxw uint16 (mono16) in the depth camera at
+    depth_stamps; K_color / K_depth 3x3 at those sizes; depth_to_color 4x4 (X_color = T X_depth); fps (colour,
+    depth) as StreamInfo says; with `infrared` also an Infrared_1 mono8 stream (the depth images' size)."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+    from scipy.spatial.transform import Rotation
+
+    path = Path(path)
+    store = get_typestore(Stores.ROS1_NOETIC)
+    store.register(get_types_from_msg("uint32 fps\nstring encoding\nbool is_recommended",
+                                      "realsense_msgs/msg/StreamInfo"))
+    T = store.types
+
+    def header(t: float, seq: int):
+        sec, nsec = _ns(t)
+        return T["std_msgs/msg/Header"](seq=seq, stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),
+                                        frame_id="0")
+
+    def info(K: np.ndarray, w: int, h: int, dist):
+        roi = T["sensor_msgs/msg/RegionOfInterest"](0, 0, 0, 0, False)
+        return T[INFO](header(0.0, 0), h, w, "Brown Conrady", np.asarray(list(dist or (0.0,) * 5), np.float64),
+                       np.asarray(K, np.float64).reshape(-1), np.zeros(9), np.zeros(12), 0, 0, roi)
+
+    def transform(m: np.ndarray):
+        q = Rotation.from_matrix(m[:3, :3]).as_quat()
+        return T["geometry_msgs/msg/Transform"](T["geometry_msgs/msg/Vector3"](*m[:3, 3]),
+                                                T["geometry_msgs/msg/Quaternion"](*q))
+
+    h, w = images[0].shape[:2]
+    hd, wd = depth_units[0].shape
+    streams = [("/device_0/sensor_0/Depth_0", "mono16", fps[1], K_depth, wd, hd, None, np.eye(4)),
+               ("/device_0/sensor_1/Color_0", "rgb8", fps[0], K_color, w, h, color_distortion,
+                np.asarray(depth_to_color, np.float64))]
+    if infrared:
+        streams.append(("/device_0/sensor_0/Infrared_1", "mono8", fps[1], K_depth, wd, hd, None, np.eye(4)))
+    with Writer(path) as writer:
+        conns: dict[str, object] = {}
+
+        def put(topic: str, msgtype: str, msg, t_ns: int) -> None:
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
+            writer.write(conns[topic], t_ns, store.serialize_ros1(msg, msgtype))
+
+        put("/file_version", "std_msgs/msg/UInt32", T["std_msgs/msg/UInt32"](3), 1)
+        put("/device_0/info", "diagnostic_msgs/msg/KeyValue", T["diagnostic_msgs/msg/KeyValue"]("Name", "Test D435"), 1)
+        for stream, enc, rate, K, sw, sh, dist, ext in streams:
+            put(f"{stream}/info", "realsense_msgs/msg/StreamInfo", T["realsense_msgs/msg/StreamInfo"](rate, enc, False),
+                1)
+            put(f"{stream}/info/camera_info", INFO, info(K, sw, sh, dist), 1)
+            if extrinsics:
+                put(f"{stream}/tf/0", "geometry_msgs/msg/Transform", transform(ext), 1)
+        put("/device_0/sensor_0/option/Depth Units/value", "std_msgs/msg/Float32",
+            T["std_msgs/msg/Float32"](float(depth_unit_m)), 1)
+        t0 = float(min(np.min(color_stamps), np.min(depth_stamps)))
+        events = [(float(t), 0, i) for i, t in enumerate(color_stamps)] + [(float(t), 1, j)
+                                                                           for j, t in enumerate(depth_stamps)]
+        for t, kind, i in sorted(events):
+            t_ns = int(round((t - t0) * 1e9)) + 1000
+            if kind == 0:
+                data = np.ascontiguousarray(images[i], np.uint8)
+                put("/device_0/sensor_1/Color_0/image/data", IMAGE, T[IMAGE](header(t, i), h, w, "rgb8", 0, w * 3,
+                                                                             data.reshape(-1)), t_ns)
+            else:
+                data = np.ascontiguousarray(depth_units[i], "<u2")
+                put("/device_0/sensor_0/Depth_0/image/data", IMAGE, T[IMAGE](
+                    header(t, i), hd, wd, "mono16", 0, wd * 2, data.reshape(-1).view(np.uint8)), t_ns)
+                if infrared:
+                    ir = (data >> 8).astype(np.uint8)
+                    put("/device_0/sensor_0/Infrared_1/image/data", IMAGE, T[IMAGE](
+                        header(t, i), hd, wd, "mono8", 0, wd, ir.reshape(-1)), t_ns)
     return path

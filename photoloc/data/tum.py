@@ -17,7 +17,8 @@ A recording folder: `rgb.txt` / `depth.txt` (`timestamp filename`), `groundtruth
 colour camera's optical centre in the mocap world), `rgb/*.png`, `depth/*.png` (16-bit, 5000 units per metre,
 registered to colour). read_tum_recording pairs colour and depth by associate() (the benchmark's associate.py
 rule), interpolates the ground truth at each colour time (interpolate_poses: linear + Slerp) and gives a
-photoloc.data.recording.Recording; open_tum a FrameStore of a split.
+photoloc.data.recording.Recording; open_tum a FrameStore of a split. Without groundtruth.txt (a raw recording)
+the frames are read without poses (Recording.has_poses False; data.recording.poses=FILE gives them).
 """
 
 from __future__ import annotations
@@ -259,26 +260,37 @@ def read_tum_recording(folder: str | os.PathLike, options: RecordingSettings = R
 
     Colour frames are paired with depth by associate() (options.max_diff_s, offset_s), and get the ground truth
     interpolated at their timestamp (interpolate_poses, options.gt_max_diff_s). Skipped and counted: colour
-    frames without depth within the limit, without ground truth, or listed but absent on disk. DataError: a
-    missing or empty list, a bad line (file and line named), no frame left (e.g. no ground truth overlapping
-    the images), a distorted calibration with options.undistort off."""
+    frames without depth within the limit, without ground truth, or listed but absent on disk. Without a
+    groundtruth.txt (a raw recording), or with options.poses (the poses come from that file instead,
+    photoloc.data.formats), every associated frame is kept with has_poses False. DataError: a missing or empty
+    list, a bad line (file and line named), no frame left (e.g. no ground truth overlapping the images), a
+    distorted calibration with options.undistort off."""
     folder = Path(folder).absolute()
     if not folder.is_dir():
         raise DataError("recording folder not found", folder)
     rgb_t, rgb_names = read_file_list(folder / "rgb.txt")
     depth_t, depth_names = read_file_list(folder / "depth.txt")
     gt_path = folder / "groundtruth.txt"
-    gt_t, gt_poses = read_trajectory(gt_path)
+    has_poses = gt_path.exists() and not options.poses
+    if has_poses:
+        gt_t, gt_poses = read_trajectory(gt_path)
     intrinsics, distortion, _ = parse_calibration(options.calibration, folder)
     if distortion is not None and not options.undistort:
         raise ConfigError(f"calibration {options.calibration!r} has lens distortion {distortion} and "
                           "data.recording.undistort is off")
-    pairs = associate(rgb_t, depth_t, options.offset_s, options.max_diff_s)
-    skipped = {"without depth within %g s" % options.max_diff_s: len(rgb_t) - len(pairs)}
+    max_diff = options.association_s()
+    pairs = associate(rgb_t, depth_t, options.offset_s, max_diff)
+    skipped = {"without depth within %g s" % max_diff: len(rgb_t) - len(pairs)}
     ci = np.array([i for i, _ in pairs], dtype=np.int64)
     di = np.array([j for _, j in pairs], dtype=np.int64)
-    ok, poses = interpolate_poses(gt_t, gt_poses, rgb_t[ci], options.gt_max_diff_s)
-    skipped[f"without ground truth within {options.gt_max_diff_s:g} s"] = int(np.count_nonzero(~ok))
+    if not len(ci):
+        raise DataError(f"no colour frame has a depth frame within {max_diff:g} s (data.recording.max_diff_s / "
+                        "offset_s)", folder / "depth.txt")
+    if has_poses:
+        ok, poses = interpolate_poses(gt_t, gt_poses, rgb_t[ci], options.gt_max_diff_s)
+        skipped[f"without ground truth within {options.gt_max_diff_s:g} s"] = int(np.count_nonzero(~ok))
+    else:  # no poses (yet): identity placeholders, Recording.has_poses False
+        ok, poses = np.ones(len(ci), bool), np.tile(np.eye(4), (len(ci), 1, 1))
     if not np.any(ok):
         raise DataError(f"no ground truth within {options.gt_max_diff_s:g} s of any of the {len(ci)} associated "
                         f"colour frames (images {rgb_t[0]:.3f}-{rgb_t[-1]:.3f} s, ground truth "
@@ -294,15 +306,17 @@ def read_tum_recording(folder: str | os.PathLike, options: RecordingSettings = R
     factor = options.depth_factor or TUM_DEPTH_FACTOR
     return Recording(name=name or folder.name, folder=folder, color_paths=[color[k] for k in keep],
                      depth_paths=[depth[k] for k in keep], timestamps=rgb_t[ci[keep]], poses=poses[keep],
-                     intrinsics=intrinsics, depth_scale=1.0 / factor, pose_path=gt_path, distortion=distortion,
-                     skipped=skipped, sources=[folder / "rgb.txt", folder / "depth.txt", gt_path],
-                     names=[rgb_names[ci[k]] for k in keep], format="tum")
+                     intrinsics=intrinsics, depth_scale=1.0 / factor, pose_path=gt_path if has_poses else folder,
+                     distortion=distortion, skipped=skipped,
+                     sources=[folder / "rgb.txt", folder / "depth.txt"] + ([gt_path] if has_poses else []),
+                     names=[rgb_names[ci[k]] for k in keep], format="tum", has_poses=has_poses)
 
 
 def find_recordings(root: str | os.PathLike) -> list[Path]:
     """ROOT itself when it holds rgb.txt, else its sub-folders that do (sorted): the recordings = sequences."""
     return find_folders(root, lambda p: (p / "rgb.txt").is_file(),
-                        "TUM-layout recording (a folder with rgb.txt, depth.txt, groundtruth.txt)")
+                        "TUM-layout recording (a folder with rgb.txt, depth.txt and, if it has poses, "
+                        "groundtruth.txt)")
 
 
 def recordings(root: str | os.PathLike, options: RecordingSettings | None = None) -> list[Recording]:
