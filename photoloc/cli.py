@@ -746,14 +746,21 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
     p.add_argument("src", help="the recording's folder (or a folder of recordings)")
     p.add_argument("out", help="the scene folder to write (must not exist unless --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if photoloc import wrote it")
+    p.add_argument("--poses", metavar="TRAJECTORY",
+                   help="the poses from this TUM trajectory file (e.g. MAP/trajectory.txt of `photoloc map build "
+                        "--poses estimate`), interpolated at each frame's time: data.recording.poses")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="data.recording.* settings")
     p.set_defaults(func=_run_import)
 
 
 def _run_import(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from photoloc.data.inspect import import_recordings
 
     args.data, args.dataset, args.scene = args.src, args.format, None
+    if args.poses:
+        args.overrides = list(args.overrides) + [f"data.recording.poses={Path(args.poses).absolute()}"]
     out = import_recordings(_data_config(args), args.out, overwrite=args.overwrite)
     print(f"photoloc import: wrote {out} (7-Scenes layout + camera.json); train with "
           f"photoloc train --data {out.parent} --scene {out.name} --out RUN")

@@ -383,18 +383,29 @@ def find_folders(root: str | os.PathLike, is_recording, what: str) -> list[Path]
 
 
 # --- poses from a trajectory file -------------------------------------------------------------------------
+#: a trajectory sample this close to a frame's time (s) is the frame's own (TUM files keep 6 decimals)
+SAME_TIME_S = 1e-6
+
+
 def apply_pose_file(rec: Recording, path: str | os.PathLike, max_diff_s: float = 0.02) -> Recording:
     """`rec` with the poses of the TUM trajectory file `path` (photoloc.data.tum.read_trajectory: a bad line is a
     DataError naming the file and line), interpolated at each frame's timestamp (tum.interpolate_poses: linear +
     Slerp, a sample within max_diff_s on both sides; a frame at a sample's time takes it as is). Frames outside the
-    file's time span or between samples farther apart are left out and counted in `skipped`; DataError naming the
+    file's time span or between samples farther apart are left out and counted in `skipped` (a sample within
+    SAME_TIME_S of a frame is its pose as is: the file's 6 decimals); DataError naming the
     file when no frame is covered (e.g. the trajectory of another recording, or other timestamps)."""
     from photoloc.data.tum import interpolate_poses, read_trajectory
 
     path = Path(path).absolute()
     times, poses = read_trajectory(path)
-    ok, out = interpolate_poses(times, poses, rec.timestamps, max_diff_s)
     t = rec.timestamps
+    ok, out = interpolate_poses(times, poses, t, max_diff_s)
+    # a sample within the file's 6-decimal rounding of a frame's time is that frame's pose (a bag's nanosecond
+    # stamps written by write_trajectory): taken as is, not interpolated with neighbours a frame period away
+    j = np.clip(np.searchsorted(times, t), 1, len(times) - 1) if len(times) > 1 else np.zeros(len(t), np.int64)
+    nearest = np.where(np.abs(times[j - 1] - t) < np.abs(times[j] - t), j - 1, j) if len(times) > 1 else j
+    same = np.abs(times[nearest] - t) <= SAME_TIME_S
+    ok, out[same] = ok | same, poses[nearest[same]]
     outside = (t < times[0] - 1e-9) | (t > times[-1] + 1e-9)
     if not np.any(ok):
         raise DataError(f"no frame of {rec.name} lies within its poses' time span with a pose within "
