@@ -169,6 +169,17 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--run", help="run folder (uses RUN/checkpoints/final.pt, else last.pt)")
     g.add_argument("--checkpoint", help="checkpoint file")
+    g.add_argument("--trajectory", metavar="EST", help="score this TUM trajectory file against --reference: evo's "
+                   "APE (SE(3)-aligned, no scale) and RPE, OUT/metrics.json + OUT/trajectory.png (default OUT: "
+                   "EST-eval next to it)")
+    p.add_argument("--reference", metavar="GT", help="with --trajectory: the reference TUM trajectory file")
+    p.add_argument("--max-diff", type=float, default=0.02,
+                   help="with --trajectory: pair poses at most this many seconds apart (default 0.02)")
+    p.add_argument("--no-align", action="store_true",
+                   help="with --trajectory: score the estimate in the reference's frame as is (a relocalizer)")
+    p.add_argument("--rpe-delta", type=float, default=1.0, help="with --trajectory: RPE step (default 1)")
+    p.add_argument("--rpe-unit", choices=("frames", "m"), default="frames",
+                   help="with --trajectory: the RPE step's unit (default frames)")
     p.add_argument("--map", help="evaluate the map localizer against this map (with --run/--checkpoint: its prior)")
     p.add_argument("--data", help="dataset root (default: the run's)")
     p.add_argument("--scene", help="scene name (default: the run's)")
@@ -187,6 +198,8 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
 def _run_eval(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    if args.trajectory or args.reference:
+        return _run_trajectory_eval(args)
     from photoloc.evaluate import evaluate_checkpoint, format_table
 
     if args.run:
@@ -216,6 +229,27 @@ def _run_eval(args: argparse.Namespace) -> int:
         print(f"photoloc eval: error: {ckpt}: the model gave NaN/inf poses for {metrics['nonfinite_predictions']} "
               f"of {metrics['frames']} frames (a diverged training?)", file=sys.stderr)
         return 2
+    return 0
+
+
+def _run_trajectory_eval(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from photoloc.errors import ConfigError
+    from photoloc.evaluate import format_trajectory_metrics
+    from photoloc.trajeval import evaluate_trajectory_files
+
+    if not (args.trajectory and args.reference):
+        raise ConfigError("eval --trajectory EST.txt --reference GT.txt: give both (TUM trajectory files)")
+    if args.map or args.data or args.overrides:
+        raise ConfigError("eval --trajectory takes no --map / --data / settings: it compares two trajectory files")
+    est = Path(args.trajectory)
+    out = Path(args.out) if args.out else est.absolute().parent / f"{est.stem}-eval"
+    m = evaluate_trajectory_files(est, args.reference, out, max_diff_s=args.max_diff, align=not args.no_align,
+                                  rpe_delta=args.rpe_delta, rpe_unit=args.rpe_unit)
+    print(f"{est.name} vs {Path(args.reference).name}: {format_trajectory_metrics(m)} (of {m['estimate_poses']} "
+          f"estimated, {m['reference_poses']} reference poses)")
+    print(f"wrote {out}/metrics.json and {out}/trajectory.png")
     return 0
 
 

@@ -112,7 +112,7 @@ def _se3(poses: np.ndarray, what: str) -> np.ndarray:
 
 def trajectory_metrics(est_times: np.ndarray, est_poses: np.ndarray, ref_times: np.ndarray, ref_poses: np.ndarray,
                        max_diff_s: float = 0.02, align: bool = False, rpe_delta: float = 1.0,
-                       rpe_unit: str = "frames") -> dict:
+                       rpe_unit: str = "frames", series: bool = False) -> dict:
     """APE and RPE of an estimated trajectory against a reference, computed by the `evo` package.
 
     est_times / ref_times: N / M float64 seconds; est_poses / ref_poses: Nx4x4 / Mx4x4 camera-to-world (metres),
@@ -124,8 +124,10 @@ def trajectory_metrics(est_times: np.ndarray, est_poses: np.ndarray, ref_times: 
 
     Returns {"pairs": matched poses, "max_diff_s", "aligned", "ape_translation_m", "ape_rotation_deg",
     "rpe_translation_m", "rpe_rotation_deg", "rpe_delta", "rpe_unit"}; each error entry is evo's statistics
-    {rmse, mean, median, std, min, max} (None when too few poses for the RPE delta). DataError when no
-    timestamps match.
+    {rmse, mean, median, std, min, max} (None when too few poses for the RPE delta); with align also "alignment"
+    (the 4x4 applied to the estimate). series=True adds "series": numpy arrays per matched pose (not JSON):
+    timestamps, reference_xyz / estimate_xyz (Px3, the estimate aligned), ape_translation_m, ape_rotation_deg (P).
+    DataError when no timestamps match, or with align fewer than 3 matched poses.
     """
     from evo.core import metrics as evo_metrics
     from evo.core import sync
@@ -145,22 +147,32 @@ def trajectory_metrics(est_times: np.ndarray, est_poses: np.ndarray, ref_times: 
         ref, est = sync.associate_trajectories(ref, est, max_diff=max_diff_s)
     except sync.SyncException as exc:
         raise DataError(f"no estimated pose within {max_diff_s} s of a reference pose ({exc})") from None
-    if align:
-        est.align(ref)
     out: dict = {"pairs": int(ref.num_poses), "max_diff_s": float(max_diff_s), "aligned": bool(align),
                  "rpe_delta": float(rpe_delta), "rpe_unit": rpe_unit}
+    if align:
+        if ref.num_poses < 3:
+            raise DataError(f"{ref.num_poses} matched poses: an SE(3) alignment needs 3 or more")
+        r_a, t_a, _ = est.align(ref, correct_scale=False)  # Umeyama, rotation + translation (metric depth: no scale)
+        out["alignment"] = np.block([[np.asarray(r_a), np.asarray(t_a).reshape(3, 1)], [np.zeros((1, 3)), 1.0]]
+                                    ).tolist()
+    per_pose: dict = {}
     relations = {"translation_m": evo_metrics.PoseRelation.translation_part,
                  "rotation_deg": evo_metrics.PoseRelation.rotation_angle_deg}
     for name, relation in relations.items():
         ape = evo_metrics.APE(relation)
         ape.process_data((ref, est))
         out[f"ape_{name}"] = {k: float(v) for k, v in ape.get_all_statistics().items()}
+        per_pose[f"ape_{name}"] = np.asarray(ape.error, np.float64)
         rpe = evo_metrics.RPE(relation, delta=rpe_delta, delta_unit=units[rpe_unit], all_pairs=False)
         try:
             rpe.process_data((ref, est))
             out[f"rpe_{name}"] = {k: float(v) for k, v in rpe.get_all_statistics().items()}
         except (FilterException, evo_metrics.MetricsException):  # fewer poses than the delta spans
             out[f"rpe_{name}"] = None
+    if series:
+        out["series"] = {"timestamps": np.asarray(ref.timestamps, np.float64),
+                         "reference_xyz": np.asarray(ref.positions_xyz, np.float64),
+                         "estimate_xyz": np.asarray(est.positions_xyz, np.float64), **per_pose}
     return out
 
 

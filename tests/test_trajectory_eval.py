@@ -67,3 +67,80 @@ def test_trajectory_metrics_refuses_what_is_no_rotation():
     bad[1, 0, 3] = np.nan
     with pytest.raises(DataError, match="reference pose 1 holds NaN"):
         trajectory_metrics(np.arange(5.0), ref, np.arange(5.0), bad)
+
+
+def _eval_files(tmp_path):
+    """A reference random walk, and its estimate in another world frame (a rigid transform) with a known error:
+    +-1 cm along the reference's z, alternating, 5 ms after each reference time."""
+    from photoloc.data.tum import write_trajectory
+
+    n = 60
+    ref = _poses(n, seed=2)
+    ref[:, :3, 3] *= 10  # a walk over metres: the alignment is fit to 1 cm noise on a wide base
+    times = 50.0 + np.arange(n) / 30.0
+    world = np.eye(4)
+    world[:3, :3] = Rotation.from_rotvec([0.2, -0.4, 1.0]).as_matrix()
+    world[:3, 3] = [3.0, -1.0, 0.5]
+    noisy = ref.copy()
+    noisy[:, 2, 3] += 0.01 * np.where(np.arange(n) % 2, 1.0, -1.0)
+    est = world @ noisy
+    write_trajectory(tmp_path / "gt.txt", times, ref)
+    write_trajectory(tmp_path / "est.txt", times + 0.005, est)
+    return tmp_path / "est.txt", tmp_path / "gt.txt", world
+
+
+def test_eval_trajectory_files_aligned_metrics_and_plot(tmp_path):
+    import json
+
+    from PIL import Image
+
+    from photoloc.trajeval import evaluate_trajectory_files
+
+    est, gt, world = _eval_files(tmp_path)
+    m = evaluate_trajectory_files(est, gt, tmp_path / "out")
+    assert m["pairs"] == 60 and m["aligned"] and m["alignment_kind"] == "SE(3) Umeyama, no scale"
+    assert m["ape_translation_m"]["rmse"] == pytest.approx(0.01, abs=5e-4)  # the +-1 cm, the frame change removed
+    assert m["ape_rotation_deg"]["max"] < 0.05
+    assert np.allclose(np.asarray(m["alignment"]), np.linalg.inv(world), atol=2e-3)
+    assert m["rpe_translation_m"]["rmse"] == pytest.approx(0.02, abs=1e-3)  # consecutive frames: 2 cm apart
+    saved = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert saved["ape_translation_m"] == m["ape_translation_m"] and saved["estimate"].endswith("est.txt")
+    with Image.open(tmp_path / "out" / "trajectory.png") as img:
+        assert img.format == "PNG" and img.size[0] > 600
+    raw = evaluate_trajectory_files(est, gt, None, align=False)  # another world frame: no alignment, metres off
+    assert raw["ape_translation_m"]["rmse"] > 1.0 and "alignment" not in raw
+
+
+def test_eval_trajectory_bad_files_name_the_file_and_line(tmp_path):
+    from photoloc.trajeval import evaluate_trajectory_files
+
+    est, gt, _ = _eval_files(tmp_path)
+    bad = tmp_path / "bad.txt"
+    bad.write_text("# header\n1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 1\n")
+    with pytest.raises(DataError, match=r"bad.txt: line 3: expected 'timestamp tx ty tz qx qy qz qw'"):
+        evaluate_trajectory_files(bad, gt)
+    with pytest.raises(DataError, match=r"absent.txt: trajectory file not found"):
+        evaluate_trajectory_files(est, tmp_path / "absent.txt")
+    late = tmp_path / "late.txt"
+    late.write_text("".join(f"{500 + i} 0 0 0 0 0 0 1\n" for i in range(5)))
+    with pytest.raises(DataError, match=r"late.txt against .*gt.txt: no estimated pose within 0.02 s.*estimate "
+                                        r"500.000-504.000 s, 5 poses; reference 50.000-51.967 s, 60 poses"):
+        evaluate_trajectory_files(late, gt)
+    two = tmp_path / "two.txt"
+    two.write_text("50.0 0 0 0 0 0 0 1\n50.0333333 0 0 0 0 0 0 1\n")
+    with pytest.raises(DataError, match="2 matched poses: an SE.3. alignment needs 3"):
+        evaluate_trajectory_files(two, gt)
+
+
+def test_cli_eval_trajectory(tmp_path, capsys):
+    from photoloc.cli import main
+
+    est, gt, _ = _eval_files(tmp_path)
+    assert main(["eval", "--trajectory", str(est), "--reference", str(gt)]) == 0
+    out = capsys.readouterr().out
+    assert "evo APE rmse 1.00 cm" in out and "SE(3)-aligned" in out and "60 poses" in out
+    assert (tmp_path / "est-eval" / "metrics.json").is_file() and (tmp_path / "est-eval" / "trajectory.png").is_file()
+    assert main(["eval", "--trajectory", str(est)]) == 2
+    assert "give both" in capsys.readouterr().err
+    assert main(["eval", "--trajectory", str(est), "--reference", str(tmp_path / "nope.txt")]) == 2
+    assert "nope.txt: trajectory file not found" in capsys.readouterr().err
