@@ -146,3 +146,21 @@ def test_cli_info_import_and_train_without_poses(tmp_path, capsys):
     assert all(np.abs(got - p).max(axis=(1, 2)).min() < 1e-6 for p in poses)  # every pose, in the split's order
     assert main(["train", "--data", str(rec_dir), "--dataset", "tum", "--out", str(tmp_path / "run")]) == 2
     assert "raw has no poses" in capsys.readouterr().err and not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_train_config_takes_the_poses_setting(tmp_path):
+    """`photoloc train --data REC --dataset tum data.recording.poses=FILE`: the resolved config opens the split with
+    the file's poses (the same DataConfig.open_store the training loop calls)."""
+    from photoloc.train import resolve_config
+
+    rec_dir = _tum(tmp_path / "raw")
+    poses = _poses(N, seed=6)
+    write_trajectory(tmp_path / "trajectory.txt", TIMES, poses)
+    cfg = resolve_config("cpu", None, [f"data.root={rec_dir}", "data.dataset=tum", f"data.width={W}",
+                                       f"data.height={H}", "data.use_cache=false", "data.recording.block_s=0.1",
+                                       "data.recording.test_share=0.34",
+                                       f"data.recording.poses={tmp_path / 'trajectory.txt'}"])
+    assert cfg.data.recording.max_diff_s is None  # the format's (0.02 s for TUM)
+    train = cfg.data.open_store("train", progress=False)
+    assert train.has_poses and 0 < len(train) < N
+    assert all(np.abs(poses - p).max(axis=(1, 2)).min() < 1e-6 for p in train.poses())
