@@ -144,3 +144,23 @@ def test_cli_eval_trajectory(tmp_path, capsys):
     assert "give both" in capsys.readouterr().err
     assert main(["eval", "--trajectory", str(est), "--reference", str(tmp_path / "nope.txt")]) == 2
     assert "nope.txt: trajectory file not found" in capsys.readouterr().err
+
+
+def test_real_7scenes_pose_files_go_through_evo(sample_root):
+    """RedKitchen's KinectFusion pose files are orthonormal only to ~1e-4 (every one of seq-02's 100 is off by more
+    than evo's 1e-6): evo alone raises on them, trajectory_metrics scores them."""
+    from evo.core.lie_algebra import LieAlgebraException
+    from evo.core.metrics import APE, PoseRelation
+    from evo.core.trajectory import PoseTrajectory3D
+
+    files = sorted((sample_root / "redkitchen" / "seq-02").glob("frame-*.pose.txt"))
+    ref = np.stack([np.loadtxt(f) for f in files])
+    times = np.arange(len(ref)) / 30.0
+    traj = PoseTrajectory3D(poses_se3=list(ref), timestamps=times)
+    with pytest.raises(LieAlgebraException):
+        APE(PoseRelation.rotation_angle_deg).process_data((traj, traj))
+    est = ref.copy()
+    est[:, :3, 3] += [0.01, 0.0, 0.0]
+    m = trajectory_metrics(times, est, times, ref)
+    assert m["pairs"] == len(ref) and m["ape_translation_m"]["rmse"] == pytest.approx(0.01, abs=1e-9)
+    assert m["ape_rotation_deg"]["max"] < 1e-5  # both projected the same way: no rotation error appears
