@@ -22,6 +22,7 @@ import torch
 from photoloc.data.files import is_disk_full, space_error, write_files_atomic
 from photoloc.errors import DataError
 from photoloc.geometry import rotation_error_deg, translation_error
+from photoloc.poses import project_to_so3
 
 #: (metres, degrees) thresholds of the recall figures: the usual 7-Scenes bins, and 2 cm / 2 deg for map localizers.
 RECALL_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.02, 2.0), (0.05, 5.0), (0.10, 10.0), (0.25, 10.0),
@@ -79,17 +80,6 @@ def pose_metrics(translation_m: np.ndarray, rotation_deg: np.ndarray) -> dict:
     }
 
 
-def project_to_so3(R: np.ndarray) -> np.ndarray:
-    """The nearest rotation (Frobenius norm) to each 3x3 matrix of ...x3x3 `R`: U diag(1, 1, det(U V^T)) V^T of
-    its SVD. Recorded rotations (7-Scenes' KinectFusion files, 4-decimal quaternions) are orthonormal only to
-    ~1e-6, which evo refuses (LieAlgebraException); the projection moves them by that much and no more."""
-    R = np.asarray(R, dtype=np.float64)
-    U, _, Vt = np.linalg.svd(R)
-    d = np.sign(np.linalg.det(U @ Vt))
-    d = np.where(d == 0, 1.0, d)
-    return (U * np.stack([np.ones_like(d), np.ones_like(d), d], axis=-1)[..., None, :]) @ Vt
-
-
 def _se3(poses: np.ndarray, what: str) -> np.ndarray:
     """Nx4x4 poses as evo accepts them: rotation projected onto SO(3), last row exactly (0, 0, 0, 1). DataError
     for a non-finite pose or a rotation part that is no rotation at all (det <= 0 or far from orthonormal)."""
@@ -116,7 +106,8 @@ def trajectory_metrics(est_times: np.ndarray, est_poses: np.ndarray, ref_times: 
     """APE and RPE of an estimated trajectory against a reference, computed by the `evo` package.
 
     est_times / ref_times: N / M float64 seconds; est_poses / ref_poses: Nx4x4 / Mx4x4 camera-to-world (metres),
-    their rotations projected onto SO(3) first (project_to_so3: evo refuses rotations orthonormal only to ~1e-6).
+    their rotations projected onto SO(3) first (photoloc.poses.project_to_so3: evo refuses rotations orthonormal
+    only to ~1e-6).
     Poses are paired by nearest timestamp within `max_diff_s` (evo.core.sync.associate_trajectories, as
     `evo_ape --t_max_diff`). align=True first applies evo's SE(3) Umeyama alignment of the estimate to the
     reference (for odometry / SLAM; a relocalizer shares the reference's frame and is scored as is). RPE pairs

@@ -1,12 +1,13 @@
-"""Trajectory evaluation: evo's APE / RPE on rotations orthonormal only to ~1e-6 (photoloc.evaluate.project_to_so3)
-and `photoloc eval --trajectory EST --reference GT` (photoloc.trajeval)."""
+"""Trajectory evaluation: evo's APE / RPE on rotations orthonormal only to ~1e-6 (photoloc.poses.project_to_so3 in
+photoloc.evaluate.trajectory_metrics) and `photoloc eval --trajectory EST --reference GT` (photoloc.trajeval)."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from photoloc.errors import DataError
-from photoloc.evaluate import project_to_so3, trajectory_metrics
+from photoloc.evaluate import trajectory_metrics
+from photoloc.poses import project_to_so3
 
 
 def _poses(n: int, seed: int = 0) -> np.ndarray:
