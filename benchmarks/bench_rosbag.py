@@ -4,7 +4,7 @@
     .venv/bin/python -m benchmarks.bench_rosbag --quick    # 24 frames, 1 run (checks the script)
 
 The sample's 120 colour + depth frames (read with photoloc.data.tum at 640x480, calibration "ros") and its
-mocap poses are written with photoloc.data.rosbag.write_bag (rosbags) as: a ROS 1 .bag (Image rgb8, 16UC1 mm,
+mocap poses are written with photoloc.testing.write_bag (rosbags) as: a ROS 1 .bag (Image rgb8, 16UC1 mm,
 PoseStamped), a ROS 2 sqlite3 bag (the same messages, CDR) and a ROS 2 mcap bag (CompressedImage jpeg, compressedDepth
 png). Each is then opened with `--dataset rosbag` into a fresh frame cache (photoloc.data.formats.open_dataset:
 listing = every colour / depth / pose message read once for its stamp, CameraInfo, association, interpolation;
@@ -32,6 +32,7 @@ from photoloc.data.formats import open_dataset
 from photoloc.data.recording import RecordingSettings
 from photoloc.data.sevenscenes import FrameSettings
 from photoloc.data.tum import open_tum
+from photoloc.testing import write_bag
 
 KINDS = {"ros1 raw": {"ros2": False}, "ros2 sqlite3 raw": {"ros2": True},
          "ros2 mcap jpeg + compressedDepth png": {"ros2": True, "storage": "mcap", "color": "jpeg", "depth": "png"}}
@@ -79,7 +80,7 @@ def main() -> int:
         for k, (kind, kw) in enumerate(KINDS.items()):
             bag = Path(work) / (f"b{k}" + ("" if kw.get("ros2") else ".bag"))
             t = time.perf_counter()
-            rosbag.write_bag(bag, images, depths, poses, K, stamps, **kw)
+            write_bag(bag, images, depths, poses, K, stamps, **kw)
             size_mb = sum(f.stat().st_size for f in ([bag] if bag.is_file() else bag.iterdir())) / 2**20
             entry = {"bag": kind, "write_seconds": round(time.perf_counter() - t, 2), "size_mb": round(size_mb, 1),
                      "open": []}
@@ -102,7 +103,7 @@ def main() -> int:
           f"Command: `{result['command']}`  ", f"Machine: {m['cpu']}, {m['usable_cores']} usable cores, load at "
           f"start {m['load_average_at_start']} (other sessions share the CPU)  ",
           f"Frames: the first {frames} of the real TUM fr1/rpy sample (640x480), written as bags with "
-          f"photoloc.data.rosbag.write_bag; each open into a fresh cache; median of {runs} run(s).", "",
+          f"photoloc.testing.write_bag; each open into a fresh cache; median of {runs} run(s).", "",
           "| bag | MB | size | frames/s (wall, target >= 30) | s | of which listing s | frames per CPU s | load |",
           "|---|---|---|---|---|---|---|---|"]
     for b in result["bags"]:

@@ -103,7 +103,7 @@ def test_poses_from_a_trajectory_file(tmp_path):
 
 
 def test_a_bag_without_poses_and_with_a_trajectory(tmp_path):
-    from photoloc.data.rosbag import write_bag
+    from photoloc.testing import write_bag
 
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 255, (H, W, 3), dtype=np.uint8) for _ in range(N)]

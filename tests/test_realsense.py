@@ -15,8 +15,8 @@ from scipy.spatial.transform import Rotation
 
 from photoloc.config import DataConfig
 from photoloc.data.formats import find, open_dataset
-from photoloc.data.rosbag import write_realsense_bag
 from photoloc.errors import DataError
+from photoloc.testing import write_realsense_bag
 
 W, H = 160, 120  # colour
 WD, HD = 128, 96  # depth: a wider camera (fx 70 against 150), as a D4xx's depth against its colour

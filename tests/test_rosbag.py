@@ -15,11 +15,12 @@ from scipy.spatial.transform import Rotation
 
 from photoloc.config import DataConfig
 from photoloc.data.formats import open_dataset
-from photoloc.data.rosbag import decode_color, write_bag
+from photoloc.data.rosbag import decode_color
 from photoloc.data.tum import write_trajectory
 from photoloc.errors import ConfigError, DataError
 from photoloc.geometry import rotation_error_deg, translation_error
 from photoloc.poses import quaternion_from_rotation
+from photoloc.testing import write_bag
 
 W, H, N = 160, 120, 8
 K = np.array([[150.0, 0, 79.5], [0, 152.0, 59.5], [0, 0, 1]])
