@@ -16,14 +16,13 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from benchmarks.common import REPO, command_line, default_root, machine, write_results
+from benchmarks.common import REPO, default_root, record, run, summary, write_results
 from photoloc.baselines import (
     BASELINE_DESCRIPTIONS,
     feature_model,
@@ -35,17 +34,12 @@ from photoloc.baselines import (
 from photoloc.data.cache import FrameStore
 from photoloc.data.camera import load_calibration
 from photoloc.data.sevenscenes import FrameSettings, list_frames
-from photoloc.evaluate import Predictions, pose_metrics
+from photoloc.evaluate import Predictions
 
 
-def summary(pred: Predictions) -> dict:
-    """pose_metrics overall and per sequence, plus the prediction's seconds."""
-    t_err, r_err = pred.errors()
-    seqs = np.array(pred.sequences)
-    out = pose_metrics(t_err, r_err)
-    out["per_sequence"] = {s: pose_metrics(t_err[seqs == s], r_err[seqs == s]) for s in sorted(set(pred.sequences))}
-    out["seconds"] = pred.seconds
-    return out
+def timed_summary(pred: Predictions) -> dict:
+    """pose_metrics overall and per sequence (benchmarks.common.summary), plus the prediction's seconds."""
+    return {**summary(pred), "seconds": pred.seconds}
 
 
 def open_stores(args, settings: FrameSettings) -> tuple[FrameStore, FrameStore]:
@@ -91,8 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     top_ks = [int(k) for k in args.top_k.split(",")]
-    info = {"machine": machine(), "torch_threads": torch.get_num_threads(),
-            "command": command_line(__spec__.name, argv),
+    info = {**record(__spec__.name, argv), "torch_threads": torch.get_num_threads(),
             "settings": {"root": str(args.root), "scene": args.scene, "width": args.width, "height": args.height,
                          "every": args.every, "backbone": args.backbone, "pretrained": "imagenet",
                          "batch_size": args.batch_size, "repeats": args.repeats, "top_k": top_ks,
@@ -102,10 +95,10 @@ def main(argv: list[str] | None = None) -> int:
     train, test = open_stores(args, FrameSettings(args.width, args.height))
     info["frames"] = {"train": len(train), "test": len(test)}
     rows = info["baselines"]
-    rows["mean_pose"] = summary(mean_pose(train, test))
-    rows["nearest_position_oracle"] = summary(nearest_position_oracle(train, test))
+    rows["mean_pose"] = timed_summary(mean_pose(train, test))
+    rows["nearest_position_oracle"] = timed_summary(nearest_position_oracle(train, test))
     raw = open_stores(args, FrameSettings(args.width, args.height, register_depth=False))
-    rows["nearest_position_oracle (depth-camera poses)"] = summary(nearest_position_oracle(*raw))
+    rows["nearest_position_oracle (depth-camera poses)"] = timed_summary(nearest_position_oracle(*raw))
 
     start = time.perf_counter()
     model = feature_model(args.backbone, "imagenet")
@@ -119,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             pred = retrieval_predictions(train, test, train_feats, test_feats, top_k=k,
                                          seconds=statistics.median(test_s))
             name = f"retrieval {args.backbone}" + (f" top-{k} mean" if k > 1 else "") + (" bf16" if bf16 else "")
-            rows[name] = summary(pred)
+            rows[name] = timed_summary(pred)
             rows[name]["timing"] = {"model_load_s": load_s, "train_descriptors_s": train_s,
                                     "test_descriptors_s": test_s,
                                     "test_images_per_s_median": len(test) / statistics.median(test_s)}
@@ -154,14 +147,9 @@ def markdown(info: dict) -> str:
             lines.append(f"- {name}: model load {t['model_load_s']:.1f} s, training descriptors "
                          f"{t['train_descriptors_s']:.1f} s, test descriptors {t['test_images_per_s_median']:.1f} "
                          f"images/s (median of {len(t['test_descriptors_s'])}).")
-    mc = info["machine"]
-    load = ", ".join(f"{x:.2f}" for x in mc["load_average_at_start"])
-    lines += ["", f"Machine: {mc['cpu']}, {mc['cores']} cores ({mc['usable_cores']} usable, torch threads "
-              f"{info['torch_threads']}), load average at start {load}; Python {mc['python']}, torch {mc['torch']}, "
-              f"numpy {mc['numpy']}. Wall time {info['wall_seconds']:.0f} s.",
-              "", f"Command: `{info['command']}`", ""]
+    lines += ["", f"Torch threads {info['torch_threads']}; wall time {info['wall_seconds']:.0f} s."]
     return "\n".join(lines)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run(main)

@@ -14,12 +14,11 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
 
 import torch
 
-from benchmarks.common import REPO, command_line, machine, write_results
+from benchmarks.common import record, run, write_results
 from photoloc.models import PoseRegressor
 
 BACKBONES = {"paper": "resnet50", "cpu": "efficientnet_lite0"}
@@ -43,9 +42,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=12, help="images per step")
     ap.add_argument("--repeats", type=int, default=5, help="timed rounds (after one warm-up round)")
     ap.add_argument("--stem", default="bf16_cpu")
-    ap.add_argument("--out", default=str(REPO / "benchmarks" / "results"))
+    ap.add_argument("--out", default=None, help="folder of the result files (default benchmarks/results)")
     args = ap.parse_args(argv)
-    result = {"machine": machine(), "command": command_line(__spec__.name, argv), "settings": vars(args).copy(),
+    result = {**record(__spec__.name, argv), "settings": vars(args).copy(),
               "presets": {}}
     images = torch.rand(args.batch, 3, args.height, args.width, generator=torch.Generator().manual_seed(0))
     images = images.contiguous(memory_format=torch.channels_last)
@@ -62,12 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         result["presets"][preset] = {"backbone": BACKBONES[preset], "fp32_s": fp32, "bf16_s": bf16,
                                      "bf16_over_fp32": bf16 / fp32, "runs": times}
         print(f"{preset}: fp32 {fp32:.2f} s, bf16 {bf16:.2f} s ({bf16 / fp32:.2f}x)", flush=True)
-    m = result["machine"]
     lines = ["# bf16 autocast vs fp32: network forward + backward per training step", "",
-             f"Machine: {m['cpu']}, {m['cores']} cores ({', '.join(m['isa'])}; native bf16 "
-             f"{'yes' if m['native_bf16'] else 'no'}), torch {m['torch']} ({m['torch_threads']} threads), load "
-             f"average at start {', '.join(f'{v:.2f}' for v in m['load_average_at_start'] or [])}.",
-             f"Command: `{result['command']}`", "",
              f"{args.batch} images at {args.height}x{args.width}, channels_last, medians of {args.repeats} "
              "interleaved rounds after one warm-up.", "",
              "| preset | backbone | fp32 s | bf16 s | bf16 / fp32 |", "|---|---|---|---|---|"]
@@ -79,4 +73,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run(main)

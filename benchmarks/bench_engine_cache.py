@@ -19,22 +19,20 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.common import REPO, command_line, git_commit, load_average, machine, run, write_results
+from benchmarks.common import REPO, load_average, record, run, synth_room, write_results
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--engines", default="onnx,auto", help="comma-separated (default onnx,auto)")
     p.add_argument("--quick", action="store_true")
-    p.add_argument("--out", default=str(REPO / "benchmarks" / "results"))
+    p.add_argument("--out", default=None, help="folder of the result files (default benchmarks/results)")
     args = p.parse_args(argv)
     import torch
 
-    from photoloc.data.synth import SynthConfig, write_scene
     from photoloc.models import PoseRegressor
 
-    info = {"machine": machine(), "commit": git_commit(), "command": command_line("benchmarks.bench_engine_cache",
-                                                                                   argv)}
+    info = record("benchmarks.bench_engine_cache", argv)
     backbone, pretrained, size = ("resnet18", "none", (64, 64)) if args.quick else ("efficientnet_lite0", "imagenet",
                                                                                      (120, 160))
     rows = []
@@ -43,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
         model = PoseRegressor(backbone, pretrained=pretrained, input_size=size)
         ckpt = tmp / "model.pt"
         torch.save({"model_config": model.config(), "model": model.state_dict()}, ckpt)
-        write_scene(tmp / "data", "room", SynthConfig(width=160, height=120, sequences=2, frames=8), seed=0)
+        synth_room(tmp / "data", "room", width=160, height=120, sequences=2, frames=8)
         images = sorted((tmp / "data" / "room" / "seq-01").glob("*.color.png"))
         for engine in args.engines.split(","):
             cache = tmp / f"cache-{engine}"
@@ -65,12 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     result = {**info, "backbone": backbone, "input_size": list(size), "rows": rows}
     table = "\n".join(f"| {r['engine']} | {r['first_s']} | {r['second_s']} | {r['first_engine']} / "
                       f"{r['second_engine']} | {', '.join(r['entries'])} |" for r in rows)
-    m = result["machine"]
     md = f"""# Engine cache: `photoloc localize --checkpoint` first vs second call
 
-Command: `{result['command']}` (commit {result['commit']})
-Machine: {m['cpu']}, {m['cores']} cores, VNNI {m['vnni']}, native bf16 {m['native_bf16']}, load average at start
-{m['load_average_at_start']} (shared with other jobs). Model: {backbone} ({pretrained} weights), {size[0]}x{size[1]},
+Model: {backbone} ({pretrained} weights), {size[0]}x{size[1]},
 one image, {len(images)} calibration images; a fresh cache folder per engine. Wall seconds of the whole
 command (Python start, imports and model load included).
 
@@ -78,7 +73,7 @@ command (Python start, imports and model load included).
 |---|---|---|---|---|
 {table}
 """
-    write_results(Path(args.out), "engine_cache_quick" if args.quick else "engine_cache", result, md)
+    write_results(args.out, "engine_cache_quick" if args.quick else "engine_cache", result, md)
     return 0
 
 

@@ -27,10 +27,9 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
-from benchmarks.common import REPO, command_line, default_root, machine, write_results
+from benchmarks.common import default_root, evenly, open_store, record, run, timing_model, to_tensor, write_results
 from photoloc.checkpoint import Checkpoint
 from photoloc.export import INT8_TOLERANCE, Int8Refused, Localizer, pose_deviation, within_tolerance
 from photoloc.geometry import rotation_error_deg, translation_error
@@ -38,43 +37,6 @@ from photoloc.models import PoseRegressor, count_gflops, count_parameters
 
 ENGINES = ("eager", "bf16", "compile", "onnx", "onnx-int8")
 TARGET_MS, TARGET_RATIO, TARGET_DT_M, TARGET_DR_DEG = 25.0, 4.0, 1e-3, 0.05
-
-def open_split(root: Path, scene: str, split: str, height: int, width: int, register_depth: bool = True):
-    from photoloc.data.cache import FrameStore
-    from photoloc.data.sevenscenes import FrameSettings
-
-    settings = FrameSettings(width=width, height=height, register_depth=register_depth)
-    return FrameStore.open(root, scene, split, settings, progress=False)
-
-
-def evenly(store, n: int) -> list[np.ndarray]:
-    """n images of the store, evenly spaced."""
-    idx = np.linspace(0, len(store) - 1, num=min(n, len(store))).round().astype(int)
-    return [store.image(int(i)) for i in idx]
-
-
-def to_tensor(images: list[np.ndarray]) -> torch.Tensor:
-    return torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float().div_(255.0).contiguous()
-
-
-def timing_model(backbone: str, calibration: torch.Tensor) -> PoseRegressor:
-    """EfficientNet-Lite0: the ImageNet trunk. ResNet-50: random weights whose BatchNorm statistics are taken
-    from real frames (so activations have a trained net's scale rather than a random net's, which can be
-    tiny, denormal floats being slow on x86)."""
-    torch.manual_seed(0)
-    if backbone == "efficientnet_lite0":
-        return PoseRegressor(backbone, pretrained="imagenet").eval()
-    model = PoseRegressor(backbone)
-    for m in model.modules():
-        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
-            m.reset_running_stats()
-            m.momentum = None
-    model.train()
-    with torch.no_grad():
-        for i in range(0, len(calibration), 8):
-            model(calibration[i:i + 8])
-    return model.eval()
-
 
 def time_engines(model: PoseRegressor, height: int, width: int, calibration, inputs: torch.Tensor,
                  engines: list[str], repeats1: int, repeats12: int, batch: int) -> dict:
@@ -126,8 +88,8 @@ def accuracy(checkpoint: Path, root: Path, scene: str, engines: list[str], calib
     """Per engine: median/mean errors on the test split and their change vs eager fp32, per-frame diffs."""
     ckpt = Checkpoint.read(checkpoint)
     height, width, register = ckpt.data.height, ckpt.data.width, ckpt.data.register_depth
-    test = open_split(root, scene, "test", height, width, register)
-    train = open_split(root, scene, "train", height, width, register)
+    test = open_store(root, scene, "test", width, height, register_depth=register)
+    train = open_store(root, scene, "train", width, height, register_depth=register)
     calibration = evenly(train, calibration_frames)
     frames = list(range(0, len(test), every))
     gt_p = torch.from_numpy(test.positions()[frames])
@@ -171,14 +133,7 @@ def accuracy(checkpoint: Path, root: Path, scene: str, engines: list[str], calib
 
 def markdown(result: dict) -> str:
     s, batch = result["settings"], result["settings"]["batch"]
-    m = result["machine"]
     lines = ["# Inference engines (photoloc.export.Localizer)", "",
-             f"Machine: {m['cpu']}, {m['cores']} cores ({', '.join(m['isa'])}; int8 VNNI "
-             f"{'yes' if m.get('vnni') else 'no'}, native bf16 {'yes' if m.get('native_bf16') else 'no'}), "
-             f"torch {m['torch']} "
-             f"({m['torch_threads']} threads), onnxruntime {m['onnxruntime']}, load average at start "
-             f"{', '.join(f'{v:.2f}' for v in m['load_average_at_start'] or [])}.",
-             f"Command: `{result['command']}`", "",
              f"Input {s['height']}x{s['width']}; medians of {s['repeats_batch1']} (batch 1) and "
              f"{s['repeats_batch']} (batch {batch}) interleaved repeats after warm-up; speed-ups are ratios to "
              f"eager fp32 in the same run. Inputs: {s['inputs']}.", ""]
@@ -252,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--root", default=None, help="7-Scenes-layout root (default: the real sample)")
     ap.add_argument("--scene", default="redkitchen")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
-    ap.add_argument("--out", default=str(REPO / "benchmarks" / "results"))
+    ap.add_argument("--out", default=None, help="folder of the result files (default benchmarks/results)")
     ap.add_argument("--stem", default=None, help="result file name without extension (default inference, "
                     "inference_quick with --quick), e.g. inference_avx512_novnni for another machine's results")
     args = ap.parse_args(argv)
@@ -267,8 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     have_sample = (root / args.scene / "TrainSplit.txt").is_file()
 
     if have_sample:
-        test = open_split(root, args.scene, "test", height, width)
-        train = open_split(root, args.scene, "train", height, width)
+        test = open_store(root, args.scene, "test", width, height)
+        train = open_store(root, args.scene, "train", width, height)
         inputs = to_tensor(evenly(test, args.batch))
         calibration = to_tensor(evenly(train, args.calibration_frames))
         source = (f"real frames of {root / args.scene} (test split; int8 calibrated on {len(calibration)} "
@@ -279,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
         calibration = torch.rand(args.calibration_frames, 3, height, width, generator=gen)
         source = "random images (real sample not found)"
 
-    result: dict = {"machine": machine(), "command": command_line(__spec__.name, argv),
+    result: dict = {**record(__spec__.name, argv),
                     "settings": {"height": height, "width": width, "batch": args.batch, "repeats_batch1": repeats1,
                                  "repeats_batch": repeats_b, "engines": engines, "inputs": source,
                                  "quick": args.quick},
@@ -322,4 +277,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run(main)

@@ -16,14 +16,12 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import torch
 
-from benchmarks.bench_inference import evenly, open_split, timing_model, to_tensor
-from benchmarks.common import REPO, command_line, default_root, machine, write_results
+from benchmarks.common import default_root, evenly, open_store, record, run, timing_model, to_tensor, write_results
 from photoloc.checkpoint import Checkpoint
 from photoloc.cpu import cpu_features
 from photoloc.export import (
@@ -38,7 +36,7 @@ from photoloc.models import PoseRegressor, unit_quaternion
 
 
 def head_fitted(backbone: str, train, steps: int = 100, every: int = 2) -> PoseRegressor:
-    """A pose regressor whose trunk is that of bench_inference.timing_model (EfficientNet-Lite0: ImageNet; the
+    """A pose regressor whose trunk is that of benchmarks.common.timing_model (EfficientNet-Lite0: ImageNet; the
     others: random, BatchNorm statistics of the real frames, as the paper preset has no ImageNet weights here)
     and whose head (position prior = the training positions) is trained on the trunk's frozen features of every
     `every`-th training frame: Adam 1e-3, `steps` full-batch steps of L1 position + 3 x L1 unit quaternion
@@ -68,14 +66,14 @@ def measure(source: str, root: Path, scene: str, formats: list[str], calibration
     """source: a checkpoint path, or "fit-head:BACKBONE" (head_fitted at `size`, height x width)."""
     if source.startswith("fit-head:"):
         (height, width), register = size, True
-        train = open_split(root, scene, "train", height, width, register)
+        train = open_store(root, scene, "train", width, height, register_depth=register)
         model = head_fitted(source.split(":", 1)[1], train)
     else:
         ckpt = Checkpoint.read(source)
         height, width, register = ckpt.data.height, ckpt.data.width, ckpt.data.register_depth
-        train = open_split(root, scene, "train", height, width, register)
+        train = open_store(root, scene, "train", width, height, register_depth=register)
         model = ckpt.build_model()
-    test = open_split(root, scene, "test", height, width, register)
+    test = open_store(root, scene, "test", width, height, register_depth=register)
     calibration = to_tensor(evenly(train, calibration_frames))
     frames = list(range(0, len(test), every))
     images = to_tensor([test.image(i) for i in frames])
@@ -112,13 +110,8 @@ def measure(source: str, root: Path, scene: str, formats: list[str], calibration
 
 
 def markdown(result: dict) -> str:
-    m = result["machine"]
-    load = ", ".join(f"{v:.2f}" for v in m["load_average_at_start"] or [])
     tol = result["settings"]["tolerance"]
     lines = ["# int8 formats (photoloc.export.INT8_FORMATS) on this CPU", "",
-             f"Machine: {m['cpu']}, {m['cores']} cores ({', '.join(m['isa'])}), torch {m['torch']}, onnxruntime "
-             f"{m['onnxruntime']}, load average at start {load} (a shared machine: latencies are rough).",
-             f"Command: `{result['command']}`", "",
              f"This CPU's format (photoloc.export.choose_int8_format): **{result['chosen_format']}**. Build-time "
              f"check: every calibration frame within {1e3 * tol[0]:.0f} mm / {tol[1]:g} deg of fp32, else the "
              "engine is refused (measured here with the check off). Deviations are per frame, from eager fp32.", ""]
@@ -156,11 +149,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--root", default=None, help="7-Scenes-layout root (default: the real sample)")
     ap.add_argument("--scene", default="redkitchen")
     ap.add_argument("--stem", default="int8_formats", help="result file name (without extension)")
-    ap.add_argument("--out", default=str(REPO / "benchmarks" / "results"))
+    ap.add_argument("--out", default=None, help="folder of the result files (default benchmarks/results)")
     args = ap.parse_args(argv)
     root = Path(args.root) if args.root else default_root()
     formats = [f for f in args.formats.split(",") if f]
-    result = {"machine": machine(), "command": command_line(__spec__.name, argv),
+    result = {**record(__spec__.name, argv),
               "settings": {"formats": formats, "calibration_frames": args.calibration_frames, "every": args.every,
                            "repeats": args.repeats, "tolerance": list(INT8_TOLERANCE)},
               "chosen_format": choose_int8_format(), "cpu_features": cpu_features().describe(),
@@ -172,4 +165,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run(main)

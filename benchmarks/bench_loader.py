@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -23,7 +22,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
 
-from benchmarks.common import REPO, command_line, default_root, load_average, machine, write_results
+from benchmarks.common import REPO, default_root, record, run, write_results
 from photoloc.data.cache import FrameStore
 from photoloc.data.depth import depth_mm_to_m, register_depth, resize_depth
 from photoloc.data.pairs import PairDataset
@@ -89,8 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = FrameSettings(width=args.width, height=args.height)
 
     info = {
-        "command": command_line(__spec__.name, argv),
-        "machine": machine(),
+        **record(__spec__.name, argv),
         "root": str(args.root), "scene": args.scene, "split": args.split,
         "settings": {"width": settings.width, "height": settings.height,
                      "register_depth": settings.register_depth, "max_depth_m": settings.max_depth_m},
@@ -137,14 +135,12 @@ def main(argv: list[str] | None = None) -> int:
                             "uncached_frames_per_s": med["uncached"], "speedup": med["cached"] / med["uncached"]})
         info["summary"] = summary
         info["stage_ms_per_frame"] = stage_breakdown(plain, cached, n=min(20, len(sources)))
-        info["load_average_at_end"] = load_average()
 
     write_results(args.out, "loader_quick" if args.quick else "loader", info, markdown(info))
     return 0
 
 
 def markdown(info: dict) -> str:
-    m = info["machine"]
     lines = [
         "# Loader throughput (PairDataset through a DataLoader)",
         "",
@@ -165,16 +161,9 @@ def markdown(info: dict) -> str:
         f"Cache build (once): {b['seconds']:.1f} s = {b['frames_per_s']:.1f} frames/s.",
         "",
         "Median ms per frame: " + ", ".join(f"{k} {v:.2f}" for k, v in st.items()) + ".",
-        "",
-        f"Machine: {m['cpu']}, {m['cores']} cores ({m['usable_cores']} usable), load average at start "
-        f"{', '.join(f'{x:.2f}' for x in (m['load_average_at_start'] or []))}; Python {m['python']}, "
-        f"torch {m['torch']}, numpy {m['numpy']}.",
-        "",
-        f"Command: `{info['command']}`",
-        "",
     ]
     return "\n".join(lines)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run(main)

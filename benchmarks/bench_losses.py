@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -31,7 +30,7 @@ import torch
 import torchvision
 from torch import nn
 
-from benchmarks.common import REPO, command_line, default_root, machine, write_results
+from benchmarks.common import REPO, default_root, record, run, write_results
 from photoloc import geometry as G
 from photoloc.losses import GeometryAwareLoss, LossConfig
 
@@ -202,8 +201,8 @@ def main(argv: list[str] | None = None) -> int:
             if r >= warmup:
                 times.setdefault(f"step/{m}", []).append(t)
                 cpu_times.setdefault(f"step/{m}", []).append(c)
-        for (name, bf16), (run, _) in losses.items():
-            t, c = timed(run)
+        for (name, bf16), (fn, _) in losses.items():
+            t, c = timed(fn)
             if r >= warmup:
                 key = f"loss/{name}/{'bf16' if bf16 else 'fp32'}"
                 times.setdefault(key, []).append(t)
@@ -223,8 +222,7 @@ def main(argv: list[str] | None = None) -> int:
                          "meets_10_percent": loss_s / step_s <= 0.10})
     result = {
         "benchmark": "bench_losses",
-        "command": command_line(__spec__.name, argv),
-        "machine": machine(),
+        **record(__spec__.name, argv),
         "settings": {"pairs": int(batch["image_prev"].shape[0]), "images_per_step": args.images,
                      "width": args.width, "height": args.height, "repeats": repeats, "warmup": warmup,
                      "quick": args.quick, "data": data,
@@ -238,10 +236,6 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         "# bench_losses: L_P + L_S forward+backward (6 pairs) vs a ResNet-50 training step (12 images)",
         "",
-        f"- command: `{result['command']}`",
-        f"- machine: {result['machine']['cpu']}, {result['machine']['cores']} cores, torch "
-        f"{result['machine']['torch']} ({result['machine']['torch_threads']} threads), load average at start "
-        f"{result['machine']['load_average_at_start']}",
         f"- data: {data}, {args.width}x{args.height}; medians of {repeats} interleaved repeats after {warmup} "
         f"warm-up(s){'; QUICK run: numbers mean little' if args.quick else ''}",
         "",
@@ -259,4 +253,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run(main)

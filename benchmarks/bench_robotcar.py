@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from benchmarks.common import REPO, command_line, load_average, machine, write_results
+from benchmarks.common import REPO, record, run, write_results
 from photoloc.data.depth import project_points_to_depth
 from photoloc.data.robotcar import BAYER_TO_RGB, RobotCarSettings, open_robotcar, read_bayer
 from photoloc.data.sevenscenes import FrameSettings
@@ -172,14 +172,12 @@ def accuracy(
 
 
 def markdown(r: dict) -> str:
-    m, s, a = r["machine"], r["speed"], r["accuracy"]
+    s, a = r["speed"], r["accuracy"]
     pe, al = a["pose_error"], a["lidar_alignment"]
     lines = [
         "# bench_robotcar: the RobotCar reader on synthetic traversals in the dataset's layout",
         "",
-        f"Machine: {m['cpu']}, {m['cores']} cores ({m['usable_cores']} usable), load average at start "
-        f"{m['load_average_at_start']}, at end {m.get('load_average_at_end')}; one thread (OpenCV, numpy).",
-        f"Command: `{r['command']}`",
+        "One thread (OpenCV, numpy).",
         "",
         "## Preprocessing speed (target >= 20 images/s)",
         "",
@@ -240,40 +238,22 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(1)
     except ImportError:
         pass
-    result = {
-        "benchmark": "robotcar",
-        "command": command_line(__spec__.name, argv),
-        "machine": machine(),
-        "quick": args.quick,
-        "target_images_per_s": 20,
-    }
+    result = {"benchmark": "robotcar", **record(__spec__.name, argv), "quick": args.quick, "target_images_per_s": 20}
     with tempfile.TemporaryDirectory() as tmp:
         if args.quick:
             result["speed"] = speed(Path(tmp) / "s", (160, 120), (80, 60), 4, 1)
-            result["accuracy"] = accuracy(
-                Path(tmp) / "a", (160, 120), [("lms_front", (80, 60), 20.0), ("lms_front,ldmrs", (80, 60), 20.0)], 8, 4
-            )
+            result["accuracy"] = accuracy(Path(tmp) / "a", (160, 120), [("lms_front", (80, 60), 20.0),
+                                                                         ("lms_front,ldmrs", (80, 60), 20.0)], 8, 4)
         else:
             result["speed"] = speed(Path(tmp) / "s", (1280, 960), (320, 240), 16, 3)
             print(result["speed"], flush=True)
             lms = "lms_front"
-            result["accuracy"] = accuracy(
-                Path(tmp) / "a",
-                (320, 240),
-                [
-                    (lms, (320, 240), 20.0),
-                    (lms, (160, 120), 20.0),
-                    (lms, (160, 120), 10.0),
-                    (lms, (160, 120), 5.0),
-                    ("lms_front,ldmrs", (160, 120), 20.0),
-                ],
-                40,
-                8,
-            )
-    result["machine"]["load_average_at_end"] = load_average()
+            rows = [(lms, (320, 240), 20.0), (lms, (160, 120), 20.0), (lms, (160, 120), 10.0), (lms, (160, 120), 5.0),
+                    ("lms_front,ldmrs", (160, 120), 20.0)]
+            result["accuracy"] = accuracy(Path(tmp) / "a", (320, 240), rows, 40, 8)
     write_results(args.out, "robotcar_quick" if args.quick else "robotcar", result, markdown(result))
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run(main)

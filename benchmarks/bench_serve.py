@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import REPO, comma_ints, command_line, git_commit, load_average, machine, run, write_results
+from benchmarks.common import REPO, comma_ints, load_average, open_store, record, run, synth_room, write_results
 
 
 def percentile(values: list[float], q: float) -> float | None:
@@ -38,15 +38,10 @@ def percentile(values: list[float], q: float) -> float | None:
 
 
 def build_map(tmp: Path, width: int, height: int, frames: int) -> tuple[Path, list[Path]]:
-    from photoloc.data.cache import FrameStore
-    from photoloc.data.sevenscenes import FrameSettings
-    from photoloc.data.synth import SynthConfig, write_scene
     from photoloc.maploc.map import MapConfig, build_map
 
-    write_scene(tmp / "data", "room", SynthConfig(width=width, height=height, sequences=2, frames=frames,
-                                                  test_sequences=(2,)), seed=0)
-    store = FrameStore.open(tmp / "data", "room", "train", FrameSettings(width, height), cache_dir=tmp / "cache",
-                            progress=False)
+    synth_room(tmp / "data", "room", width=width, height=height, sequences=2, frames=frames, test_sequences=(2,))
+    store = open_store(tmp / "data", "room", "train", width, height, cache_dir=tmp / "cache")
     build_map(store, tmp / "room.map", MapConfig(every=2, descriptor_size=(width, height)), progress=False)
     return tmp / "room.map", sorted((tmp / "data" / "room" / "seq-02").glob("*.color.png"))
 
@@ -334,25 +329,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only-workers", action="store_true",
                    help="only the --workers check on --workers-map: results/serve_workers.*")
     p.add_argument("--quick", action="store_true", help="tiny: 160x120, 8 frames, 5 s levels, 5 s stream")
-    p.add_argument("--out", default=str(REPO / "benchmarks" / "results"))
+    p.add_argument("--out", default=None, help="folder of the result files (default benchmarks/results)")
     args = p.parse_args(argv)
     if args.quick:
         args.size, args.frames, args.seconds, args.stream_seconds, args.clients = [160, 120], 8, 5.0, 5.0, [1, 4]
     from photoloc.data.images import read_color
     from photoloc.maploc.localizer import LocalizerConfig, MapLocalizer
 
-    info = {"machine": machine(), "commit": git_commit(), "command": command_line("benchmarks.bench_serve", argv)}
+    info = record("benchmarks.bench_serve", argv)
     if args.only_workers:
         if not args.workers_map or not args.workers_queries:
             raise SystemExit("--only-workers needs --workers-map MAP --workers-queries IMAGE...")
         multi = workers_check(Path(args.workers_map), [Path(q).read_bytes() for q in args.workers_queries],
                               max(2, args.workers_check), 40)
         multi["map"] = args.workers_map
-        m = info["machine"]
-        md = (f"# photoloc serve --workers\n\nCommand: `{info['command']}` (commit {info['commit']})\nMachine: "
-              f"{m['cpu']}, {m['cores']} cores, load average at start {m['load_average_at_start']}.\n"
-              + workers_markdown(multi))
-        write_results(Path(args.out), "serve_workers", {**info, "workers_check": multi}, md)
+        write_results(args.out, "serve_workers", {**info, "workers_check": multi},
+                      "# photoloc serve --workers\n" + workers_markdown(multi))
         return 0
     with tempfile.TemporaryDirectory(prefix="photoloc-bench-serve-") as tmp:
         if args.map:
@@ -436,13 +428,10 @@ def main(argv: list[str] | None = None) -> int:
                      f"{lv['lost']} | {lv['load_average'][0]} |" for lv in levels)
     spans = one["overhead_breakdown_p50_ms"] if one else {}
     span_rows = "\n".join(f"| {k} | {spans.get(k)} | {what} |" for k, what in SPANS.items())
-    m = result["machine"]
     short = "" if args.seconds >= 120 else " (the issue asks >= 2 minutes; shortened)"
     md = f"""# photoloc serve under load (loopback)
 
-Command: `{result['command']}` (commit {result['commit']})
-Machine: {m['cpu']}, {m['cores']} cores, load average at start {m['load_average_at_start']} (1, 5, 15 min; a machine
-shared with other jobs). Map: {result['map']}; {len(queries)} query images (the test sequence), cycled. Server:
+Map: {result['map']}; {len(queries)} query images (the test sequence), cycled. Server:
 `photoloc serve --port 0` in its own process; clients: threads of the benchmark process (httpx). Each client
 count ran {args.seconds:g} s{short} or {args.max_requests} requests.
 
@@ -478,7 +467,7 @@ per-request spans (so they need not add up exactly):
 """
     if multi:
         md += workers_markdown(multi)
-    write_results(Path(args.out), stem, result, md)
+    write_results(args.out, stem, result, md)
     return 0
 
 

@@ -17,14 +17,13 @@ from __future__ import annotations
 import argparse
 import io
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 from PIL import Image
 
-from benchmarks.common import REPO, command_line, load_average, machine, write_results
+from benchmarks.common import REPO, record, run, write_results
 from photoloc.data.depth import depth_m_to_mm
 from photoloc.data.synth import SynthConfig, SyntheticScene, write_scene
 from photoloc.data.synth.png import encode_png
@@ -140,13 +139,9 @@ def run_variant(name: str, extra: dict, args) -> dict:
 
 
 def markdown(result: dict) -> str:
-    m = result["machine"]
     lines = [
         "# bench_synth: synthetic scene generator speed",
         "",
-        f"Machine: {m['cpu']}, {m['cores']} cores ({m['usable_cores']} usable), load average at start "
-        f"{m['load_average_at_start']}; Python {m['python']}, numpy {m['numpy']}, torch {m['torch']}.",
-        f"Command: `{result['command']}`",
         f"Target: >= {result['target_fps']} frames/s at 640x480. Medians of {result['runs']} runs of "
         f"{result['frames']} frames ({result['width']}x{result['height']}); render+write excludes the one-off "
         "scene construction (shown separately).",
@@ -186,9 +181,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.quick:
         args.frames, args.runs = 8, 2
-    result = {"benchmark": "synth", "command": command_line(__spec__.name, argv),
-              "machine": machine(), "quick": args.quick, "frames": args.frames, "runs": args.runs,
-              "width": args.width, "height": args.height, "target_fps": 20, "variants": []}
+    result = {"benchmark": "synth", **record(__spec__.name, argv), "quick": args.quick, "frames": args.frames,
+              "runs": args.runs, "width": args.width, "height": args.height, "target_fps": 20, "variants": []}
     for name in args.variants.split(","):
         name = name.strip()
         if name not in VARIANTS:
@@ -199,10 +193,9 @@ def main(argv: list[str] | None = None) -> int:
         result["variants"].append(v)
     result["png"] = png_comparison(SyntheticScene(SynthConfig(width=args.width, height=args.height), args.seed),
                                    5 if args.quick else 15)
-    result["machine"]["load_average_at_end"] = load_average()
     write_results(args.out, "synth_quick" if args.quick else "synth", result, markdown(result))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run(main)

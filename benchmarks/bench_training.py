@@ -1,8 +1,7 @@
 """Training throughput (issue 6, "Training"): our training loop vs the loop our peers ship, same model, same data,
 same run, for the paper and cpu presets; plus the ablation of each speed-up, loader-only vs step throughput, the
 share of L_P + L_S (benchmarks.training.throughput), the peak memory of a paper-preset step (.memory) and how the
-cost grows with the number of frames (.scaling). The accuracy of bf16 / the cheaper SSIM is its own script,
-benchmarks.training.accuracy.
+cost grows with the number of frames (.scaling).
 
     .venv/bin/python -m benchmarks.bench_training                  # full (~12-15 min on the 2-core machine)
     .venv/bin/python -m benchmarks.bench_training --quick          # checks the script (numbers mean little)
@@ -24,36 +23,22 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.common import (
-    comma_ints,
-    command_line,
-    default_root,
-    git_commit,
-    load_average,
-    machine,
-    run,
-    write_results,
-)
+from benchmarks.common import comma_ints, default_root, record, run, write_results
 from benchmarks.training import memory, scaling, throughput
-from benchmarks.training.loops import RESULTS, VARIANTS, find_data, preset_config, preset_data
+from benchmarks.training.loops import VARIANTS, find_data, preset_config, preset_data
 from photoloc.data.synth import SynthConfig
 from photoloc.errors import ConfigError
 
 
 def markdown(result: dict) -> str:
-    m = result["machine"]
     s = result["settings"]
     lines = [
         "# bench_training: training throughput, ours vs the peers' loop",
         "",
-        f"- command: `{result['command']}`",
-        f"- machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']} ({m['torch_threads']} threads), "
-        f"load average at start {m['load_average_at_start']}, at end {result['load_average_at_end']}",
         f"- data: {s['data']}; DataLoader workers {s['workers']}; peer depth registration: "
         f"{'on' if s['peer_register'] else 'off (as stored, colour intrinsics)'}; weights: random init",
         f"- medians of >= {s['repeats']} interleaved rounds (per preset below) after {s['warmup']} warm-up round(s); "
-        f"git {result.get('git_commit')}; took "
-        f"{result['seconds'] / 60:.1f} min{'; QUICK run: numbers mean little' if s['quick'] else ''}",
+        f"took {result['seconds'] / 60:.1f} min{'; QUICK run: numbers mean little' if s['quick'] else ''}",
     ]
     for p in result["presets"]:
         lines += throughput.markdown(p)
@@ -110,7 +95,7 @@ def parse_args(argv: list[str] | None):
                    help="training steps measured per scaling size, the epoch extrapolated when capped (0 = whole "
                         "epochs; default 20, quick 2)")
     p.add_argument("--cache-dir", type=Path, default=None, help="frame cache dir (default photoloc's)")
-    p.add_argument("--out", type=Path, default=RESULTS)
+    p.add_argument("--out", type=Path, default=None, help="result folder (default benchmarks/results)")
     args = p.parse_args(argv)
     q = args.quick
     args.repeats = args.repeats if args.repeats is not None else (1 if q else 5)
@@ -132,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     started = time.perf_counter()
-    command, info = command_line(__spec__.name, argv), machine()
+    info = record(__spec__.name, argv)
     device = torch.device("cpu")
     with tempfile.TemporaryDirectory(prefix="bench_training-") as tmp_name:
         tmp = Path(tmp_name)
@@ -157,8 +142,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"scaling: {args.scaling_frames} synthetic frames", flush=True)
             study = scaling.scaling_study(args, preset_config(args.scaling_preset, root, scene, args.set), tmp, device)
     result = {
-        "benchmark": "bench_training", "command": command, "machine": info, "load_average_at_end": load_average(),
-        "seconds": time.perf_counter() - started, "git_commit": git_commit(),
+        "benchmark": "bench_training", **info, "seconds": time.perf_counter() - started,
         "settings": {"data": label, "workers": args.workers, "threads": torch.get_num_threads(),
                      "repeats": args.repeats, "warmup": args.warmup, "quick": args.quick, "set": args.set,
                      "peer_register": args.peer_register, "pretrained": "none"},

@@ -26,16 +26,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.common import REPO, command_line, default_root, git_commit, machine, run, write_results
+from benchmarks.common import REPO, command_line, default_root, git_commit, machine, open_store, run, write_results
 from photoloc.data.cache import FrameStore
 from photoloc.data.pairs import PairDataset
-from photoloc.data.sevenscenes import FrameSettings
 from photoloc.data.views import ViewPairs, ViewSettings, nearest_frames, perturb_about, random_motion, render_view
 from photoloc.geometry import warp_pair
-
-
-def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1))))
+from photoloc.poses import rotation_angle_deg
 
 
 def gt_warp_level(store: FrameStore, frames: list, n: int, rng: np.random.Generator) -> float:
@@ -65,7 +61,8 @@ def held_out(store: FrameStore, frames: list, poses: np.ndarray, i: int, gap: in
     d = float(np.linalg.norm(poses[src[0]][:3, 3] - poses[i][:3, 3]))
     return {"frame": int(i), "gap": gap, "sources": sources, "l1_valid": l1, "l1_all": l1_all,
             "coverage": float(valid.mean()), "nearest_source_m": d,
-            "nearest_source_deg": _angle_deg(poses[src[0]][:3, :3], poses[i][:3, :3]), "ms": ms}, image, valid
+            "nearest_source_deg": float(rotation_angle_deg(poses[src[0]][:3, :3], poses[i][:3, :3])),
+            "ms": ms}, image, valid
 
 
 def tsdf_held_out(store: FrameStore, frames: list, poses: np.ndarray, i: int, gap: int, voxel_m: float = 0.01):
@@ -143,8 +140,7 @@ def main() -> int:
     started = time.perf_counter()
     info = machine()
     n = 8 if args.quick else args.frames
-    settings = FrameSettings(160, 120)
-    store = FrameStore.open(args.root, args.scene, "train", settings, progress=False)
+    store = open_store(args.root, args.scene, "train", 160, 120)
     frames = [store.frame(i) for i in range(len(store))]
     poses = np.stack([f.pose for f in frames])
     rng = np.random.default_rng(0)
@@ -224,14 +220,12 @@ def main() -> int:
 
     command = command_line("benchmarks.bench_views") + (" (open3d importable)" if tsdf else "")
     result = {"command": command, "machine": info, "commit": git_commit(), "root": str(args.root),
-              "resolution": [settings.width, settings.height], "held_out_frames": n,
+              "resolution": [160, 120], "held_out_frames": n,
               "gt_warp_l1": level, "summary": summary, "tsdf": tsdf, "by_distance": by_distance, "rendering_cost": cost,
               "rows": rows, "picture": str(pic_path.relative_to(REPO)),
               "wall_seconds": time.perf_counter() - started}
     md = ["# Novel views from the training RGB-D frames (photoloc.data.views)", "",
-          f"Command: `{command}` (commit {git_commit()}); {info['cpu']}, {info['usable_cores']} cores, "
-          f"load average at start {info['load_average_at_start']}, torch {info['torch']}.", "",
-          f"Real 7-Scenes RedKitchen sample, training split, {settings.width}x{settings.height}; {n} held-out frames "
+          f"Real 7-Scenes RedKitchen sample, training split, 160x120; {n} held-out frames "
           f"per row. GT-warp level (L1 of L_P at the ground-truth poses, real consecutive pairs): **{level:.4f}**.",
           "", "| removed neighbours (frames each side) | sources | L1 on seen pixels | L1 whole image (inpainted) | "
           "pixels seen | nearest source | ms per view |", "|---|---|---|---|---|---|---|"]
@@ -259,7 +253,7 @@ def main() -> int:
                f"{cost['megabytes']:.0f} MB in memory / in the cache; median {100 * cost['median_coverage']:.1f} % of "
                "the pixels seen by a source."]
     md += ["", f"Picture: [{pic_path.name}](../../docs/{pic_path.name}). Wall time {result['wall_seconds']:.0f} s."]
-    write_results(REPO / "benchmarks" / "results", "views_quick" if args.quick else "views", result, "\n".join(md))
+    write_results(None, "views_quick" if args.quick else "views", result, "\n".join(md))
     return 0
 
 

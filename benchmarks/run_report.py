@@ -19,11 +19,9 @@ import json
 import shlex
 from pathlib import Path
 
-from benchmarks.common import REPO, command_line, git_commit, logged_images_per_s, machine, read_log, run, write_results
+from benchmarks.common import RESULTS, logged_images_per_s, read_log, record, run, write_results
 from photoloc.config import changed_settings, config_to_dict, load_run_config, resolve_config
 from photoloc.errors import DataError
-
-RESULTS = REPO / "benchmarks" / "results"
 
 
 def rebuild_command(cfg, preset: str, out: Path) -> str:
@@ -53,19 +51,16 @@ def main(argv: list[str] | None = None) -> int:
     log = read_log(args.run, "log.csv")
     curve = [{k: float(v) for k, v in r.items()} for r in read_log(args.run, "val.csv")]
     steps = int(float(log[-1]["step"])) if log else None
-    result = {"command": command_line("benchmarks.run_report", argv), "machine": machine(), "git": git_commit(),
-              "train_command": rebuild_command(cfg, args.preset, args.run), "run": str(args.run),
-              "config": config_to_dict(cfg), "note": args.note, "global_steps": steps,
-              "images_per_step": 2 * cfg.optim.batch_pairs,
-              "images_per_s_median": logged_images_per_s(args.run),
+    result = {**record("benchmarks.run_report", argv), "train_command": rebuild_command(cfg, args.preset, args.run),
+              "run": str(args.run), "config": config_to_dict(cfg), "note": args.note, "global_steps": steps,
+              "images_per_step": 2 * cfg.optim.batch_pairs, "images_per_s_median": logged_images_per_s(args.run),
               "train_seconds": metrics.get("train_seconds"), "curve": curve,
               "test": {k: metrics[k] for k in ("split", "frames", "median_translation_m", "median_rotation_deg",
                                                "mean_translation_m", "mean_rotation_deg", "recall", "per_sequence")
                        if k in metrics}}
-    t, m = result["test"], result["machine"]
-    lines = [f"# {args.title or args.stem}", "", f"- report: `{result['command']}` (git {result['git']})",
-             f"- trained with: `{result['train_command']}`", f"- machine: {m['cpu']}, {m['cores']} cores, torch "
-             f"{m['torch']}" + (f"; {args.note}" if args.note else ""),
+    t = result["test"]
+    lines = [f"# {args.title or args.stem}", "", f"- trained with: `{result['train_command']}`"
+             + (f"; {args.note}" if args.note else ""),
              f"- {cfg.model.backbone} (weights: {cfg.model.pretrained}), {cfg.data.width}x{cfg.data.height}, "
              f"{cfg.optim.epochs} epochs, {result['images_per_step']} images per step, {steps} steps; bf16 "
              f"{cfg.runtime.bf16}, channels_last {cfg.runtime.channels_last}",

@@ -21,11 +21,10 @@ import json
 import time
 from pathlib import Path
 
-from benchmarks.common import REPO, comma_ints, command_line, default_root, git_commit, machine, run, write_results
+from benchmarks.common import RESULTS, comma_ints, default_root, record, run, write_results
 from benchmarks.experiments import METRICS, aggregate, compare, execute, finished_record, plan_runs
 from photoloc.errors import DataError
 
-RESULTS = REPO / "benchmarks" / "results"
 COMMON = ["runtime.progress=false", "runtime.log_every_steps=5", "runtime.val_every=0"]
 VIEWS = ["data.views_share=0.5"]
 AUG = ["data.color_jitter=0.3", "data.jitter_hue=0.05", "data.crop_scale=1.15"]  # MapNet/AtLoc-like, PoseNet's crop
@@ -78,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for every cell")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
-    t0, command, load_start = time.perf_counter(), command_line("benchmarks.views_cells", argv), machine()
+    t0, info = time.perf_counter(), record("benchmarks.views_cells", argv)
+    command = info["command"]
     data = [f"data.root={args.data}", f"data.scene={args.scene}"]
     requests = [(cell, "real", seed, [*data, *COMMON, f"optim.epochs={args.epochs}", *extra, *args.set,
                                        f"runtime.seed={seed}"])
@@ -108,11 +108,10 @@ def main(argv: list[str] | None = None) -> int:
                           **{m: aggregate([ret[m]]) for m in METRICS}}
     comparisons = [{"a": a, "b": b, "question": q, "metric": m, **compare(cells[a][m], cells[b][m])}
                    for a, b, q in QUESTIONS for m in METRICS]
-    result = {"command": command, "machine": load_start, "git": git_commit(), "epochs": args.epochs,
+    result = {**info, "epochs": args.epochs,
               "seeds": args.seeds, "set": args.set, "cells": cells, "comparisons": comparisons,
               "wall_seconds": time.perf_counter() - t0}
     lines = ["# Novel views and augmentation: 3 seeds per cell (issue 10)", "",
-             f"- command: `{command}`", f"- git {result['git']}; {load_start['cpu']}, {load_start['cores']} cores",
              f"- every cell: `--preset cpu` (EfficientNet-Lite0 ImageNet, 160x120), {args.epochs} epochs, "
              f"`{' '.join(COMMON + args.set)}`; {args.data / args.scene}, test split",
              "- the real-frames-only cells are the paper suite's `t2_ours_*` (same preset without views and "

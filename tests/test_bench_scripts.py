@@ -1,6 +1,6 @@
-"""Smoke tests of the training benchmarks (benchmarks/bench_training.py, benchmarks/training/) and the GPU scripts
-(benchmarks/gpu_training_speed.py, benchmarks/gpu_paper_run.py) with tiny settings on a synthetic scene: they
-run, write what they promise, and their numbers are consistent with what they claim to measure."""
+"""Smoke tests of the benchmarks (benchmarks/bench_training.py, benchmarks/training/, views_cells, run_report, and
+the harness benchmarks/common.py) with tiny settings on a synthetic scene: they run, write what they promise,
+and their numbers are consistent with what they claim to measure."""
 
 from __future__ import annotations
 
@@ -14,14 +14,11 @@ import pytest
 import torch
 
 import benchmarks.bench_training as bt
-import benchmarks.gpu_paper_run as gpr
-import benchmarks.gpu_training_speed as gts
-from benchmarks.training import accuracy, loops
+from benchmarks.training import loops
 from photoloc.data.cache import FrameStore
 from photoloc.data.pairs import PairDataset
 from photoloc.data.sevenscenes import FrameSettings
 from photoloc.data.synth import SynthConfig, write_scene
-from photoloc.errors import ConfigError
 
 TINY = ["--set", "model.backbone=resnet18", "--set", "model.pretrained=none", "--set", "data.width=64",
         "--set", "data.height=48", "--set", "optim.batch_pairs=2", "--threads", "1"]
@@ -150,71 +147,6 @@ def test_bench_training_quick_tiny_writes_consistent_results(tiny_root, tmp_path
     assert abs(per_frame[0] - per_frame[1]) / per_frame[1] < 0.1  # the cache grows linearly
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("kind, key", [("bf16", "bf16"), ("ssim", "ssim")])
-def test_accuracy_modes_train_twice_with_one_difference(tiny_root, tmp_path, kind, key):
-    out = tmp_path / "out"
-    rc = accuracy.main(["--compare", kind, "--root", str(tiny_root), "--scene", "tiny", *TINY,
-                        "--set", "optim.epochs=1", "--set", "runtime.val_every=0",
-                        "--set", f"data.cache_dir={tmp_path / 'cache'}", "--quick", "--out", str(out)])
-    assert rc == 0
-    acc = json.loads((out / f"training_{kind}_accuracy_quick.json").read_text())["accuracy"]
-    a, b = acc["runs"]
-    assert a["seed"] == b["seed"] == 0
-    assert a["config"][key] != b["config"][key]
-    assert {k: v for k, v in a["config"].items() if k not in (key, "ssim_window")} == \
-        {k: v for k, v in b["config"].items() if k not in (key, "ssim_window")}
-    for r in (a, b):
-        assert math.isfinite(r["median_translation_m"]) and math.isfinite(r["median_rotation_deg"])
-    d = acc["differences"][0]
-    delta = 1000 * (a["median_translation_m"] - b["median_translation_m"])
-    assert math.isclose(d["delta_median_translation_mm"], delta)
-
-
-@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal without CUDA")
-def test_gpu_scripts_refuse_without_cuda_unless_allowed(tmp_path):
-    with pytest.raises(ConfigError, match="--allow-cpu"):
-        gts.main(["--quick", "--out", str(tmp_path)])
-    with pytest.raises(ConfigError, match="--allow-cpu"):
-        gpr.main(["--minutes", "0.1", "--out", str(tmp_path)])
-    assert not list(tmp_path.iterdir())
-
-
-def test_gpu_training_speed_on_cpu_tiny(tiny_root, tmp_path):
-    out = tmp_path / "out"
-    rc = gts.main(["--allow-cpu", "--quick", "--modes", "fp32,bf16 channels_last,peer", "--root", str(tiny_root),
-                   "--scene", "tiny", *[a for a in TINY if a not in ("--threads", "1")], "--workers", "0",
-                   "--seconds-per-mode", "0.1", "--cache-dir", str(tmp_path / "cache"), "--out", str(out)])
-    assert rc == 0
-    result = json.loads((out / "gpu_training_speed_quick.json").read_text())
-    assert [r["mode"] for r in result["modes"]] == ["fp32", "bf16 channels_last", "peer"]
-    for r in result["modes"]:
-        assert r["images_per_s"] > 0 and r["compute_only_images_per_s"] > 0 and len(r["windows"]) >= 1
-        assert r["timed_steps"] == len(r["windows"]) * r["window_steps"]
-    assert result["modes"][1]["variant"]["bf16"] and not result["modes"][0]["variant"]["bf16"]
-
-
-@pytest.mark.parametrize("minutes, stopped", [(10.0, False), (0.001, True)])
-def test_gpu_paper_run_on_cpu_tiny(tiny_root, tmp_path, minutes, stopped):
-    out = tmp_path / "out"
-    rc = gpr.main(["--allow-cpu", "--minutes", str(minutes), "--root", str(tiny_root), "--scene", "tiny",
-                   "--set", "model.backbone=resnet18", "--set", "data.width=64", "--set", "data.height=48",
-                   "--set", "optim.batch_pairs=4", "--set", "optim.epochs=1", "--set", "runtime.threads=1",
-                   "--workers", "0", "--cache-dir", str(tmp_path / "cache"), "--run-dir", str(tmp_path / "run"),
-                   "--out", str(out)])
-    assert rc == 0
-    result = json.loads((out / "gpu_paper_run.json").read_text())
-    run, error = result["run"], result["test_error"]
-    assert run["stopped"] is stopped
-    assert run["pretrained"] == gpr.imagenet_weights("resnet18")[0] and run["pretrained_reason"]
-    assert error["frames"] == 12  # the test sequence
-    assert math.isfinite(error["median_translation_m"]) and math.isfinite(error["median_rotation_deg"])
-    assert math.isclose(run["epochs_done"], run["global_step"] / run["steps_per_epoch"])
-    if not stopped:
-        assert run["global_step"] == run["steps_per_epoch"] == (2 * 11) // 4
-    assert (tmp_path / "run" / "checkpoints" / "last.pt").is_file()
-
-
 def test_views_cells_trains_missing_cells_then_reuses_them(tiny_root, tmp_path):
     """benchmarks.views_cells: every cell trained once (the cpu preset's views + augmentation switched as named),
     compared with the suite's rule, and a second call reuses the runs by their config key."""
@@ -255,3 +187,65 @@ def test_views_cells_trains_missing_cells_then_reuses_them(tiny_root, tmp_path):
     again = resolve_config("cpu", overrides=[f"data.root={words[5]}", f"data.scene={words[7]}", *words[10:]])
     assert changed_settings(load_run_config(run_dir / "config.yaml"), again) == {}
     assert rep["test"]["frames"] == 12 and rep["images_per_s_median"] > 0
+
+
+# --- the harness (benchmarks/common.py) -------------------------------------------------------------------------
+def test_harness_writes_json_and_markdown_with_one_footer(tmp_path):
+    """write_results: both files, the Markdown with exactly one machine + command footer (the CPU model of
+    /proc/cpuinfo, the load average at start and end, the command and its commit) and the JSON with the same."""
+    from benchmarks import common
+    from photoloc.cpu import parse_cpuinfo
+
+    result = {**common.record("benchmarks.bench_example", ["--quick", "--stem", "x"]), "rows": {"a": 1.5}}
+    common.write_results(tmp_path / "out", "x", result, "# Example\n\n| a |\n|---|\n| 1.5 |\n")
+    md = (tmp_path / "out" / "x.md").read_text()
+    saved = json.loads((tmp_path / "out" / "x.json").read_text())
+    assert md.startswith("# Example\n") and md.count("Machine: ") == 1 and md.count("Command: `") == 1
+    assert saved["command"].endswith("-m benchmarks.bench_example --quick --stem x") and saved["command"] in md
+    assert saved["rows"] == {"a": 1.5} and len(saved["machine"]["load_average_at_end"]) == 3
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        model = parse_cpuinfo(cpuinfo.read_text())[0]
+        assert saved["machine"]["cpu"] == model and f"Machine: {model}," in md
+    if saved["commit"]:
+        assert f"(commit {saved['commit']})" in md
+
+
+def test_harness_makes_a_synthetic_room_once_and_opens_its_stores(tmp_path):
+    from benchmarks import common
+
+    root = common.synth_room(tmp_path, "room", width=32, height=24, sequences=2, frames=4, test_sequences=(2,))
+    listing = root / "room" / "TrainSplit.txt"
+    stamp = listing.stat().st_mtime_ns
+    assert common.synth_room(tmp_path, "room", width=64, height=48) == root  # there: reused, not rewritten
+    assert listing.stat().st_mtime_ns == stamp
+    train = common.open_store(root, "room", "train", 16, 12, use_cache=False)
+    test = common.open_store(root, "room", "test", 16, 12, register_depth=False, use_cache=False)
+    assert (len(train), len(test)) == (4, 4) and train.frame(0).image.shape == (12, 16, 3)
+    assert not test.settings.register_depth
+
+
+#: benchmarks that still import another one: their own branches move that to common.py (issue 28); empty it then
+STILL_IMPORTING = {"bench_confidence", "bench_rosbag", "bench_tracker"}
+
+
+def test_no_benchmark_imports_another():
+    """A script with a __main__ (a benchmark) is imported by no other module of benchmarks/: what they share lives
+    in benchmarks/common.py or the library."""
+    import ast
+
+    folder = Path(__file__).resolve().parents[1] / "benchmarks"
+    scripts = {p.stem for p in folder.glob("*.py") if '__name__ == "__main__"' in p.read_text()}
+    offenders = set()
+    for path in [*folder.glob("*.py"), *folder.glob("training/*.py")]:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+            elif isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            else:
+                continue
+            if any(n.split(".")[:1] == ["benchmarks"] and n.split(".")[1:2] and n.split(".")[1] in scripts
+                   for n in names):
+                offenders.add(path.stem)
+    assert offenders <= STILL_IMPORTING, offenders - STILL_IMPORTING

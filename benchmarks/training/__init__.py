@@ -5,5 +5,4 @@ into benchmarks/results/training.{json,md}.
 - throughput: images/s of every variant, ablations, loader-only vs step, share of L_P + L_S
 - memory: peak RSS of a step in a fresh process
 - scaling: cache build, loader and training epoch against the number of frames
-- accuracy: test error with a speed setting on and off (bf16, the cheaper SSIM): its own CLI
 """

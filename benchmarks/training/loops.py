@@ -23,7 +23,6 @@ import torch
 from PIL import Image
 from torch.utils.data import DataLoader, Dataset
 
-from benchmarks.common import REPO
 from photoloc.data.cache import FrameStore
 from photoloc.data.camera import Calibration
 from photoloc.data.depth import depth_mm_to_m, register_depth
@@ -44,10 +43,6 @@ from photoloc.models import PoseRegressor
 from photoloc.poses import quaternion_from_rotation
 from photoloc.train import TrainConfig, TrainStep, make_optimizer, open_store, resolve_config
 
-RESULTS = REPO / "benchmarks" / "results"
-#: the synthetic stand-in for the real sample where it is absent (GPU scripts): 640x480, 600 train / 200 test frames
-SYNTH_LIKE_SAMPLE = SynthConfig(width=640, height=480, sequences=4, frames=200)
-
 
 def median(values: list[float]) -> float:
     return float(statistics.median(values)) if values else float("nan")
@@ -59,18 +54,17 @@ def fmt(x: float, digits: int = 1) -> str:
 
 
 # --- data ---------------------------------------------------------------------------------------------------
-def find_data(root: Path, scene: str, synthetic: bool, tmp: Path, synth: SynthConfig | None = None,
-              quiet: bool = False) -> tuple[Path, str, str]:
+def find_data(root: Path, scene: str, synthetic: bool, tmp: Path, synth: SynthConfig | None = None
+              ) -> tuple[Path, str, str]:
     """(root, scene, label): the 7-Scenes-layout scene ROOT/scene when present (and not `synthetic`), else a
     synthetic scene written into `tmp` with `synth` (default: 640x480, 3 sequences x 60 frames, 2 train)."""
     if not synthetic and (root / scene / "TrainSplit.txt").is_file():
         kind = "synthetic (photoloc synth)" if (root / scene / "synth.json").is_file() else "real"
         return root, scene, f"{kind} 7-Scenes-layout scene {scene} ({(root / scene).absolute()})"
     synth = synth or SynthConfig(sequences=3, frames=60)
-    if not quiet:
-        why = "--synthetic" if synthetic else f"no {root / scene / 'TrainSplit.txt'}"
-        print(f"{why}: rendering a synthetic scene {synth.width}x{synth.height}, {synth.sequences} x {synth.frames} "
-              "frames", flush=True)
+    why = "--synthetic" if synthetic else f"no {root / scene / 'TrainSplit.txt'}"
+    print(f"{why}: rendering a synthetic scene {synth.width}x{synth.height}, {synth.sequences} x {synth.frames} "
+          "frames", flush=True)
     write_scene(tmp, "synthroom", synth, seed=0, overwrite=True)
     return tmp, "synthroom", (f"synthetic scene (photoloc.data.synth.write_scene, {synth.width}x{synth.height}, "
                               f"{synth.sequences} sequences x {synth.frames} frames, seed 0)")
