@@ -19,15 +19,9 @@ from photoloc.errors import ConfigError, DataError
 from photoloc.maploc import FeatureConfig, LocalizerConfig, Map, MapConfig, MapLocalizer, build_map
 from photoloc.maploc.features import extract, lift, match
 from photoloc.maploc.localizer import solve_pnp
+from photoloc.poses import pose_error
 
 W, H = 320, 240
-
-
-def pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    """(translation m, rotation deg) between two camera-to-world poses."""
-    dR = a[:3, :3].T @ b[:3, :3]
-    angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
-    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), float(angle)
 
 
 @pytest.fixture(scope="module")

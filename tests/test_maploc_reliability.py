@@ -25,14 +25,9 @@ from photoloc.errors import ConfigError, DataError
 from photoloc.maploc import LocalizerConfig, Map, MapConfig, MapLocalizer, build_map
 from photoloc.maploc.localizer import PnPEvidence, one_per_keypoint, solve_pnp
 from photoloc.maploc.refine import RefineResult
+from photoloc.poses import pose_error
 
 W, H = 320, 240
-
-
-def pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    dR = a[:3, :3].T @ b[:3, :3]
-    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2,
-                                                                                           -1, 1))))
 
 
 @pytest.fixture(scope="module")

@@ -14,6 +14,7 @@ from photoloc.data.synth import SynthConfig, SyntheticScene
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc import refine as R
 from photoloc.maploc.refine import RefineConfig, RefineView, refine_pose
+from photoloc.poses import pose_error
 
 W, H = 160, 120
 #: scales relative to 160x120: 20x15 (the basin of a 10 cm / 5 deg start), 40x30, 80x60, 160x120
@@ -49,12 +50,6 @@ def perturb(c2w: np.ndarray, t_m: float, r_deg: float, seed: int) -> np.ndarray:
     P[:3, :3] = Rotation.from_rotvec(a / np.linalg.norm(a) * math.radians(r_deg)).as_matrix()
     P[:3, 3] = d / np.linalg.norm(d) * t_m
     return c2w @ P
-
-
-def pose_error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    R_ab = a[:3, :3].T @ b[:3, :3]
-    angle = math.degrees(math.acos(float(np.clip((np.trace(R_ab) - 1) / 2, -1, 1))))
-    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), angle
 
 
 def test_refinement_from_10cm_5deg_converges_to_1cm_half_degree(scene):

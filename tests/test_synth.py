@@ -22,6 +22,7 @@ from photoloc.data.synth import SYNTH_JSON, SynthConfig, SyntheticScene, read_sy
 from photoloc.data.synth.motion import rotation_ypr
 from photoloc.data.synth.png import encode_png
 from photoloc.errors import ConfigError, DataError
+from photoloc.poses import pose_error
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = SynthConfig(width=160, height=120, sequences=3, frames=6)
@@ -231,10 +232,7 @@ def test_png_writer_round_trips_through_pillow():
 
 # --- motion -------------------------------------------------------------------------------------------------
 def _steps(traj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    dt = np.linalg.norm(np.diff(traj[:, :3, 3], axis=0), axis=1)
-    R = traj[:, :3, :3]
-    cos = (np.einsum("nij,nij->n", R[:-1], R[1:]) - 1) / 2
-    return dt, np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    return pose_error(traj[1:], traj[:-1])
 
 
 def test_handheld_motion_speed_is_7scenes_like(room):
@@ -261,9 +259,7 @@ def test_train_and_test_sequences_cover_the_same_space(room):
     assert (train, test) == ([1, 2, 3], [4])
     tr = np.concatenate([trajs[s - 1] for s in train])
     te = np.concatenate([trajs[s - 1] for s in test])
-    dist = np.linalg.norm(te[:, None, :3, 3] - tr[None, :, :3, 3], axis=2)
-    cos = (np.einsum("aij,bij->ab", te[:, :3, :3], tr[:, :3, :3]) - 1) / 2
-    ang = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    dist, ang = pose_error(te[:, None], tr[None, :])
     near = (dist < 0.3) & (ang < 30.0)
     assert near.any(axis=1).mean() > 0.9        # nearly every test frame has a training frame nearby
     assert np.median(dist.min(axis=1)) < 0.2    # 7-Scenes sample: 0.13-0.17 m

@@ -23,6 +23,7 @@ from photoloc.data.views import (
 )
 from photoloc.errors import ConfigError
 from photoloc.geometry import relative_transform, warp_pair
+from photoloc.poses import rotation_angle_deg
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +140,7 @@ def test_perturbation_keeps_the_relative_pose(scene):
     rel_new = relative_transform(torch.from_numpy(new[:1]), torch.from_numpy(new[1:]))
     assert torch.allclose(rel, rel_new, atol=1e-5)
     assert np.linalg.norm(new[1][:3, 3] - traj[5][:3, 3]) <= 0.2 + 1e-9
-    angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+    angle = rotation_angle_deg(R, np.eye(3))
     assert angle <= 10.0 + 1e-9
 
 
