@@ -239,7 +239,7 @@ def _run_demo(args: argparse.Namespace) -> int:
 
 # --- localize / export ---------------------------------------------------------------------------
 def _add_localize(sub: argparse._SubParsersAction) -> None:
-    from photoloc.export import ENGINES
+    from photoloc.choices import ENGINES
 
     p = sub.add_parser("localize", help="camera pose of each image, as JSON lines",
                        description="Prints one JSON object per image: image, position [x, y, z] (m), quaternion "
@@ -395,11 +395,13 @@ def _run_map_info(args: argparse.Namespace) -> int:
 
 def _add_localizer_options(p: argparse.ArgumentParser) -> None:
     """The stage switches of photoloc.maploc.LocalizerConfig, for `localize --map` and `eval --map`."""
+    from photoloc.choices import REFINE_MODES
+
     g = p.add_argument_group("map localizer (with --map)")
     g.add_argument("--retrieval-k", type=int, default=5, help="keyframes by global descriptor (0: off; default 5)")
     g.add_argument("--prior-k", type=int, default=3, help="keyframes nearest the regressed pose (default 3)")
     g.add_argument("--no-pnp", action="store_true", help="skip matching + PnP")
-    g.add_argument("--refine", default="fallback", choices=["off", "fallback", "always"],
+    g.add_argument("--refine", default="fallback", choices=REFINE_MODES,
                    help="photometric refinement: off, only where PnP failed (default), or of every pose")
     g.add_argument("--min-inliers", type=int, default=20, help="PnP inliers needed (default 20)")
 
@@ -514,26 +516,26 @@ def _run_serve(args: argparse.Namespace) -> int:
 # --- track -------------------------------------------------------------------------------------------
 def _add_tracker_options(p: argparse.ArgumentParser) -> None:
     """The settings of photoloc.maploc.tracker.TrackerConfig, for `track` and `eval --map --track`."""
-    from photoloc.maploc.tracker import FEATURES, METHODS, MOTIONS, TrackerConfig
+    # the defaults are TrackerConfig's (None here: the tracker module loads OpenCV and torch, not needed for --help)
+    from photoloc.choices import FEATURES, METHODS, MOTIONS
 
-    d = TrackerConfig()
-    g = p.add_argument_group("tracker (track, eval --map --track)")
-    g.add_argument("--method", default=d.method, choices=METHODS, help=f"pose per frame (default {d.method})")
-    g.add_argument("--motion", default=d.motion, choices=MOTIONS, help=f"prediction (default {d.motion})")
-    g.add_argument("--anchor-every", type=int, default=d.anchor_every,
-                   help=f"flow: re-match features every N frames (0: when needed; default {d.anchor_every})")
-    g.add_argument("--track-keyframes", type=int, default=d.keyframes,
-                   help=f"keyframes the tracker matches against (default {d.keyframes})")
-    g.add_argument("--features", default=d.features, choices=FEATURES,
-                   help=f"the anchor's features (default {d.features}: the map's; xfeat needs photoloc[xfeat])")
+    g = p.add_argument_group("tracker (track, eval --map --track; defaults: photoloc.maploc.tracker.TrackerConfig)")
+    g.add_argument("--method", choices=METHODS, help="pose per frame (default: the tracker's, flow)")
+    g.add_argument("--motion", choices=MOTIONS, help="prediction (default: the tracker's, velocity)")
+    g.add_argument("--anchor-every", type=int,
+                   help="flow: re-match features every N frames (0: when needed; default: the tracker's)")
+    g.add_argument("--track-keyframes", type=int, help="keyframes the tracker matches against (default: the tracker's)")
+    g.add_argument("--features", choices=FEATURES,
+                   help="the anchor's features (default: the tracker's, the map's sift; xfeat needs photoloc[xfeat])")
     g.add_argument("--fps", type=float, help="timestamps = index / FPS where the source has none (default 30)")
 
 
 def _tracker(args: argparse.Namespace, localizer):
     from photoloc.maploc.tracker import Tracker, TrackerConfig
 
-    cfg = TrackerConfig(method=args.method, motion=args.motion, anchor_every=args.anchor_every,
-                        keyframes=args.track_keyframes, features=args.features)
+    given = {"method": args.method, "motion": args.motion, "anchor_every": args.anchor_every,
+             "keyframes": args.track_keyframes, "features": args.features}
+    cfg = TrackerConfig(**{name: value for name, value in given.items() if value is not None})
     return Tracker(localizer, cfg)
 
 
@@ -659,7 +661,7 @@ def _run_track(args: argparse.Namespace) -> int:
 
 # --- recordings as they are (photoloc.data.formats: tum, scannet, nerfstudio, rosbag) -------------------
 def _datasets() -> list[str]:
-    from photoloc.config import DATASETS
+    from photoloc.choices import DATASETS
 
     return list(DATASETS)
 
@@ -721,7 +723,7 @@ def _add_info(sub: argparse._SubParsersAction) -> None:
 def _run_info(args: argparse.Namespace) -> int:
     import json
 
-    from photoloc.data.formats import FORMATS
+    from photoloc.choices import FORMATS
     from photoloc.data.inspect import describe, format_description
     from photoloc.errors import ConfigError
 
@@ -740,7 +742,7 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
                                    "world of the colour camera) listed in TrainSplit.txt / TestSplit.txt, camera.json "
                                    "(depth registered), a TUM trajectory per sequence and import.json. Written whole "
                                    "or not at all (docs/data.md).")
-    from photoloc.data.formats import FORMATS
+    from photoloc.choices import FORMATS
 
     p.add_argument("format", choices=list(FORMATS))
     p.add_argument("src", help="the recording's folder (or a folder of recordings)")
@@ -780,7 +782,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     command = "start-up"
-    try:  # building the parser imports torch (seconds): Ctrl-C there is handled like anywhere else
+    try:  # Ctrl-C while a command loads its libraries is handled like anywhere else
         parser = build_parser()
         # key=value overrides may stand anywhere among the options (argparse alone takes them in one run)
         args, extra = parser.parse_known_args(argv)

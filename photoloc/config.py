@@ -19,21 +19,18 @@ from typing import Any, Iterable, Optional
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from photoloc.data.formats import FORMATS
+from photoloc.choices import BACKBONES, DATASETS, FORMATS
 from photoloc.data.recording import RecordingSettings
 from photoloc.data.robotcar import RobotCarSettings
 from photoloc.data.sevenscenes import FrameSettings
 from photoloc.errors import ConfigError
 from photoloc.losses import LossConfig
-from photoloc.models import BACKBONES
 
 __all__ = ["DataConfig", "ModelConfig", "OptimConfig", "RuntimeConfig", "TrainConfig", "PRESETS", "DEVICES",
            "RESUME_ALLOWED", "resolve_config", "load_run_config", "config_to_dict", "config_from_dict",
            "config_digest", "changed_settings"]
 
 DEVICES = ("auto", "cpu", "cuda")
-#: data.dataset values: the 7-Scenes layout, RobotCar, and the recording formats of photoloc.data.formats
-DATASETS = ("7scenes", "robotcar") + FORMATS
 
 
 def _require(ok: bool, key: str, value: Any, rule: str) -> None:

@@ -34,10 +34,12 @@ from PIL import Image
 from torch import nn
 
 from photoloc.checkpoint import Checkpoint
+from photoloc.choices import ENGINES, PRECISIONS
 from photoloc.cpu import CpuFeatures, cpu_features
 from photoloc.data.files import is_disk_full, require_free, space_error, write_files_atomic
 from photoloc.data.images import read_colors
 from photoloc.data.sevenscenes import resize_image
+from photoloc.enginecache import OPSET
 from photoloc.errors import ConfigError, DataError
 from photoloc.geometry import pose_to_matrix, rotation_error_deg, translation_error
 from photoloc.models import PoseRegressor, unit_quaternion
@@ -65,8 +67,6 @@ __all__ = [
     "within_tolerance",
 ]
 
-PRECISIONS = ("fp32", "bf16", "int8")
-ENGINES = ("auto", "eager", "bf16", "compile", "onnx", "onnx-int8")
 # "auto" tries the engines fastest first and keeps the first that passes the accuracy check ("eager", the
 # reference, always passes). The orders are the batch-1 latencies measured by benchmarks/bench_inference.py
 # (figures in benchmarks/results/inference.md); ResNet-18/34 and GoogLeNet (not measured) use ResNet-50's order.
@@ -75,7 +75,6 @@ AUTO_ORDERS = {"efficientnet_lite0": ("onnx-int8", "compile", "onnx", "bf16", "e
 # Engines "auto" builds only after engine "bf16" passed its check (see Localizer._choose).
 _GATED_ON_BF16 = ("compile", "onnx-int8")
 DEFAULT_SIZE = (240, 320)
-OPSET = 18
 _BF16_REFUSAL = ("precision 'bf16': ONNX Runtime's CPU execution provider (onnxruntime {version}) has no bfloat16 "
                  "kernels for Conv, Gemm, MatMul, Add, Relu or pooling (sessions fail with NOT_IMPLEMENTED), so a "
                  "bf16 ONNX model would not run on CPU. Use precision 'int8' (or 'fp32') for ONNX, or the torch "
@@ -342,17 +341,10 @@ def _quantize_int8(src: Path, dst: Path, calibration: torch.Tensor, workdir: Pat
 
 
 def _ort_session(path: str | os.PathLike | bytes, threads: int | None = None) -> Any:
-    """An ONNX Runtime CPU session of an ONNX file (or its bytes), all graph optimisations, no spinning."""
-    import onnxruntime as ort
+    """An ONNX Runtime CPU session (photoloc.enginecache.ort_session), torch's thread count by default."""
+    from photoloc.enginecache import ort_session
 
-    options = ort.SessionOptions()
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.intra_op_num_threads = threads or torch.get_num_threads()
-    options.inter_op_num_threads = 1
-    # no busy-waiting between calls: on a shared CPU the spinning threads would slow whatever runs next
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return ort.InferenceSession(path if isinstance(path, bytes) else str(path), options,
-                                providers=["CPUExecutionProvider"])
+    return ort_session(path, threads or torch.get_num_threads())
 
 
 def _check_int8(module: nn.Module, int8: Path, calibration: torch.Tensor, fmt: str,
@@ -548,21 +540,36 @@ class _FeaturesModule(nn.Module):
         return self.model.features(images).float()
 
 
-def features_runner(model: nn.Module, height: int, width: int, threads: int | None = None
-                    ) -> Callable[[torch.Tensor], np.ndarray]:
-    """An ONNX Runtime fp32 runner of `model.features` (a PoseRegressor's trunk + pooling) at height x width:
-    prepared images Bx3xHxW -> BxC float32 (not normalised). 3.7x faster than eager torch for Lite0 at 320x240
-    on one thread, equal within 1e-6 (docs/maploc.md); exported once per model and size (photoloc.enginecache)."""
+def features_digest(model: nn.Module) -> str:
+    """SHA-256 of what `model.features` computes (the key of its engine, photoloc.enginecache): a PoseRegressor's
+    backbone name, input normalisation and trunk weights (backbone.*), not its regression head (fc, fc_position,
+    fc_quaternion), which `features` never uses and which a fresh ImageNet regressor draws at random. Any
+    other module: its whole state dict."""
     from photoloc import enginecache
 
-    key = {"engine": "onnx-features", "model": enginecache.model_digest(model), "size": [height, width],
-           "opset": OPSET}
-    session, _ = enginecache.cached_build(
-        key, lambda path: _torch_to_onnx(_FeaturesModule(model).eval(), path, height, width, OPSET, ("features",)),
-        lambda path: _ort_session(path, threads))
+    if not isinstance(model, PoseRegressor):
+        return enginecache.model_digest(model)
+    config = {"backbone": model.backbone_name, "mean": model.mean.flatten().tolist(),
+              "std": model.std.flatten().tolist()}
+    return enginecache.model_digest(model, prefixes=("backbone.",), config=config)
 
-    def run(x: torch.Tensor) -> np.ndarray:
-        return session.run(["features"], {"images": x.numpy()})[0]
+
+def features_runner(model: nn.Module, height: int, width: int, threads: int | None = None,
+                    alias: dict[str, Any] | None = None) -> Callable[[torch.Tensor | np.ndarray], np.ndarray]:
+    """An ONNX Runtime fp32 runner of `model.features` (a PoseRegressor's trunk + pooling) at height x width:
+    prepared images Bx3xHxW (tensor or float32 array) -> BxC float32 (not normalised). 3.7x faster than eager
+    torch for Lite0 at 320x240 on one thread, equal within 1e-6 (docs/maploc.md); exported once per trunk and size
+    (photoloc.enginecache, keyed by features_digest; `alias`: a key that finds the entry without the model)."""
+    from photoloc import enginecache
+
+    key = {"engine": "onnx-features", "model": features_digest(model), "size": [height, width], "opset": OPSET}
+    session, hit = enginecache.cached_build(
+        key, lambda path: _torch_to_onnx(_FeaturesModule(model).eval(), path, height, width, OPSET, ("features",)),
+        lambda path: _ort_session(path, threads), alias=alias)
+
+    def run(x: torch.Tensor | np.ndarray) -> np.ndarray:
+        return session.run(["features"], {"images": x.numpy() if isinstance(x, torch.Tensor) else x})[0]
+    run.cache_hit = hit  # whether the engine came from the cache (it was not exported)
     return run
 
 

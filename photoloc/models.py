@@ -28,6 +28,7 @@ from typing import Any, Mapping
 import torch
 from torch import nn
 
+from photoloc.choices import BACKBONES
 from photoloc.errors import ConfigError, DataError
 from photoloc.geometry import normalize_quaternion
 
@@ -46,7 +47,6 @@ __all__ = [
     "EFFICIENTNET_LITE_STD",
 ]
 
-BACKBONES = ("resnet18", "resnet34", "resnet50", "googlenet", "efficientnet_lite0")
 
 # torchvision's ImageNet normalisation (ResNets).
 IMAGENET_MEAN = (0.485, 0.456, 0.406)

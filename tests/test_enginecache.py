@@ -120,3 +120,75 @@ def test_localizer_onnx_engine_is_built_once(cache, monkeypatch):
     monkeypatch.setattr(export, "export_onnx", no_export)
     second = export.Localizer(model, engine="onnx")(images)
     assert torch.equal(first[0], second[0]) and torch.equal(first[1], second[1])
+
+
+def _age(cache, seconds_ago: dict[str, float]) -> None:
+    """Set the last-use time of entries (by the payload their model holds) to `seconds_ago`."""
+    import os
+    import time
+
+    for record in cache.glob("*.json"):
+        if record.name.count(".") == 1:
+            payload = record.with_suffix(".onnx").read_bytes()[:1].decode()
+            stamp = time.time() - seconds_ago[payload]
+            os.utime(record, (stamp, stamp))
+
+
+def test_the_cache_keeps_its_bound_least_recently_used_out(cache, monkeypatch):
+    monkeypatch.setenv("PHOTOLOC_ENGINE_CACHE_MB", "0.0025")  # 2500 bytes: two entries of 1000
+    for k in "ab":
+        enginecache.cached_build({"k": k}, counting_build(k.encode() * 1000)[0], lambda p: p)
+    _age(cache, {"a": 30, "b": 60})  # b is the older one...
+    assert enginecache.cached_build({"k": "b"}, counting_build(b"?")[0], lambda p: p)[1]  # ...until this hit
+    enginecache.cached_build({"k": "c"}, counting_build(b"c" * 1000)[0], lambda p: p)
+    left = sorted(p.read_bytes()[:1].decode() for p in cache.glob("*.onnx"))
+    assert left == ["b", "c"] and len(enginecache.entries(cache)) == 2  # a, least recently used, went out
+    assert sum(size for _, size, _ in enginecache.entries(cache)) <= 2500
+    other = cache / "notes.txt"  # never a file the cache did not write
+    other.write_text("mine")
+    monkeypatch.setenv("PHOTOLOC_ENGINE_CACHE_MB", "0.001")
+    enginecache.cached_build({"k": "d"}, counting_build(b"d" * 1000)[0], lambda p: p)
+    assert sorted(p.read_bytes()[:1].decode() for p in cache.glob("*.onnx")) == ["d"] and other.exists()
+
+
+def test_a_bad_bound_is_refused_before_building(cache, monkeypatch):
+    build, calls = counting_build(b"x")
+    for bad in ("lots", "0", "-5", "inf"):
+        monkeypatch.setenv("PHOTOLOC_ENGINE_CACHE_MB", bad)
+        with pytest.raises(ConfigError, match="PHOTOLOC_ENGINE_CACHE_MB"):
+            enginecache.cached_build({"k": 1}, build, lambda p: p)
+    assert calls == []
+
+
+def test_an_alias_finds_the_entry_and_only_a_whole_one(cache, monkeypatch):
+    alias = {"engine": "e", "weights": {"sha256": "abc"}}
+    assert enginecache.find_alias(alias) is None
+    build, calls = counting_build(b"model" * 100)
+    path, hit = enginecache.cached_build({"model": "content digest"}, build, lambda p: p, alias=alias)
+    assert not hit and enginecache.find_alias(alias) == path
+    assert enginecache.find_alias({"engine": "e", "weights": {"sha256": "abd"}}) is None
+    path.write_bytes(b"tampered" * 60)  # a damaged entry is never found by its alias
+    assert enginecache.find_alias(alias) is None
+    monkeypatch.setenv("PHOTOLOC_ENGINE_CACHE_MB", "0.0001")  # the entry goes out with the next write...
+    with pytest.warns(UserWarning, match="damaged"):
+        enginecache.cached_build({"model": "content digest"}, build, lambda p: p)
+    enginecache.cached_build({"model": "another"}, counting_build(b"z" * 500)[0], lambda p: p)
+    assert enginecache.find_alias(alias) is None and not list(cache.glob("*.alias.json"))  # ...and its alias
+
+
+def test_the_descriptor_key_is_what_the_descriptor_computes():
+    """features_digest: the same trunk with another (random) head gives the same key, another trunk weight or
+    backbone another key; the whole-model digest (the old key) changes with the head."""
+    from photoloc.export import features_digest
+    from photoloc.models import PoseRegressor
+
+    torch.manual_seed(0)
+    a = PoseRegressor("resnet18", pretrained="none")
+    torch.manual_seed(1)
+    b = PoseRegressor("resnet18", pretrained="none")
+    b.backbone.load_state_dict(a.backbone.state_dict())
+    assert enginecache.model_digest(a) != enginecache.model_digest(b)  # the heads differ
+    assert features_digest(a) == features_digest(b)
+    with torch.no_grad():
+        b.backbone.conv1.weight[0, 0, 0, 0] += 1e-6
+    assert features_digest(a) != features_digest(b)

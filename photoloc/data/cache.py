@@ -40,7 +40,6 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from photoloc.data.camera import Calibration, load_calibration
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m
@@ -228,6 +227,8 @@ class FrameStore:
         desc = f"caching {self.records[0].scene}/{self.split} {self.settings.width}x{self.settings.height}"
         pool = ThreadPoolExecutor(max_workers=workers)  # OpenCV / PIL decoding and numpy release the GIL
         try:
+            from tqdm import tqdm  # here: ~0.1 s to import, only a build shows a bar
+
             with tqdm(total=n, desc=desc, unit="frame", disable=not progress) as bar:
                 frames = pool.map(self._load_cached, self.records)
                 for i, (image, depth_mm, pose, K) in enumerate(frames):

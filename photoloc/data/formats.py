@@ -10,11 +10,9 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+from photoloc.choices import FORMATS
 from photoloc.data.recording import Recording, RecordingStore, open_recordings, settings_from_config
 from photoloc.errors import ConfigError
-
-#: dataset names of the readers (each module has `recordings(root, options)`)
-FORMATS = ("tum", "scannet", "nerfstudio", "rosbag")
 
 
 def _reader(name: str):

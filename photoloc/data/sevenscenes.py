@@ -20,7 +20,6 @@ from typing import Literal
 
 import numpy as np
 from PIL import Image
-from scipy.spatial.transform import Rotation
 
 from photoloc.data.camera import Calibration, load_calibration, validate_rigid
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, register_depth, resize_depth
@@ -177,8 +176,25 @@ def read_depth_mm(path: str | os.PathLike) -> np.ndarray:
 
 # --- poses as position + quaternion -------------------------------------------------------------------
 def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
-    """3x3 rotation (or ...x3x3) -> unit quaternion (w, x, y, z), w >= 0, float64 (scipy)."""
-    return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat(canonical=True, scalar_first=True)
+    """3x3 rotation (or ...x3x3) -> unit quaternion (w, x, y, z), w >= 0 (w = 0: the first non-zero component
+    > 0, as scipy's canonical form), float64. One matrix: evo's quaternion_from_matrix (numpy only: scipy.spatial
+    takes 0.5-2 s to import, more than a `photoloc localize` answer may take); several: scipy (same to 1e-15)."""
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape == (3, 3) and np.all(np.isfinite(R)):
+        from evo.core.transformations import quaternion_from_matrix
+
+        M = np.eye(4)
+        M[:3, :3] = R
+        q = quaternion_from_matrix(M)  # the nearest rotation's quaternion (eigenvector), w >= 0
+        q = q / np.linalg.norm(q)
+        if q[0] == 0.0:
+            nonzero = np.flatnonzero(q[1:])
+            if nonzero.size and q[1 + nonzero[0]] < 0:
+                q = -q
+        return q
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_quat(canonical=True, scalar_first=True)
 
 
 def rotation_from_quaternion(q: np.ndarray) -> np.ndarray:
@@ -186,6 +202,8 @@ def rotation_from_quaternion(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     if not np.all(np.isfinite(q)) or np.any(np.linalg.norm(q, axis=-1) < 1e-12):
         raise DataError(f"quaternion must be finite and non-zero, got {q.tolist()}")
+    from scipy.spatial.transform import Rotation
+
     return Rotation.from_quat(q, scalar_first=True).as_matrix()
 
 

@@ -26,8 +26,8 @@ from typing import Any, Sequence
 
 import numpy as np
 import poselib
-import torch
 
+from photoloc.choices import REFINE_MODES, STAGES
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, LocalFeatures, extract, match
 from photoloc.maploc.map import DescriptorModel, Map, file_sha256
@@ -35,10 +35,6 @@ from photoloc.maploc.map import DescriptorModel, Map, file_sha256
 __all__ = ["LocalizerConfig", "LocalizeResult", "MapLocalizer", "PnPEvidence", "REFINE_MODES", "STAGES",
            "one_per_keypoint", "pnp_evidence", "solve_pnp"]
 
-#: What produced a pose, best first.
-STAGES = ("pnp+refine", "pnp", "prior+refine", "prior", "retrieval")
-#: When the photometric refinement runs: never, only when PnP gave no pose (from the prior), or on every pose.
-REFINE_MODES = ("off", "fallback", "always")
 
 
 @dataclass(frozen=True)
@@ -103,7 +99,7 @@ class LocalizerConfig:
             raise ConfigError(f"localizer.refine: must be one of {', '.join(REFINE_MODES)}, got {self.refine!r}")
         if self.refine != "off" and self.refine_keyframes < 1:
             raise ConfigError("localizer.refine_keyframes: must be >= 1 when refine is on")
-        from photoloc.maploc.map import DESCRIPTOR_ENGINES
+        from photoloc.choices import DESCRIPTOR_ENGINES
 
         if self.descriptor_engine not in DESCRIPTOR_ENGINES:
             raise ConfigError(f"localizer.descriptor_engine: must be one of {', '.join(DESCRIPTOR_ENGINES)}, got "
@@ -127,14 +123,14 @@ class LocalizerConfig:
             raise ConfigError(f"localizer.features: must be a FeatureConfig or None, got "
                               f"{type(self.features).__name__}")
         if self.refine_config is not None:
-            from photoloc.maploc.refine import RefineConfig
+            from photoloc.maploc.refine_config import RefineConfig
 
             if not isinstance(self.refine_config, RefineConfig):
                 raise ConfigError("localizer.refine_config: must be a RefineConfig or None, got "
                                   f"{type(self.refine_config).__name__}")
         if self.pnp and self.retrieval_k == 0 and self.prior_k == 0:
             raise ConfigError("localizer: pnp needs candidate keyframes: set retrieval_k or prior_k > 0")
-        from photoloc.export import ENGINES
+        from photoloc.choices import ENGINES
 
         if self.prior_engine not in ENGINES:
             raise ConfigError(f"localizer.prior_engine: unknown {self.prior_engine!r}; "
@@ -325,7 +321,7 @@ class MapLocalizer:
         self._pool = None
         self._refine_cfg = None
         if cfg.refine != "off":
-            from photoloc.maploc.refine import RefineConfig
+            from photoloc.maploc.refine_config import RefineConfig
 
             self._refine_cfg = cfg.refine_config if cfg.refine_config is not None else RefineConfig()
 
@@ -438,6 +434,8 @@ class MapLocalizer:
         return c2w, int(inliers.sum()), per_keyframe, evidence, (p2d[inliers], p3d[inliers])
 
     def _view(self, i: int):
+        import torch
+
         from photoloc.maploc.refine import RefineView
 
         if i not in self._keyframe_cache:
@@ -449,6 +447,8 @@ class MapLocalizer:
         return self._keyframe_cache[i]
 
     def _refine(self, image: np.ndarray, K: np.ndarray, c2w: np.ndarray, keyframes: Sequence[int]):
+        import torch
+
         from photoloc.maploc.refine import refine_pose
 
         query = torch.from_numpy(np.array(image)).permute(2, 0, 1).float().div_(255.0)

@@ -36,16 +36,14 @@ from typing import Any, NamedTuple
 import cv2
 import numpy as np
 
+from photoloc.choices import FEATURES, METHODS, MOTIONS
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, XFeatDetector, detect, extract, lift, match
 from photoloc.maploc.localizer import MapLocalizer, PnPEvidence, _no_points, _rotation_deg, pnp_evidence, solve_pnp
 
 __all__ = ["FEATURES", "METHODS", "MOTIONS", "STATES", "TrackerConfig", "TrackResult", "Tracker"]
 
-METHODS = ("flow", "features", "photometric")
-MOTIONS = ("velocity", "constant")
 STATES = ("tracking", "relocalized", "lost")
-FEATURES = ("sift", "orb", "xfeat")
 
 
 @dataclass(frozen=True)
