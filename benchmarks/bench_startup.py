@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import resource
 import socket
 import statistics
 import subprocess
@@ -33,17 +34,25 @@ def _env(repo: Path, cache: Path) -> dict[str, str]:
     return {**env, "PYTHONPATH": str(repo), "PHOTOLOC_CACHE": str(cache)}
 
 
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def _photoloc(repo: Path, cache: Path, args: list[str], importtime: bool = False,
-              timeout: float = 600) -> tuple[float, subprocess.CompletedProcess]:
-    """(wall s, the process) of `python [-X importtime] -c 'photoloc.cli.main()' ARGS` with repo's photoloc."""
+              timeout: float = 600) -> tuple[float, subprocess.CompletedProcess, float]:
+    """(wall s, the process, its CPU s: user + system) of `python [-X importtime] -c 'photoloc.cli.main()' ARGS`
+    with repo's photoloc."""
     flags = ["-X", "importtime"] if importtime else []
     cmd = [sys.executable, *flags, "-c", "import sys; from photoloc.cli import main; sys.exit(main())", *args]
+    cpu = _children_cpu()
     start = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=_env(repo, cache), cwd=repo, timeout=timeout)
     wall = time.perf_counter() - start
+    cpu = _children_cpu() - cpu
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(args)} failed ({proc.returncode}): {proc.stderr[-1500:]}")
-    return wall, proc
+    return wall, proc, cpu
 
 
 def _entries(cache: Path) -> int:
@@ -58,8 +67,15 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _serve(repo: Path, cache: Path, the_map: Path, image: bytes, timeout: float = 300) -> tuple[float, float]:
-    """(s until GET /health answers 200, s until the first POST /localize answered) from the process start."""
+def _process_cpu(pid: int) -> float:
+    """CPU seconds (user + system) a running process has used so far (/proc/PID/stat)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _serve(repo: Path, cache: Path, the_map: Path, image: bytes, timeout: float = 300) -> tuple[float, ...]:
+    """(s until GET /health answers 200, s until the first POST /localize answered, both from the process start;
+    the server's CPU s at those two moments)."""
     import httpx
 
     port = _free_port()
@@ -78,13 +94,13 @@ def _serve(repo: Path, cache: Path, the_map: Path, image: bytes, timeout: float 
                 raise RuntimeError("serve did not answer /health")
             try:
                 if httpx.get(url + "/health", timeout=2).status_code == 200:
-                    ready = time.perf_counter() - start
+                    ready, ready_cpu = time.perf_counter() - start, _process_cpu(proc.pid)
             except httpx.HTTPError:
                 time.sleep(0.02)
         answer = httpx.post(url + "/localize", content=image, headers={"content-type": "image/png"}, timeout=timeout)
         if answer.status_code != 200:
             raise RuntimeError(f"/localize answered {answer.status_code}: {answer.text[:300]}")
-        return ready, time.perf_counter() - start
+        return ready, time.perf_counter() - start, ready_cpu, _process_cpu(proc.pid)
     finally:
         proc.terminate()
         try:
@@ -101,10 +117,11 @@ def _summary(values: list[float]) -> dict:
 
 def warm_up(name: str, repo: Path, cache: Path, the_map: Path, image: Path) -> dict:
     """One checkout's record, after its first localize (a warm-up: it may build the descriptor engine)."""
-    first, _ = _photoloc(repo, cache, ["localize", "--map", str(the_map), str(image)])
+    first = _photoloc(repo, cache, ["localize", "--map", str(the_map), str(image)])[0]
     return {"name": name, "repo": str(repo), "commit": git_commit_of(repo), "cache": str(cache),
             "warmup_localize_s": round(first, 3), "help": [], "localize": [], "entries": [_entries(cache)],
-            "torch_in_localize": None, "serve_ready": [], "serve_first_answer": []}
+            "torch_in_localize": None, "serve_ready": [], "serve_first_answer": [], "help_cpu": [],
+            "localize_cpu": [], "serve_ready_cpu": [], "serve_first_answer_cpu": []}
 
 
 def git_commit_of(repo: Path) -> str | None:
@@ -142,21 +159,28 @@ def main(argv: list[str] | None = None) -> int:
     for k in range(args.runs):  # interleaved, so a change of the machine's load hits both alike
         for name, repo, cache in checkouts:
             r = results[name]
-            r["help"].append(_photoloc(repo, cache, ["--help"])[0])
+            wall, _, cpu = _photoloc(repo, cache, ["--help"])
+            r["help"].append(wall)
+            r["help_cpu"].append(cpu)
             if name == "this tree" or k < args.baseline_runs:
                 image = images[k % len(images)]
-                r["localize"].append(_photoloc(repo, cache, ["localize", "--map", str(the_map), str(image)])[0])
+                wall, _, cpu = _photoloc(repo, cache, ["localize", "--map", str(the_map), str(image)])
+                r["localize"].append(wall)
+                r["localize_cpu"].append(cpu)
                 r["entries"].append(_entries(cache))
-                ready, answer = _serve(repo, cache, the_map, image.read_bytes())
+                ready, answer, ready_cpu, answer_cpu = _serve(repo, cache, the_map, image.read_bytes())
                 r["serve_ready"].append(ready)
                 r["serve_first_answer"].append(answer)
+                r["serve_ready_cpu"].append(ready_cpu)
+                r["serve_first_answer_cpu"].append(answer_cpu)
     for name, repo, cache in checkouts:
-        _, proc = _photoloc(repo, cache, ["localize", "--map", str(the_map), str(images[0])], importtime=True)
+        _, proc, _ = _photoloc(repo, cache, ["localize", "--map", str(the_map), str(images[0])], importtime=True)
         names = {ln.rsplit("|", 1)[1].strip() for ln in proc.stderr.splitlines() if ln.startswith("import time:")}
         results[name]["torch_in_localize"] = "torch" in names
         results[name]["entries"].append(_entries(cache))
         for key in ("help", "localize", "serve_ready", "serve_first_answer"):
             results[name][key] = _summary(results[name][key])
+            results[name][key + "_cpu"] = _summary(results[name][key + "_cpu"])
     result = {"benchmark": "startup", "command": command_line("benchmarks.bench_startup", argv),
               "machine": machine(), "commit": git_commit(), "load_average_before": load_before,
               "load_average_after": load_average(), "runs": args.runs, "results": results,
@@ -172,6 +196,12 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(f"| {name} | {cell(r['help'])} | {cell(r['localize'])} | {cell(r['serve_ready'])} | "
                     f"{cell(r['serve_first_answer'])} | {', '.join(map(str, r['entries']))} | "
                     f"{'yes' if r['torch_in_localize'] else 'no'} |")
+    cpu_rows = ["| checkout | `photoloc --help` | `localize --map` | `serve` until ready | `serve` until its first "
+                "answer |",
+                "|---|---|---|---|---|"]
+    for name, r in results.items():
+        cpu_rows.append(f"| {name} | {cell(r['help_cpu'])} | {cell(r['localize_cpu'])} | "
+                        f"{cell(r['serve_ready_cpu'])} | {cell(r['serve_first_answer_cpu'])} |")
     markdown = "\n".join([
         "# Start-up times (`photoloc --help`, `localize --map`, `serve`)", "",
         f"Machine: {cpu}, {result['machine'].get('cores', '?')} cores; load average before {load_before}, after "
@@ -183,6 +213,9 @@ def main(argv: list[str] | None = None) -> int:
         "engine if its cache lacks it: "
         + ", ".join(f"{n} {r['warmup_localize_s']:.1f} s" for n, r in results.items()) + ".", "",
         *rows, "",
+        "CPU seconds (user + system) of the same processes: what the command costs, whatever the machine's load "
+        "(on 2 idle cores the wall time is about this, less what runs on both cores at once):", "",
+        *cpu_rows, "",
         "Targets (issue 27): `--help` <= 0.3 s, `localize --map` <= 1.5 s, `serve` ready <= 3 s.",
     ])
     write_results(Path(args.out), args.stem, result, markdown)

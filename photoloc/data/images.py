@@ -107,10 +107,12 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def fast_png(path: str | os.PathLike) -> np.ndarray | None:
-    """An 8-bit RGB PNG as HxWx3 uint8 RGB, or a 16-bit greyscale PNG as HxW uint16, decoded by OpenCV; None for
-    any other file (another format or sample layout, an EXIF block, more than MAX_PIXELS, unreadable, corrupt):
-    the caller's Pillow path then reads it, or raises its DataError. Pillow parses the header (mode, size);
-    OpenCV's imdecode (IMREAD_UNCHANGED: no conversion, no EXIF rotation; it releases the GIL) the pixels."""
+    """An 8-bit RGB PNG as HxWx3 uint8 RGB, or a 16-bit greyscale PNG as HxW uint16; None for any other file
+    (another format or sample layout, an EXIF block, more than MAX_PIXELS, unreadable, corrupt): the caller's
+    Pillow path then reads it, or raises its DataError. Pillow parses the header (mode, size); the pixels: colour
+    by libspng (pyspng: RGB directly, 640x480 in 4.9 ms against OpenCV's 7.2 ms on the 2-core AMD EPYC), 16-bit
+    depth by OpenCV's imdecode (IMREAD_UNCHANGED: no conversion, no EXIF rotation; as fast as libspng there).
+    Both release the GIL."""
     try:
         data = Path(path).read_bytes()
     except OSError:
@@ -125,14 +127,23 @@ def fast_png(path: str | os.PathLike) -> np.ndarray | None:
         return None
     if raw not in _FAST_PNG or width * height > MAX_PIXELS:
         return None
+    channels = _FAST_PNG[raw]
+    if channels:
+        if b"tRNS" in data[:data.find(b"IDAT")]:  # a transparency key (before the pixels): Pillow's path
+            return None
+        import pyspng
+
+        try:
+            pixels = pyspng.load(data, "RGB")
+        except RuntimeError:  # truncated or corrupt: Pillow's path names the problem
+            return None
+        return pixels if pixels.shape == (height, width, 3) and pixels.dtype == np.uint8 else None
     import cv2
 
     pixels = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    channels = _FAST_PNG[raw]
-    if pixels is None or pixels.shape != ((height, width, channels) if channels else (height, width)) \
-            or pixels.dtype != (np.uint8 if channels else np.uint16):
+    if pixels is None or pixels.shape != (height, width) or pixels.dtype != np.uint16:
         return None  # e.g. a transparency key expanded to alpha, or truncated data
-    return cv2.cvtColor(pixels, cv2.COLOR_BGR2RGB) if channels else pixels
+    return pixels
 
 
 def read_color(path: str | os.PathLike) -> np.ndarray:
