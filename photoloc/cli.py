@@ -519,14 +519,15 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
     # the defaults are TrackerConfig's (None here: the tracker module loads OpenCV and torch, not needed for --help)
     from photoloc.choices import FEATURES, METHODS, MOTIONS
 
-    g = p.add_argument_group("tracker (track, eval --map --track; defaults: photoloc.maploc.tracker.TrackerConfig)")
-    g.add_argument("--method", choices=METHODS, help="pose per frame (default: the tracker's, flow)")
-    g.add_argument("--motion", choices=MOTIONS, help="prediction (default: the tracker's, velocity)")
+    g = p.add_argument_group("tracker (track, eval --map --track)",
+                          "an option not given keeps photoloc.maploc.tracker.TrackerConfig's default (docs/maploc.md)")
+    g.add_argument("--method", choices=METHODS, help="pose per frame")
+    g.add_argument("--motion", choices=MOTIONS, help="prediction")
     g.add_argument("--anchor-every", type=int,
-                   help="flow: re-match features every N frames (0: when needed; default: the tracker's)")
-    g.add_argument("--track-keyframes", type=int, help="keyframes the tracker matches against (default: the tracker's)")
+                   help="flow: re-match features every N frames (0: when needed)")
+    g.add_argument("--track-keyframes", type=int, help="keyframes the tracker matches against")
     g.add_argument("--features", choices=FEATURES,
-                   help="the anchor's features (default: the tracker's, the map's sift; xfeat needs photoloc[xfeat])")
+                   help="the anchor's features (sift: the map's; xfeat needs photoloc[xfeat])")
     g.add_argument("--fps", type=float, help="timestamps = index / FPS where the source has none (default 30)")
 
 
