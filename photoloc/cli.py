@@ -585,7 +585,6 @@ def _run_track(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from photoloc.data.tum import write_trajectory
     from photoloc.errors import ConfigError, DataError
     from photoloc.maploc.localizer import MapLocalizer
     from photoloc.maploc.stream import IMAGE_SUFFIXES, open_source, store_sequences
@@ -622,6 +621,8 @@ def _run_track(args: argparse.Namespace) -> int:
     def flush() -> None:
         if not args.trajectory:
             return
+        from photoloc.data.tum import write_trajectory  # here: it loads scipy (~0.5 s), only a trajectory needs it
+
         target = Path(args.trajectory)
         for sequence, (times, poses) in written.items():
             path = target if len(sequences) == 1 else target.with_name(f"{target.stem}.{sequence}{target.suffix}")

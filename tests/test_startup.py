@@ -143,3 +143,20 @@ def test_localize_map_with_a_warm_cache_loads_no_torch_and_exports_nothing(small
         os.environ.pop("PHOTOLOC_CACHE")
         os.environ["PHOTOLOC_ENGINE_CACHE"] = "0"
     assert row["stage"] == expected.stage and np.allclose(row["pose"], expected.pose, atol=1e-9)
+
+
+def test_track_with_a_warm_cache_loads_no_torch(small_map, tmp_path):
+    """`photoloc track --map MAP FOLDER`: the tracker over the map localizer, no torch and no training stack."""
+    import shutil
+
+    the_map, image, cache = small_map
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k in range(3):
+        shutil.copy(image.with_name(f"frame-{k:06d}.color.png"), folder)
+    names, out = imported(["track", "--map", str(the_map.path), str(folder)],
+                          {"PHOTOLOC_CACHE": str(cache), "PHOTOLOC_ENGINE_CACHE": "1"})
+    assert len(out.splitlines()) == 3 and "photoloc.maploc.tracker" in names
+    training = ("torch", "kornia", "timm", "torchvision", "omegaconf", "tensorboard", "photoloc.train",
+                "photoloc.losses", "photoloc.config", "photoloc.export")
+    assert loaded(names, training) == [], "track imported what it does not need"
