@@ -245,8 +245,13 @@ class DescriptorModel:
         from photoloc import enginecache
 
         path = enginecache.find_alias(alias) if alias is not None else None
+        session = None
         if path is not None:
-            session = enginecache.ort_session(path)
+            try:
+                session = enginecache.ort_session(path)
+            except Exception:  # e.g. removed by another process's bound since it was checked: built below
+                session = None
+        if session is not None:
 
             def run(x: np.ndarray) -> np.ndarray:
                 return session.run(["features"], {"images": x})[0]
