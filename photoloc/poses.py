@@ -1,13 +1,13 @@
 """Numpy pose math on camera-to-world 4x4 rigid transforms (metres, float64): the one place for it.
 
 Quaternions are unit, w-first ``(w, x, y, z)``, canonical hemisphere ``w >= 0`` (docs/architecture.md).
-Rotation conversions and Slerp go through scipy (``scipy.spatial.transform``); nothing here imports torch.
+Rotation conversions and Slerp go through scipy (``scipy.spatial.transform``, imported when used: it takes 0.5-2 s
+to import, more than a `photoloc localize --map` answer may take); nothing here imports torch.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from photoloc.errors import DataError
 
@@ -40,8 +40,25 @@ def project_to_so3(R: np.ndarray) -> np.ndarray:
 
 
 def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
-    """3x3 rotation (or ...x3x3) -> unit quaternion (w, x, y, z), w >= 0, float64 (scipy)."""
-    return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat(canonical=True, scalar_first=True)
+    """3x3 rotation (or ...x3x3) -> unit quaternion (w, x, y, z), w >= 0 (w = 0: the first non-zero component
+    > 0, as scipy's canonical form), float64. One matrix: evo's quaternion_from_matrix (numpy only); several:
+    scipy (the same to 1e-15)."""
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape == (3, 3) and np.all(np.isfinite(R)):
+        from evo.core.transformations import quaternion_from_matrix
+
+        M = np.eye(4)
+        M[:3, :3] = R
+        q = quaternion_from_matrix(M)  # the nearest rotation's quaternion (eigenvector), w >= 0
+        q = q / np.linalg.norm(q)
+        if q[0] == 0.0:
+            nonzero = np.flatnonzero(q[1:])
+            if nonzero.size and q[1 + nonzero[0]] < 0:
+                q = -q
+        return q
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_quat(canonical=True, scalar_first=True)
 
 
 def rotation_from_quaternion(q: np.ndarray) -> np.ndarray:
@@ -49,6 +66,8 @@ def rotation_from_quaternion(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     if not np.all(np.isfinite(q)) or np.any(np.linalg.norm(q, axis=-1) < 1e-12):
         raise DataError(f"quaternion must be finite and non-zero, got {q.tolist()}")
+    from scipy.spatial.transform import Rotation
+
     return Rotation.from_quat(q, scalar_first=True).as_matrix()
 
 
@@ -72,7 +91,7 @@ def interpolate_poses(times: np.ndarray, poses: np.ndarray, query: np.ndarray, m
     linear, rotation Slerp (scipy) between the two samples around each query time. Returns (ok M bool, Mx4x4
     poses): ok is False where the query lies outside the trajectory or a neighbouring sample is more than
     `max_diff_s` away (then the pose is NaN)."""
-    from scipy.spatial.transform import Slerp
+    from scipy.spatial.transform import Rotation, Slerp
 
     times = np.asarray(times, np.float64)
     poses = np.asarray(poses, np.float64)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+from photoloc.choices import FORMATS
 from photoloc.data.recording import (
     Recording,
     RecordingStore,
@@ -24,9 +25,6 @@ from photoloc.data.recording import (
     settings_from_config,
 )
 from photoloc.errors import ConfigError, DataError
-
-#: dataset names of the readers (each module has `recordings(root, options)`)
-FORMATS = ("tum", "scannet", "nerfstudio", "rosbag")
 
 
 def _reader(name: str):
