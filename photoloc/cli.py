@@ -390,11 +390,12 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
                    help="drop a frame when this fraction of its view is seen by the last keyframe kept "
                         "(default: 1, keep every N-th)")
     b.add_argument("--overwrite", action="store_true",
-                   help="replace a map folder that also holds other files (never a folder that is not a map)")
+                   help="replace a map whose arrays differ from what photoloc wrote (edited, damaged); a folder "
+                        "holding files photoloc did not write is never replaced")
     b.set_defaults(func=_run_map_build)
-    i = msub.add_parser("info", help="print a map's summary (and check its digests with --verify)")
+    i = msub.add_parser("info", help="print a map's summary (every array checked against its SHA-256)")
     i.add_argument("map")
-    i.add_argument("--verify", action="store_true", help="check every array against its SHA-256")
+    i.add_argument("--verify", action="store_true", help="accepted for old scripts: every open verifies now")
     i.set_defaults(func=_run_map_info)
 
 
@@ -423,7 +424,7 @@ def _run_map_build(args: argparse.Namespace) -> int:
 def _run_map_info(args: argparse.Namespace) -> int:
     from photoloc.maploc.map import Map
 
-    print(Map.open(args.map, verify=args.verify).summary())
+    print(Map.open(args.map).summary())
     return 0
 
 

@@ -158,10 +158,11 @@ def test_damaged_maps_are_refused_naming_the_file(scene_map, tmp_path):
     shutil.copy(scene_map.path / "kp_xyz.npy", bad / "kp_xyz.npy")
     arr = np.load(bad / "poses.npy")
     arr[0, 0, 3] += 1.0
-    np.save(bad / "poses.npy", arr)  # same shape, other bytes
-    Map.open(bad)
-    with pytest.raises(DataError, match="SHA-256"):
-        Map.open(bad, verify=True)
+    np.save(bad / "poses.npy", arr)  # same shape, other bytes: every open checks the digests (issue 29)
+    with pytest.raises(DataError, match="poses does not match its SHA-256") as info:
+        Map.open(bad)
+    assert "poses.npy" in str(info.value)
+    Map.open(bad, verify=False)  # only for a map the process has just written
     (bad / "manifest.json").write_text(json.dumps({**manifest, "version": 99}))
     with pytest.raises(DataError, match="version 99"):
         Map.open(bad)
@@ -218,19 +219,19 @@ def test_damaged_keyframe_files_are_refused_naming_the_file(scene_map, tmp_path)
     s, e = int(offsets[2]), int(offsets[3])
     blob[s + (e - s) // 2] ^= 0xFF  # one flipped byte: OpenCV would decode it into other pixels
     np.save(bad / "image_jpeg.npy", blob)
-    damaged = Map.open(bad)  # opening reads no keyframe
+    with pytest.raises(DataError, match=r"image_jpeg\.npy.*SHA-256"):
+        Map.open(bad)  # every open checks the digests (issue 29); the per-keyframe CRC32 is the second line
+    damaged = Map.open(bad, verify=False)  # opening reads no keyframe
     damaged.keyframe(1)
     with pytest.raises(DataError, match=r"image_jpeg\.npy: keyframe 2's .*CRC32"):
         damaged.keyframe(2)
-    with pytest.raises(DataError, match=r"image_jpeg\.npy.*SHA-256"):
-        Map.open(bad, verify=True)
     blob[s:e] = 0  # garbage with a matching CRC: OpenCV decodes nothing
     np.save(bad / "image_jpeg.npy", blob)
     crc = np.load(bad / "image_crc32.npy")
     crc[2] = zlib.crc32(blob[s:e])
     np.save(bad / "image_crc32.npy", crc)
     with pytest.raises(DataError, match=r"image_jpeg\.npy: keyframe 2's file decodes to nothing"):
-        Map.open(bad).keyframe(2)
+        Map.open(bad, verify=False).keyframe(2)
     # a truncated depth file, offsets that do not cover their file
     data = (bad / "depth_png.npy").read_bytes()
     (bad / "depth_png.npy").write_bytes(data[: len(data) - 100])

@@ -261,13 +261,16 @@ def test_case08_build_refuses_a_folder_with_another_programs_manifest(store, tmp
     assert sorted(p.name for p in app.iterdir()) == ["index.html", "manifest.json"]
 
 
-def test_case09_map_with_other_files_needs_overwrite(the_map, store, tmp_path):
+def test_case09_map_with_other_files_is_never_replaced(the_map, store, tmp_path):
+    """Issue 29 made this stricter: --overwrite no longer deletes files photoloc did not write."""
     out = _copy_map(the_map, tmp_path)
     (out / "notes.txt").write_text("mine")
-    with pytest.raises(DataError, match=r"other files \(notes.txt\).*--overwrite"):
-        build_map(store, out, MapConfig(every=4), progress=False)
-    assert (out / "notes.txt").read_text() == "mine"
-    rebuilt = build_map(store, out, MapConfig(every=4), progress=False, overwrite=True)
+    for overwrite in (False, True):
+        with pytest.raises(DataError, match=r"files photoloc did not write \(notes.txt\)"):
+            build_map(store, out, MapConfig(every=4), progress=False, overwrite=overwrite)
+        assert (out / "notes.txt").read_text() == "mine"
+    (out / "notes.txt").unlink()
+    rebuilt = build_map(store, out, MapConfig(every=4), progress=False)
     assert len(rebuilt) == 2
 
 

@@ -11,7 +11,8 @@ Cache dir: `cache_dir`, else $PHOTOLOC_CACHE, else ~/.cache/photoloc. One entry 
     depth_mm.npy  N x H x W uint16 millimetres, 0 = invalid (registered/resized as load_frame does)
     poses.npy     N x 4 x 4 float64 camera-to-world (colour camera when registered)
     K.npy         N x 3 x 3 float64 intrinsics at H x W
-    manifest.json format version, key, settings, calibration, frame names; written last
+    manifest.json format version, key, settings, calibration, frame names, the SHA-256 of each array; written
+                  last
 
 `family` hashes the scene folder's absolute path, the split and the FrameSettings; `key` hashes the format
 version, the calibration, and every source file's path, size and mtime (ns). An entry is built in a
@@ -24,7 +25,9 @@ The build's threads decode while the main thread writes the arrays and flushes t
 write overlaps the decoding). The free space is checked before a build (the entry's exact size) and the files
 are allocated up front, so a full disk is a DataError naming the cache dir and the bytes needed, never a Bus
 error; a failed build removes its temporary folder. An entry whose poses or intrinsics hold NaN/inf is
-rebuilt. Deleting the cache dir is always safe.
+rebuilt, and so is one whose arrays do not match the SHA-256 its manifest records (edited or damaged since the
+build: a same-size edit of poses.npy would move a map built from it; a warning says so). Deleting the cache dir is
+always safe.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ import os
 import shutil
 import socket
 import uuid
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -44,7 +48,16 @@ from tqdm import tqdm
 
 from photoloc.data.camera import Calibration, load_calibration
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m
-from photoloc.data.files import is_disk_full, open_memmap_allocated, owner_alive, require_free, space_error
+from photoloc.data.files import (
+    file_sha256,
+    is_disk_full,
+    open_memmap_allocated,
+    owner_alive,
+    read_json,
+    require_free,
+    space_error,
+    verified_sha256,
+)
 from photoloc.data.sevenscenes import (
     Frame,
     FrameRecord,
@@ -58,7 +71,7 @@ from photoloc.data.sevenscenes import (
 from photoloc.errors import DataError
 from photoloc.poses import quaternion_from_rotation
 
-CACHE_FORMAT_VERSION = 1
+CACHE_FORMAT_VERSION = 2  #: 2: the manifest records each array's SHA-256
 _ARRAYS = ("images", "depth_mm", "poses", "K")
 _FLUSH_EVERY = 16  #: frames between the build's flushes (msync of what was written; the last one waits for the rest)
 
@@ -257,6 +270,7 @@ class FrameStore:
             "scene_dir": str(self.scene_dir),
             "split": self.split,
             "frames": [r.name for r in self.records],
+            "sha256": {name: file_sha256(tmp / f"{name}.npy") for name in _ARRAYS},
         }
         with open(tmp / "manifest.json", "w", encoding="utf-8") as fh:
             json.dump(manifest, fh)
@@ -264,17 +278,30 @@ class FrameStore:
             os.fsync(fh.fileno())
 
     def _valid_entry(self, path: Path, key: str) -> bool:
+        """Whether the entry at `path` holds this key's frames: its manifest's key and version, the arrays' shapes
+        and dtypes, finite poses and intrinsics, and every array's SHA-256 as recorded at the build (a damaged
+        entry is reported by a warning and rebuilt)."""
         try:
-            manifest = json.loads((path / "manifest.json").read_text(encoding="utf-8"))
-            if manifest.get("key") != key or manifest.get("format_version") != CACHE_FORMAT_VERSION:
+            if not (path / "manifest.json").is_file():
                 return False
+            manifest = read_json(path / "manifest.json", "frame cache manifest")
+            if (not isinstance(manifest, dict) or manifest.get("key") != key
+                    or manifest.get("format_version") != CACHE_FORMAT_VERSION):
+                return False
+            digests = manifest.get("sha256") if isinstance(manifest.get("sha256"), dict) else {}
             for name, shape in _expected_shapes(len(self.records), self.settings).items():
                 arr = np.load(path / f"{name}.npy", mmap_mode="r")
                 if arr.shape != shape or arr.dtype != _DTYPES[name]:
                     return False
                 if name in ("poses", "K") and not np.all(np.isfinite(arr)):
                     return False  # damaged (NaN/inf written into it): rebuilt from the source files
-        except (OSError, ValueError):
+            for name in _ARRAYS:
+                if not verified_sha256(path / f"{name}.npy", digests.get(name)):
+                    warnings.warn(f"{path / (name + '.npy')}: frame cache array does not match its SHA-256 (edited or "
+                                  "damaged since it was built); rebuilding the entry from the source files",
+                                  stacklevel=3)
+                    return False
+        except (OSError, ValueError):  # DataError is a ValueError
             return False
         return True
 

@@ -16,11 +16,16 @@ half-written file, a `Bus error` or a traceback, and the previous file (if any) 
 - `write_folder_atomic(target, write, what)`: a whole folder (a synthetic scene, a traversal, a map) written into
   `.NAME.partial-HOST-PID` next to it and renamed into place, so a folder on disk is always whole;
   `recover_replaced(target)` finishes a replacement a killed writer left between its two renames.
+- `file_sha256(path)`: hex SHA-256 of a file (SHA-NI makes it ~1.4 GB/s here: benchmarks/results/map_integrity.md);
+  `verified_sha256(path, expected)`: whether a file matches, each (file, size, mtime, digest) hashed once per process.
+- `read_json(path, what)`: a JSON file of bounded size and nesting -> DataError naming it (never a RecursionError).
 """
 
 from __future__ import annotations
 
 import errno
+import hashlib
+import json
 import os
 import shutil
 import socket
@@ -34,7 +39,7 @@ from photoloc.errors import DataError
 
 __all__ = ["free_bytes", "format_bytes", "require_free", "space_error", "write_files_atomic", "owner_alive",
            "is_disk_full", "open_memmap_allocated", "partial_folder", "recover_replaced", "remove_dead_partials",
-           "write_folder_atomic"]
+           "write_folder_atomic", "file_sha256", "verified_sha256", "read_json", "JSON_MAX_BYTES", "JSON_MAX_DEPTH"]
 
 
 
@@ -260,3 +265,72 @@ def write_folder_atomic(target: str | os.PathLike, write: Callable[[Path], None]
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return target
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes (map arrays, cache arrays, checkpoints)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+_VERIFIED: set[tuple] = set()  # (path, device, inode, size, mtime_ns, digest) already hashed by this process
+
+
+def verified_sha256(path: str | os.PathLike, expected: object) -> bool:
+    """Whether the file at `path` has the hex SHA-256 `expected` (False for a missing or non-string digest).
+    A file already found to match in this process, unchanged since (same inode, size and mtime), is not hashed
+    again: a map opened by the CLI and then by its localizer costs one pass."""
+    if not isinstance(expected, str):
+        return False
+    st = os.stat(path)
+    key = (str(Path(path).absolute()), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, expected)
+    if key in _VERIFIED:
+        return True
+    if file_sha256(path) != expected:
+        return False
+    _VERIFIED.add(key)
+    return True
+
+
+JSON_MAX_BYTES = 16 * 1024 * 1024  #: the largest JSON file read_json reads (a map manifest is ~10 kB)
+JSON_MAX_DEPTH = 32  #: the deepest nesting read_json accepts (a map manifest nests 4 deep)
+
+
+def _depth(value: object) -> int:
+    """Nesting depth of a parsed JSON value (iterative: no recursion limit)."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, level = stack.pop()
+        if isinstance(item, (dict, list)):
+            deepest = max(deepest, level)
+            children = item.values() if isinstance(item, dict) else item
+            stack.extend((child, level + 1) for child in children if isinstance(child, (dict, list)))
+    return deepest
+
+
+def read_json(path: str | os.PathLike, what: str, max_bytes: int = JSON_MAX_BYTES,
+              max_depth: int = JSON_MAX_DEPTH) -> object:
+    """The parsed JSON file `path` -> DataError naming it when unreadable, not UTF-8, not JSON, larger than
+    max_bytes or nested deeper than max_depth (`what` names the file's role in the message)."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        if size > max_bytes:
+            raise DataError(f"{what} is {format_bytes(size)}, more than the {format_bytes(max_bytes)} accepted", path)
+        with open(path, "rb") as fh:
+            data = fh.read(max_bytes + 1)
+        if len(data) > max_bytes:  # grew since the stat
+            raise DataError(f"{what} is larger than the {format_bytes(max_bytes)} accepted", path)
+        value = json.loads(data.decode("utf-8"))
+    except DataError:
+        raise
+    except RecursionError:
+        raise DataError(f"{what} is nested too deep to read (more than {max_depth} levels accepted)", path) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DataError(f"unreadable {what} ({exc})", path) from None
+    if _depth(value) > max_depth:
+        raise DataError(f"{what} is nested {_depth(value)} levels deep, more than the {max_depth} accepted", path)
+    return value

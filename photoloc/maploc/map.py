@@ -49,12 +49,20 @@ import torch
 from photoloc.data.cache import FrameStore
 from photoloc.data.camera import MAX_TRANSLATION_M, Intrinsics
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, resize_depth
-from photoloc.data.files import recover_replaced, require_free, write_folder_atomic
+from photoloc.data.files import (
+    file_sha256,
+    read_json,
+    recover_replaced,
+    require_free,
+    verified_sha256,
+    write_folder_atomic,
+)
 from photoloc.data.sevenscenes import resize_image
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, LocalFeatures, lift, root_sift, sift
 
-__all__ = ["MAP_FILES", "MAP_FORMAT", "MAP_VERSION", "MapConfig", "Map", "build_map", "check_map_target",
+__all__ = ["file_sha256", "MAP_FILES", "MAP_FORMAT", "MAP_VERSION", "MapConfig", "Map", "build_map",
+           "check_map_target",
            "DescriptorModel", "select_keyframes", "view_overlap"]
 
 MAP_FORMAT = "photoloc-map"
@@ -176,17 +184,6 @@ class DescriptorModel:
         return out
 
 
-def file_sha256(path: str | os.PathLike) -> str:
-    """Hex SHA-256 of a file's bytes (the map's arrays, the checkpoint its descriptors came from)."""
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 22), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _check_manifest(manifest: dict, path: Path) -> None:
     """The keys Map and MapLocalizer read from manifest.json, with their types -> DataError naming path."""
     def need(section: str, key: str, ok, what: str):
@@ -242,19 +239,18 @@ class Map:
 
     # --- reading ----------------------------------------------------------------------------------------
     @classmethod
-    def open(cls, path: str | os.PathLike, verify: bool = False) -> "Map":
-        """Open MAP; a missing or foreign folder, another version, a truncated or missing array -> DataError
-        naming the file. verify=True also checks every array's SHA-256 against the manifest (reads it all)."""
+    def open(cls, path: str | os.PathLike, verify: bool = True) -> "Map":
+        """Open MAP; a missing or foreign folder, another version, a truncated, missing or damaged array ->
+        DataError naming the file. verify (the default: what localize, track, serve and map info do) checks every
+        array's SHA-256 against the manifest (~0.1 s for a 130 MB map: benchmarks/results/map_integrity.md; once
+        per process and unchanged file); verify=False only for a map this process has just written."""
         path = Path(path)
         manifest_path = path / "manifest.json"
         if not path.exists():
             recover_replaced(path)  # a build killed between its two renames hid the old map
         if not manifest_path.is_file():
             raise DataError("not a photoloc map (no manifest.json); build one with `photoloc map build`", path)
-        try:
-            manifest = json.loads(manifest_path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise DataError(f"unreadable map manifest ({exc})", manifest_path) from None
+        manifest = read_json(manifest_path, "map manifest")
         if not isinstance(manifest, dict) or manifest.get("format") != MAP_FORMAT:
             tag = manifest.get("format") if isinstance(manifest, dict) else None
             raise DataError(f"not a photoloc map manifest (format {tag!r})", manifest_path)
@@ -277,11 +273,15 @@ class Map:
                                 f"{expected.get('shape')} {expected.get('dtype')}", file)
             if dtype is not None and str(arr.dtype) != dtype:
                 raise DataError(f"map array has dtype {arr.dtype}, expected {dtype}", file)
-            if verify and file_sha256(file) != (manifest.get("sha256") or {}).get(name):
-                raise DataError("map array does not match its SHA-256 in the manifest (damaged)", file)
             arrays[name] = arr
         self = cls(path, manifest, arrays)
-        self._check_consistent()
+        self._check_consistent()  # first: NaN, absurd positions and bad offsets get their own message
+        if verify:
+            for name in _ARRAYS:
+                if not verified_sha256(path / f"{name}.npy", manifest["sha256"].get(name)):
+                    raise DataError(f"map array {name} does not match its SHA-256 in the manifest (damaged or "
+                                    "edited since the build): rebuild the map with `photoloc map build`",
+                                    path / f"{name}.npy")
         return self
 
     def _check_consistent(self) -> None:
@@ -446,9 +446,12 @@ MAP_FILES = frozenset({"manifest.json", *(f"{name}.npy" for name in _ARRAYS), *_
 
 
 def check_map_target(out: Path, overwrite: bool = False) -> None:
-    """Whether `out` may be (re)placed by a map -> DataError naming it if not: a folder that is not a photoloc
-    map (no manifest.json, or another program's), or a map holding files other than its own (an eval report,
-    notes) unless `overwrite`. Called before the build, not after an hour of it."""
+    """Whether `out` may be (re)placed by a map -> DataError naming it if not. Only a folder photoloc wrote is
+    replaced: a photoloc map's manifest.json and the map's own array files (MAP_FILES), nothing else (a
+    user's index.html, notes, an eval report: refused even with `overwrite`, nothing is deleted), and its
+    arrays must match the SHA-256 digests its manifest records of what photoloc wrote (the marker); one that
+    does not (edited or damaged) is replaced only with `overwrite`. Called before the build, not after an hour
+    of it."""
     if not out.exists() and not out.is_symlink():
         return
     if not out.is_dir():
@@ -456,21 +459,29 @@ def check_map_target(out: Path, overwrite: bool = False) -> None:
     entries = sorted(e.name for e in out.iterdir())
     if not entries:
         return
-    manifest = out / "manifest.json"
-    if not manifest.is_file():
+    manifest_path = out / "manifest.json"
+    if not manifest_path.is_file():
         raise DataError("exists and is not a photoloc map (no manifest.json): refusing to replace it", out)
     try:
-        tag = json.loads(manifest.read_text()).get("format")
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
-        tag = None
+        manifest = read_json(manifest_path, "map manifest")
+    except DataError:
+        manifest = None
+    tag = manifest.get("format") if isinstance(manifest, dict) else None
     if tag != MAP_FORMAT:
         raise DataError(f"holds a manifest.json that is not a photoloc map's (format {tag!r}): refusing to replace "
                         "the folder", out)
-    foreign = [e for e in entries if e not in MAP_FILES]
-    if foreign and not overwrite:
-        raise DataError(f"is a photoloc map that also holds other files ({', '.join(foreign[:5])}"
-                        f"{', ...' if len(foreign) > 5 else ''}): refusing to replace it; move them out or give "
-                        "--overwrite", out)
+    foreign = [e for e in entries if e not in MAP_FILES or not (out / e).is_file() or (out / e).is_symlink()]
+    if foreign:
+        raise DataError(f"is a photoloc map folder that also holds files photoloc did not write "
+                        f"({', '.join(foreign[:5])}{', ...' if len(foreign) > 5 else ''}): refusing to replace it "
+                        "(even with --overwrite); move them out first", out)
+    digests = manifest.get("sha256") if isinstance(manifest.get("sha256"), dict) else {}
+    changed = [e for e in entries if e != "manifest.json" and e[:-4] in digests
+               and not verified_sha256(out / e, digests[e[:-4]])]
+    if changed and not overwrite:
+        raise DataError(f"is a photoloc map whose files differ from what photoloc wrote ({', '.join(changed[:5])}"
+                        f"{', ...' if len(changed) > 5 else ''} do not match their SHA-256): edited or damaged; "
+                        "give --overwrite to replace it", out)
 
 
 def view_overlap(a, b, step: int = 16, tolerance: float = 0.05) -> float:
@@ -673,7 +684,7 @@ def build_map(store: FrameStore, out: str | os.PathLike, cfg: MapConfig = MapCon
         _write_manifest(tmp, store, cfg, descriptor, size, started)
 
     write_folder_atomic(out, write, f"the map {out.name}")
-    return Map.open(out)
+    return Map.open(out, verify=False)  # its digests were computed from these files a moment ago
 
 
 def build_scene_map(root: str | os.PathLike, scene: str, out: str | os.PathLike, split: str = "train",
