@@ -11,7 +11,7 @@
 
 Errors are JSON {"detail": reason} with 4xx: 400 bad image or intrinsics, 401 token, 403 origin or host,
 413 body too large, 415 content type, 503 queue full. CORS is closed (no CORS headers; a request whose Origin
-is not this server is refused).
+is not this server is refused, "Origin: null" included).
 """
 
 from __future__ import annotations
@@ -111,8 +111,9 @@ class Guard:
         if self.loopback and _host_only(host) not in _LOOPBACK_HOSTS:
             problem = (403, f"host {host!r} is not served: this server listens on loopback only")
         origin = headers.get("origin")
-        if problem is None and origin and origin != "null" and urlsplit(origin).netloc != host:
-            problem = (403, f"cross-origin request from {origin} refused (CORS is closed)")
+        # "null" (a sandboxed iframe, a file: page, a redirect across origins) is another origin like any other
+        if problem is None and origin is not None and (origin == "null" or urlsplit(origin).netloc != host):
+            problem = (403, f"cross-origin request from {origin[:100] or '(empty)'} refused (CORS is closed)")
         set_cookie = False
         if problem is None and self.token is not None:
             given = headers.get("authorization", "")

@@ -30,6 +30,7 @@ from photoloc.serve.service import MULTIPROC_ENV
 __all__ = ["ENV_TOKEN", "Server", "bind", "is_loopback", "metrics_folder", "serve", "uvicorn_config"]
 
 ENV_TOKEN = "PHOTOLOC_TOKEN"
+KEEP_ALIVE_S = 5  #: an idle kept-alive connection is closed after this (uvicorn's timeout_keep_alive)
 
 
 def is_loopback(host: str) -> bool:
@@ -44,10 +45,15 @@ def is_loopback(host: str) -> bool:
 def uvicorn_config(app: Any, options: ServeOptions, log_level: str = "info", graceful_s: float = 30.0,
                    **extra: Any) -> uvicorn.Config:
     """The uvicorn settings of the service (also what the tests and the benchmark serve with): graceful
-    shutdown bound, connection limit, WebSocket frame limit = the body limit, no proxy headers."""
+    shutdown bound, connection limit, WebSocket frame limit = the body limit, no proxy headers; idle
+    connections closed after KEEP_ALIVE_S, the connection guards of photoloc.serve.connections (head deadline and
+    size, body read timeout, connections per client) and its token-redacting log filter."""
+    from photoloc.serve.connections import http_protocol, log_config
+
     return uvicorn.Config(app, log_level=log_level, timeout_graceful_shutdown=graceful_s, limit_concurrency=256,
                           ws_max_size=options.max_body_bytes, server_header=False, proxy_headers=False,
-                          access_log=log_level == "debug", **extra)
+                          access_log=log_level == "debug", http=http_protocol(), log_config=log_config(),
+                          timeout_keep_alive=KEEP_ALIVE_S, h11_max_incomplete_event_size=16 * 1024, **extra)
 
 
 def bind(host: str, port: int) -> socket.socket:
