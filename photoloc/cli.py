@@ -625,6 +625,13 @@ def _run_track(args: argparse.Namespace) -> int:
     passed_over: list[Path] = []
     if bool(args.source) == bool(args.data):
         raise ConfigError("track: give SOURCE (a folder or a video) or --data ROOT --scene NAME, not both")
+    from photoloc.maploc.stream import check_fps
+
+    check_fps(args.fps)  # before the map loads and any frame is tracked
+    if args.trajectory:
+        from photoloc.data.files import check_output_file
+
+        check_output_file(args.trajectory, "--trajectory")
     K = None
     if args.intrinsics:
         fx, fy, cx, cy = args.intrinsics
@@ -665,16 +672,17 @@ def _run_track(args: argparse.Namespace) -> int:
         for sequence, frames in sequences:
             tracker.reset()
             times, poses = written.setdefault(sequence, ([], []))
-            for frame in frames:
+            for index, frame in enumerate(frames):
                 if frame.error:
                     failed += 1
                     print(f"photoloc track: error: {frame.error}", file=sys.stderr)
                     continue
                 try:
                     result = tracker.track(frame.image, frame.timestamp, frame.K)
-                except DataError as exc:  # out of order, another size: name the file, go on
+                except DataError as exc:  # out of order, another size: name the file and its index, go on
                     failed += 1
-                    print(f"photoloc track: error: {frame.name}: {exc}", file=sys.stderr)
+                    print(f"photoloc track: error: {frame.name} (frame {index} of {sequence}): {exc}",
+                          file=sys.stderr)
                     continue
                 times.append(frame.timestamp)
                 poses.append(result.pose)

@@ -134,3 +134,18 @@ def test_overwrite_replaces_only_what_photoloc_wrote(the_map, store, tmp_path):
         build_map(store, out, MapConfig(every=3), progress=False)
     assert len(build_map(store, out, MapConfig(every=3), progress=False, overwrite=True)) == 2
     assert len(build_map(store, out, MapConfig(every=2), progress=False)) == 3  # an intact map: rebuilt as before
+
+
+def test_track_errors_name_the_frames_own_index_and_file(the_map, store, tmp_path, capsys):
+    import cv2
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(frames / f"{i:04d}.png"), cv2.cvtColor(store.image(i), cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(frames / "0003.png"), np.zeros((60, 80, 3), np.uint8))  # another size: refused by the tracker
+    cv2.imwrite(str(frames / "0004.png"), cv2.cvtColor(store.image(3), cv2.COLOR_RGB2BGR))
+    assert main(["track", str(frames), "--map", str(the_map.path)]) == 2
+    captured = capsys.readouterr()
+    assert f"{frames / '0003.png'} (frame 3 of frames):" in captured.err
+    assert len(captured.out.splitlines()) == 4  # the other frames are answered

@@ -48,6 +48,15 @@ MAX_TRANSLATION_M = 1e5
 MAX_FOV_DEG = 170.0
 
 
+def check_translation(translation: object, what: str = "transform", path: object = None) -> None:
+    """The one translation check of every reader (7-Scenes, TUM, ScanNet, nerfstudio, ROS bags: Recording): a
+    translation (3,) in metres whose largest |component| exceeds MAX_TRANSLATION_M -> DataError naming `what`
+    (and `path`). NaN passes here (a pose without a value is the caller's case)."""
+    t = np.asarray(translation, dtype=np.float64).reshape(-1)
+    if t.size and np.nanmax(np.abs(t), initial=0.0) > MAX_TRANSLATION_M:
+        raise DataError(f"{what} translation {t.tolist()} is beyond {MAX_TRANSLATION_M:g} m (a damaged file?)", path)
+
+
 def validate_rigid(matrix: object, what: str = "transform", tol: float = RIGID_TOL) -> np.ndarray:
     """Check that `matrix` is a finite rigid 4x4 transform and return it as float64 (4, 4).
 
@@ -65,8 +74,7 @@ def validate_rigid(matrix: object, what: str = "transform", tol: float = RIGID_T
         raise DataError(f"{what} contains NaN or infinite values")
     if not np.array_equal(T[3], [0.0, 0.0, 0.0, 1.0]):
         raise DataError(f"{what} last row must be 0 0 0 1, got {T[3].tolist()}")
-    if np.abs(T[:3, 3]).max() > MAX_TRANSLATION_M:
-        raise DataError(f"{what} translation {T[:3, 3].tolist()} is beyond {MAX_TRANSLATION_M:g} m (a damaged file?)")
+    check_translation(T[:3, 3], what)
     R = T[:3, :3]
     ortho = float(np.abs(R.T @ R - np.eye(3)).max())
     if ortho > tol:

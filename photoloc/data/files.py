@@ -39,7 +39,8 @@ from photoloc.errors import DataError
 
 __all__ = ["free_bytes", "format_bytes", "require_free", "space_error", "write_files_atomic", "owner_alive",
            "is_disk_full", "open_memmap_allocated", "partial_folder", "recover_replaced", "remove_dead_partials",
-           "write_folder_atomic", "file_sha256", "verified_sha256", "read_json", "JSON_MAX_BYTES", "JSON_MAX_DEPTH"]
+           "write_folder_atomic", "file_sha256", "verified_sha256", "read_json", "JSON_MAX_BYTES", "JSON_MAX_DEPTH",
+           "check_output_file"]
 
 
 
@@ -334,3 +335,16 @@ def read_json(path: str | os.PathLike, what: str, max_bytes: int = JSON_MAX_BYTE
     if _depth(value) > max_depth:
         raise DataError(f"{what} is nested {_depth(value)} levels deep, more than the {max_depth} accepted", path)
     return value
+
+
+def check_output_file(path: str | os.PathLike, what: str) -> Path:
+    """Before any work: whether a file can be written at `path` later -> DataError naming it when its folder
+    does not exist (or is a file), or `path` is a folder. Returns the path."""
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise DataError(f"{what}: is a folder; give the file to write", path)
+    if not parent.is_dir():
+        problem = "is a file, not a folder" if parent.exists() else "does not exist (create it first)"
+        raise DataError(f"{what}: the folder {parent} {problem}", path)
+    return path

@@ -19,10 +19,10 @@ from PIL import Image
 
 from photoloc.data.camera import CAMERA_JSON, Calibration
 from photoloc.data.depth import depth_m_to_mm
+from photoloc.data.depthunit import check_depth_unit
 from photoloc.data.files import write_folder_atomic
 from photoloc.data.formats import data_folder, find, require_poses_of
 from photoloc.data.recording import (
-    DEPTH_MEDIAN_RANGE_M,
     RecordingSettings,
     depth_coverage,
     open_recordings,
@@ -70,7 +70,7 @@ def describe(data: object, depth_samples: int = 20) -> dict:
             values.append(depth[np.isfinite(depth) & (depth > 0)])
         v = np.concatenate(values) if values else np.zeros(0)
         median = float(np.median(v)) if v.size else None
-        lo, hi = DEPTH_MEDIAN_RANGE_M
+        unit = check_depth_unit(store, rec)  # the warp where there are poses, else the range: which one is said
         s.update({
             "pairs": {"gap": gap, "kept": len(pairs) - repeated, "skipped_identical_colour": int(repeated),
                       "spanning_skipped_frames": spanning},
@@ -81,8 +81,9 @@ def describe(data: object, depth_samples: int = 20) -> dict:
                       "min_m": float(v.min()) if v.size else None, "median_m": median,
                       "p95_m": float(np.percentile(v, 95)) if v.size else None,
                       "max_m": float(v.max()) if v.size else None,
-                      "unit_check": ("no valid depth" if median is None else "ok" if lo <= median <= hi else
-                                     f"median outside {lo}-{hi} m: the depth unit is likely wrong")},
+                      "unit_check": unit.describe(), "unit_check_method": unit.method,
+                      "unit_check_ok": unit.ok, "unit_check_losses": {f"x{k:g}": v for k, v in unit.losses.items()},
+                      "better_depth_factor": unit.better_factor},
         })
         out["recordings"].append(s)
     return out

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from photoloc.data.camera import Intrinsics, validate_rigid
-from photoloc.data.recording import Recording, RecordingSettings, find_folders, read_text
+from photoloc.data.recording import Recording, RecordingSettings, find_folders, listed_file, read_text
 from photoloc.errors import ConfigError, DataError
 
 __all__ = ["recordings", "read_transforms", "OPENGL_TO_OPENCV", "NERFSTUDIO_DEPTH_SCALE"]
@@ -70,6 +70,8 @@ def read_transforms(folder: str | os.PathLike, options: RecordingSettings = Reco
         data = json.loads(read_text(path, "transforms.json"))
     except json.JSONDecodeError as exc:
         raise DataError(f"not valid JSON: {exc.msg} at line {exc.lineno} column {exc.colno}", path) from None
+    except RecursionError:
+        raise DataError("nested too deep to read (not a transforms.json)", path) from None
     frames = data.get("frames") if isinstance(data, dict) else None
     if not isinstance(frames, list) or not frames:
         raise DataError("no 'frames' list", path)
@@ -106,7 +108,8 @@ def read_transforms(folder: str | os.PathLike, options: RecordingSettings = Reco
             pose = validate_rigid(matrix, f"{where} transform_matrix") @ OPENGL_TO_OPENCV
         except DataError as exc:
             raise DataError(str(exc), path) from None
-        color, depth = folder / frame["file_path"], folder / frame["depth_file_path"]
+        color = listed_file(folder, frame["file_path"], options, f"{where} file_path", path)
+        depth = listed_file(folder, frame["depth_file_path"], options, f"{where} depth_file_path", path)
         if not (color.is_file() and depth.is_file()):
             skipped["image or depth file missing"] += 1
             continue

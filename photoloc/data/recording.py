@@ -35,18 +35,17 @@ from typing import Optional
 import numpy as np
 
 from photoloc.data.cache import FrameStore, default_cache_dir, file_stat
-from photoloc.data.camera import Calibration, Intrinsics
+from photoloc.data.camera import MAX_TRANSLATION_M, Calibration, Intrinsics, check_translation
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, resize_depth, resize_depth_units
+from photoloc.data.depthunit import DEPTH_MEDIAN_RANGE_M  # re-exported: one definition
 from photoloc.data.images import read_color, read_depth_png
 from photoloc.data.sevenscenes import Frame, FrameRecord, FrameSettings, resize_image
 from photoloc.errors import ConfigError, DataError
 
 __all__ = ["RecordingSettings", "Recording", "RecordingFrame", "RecordingStore", "open_recordings", "select",
-           "read_text", "find_folders", "apply_pose_file",
+           "read_text", "find_folders", "apply_pose_file", "listed_file",
            "read_depth_units", "check_depth_scale", "depth_coverage", "DEPTH_MEDIAN_RANGE_M"]
 
-#: plausible median depth of an RGB-D recording (m): outside it the depth unit is almost surely wrong
-DEPTH_MEDIAN_RANGE_M = (0.3, 10.0)
 
 
 @dataclass
@@ -63,7 +62,7 @@ class RecordingSettings:
     block_s: float = 10.0  #: train/test split: time blocks of this length (seconds)
     test_share: float = 0.25  #: ... the last share of each block is test
     test_list: Optional[str] = None  #: a file listing the test frames (colour file names or timestamps)
-    check_depth: bool = True  #: refuse depth whose median is outside 0.3-10 m (a wrong unit)
+    check_depth: bool = True  #: refuse a wrong depth unit (photoloc.data.depthunit: the warp, else the range)
     undistort: bool = True  #: undistort with the calibration's coefficients (False: refuse distorted cameras)
     # rosbag (photoloc.data.rosbag): which topics hold what; None = found by message type (exactly one candidate)
     color_topic: Optional[str] = None  #: rosbag: colour sensor_msgs/Image or CompressedImage topic
@@ -76,6 +75,7 @@ class RecordingSettings:
     #: any format: the poses from this TUM trajectory file (e.g. MAP/trajectory.txt of `photoloc map build --poses
     #: estimate`), interpolated at each frame's timestamp, instead of the recording's own (photoloc.data.formats)
     poses: Optional[str] = None
+    allow_outside: bool = False  #: list files (rgb.txt, file_path) may name files outside the recording's folder
 
     def validate(self) -> None:
         for name in ("max_diff_s", "gt_max_diff_s", "block_s"):
@@ -156,6 +156,11 @@ class Recording:
             raise ValueError("a recording's lists must have one length")
         if not self.names:
             self.names = [p.name for p in self.color_paths]
+        poses = np.asarray(self.poses, dtype=np.float64).reshape(-1, 4, 4)
+        far = np.flatnonzero(np.nanmax(np.abs(poses[:, :3, 3]), axis=1, initial=0.0) > MAX_TRANSLATION_M)
+        if len(far):  # every reader's poses pass here: one check (photoloc.data.camera.check_translation)
+            i = int(far[0])
+            check_translation(poses[i, :3, 3], f"{self.name}: frame {i} ({self.names[i]}): pose", self.pose_path)
 
     def subset(self, keep: np.ndarray) -> "Recording":
         """The recording with only frames `keep` (indices, increasing); a bag's frames follow (BagFrames.subset)."""
@@ -360,6 +365,21 @@ def read_text(path: Path, what: str) -> str:
         raise DataError(f"cannot read the {what} ({exc})", path) from None
 
 
+def listed_file(folder: Path, name: object, options: RecordingSettings, where: str, list_path: Path) -> Path:
+    """FOLDER/NAME for a file that a list names (TUM rgb.txt / depth.txt, nerfstudio's file_path): DataError naming
+    the list and `where` when NAME is not a non-empty string, or when it leads outside FOLDER (an absolute path,
+    `..`: judged on the names, so a folder inside it that is a symbolic link still reads) unless
+    options.allow_outside (data.recording.allow_outside=true)."""
+    if not isinstance(name, str) or not name.strip():
+        raise DataError(f"{where}: the file name must be a non-empty string, got {name!r}", list_path)
+    root = Path(os.path.normpath(Path(folder).absolute()))
+    path = Path(os.path.normpath(root / name))
+    if not options.allow_outside and not path.is_relative_to(root):
+        raise DataError(f"{where} {name!r} is outside the recording's folder {root}; set "
+                        "data.recording.allow_outside=true to read files from elsewhere", list_path)
+    return path
+
+
 def find_folders(root: str | os.PathLike, is_recording, what: str) -> list[Path]:
     """[ROOT] when is_recording(ROOT), else ROOT's sub-folders that are (sorted): the recordings = sequences.
     DataError naming ROOT when it is absent or holds none (`what` describes the layout)."""
@@ -424,26 +444,12 @@ def depth_coverage(depth_m: np.ndarray) -> float:
 
 
 def check_depth_scale(store: RecordingStore, rec: Recording, samples: int = 5, factor_hint: str = "") -> float:
-    """The median valid depth (m) of `samples` frames spread over `rec`; DataError naming a depth file when it
-    lies outside DEPTH_MEDIAN_RANGE_M (a depth unit off by 5x, e.g. millimetres read as 1/5000 m) or when no
-    sampled frame has any depth."""
-    idx = np.unique(np.linspace(0, len(rec.depth_paths) - 1, min(samples, len(rec.depth_paths))).astype(int))
-    values = []
-    for i in idx:
-        d = store.depth_m(rec, int(i))
-        values.append(d[np.isfinite(d) & (d > 0)])
-    v = np.concatenate(values) if values else np.zeros(0)
-    path = rec.depth_paths[int(idx[0])]
-    if v.size == 0:
-        raise DataError(f"no valid depth in {len(idx)} sampled frames of {rec.name}", path)
-    median = float(np.median(v))
-    lo, hi = DEPTH_MEDIAN_RANGE_M
-    if not lo <= median <= hi:
-        raise DataError(f"median depth {median:.3f} m over {len(idx)} sampled frames is outside the plausible "
-                        f"{lo}-{hi} m of an RGB-D recording: the depth unit is likely wrong (read as "
-                        f"{rec.depth_scale:g} m per unit{factor_hint}); set data.recording.depth_factor "
-                        "(units per metre), or data.recording.check_depth=false if the scene really is so", path)
-    return median
+    """The median valid depth (m) of `rec`'s sampled frames once its depth unit passed
+    photoloc.data.depthunit.require_depth_unit (the warp where rec has poses, else the range); DataError naming a
+    depth file when it fails or when no sampled frame has any depth."""
+    from photoloc.data.depthunit import require_depth_unit
+
+    return require_depth_unit(store, rec, factor_hint).median_m
 
 
 # --- splits ---------------------------------------------------------------------------------------------
@@ -483,8 +489,9 @@ def open_recordings(recordings: list[Recording], split: str, options: RecordingS
                     cache_dir: str | os.PathLike | None = None, use_cache: bool = True, progress: bool = True,
                     workers: int | None = None, factor_hint: str = "") -> RecordingStore:
     """The RecordingStore of `split` ("all" | "train" | "test" | recording names, comma-separated) over
-    `recordings` (all of one camera: their intrinsics must agree). Checks the depth unit (check_depth_scale)
-    unless options.check_depth is off; prints each recording's summary when `progress`."""
+    `recordings` (all of one camera: their intrinsics must agree). Checks the depth unit (check_depth_scale:
+    the warp where there are poses, else the range) unless options.check_depth is off; prints each recording's
+    summary when `progress`."""
     if not recordings:
         raise DataError("no recording found", scene_dir)
     by_name = {r.name: r for r in recordings}

@@ -139,13 +139,21 @@ _TO_RGB = {"rgb8": None, "bgr8": "COLOR_BGR2RGB", "rgba8": "COLOR_RGBA2RGB", "bg
            "mono8": "COLOR_GRAY2RGB"}
 
 
+def is_depth_format(fmt: str, topic: str = "") -> bool:
+    """Whether a CompressedImage holds depth: image_transport's "ENC; compressedDepth png|rvl" formats, a format
+    that starts with a depth encoding (16UC1, 32FC1), an RVL one, or a topic named .../compressedDepth."""
+    head = fmt.split(";")[0].strip()
+    return ("compresseddepth" in fmt.lower() or "rvl" in fmt.lower() or head in DEPTH_ENCODINGS
+            or topic.rstrip("/").endswith("compressedDepth"))
+
+
 def decode_color(msg, where: str) -> np.ndarray:
     """A colour Image / CompressedImage message -> HxWx3 uint8 RGB. DataError naming `where` otherwise."""
     if hasattr(msg, "format"):  # CompressedImage
         from photoloc.data.images import decode_color as decode_bytes
 
-        if "compressedDepth" in msg.format:
-            raise DataError(f"{where}: a compressedDepth message ({msg.format!r}) is not a colour image")
+        if is_depth_format(msg.format):
+            raise DataError(f"{where}: a compressed depth message ({msg.format!r}) is not a colour image")
         return decode_bytes(np.asarray(msg.data, np.uint8).tobytes(), where, formats=("JPEG", "PNG"))
     if msg.encoding not in COLOR_ENCODINGS:
         raise DataError(f"{where}: colour encoding {msg.encoding!r} is not supported ({', '.join(COLOR_ENCODINGS)})")
@@ -163,8 +171,9 @@ def _depth_kind(msg, where: str) -> tuple[str, float]:
     if hasattr(msg, "format"):
         if msg.format.replace(" ", "") == COMPRESSED_DEPTH_PNG.replace(" ", ""):
             return COMPRESSED_DEPTH_PNG, 1e-3
-        raise DataError(f"{where}: compressed depth of format {msg.format!r} is not supported (only "
-                        f"{COMPRESSED_DEPTH_PNG!r}; or record raw 16UC1 / 32FC1 depth Images)")
+        kind = "RVL-compressed depth, " if "rvl" in msg.format.lower() else ""
+        raise DataError(f"{where}: compressed depth of format {msg.format!r} is not supported ({kind}an unsupported "
+                        f"depth format; only {COMPRESSED_DEPTH_PNG!r}; or record raw 16UC1 / 32FC1 depth Images)")
     if msg.encoding not in DEPTH_ENCODINGS:
         raise DataError(f"{where}: depth encoding {msg.encoding!r} is not supported (16UC1 / mono16 millimetres, "
                         "32FC1 metres)")
@@ -318,7 +327,7 @@ def _classify(reader, topics: dict, bag: Path) -> tuple[list[str], list[str]]:
             continue
         msg = _first(reader, topics, name, bag)
         if info.msgtype == COMPRESSED:
-            (depth if "compressedDepth" in msg.format else color).append(name)
+            (depth if is_depth_format(msg.format, name) else color).append(name)
         elif msg.encoding in COLOR_ENCODINGS:
             color.append(name)
         elif msg.encoding in DEPTH_ENCODINGS:

@@ -29,13 +29,14 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from photoloc.data.camera import Intrinsics
+from photoloc.data.camera import Intrinsics, check_translation
 from photoloc.data.files import write_files_atomic
 from photoloc.data.recording import (
     Recording,
     RecordingSettings,
     RecordingStore,
     find_folders,
+    listed_file,
     open_recordings,
     read_text,
 )
@@ -97,6 +98,7 @@ def read_trajectory(path: str | os.PathLike, strictly_increasing: bool = True) -
         norm = float(np.linalg.norm(values[4:8]))
         if abs(norm - 1.0) > QUATERNION_NORM_TOL:
             raise DataError(f"line {lineno}: quaternion norm {norm:.4f} is not 1 (expected qx qy qz qw, unit)", path)
+        check_translation(values[1:4], f"line {lineno}: pose", path)
         if strictly_increasing and times and values[0] <= times[-1]:
             raise DataError(f"line {lineno}: timestamp {fields[0]} is not greater than the previous one "
                             f"({times[-1]:.6f}); timestamps must increase", path)
@@ -146,8 +148,8 @@ TUM_SIZE = (640, 480)
 def read_file_list(path: str | os.PathLike) -> tuple[np.ndarray, list[str]]:
     """rgb.txt / depth.txt: lines `timestamp filename` -> (timestamps N float64 s, file names as listed).
 
-    DataError naming the file and line: a line that is not `timestamp filename`, a non-finite timestamp, a
-    timestamp not greater than the previous one; a missing or empty list."""
+    DataError naming the file and line: a line that is not `timestamp filename` (an extra field too), a
+    non-finite timestamp, a timestamp not greater than the previous one; a missing or empty list."""
     path = Path(path)
     text = read_text(path, "list file")
     times: list[float] = []
@@ -161,8 +163,9 @@ def read_file_list(path: str | os.PathLike) -> tuple[np.ndarray, list[str]]:
             t = float(fields[0])
         except ValueError:
             t = float("nan")
-        if len(fields) < 2 or not np.isfinite(t):
-            raise DataError(f"line {lineno}: expected 'timestamp filename', got {line!r}", path)
+        if len(fields) != 2 or not np.isfinite(t):
+            extra = f" ({len(fields)} fields)" if len(fields) > 2 else ""
+            raise DataError(f"line {lineno}: expected 'timestamp filename'{extra}, got {line!r}", path)
         if times and t <= times[-1]:
             raise DataError(f"line {lineno}: timestamp {fields[0]} is not greater than the previous one "
                             f"({times[-1]:.6f}); timestamps must increase", path)
@@ -296,8 +299,8 @@ def read_tum_recording(folder: str | os.PathLike, options: RecordingSettings = R
                         f"colour frames (images {rgb_t[0]:.3f}-{rgb_t[-1]:.3f} s, ground truth "
                         f"{gt_t[0]:.3f}-{gt_t[-1]:.3f} s)", gt_path)
     ci, di, poses = ci[ok], di[ok], poses[ok]
-    color = [folder / rgb_names[i] for i in ci]
-    depth = [folder / depth_names[j] for j in di]
+    color = [listed_file(folder, rgb_names[i], options, "listed file", folder / "rgb.txt") for i in ci]
+    depth = [listed_file(folder, depth_names[j], options, "listed file", folder / "depth.txt") for j in di]
     present = np.array([c.is_file() and d.is_file() for c, d in zip(color, depth)], dtype=bool)
     skipped["listed but missing on disk"] = int(np.count_nonzero(~present))
     if not np.any(present):

@@ -1,6 +1,7 @@
 """Camera streams for `photoloc track` and `photoloc eval --map --track`: frames in order from a folder of
-images (sorted by name), a video file (OpenCV VideoCapture) or a split of a 7-Scenes-layout scene (each
-sequence in order, with its ground truth), and the loop that feeds a Tracker and scores it.
+images (sorted by name; by number when the names are timestamps), a video file (OpenCV VideoCapture) or a split
+of a 7-Scenes-layout scene (each sequence in order, with its ground truth), and the loop that feeds a Tracker
+and scores it.
 
 A Frame's timestamp is seconds: a folder's file names when every name is a decimal number (TUM's
 ``1305031102.175304.png``), a video's position (CAP_PROP_POS_MSEC), else index / fps. An unreadable frame is
@@ -18,10 +19,10 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from photoloc.errors import DataError
+from photoloc.errors import ConfigError, DataError
 
-__all__ = ["IMAGE_SUFFIXES", "StreamFrame", "folder_frames", "video_frames", "store_sequences", "open_source",
-           "evaluate_tracker", "track_store", "track_summary"]
+__all__ = ["IMAGE_SUFFIXES", "StreamFrame", "check_fps", "folder_frames", "video_frames", "store_sequences",
+           "open_source", "evaluate_tracker", "track_store", "track_summary"]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 
@@ -52,7 +53,8 @@ def _numeric(stem: str) -> float | None:
 
 def folder_frames(folder: str | os.PathLike, fps: float = 30.0, K: np.ndarray | None = None,
                   skipped: Callable[[Path], None] | None = None) -> Iterator[StreamFrame]:
-    """The images of `folder` sorted by name (files with IMAGE_SUFFIXES; others are passed to `skipped`). A
+    """The images of `folder` sorted by name, or by number when every name is a decimal timestamp (files with
+    IMAGE_SUFFIXES; others are passed to `skipped`). A
     7-Scenes sequence folder (`frame-000000.color.png` beside `.depth.png` and `.pose.txt`) gives its colour
     images only. DataError: not a folder, or no image in it."""
     from photoloc.data.images import read_color
@@ -71,6 +73,9 @@ def folder_frames(folder: str | os.PathLike, fps: float = 30.0, K: np.ndarray | 
         raise DataError(f"no image files ({', '.join(IMAGE_SUFFIXES)}) in the folder", folder)
     stamps = [_numeric(p.stem) for p in images]
     numeric = all(s is not None for s in stamps)
+    if numeric:  # timestamps as names: in time order, not string order (95.0.png before 100.8.png)
+        order = sorted(range(len(images)), key=lambda i: (stamps[i], images[i].name))
+        images, stamps = [images[i] for i in order], [stamps[i] for i in order]
     for i, path in enumerate(images):
         timestamp = stamps[i] if numeric else i / fps
         try:
@@ -111,6 +116,7 @@ def video_frames(path: str | os.PathLike, fps: float | None = None, K: np.ndarra
 
 def store_sequences(store, fps: float = 30.0) -> Iterator[tuple[str, Iterator[StreamFrame]]]:
     """(sequence name, its frames in order, with ground truth) for each sequence of a FrameStore."""
+    check_fps(fps)
     sequences: dict[str, list[int]] = {}
     for i, record in enumerate(store.records):
         sequences.setdefault(record.sequence, []).append(i)
@@ -124,9 +130,16 @@ def store_sequences(store, fps: float = 30.0) -> Iterator[tuple[str, Iterator[St
         yield sequence, frames()
 
 
+def check_fps(fps: float | None) -> None:
+    """ConfigError unless fps is None or a positive finite number (frames per second)."""
+    if fps is not None and not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+        raise ConfigError(f"--fps: must be a positive number of frames per second, got {fps!r}")
+
+
 def open_source(source: str | os.PathLike, fps: float | None = None, K: np.ndarray | None = None,
                 skipped: Callable[[Path], None] | None = None) -> Iterator[StreamFrame]:
-    """A folder of images or a video file."""
+    """A folder of images or a video file; ConfigError for an fps that is not a positive number."""
+    check_fps(fps)
     source = Path(source)
     if source.is_dir():
         return folder_frames(source, fps or 30.0, K, skipped)
