@@ -121,8 +121,8 @@ def check_depth_unit(store, rec, pairs: int = 4, samples: int = 5) -> UnitCheck:
     totals = {s: [] for s in SCALES}
     used = []
     for a, b in chosen:
-        image_a = torch.as_tensor(resize_image(store._color(rec, a), w, h), dtype=torch.float32)
-        image_b = torch.as_tensor(resize_image(store._color(rec, b), w, h), dtype=torch.float32)
+        image_a = torch.as_tensor(resize_image(store.color_native(rec, a), w, h), dtype=torch.float32)
+        image_b = torch.as_tensor(resize_image(store.color_native(rec, b), w, h), dtype=torch.float32)
         image_a = image_a.permute(2, 0, 1)[None] / 255.0
         image_b = image_b.permute(2, 0, 1)[None] / 255.0
         depth_a = torch.as_tensor(resize_depth(store.depth_m(rec, a), w, h), dtype=torch.float32)[None, None]

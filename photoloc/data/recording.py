@@ -262,7 +262,8 @@ class RecordingStore(FrameStore):
     def _where(self, record: RecordingFrame) -> tuple[Recording, int]:
         return self.recordings[record.sequence], record.frame
 
-    def _color(self, rec: Recording, i: int) -> np.ndarray:
+    def color_native(self, rec: Recording, i: int) -> np.ndarray:
+        """Frame i of `rec`: its colour at the camera's native size, HxWx3 uint8 RGB, undistorted."""
         image = rec.frames.color(i) if rec.frames is not None else read_color(rec.color_paths[i])
         intr = rec.intrinsics
         if rec.color_resize:
@@ -279,7 +280,7 @@ class RecordingStore(FrameStore):
 
     def _load_image(self, record: RecordingFrame) -> np.ndarray:
         rec, i = self._where(record)
-        return np.ascontiguousarray(resize_image(self._color(rec, i), self.settings.width, self.settings.height))
+        return np.ascontiguousarray(resize_image(self.color_native(rec, i), self.settings.width, self.settings.height))
 
     def _frame_pose(self, record: RecordingFrame) -> np.ndarray:
         rec, i = self._where(record)
