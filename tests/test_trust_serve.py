@@ -28,11 +28,14 @@ W, H = 160, 120
 class ThreadServer:
     """uvicorn serving `app` in a thread on a free 127.0.0.1 port (as tests/test_serve.py's)."""
 
-    def __init__(self, app, options: ServeOptions, log_level: str = "warning"):
+    def __init__(self, app, options: ServeOptions, log_level: str = "warning", keep_alive_s: float | None = None):
         sock = bind("127.0.0.1", 0)
         self.port = sock.getsockname()[1]
         self.url = f"http://127.0.0.1:{self.port}"
-        self.server = uvicorn.Server(uvicorn_config(app, options, log_level=log_level, graceful_s=2))
+        config = uvicorn_config(app, options, log_level=log_level, graceful_s=2)
+        if keep_alive_s is not None:  # uvicorn's timeout_keep_alive, lowered for a quick test
+            config.timeout_keep_alive = keep_alive_s
+        self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]}, daemon=True)
         self.thread.start()
         deadline = time.time() + 30
@@ -169,7 +172,7 @@ def test_silent_slow_head_and_stalled_body_connections_are_closed(server, short_
     big = _raw(server.port)
     big.sendall(b"GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\n" + b"X-Pad: " + b"a" * 40_000 + b"\r\n")
     data, _ = _read_until_closed(big, 5)
-    assert data.startswith((b"HTTP/1.1 431", b"HTTP/1.1 400"))
+    assert data.startswith(b"HTTP/1.1 431")
     assert httpx.get(server.url + "/health").status_code == 200  # the server itself is fine
     for sock in (silent, slow, stalled, big):
         sock.close()
@@ -191,3 +194,16 @@ def test_open_connections_per_client_are_capped(server, monkeypatch):
     finally:
         for sock in held:
             sock.close()
+
+
+def test_an_idle_kept_alive_connection_is_closed(service, short_limits):
+    options = ServeOptions(map="unused")
+    quick = ThreadServer(create_app(options, service), options, keep_alive_s=1)
+    try:
+        sock = _raw(quick.port)
+        sock.sendall(b"GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        data, took = _read_until_closed(sock, 5)  # the answer, then nothing from the client: closed
+        assert data.startswith(b"HTTP/1.1 200") and took < 3
+        sock.close()
+    finally:
+        quick.stop()
