@@ -8,8 +8,9 @@ client address holds a bounded number of connections, and no token reaches a log
     * a head size limit: MAX_HEAD_BYTES (h11 has its own 16 kB; httptools has none) -> 431 and closed;
     * a read timeout: a request body that stalls for READ_TIMEOUT_S -> closed (the app's work on a request that
       has arrived whole is not bounded here);
-    * a cap per client address: MAX_PER_CLIENT open connections (HTTP and upgraded WebSocket alike, counted by
-      transport) -> 503 and closed at once; uvicorn's limit_concurrency (256) is the cap over all clients.
+    * a cap per client address: MAX_PER_CLIENT open connections per worker process (HTTP and upgraded
+      WebSocket alike, counted by transport) -> 503 and closed at once; uvicorn's limit_concurrency (256) is the
+      cap over all clients.
   No library does these for uvicorn (it has no header timeout and no per-client cap), hence these few lines. The
   limits are class attributes (the --workers processes import them as they are; tests lower them).
 - RedactTokens: a logging filter that replaces the value of every `token=` in a log record (uvicorn logs each
