@@ -121,6 +121,11 @@ def test_depth_unit_falls_back_to_the_range_without_parallax_and_info_says_which
     moving = tum_from_synth(synth, tmp_path / "moving")
     assert main(["info", "--data", str(still), "--dataset", "tum"]) == 0
     assert "unit check: ok (range: median depth" in capsys.readouterr().out
+    poseless = tmp_path / "posesless"
+    shutil.copytree(still, poseless)
+    (poseless / "groundtruth.txt").unlink()  # read without poses (identity placeholders)
+    assert main(["info", "--data", str(poseless), "--dataset", "tum"]) == 0
+    assert "(no poses: range check))" in capsys.readouterr().out
     assert main(["info", "--data", str(moving), "--dataset", "tum"]) == 0
     assert "unit check: ok (warp: L_P over" in capsys.readouterr().out
     assert main(["info", "--data", str(moving), "--dataset", "tum", "data.recording.depth_factor=1000"]) == 0
@@ -208,7 +213,7 @@ def test_track_checks_trajectory_folder_and_fps_before_anything(tmp_path, capsys
 def test_an_rvl_depth_topic_is_named_as_an_unsupported_depth_format(tmp_path):
     from photoloc.config import DataConfig
     from photoloc.data.formats import open_dataset
-    from photoloc.data.rosbag import write_bag
+    from photoloc.testing import write_bag
 
     K = np.array([[150.0, 0, 79.5], [0, 152.0, 59.5], [0, 0, 1]])
     n = 4

@@ -112,6 +112,8 @@ def check_depth_unit(store, rec, pairs: int = 4, samples: int = 5) -> UnitCheck:
     v = np.concatenate(values) if values else np.zeros(0)
     median = float(np.median(v)) if v.size else None
     path = rec.depth_paths[int(idx[0])] if n else None
+    if not getattr(rec, "has_poses", True):  # identity placeholders (a recording read without poses)
+        return _range(median, path, " (no poses: range check)")
     chosen = _pairs(np.asarray(rec.poses, np.float64), pairs) if n > 1 else []
     if not chosen:
         return _range(median, path, " (no poses with parallax: range check)")
