@@ -21,7 +21,7 @@ import time
 import zlib
 from pathlib import Path
 
-from benchmarks.common import REPO, command_line, git_commit, load_average, machine, run, write_results
+from benchmarks.common import REPO, record, run, write_results
 
 _OPEN = """
 import json, sys, time
@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--map", required=True, help="a map folder (photoloc map build)")
     p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--out", default=str(REPO / "benchmarks" / "results"))
+    p.add_argument("--out", default=None, help="results folder (default benchmarks/results)")
     args = p.parse_args(argv)
     folder = Path(args.map)
     files = sorted(f for f in folder.iterdir() if f.suffix == ".npy")
@@ -102,20 +102,16 @@ def main(argv: list[str] | None = None) -> int:
         in_memory[kind] = {"median_s": statistics.median(times), "min_s": min(times)}
     del buffer
     manifest = json.loads((folder / "manifest.json").read_text())
-    result = {"command": command_line("benchmarks.bench_map_integrity", argv), "commit": git_commit(),
-              "machine": machine(), "load_average_at_end": load_average(), "map": str(folder.resolve()),
-              "keyframes": manifest["counts"]["keyframes"], "points": manifest["counts"]["points"],
-              "array_bytes": size, "open": rows, "digests_warm": digests,
+    result = {**record(__spec__.name if __spec__ else "benchmarks.bench_map_integrity", argv),
+              "map": str(folder.resolve()), "keyframes": manifest["counts"]["keyframes"],
+              "points": manifest["counts"]["points"], "array_bytes": size, "open": rows, "digests_warm": digests,
               "digests_130MB_in_memory": in_memory}
     o = rows
     extra_warm = o["verify_warm"]["median_s"] - o["no_verify_warm"]["median_s"]
     extra_cold = o["verify_cold"]["median_s"] - o["no_verify_cold"]["median_s"]
     md = ["# Map integrity: the cost of verifying every array when a map is opened (issue 29)", "",
           f"Map: {folder.name}, {manifest['counts']['keyframes']} keyframes, {manifest['counts']['points']} 3D "
-          f"points, {size / 1e6:.1f} MB of arrays. Machine: {result['machine']['cpu']} ({result['machine']['cores']} "
-          f"cores, {result['machine']['isa']}); load average at start {result['machine']['load_average_at_start']}, "
-          f"at end {result['load_average_at_end']} (a shared machine: other sessions' jobs ran meanwhile). Commit "
-          f"{result['commit']}.", "", f"Command: `{result['command']}`", "",
+          f"points, {size / 1e6:.1f} MB of arrays.", "",
           f"Map.open in a fresh process (median of {args.repeats}; cold = this map's files dropped from the page "
           "cache first):", "",
           "| open | page cache | median s | min s | max s |", "|---|---|---:|---:|---:|"]
@@ -137,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
            f"{'sha_ni' in Path('/proc/cpuinfo').read_text() if Path('/proc/cpuinfo').exists() else 'unknown'}); "
            f"CRC-32 would save at most {sha - crc:.3f} s of the warm open, and a cold open is bound by reading "
            "the files, which any digest must do."]
-    write_results(Path(args.out), "map_integrity", result, "\n".join(md))
+    write_results(Path(args.out) if args.out else None, "map_integrity", result, "\n".join(md))
     return 0
 
 
