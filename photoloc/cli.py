@@ -390,11 +390,12 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
                    help="drop a frame when this fraction of its view is seen by the last keyframe kept "
                         "(default: 1, keep every N-th)")
     b.add_argument("--overwrite", action="store_true",
-                   help="replace a map folder that also holds other files (never a folder that is not a map)")
+                   help="replace a map whose arrays differ from what photoloc wrote (edited, damaged); a folder "
+                        "holding files photoloc did not write is never replaced")
     b.set_defaults(func=_run_map_build)
-    i = msub.add_parser("info", help="print a map's summary (and check its digests with --verify)")
+    i = msub.add_parser("info", help="print a map's summary (every array checked against its SHA-256)")
     i.add_argument("map")
-    i.add_argument("--verify", action="store_true", help="check every array against its SHA-256")
+    i.add_argument("--verify", action="store_true", help="accepted for old scripts: every open verifies now")
     i.set_defaults(func=_run_map_info)
 
 
@@ -423,7 +424,7 @@ def _run_map_build(args: argparse.Namespace) -> int:
 def _run_map_info(args: argparse.Namespace) -> int:
     from photoloc.maploc.map import Map
 
-    print(Map.open(args.map, verify=args.verify).summary())
+    print(Map.open(args.map).summary())
     return 0
 
 
@@ -626,6 +627,13 @@ def _run_track(args: argparse.Namespace) -> int:
     passed_over: list[Path] = []
     if bool(args.source) == bool(args.data):
         raise ConfigError("track: give SOURCE (a folder or a video) or --data ROOT --scene NAME, not both")
+    from photoloc.maploc.stream import check_fps
+
+    check_fps(args.fps)  # before the map loads and any frame is tracked
+    if args.trajectory:
+        from photoloc.data.files import check_output_file
+
+        check_output_file(args.trajectory, "--trajectory")
     K = None
     if args.intrinsics:
         fx, fy, cx, cy = args.intrinsics
@@ -668,16 +676,17 @@ def _run_track(args: argparse.Namespace) -> int:
         for sequence, frames in sequences:
             tracker.reset()
             times, poses = written.setdefault(sequence, ([], []))
-            for frame in frames:
+            for index, frame in enumerate(frames):
                 if frame.error:
                     failed += 1
                     print(f"photoloc track: error: {frame.error}", file=sys.stderr)
                     continue
                 try:
                     result = tracker.track(frame.image, frame.timestamp, frame.K)
-                except DataError as exc:  # out of order, another size: name the file, go on
+                except DataError as exc:  # out of order, another size: name the file and its index, go on
                     failed += 1
-                    print(f"photoloc track: error: {frame.name}: {exc}", file=sys.stderr)
+                    print(f"photoloc track: error: {frame.name} (frame {index} of {sequence}): {exc}",
+                          file=sys.stderr)
                     continue
                 times.append(frame.timestamp)
                 poses.append(result.pose)
