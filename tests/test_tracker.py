@@ -5,6 +5,7 @@ lost) on black frames and jumps, bad input (order, size), `photoloc track` (fold
 from __future__ import annotations
 
 import json
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from photoloc.maploc.tracker import Tracker, TrackerConfig
 pytestmark = pytest.mark.slow  # a synthetic scene, its map and a few hundred tracked frames
 
 W, H = 320, 240
-CFG = TrackerConfig()
+CFG = TrackerConfig(asynchronous=False)  # the anchor in line: the same answers every run
 
 
 def error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
@@ -84,7 +85,7 @@ def test_a_failed_anchor_keeps_the_flow_and_restarts_it_from_that_frame(localize
     """When the features anchor finds nothing the flow's pose stands (no relocalization), and the flow then
     follows its points from that frame; the next periodic anchor waits anchor_every frames again."""
     test = stores[0]
-    tracker = Tracker(localizer, TrackerConfig(anchor_every=3))
+    tracker = Tracker(localizer, TrackerConfig(anchor_every=3, asynchronous=False))
     for i in range(3):
         tracker.track(test.frame(i).image, i / 30, test.frame(i).K)
     real = tracker._features
@@ -102,6 +103,113 @@ def test_a_failed_anchor_keeps_the_flow_and_restarts_it_from_that_frame(localize
     assert all(r.state != "lost" for r in results)  # when the flow too fails, the localizer takes over
     for i, r in zip(range(3, 10), results):
         assert error(r.pose, test.frame(i).pose)[0] < 0.03
+
+
+def _gated(tracker: Tracker) -> threading.Event:
+    """Hold the tracker's anchor worker until the event is set (a slow anchor, at a known frame)."""
+    gate, run = threading.Event(), tracker._anchor._run
+
+    def slow(data):
+        assert gate.wait(60), "the test never released the anchor"
+        return run(data)
+    tracker._anchor._run = slow
+    return gate
+
+
+def _track(tracker: Tracker, store, i: int, stamp: float | None = None):
+    return tracker.track(store.frame(i).image, i / 30 if stamp is None else stamp, store.frame(i).K)
+
+
+def test_the_async_anchor_is_applied_to_its_frame_and_carried_forward(localizer, stores):
+    """The anchor runs beside the flow; when it arrives, its inliers (pixels of the frame it was computed on) are
+    followed from that frame into the current one: the flow's reference becomes the anchor's frame."""
+    test = stores[0]
+    tracker = Tracker(localizer, TrackerConfig(anchor_every=3))
+    gate = _gated(tracker)
+    results = [_track(tracker, test, i) for i in range(6)]
+    assert tracker._anchor.busy and [r.method for r in results] == ["relocalize"] + ["flow"] * 5
+    submitted = tracker._anchor._job.frame
+    assert submitted < tracker.frames
+    gate.set()
+    assert tracker._anchor.wait(60)
+    r = _track(tracker, test, 6)
+    assert r.state == "tracking" and r.method == "flow" and "anchor_worker" in r.timings_ms, (r.note, r.timings_ms)
+    assert tracker._ref_frame == submitted  # the flow now follows the anchor's inliers from the anchor's frame
+    results += [r] + [_track(tracker, test, i) for i in range(7, 10)]
+    for i, r in enumerate(results):
+        assert error(r.pose, test.frame(i).pose)[0] < 0.03, (i, r.note)
+    tracker.close()
+
+
+@pytest.mark.parametrize("event", ["reset", "lost"])
+def test_an_anchor_arriving_after_a_reset_or_a_lost_frame_and_relocalization_is_dropped(localizer, stores, event):
+    test = stores[0]
+    tracker = Tracker(localizer, TrackerConfig(anchor_every=1))
+    gate = _gated(tracker)
+    for i in range(3):
+        _track(tracker, test, i)
+    assert tracker._anchor.busy
+    if event == "reset":
+        tracker.reset()
+        assert _track(tracker, test, 3).state == "relocalized"  # a first frame again
+    else:
+        assert tracker.track(np.zeros_like(test.frame(3).image), 3 / 30, test.frame(3).K).state == "lost"
+        assert _track(tracker, test, 4).state == "relocalized"
+    gate.set()
+    assert tracker._anchor.wait(60)
+    later = [_track(tracker, test, i) for i in range(5, 8)]
+    assert "dropped" in later[0].note and "anchor_worker" not in later[0].timings_ms, later[0].note
+    for i, r in zip(range(5, 8), later):
+        assert r.state == "tracking" and error(r.pose, test.frame(i).pose)[0] < 0.03
+    tracker.close()
+
+
+def test_a_crash_in_the_anchor_worker_is_reported_then_the_localizer_anchors(localizer, stores):
+    test = stores[0]
+    tracker = Tracker(localizer, TrackerConfig(anchor_every=2))
+
+    def crash(data):
+        raise RuntimeError("test crash")
+    tracker._anchor._run = crash
+    results = []
+    for i in range(10):
+        results.append(_track(tracker, test, i))
+        assert tracker._anchor.wait(60)  # never hangs
+    crashed = next(k for k, r in enumerate(results) if "anchor worker failed" in r.note)
+    assert "RuntimeError: test crash" in results[crashed].note
+    assert results[crashed].state == "tracking" and results[crashed].method == "flow"  # the flow goes on
+    assert any(r.state == "relocalized" for r in results[crashed + 1:]), [(r.state, r.note) for r in results]
+    assert all(r.state != "lost" for r in results)
+    for i, r in enumerate(results):
+        assert error(r.pose, test.frame(i).pose)[0] < 0.03
+
+
+def test_a_frame_size_change_with_an_anchor_in_flight(localizer, stores):
+    """The frame of another size is refused (DataError); the stream and its anchor go on."""
+    test = stores[0]
+    tracker = Tracker(localizer, TrackerConfig(anchor_every=1))
+    gate = _gated(tracker)
+    for i in range(3):
+        _track(tracker, test, i)
+    assert tracker._anchor.busy
+    with pytest.raises(DataError, match="stream started at 320x240"):
+        tracker.track(np.zeros((120, 160, 3), np.uint8), 3 / 30)
+    gate.set()
+    assert tracker._anchor.wait(60)
+    r = _track(tracker, test, 3)
+    assert r.state == "tracking" and "anchor_worker" in r.timings_ms
+    assert error(r.pose, test.frame(3).pose)[0] < 0.03
+    tracker.close()
+
+
+def test_synchronous_runs_are_bit_exact(localizer, stores):
+    test = stores[0]
+    runs = []
+    for _ in range(2):
+        tracker = Tracker(localizer, TrackerConfig(asynchronous=False, anchor_every=3))
+        runs.append([_track(tracker, test, i) for i in range(8)])
+    assert [r.method for r in runs[0]] == [r.method for r in runs[1]] and "features" in {r.method for r in runs[0]}
+    assert all(np.array_equal(a.pose, b.pose) for a, b in zip(*runs))
 
 
 def test_xfeat_features_track_against_the_keyframes(stores, tmp_path):
@@ -162,7 +270,7 @@ def test_bad_stream_input(localizer, stores):
         tracker.track(np.zeros((120, 160, 3), np.uint8), 2.0)
     assert tracker.track(test.frame(1).image, 2.0, test.frame(1).K).state == "tracking"  # the stream goes on
     for bad in ({"method": "slam"}, {"motion": "jerk"}, {"keyframes": 0}, {"max_jump_m": -1.0},
-                {"feature_width": -1}, {"features": "surf"}, {"min_inliers": 3}):
+                {"feature_width": -1}, {"features": "surf"}, {"min_inliers": 3}, {"asynchronous": 1}):
         with pytest.raises(ConfigError):
             TrackerConfig(**bad)
 

@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 
 from photoloc.errors import ConfigError, DataError
+from photoloc.maploc.anchor import AnchorJob, AnchorWorker
 from photoloc.maploc.features import FeatureConfig, XFeatDetector, detect, extract, lift, match
 from photoloc.maploc.localizer import MapLocalizer, PnPAnswer, PnPEvidence, no_points
 from photoloc.poses import rotation_angle_deg
@@ -66,7 +67,10 @@ class TrackerConfig:
     max_cost_ratio: "photometric" rejects an error above this times the running median (of the last
     `cost_window` tracked frames); min_contrast: a frame whose grey standard deviation (0-255) is below this,
     or with more than 90 % of its pixels at 0 or 255, is not tracked; flow_window / flow_levels: KLT's window
-    (px) and pyramid levels; relocalize: try the full localizer when tracking fails (else "lost")."""
+    (px) and pyramid levels; relocalize: try the full localizer when tracking fails (else "lost");
+    asynchronous: "flow" runs its periodic anchor on a second thread (photoloc.maploc.anchor) and applies it to
+    the frame it was computed on, carried forward through the flow into the frame it arrives at (no stall); False:
+    the anchor runs in line with its frame (the same answers every run: tests)."""
 
     method: str = "flow"
     motion: str = "velocity"
@@ -86,6 +90,7 @@ class TrackerConfig:
     flow_window: int = 21
     flow_levels: int = 3
     relocalize: bool = True
+    asynchronous: bool = True
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -105,8 +110,9 @@ class TrackerConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise ConfigError(f"tracker.{name}: must be a positive number, got {value!r}")
-        if not isinstance(self.relocalize, bool):
-            raise ConfigError(f"tracker.relocalize: must be a bool, got {self.relocalize!r}")
+        for name in ("relocalize", "asynchronous"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"tracker.{name}: must be a bool, got {getattr(self, name)!r}")
 
 
 @dataclass
@@ -182,7 +188,13 @@ class Tracker:
         self._detector = {"sift": lambda: None, "orb": lambda: cv2.ORB_create(nfeatures=cfg.max_keypoints),
                           "xfeat": lambda: XFeatDetector(cfg.max_keypoints)}[cfg.features]()
         self._keyframe_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._epoch = 0  # bumped by every reset, lost frame and relocalization: an anchor from before is dropped
+        self._anchor = AnchorWorker(self._anchor_job, cfg.asynchronous)
         self.reset()
+
+    def close(self) -> None:
+        """Stop the anchor's thread (a tracker is usable again after it: the thread restarts on demand)."""
+        self._anchor.close()
 
     def reset(self) -> None:
         """Forget the stream (the next frame is a first frame)."""
@@ -195,6 +207,7 @@ class Tracker:
         self._costs: deque[float] = deque(maxlen=self.cfg.cost_window)
         self._lose()  # no motion, no flow points
         self._sift_features = None  # this frame's SIFT, when an anchor computed it
+        self._relocalize_next = False  # the anchor's worker failed: the next anchor is a relocalization
         self.frames = 0
 
     # --- steps -------------------------------------------------------------------------------------
@@ -270,11 +283,14 @@ class Tracker:
                 self._keyframe_cache[i] = (desc[keep], xyz)
         return self._keyframe_cache[i]
 
-    def _frame_features(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The frame's keypoints (Nx2 px at full size) and descriptors, detected at cfg.feature_width."""
+    def _frame_features(self, grey: np.ndarray, keep: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """The frame's keypoints (Nx2 px at full size) and descriptors, detected at cfg.feature_width (keep: SIFT
+        is kept for a relocalization of this frame; not on the anchor's thread)."""
         if self._detector is None:
-            self._sift_features = extract(grey, self._feature_cfg)  # a relocalization of this frame reuses them
-            return self._sift_features
+            features = extract(grey, self._feature_cfg)
+            if keep:
+                self._sift_features = features  # a relocalization of this frame reuses them
+            return features
         keypoints, desc = detect(self._detector, grey, self.cfg.feature_width)
         return keypoints, desc if desc is not None else np.zeros((0, 32), np.uint8)
 
@@ -287,11 +303,11 @@ class Tracker:
         good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
         return (np.array([g.queryIdx for g in good], np.int64), np.array([g.trainIdx for g in good], np.int64))
 
-    def _features(self, grey, K, size, scale, prediction, clock, t) -> tuple[_Estimate, float]:
+    def _features(self, grey, K, size, scale, prediction, clock, t, keep: bool = True) -> tuple[_Estimate, float]:
         """Features of the frame matched against the keyframes that best see `prediction` + PnP."""
         keyframes = self._choose_keyframes(prediction, K, size)
         t = self._tick(clock, "keyframes", t)
-        keypoints, desc = self._frame_features(grey)
+        keypoints, desc = self._frame_features(grey, keep)
         t = self._tick(clock, "features", t)
         p2d, p3d, _ = self.localizer.correspondences(keypoints, desc, keyframes, self._keyframe_features, self._match)
         t = self._tick(clock, "match", t)
@@ -302,25 +318,31 @@ class Tracker:
                          answer.note and "features: " + answer.note), t
 
     def _flow(self, grey, K, size, scale, clock, t) -> tuple[_Estimate, float]:
-        cfg = self.cfg
         if self._grey is None or len(self._points2d) < 4:
             return _Estimate(None, 0, *no_points(), list(self._keyframes), None, None, "flow: no points to follow"), t
         # from the reference frame (the last anchor), started at the last positions: no drift accumulates
+        return self._follow(self._grey, self._ref2d, self._points2d, self._points3d, list(self._keyframes),
+                            grey, K, size, scale, clock, t)
+
+    def _follow(self, reference, ref2d, start2d, points3d, keyframes, grey, K, size, scale, clock, t
+                ) -> tuple[_Estimate, float]:
+        """KLT of ref2d (Nx2 px in the grey `reference`), started at start2d, into `grey` + PnP on points3d."""
+        cfg = self.cfg
         moved, status, _ = cv2.calcOpticalFlowPyrLK(
-            self._grey, grey, self._ref2d.reshape(-1, 1, 2), self._points2d.reshape(-1, 1, 2).copy(),
+            reference, grey, ref2d.reshape(-1, 1, 2), start2d.reshape(-1, 1, 2).astype(np.float32).copy(),
             winSize=(cfg.flow_window, cfg.flow_window), maxLevel=cfg.flow_levels,
             criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03), flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         moved = moved.reshape(-1, 2)
         ok = (status.ravel() == 1) & np.all(np.isfinite(moved), axis=1)
         ok &= (moved[:, 0] >= 0) & (moved[:, 0] <= size[0] - 1) & (moved[:, 1] >= 0) & (moved[:, 1] <= size[1] - 1)
-        p2d, p3d = moved[ok].astype(np.float32), self._points3d[ok]
+        p2d, p3d = moved[ok].astype(np.float32), points3d[ok]
         t = self._tick(clock, "flow", t)
         answer = self._pnp(p2d, p3d, K, size, scale)
         t = self._tick(clock, "pnp", t)
         inliers = answer.inliers
-        return _Estimate(answer.pose, answer.count, p2d[inliers], p3d[inliers], list(self._keyframes), None,
+        return _Estimate(answer.pose, answer.count, p2d[inliers], p3d[inliers], keyframes, None,
                          answer.evidence if answer.pose is not None else None, answer.note and "flow: " + answer.note,
-                         self._ref2d[ok][inliers]), t
+                         ref2d[ok][inliers]), t
 
     def _photometric(self, image, K, prediction, size, clock, t) -> tuple[_Estimate, float]:
         keyframes = self._choose_keyframes(prediction, K, size)
@@ -350,6 +372,52 @@ class Tracker:
         if dist > self.cfg.max_jump_m or angle > self.cfg.max_jump_deg:
             return f"{dist:.3f} m / {angle:.1f} deg from the prediction"
         return ""
+
+    # --- the anchor beside the flow (cfg.asynchronous) ---------------------------------------------
+    def _anchor_job(self, data: tuple) -> tuple[_Estimate, float]:
+        """On the anchor's thread: features of the frame (grey, K, size, scale, its pose) matched against the
+        keyframes that best see its pose + PnP, and checked against that pose -> (estimate, ms)."""
+        grey, K, size, scale, pose = data
+        start = time.perf_counter()
+        estimate, _ = self._features(grey, K, size, scale, pose, {}, start, keep=False)
+        if estimate.pose is not None and (jump := self._jump(estimate.pose, pose)):
+            estimate = estimate._replace(pose=None, note=f"features: {jump}")
+        return estimate, 1000 * (time.perf_counter() - start)
+
+    def _carry(self, grey, K, size, scale, prediction, clock, t) -> tuple[_Estimate | None, str, Any, float]:
+        """A finished anchor: dropped when stale (a reset, lost frame or relocalization since it was submitted)
+        or older than the flow's reference; else its inliers followed by KLT from the frame it was computed on
+        into this one, started at their projections through the prediction, + PnP -> (estimate or None, note,
+        (the anchor's grey frame, its index) when carried, t)."""
+        outcome = self._anchor.poll(self._epoch)
+        if outcome is None:
+            return None, "", None, t
+        frame = outcome.job.frame
+        if outcome.stale or frame <= self._ref_frame:
+            return None, f"anchor of frame {frame} dropped (the stream was reset, lost or relocalized since)", None, t
+        if outcome.error:
+            self._relocalize_next = True
+            return None, f"anchor worker failed on frame {frame}: {outcome.error}", None, t
+        anchor, ms = outcome.result
+        clock["anchor_worker"] = round(ms, 2)
+        if anchor.pose is None:
+            return None, f"anchor of frame {frame}: {anchor.note}", None, t
+        reference = outcome.job.data[0]
+        w2c = np.linalg.inv(prediction)
+        cam = anchor.points3d.astype(np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
+        front = cam[:, 2] > 1e-6
+        start = np.where(front[:, None], (cam @ K.T)[:, :2] / np.maximum(cam[:, 2:], 1e-6), anchor.points2d)
+        carried, t = self._follow(reference, anchor.points2d, start.astype(np.float32), anchor.points3d,
+                                  list(anchor.keyframes), grey, K, size, scale, clock, t)
+        if carried.pose is not None and (jump := self._jump(carried.pose, prediction)):
+            carried = carried._replace(pose=None, note=f"flow: {jump}")
+        if carried.pose is None:
+            return None, f"anchor of frame {frame} not carried ({carried.note})", None, t
+        return carried, "", (reference, frame), t
+
+    def _submit_anchor(self, grey, K, size, scale, pose) -> None:
+        self._anchor.submit(AnchorJob(self._epoch, self.frames, (grey, K, size, scale, pose.copy())))
+        self._since_anchor = 0
 
     # --- the stream --------------------------------------------------------------------------------
     def track(self, image: np.ndarray, timestamp: float | None = None, K: np.ndarray | None = None) -> TrackResult:
@@ -383,16 +451,29 @@ class Tracker:
         t = self._tick(clock, "predict", t)
         estimate, note = None, ""
         if self._good:  # tracking: estimate against the map from the prediction
-            method, anchored, failed_anchor = cfg.method, cfg.method != "flow", False
+            method, anchored, failed_anchor, carried_from = cfg.method, cfg.method != "flow", False, None
             if method == "flow":
-                estimate, t = self._flow(grey, K, size, scale, clock, t)
-                if estimate.pose is not None and (jump := self._jump(estimate.pose, prediction)):
-                    estimate = estimate._replace(pose=None, note=f"flow: {jump}")
+                carried, note, carried_from, t = (self._carry(grey, K, size, scale, prediction, clock, t)
+                                                  if cfg.asynchronous else (None, "", None, t))
+                if carried is not None:
+                    estimate = carried
+                else:
+                    estimate, t = self._flow(grey, K, size, scale, clock, t)
+                    if estimate.pose is not None and (jump := self._jump(estimate.pose, prediction)):
+                        estimate = estimate._replace(pose=None, note=f"flow: {jump}")
                 flowing = estimate.pose is not None
                 thin = len(estimate.points2d) < cfg.min_flow_points and self._since_anchor >= 2
+                due = thin or (cfg.anchor_every and self._since_anchor >= cfg.anchor_every)
+                if cfg.asynchronous and flowing and not self._relocalize_next:
+                    if due and not self._anchor.busy:  # beside the next frames' flow, applied when it is done
+                        self._submit_anchor(grey, K, size, scale, estimate.pose)
+                    due = False
+                if self._relocalize_next and (due or not flowing):  # the anchor's worker failed: the localizer
+                    note = "; ".join(x for x in (note, "the anchor's worker failed: relocalizing") if x)
+                    estimate = estimate._replace(pose=None, note="")
                 # an anchor before any relocalization: checked against the prediction, it held more frames on
                 # the held-out sequence than the localizer alone (which then reuses its SIFT features)
-                if not flowing or thin or (cfg.anchor_every and self._since_anchor >= cfg.anchor_every):
+                elif not flowing or due:
                     # anchor: features matched against the keyframes alone (the flow's 2D tracks drift; with
                     # them in its PnP the anchor followed the drift: 7.3 cm instead of 3.3 on the test frames)
                     anchor, t = self._features(grey, K, size, scale, estimate.pose if flowing else prediction,
@@ -400,10 +481,10 @@ class Tracker:
                     if anchor.pose is not None and (jump := self._jump(anchor.pose, prediction)):
                         anchor = anchor._replace(pose=None, note=f"features: {jump}")
                     if anchor.pose is not None or not flowing:
-                        note = estimate.note if not flowing else ""
+                        note = "; ".join(x for x in (note, estimate.note if not flowing else "") if x)
                         estimate, method, anchored = anchor, "features", True
                     else:  # the flow holds where the anchor failed: keep it, try again later
-                        note, failed_anchor = anchor.note, True
+                        note, failed_anchor = "; ".join(x for x in (note, anchor.note) if x), True
             elif method == "features":
                 estimate, t = self._features(grey, K, size, scale, prediction, clock, t)
             else:
@@ -411,7 +492,8 @@ class Tracker:
             if estimate.pose is not None and method != "flow" and (jump := self._jump(estimate.pose, prediction)):
                 estimate = estimate._replace(pose=None, note=f"{method}: {jump}")
             if estimate.pose is not None:
-                self._accept(estimate.pose, grey, estimate, anchored, rereference=failed_anchor)
+                self._accept(estimate.pose, grey, estimate, anchored, rereference=failed_anchor,
+                             carried=carried_from if method == "flow" else None)
                 confidence = (self._cost_confidence(estimate.photometric) if method == "photometric"
                               else self.localizer.cfg.confidence(estimate.evidence, cfg.min_inliers))
                 if estimate.photometric is not None:
@@ -422,6 +504,7 @@ class Tracker:
         if not cfg.relocalize:
             self._lose()
             return finish(TrackResult(self._last_pose.copy(), "lost", 0.0, "none", note=note or "not tracked"))
+        self._relocalize_next = False
         result = self.localizer.localize(query, K, features=self._sift_features)
         for name, ms in result.timings_ms.items():
             if name != "total":
@@ -447,16 +530,19 @@ class Tracker:
         return float(min(1.0, median / max(cost, 1e-12)))
 
     def _accept(self, pose: np.ndarray, grey: np.ndarray, estimate: _Estimate, anchored: bool,
-                rereference: bool = False) -> None:
+                rereference: bool = False, carried: tuple[np.ndarray, int] | None = None) -> None:
         """Take `pose`; the flow follows the estimate's inliers from then on: from this frame when it is an anchor
-        (or `rereference`: an anchor failed, the flow's own points restart here), else from the same reference."""
+        (or `rereference`: an anchor failed, the flow's own points restart here), from the anchor's frame when
+        they were `carried` (its grey image, its index) from it, else from the same reference."""
         self._good = (self._good + [pose.copy()])[-2:]
         self._last_pose = pose.copy()
         self._points2d, self._points3d = estimate.points2d, estimate.points3d
-        if anchored:
+        if anchored or carried is not None:
             self._keyframes = list(estimate.keyframes)
-        if anchored or rereference or estimate.ref2d is None:
-            self._grey, self._ref2d = grey, self._points2d
+        if carried is not None:
+            (self._grey, self._ref_frame), self._ref2d = carried, estimate.ref2d
+        elif anchored or rereference or estimate.ref2d is None:
+            self._grey, self._ref2d, self._ref_frame = grey, self._points2d, self.frames
         else:
             self._ref2d = estimate.ref2d
         self._since_anchor = 0 if anchored or rereference else self._since_anchor + 1
@@ -467,7 +553,9 @@ class Tracker:
         self._grey: np.ndarray | None = None  # the flow's reference frame (grey)
         self._points2d, self._points3d = no_points()  # the flow points' last pixels, their world points
         self._ref2d = self._points2d  # their pixels in the reference frame
+        self._ref_frame = -1  # the reference frame's index (an anchor from before it is not applied)
         self._costs.clear()
+        self._epoch += 1  # an anchor still running belongs to the stream before this: dropped when it arrives
 
     def __call__(self, images, timestamps=None, K=None) -> list[TrackResult]:
         timestamps = [None] * len(images) if timestamps is None else timestamps
