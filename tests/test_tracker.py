@@ -81,6 +81,21 @@ def test_tracks_a_sequence_with_flow_and_anchors(tracked, stores):
     assert all(r.keyframes for r in tracked if r.method == "features")
 
 
+def test_the_anchor_with_retrieved_keyframes_and_the_flow_check_are_more_accurate(localizer, stores):
+    """Issue 27's steps (the anchor every 3 frames, matching the retrieved keyframes too; the forward-backward
+    check on the flow) against the previous defaults, on the stream's frames that are not keyframes (odd ones)."""
+    test = stores[0]
+    frames = range(1, len(test), 2)
+    medians = []
+    for cfg in (CFG, TrackerConfig(asynchronous=False, anchor_every=10, anchor_retrieval=0, flow_check_px=0.0)):
+        tracker = Tracker(localizer, cfg)
+        results = [_track(tracker, test, i) for i in frames]
+        assert all(r.state != "lost" for r in results)
+        errors = [error(r.pose, test.frame(i).pose) for i, r in zip(frames, results)]
+        medians.append((np.median([e[0] for e in errors]), np.median([e[1] for e in errors])))
+    assert medians[0][0] < medians[1][0] and medians[0][1] < medians[1][1], medians
+
+
 def test_a_failed_anchor_keeps_the_flow_and_restarts_it_from_that_frame(localizer, stores, monkeypatch):
     """When the features anchor finds nothing the flow's pose stands (no relocalization), and the flow then
     follows its points from that frame; the next periodic anchor waits anchor_every frames again."""
@@ -90,8 +105,8 @@ def test_a_failed_anchor_keeps_the_flow_and_restarts_it_from_that_frame(localize
         tracker.track(test.frame(i).image, i / 30, test.frame(i).K)
     real = tracker._features
 
-    def nothing(grey, K, size, scale, prediction, clock, t):
-        estimate, t = real(grey, K, size, scale, prediction, clock, t)
+    def nothing(grey, K, size, scale, prediction, clock, t, **options):
+        estimate, t = real(grey, K, size, scale, prediction, clock, t, **options)
         return estimate._replace(pose=None, note="features: PnP failed (test)"), t
     monkeypatch.setattr(tracker, "_features", nothing)
     results = [tracker.track(test.frame(i).image, i / 30, test.frame(i).K) for i in range(3, 10)]

@@ -67,7 +67,13 @@ class TrackerConfig:
     max_cost_ratio: "photometric" rejects an error above this times the running median (of the last
     `cost_window` tracked frames); min_contrast: a frame whose grey standard deviation (0-255) is below this,
     or with more than 90 % of its pixels at 0 or 255, is not tracked; flow_window / flow_levels: KLT's window
-    (px) and pyramid levels; relocalize: try the full localizer when tracking fails (else "lost");
+    (px) and pyramid levels; flow_check_px: a flow point whose KLT track, run back into the reference frame,
+    lands farther than this (px) from where it started is dropped (0: no check); flow_sets: the flow follows
+    the points of this many anchors (the last one's and those before it, while they last) in one PnP;
+    anchor_retrieval: "flow"'s anchor also matches the keyframes the localizer retrieves (this many, by global
+    descriptor; 0: none); flow_chain: KLT from the previous frame (a carried anchor's points stepped through the
+    frames since its own; each step forward-backward checked) instead of from the anchor's frame; relocalize:
+    try the full localizer when tracking fails (else "lost");
     asynchronous: "flow" runs its periodic anchor on a second thread (photoloc.maploc.anchor) and applies it to
     the frame it was computed on, carried forward through the flow into the frame it arrives at (no stall); False:
     the anchor runs in line with its frame (the same answers every run: tests)."""
@@ -76,7 +82,7 @@ class TrackerConfig:
     motion: str = "velocity"
     keyframes: int = 2
     candidates: int = 12
-    anchor_every: int = 10
+    anchor_every: int = 3
     min_flow_points: int = 60
     features: str = "sift"
     feature_width: int = 0
@@ -89,6 +95,10 @@ class TrackerConfig:
     min_contrast: float = 4.0
     flow_window: int = 21
     flow_levels: int = 3
+    flow_check_px: float = 1.0
+    flow_sets: int = 1
+    anchor_retrieval: int = 5
+    flow_chain: bool = False
     relocalize: bool = True
     asynchronous: bool = True
 
@@ -102,15 +112,19 @@ class TrackerConfig:
         for name, low in (("keyframes", 1), ("candidates", 1), ("anchor_every", 0), ("min_flow_points", 4),
                           ("min_inliers", 4),
                           ("max_keypoints", 8), ("cost_window", 1), ("flow_window", 5), ("flow_levels", 0),
+                          ("flow_sets", 1), ("anchor_retrieval", 0),
                           ("feature_width", 0)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ConfigError(f"tracker.{name}: must be an integer >= {low}, got {value!r}")
+        if (isinstance(self.flow_check_px, bool) or not isinstance(self.flow_check_px, (int, float))
+                or not math.isfinite(self.flow_check_px) or self.flow_check_px < 0):
+            raise ConfigError(f"tracker.flow_check_px: must be a number >= 0, got {self.flow_check_px!r}")
         for name in ("max_jump_m", "max_jump_deg", "max_cost_ratio", "min_contrast"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise ConfigError(f"tracker.{name}: must be a positive number, got {value!r}")
-        for name in ("relocalize", "asynchronous"):
+        for name in ("relocalize", "asynchronous", "flow_chain"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"tracker.{name}: must be a bool, got {getattr(self, name)!r}")
 
@@ -154,6 +168,18 @@ class _Estimate(NamedTuple):
     evidence: PnPEvidence | None
     note: str
     ref2d: np.ndarray | None = None  # flow: the inliers' pixels in the reference frame they are followed from
+    older: tuple = ()  # flow: the older anchors' _Tracks followed into this frame (their inliers), newest first
+
+
+class _Track(NamedTuple):
+    """Flow points of one anchor: grey: its frame (the KLT reference); frame: its index in the stream; ref2d Nx2
+    px in it; points2d Nx2 px in the last frame; points3d Nx3 world m."""
+
+    grey: np.ndarray
+    frame: int
+    ref2d: np.ndarray
+    points2d: np.ndarray
+    points3d: np.ndarray
 
 
 def _rotvec(R: np.ndarray) -> np.ndarray:
@@ -303,9 +329,14 @@ class Tracker:
         good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
         return (np.array([g.queryIdx for g in good], np.int64), np.array([g.trainIdx for g in good], np.int64))
 
-    def _features(self, grey, K, size, scale, prediction, clock, t, keep: bool = True) -> tuple[_Estimate, float]:
-        """Features of the frame matched against the keyframes that best see `prediction` + PnP."""
+    def _features(self, grey, K, size, scale, prediction, clock, t, keep: bool = True, image=None
+                  ) -> tuple[_Estimate, float]:
+        """Features of the frame matched against the keyframes that best see `prediction` (and, given the RGB
+        `image`, the cfg.anchor_retrieval keyframes retrieved by global descriptor) + PnP."""
         keyframes = self._choose_keyframes(prediction, K, size)
+        if image is not None and self.cfg.anchor_retrieval:
+            retrieved = self.localizer.retrieve(image, self.cfg.anchor_retrieval)
+            keyframes = retrieved + [i for i in keyframes if i not in retrieved]
         t = self._tick(clock, "keyframes", t)
         keypoints, desc = self._frame_features(grey, keep)
         t = self._tick(clock, "features", t)
@@ -321,12 +352,11 @@ class Tracker:
         if self._grey is None or len(self._points2d) < 4:
             return _Estimate(None, 0, *no_points(), list(self._keyframes), None, None, "flow: no points to follow"), t
         # from the reference frame (the last anchor), started at the last positions: no drift accumulates
-        return self._follow(self._grey, self._ref2d, self._points2d, self._points3d, list(self._keyframes),
-                            grey, K, size, scale, clock, t)
+        newest = _Track(self._grey, self._ref_frame, self._ref2d, self._points2d, self._points3d)
+        return self._follow([newest, *self._older], list(self._keyframes), grey, K, size, scale, clock, t)
 
-    def _follow(self, reference, ref2d, start2d, points3d, keyframes, grey, K, size, scale, clock, t
-                ) -> tuple[_Estimate, float]:
-        """KLT of ref2d (Nx2 px in the grey `reference`), started at start2d, into `grey` + PnP on points3d."""
+    def _klt(self, reference, ref2d, start2d, grey, size) -> tuple[np.ndarray, np.ndarray]:
+        """KLT of ref2d (Nx2 px in the grey `reference`), started at start2d, into `grey` -> (Nx2 px, ok N bool)."""
         cfg = self.cfg
         moved, status, _ = cv2.calcOpticalFlowPyrLK(
             reference, grey, ref2d.reshape(-1, 1, 2), start2d.reshape(-1, 1, 2).astype(np.float32).copy(),
@@ -335,14 +365,42 @@ class Tracker:
         moved = moved.reshape(-1, 2)
         ok = (status.ravel() == 1) & np.all(np.isfinite(moved), axis=1)
         ok &= (moved[:, 0] >= 0) & (moved[:, 0] <= size[0] - 1) & (moved[:, 1] >= 0) & (moved[:, 1] <= size[1] - 1)
-        p2d, p3d = moved[ok].astype(np.float32), points3d[ok]
+        if cfg.flow_check_px > 0 and ok.any():  # forward-backward: a track that does not lead back has drifted
+            back, status_back, _ = cv2.calcOpticalFlowPyrLK(
+                grey, reference, moved[ok].reshape(-1, 1, 2).astype(np.float32), ref2d[ok].reshape(-1, 1, 2).copy(),
+                winSize=(cfg.flow_window, cfg.flow_window), maxLevel=cfg.flow_levels,
+                criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03),
+                flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            good = (status_back.ravel() == 1) & (np.linalg.norm(back.reshape(-1, 2) - ref2d[ok], axis=1)
+                                                 <= cfg.flow_check_px)
+            ok[np.flatnonzero(ok)[~good]] = False
+        return moved.astype(np.float32), ok
+
+    def _follow(self, tracks: list[_Track], keyframes, grey, K, size, scale, clock, t) -> tuple[_Estimate, float]:
+        """Each _Track's points followed by KLT from its reference into `grey`, + one PnP on them all: the
+        estimate's points are the first track's inliers, `older` the others' (those with 4 or more left)."""
+        moved, owner = [], []
+        for k, track in enumerate(tracks):
+            xy, ok = self._klt(track.grey, track.ref2d, track.points2d, grey, size)
+            moved.append((xy, ok))
+            owner.append(np.full(int(ok.sum()), k))
+        p2d = np.concatenate([xy[ok] for xy, ok in moved]).astype(np.float32)
+        p3d = np.concatenate([tr.points3d[ok] for tr, (_, ok) in zip(tracks, moved)])
+        owner = np.concatenate(owner)
         t = self._tick(clock, "flow", t)
         answer = self._pnp(p2d, p3d, K, size, scale)
         t = self._tick(clock, "pnp", t)
         inliers = answer.inliers
-        return _Estimate(answer.pose, answer.count, p2d[inliers], p3d[inliers], keyframes, None,
+        kept = []
+        for k, (track, (xy, ok)) in enumerate(zip(tracks, moved)):
+            mine = inliers[owner == k]
+            kept.append(track._replace(ref2d=track.ref2d[ok][mine], points2d=xy[ok][mine],
+                                       points3d=track.points3d[ok][mine]))
+        first = kept[0]
+        older = tuple(tr for tr in kept[1:] if len(tr.points2d) >= 4)
+        return _Estimate(answer.pose, answer.count, first.points2d, first.points3d, keyframes, None,
                          answer.evidence if answer.pose is not None else None, answer.note and "flow: " + answer.note,
-                         ref2d[ok][inliers]), t
+                         first.ref2d, older), t
 
     def _photometric(self, image, K, prediction, size, clock, t) -> tuple[_Estimate, float]:
         keyframes = self._choose_keyframes(prediction, K, size)
@@ -377,9 +435,9 @@ class Tracker:
     def _anchor_job(self, data: tuple) -> tuple[_Estimate, float]:
         """On the anchor's thread: features of the frame (grey, K, size, scale, its pose) matched against the
         keyframes that best see its pose + PnP, and checked against that pose -> (estimate, ms)."""
-        grey, K, size, scale, pose = data
+        grey, K, size, scale, pose, image = data
         start = time.perf_counter()
-        estimate, _ = self._features(grey, K, size, scale, pose, {}, start, keep=False)
+        estimate, _ = self._features(grey, K, size, scale, pose, {}, start, keep=False, image=image)
         if estimate.pose is not None and (jump := self._jump(estimate.pose, pose)):
             estimate = estimate._replace(pose=None, note=f"features: {jump}")
         return estimate, 1000 * (time.perf_counter() - start)
@@ -403,20 +461,32 @@ class Tracker:
         if anchor.pose is None:
             return None, f"anchor of frame {frame}: {anchor.note}", None, t
         reference = outcome.job.data[0]
-        w2c = np.linalg.inv(prediction)
-        cam = anchor.points3d.astype(np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
-        front = cam[:, 2] > 1e-6
-        start = np.where(front[:, None], (cam @ K.T)[:, :2] / np.maximum(cam[:, 2:], 1e-6), anchor.points2d)
-        carried, t = self._follow(reference, anchor.points2d, start.astype(np.float32), anchor.points3d,
-                                  list(anchor.keyframes), grey, K, size, scale, clock, t)
+        if self.cfg.flow_chain:  # through the frames since the anchor's, one step at a time, into the last one
+            since = [g for n, g in self._history if n > frame]
+            if len(since) + 1 < self.frames - frame:
+                return None, f"anchor of frame {frame} dropped (older than the frames kept)", None, t
+            points2d, points3d = anchor.points2d, anchor.points3d
+            for g in since:
+                moved, ok = self._klt(reference, points2d, points2d, g, size)
+                points2d, points3d, reference = moved[ok], points3d[ok], g
+            tracks = [_Track(reference, frame, points2d, points2d, points3d)]
+        else:  # from the anchor's frame, started at the points' projections through the prediction
+            w2c = np.linalg.inv(prediction)
+            cam = anchor.points3d.astype(np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
+            front = cam[:, 2] > 1e-6
+            start = np.where(front[:, None], (cam @ K.T)[:, :2] / np.maximum(cam[:, 2:], 1e-6), anchor.points2d)
+            tracks = [_Track(reference, frame, anchor.points2d, start.astype(np.float32), anchor.points3d)]
+        if self._grey is not None and len(self._points2d) >= 4:  # with the flow's points: the anchors before help
+            tracks += [_Track(self._grey, self._ref_frame, self._ref2d, self._points2d, self._points3d), *self._older]
+        carried, t = self._follow(tracks, list(anchor.keyframes), grey, K, size, scale, clock, t)
         if carried.pose is not None and (jump := self._jump(carried.pose, prediction)):
             carried = carried._replace(pose=None, note=f"flow: {jump}")
         if carried.pose is None:
             return None, f"anchor of frame {frame} not carried ({carried.note})", None, t
         return carried, "", (reference, frame), t
 
-    def _submit_anchor(self, grey, K, size, scale, pose) -> None:
-        self._anchor.submit(AnchorJob(self._epoch, self.frames, (grey, K, size, scale, pose.copy())))
+    def _submit_anchor(self, grey, K, size, scale, pose, image) -> None:
+        self._anchor.submit(AnchorJob(self._epoch, self.frames, (grey, K, size, scale, pose.copy(), image)))
         self._since_anchor = 0
 
     # --- the stream --------------------------------------------------------------------------------
@@ -466,7 +536,7 @@ class Tracker:
                 due = thin or (cfg.anchor_every and self._since_anchor >= cfg.anchor_every)
                 if cfg.asynchronous and flowing and not self._relocalize_next:
                     if due and not self._anchor.busy:  # beside the next frames' flow, applied when it is done
-                        self._submit_anchor(grey, K, size, scale, estimate.pose)
+                        self._submit_anchor(grey, K, size, scale, estimate.pose, query)
                     due = False
                 if self._relocalize_next and (due or not flowing):  # the anchor's worker failed: the localizer
                     note = "; ".join(x for x in (note, "the anchor's worker failed: relocalizing") if x)
@@ -477,7 +547,7 @@ class Tracker:
                     # anchor: features matched against the keyframes alone (the flow's 2D tracks drift; with
                     # them in its PnP the anchor followed the drift: 7.3 cm instead of 3.3 on the test frames)
                     anchor, t = self._features(grey, K, size, scale, estimate.pose if flowing else prediction,
-                                               clock, t)
+                                               clock, t, image=query)
                     if anchor.pose is not None and (jump := self._jump(anchor.pose, prediction)):
                         anchor = anchor._replace(pose=None, note=f"features: {jump}")
                     if anchor.pose is not None or not flowing:
@@ -536,15 +606,28 @@ class Tracker:
         they were `carried` (its grey image, its index) from it, else from the same reference."""
         self._good = (self._good + [pose.copy()])[-2:]
         self._last_pose = pose.copy()
+        if anchored and self._grey is not None and len(self._points2d) >= 4:  # the anchor before: an older track
+            older = (_Track(self._grey, self._ref_frame, self._ref2d, self._points2d, self._points3d), *estimate.older)
+        else:
+            older = estimate.older
+        self._older = older[:self.cfg.flow_sets - 1]
         self._points2d, self._points3d = estimate.points2d, estimate.points3d
         if anchored or carried is not None:
             self._keyframes = list(estimate.keyframes)
         if carried is not None:
-            (self._grey, self._ref_frame), self._ref2d = carried, estimate.ref2d
+            self._ref_frame = carried[1]
         elif anchored or rereference or estimate.ref2d is None:
-            self._grey, self._ref2d, self._ref_frame = grey, self._points2d, self.frames
+            self._ref_frame = self.frames
+        if self.cfg.flow_chain:  # the next frame's flow starts from this one
+            self._grey, self._ref2d = grey, self._points2d
+            self._older = tuple(tr._replace(grey=grey, ref2d=tr.points2d) for tr in self._older)
+        elif carried is not None:
+            self._grey, self._ref2d = carried[0], estimate.ref2d
+        elif anchored or rereference or estimate.ref2d is None:
+            self._grey, self._ref2d = grey, self._points2d
         else:
             self._ref2d = estimate.ref2d
+        self._history.append((self.frames, grey))
         self._since_anchor = 0 if anchored or rereference else self._since_anchor + 1
 
     def _lose(self) -> None:
@@ -554,6 +637,8 @@ class Tracker:
         self._points2d, self._points3d = no_points()  # the flow points' last pixels, their world points
         self._ref2d = self._points2d  # their pixels in the reference frame
         self._ref_frame = -1  # the reference frame's index (an anchor from before it is not applied)
+        self._older: tuple[_Track, ...] = ()  # the anchors before's flow points, still followed (cfg.flow_sets)
+        self._history: deque[tuple[int, np.ndarray]] = deque(maxlen=64)  # (index, grey) of the accepted frames
         self._costs.clear()
         self._epoch += 1  # an anchor still running belongs to the stream before this: dropped when it arrives
 
