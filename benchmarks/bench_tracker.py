@@ -5,8 +5,12 @@ sequences (map = training split) or a synthetic room with Kinect-like depth and 
     .venv/bin/python -m benchmarks.bench_tracker --synth kinect   # synthetic room (exact ground truth)
     .venv/bin/python -m benchmarks.bench_tracker --tune           # map = train minus its last sequence, stream = it
     .venv/bin/python -m benchmarks.bench_tracker --frames 40      # the first 40 frames of each sequence
+    .venv/bin/python -m benchmarks.bench_tracker --tum ../shared/data/tum-fr1-rpy-sample  # map 2 s, track 2 s
 
-Rows: the per-frame localizer (today's default), then the tracker with each method (KLT flow anchored by
+Asynchronous rows (the anchor on a second thread) are fed at --fps (30: a camera's rate; the anchor's thread gets
+the time a live stream gives it); in-line rows as fast as they go. Rows: the per-frame localizer (today's default),
+then the tracker: the default, the same in line, the previous default and each step from it to today's, then
+with each method (KLT flow anchored by
 features every N frames or only when needed, features only (SIFT at half size, ORB), the photometric
 constraint from the prediction), constant velocity vs constant pose. Each row: median m / deg, recall at
 5 cm / 5 deg, median / p99 ms per frame, frames/s, share of frames per state. Recovery rows: the default tracker
@@ -19,6 +23,7 @@ built from the same frames).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -27,15 +32,29 @@ import numpy as np
 import torch
 
 from benchmarks.bench_maploc import SYNTH, reusable_map, stores, summary, use_synth
-from benchmarks.common import REPO, command_line, machine, write_results
+from benchmarks.common import REPO, command_line, load_average, machine, write_results
 from photoloc.data.cache import FrameStore
 from photoloc.maploc import LocalizerConfig, MapConfig, MapLocalizer, build_map
 from photoloc.maploc.evaluate import localize_store, stage_summary
 from photoloc.maploc.stream import track_store, track_summary
 from photoloc.maploc.tracker import Tracker, TrackerConfig
 
-ROWS = {  # key -> (label, TrackerConfig)
-    "flow": ("tracker: KLT flow + PnP, full-size SIFT anchor every 10 frames (default)", TrackerConfig()),
+BEFORE = TrackerConfig(asynchronous=False, anchor_every=10, flow_check_px=0.0, anchor_retrieval=0)  # issue 19's
+
+ROWS = {  # key -> (label, TrackerConfig); rows whose config is asynchronous are fed at --fps (a camera's rate)
+    "flow": ("tracker, default: KLT flow (forward-backward check) + PnP, SIFT anchor (chosen + retrieved "
+             "keyframes) every 3 frames on a second thread", TrackerConfig()),
+    "flow_sync": ("tracker, default settings, the anchor in line (tracker.asynchronous=false)",
+                  TrackerConfig(asynchronous=False)),
+    "before": ("tracker, the previous default (issue 19: anchor in line every 10 frames, 2 chosen keyframes, no "
+               "forward-backward check)", BEFORE),
+    "step_check": ("tracker, the previous default + the forward-backward check (1 px)",
+                   dataclasses.replace(BEFORE, flow_check_px=1.0)),
+    "step_retrieval": ("tracker, + the anchor also matches the 5 retrieved keyframes",
+                       dataclasses.replace(BEFORE, flow_check_px=1.0, anchor_retrieval=5)),
+    "step_sets": ("tracker, default in line + the flow also follows the anchor before's points",
+                  TrackerConfig(asynchronous=False, flow_sets=2)),
+    "flow_every10": ("tracker, default (asynchronous) but anchored every 10 frames", TrackerConfig(anchor_every=10)),
     "flow_half": ("tracker: KLT flow + PnP, SIFT at 320 px (1000) as the anchor",
                   TrackerConfig(feature_width=320, max_keypoints=1000)),
     "flow_min12": ("tracker: default, 12 inliers suffice for a tracked frame", TrackerConfig(min_inliers=12)),
@@ -68,19 +87,21 @@ def limited(store: FrameStore, frames: int | None) -> FrameStore:
 
 
 class CpuClock:
-    """Wraps a method and records the process CPU time (ms) of each call: on this shared 2-core machine the
-    wall-clock latency is inflated by other jobs' load, the CPU time of a 1-thread process much less."""
+    """Wraps a method and records the CPU time (ms) of each call: on this shared 2-core machine the wall-clock
+    latency is inflated by other jobs' load, the CPU time much less. clock: time.process_time (the process: the
+    per-frame localizer's second thread included) or time.thread_time (the calling thread: the tracker's frame,
+    its anchor's thread not included)."""
 
-    def __init__(self, obj, name: str):
+    def __init__(self, obj, name: str, clock=time.process_time):
         self.ms: list[float] = []
         original = getattr(obj, name)
 
         def timed(*a, **k):
-            start = time.process_time()
+            start = clock()
             try:
                 return original(*a, **k)
             finally:
-                self.ms.append(1000 * (time.process_time() - start))
+                self.ms.append(1000 * (clock() - start))
 
         setattr(obj, name, timed)
         self.restore = lambda: delattr(obj, name)
@@ -89,6 +110,37 @@ class CpuClock:
 def cpu_stats(ms: list[float]) -> dict:
     return {"cpu_median_ms": float(np.median(ms)), "cpu_p99_ms": float(np.percentile(ms, 99)),
             "cpu_frames_per_second": 1000 * len(ms) / max(sum(ms), 1e-9)}
+
+
+class Paced:
+    """Feeds the tracker's frames no faster than `fps` (a camera: a frame every 1/fps s; a late frame is taken
+    at once), so that an asynchronous anchor sees the time a live stream gives it. 0: as fast as it goes."""
+
+    def __init__(self, tracker: Tracker, fps: float):
+        original, self.due = tracker.track, None
+
+        def track(*a, **k):
+            if fps:
+                now = time.perf_counter()
+                self.due = now if self.due is None or self.due < now else self.due
+                time.sleep(max(0.0, self.due - now))
+                self.due += 1.0 / fps
+            return original(*a, **k)
+
+        tracker.track = track
+
+
+def tum_stores(path: Path) -> tuple:
+    """The TUM sample: map = its first 2 s, stream = the last 2 s (photoloc.data.recording: block_s 4, test_share
+    0.5; the ROS default intrinsics, as benchmarks/bench_tum.py protocol A)."""
+    from photoloc.config import DataConfig
+    from photoloc.data.formats import open_dataset
+    from photoloc.data.recording import RecordingSettings
+
+    data = DataConfig(root=str(path), dataset="tum", width=640, height=480,
+                      recording=RecordingSettings(calibration="ros", block_s=4.0, test_share=0.5))
+    return (open_dataset(data, "train", progress=False, native=True), open_dataset(data, "test", progress=False),
+            "TUM fr1/rpy sample: map = its first 2 s, stream = the last 2 s")
 
 
 def row_of(label: str, pred, results, cpu: list[float]) -> dict:
@@ -140,6 +192,34 @@ def recovery(tracker: Tracker, store: FrameStore, kind: str) -> dict:
             "relocalize_ms": reloc_ms}
 
 
+def photometric_step(tracker: Tracker, store: FrameStore, frames: int = 60, every: int = 6) -> dict:
+    """The paper's L_P + L_S (MapLocalizer.refine against the frame's first 3 keyframes, started from the tracker's
+    pose) as a last step, on every `every`-th tracked frame of the first `frames` of the first sequence (in-line
+    tracker): errors before / after and the refinement's CPU ms."""
+    from photoloc.poses import pose_error
+
+    sequence = store.records[0].sequence
+    idx = [i for i, r in enumerate(store.records) if r.sequence == sequence][:frames]
+    tracker.reset()
+    rows = []
+    for n, i in enumerate(idx):
+        frame = store.frame(i)
+        r = tracker.track(frame.image, n / 30.0, frame.K)
+        if n % every != every - 1 or r.state != "tracking":
+            continue
+        query, K, _ = tracker.localizer.prepare_query(frame.image, frame.K)
+        start = time.process_time()
+        out = tracker.localizer.refine(query, K, r.pose, r.keyframes[:3] or tracker.localizer.nearest_keyframes(
+            r.pose, 3))
+        ms = 1000 * (time.process_time() - start)
+        before, after = pose_error(r.pose, frame.pose), pose_error(np.asarray(out.c2w, np.float64), frame.pose)
+        rows.append({"frame": n, "before_m": float(before[0]), "before_deg": float(before[1]),
+                     "after_m": float(after[0]), "after_deg": float(after[1]), "cpu_ms": ms})
+    med = {k: float(np.median([x[k] for x in rows])) for k in ("before_m", "before_deg", "after_m", "after_deg",
+                                                                 "cpu_ms")} if rows else {}
+    return {"sequence": sequence, "frames": rows, "median": med}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--root", type=Path, default=None, help="dataset root (default: the real sample)")
@@ -147,9 +227,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--synth", choices=sorted(SYNTH), help="the synthetic room of benchmarks.bench_maploc")
     p.add_argument("--synth-dir", type=Path, default=REPO / "runs" / "bench_maploc")
     p.add_argument("--tune", action="store_true", help="stream = the last training sequence (never the test split)")
+    p.add_argument("--tum", type=Path, help="the TUM RGB-D sample (map = its first 2 s, stream = the rest)")
+    p.add_argument("--fps", type=float, default=30.0,
+                   help="asynchronous rows: frames fed at this rate, a camera's (0: as fast as they go)")
     p.add_argument("--frames", type=int, help="only the first N frames of each sequence")
     p.add_argument("--rows", default="all",
-                   help=f"comma-separated: localizer_reference,localizer,{','.join(ROWS)},files,recovery")
+                   help=f"comma-separated: localizer_reference,localizer,{','.join(ROWS)},files,recovery,"
+                        "photometric_step")
     p.add_argument("--threads", type=int, default=1, help="torch / OpenCV threads (default 1)")
     p.add_argument("--stem", help="result file name (default: tracker[_SYNTH][_tune])")
     p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
@@ -158,24 +242,30 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(args.threads)
-    use_synth(args)
+    if not args.tum:
+        use_synth(args)
     args.every = 1
     wanted = (["localizer_reference", "localizer", *ROWS, "files", "recovery"] if args.rows == "all"
               else args.rows.split(","))
-    unknown = set(wanted) - {"localizer", "localizer_reference", "recovery", "files", *ROWS}
+    unknown = set(wanted) - {"localizer", "localizer_reference", "recovery", "files", "photometric_step", *ROWS}
     if unknown:
         p.error(f"--rows: unknown {sorted(unknown)}")
     info = {"machine": machine(), "command": command_line("benchmarks.bench_tracker", argv),
-            "settings": {"root": str(args.root), "scene": args.scene, "tune": args.tune, "frames": args.frames,
-                         "threads": args.threads}, "rows": {}}
+            "settings": {"root": str(args.tum or args.root), "scene": "tum-fr1-rpy" if args.tum else args.scene,
+                         "tune": args.tune, "frames": args.frames, "threads": args.threads, "fps": args.fps},
+            "rows": {}}
     wall = time.perf_counter()
-    map_store, full, what = stores(args)
+    map_store, full, what = tum_stores(args.tum) if args.tum else stores(args)
     queries = limited(full, args.frames)
     info["what"] = what
     info["frames"] = {"map": len(map_store), "stream": len(queries)}
-    map_dir = args.synth_dir / f"{args.scene}{'-tune' if args.tune else ''}.map"
+    map_dir = args.synth_dir / ("tum-fr1-rpy.map" if args.tum else f"{args.scene}{'-tune' if args.tune else ''}.map")
     the_map = reusable_map(map_dir, map_store)
-    if the_map is None:
+    if the_map is None and args.tum:  # `photoloc map build --dataset tum`'s path: the recording at its own size
+        from photoloc.maploc.map import build_scene_map
+
+        the_map = build_scene_map(args.tum, "", map_dir, store=map_store, progress=False, overwrite=True)
+    elif the_map is None:
         the_map = build_map(map_store, map_dir, MapConfig(), progress=False)
     info["map"] = {"path": str(map_dir), "keyframes": len(the_map), "bytes": the_map.nbytes()}
     localizer = MapLocalizer(the_map, None, LocalizerConfig())
@@ -204,29 +294,53 @@ def main(argv: list[str] | None = None) -> int:
         if key not in wanted:
             continue
         tracker = Tracker(localizer, cfg)
-        clock = CpuClock(tracker, "track")
+        clock = CpuClock(tracker, "track", time.thread_time)
+        if cfg.asynchronous:
+            Paced(tracker, args.fps)
         pred, results, _ = track_store(tracker, queries)
-        info["rows"][key] = row_of(label, pred, results, clock.ms)
+        tracker.close()
+        info["rows"][key] = row_of(label + (f" (fed at {args.fps:g} frames/s)" if cfg.asynchronous and args.fps
+                                            else ""), pred, results, clock.ms)
         row = info["rows"][key]
         print(f"{key}: {row['median_translation_m']:.4f} m, {row['median_ms']:.1f} ms median, "
               f"{row['p99_ms']:.1f} p99, CPU {row['cpu_median_ms']:.1f} / {row['cpu_p99_ms']:.1f} ms, "
               f"states {row['states']}", flush=True)
-    if "files" in wanted:  # the CLI's path: each test sequence's colour files decoded as they are tracked
+    if "files" in wanted:  # the CLI's path: each stream's colour files decoded as they are tracked, at once
         from photoloc.maploc.stream import folder_frames
 
-        tracker, frames, started = Tracker(localizer, TrackerConfig()), 0, time.perf_counter()
-        for sequence in sorted({r.sequence for r in queries.records}):
-            tracker.reset()
-            for frame in folder_frames(args.root / args.scene / sequence):
-                tracker.track(frame.image, frame.timestamp)
-                frames += 1
-        seconds = time.perf_counter() - started
-        info["files"] = {"frames": frames, "seconds": seconds, "frames_per_second": frames / max(seconds, 1e-9)}
-        print(f"files: {frames} frames in {seconds:.1f} s, {frames / seconds:.1f} frames/s", flush=True)
+        if args.tum:
+            folders = [args.tum / "rgb"]
+            first = len(map_store)  # the stream: the files after the map's (rgb.txt's order = the names' order)
+        else:
+            folders = [args.root / args.scene / seq for seq in sorted({r.sequence for r in queries.records})]
+            first = 0
+        info["files"] = {}
+        for mode, cfg in (("asynchronous", TrackerConfig()), ("in line", TrackerConfig(asynchronous=False))):
+            tracker, ms, started = Tracker(localizer, cfg), [], time.perf_counter()
+            for folder in folders:
+                tracker.reset()
+                for n, frame in enumerate(folder_frames(folder)):
+                    if n < first:
+                        continue
+                    ms.append(tracker.track(frame.image, frame.timestamp).timings_ms["total"])
+            seconds = time.perf_counter() - started
+            tracker.close()
+            info["files"][mode] = {"frames": len(ms), "seconds": seconds,
+                                   "frames_per_second": len(ms) / max(seconds, 1e-9),
+                                   "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99))}
+            print(f"files ({mode}): {len(ms)} frames in {seconds:.1f} s, {len(ms) / seconds:.1f} frames/s, "
+                  f"median {np.median(ms):.1f} ms, p99 {np.percentile(ms, 99):.1f} ms", flush=True)
+    if "photometric_step" in wanted:
+        info["photometric_step"] = photometric_step(Tracker(localizer, TrackerConfig(asynchronous=False)), full)
     if "recovery" in wanted:
-        info["recovery"] = {kind: recovery(Tracker(localizer, TrackerConfig()), full, kind)
-                            for kind in ("cut", "black")}
+        info["recovery"] = {}
+        for kind in ("cut", "black"):
+            tracker = Tracker(localizer, TrackerConfig())
+            Paced(tracker, args.fps)
+            info["recovery"][kind] = recovery(tracker, full, kind)
+            tracker.close()
     info["wall_seconds"] = time.perf_counter() - wall
+    info["load_average_at_end"] = load_average()
     stem = args.stem or ("tracker" + (f"_{args.synth}" if args.synth else "") + ("_tune" if args.tune else "")
                          + (f"_first{args.frames}" if args.frames else ""))
     write_results(args.out, stem, info, markdown(info))
@@ -248,10 +362,13 @@ def markdown(info: dict) -> str:
                      f"{row['cpu_median_ms']:.1f} | {row['cpu_p99_ms']:.1f} | {row['cpu_frames_per_second']:.1f} | "
                      f"{states} |")
     if "files" in info:
-        f = info["files"]
-        lines += ["", f"Default tracker on the sequences' colour files, decoded as they are tracked (what `photoloc "
-                      f"track FOLDER` does): {f['frames']} frames in {f['seconds']:.1f} s, "
-                      f"**{f['frames_per_second']:.1f} frames/s**."]
+        lines += ["", "Default tracker on the stream's colour files, decoded as they are tracked, as fast as they go "
+                  "(what `photoloc track FOLDER` does), latency per frame (decoding not included) and frames/s "
+                  "(decoding included):", "", "| anchor | frames | seconds | frames/s | median ms | p99 ms |",
+                  "|---|---:|---:|---:|---:|---:|"]
+        for mode, f in info["files"].items():
+            lines.append(f"| {mode} | {f['frames']} | {f['seconds']:.1f} | **{f['frames_per_second']:.1f}** | "
+                         f"{f['median_ms']:.1f} | {f['p99_ms']:.1f} |")
     if "recovery" in info:
         lines += ["", "Recovery (default tracker, first sequence):", "",
                   "| event | states around it | frames until tracking/relocalized | frames until within 5 cm / 5 deg "
@@ -262,12 +379,25 @@ def markdown(info: dict) -> str:
             lines.append(f"| {label} (frame {r['event_frame']}) | {' '.join(r['states_around'])} | "
                          f"{r.get('frames_until_not_lost')} | {r['frames_until_back']} | "
                          f"{r['confident_wrong_after_event']} | {ms} |")
+    if info.get("photometric_step", {}).get("median"):
+        m = info["photometric_step"]["median"]
+        lines += ["", f"The photometric L_P + L_S (MapLocalizer.refine, 3 keyframes) as a last step on "
+                  f"{len(info['photometric_step']['frames'])} tracked frames of {info['photometric_step']['sequence']}"
+                  f" (in-line tracker): median {1000 * m['before_m']:.2f} mm / {m['before_deg']:.3f} deg before, "
+                  f"{1000 * m['after_m']:.2f} mm / {m['after_deg']:.3f} deg after, {m['cpu_ms']:.0f} ms CPU each."]
     mc = info["machine"]
     load = ", ".join(f"{x:.2f}" for x in mc["load_average_at_start"])
+    end = ", ".join(f"{x:.2f}" for x in info.get("load_average_at_end", []))
     lines += ["", f"Machine: {mc['cpu']}, {mc['cores']} cores, {info['settings']['threads']} thread(s), load average "
-              f"at start {load} (shared with other jobs: wall-clock latencies are inflated by the contention; "
-              "the CPU columns are the process CPU time per frame, 1 thread). Wall time "
-              f"{info['wall_seconds']:.0f} s.", "", f"Command: `{info['command']}`", ""]
+              f"at start {load}, at the end {end} (shared with other jobs: wall-clock latencies are inflated by the "
+              "contention; "
+              "the CPU columns are CPU time per frame: the per-frame localizer's process (its SIFT thread included), "
+              "the tracker's calling thread (an asynchronous anchor's thread not included: its own time is the "
+              "anchor_worker latency in the JSON)). Wall time "
+              f"{info['wall_seconds']:.0f} s. `ONEDNN_MAX_CPU_ISA=AVX2` is moot here: "
+              f"this CPU's ISA is {mc.get('isa')} (AVX2, no AVX-512), so oneDNN already runs its AVX2 kernels; the "
+              "tracker's own steps (OpenCV KLT, SIFT, PoseLib) do not use oneDNN.", "",
+              f"Command: `{info['command']}`", ""]
     return "\n".join(lines)
 
 

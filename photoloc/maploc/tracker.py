@@ -451,8 +451,10 @@ class Tracker:
         if outcome is None:
             return None, "", None, t
         frame = outcome.job.frame
-        if outcome.stale or frame <= self._ref_frame:
+        if outcome.stale:
             return None, f"anchor of frame {frame} dropped (the stream was reset, lost or relocalized since)", None, t
+        if frame <= self._ref_frame:
+            return None, f"anchor of frame {frame} dropped (the flow was anchored again since)", None, t
         if outcome.error:
             self._relocalize_next = True
             return None, f"anchor worker failed on frame {frame}: {outcome.error}", None, t
