@@ -285,7 +285,8 @@ def test_bad_stream_input(localizer, stores):
         tracker.track(np.zeros((120, 160, 3), np.uint8), 2.0)
     assert tracker.track(test.frame(1).image, 2.0, test.frame(1).K).state == "tracking"  # the stream goes on
     for bad in ({"method": "slam"}, {"motion": "jerk"}, {"keyframes": 0}, {"max_jump_m": -1.0},
-                {"feature_width": -1}, {"features": "surf"}, {"min_inliers": 3}, {"asynchronous": 1}):
+                {"feature_width": -1}, {"features": "surf"}, {"min_inliers": 3}, {"asynchronous": 1},
+                {"flow_check_px": -1.0}, {"flow_sets": 0}, {"anchor_retrieval": -1}, {"flow_chain": "yes"}):
         with pytest.raises(ConfigError):
             TrackerConfig(**bad)
 
