@@ -38,6 +38,7 @@ import numpy as np
 
 from photoloc.choices import FEATURES, METHODS, MOTIONS
 from photoloc.errors import ConfigError, DataError
+from photoloc.maploc.anchor import AnchorJob, AnchorWorker
 from photoloc.maploc.features import FeatureConfig, XFeatDetector, detect, extract, lift, match
 from photoloc.maploc.localizer import MapLocalizer, PnPAnswer, PnPEvidence, no_points
 from photoloc.poses import rotation_angle_deg
@@ -64,13 +65,22 @@ class TrackerConfig:
     max_cost_ratio: "photometric" rejects an error above this times the running median (of the last
     `cost_window` tracked frames); min_contrast: a frame whose grey standard deviation (0-255) is below this,
     or with more than 90 % of its pixels at 0 or 255, is not tracked; flow_window / flow_levels: KLT's window
-    (px) and pyramid levels; relocalize: try the full localizer when tracking fails (else "lost")."""
+    (px) and pyramid levels; flow_check_px: a flow point whose KLT track, run back into the reference frame,
+    lands farther than this (px) from where it started is dropped (0: no check); flow_sets: the flow follows
+    the points of this many anchors (the last one's and those before it, while they last) in one PnP;
+    anchor_retrieval: "flow"'s anchor also matches the keyframes the localizer retrieves (this many, by global
+    descriptor; 0: none); flow_chain: KLT from the previous frame (a carried anchor's points stepped through the
+    frames since its own; each step forward-backward checked) instead of from the anchor's frame; relocalize:
+    try the full localizer when tracking fails (else "lost");
+    asynchronous: "flow" runs its periodic anchor on a second thread (photoloc.maploc.anchor) and applies it to
+    the frame it was computed on, carried forward through the flow into the frame it arrives at (no stall); False:
+    the anchor runs in line with its frame (the same answers every run: tests)."""
 
     method: str = "flow"
     motion: str = "velocity"
     keyframes: int = 2
     candidates: int = 12
-    anchor_every: int = 10
+    anchor_every: int = 3
     min_flow_points: int = 60
     features: str = "sift"
     feature_width: int = 0
@@ -83,7 +93,12 @@ class TrackerConfig:
     min_contrast: float = 4.0
     flow_window: int = 21
     flow_levels: int = 3
+    flow_check_px: float = 1.0
+    flow_sets: int = 1
+    anchor_retrieval: int = 5
+    flow_chain: bool = False
     relocalize: bool = True
+    asynchronous: bool = True
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -95,16 +110,21 @@ class TrackerConfig:
         for name, low in (("keyframes", 1), ("candidates", 1), ("anchor_every", 0), ("min_flow_points", 4),
                           ("min_inliers", 4),
                           ("max_keypoints", 8), ("cost_window", 1), ("flow_window", 5), ("flow_levels", 0),
+                          ("flow_sets", 1), ("anchor_retrieval", 0),
                           ("feature_width", 0)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ConfigError(f"tracker.{name}: must be an integer >= {low}, got {value!r}")
+        if (isinstance(self.flow_check_px, bool) or not isinstance(self.flow_check_px, (int, float))
+                or not math.isfinite(self.flow_check_px) or self.flow_check_px < 0):
+            raise ConfigError(f"tracker.flow_check_px: must be a number >= 0, got {self.flow_check_px!r}")
         for name in ("max_jump_m", "max_jump_deg", "max_cost_ratio", "min_contrast"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise ConfigError(f"tracker.{name}: must be a positive number, got {value!r}")
-        if not isinstance(self.relocalize, bool):
-            raise ConfigError(f"tracker.relocalize: must be a bool, got {self.relocalize!r}")
+        for name in ("relocalize", "asynchronous", "flow_chain"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"tracker.{name}: must be a bool, got {getattr(self, name)!r}")
 
 
 @dataclass
@@ -146,6 +166,18 @@ class _Estimate(NamedTuple):
     evidence: PnPEvidence | None
     note: str
     ref2d: np.ndarray | None = None  # flow: the inliers' pixels in the reference frame they are followed from
+    older: tuple = ()  # flow: the older anchors' _Tracks followed into this frame (their inliers), newest first
+
+
+class _Track(NamedTuple):
+    """Flow points of one anchor: grey: its frame (the KLT reference); frame: its index in the stream; ref2d Nx2
+    px in it; points2d Nx2 px in the last frame; points3d Nx3 world m."""
+
+    grey: np.ndarray
+    frame: int
+    ref2d: np.ndarray
+    points2d: np.ndarray
+    points3d: np.ndarray
 
 
 def _rotvec(R: np.ndarray) -> np.ndarray:
@@ -180,7 +212,13 @@ class Tracker:
         self._detector = {"sift": lambda: None, "orb": lambda: cv2.ORB_create(nfeatures=cfg.max_keypoints),
                           "xfeat": lambda: XFeatDetector(cfg.max_keypoints)}[cfg.features]()
         self._keyframe_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._epoch = 0  # bumped by every reset, lost frame and relocalization: an anchor from before is dropped
+        self._anchor = AnchorWorker(self._anchor_job, cfg.asynchronous)
         self.reset()
+
+    def close(self) -> None:
+        """Stop the anchor's thread (a tracker is usable again after it: the thread restarts on demand)."""
+        self._anchor.close()
 
     def reset(self) -> None:
         """Forget the stream (the next frame is a first frame)."""
@@ -193,6 +231,7 @@ class Tracker:
         self._costs: deque[float] = deque(maxlen=self.cfg.cost_window)
         self._lose()  # no motion, no flow points
         self._sift_features = None  # this frame's SIFT, when an anchor computed it
+        self._relocalize_next = False  # the anchor's worker failed: the next anchor is a relocalization
         self.frames = 0
 
     # --- steps -------------------------------------------------------------------------------------
@@ -268,11 +307,14 @@ class Tracker:
                 self._keyframe_cache[i] = (desc[keep], xyz)
         return self._keyframe_cache[i]
 
-    def _frame_features(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The frame's keypoints (Nx2 px at full size) and descriptors, detected at cfg.feature_width."""
+    def _frame_features(self, grey: np.ndarray, keep: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """The frame's keypoints (Nx2 px at full size) and descriptors, detected at cfg.feature_width (keep: SIFT
+        is kept for a relocalization of this frame; not on the anchor's thread)."""
         if self._detector is None:
-            self._sift_features = extract(grey, self._feature_cfg)  # a relocalization of this frame reuses them
-            return self._sift_features
+            features = extract(grey, self._feature_cfg)
+            if keep:
+                self._sift_features = features  # a relocalization of this frame reuses them
+            return features
         keypoints, desc = detect(self._detector, grey, self.cfg.feature_width)
         return keypoints, desc if desc is not None else np.zeros((0, 32), np.uint8)
 
@@ -285,11 +327,16 @@ class Tracker:
         good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
         return (np.array([g.queryIdx for g in good], np.int64), np.array([g.trainIdx for g in good], np.int64))
 
-    def _features(self, grey, K, size, scale, prediction, clock, t) -> tuple[_Estimate, float]:
-        """Features of the frame matched against the keyframes that best see `prediction` + PnP."""
+    def _features(self, grey, K, size, scale, prediction, clock, t, keep: bool = True, image=None
+                  ) -> tuple[_Estimate, float]:
+        """Features of the frame matched against the keyframes that best see `prediction` (and, given the RGB
+        `image`, the cfg.anchor_retrieval keyframes retrieved by global descriptor) + PnP."""
         keyframes = self._choose_keyframes(prediction, K, size)
+        if image is not None and self.cfg.anchor_retrieval:
+            retrieved = self.localizer.retrieve(image, self.cfg.anchor_retrieval)
+            keyframes = retrieved + [i for i in keyframes if i not in retrieved]
         t = self._tick(clock, "keyframes", t)
-        keypoints, desc = self._frame_features(grey)
+        keypoints, desc = self._frame_features(grey, keep)
         t = self._tick(clock, "features", t)
         p2d, p3d, _ = self.localizer.correspondences(keypoints, desc, keyframes, self._keyframe_features, self._match)
         t = self._tick(clock, "match", t)
@@ -300,25 +347,58 @@ class Tracker:
                          answer.note and "features: " + answer.note), t
 
     def _flow(self, grey, K, size, scale, clock, t) -> tuple[_Estimate, float]:
-        cfg = self.cfg
         if self._grey is None or len(self._points2d) < 4:
             return _Estimate(None, 0, *no_points(), list(self._keyframes), None, None, "flow: no points to follow"), t
         # from the reference frame (the last anchor), started at the last positions: no drift accumulates
+        newest = _Track(self._grey, self._ref_frame, self._ref2d, self._points2d, self._points3d)
+        return self._follow([newest, *self._older], list(self._keyframes), grey, K, size, scale, clock, t)
+
+    def _klt(self, reference, ref2d, start2d, grey, size) -> tuple[np.ndarray, np.ndarray]:
+        """KLT of ref2d (Nx2 px in the grey `reference`), started at start2d, into `grey` -> (Nx2 px, ok N bool)."""
+        cfg = self.cfg
         moved, status, _ = cv2.calcOpticalFlowPyrLK(
-            self._grey, grey, self._ref2d.reshape(-1, 1, 2), self._points2d.reshape(-1, 1, 2).copy(),
+            reference, grey, ref2d.reshape(-1, 1, 2), start2d.reshape(-1, 1, 2).astype(np.float32).copy(),
             winSize=(cfg.flow_window, cfg.flow_window), maxLevel=cfg.flow_levels,
             criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03), flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         moved = moved.reshape(-1, 2)
         ok = (status.ravel() == 1) & np.all(np.isfinite(moved), axis=1)
         ok &= (moved[:, 0] >= 0) & (moved[:, 0] <= size[0] - 1) & (moved[:, 1] >= 0) & (moved[:, 1] <= size[1] - 1)
-        p2d, p3d = moved[ok].astype(np.float32), self._points3d[ok]
+        if cfg.flow_check_px > 0 and ok.any():  # forward-backward: a track that does not lead back has drifted
+            back, status_back, _ = cv2.calcOpticalFlowPyrLK(
+                grey, reference, moved[ok].reshape(-1, 1, 2).astype(np.float32), ref2d[ok].reshape(-1, 1, 2).copy(),
+                winSize=(cfg.flow_window, cfg.flow_window), maxLevel=cfg.flow_levels,
+                criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03),
+                flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            good = (status_back.ravel() == 1) & (np.linalg.norm(back.reshape(-1, 2) - ref2d[ok], axis=1)
+                                                 <= cfg.flow_check_px)
+            ok[np.flatnonzero(ok)[~good]] = False
+        return moved.astype(np.float32), ok
+
+    def _follow(self, tracks: list[_Track], keyframes, grey, K, size, scale, clock, t) -> tuple[_Estimate, float]:
+        """Each _Track's points followed by KLT from its reference into `grey`, + one PnP on them all: the
+        estimate's points are the first track's inliers, `older` the others' (those with 4 or more left)."""
+        moved, owner = [], []
+        for k, track in enumerate(tracks):
+            xy, ok = self._klt(track.grey, track.ref2d, track.points2d, grey, size)
+            moved.append((xy, ok))
+            owner.append(np.full(int(ok.sum()), k))
+        p2d = np.concatenate([xy[ok] for xy, ok in moved]).astype(np.float32)
+        p3d = np.concatenate([tr.points3d[ok] for tr, (_, ok) in zip(tracks, moved)])
+        owner = np.concatenate(owner)
         t = self._tick(clock, "flow", t)
         answer = self._pnp(p2d, p3d, K, size, scale)
         t = self._tick(clock, "pnp", t)
         inliers = answer.inliers
-        return _Estimate(answer.pose, answer.count, p2d[inliers], p3d[inliers], list(self._keyframes), None,
+        kept = []
+        for k, (track, (xy, ok)) in enumerate(zip(tracks, moved)):
+            mine = inliers[owner == k]
+            kept.append(track._replace(ref2d=track.ref2d[ok][mine], points2d=xy[ok][mine],
+                                       points3d=track.points3d[ok][mine]))
+        first = kept[0]
+        older = tuple(tr for tr in kept[1:] if len(tr.points2d) >= 4)
+        return _Estimate(answer.pose, answer.count, first.points2d, first.points3d, keyframes, None,
                          answer.evidence if answer.pose is not None else None, answer.note and "flow: " + answer.note,
-                         self._ref2d[ok][inliers]), t
+                         first.ref2d, older), t
 
     def _photometric(self, image, K, prediction, size, clock, t) -> tuple[_Estimate, float]:
         keyframes = self._choose_keyframes(prediction, K, size)
@@ -348,6 +428,66 @@ class Tracker:
         if dist > self.cfg.max_jump_m or angle > self.cfg.max_jump_deg:
             return f"{dist:.3f} m / {angle:.1f} deg from the prediction"
         return ""
+
+    # --- the anchor beside the flow (cfg.asynchronous) ---------------------------------------------
+    def _anchor_job(self, data: tuple) -> tuple[_Estimate, float]:
+        """On the anchor's thread: features of the frame (grey, K, size, scale, its pose) matched against the
+        keyframes that best see its pose + PnP, and checked against that pose -> (estimate, ms)."""
+        grey, K, size, scale, pose, image = data
+        start = time.perf_counter()
+        estimate, _ = self._features(grey, K, size, scale, pose, {}, start, keep=False, image=image)
+        if estimate.pose is not None and (jump := self._jump(estimate.pose, pose)):
+            estimate = estimate._replace(pose=None, note=f"features: {jump}")
+        return estimate, 1000 * (time.perf_counter() - start)
+
+    def _carry(self, grey, K, size, scale, prediction, clock, t) -> tuple[_Estimate | None, str, Any, float]:
+        """A finished anchor: dropped when stale (a reset, lost frame or relocalization since it was submitted)
+        or older than the flow's reference; else its inliers followed by KLT from the frame it was computed on
+        into this one, started at their projections through the prediction, + PnP -> (estimate or None, note,
+        (the anchor's grey frame, its index) when carried, t)."""
+        outcome = self._anchor.poll(self._epoch)
+        if outcome is None:
+            return None, "", None, t
+        frame = outcome.job.frame
+        if outcome.stale:
+            return None, f"anchor of frame {frame} dropped (the stream was reset, lost or relocalized since)", None, t
+        if frame <= self._ref_frame:
+            return None, f"anchor of frame {frame} dropped (the flow was anchored again since)", None, t
+        if outcome.error:
+            self._relocalize_next = True
+            return None, f"anchor worker failed on frame {frame}: {outcome.error}", None, t
+        anchor, ms = outcome.result
+        clock["anchor_worker"] = round(ms, 2)
+        if anchor.pose is None:
+            return None, f"anchor of frame {frame}: {anchor.note}", None, t
+        reference = outcome.job.data[0]
+        if self.cfg.flow_chain:  # through the frames since the anchor's, one step at a time, into the last one
+            since = [g for n, g in self._history if n > frame]
+            if len(since) + 1 < self.frames - frame:
+                return None, f"anchor of frame {frame} dropped (older than the frames kept)", None, t
+            points2d, points3d = anchor.points2d, anchor.points3d
+            for g in since:
+                moved, ok = self._klt(reference, points2d, points2d, g, size)
+                points2d, points3d, reference = moved[ok], points3d[ok], g
+            tracks = [_Track(reference, frame, points2d, points2d, points3d)]
+        else:  # from the anchor's frame, started at the points' projections through the prediction
+            w2c = np.linalg.inv(prediction)
+            cam = anchor.points3d.astype(np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
+            front = cam[:, 2] > 1e-6
+            start = np.where(front[:, None], (cam @ K.T)[:, :2] / np.maximum(cam[:, 2:], 1e-6), anchor.points2d)
+            tracks = [_Track(reference, frame, anchor.points2d, start.astype(np.float32), anchor.points3d)]
+        if self._grey is not None and len(self._points2d) >= 4:  # with the flow's points: the anchors before help
+            tracks += [_Track(self._grey, self._ref_frame, self._ref2d, self._points2d, self._points3d), *self._older]
+        carried, t = self._follow(tracks, list(anchor.keyframes), grey, K, size, scale, clock, t)
+        if carried.pose is not None and (jump := self._jump(carried.pose, prediction)):
+            carried = carried._replace(pose=None, note=f"flow: {jump}")
+        if carried.pose is None:
+            return None, f"anchor of frame {frame} not carried ({carried.note})", None, t
+        return carried, "", (reference, frame), t
+
+    def _submit_anchor(self, grey, K, size, scale, pose, image) -> None:
+        self._anchor.submit(AnchorJob(self._epoch, self.frames, (grey, K, size, scale, pose.copy(), image)))
+        self._since_anchor = 0
 
     # --- the stream --------------------------------------------------------------------------------
     def track(self, image: np.ndarray, timestamp: float | None = None, K: np.ndarray | None = None) -> TrackResult:
@@ -381,27 +521,40 @@ class Tracker:
         t = self._tick(clock, "predict", t)
         estimate, note = None, ""
         if self._good:  # tracking: estimate against the map from the prediction
-            method, anchored, failed_anchor = cfg.method, cfg.method != "flow", False
+            method, anchored, failed_anchor, carried_from = cfg.method, cfg.method != "flow", False, None
             if method == "flow":
-                estimate, t = self._flow(grey, K, size, scale, clock, t)
-                if estimate.pose is not None and (jump := self._jump(estimate.pose, prediction)):
-                    estimate = estimate._replace(pose=None, note=f"flow: {jump}")
+                carried, note, carried_from, t = (self._carry(grey, K, size, scale, prediction, clock, t)
+                                                  if cfg.asynchronous else (None, "", None, t))
+                if carried is not None:
+                    estimate = carried
+                else:
+                    estimate, t = self._flow(grey, K, size, scale, clock, t)
+                    if estimate.pose is not None and (jump := self._jump(estimate.pose, prediction)):
+                        estimate = estimate._replace(pose=None, note=f"flow: {jump}")
                 flowing = estimate.pose is not None
                 thin = len(estimate.points2d) < cfg.min_flow_points and self._since_anchor >= 2
+                due = thin or (cfg.anchor_every and self._since_anchor >= cfg.anchor_every)
+                if cfg.asynchronous and flowing and not self._relocalize_next:
+                    if due and not self._anchor.busy:  # beside the next frames' flow, applied when it is done
+                        self._submit_anchor(grey, K, size, scale, estimate.pose, query)
+                    due = False
+                if self._relocalize_next and (due or not flowing):  # the anchor's worker failed: the localizer
+                    note = "; ".join(x for x in (note, "the anchor's worker failed: relocalizing") if x)
+                    estimate = estimate._replace(pose=None, note="")
                 # an anchor before any relocalization: checked against the prediction, it held more frames on
                 # the held-out sequence than the localizer alone (which then reuses its SIFT features)
-                if not flowing or thin or (cfg.anchor_every and self._since_anchor >= cfg.anchor_every):
+                elif not flowing or due:
                     # anchor: features matched against the keyframes alone (the flow's 2D tracks drift; with
                     # them in its PnP the anchor followed the drift: 7.3 cm instead of 3.3 on the test frames)
                     anchor, t = self._features(grey, K, size, scale, estimate.pose if flowing else prediction,
-                                               clock, t)
+                                               clock, t, image=query)
                     if anchor.pose is not None and (jump := self._jump(anchor.pose, prediction)):
                         anchor = anchor._replace(pose=None, note=f"features: {jump}")
                     if anchor.pose is not None or not flowing:
-                        note = estimate.note if not flowing else ""
+                        note = "; ".join(x for x in (note, estimate.note if not flowing else "") if x)
                         estimate, method, anchored = anchor, "features", True
                     else:  # the flow holds where the anchor failed: keep it, try again later
-                        note, failed_anchor = anchor.note, True
+                        note, failed_anchor = "; ".join(x for x in (note, anchor.note) if x), True
             elif method == "features":
                 estimate, t = self._features(grey, K, size, scale, prediction, clock, t)
             else:
@@ -409,7 +562,8 @@ class Tracker:
             if estimate.pose is not None and method != "flow" and (jump := self._jump(estimate.pose, prediction)):
                 estimate = estimate._replace(pose=None, note=f"{method}: {jump}")
             if estimate.pose is not None:
-                self._accept(estimate.pose, grey, estimate, anchored, rereference=failed_anchor)
+                self._accept(estimate.pose, grey, estimate, anchored, rereference=failed_anchor,
+                             carried=carried_from if method == "flow" else None)
                 confidence = (self._cost_confidence(estimate.photometric) if method == "photometric"
                               else self.localizer.cfg.confidence(estimate.evidence, cfg.min_inliers))
                 if estimate.photometric is not None:
@@ -420,6 +574,7 @@ class Tracker:
         if not cfg.relocalize:
             self._lose()
             return finish(TrackResult(self._last_pose.copy(), "lost", 0.0, "none", note=note or "not tracked"))
+        self._relocalize_next = False
         result = self.localizer.localize(query, K, features=self._sift_features)
         for name, ms in result.timings_ms.items():
             if name != "total":
@@ -445,18 +600,34 @@ class Tracker:
         return float(min(1.0, median / max(cost, 1e-12)))
 
     def _accept(self, pose: np.ndarray, grey: np.ndarray, estimate: _Estimate, anchored: bool,
-                rereference: bool = False) -> None:
+                rereference: bool = False, carried: tuple[np.ndarray, int] | None = None) -> None:
         """Take `pose`; the flow follows the estimate's inliers from then on: from this frame when it is an anchor
-        (or `rereference`: an anchor failed, the flow's own points restart here), else from the same reference."""
+        (or `rereference`: an anchor failed, the flow's own points restart here), from the anchor's frame when
+        they were `carried` (its grey image, its index) from it, else from the same reference."""
         self._good = (self._good + [pose.copy()])[-2:]
         self._last_pose = pose.copy()
+        if anchored and self._grey is not None and len(self._points2d) >= 4:  # the anchor before: an older track
+            older = (_Track(self._grey, self._ref_frame, self._ref2d, self._points2d, self._points3d), *estimate.older)
+        else:
+            older = estimate.older
+        self._older = older[:self.cfg.flow_sets - 1]
         self._points2d, self._points3d = estimate.points2d, estimate.points3d
-        if anchored:
+        if anchored or carried is not None:
             self._keyframes = list(estimate.keyframes)
-        if anchored or rereference or estimate.ref2d is None:
+        if carried is not None:
+            self._ref_frame = carried[1]
+        elif anchored or rereference or estimate.ref2d is None:
+            self._ref_frame = self.frames
+        if self.cfg.flow_chain:  # the next frame's flow starts from this one
+            self._grey, self._ref2d = grey, self._points2d
+            self._older = tuple(tr._replace(grey=grey, ref2d=tr.points2d) for tr in self._older)
+        elif carried is not None:
+            self._grey, self._ref2d = carried[0], estimate.ref2d
+        elif anchored or rereference or estimate.ref2d is None:
             self._grey, self._ref2d = grey, self._points2d
         else:
             self._ref2d = estimate.ref2d
+        self._history.append((self.frames, grey))
         self._since_anchor = 0 if anchored or rereference else self._since_anchor + 1
 
     def _lose(self) -> None:
@@ -465,7 +636,11 @@ class Tracker:
         self._grey: np.ndarray | None = None  # the flow's reference frame (grey)
         self._points2d, self._points3d = no_points()  # the flow points' last pixels, their world points
         self._ref2d = self._points2d  # their pixels in the reference frame
+        self._ref_frame = -1  # the reference frame's index (an anchor from before it is not applied)
+        self._older: tuple[_Track, ...] = ()  # the anchors before's flow points, still followed (cfg.flow_sets)
+        self._history: deque[tuple[int, np.ndarray]] = deque(maxlen=64)  # (index, grey) of the accepted frames
         self._costs.clear()
+        self._epoch += 1  # an anchor still running belongs to the stream before this: dropped when it arrives
 
     def __call__(self, images, timestamps=None, K=None) -> list[TrackResult]:
         timestamps = [None] * len(images) if timestamps is None else timestamps
