@@ -115,3 +115,5 @@ class FrameSession:
         finally:  # a frame in work finishes (its thread cannot be stopped); its answer has nobody to go to
             if self._work is not None:
                 await asyncio.gather(self._work, return_exceptions=True)
+            if self._tracker is not None:
+                self._tracker.close()  # the asynchronous anchor's thread ends with its session
