@@ -563,6 +563,9 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--track-keyframes", type=int, help="keyframes the tracker matches against")
     g.add_argument("--features", choices=FEATURES,
                    help="the anchor's features (sift: the map's; xfeat needs photoloc[xfeat])")
+    g.add_argument("--in-line-anchor", action="store_true",
+                   help="run the anchor in line, not beside the flow on a second thread (tracker.asynchronous=false:"
+                        " slower, and the same answers run after run)")
     g.add_argument("--fps", type=float, help="timestamps = index / FPS where the source has none (default 30)")
 
 
@@ -570,7 +573,8 @@ def _tracker(args: argparse.Namespace, localizer):
     from photoloc.maploc.tracker import Tracker, TrackerConfig
 
     given = {"method": args.method, "motion": args.motion, "anchor_every": args.anchor_every,
-             "keyframes": args.track_keyframes, "features": args.features}
+             "keyframes": args.track_keyframes, "features": args.features,
+             "asynchronous": False if args.in_line_anchor else None}
     cfg = TrackerConfig(**{name: value for name, value in given.items() if value is not None})
     return Tracker(localizer, cfg)
 

@@ -76,6 +76,9 @@ def test_tracker_options_default_to_the_tracker_config(monkeypatch):
     args = build_parser().parse_args(["track", "x", "--map", "m", "--anchor-every", "3", "--method", "features"])
     cfg = _tracker(args, None)
     assert (cfg.anchor_every, cfg.method, cfg.keyframes) == (3, "features", TrackerConfig().keyframes)
+    assert TrackerConfig().asynchronous and cfg.asynchronous  # the anchor beside the flow by default
+    args = build_parser().parse_args(["track", "x", "--map", "m", "--in-line-anchor"])
+    assert _tracker(args, None).asynchronous is False
 
 
 def test_descriptor_images_are_prepared_as_export_prepares_them():
