@@ -3,6 +3,8 @@ those at or above each confidence level, on every benchmark set, and the fit of 
 
     .venv/bin/python -m benchmarks.bench_confidence --fit --every 2   # tuning sets -> LocalizerConfig weights
     .venv/bin/python -m benchmarks.bench_confidence --every 2         # the reliability table on the test sets
+    .venv/bin/python -m benchmarks.bench_confidence --calibration-tune --every 2  # the intrinsics check's statistics
+    .venv/bin/python -m benchmarks.bench_confidence --calibration --every 5       # wrong-calibration rows (issue 29)
 
 Tuning sets (--fit; never the test split): the real sample with map = training split minus its last sequence,
 queries = that sequence; a synthetic room (320x240, 3 sequences) with map = sequence 1, queries = sequence 2.
@@ -10,6 +12,11 @@ Test sets: the real sample's test split against the map of its training split; t
 against the map of sequences 1-2; and queries from ANOTHER scene (the synthetic room's against the real map, the
 real test split against the synthetic map), which must get confidence ~0. Every --every-th query of the real
 sets (the synthetic sets are 30 queries each, all used).
+Wrong calibrations (issue 29): the same queries given a wrong K (focal x 0.9, 1.1, 0.75, 1.25; principal point
++100 px in x and y at 640 px width, scaled with the width), per frame (MapLocalizer) and as a stream (Tracker,
+every frame of the query sequences), on the real test split, the synthetic room's test sequence and the TUM
+fr1/rpy sample (map = its first 2 s, queries = the last 2 s, "ros" calibration; skipped when absent).
+--calibration-tune records the check's statistics (photoloc.maploc.calibration) on the tuning sets only.
 The confidence is recomputed from each answer's recorded evidence with LocalizerConfig.confidence (the same
 function), so one localization run serves the fit and the table.
 """
@@ -139,6 +146,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fit", action="store_true", help="localize the tuning sets and fit the confidence weights")
     p.add_argument("--only", help="comma-separated maps (real, synth, real-tune, synth-tune): localize and cache "
                                   "only their sets, write no result")
+    p.add_argument("--calibration", action="store_true", help="wrong-calibration rows on the test sets (issue 29)")
+    p.add_argument("--calibration-tune", action="store_true", help="the intrinsics check's statistics on the "
+                                                                   "tuning sets")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = p.parse_args(argv)
@@ -149,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     cv2.setNumThreads(args.threads)
     args.root = args.root or default_root()
     args.work.mkdir(parents=True, exist_ok=True)
+    if args.calibration or args.calibration_tune:
+        return calibration_main(args, argv)
     wall = time.perf_counter()
     sets = scenes(args)
     cfg = LocalizerConfig()
@@ -247,6 +259,254 @@ def markdown(info: dict, cfg: LocalizerConfig) -> str:
     lines += ["", f"Machine: {mc['cpu']}, {mc['cores']} cores, load average at start {load} (shared). "
               f"Wall time {info['wall_seconds']:.0f} s.", "", f"Command: `{info['command']}`", ""]
     return "\n".join(lines)
+
+
+
+# --- wrong calibrations (issue 29) ---------------------------------------------------------------------------
+#: name -> (focal factor, principal-point offset in px at 640 px width)
+WRONG_K = {"right": (1.0, 0.0), "focal -10%": (0.9, 0.0), "focal +10%": (1.1, 0.0), "focal -25%": (0.75, 0.0),
+           "focal +25%": (1.25, 0.0), "pp +100 px": (1.0, 100.0)}
+#: the tuning variants (--calibration-tune): finer, to see where the check starts to see the error
+TUNE_K = {"right": (1.0, 0.0), "focal -5%": (0.95, 0.0), "focal +5%": (1.05, 0.0), "focal -10%": (0.9, 0.0),
+          "focal +10%": (1.1, 0.0), "focal -25%": (0.75, 0.0), "focal +25%": (1.25, 0.0), "pp +50 px": (1.0, 50.0),
+          "pp +100 px": (1.0, 100.0)}
+CLOSE_M, CLOSE_DEG = 0.05, 5.0
+
+
+def wrong_K(K: np.ndarray, width: int, variant: tuple[float, float]) -> np.ndarray:
+    """K with its focal scaled and its principal point moved (px at 640 width, scaled to `width`)."""
+    factor, offset = variant
+    out = np.array(K, np.float64)
+    out[0, 0] *= factor
+    out[1, 1] *= factor
+    out[0, 2] += offset * width / 640
+    out[1, 2] += offset * width / 640
+    return out
+
+
+def tum_sets(args) -> tuple[Map, FrameStore] | None:
+    """The TUM sample's protocol A (map = first 2 s, queries = last 2 s, calibration "ros"), or None."""
+    import os
+
+    from photoloc.config import DataConfig
+    from photoloc.data.formats import open_dataset
+    from photoloc.data.recording import RecordingSettings
+    from photoloc.maploc.map import build_scene_map
+
+    root = Path(os.environ.get("PHOTOLOC_TUM_SAMPLE", REPO.parent / "shared" / "data" / "tum-fr1-rpy-sample"))
+    if not (root / "rgb.txt").is_file():
+        return None
+    data = DataConfig(root=str(root), dataset="tum", width=640, height=480,
+                      recording=RecordingSettings(calibration="ros", block_s=4.0, test_share=0.5))
+    path = args.work / "tum-A.map"
+    try:
+        the_map = Map.open(path)
+    except Exception:
+        the_map = build_scene_map(root, "", path, store=open_dataset(data, "train", progress=False, native=True),
+                                  progress=False, overwrite=path.exists())
+    return the_map, open_dataset(data, "test", progress=False)
+
+
+def _error(pose: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
+    from photoloc.poses import rotation_angle_deg
+
+    return float(np.linalg.norm(pose[:3, 3] - gt[:3, 3])), float(rotation_angle_deg(pose[:3, :3], gt[:3, :3]))
+
+
+def calibration_frames(the_map: Map, queries: FrameStore, variants: dict) -> dict[str, list[dict]]:
+    """Every query localized (MapLocalizer.localize, default settings) with each K variant -> variant -> records
+    (error, confidence before / after the check, the check's statistics)."""
+    localizer = MapLocalizer(the_map, None, LocalizerConfig())
+    cfg, gt = localizer.cfg, queries.poses()
+    out: dict[str, list[dict]] = {name: [] for name in variants}
+    for i in range(len(queries)):
+        frame = queries.frame(i)
+        for name, variant in variants.items():
+            K = wrong_K(frame.K, frame.image.shape[1], variant)
+            cpu = time.process_time()
+            res = localizer.localize(frame.image, K)
+            cpu = 1000 * (time.process_time() - cpu)
+            check_cpu = None
+            if res.intrinsics is not None:  # the check's own CPU time (the stage's wall time includes waiting)
+                from photoloc.maploc.calibration import check_intrinsics
+
+                size = (frame.image.shape[1], frame.image.shape[0])
+                check_cpu = time.process_time()
+                for _ in range(3):
+                    check_intrinsics(res.points2d, res.points3d, K, size, res.pose)
+                check_cpu = 1000 * (time.process_time() - check_cpu) / 3
+            te, re = _error(res.pose, gt[i])
+            check = res.intrinsics
+            before = (cfg.confidence(PnPEvidence(res.inliers, res.coverage, res.residual))
+                      if res.stage.startswith("pnp") else 0.0)
+            out[name].append({"stage": res.stage, "inliers": res.inliers, "coverage": res.coverage,
+                              "residual": res.residual, "confidence": res.confidence, "confidence_unchecked": before,
+                              "error_m": te, "error_deg": re, "right": bool(te < RIGHT_M and re < RIGHT_DEG),
+                              "close": bool(te < CLOSE_M and re < CLOSE_DEG),
+                              "verdict": check.verdict if check else None,
+                              "ratio": check.ratio if check else None, "z": list(check.z) if check else None,
+                              "pp": [check.cx - check.given[2], check.cy - check.given[3]] if check else None,
+                              "ms_check": res.timings_ms.get("intrinsics"), "ms": res.timings_ms.get("total"),
+                              "cpu_ms": cpu, "check_cpu_ms": check_cpu})
+    return out
+
+
+def calibration_tracks(the_map: Map, queries: FrameStore, variants: dict) -> dict[str, list[dict]]:
+    """Every query sequence tracked (Tracker, default settings) with each K variant -> variant -> per frame."""
+    from photoloc.maploc.stream import store_sequences
+    from photoloc.maploc.tracker import Tracker
+
+    tracker = Tracker(MapLocalizer(the_map, None, LocalizerConfig()))
+    unsure_below = tracker.localizer.cfg.unsure_below
+    out: dict[str, list[dict]] = {name: [] for name in variants}
+    for name, variant in variants.items():
+        for _, frames in store_sequences(queries):
+            tracker.reset()
+            for frame in frames:
+                K = wrong_K(frame.K, frame.image.shape[1], variant)
+                r = tracker.track(frame.image, frame.timestamp, K)
+                te, re = _error(r.pose, frame.gt)
+                out[name].append({"state": r.state, "confidence": r.confidence, "error_m": te, "error_deg": re,
+                                  "right": bool(te < RIGHT_M and re < RIGHT_DEG),
+                                  "close": bool(te < CLOSE_M and re < CLOSE_DEG),
+                                  "sure": bool(r.state != "lost" and r.confidence >= unsure_below),
+                                  "intrinsics_note": "intrinsics disagree" in r.note, "ms": r.timings_ms["total"]})
+    return out
+
+
+def calibration_rows(records: dict[str, list[dict]], unsure_below: float, tracking: bool) -> list[dict]:
+    """Per variant: answers, sure answers, sure answers > 5 cm / 5 deg off, right answers kept, flagged share;
+    with "before" (the check off: the confidence unchecked, the tracker's states as it tracked) beside them."""
+    rows = []
+    for name, recs in records.items():
+        if tracking:
+            sure = [r["sure"] for r in recs]
+            before = [r["state"] != "lost" or r["intrinsics_note"] for r in recs]  # what it claimed before the check
+            flagged = sum(r["intrinsics_note"] for r in recs)
+        else:
+            sure = [r["confidence"] >= unsure_below and r["stage"].startswith("pnp") for r in recs]
+            before = [r["confidence_unchecked"] >= unsure_below and r["stage"].startswith("pnp") for r in recs]
+            flagged = sum(r["verdict"] == "disagree" for r in recs)
+        right = [r["right"] for r in recs]
+        far = [not r["close"] for r in recs]
+        rows.append({"variant": name, "n": len(recs), "flagged": flagged,
+                     "sure": int(sum(sure)), "sure_far": int(sum(s and f for s, f in zip(sure, far))),
+                     "sure_right": int(sum(s and g for s, g in zip(sure, right))),
+                     "sure_before": int(sum(before)) if not tracking else None,
+                     "sure_far_before": int(sum(s and f for s, f in zip(before, far))) if not tracking else None,
+                     "sure_right_before": int(sum(s and g for s, g in zip(before, right))) if not tracking else None,
+                     "max_error_sure_m": max([r["error_m"] for r, s in zip(recs, sure) if s], default=None),
+                     "median_check_ms": (float(np.median([r["ms_check"] for r in recs if r.get("ms_check")]))
+                                         if not tracking and any(r.get("ms_check") for r in recs) else None),
+                     "median_check_cpu_ms": (float(np.median([r["check_cpu_ms"] for r in recs
+                                                              if r.get("check_cpu_ms")]))
+                                             if not tracking and any(r.get("check_cpu_ms") for r in recs) else None),
+                     "median_cpu_ms": (float(np.median([r["cpu_ms"] for r in recs])) if not tracking else None)})
+    return rows
+
+
+def calibration_main(args, argv) -> int:
+    """--calibration (the rows on the test sets) or --calibration-tune (the check's statistics on the tuning
+    sets)."""
+    wall = time.perf_counter()
+    sets = scenes(args)
+    cfg = LocalizerConfig()
+    tune = args.calibration_tune
+    variants = TUNE_K if tune else WRONG_K
+    info = {"machine": machine(), "command": command_line("benchmarks.bench_confidence", argv),
+            "settings": {"every": args.every, "variants": variants, "unsure_below": cfg.unsure_below,
+                         "calibration": vars(cfg.calibration) if cfg.calibration else "defaults",
+                         "close": f"< {CLOSE_M} m and < {CLOSE_DEG} deg"}, "sets": {}}
+    plan = ["real-tune", "synth-tune"] if tune else ["real", "synth", "tum"]
+    plan = [name for name in plan if not args.only or name in args.only.split(",")]
+    for name in plan:
+        if name == "tum":
+            got = tum_sets(args)
+            if got is None:
+                print("tum: the TUM sample is absent, skipped", flush=True)
+                continue
+            the_map, queries, all_queries = got[0], got[1], got[1]
+        else:
+            maps, queries = sets[name]()
+            the_map = open_or_build(args.work / f"{name}.map", maps)
+            all_queries = queries
+            if name == "real" and args.every > 1 and not tune:  # the stream: every frame of the test split
+                all_queries = store(args.root, "redkitchen", list_frames(args.root, "redkitchen", "test"), "test")
+        started = time.perf_counter()
+        entry = {"frames": calibration_frames(the_map, queries, variants)}
+        print(f"{name}: per frame done ({time.perf_counter() - started:.0f} s)", flush=True)
+        if not tune:
+            entry["tracks"] = calibration_tracks(the_map, all_queries, variants)
+            entry["rows_frames"] = calibration_rows(entry["frames"], cfg.unsure_below, False)
+            entry["rows_tracks"] = calibration_rows(entry["tracks"], cfg.unsure_below, True)
+        entry["seconds"] = round(time.perf_counter() - started, 1)
+        info["sets"][name] = entry
+        print(f"{name}: done ({entry['seconds']:.0f} s)", flush=True)
+    info["wall_seconds"] = round(time.perf_counter() - wall, 1)
+    info["load_average_at_end"] = [round(x, 2) for x in __import__("os").getloadavg()]
+    stem = "calibration_tune" if tune else "confidence_calibration"
+    write_results(args.out, stem, info, calibration_tune_markdown(info) if tune else calibration_markdown(info))
+    return 0
+
+
+def _machine_lines(info: dict) -> list[str]:
+    mc = info["machine"]
+    load = ", ".join(f"{x:.2f}" for x in mc["load_average_at_start"])
+    end = ", ".join(f"{x:.2f}" for x in info["load_average_at_end"])
+    return ["", f"Machine: {mc['cpu']}, {mc['cores']} cores, load average at start {load}, at the end {end} (shared "
+            f"with other sessions: timings are under load). Wall time {info['wall_seconds']:.0f} s.", "",
+            f"Command: `{info['command']}`", ""]
+
+
+def calibration_markdown(info: dict) -> str:
+    s = info["settings"]
+    lines = ["# Wrong calibrations: the intrinsics check against the map (issue 29)", "",
+             f"Each query given a wrong K; sure = confidence >= {s['unsure_below']} (per frame) / not lost and "
+             f"confidence >= it (tracking); far = more than 5 cm or 5 deg off; right = within 10 cm / 10 deg. "
+             "\"before\": the same answers with the check off (per frame: the confidence without the cap; tracking: "
+             "every frame it claimed, tracking or relocalized, before the check stopped it). Check: "
+             f"{s['calibration']}. Every {s['every']}-th real query per frame; every frame of the test sequences "
+             "when tracking.", ""]
+    for kind, key in (("Per frame (MapLocalizer)", "rows_frames"), ("Tracking (Tracker)", "rows_tracks")):
+        lines += [f"## {kind}", "", "| set | K | queries | flagged | sure | sure far | sure right | sure before | "
+                  "sure far before | sure right before | max error of a sure answer (m) | "
+                  "check ms wall / CPU (median) | query CPU ms (median) |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for name, entry in info["sets"].items():
+            for r in entry[key]:
+                cells = [r["sure_before"], r["sure_far_before"], r["sure_right_before"]]
+                cells = ["-" if c is None else str(c) for c in cells]
+                err = "-" if r["max_error_sure_m"] is None else f"{r['max_error_sure_m']:.3f}"
+                ms = "-" if r["median_check_ms"] is None else f"{r['median_check_ms']:.1f}"
+                ms += "" if r["median_check_cpu_ms"] is None else f" / {r['median_check_cpu_ms']:.1f}"
+                cpu = "-" if r["median_cpu_ms"] is None else f"{r['median_cpu_ms']:.0f}"
+                lines.append(f"| {name} | {r['variant']} | {r['n']} | {r['flagged']} | {r['sure']} | {r['sure_far']} "
+                             f"| {r['sure_right']} | " + " | ".join(cells) + f" | {err} | {ms} | {cpu} |")
+        lines.append("")
+    return "\n".join(lines + _machine_lines(info))
+
+
+def calibration_tune_markdown(info: dict) -> str:
+    lines = ["# The intrinsics check's statistics on the tuning sets (issue 29)", "",
+             "Per K variant, over the PnP answers: the estimated / given focal ratio and |z| (the difference in "
+             "the estimate's standard deviations) of the focal and of the principal point (the larger of x, y): "
+             "median and max for the right K, median and min where it is wrong; flagged: verdict \"disagree\" with "
+             f"the check's settings {info['settings']['calibration']}.", "",
+             "| set | K | PnP answers | flagged | ratio median | focal abs(z) median | focal abs(z) max / min | "
+             "pp abs(z) median | pp abs(z) max / min |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, entry in info["sets"].items():
+        for variant, recs in entry["frames"].items():
+            checked = [r for r in recs if r["z"] is not None and r["verdict"] != "unknown"]
+            if not checked:
+                lines.append(f"| {name} | {variant} | 0 | - | - | - | - | - | - |")
+                continue
+            zf = np.array([abs(r["z"][0]) for r in checked])
+            zp = np.array([max(abs(r["z"][1]), abs(r["z"][2])) for r in checked])
+            pick = np.max if variant == "right" else np.min
+            lines.append(f"| {name} | {variant} | {len(checked)} | {sum(r['verdict'] == 'disagree' for r in checked)} "
+                         f"| {np.median([r['ratio'] for r in checked]):.3f} | {np.median(zf):.1f} | {pick(zf):.1f} | "
+                         f"{np.median(zp):.1f} | {pick(zp):.1f} |")
+    return "\n".join(lines + _machine_lines(info))
 
 
 if __name__ == "__main__":

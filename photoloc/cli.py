@@ -485,6 +485,56 @@ def _run_map_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- calibrate (photoloc.maploc.calibration) ------------------------------------------------------------
+def _add_calibrate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("calibrate", help="estimate a camera's intrinsics from a few of its images against a map",
+                       description="Localizes IMAGEs (one camera, one size) against MAP, pools their PnP inliers "
+                                   "and fits the focal (the aspect ratio of the start kept) and principal point "
+                                   "(OpenCV, no distortion), localizing again with the estimate until it settles. "
+                                   "Prints FX FY CX CY (for --intrinsics) and writes them as a camera.json with "
+                                   "--out (depth written as registered to colour: the map localizer reads the "
+                                   "colour camera only).")
+    p.add_argument("images", nargs="+", metavar="IMAGE")
+    p.add_argument("--map", required=True, help="the map (`photoloc map build`)")
+    p.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"),
+                   help="where to start, at the images' size (default: the map's camera)")
+    p.add_argument("--out", help="write the estimate here as camera.json (photoloc.data.camera)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    p.set_defaults(func=_run_calibrate)
+
+
+def _run_calibrate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import numpy as np
+
+    from photoloc.data.camera import Calibration, Intrinsics, save_calibration
+    from photoloc.data.images import read_color
+    from photoloc.errors import ConfigError
+    from photoloc.maploc.calibration import calibrate_images
+    from photoloc.maploc.localizer import LocalizerConfig, MapLocalizer
+
+    out = Path(args.out) if args.out else None
+    if out is not None and out.exists() and not args.overwrite:
+        raise ConfigError(f"{out}: exists; pass --overwrite to replace it")
+    K = None
+    if args.intrinsics:
+        fx, fy, cx, cy = args.intrinsics
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    images = [read_color(path) for path in args.images]
+    found = calibrate_images(MapLocalizer(args.map, None, LocalizerConfig(prior_k=0)), images, K)
+    h, w = images[0].shape[:2]
+    estimate = Intrinsics(found.K[0, 0], found.K[1, 1], found.K[0, 2], found.K[1, 2], w, h)
+    sd = found.sigma
+    print(f"intrinsics at {w}x{h}: fx {estimate.fx:.1f} fy {estimate.fy:.1f} cx {estimate.cx:.1f} cy {estimate.cy:.1f}"
+          f" (std {sd[1]:.1f} / {sd[1]:.1f} / {sd[2]:.1f} / {sd[3]:.1f} px; {found.frames} of {len(images)} frames, "
+          f"{found.points} inliers, RMS {found.rms:.2f} px, {found.rounds} rounds)")
+    print(f"--intrinsics {estimate.fx:.2f} {estimate.fy:.2f} {estimate.cx:.2f} {estimate.cy:.2f}")
+    if out is not None:
+        print(f"wrote {save_calibration(Calibration.registered(estimate), out)}")
+    return 0
+
+
 # --- serve (photoloc.serve) ---------------------------------------------------------------------------
 def _add_serve(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("serve", help="the map localizer as a service: HTTP + WebSocket API and a live page",
@@ -772,6 +822,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_export(sub)
     _add_map(sub)
     _add_track(sub)
+    _add_calibrate(sub)
     _add_info(sub)
     _add_import(sub)
     _add_serve(sub)

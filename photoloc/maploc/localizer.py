@@ -64,7 +64,11 @@ class LocalizerConfig:
     engine (photoloc.maploc.map.DESCRIPTOR_ENGINES: "onnx", 3.7x faster than "eager" torch, same descriptors);
     query_keypoints: the query keeps at most this many SIFT keypoints (the strongest; 0: the map's setting, 2000
     by default): 1500 gave the same answers as 2000 on the held-out training sequence at 3/4 of the matching
-    cost (benchmarks/results/maploc_tune_speed.md); ignored when `features` is given."""
+    cost (benchmarks/results/maploc_tune_speed.md); ignored when `features` is given;
+    check_intrinsics: a PnP answer's inliers also estimate the query's intrinsics
+    (photoloc.maploc.calibration.check_intrinsics, ~3 ms of CPU); when the given ones disagree with the map, the
+    answer's confidence is capped at intrinsics_confidence (below unsure_below: "unsure") and `note` says why;
+    calibration: that check's thresholds (photoloc.maploc.calibration.CalibrationConfig; None: defaults)."""
 
     retrieval_k: int = 5
     prior_k: int = 3
@@ -82,6 +86,9 @@ class LocalizerConfig:
     overlap: bool = True
     descriptor_engine: str = "onnx"
     query_keypoints: int = 1500
+    check_intrinsics: bool = True
+    intrinsics_confidence: float = 0.5
+    calibration: Any = None
 
     def confidence(self, evidence: PnPEvidence | None, min_inliers: int | None = None) -> float:
         """P(answer within 10 cm / 10 deg | its PnP evidence), a logistic of (1, ln inliers, coverage,
@@ -113,9 +120,17 @@ class LocalizerConfig:
             raise ConfigError(f"localizer.overlap: must be a bool, got {self.overlap!r}")
         if not isinstance(self.pnp, bool):
             raise ConfigError(f"localizer.pnp: must be a bool, got {self.pnp!r}")
+        if not isinstance(self.check_intrinsics, bool):
+            raise ConfigError(f"localizer.check_intrinsics: must be a bool, got {self.check_intrinsics!r}")
+        if self.calibration is not None:
+            from photoloc.maploc.calibration import CalibrationConfig
+
+            if not isinstance(self.calibration, CalibrationConfig):
+                raise ConfigError("localizer.calibration: must be a CalibrationConfig or None, got "
+                                  f"{type(self.calibration).__name__}")
         if not (math.isfinite(self.max_reproj_error_px) and self.max_reproj_error_px > 0):
             raise ConfigError(f"localizer.max_reproj_error_px: must be positive, got {self.max_reproj_error_px!r}")
-        for name in ("min_coverage", "unsure_below"):
+        for name in ("min_coverage", "unsure_below", "intrinsics_confidence"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
                 raise ConfigError(f"localizer.{name}: must be a number in [0, 1], got {value!r}")
@@ -123,6 +138,9 @@ class LocalizerConfig:
         if (not isinstance(weights, (tuple, list)) or len(weights) != 4
                 or not all(isinstance(w, (int, float)) and math.isfinite(w) for w in weights)):
             raise ConfigError(f"localizer.confidence_weights: must be 4 finite numbers, got {weights!r}")
+        if self.check_intrinsics and self.intrinsics_confidence >= self.unsure_below:
+            raise ConfigError(f"localizer.intrinsics_confidence: must be below unsure_below ({self.unsure_below}), "
+                              f"got {self.intrinsics_confidence} (an answer whose intrinsics disagree is unsure)")
         object.__setattr__(self, "confidence_weights", tuple(float(w) for w in weights))
         if self.features is not None and not isinstance(self.features, FeatureConfig):
             raise ConfigError(f"localizer.features: must be a FeatureConfig or None, got "
@@ -150,7 +168,9 @@ class LocalizeResult:
     (0 without PnP); coverage, residual: their PnPEvidence (0 / None without PnP); photometric_error:
     λ_P·L_P + λ_S·L_S at the answer (None without refinement); keyframes: map indices used; timings_ms: per
     stage; note: why a fallback was taken; points2d Nx2 px (in the query as matched, see _query) / points3d
-    Nx3 world m: the PnP inliers behind a "pnp" pose (empty otherwise; not in to_dict)."""
+    Nx3 world m: the PnP inliers behind a "pnp" pose (empty otherwise; not in to_dict); intrinsics: the
+    check of the query's intrinsics against the map (photoloc.maploc.calibration.IntrinsicsCheck; None when it
+    did not run: no PnP pose, or LocalizerConfig.check_intrinsics off)."""
 
     pose: np.ndarray
     stage: str
@@ -165,6 +185,7 @@ class LocalizeResult:
     residual: float | None = None
     points2d: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32), repr=False)
     points3d: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32), repr=False)
+    intrinsics: Any = None
 
     @property
     def position(self) -> np.ndarray:
@@ -181,7 +202,8 @@ class LocalizeResult:
                 "stage": self.stage, "confidence": self.confidence, "unsure": self.unsure, "inliers": self.inliers,
                 "coverage": self.coverage, "residual": self.residual,
                 "photometric_error": self.photometric_error, "keyframes": self.keyframes,
-                "timings_ms": self.timings_ms, "note": self.note}
+                "timings_ms": self.timings_ms, "note": self.note,
+                "intrinsics": self.intrinsics.to_dict() if self.intrinsics is not None else None}
 
 
 def no_points() -> tuple[np.ndarray, np.ndarray]:
@@ -486,6 +508,16 @@ class MapLocalizer:
                              f"{evidence.coverage:.0%} of the image (< {cfg.min_coverage:.0%})")
         return PnPAnswer(c2w, inliers, evidence, "")
 
+    def check_intrinsics(self, query: Query, answer: PnPAnswer, corr: Correspondences):
+        """Do the query's intrinsics agree with the map? photoloc.maploc.calibration.check_intrinsics on a PnP
+        answer's inliers -> IntrinsicsCheck (None without a pose)."""
+        from photoloc.maploc.calibration import CalibrationConfig, check_intrinsics
+
+        if answer.pose is None:
+            return None
+        return check_intrinsics(corr.points2d[answer.inliers], corr.points3d[answer.inliers], query.K, query.size,
+                                answer.pose, self.cfg.calibration or CalibrationConfig())
+
     def keyframe_view(self, i: int):
         """Keyframe i as a photoloc.maploc.refine.RefineView (image 3xHxW [0, 1], depth 1xHxW m, K, c2w), cached."""
         from photoloc.maploc.refine import RefineView
@@ -565,6 +597,13 @@ class MapLocalizer:
         note = answer.note if answer is not None else ""
         stage = "pnp" if pose is not None else None
         confidence = cfg.confidence(answer.evidence) if pose is not None else 0.0
+        intrinsics = None
+        if pose is not None and cfg.check_intrinsics:
+            intrinsics = self.check_intrinsics(query, answer, corr)
+            clock.tick("intrinsics")
+            if intrinsics.disagrees:  # a pose under intrinsics the map contradicts: not to be trusted (issue 29)
+                confidence = min(confidence, cfg.intrinsics_confidence)
+                note = intrinsics.reason
         if pose is None and prior is not None:
             pose, stage = prior, "prior"
         photometric = None
@@ -604,7 +643,8 @@ class MapLocalizer:
                               unsure=bool(confidence == 0.0 or confidence < cfg.unsure_below),
                               coverage=evidence.coverage if supported else 0.0,
                               residual=evidence.residual if supported else None,
-                              points2d=matched[0], points3d=matched[1])
+                              points2d=matched[0], points3d=matched[1],
+                              intrinsics=intrinsics if supported else None)
 
     def __call__(self, images: Sequence[np.ndarray], K: np.ndarray | None = None) -> list[LocalizeResult]:
         return [self.localize(image, K) for image in images]

@@ -19,6 +19,10 @@
                max_cost_ratio of the running median); else relocalize with the full MapLocalizer (reusing the
                anchor's SIFT): "relocalized" when its PnP accepts a pose, else "lost" with the last good pose and
                confidence 0.
+    intrinsics the anchors' and relocalizations' PnP inliers check the frames' intrinsics against the map
+               (photoloc.maploc.calibration, LocalizerConfig.check_intrinsics); once they disagree, the tracker
+               says so (the frame's note, once) and stops claiming: every frame with those intrinsics is "lost",
+               confidence 0, with the pose it estimated (not to be trusted) until reset() or another K.
 
 Poses are camera-to-world 4x4 float64, metres; timestamps seconds. Never a NaN: a lost frame carries the last
 good pose (the identity before any).
@@ -196,6 +200,7 @@ class Tracker:
         self._lose()  # no motion, no flow points
         self._sift_features = None  # this frame's SIFT, when an anchor computed it
         self.frames = 0
+        self._disagree: tuple[np.ndarray, str, int] | None = None  # intrinsics the map contradicts: K, why, frame
 
     # --- steps -------------------------------------------------------------------------------------
     def _check(self, image: np.ndarray, timestamp: float | None) -> np.ndarray:
@@ -366,7 +371,15 @@ class Tracker:
         self._sift_features = None
         t = self._tick(clock, "check", t)
 
+        if self._disagree is not None and not np.allclose(self._disagree[0], K):
+            self._disagree = None  # other intrinsics: checked afresh
+
         def finish(result: TrackResult) -> TrackResult:
+            if self._disagree is not None:  # the map contradicts these intrinsics: claim nothing (issue 29)
+                said = self._disagree[2] != self.frames
+                result.state, result.confidence = "lost", 0.0
+                result.note = (f"intrinsics disagree with the map (frame {self._disagree[2] - 1}): not tracked"
+                               if said else self._disagree[1])
             if timestamp is not None:
                 self._last_dt = dt if dt is not None else self._last_dt
                 self._last_time = float(timestamp)
@@ -411,6 +424,8 @@ class Tracker:
             if estimate.pose is not None and method != "flow" and (jump := self._jump(estimate.pose, prediction)):
                 estimate = estimate._replace(pose=None, note=f"{method}: {jump}")
             if estimate.pose is not None:
+                if method == "features":
+                    self._check_intrinsics(K, size, estimate)
                 self._accept(estimate.pose, grey, estimate, anchored, rereference=failed_anchor)
                 confidence = (self._cost_confidence(estimate.photometric) if method == "photometric"
                               else self.localizer.cfg.confidence(estimate.evidence, cfg.min_inliers))
@@ -429,6 +444,8 @@ class Tracker:
         clock["relocalize"] = result.timings_ms.get("total", 0.0)
         why = (note + "; " if note else "") + ("first frame" if self.frames == 1 else "relocalized")
         if result.stage.startswith("pnp"):  # the localizer accepted a PnP pose; its confidence says how sure
+            if result.intrinsics is not None and result.intrinsics.disagrees and self._disagree is None:
+                self._disagree = (K.copy(), result.intrinsics.reason, self.frames)
             self._lose()
             seed = _Estimate(result.pose, result.inliers, result.points2d.astype(np.float32),
                              result.points3d.astype(np.float32), list(result.keyframes), None, None, "")
@@ -438,6 +455,18 @@ class Tracker:
         self._lose()
         return finish(TrackResult(self._last_pose.copy(), "lost", 0.0, "none", keyframes=result.keyframes,
                                   note=(note + "; " if note else "") + f"relocalization failed ({result.note})"))
+
+    def _check_intrinsics(self, K: np.ndarray, size: tuple[int, int], estimate: _Estimate) -> None:
+        """Check the frame's intrinsics on a features estimate's inliers (once they disagree, no more)."""
+        cfg = self.localizer.cfg
+        if self._disagree is not None or not cfg.check_intrinsics:
+            return
+        from photoloc.maploc.calibration import CalibrationConfig, check_intrinsics
+
+        check = check_intrinsics(estimate.points2d, estimate.points3d, K, size, estimate.pose,
+                                 cfg.calibration or CalibrationConfig())
+        if check.disagrees:
+            self._disagree = (K.copy(), check.reason, self.frames)
 
     def _cost_confidence(self, cost: float | None) -> float:
         """"photometric": 1 at or below the running median error, falling as median / error above it."""

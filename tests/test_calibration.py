@@ -1,0 +1,166 @@
+"""photoloc.maploc.calibration (issue 29): a query's intrinsics checked against the map, the localizer's and
+the tracker's answers with a wrong calibration, and `photoloc calibrate` recovering a known camera."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image
+
+from photoloc.cli import main
+from photoloc.data.cache import FrameStore
+from photoloc.data.sevenscenes import FrameSettings
+from photoloc.data.synth import SynthConfig, write_scene
+from photoloc.errors import ConfigError, DataError
+from photoloc.maploc import LocalizerConfig, MapConfig, MapLocalizer, build_map
+from photoloc.maploc.calibration import CalibrationConfig, calibrate, check_intrinsics
+from photoloc.maploc.tracker import Tracker
+
+K_TRUE = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
+SIZE = (640, 480)
+
+
+def view(rng: np.random.Generator, n: int = 150, noise_px: float = 0.7) -> tuple[np.ndarray, np.ndarray]:
+    """n map points 1-4 m in front of a random camera seen through K_TRUE, pixels with Gaussian noise."""
+    uv = rng.uniform([0, 0], SIZE, (n, 2))
+    z = rng.uniform(1.0, 4.0, n)
+    cam = np.c_[(uv[:, 0] - K_TRUE[0, 2]) / K_TRUE[0, 0] * z, (uv[:, 1] - K_TRUE[1, 2]) / K_TRUE[1, 1] * z, z]
+    R, t = cv2.Rodrigues(rng.normal(0, 0.4, 3))[0], rng.normal(0, 1.0, 3)
+    world = (cam - t) @ R  # world = R^T (cam - t)
+    return (uv + rng.normal(0, noise_px, uv.shape)).astype(np.float32), world.astype(np.float32)
+
+
+def given(focal: float = 1.0, pp: float = 0.0) -> np.ndarray:
+    K = K_TRUE.copy()
+    K[:2, :2] *= focal
+    K[:2, 2] += pp
+    return K
+
+
+def test_a_wrong_focal_or_principal_point_is_flagged_the_right_one_is_not():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        p2, p3 = view(rng)
+        right = check_intrinsics(p2, p3, K_TRUE, SIZE)
+        assert right.verdict == "ok" and right.reason == "", right
+        assert abs(right.ratio - 1) < 0.02 and right.residual_estimated <= right.residual_given + 1e-6
+    for focal, pp, what in ((0.9, 0, "focal"), (1.1, 0, "focal"), (0.75, 0, "focal"), (1.0, 100, "principal point")):
+        p2, p3 = view(rng)
+        check = check_intrinsics(p2, p3, given(focal, pp), SIZE)
+        assert check.disagrees and what in check.reason and check.reason.startswith("intrinsics disagree with the map")
+        assert check.residual_estimated < check.residual_given
+        if what == "focal":
+            assert abs(check.fy - 525.0) < 10 and f"{525 * focal:.0f} given" in check.reason
+        else:
+            assert abs(check.cx - 319.5) < 10 and abs(check.cy - 239.5) < 10
+
+
+def test_too_few_points_or_degenerate_ones_are_unknown_not_flagged():
+    rng = np.random.default_rng(1)
+    p2, p3 = view(rng, n=12)
+    assert check_intrinsics(p2, p3, given(0.8), SIZE).verdict == "unknown"
+    flat = np.zeros((40, 3), np.float32)  # every point the same: nothing to estimate
+    assert check_intrinsics(np.full((40, 2), 100, np.float32), flat, K_TRUE, SIZE).verdict == "unknown"
+    with pytest.raises(DataError, match="pixels for"):
+        check_intrinsics(p2[:5], p3, K_TRUE, SIZE)
+    with pytest.raises(ConfigError, match="z_max"):
+        CalibrationConfig(z_max=0)
+    with pytest.raises(ConfigError, match="check_intrinsics"):
+        LocalizerConfig(check_intrinsics="yes")
+    with pytest.raises(ConfigError, match="intrinsics_confidence"):
+        LocalizerConfig(intrinsics_confidence=0.95)
+
+
+def test_calibrate_pools_views_and_recovers_a_known_camera():
+    rng = np.random.default_rng(2)
+    views = [view(rng, n=80, noise_px=1.0) for _ in range(4)]
+    K, sd, rms, used = calibrate(views, given(0.8, 60), SIZE)
+    assert used == 4 and rms < 2.0
+    assert abs(K[0, 0] - 525) < 5 and abs(K[1, 1] - 525) < 5 and abs(K[0, 2] - 319.5) < 5 and abs(K[1, 2] - 239.5) < 5
+    assert np.all(sd[1:] < 3)
+    with pytest.raises(DataError, match="no frame has"):
+        calibrate([view(rng, n=10)], K_TRUE, SIZE)
+
+
+# --- against a map: a synthetic room, every second frame a keyframe, the others the queries ---------------
+W, H = 320, 240
+slow = pytest.mark.slow  # a synthetic scene and its map (~20 s here, minutes under load)
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory) -> tuple[MapLocalizer, FrameStore, Path]:
+    root = tmp_path_factory.mktemp("calib") / "data"
+    write_scene(root, "room", SynthConfig(width=W, height=H, sequences=2, frames=16, test_sequences=(2,)), seed=0)
+    frames = FrameStore.open(root, "room", "train", FrameSettings(W, H), cache_dir=tmp_path_factory.mktemp("cache"),
+                             progress=False)
+    the_map = build_map(frames, tmp_path_factory.mktemp("map") / "room.map", MapConfig(every=2), progress=False)
+    return MapLocalizer(the_map), frames, root
+
+
+def scaled(K: np.ndarray, focal: float = 1.0, pp: float = 0.0) -> np.ndarray:
+    out = np.array(K, np.float64)
+    out[:2, :2] *= focal
+    out[:2, 2] += pp
+    return out
+
+
+@slow
+def test_the_localizer_marks_an_answer_unsure_when_the_intrinsics_disagree(room):
+    localizer, frames, _ = room
+    cfg = localizer.cfg
+    for i in (1, 7, 13):
+        frame = frames.frame(i)
+        right = localizer.localize(frame.image, frame.K)
+        assert right.stage == "pnp" and not right.unsure and right.intrinsics.verdict == "ok", right.note
+        assert "intrinsics" not in right.note and right.to_dict()["intrinsics"]["verdict"] == "ok"
+        for focal, pp in ((0.9, 0.0), (1.1, 0.0), (1.0, 50.0)):  # 50 px at 320 px = 100 px at 640
+            wrong = localizer.localize(frame.image, scaled(frame.K, focal, pp))
+            assert wrong.stage == "pnp" and wrong.unsure and wrong.confidence <= cfg.intrinsics_confidence
+            assert wrong.note.startswith("intrinsics disagree with the map"), (focal, pp, wrong.note)
+    off = MapLocalizer(localizer.map, None, LocalizerConfig(check_intrinsics=False))
+    frame = frames.frame(9)
+    unchecked = off.localize(frame.image, scaled(frame.K, 0.9))
+    assert unchecked.intrinsics is None and unchecked.note == ""  # the switch
+
+
+@slow
+def test_the_tracker_says_so_once_and_stops_claiming_tracking(room):
+    localizer, frames, _ = room
+    tracker = Tracker(localizer)
+    K = scaled(frames.frame(0).K, 0.9)
+    results = [tracker.track(frames.frame(i).image, i / 30, K) for i in range(len(frames))]
+    assert all(r.state == "lost" and r.confidence == 0.0 for r in results), [r.state for r in results]
+    full = [r for r in results if "estimated" in r.note]
+    assert len(full) == 1 and results[0] is full[0]  # said once (the first frame's relocalization found it)
+    assert full[0].note.startswith("intrinsics disagree with the map: focal")
+    assert all(r.note == "intrinsics disagree with the map (frame 0): not tracked" for r in results[1:])
+    tracker.reset()  # the right camera: tracked as before
+    right = [tracker.track(frames.frame(i).image, i / 30, frames.frame(i).K) for i in range(len(frames))]
+    assert sum(r.state == "tracking" for r in right) >= len(frames) - 2 and not any("intrinsics" in r.note
+                                                                                      for r in right)
+
+
+@slow
+def test_cli_calibrate_recovers_the_camera_and_writes_camera_json(room, tmp_path, capsys):
+    localizer, frames, _ = room
+    paths = []
+    for i in (1, 5, 9, 13):
+        paths.append(tmp_path / f"q{i}.png")
+        Image.fromarray(frames.frame(i).image).save(paths[-1])
+    K = frames.frame(1).K
+    wrong = scaled(K, 0.85, 20)
+    out = tmp_path / "cam" / "camera.json"
+    assert main(["calibrate", "--map", str(localizer.map.path), "--intrinsics", *map(str, (wrong[0, 0], wrong[1, 1],
+                 wrong[0, 2], wrong[1, 2])), "--out", str(out), *map(str, paths)]) == 0
+    printed = capsys.readouterr().out
+    assert "--intrinsics" in printed and "wrote" in printed
+    color = json.loads(out.read_text())["color"]
+    assert abs(color["fx"] / K[0, 0] - 1) < 0.01 and abs(color["fy"] / K[1, 1] - 1) < 0.01
+    assert abs(color["cx"] - K[0, 2]) < 2 and abs(color["cy"] - K[1, 2]) < 2
+    assert (color["width"], color["height"]) == (W, H)
+    assert main(["calibrate", "--map", str(localizer.map.path), "--out", str(out), str(paths[0])]) == 2  # exists
+    assert "--overwrite" in capsys.readouterr().err
