@@ -14,7 +14,8 @@ real test split against the synthetic map), which must get confidence ~0. Every 
 sets (the synthetic sets are 30 queries each, all used).
 Wrong calibrations (issue 29): the same queries given a wrong K (focal x 0.9, 1.1, 0.75, 1.25; principal point
 +100 px in x and y at 640 px width, scaled with the width), per frame (MapLocalizer) and as a stream (Tracker,
-every frame of the query sequences), on the real test split, the synthetic room's test sequence and the TUM
+every frame of the query sequences), on the real test split, a second synthetic room ("synth-b", seed 1: map =
+its sequence 1, queries = its sequence 2; the test sequence of the first room localizes nowhere) and the TUM
 fr1/rpy sample (map = its first 2 s, queries = the last 2 s, "ros" calibration; skipped when absent).
 --calibration-tune records the check's statistics (photoloc.maploc.calibration) on the tuning sets only.
 The confidence is recomputed from each answer's recorded evidence with LocalizerConfig.confidence (the same
@@ -65,7 +66,14 @@ def scenes(args) -> dict[str, Callable[[], tuple[FrameStore, FrameStore]]]:
     test = list_frames(real, "redkitchen", "test")
     strain = list_frames(synth, "room", "train")
     first = strain[0].sequence
+    other = args.work / "synth-seed1"  # a second room (seed 1) for the calibration rows: not the tuning room
+    if getattr(args, "calibration", False) and not (other / "room" / "TrainSplit.txt").is_file():
+        write_scene(other, "room", SynthConfig(**SYNTH), seed=1)
     return {
+        "synth-b": lambda: (store(other, "room", [r for r in list_frames(other, "room", "train") if r.sequence ==
+                                                   list_frames(other, "room", "train")[0].sequence], "train-map"),
+                            store(other, "room", [r for r in list_frames(other, "room", "train") if r.sequence !=
+                                                   list_frames(other, "room", "train")[0].sequence], "tune")),
         "real-tune": lambda: (store(real, "redkitchen", [r for r in train if r.sequence != last], "train-map"),
                               store(real, "redkitchen", [r for r in train if r.sequence == last][::args.every],
                                     "tune")),
@@ -417,7 +425,7 @@ def calibration_main(args, argv) -> int:
             "settings": {"every": args.every, "variants": variants, "unsure_below": cfg.unsure_below,
                          "calibration": vars(cfg.calibration) if cfg.calibration else "defaults",
                          "close": f"< {CLOSE_M} m and < {CLOSE_DEG} deg"}, "sets": {}}
-    plan = ["real-tune", "synth-tune"] if tune else ["real", "synth", "tum"]
+    plan = ["real-tune", "synth-tune"] if tune else ["real", "synth-b", "tum"]
     plan = [name for name in plan if not args.only or name in args.only.split(",")]
     for name in plan:
         if name == "tum":
@@ -431,7 +439,8 @@ def calibration_main(args, argv) -> int:
             the_map = open_or_build(args.work / f"{name}.map", maps)
             all_queries = queries
             if name == "real" and args.every > 1 and not tune:  # the stream: every frame of the test split
-                all_queries = store(args.root, "redkitchen", list_frames(args.root, "redkitchen", "test"), "test")
+                all_queries = store(args.root, "redkitchen", list_frames(args.root, "redkitchen", "test"),
+                                    "test-stream")
         started = time.perf_counter()
         entry = {"frames": calibration_frames(the_map, queries, variants)}
         print(f"{name}: per frame done ({time.perf_counter() - started:.0f} s)", flush=True)

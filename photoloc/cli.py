@@ -488,9 +488,10 @@ def _run_map_eval(args: argparse.Namespace) -> int:
 # --- calibrate (photoloc.maploc.calibration) ------------------------------------------------------------
 def _add_calibrate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("calibrate", help="estimate a camera's intrinsics from a few of its images against a map",
-                       description="Localizes IMAGEs (one camera, one size) against MAP, pools their PnP inliers "
-                                   "and fits the focal (the aspect ratio of the start kept) and principal point "
-                                   "(OpenCV, no distortion), localizing again with the estimate until it settles. "
+                       description="Matches IMAGEs (one camera, one size) against MAP, finds the focal with the "
+                                   "most PnP inliers over a grid (0.6-1.6x the start), then fits the focal (the "
+                                   "aspect ratio of the start kept) and principal point to the pooled inliers "
+                                   "(no distortion). "
                                    "Prints FX FY CX CY (for --intrinsics) and writes them as a camera.json with "
                                    "--out (depth written as registered to colour: the map localizer reads the "
                                    "colour camera only).")
@@ -528,7 +529,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     sd = found.sigma
     print(f"intrinsics at {w}x{h}: fx {estimate.fx:.1f} fy {estimate.fy:.1f} cx {estimate.cx:.1f} cy {estimate.cy:.1f}"
           f" (std {sd[1]:.1f} / {sd[1]:.1f} / {sd[2]:.1f} / {sd[3]:.1f} px; {found.frames} of {len(images)} frames, "
-          f"{found.points} inliers, RMS {found.rms:.2f} px, {found.rounds} rounds)")
+          f"{found.points} inliers, RMS {found.rms:.2f} px)")
     print(f"--intrinsics {estimate.fx:.2f} {estimate.fy:.2f} {estimate.cx:.2f} {estimate.cy:.2f}")
     if out is not None:
         print(f"wrote {save_calibration(Calibration.registered(estimate), out)}")

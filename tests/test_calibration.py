@@ -17,7 +17,7 @@ from photoloc.data.sevenscenes import FrameSettings
 from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc import LocalizerConfig, MapConfig, MapLocalizer, build_map
-from photoloc.maploc.calibration import CalibrationConfig, calibrate, check_intrinsics
+from photoloc.maploc.calibration import CalibrationConfig, calibrate, check_intrinsics, check_views
 from photoloc.maploc.tracker import Tracker
 
 K_TRUE = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
@@ -67,23 +67,33 @@ def test_too_few_points_or_degenerate_ones_are_unknown_not_flagged():
     assert check_intrinsics(np.full((40, 2), 100, np.float32), flat, K_TRUE, SIZE).verdict == "unknown"
     with pytest.raises(DataError, match="pixels for"):
         check_intrinsics(p2[:5], p3, K_TRUE, SIZE)
-    with pytest.raises(ConfigError, match="z_max"):
-        CalibrationConfig(z_max=0)
+    with pytest.raises(ConfigError, match="f_max"):
+        CalibrationConfig(f_max=0)
     with pytest.raises(ConfigError, match="check_intrinsics"):
         LocalizerConfig(check_intrinsics="yes")
     with pytest.raises(ConfigError, match="intrinsics_confidence"):
         LocalizerConfig(intrinsics_confidence=0.95)
 
 
+def pnp_pose(p2: np.ndarray, p3: np.ndarray, K: np.ndarray) -> np.ndarray:
+    _, rvec, tvec = cv2.solvePnP(p3, p2, K, None, flags=cv2.SOLVEPNP_SQPNP)
+    R, c2w = cv2.Rodrigues(rvec)[0], np.eye(4)
+    c2w[:3, :3], c2w[:3, 3] = R.T, -R.T @ tvec.ravel()
+    return c2w
+
+
 def test_calibrate_pools_views_and_recovers_a_known_camera():
     rng = np.random.default_rng(2)
-    views = [view(rng, n=80, noise_px=1.0) for _ in range(4)]
-    K, sd, rms, used = calibrate(views, given(0.8, 60), SIZE)
+    start = given(0.8, 60)
+    views = [(p2, p3, pnp_pose(p2, p3, start)) for p2, p3 in (view(rng, n=80, noise_px=1.0) for _ in range(4))]
+    K, sd, rms, used = calibrate(views, start, SIZE)
     assert used == 4 and rms < 2.0
     assert abs(K[0, 0] - 525) < 5 and abs(K[1, 1] - 525) < 5 and abs(K[0, 2] - 319.5) < 5 and abs(K[1, 2] - 239.5) < 5
     assert np.all(sd[1:] < 3)
     with pytest.raises(DataError, match="no frame has"):
-        calibrate([view(rng, n=10)], K_TRUE, SIZE)
+        calibrate([(*view(rng, n=10), np.eye(4))], K_TRUE, SIZE)
+    pooled = check_views(views, start, SIZE)  # the pooled check: the start is far off
+    assert pooled.disagrees and "focal" in pooled.reason and "principal point" in pooled.reason
 
 
 # --- against a map: a synthetic room, every second frame a keyframe, the others the queries ---------------

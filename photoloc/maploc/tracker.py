@@ -19,8 +19,9 @@
                max_cost_ratio of the running median); else relocalize with the full MapLocalizer (reusing the
                anchor's SIFT): "relocalized" when its PnP accepts a pose, else "lost" with the last good pose and
                confidence 0.
-    intrinsics the anchors' and relocalizations' PnP inliers check the frames' intrinsics against the map
-               (photoloc.maploc.calibration, LocalizerConfig.check_intrinsics); once they disagree, the tracker
+    intrinsics the last 6 anchors' and relocalizations' PnP inliers, pooled, check the frames' intrinsics
+               against the map (photoloc.maploc.calibration.check_views, LocalizerConfig.check_intrinsics; a
+               relocalization's own check counts too); once they disagree, the tracker
                says so (the frame's note, once) and stops claiming: every frame with those intrinsics is "lost",
                confidence 0, with the pose it estimated (not to be trusted) until reset() or another K.
 
@@ -201,6 +202,7 @@ class Tracker:
         self._sift_features = None  # this frame's SIFT, when an anchor computed it
         self.frames = 0
         self._disagree: tuple[np.ndarray, str, int] | None = None  # intrinsics the map contradicts: K, why, frame
+        self._views: deque = deque(maxlen=6)  # the last anchors' (inliers 2D, 3D, pose): the pooled check
 
     # --- steps -------------------------------------------------------------------------------------
     def _check(self, image: np.ndarray, timestamp: float | None) -> np.ndarray:
@@ -371,8 +373,8 @@ class Tracker:
         self._sift_features = None
         t = self._tick(clock, "check", t)
 
-        if self._disagree is not None and not np.allclose(self._disagree[0], K):
-            self._disagree = None  # other intrinsics: checked afresh
+        if self._views and not np.allclose(self._views_K, K):
+            self._disagree, self._views = None, deque(maxlen=6)  # other intrinsics: checked afresh
 
         def finish(result: TrackResult) -> TrackResult:
             if self._disagree is not None:  # the map contradicts these intrinsics: claim nothing (issue 29)
@@ -425,7 +427,7 @@ class Tracker:
                 estimate = estimate._replace(pose=None, note=f"{method}: {jump}")
             if estimate.pose is not None:
                 if method == "features":
-                    self._check_intrinsics(K, size, estimate)
+                    self._check_intrinsics(K, size, estimate.points2d, estimate.points3d, estimate.pose)
                 self._accept(estimate.pose, grey, estimate, anchored, rereference=failed_anchor)
                 confidence = (self._cost_confidence(estimate.photometric) if method == "photometric"
                               else self.localizer.cfg.confidence(estimate.evidence, cfg.min_inliers))
@@ -446,6 +448,7 @@ class Tracker:
         if result.stage.startswith("pnp"):  # the localizer accepted a PnP pose; its confidence says how sure
             if result.intrinsics is not None and result.intrinsics.disagrees and self._disagree is None:
                 self._disagree = (K.copy(), result.intrinsics.reason, self.frames)
+            self._check_intrinsics(K, size, result.points2d, result.points3d, result.pose)
             self._lose()
             seed = _Estimate(result.pose, result.inliers, result.points2d.astype(np.float32),
                              result.points3d.astype(np.float32), list(result.keyframes), None, None, "")
@@ -456,15 +459,19 @@ class Tracker:
         return finish(TrackResult(self._last_pose.copy(), "lost", 0.0, "none", keyframes=result.keyframes,
                                   note=(note + "; " if note else "") + f"relocalization failed ({result.note})"))
 
-    def _check_intrinsics(self, K: np.ndarray, size: tuple[int, int], estimate: _Estimate) -> None:
-        """Check the frame's intrinsics on a features estimate's inliers (once they disagree, no more)."""
-        cfg = self.localizer.cfg
-        if self._disagree is not None or not cfg.check_intrinsics:
-            return
-        from photoloc.maploc.calibration import CalibrationConfig, check_intrinsics
+    def _check_intrinsics(self, K: np.ndarray, size: tuple[int, int], p2: np.ndarray, p3: np.ndarray,
+                          pose: np.ndarray) -> None:
+        """Check the frames' intrinsics on the inliers of the last few anchors / relocalizations pooled
+        (photoloc.maploc.calibration.check_views; once they disagree, no more)."""
+        from photoloc.maploc.calibration import CalibrationConfig, check_views
 
-        check = check_intrinsics(estimate.points2d, estimate.points3d, K, size, estimate.pose,
-                                 cfg.calibration or CalibrationConfig())
+        cfg = self.localizer.cfg
+        calibration = cfg.calibration or CalibrationConfig()
+        if self._disagree is not None or not cfg.check_intrinsics or len(p2) < calibration.min_points:
+            return
+        self._views.append((p2, p3, pose))
+        self._views_K = K.copy()
+        check = check_views(list(self._views), K, size, calibration)
         if check.disagrees:
             self._disagree = (K.copy(), check.reason, self.frames)
 
