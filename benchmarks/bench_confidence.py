@@ -353,6 +353,7 @@ def calibration_frames(the_map: Map, queries: FrameStore, variants: dict) -> dic
                               "close": bool(te < CLOSE_M and re < CLOSE_DEG),
                               "verdict": check.verdict if check else None,
                               "ratio": check.ratio if check else None, "z": list(check.z) if check else None,
+                              "F": list(check.F) if check else None,
                               "pp": [check.cx - check.given[2], check.cy - check.given[3]] if check else None,
                               "ms_check": res.timings_ms.get("intrinsics"), "ms": res.timings_ms.get("total"),
                               "cpu_ms": cpu, "check_cpu_ms": check_cpu})
@@ -497,24 +498,25 @@ def calibration_markdown(info: dict) -> str:
 
 def calibration_tune_markdown(info: dict) -> str:
     lines = ["# The intrinsics check's statistics on the tuning sets (issue 29)", "",
-             "Per K variant, over the PnP answers: the estimated / given focal ratio and |z| (the difference in "
-             "the estimate's standard deviations) of the focal and of the principal point (the larger of x, y): "
-             "median and max for the right K, median and min where it is wrong; flagged: verdict \"disagree\" with "
-             f"the check's settings {info['settings']['calibration']}.", "",
-             "| set | K | PnP answers | flagged | ratio median | focal abs(z) median | focal abs(z) max / min | "
-             "pp abs(z) median | pp abs(z) max / min |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+             "Per K variant, over the PnP answers the check could test (>= 30 inliers): the estimated / given "
+             "focal ratio, and the F statistics of the nested fits (photoloc.maploc.calibration: freeing the "
+             "focal; freeing the principal point on top of it): median and max for the right K (f_max must lie "
+             "above them), median and min where it is wrong; flagged: verdict \"disagree\" with the check's "
+             f"settings ({info['settings']['calibration']}).", "",
+             "| set | K | checked | flagged | ratio median | F focal median | F focal max / min | F pp median | "
+             "F pp max / min |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for name, entry in info["sets"].items():
         for variant, recs in entry["frames"].items():
-            checked = [r for r in recs if r["z"] is not None and r["verdict"] != "unknown"]
+            checked = [r for r in recs if r.get("F") is not None and r["verdict"] != "unknown"]
             if not checked:
                 lines.append(f"| {name} | {variant} | 0 | - | - | - | - | - | - |")
                 continue
-            zf = np.array([abs(r["z"][0]) for r in checked])
-            zp = np.array([max(abs(r["z"][1]), abs(r["z"][2])) for r in checked])
+            ff = np.array([r["F"][0] for r in checked])
+            fp = np.array([r["F"][1] for r in checked])
             pick = np.max if variant == "right" else np.min
             lines.append(f"| {name} | {variant} | {len(checked)} | {sum(r['verdict'] == 'disagree' for r in checked)} "
-                         f"| {np.median([r['ratio'] for r in checked]):.3f} | {np.median(zf):.1f} | {pick(zf):.1f} | "
-                         f"{np.median(zp):.1f} | {pick(zp):.1f} |")
+                         f"| {np.median([r['ratio'] for r in checked]):.3f} | {np.median(ff):.1f} | {pick(ff):.1f} | "
+                         f"{np.median(fp):.1f} | {pick(fp):.1f} |")
     return "\n".join(lines + _machine_lines(info))
 
 

@@ -62,7 +62,9 @@ def test_a_wrong_focal_or_principal_point_is_flagged_the_right_one_is_not():
 def test_too_few_points_or_degenerate_ones_are_unknown_not_flagged():
     rng = np.random.default_rng(1)
     p2, p3 = view(rng, n=12)
-    assert check_intrinsics(p2, p3, given(0.8), SIZE).verdict == "unknown"
+    few = check_intrinsics(p2, p3, given(0.8), SIZE)
+    assert few.verdict == "unknown" and "too few" in few.reason
+    json.dumps(few.to_dict(), allow_nan=False)  # no NaN in the JSON answer
     flat = np.zeros((40, 3), np.float32)  # every point the same: nothing to estimate
     assert check_intrinsics(np.full((40, 2), 100, np.float32), flat, K_TRUE, SIZE).verdict == "unknown"
     with pytest.raises(DataError, match="pixels for"):

@@ -90,10 +90,15 @@ class IntrinsicsCheck:
         return self.verdict == "disagree"
 
     def to_dict(self) -> dict:
-        return {"verdict": self.verdict, "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy,
-                "given": list(self.given), "ratio": self.ratio, "z": list(self.z),
-                "residual_given_px": self.residual_given, "residual_estimated_px": self.residual_estimated,
-                "F": list(self.F), "points": self.points, "reason": self.reason}
+        """JSON-ready (a value that could not be computed is None, never NaN)."""
+        def num(v: float) -> float | None:
+            return float(v) if math.isfinite(v) else None
+
+        return {"verdict": self.verdict, "fx": num(self.fx), "fy": num(self.fy), "cx": num(self.cx),
+                "cy": num(self.cy), "given": list(self.given), "ratio": num(self.ratio),
+                "z": [num(v) for v in self.z], "residual_given_px": num(self.residual_given),
+                "residual_estimated_px": num(self.residual_estimated), "F": [num(v) for v in self.F],
+                "points": self.points, "reason": self.reason}
 
 
 def _as_arrays(points2d, points3d) -> tuple[np.ndarray, np.ndarray]:
