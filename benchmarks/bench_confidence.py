@@ -517,6 +517,18 @@ def calibration_tune_markdown(info: dict) -> str:
             lines.append(f"| {name} | {variant} | {len(checked)} | {sum(r['verdict'] == 'disagree' for r in checked)} "
                          f"| {np.median([r['ratio'] for r in checked]):.3f} | {np.median(ff):.1f} | {pick(ff):.1f} | "
                          f"{np.median(fp):.1f} | {pick(fp):.1f} |")
+    lines += ["", "The confidence model refitted with the wrong calibrations' answers among its examples (fit(), the "
+              "same logistic and threshold rule as --fit, on these tuning answers):", ""]
+    right_k = [r for e in info["sets"].values() for r in e["frames"]["right"] if r["stage"].startswith("pnp")]
+    every = [r for e in info["sets"].values() for recs in e["frames"].values() for r in recs
+             if r["stage"].startswith("pnp")]
+    for label, recs in (("right K only", right_k), ("right K + wrong calibrations", every)):
+        cfg = LocalizerConfig(confidence_weights=fit(recs))
+        wrong = [confidence(r, cfg) for r in recs if not r["right"]]
+        level = round(math.floor(100 * max(wrong + [0.5])) / 100 + 0.01, 2)
+        kept = sum(confidence(r, cfg) >= level and r["right"] for r in right_k)
+        lines.append(f"- {label} ({len(recs)} answers): weights {list(cfg.confidence_weights)}, threshold {level}: "
+                     f"{kept} of the {sum(r['right'] for r in right_k)} right answers with the right K stay sure")
     return "\n".join(lines + _machine_lines(info))
 
 

@@ -8,7 +8,7 @@ right, freeing them lowers the squared error by about the noise alone: the F sta
 is ~1 (F(1, 2N-7) / F(2, 2N-9) with independent pixel noise). The check says "disagree" when F exceeds
 CalibrationConfig.f_max AND the estimate moves by more than rel_focal / pp_px (below that a pose barely
 moves). Real matches are not independent pixel noise (map depth, lens distortion): with the right K the
-F statistics reached 21 (focal) and 14 (principal point) on held-out 7-Scenes training frames and 11 / 6 on a
+F statistics reached 21 (focal) and 15 (principal point) on held-out 7-Scenes training frames and 11 / 6 on a
 synthetic room with exact K, so f_max = 40 (about twice the largest) instead of a textbook quantile
 (benchmarks/results/calibration_tune.md; never the test split).
 
