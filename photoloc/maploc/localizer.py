@@ -66,7 +66,7 @@ class LocalizerConfig:
     by default): 1500 gave the same answers as 2000 on the held-out training sequence at 3/4 of the matching
     cost (benchmarks/results/maploc_tune_speed.md); ignored when `features` is given;
     check_intrinsics: a PnP answer's inliers also estimate the query's intrinsics
-    (photoloc.maploc.calibration.check_intrinsics, ~3 ms of CPU); when the given ones disagree with the map, the
+    (photoloc.maploc.calibration.check_intrinsics, 5-8 ms of CPU); when the given ones disagree with the map, the
     answer's confidence is capped at intrinsics_confidence (below unsure_below: "unsure") and `note` says why;
     calibration: that check's thresholds (photoloc.maploc.calibration.CalibrationConfig; None: defaults)."""
 
