@@ -67,6 +67,7 @@ def evaluate_map(localizer: MapLocalizer, store: FrameStore, out_dir: str | Path
     scene = store.records[0].scene
     extra = {"map": str(localizer.map.path), "split": store.split, "scene": scene,
              "checkpoint": str(localizer.checkpoint) if localizer.checkpoint else None,
-             "localizer": {k: v for k, v in vars(localizer.cfg).items() if k not in ("features", "refine_config")},
+             "localizer": {k: (vars(v) if k == "calibration" and v is not None else v)
+                           for k, v in vars(localizer.cfg).items() if k not in ("features", "refine_config")},
              **stage_summary(results)}
     return write_report(pred, Path(out_dir), title=f"{scene} {store.split} (map)", extra=extra)
