@@ -150,6 +150,8 @@ def test_the_tracker_says_so_once_and_stops_claiming_tracking(room):
     assert len(full) == 1 and results[0] is full[0]  # said once (the first frame's relocalization found it)
     assert full[0].note.startswith("intrinsics disagree with the map: focal")
     assert all(r.note == "intrinsics disagree with the map (frame 0): not tracked" for r in results[1:])
+    other = tracker.track(frames.frame(len(frames) - 1).image, 2.0, frames.frame(0).K)  # the right K: checked afresh
+    assert other.state != "lost" and "intrinsics" not in other.note
     tracker.reset()  # the right camera: tracked as before
     right = [tracker.track(frames.frame(i).image, i / 30, frames.frame(i).K) for i in range(len(frames))]
     assert sum(r.state == "tracking" for r in right) >= len(frames) - 2 and not any("intrinsics" in r.note

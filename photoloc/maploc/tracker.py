@@ -373,7 +373,8 @@ class Tracker:
         self._sift_features = None
         t = self._tick(clock, "check", t)
 
-        if self._views and not np.allclose(self._views_K, K):
+        checked = self._disagree[0] if self._disagree is not None else (self._views_K if self._views else None)
+        if checked is not None and not np.allclose(checked, K):
             self._disagree, self._views = None, deque(maxlen=6)  # other intrinsics: checked afresh
 
         def finish(result: TrackResult) -> TrackResult:
