@@ -169,6 +169,17 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--run", help="run folder (uses RUN/checkpoints/final.pt, else last.pt)")
     g.add_argument("--checkpoint", help="checkpoint file")
+    g.add_argument("--trajectory", metavar="EST", help="score this TUM trajectory file against --reference: evo's "
+                   "APE (SE(3)-aligned, no scale) and RPE, OUT/metrics.json + OUT/trajectory.png (default OUT: "
+                   "EST-eval next to it)")
+    p.add_argument("--reference", metavar="GT", help="with --trajectory: the reference TUM trajectory file")
+    p.add_argument("--max-diff", type=float, default=0.02,
+                   help="with --trajectory: pair poses at most this many seconds apart (default 0.02)")
+    p.add_argument("--no-align", action="store_true",
+                   help="with --trajectory: score the estimate in the reference's frame as is (a relocalizer)")
+    p.add_argument("--rpe-delta", type=float, default=1.0, help="with --trajectory: RPE step (default 1)")
+    p.add_argument("--rpe-unit", choices=("frames", "m"), default="frames",
+                   help="with --trajectory: the RPE step's unit (default frames)")
     p.add_argument("--map", help="evaluate the map localizer against this map (with --run/--checkpoint: its prior)")
     p.add_argument("--data", help="dataset root (default: the run's)")
     p.add_argument("--scene", help="scene name (default: the run's)")
@@ -187,6 +198,8 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
 def _run_eval(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    if args.trajectory or args.reference:
+        return _run_trajectory_eval(args)
     from photoloc.evaluate import evaluate_checkpoint, format_table
 
     if args.run:
@@ -219,6 +232,27 @@ def _run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_trajectory_eval(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from photoloc.errors import ConfigError
+    from photoloc.evaluate import format_trajectory_metrics
+    from photoloc.trajeval import evaluate_trajectory_files
+
+    if not (args.trajectory and args.reference):
+        raise ConfigError("eval --trajectory EST.txt --reference GT.txt: give both (TUM trajectory files)")
+    if args.map or args.data or args.overrides:
+        raise ConfigError("eval --trajectory takes no --map / --data / settings: it compares two trajectory files")
+    est = Path(args.trajectory)
+    out = Path(args.out) if args.out else est.absolute().parent / f"{est.stem}-eval"
+    m = evaluate_trajectory_files(est, args.reference, out, max_diff_s=args.max_diff, align=not args.no_align,
+                                  rpe_delta=args.rpe_delta, rpe_unit=args.rpe_unit)
+    print(f"{est.name} vs {Path(args.reference).name}: {format_trajectory_metrics(m)} (of {m['estimate_poses']} "
+          f"estimated, {m['reference_poses']} reference poses)")
+    print(f"wrote {out}/metrics.json and {out}/trajectory.png")
+    return 0
+
+
 # --- demo --------------------------------------------------------------------------------------------
 def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="synthesise a scene (or use the real sample), train the cpu preset, evaluate")
@@ -239,7 +273,7 @@ def _run_demo(args: argparse.Namespace) -> int:
 
 # --- localize / export ---------------------------------------------------------------------------
 def _add_localize(sub: argparse._SubParsersAction) -> None:
-    from photoloc.export import ENGINES
+    from photoloc.choices import ENGINES
 
     p = sub.add_parser("localize", help="camera pose of each image, as JSON lines",
                        description="Prints one JSON object per image: image, position [x, y, z] (m), quaternion "
@@ -356,11 +390,12 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
                    help="drop a frame when this fraction of its view is seen by the last keyframe kept "
                         "(default: 1, keep every N-th)")
     b.add_argument("--overwrite", action="store_true",
-                   help="replace a map folder that also holds other files (never a folder that is not a map)")
+                   help="replace a map whose arrays differ from what photoloc wrote (edited, damaged); a folder "
+                        "holding files photoloc did not write is never replaced")
     b.set_defaults(func=_run_map_build)
-    i = msub.add_parser("info", help="print a map's summary (and check its digests with --verify)")
+    i = msub.add_parser("info", help="print a map's summary (every array checked against its SHA-256)")
     i.add_argument("map")
-    i.add_argument("--verify", action="store_true", help="check every array against its SHA-256")
+    i.add_argument("--verify", action="store_true", help="accepted for old scripts: every open verifies now")
     i.set_defaults(func=_run_map_info)
 
 
@@ -389,17 +424,19 @@ def _run_map_build(args: argparse.Namespace) -> int:
 def _run_map_info(args: argparse.Namespace) -> int:
     from photoloc.maploc.map import Map
 
-    print(Map.open(args.map, verify=args.verify).summary())
+    print(Map.open(args.map).summary())
     return 0
 
 
 def _add_localizer_options(p: argparse.ArgumentParser) -> None:
     """The stage switches of photoloc.maploc.LocalizerConfig, for `localize --map` and `eval --map`."""
+    from photoloc.choices import REFINE_MODES
+
     g = p.add_argument_group("map localizer (with --map)")
     g.add_argument("--retrieval-k", type=int, default=5, help="keyframes by global descriptor (0: off; default 5)")
     g.add_argument("--prior-k", type=int, default=3, help="keyframes nearest the regressed pose (default 3)")
     g.add_argument("--no-pnp", action="store_true", help="skip matching + PnP")
-    g.add_argument("--refine", default="fallback", choices=["off", "fallback", "always"],
+    g.add_argument("--refine", default="fallback", choices=REFINE_MODES,
                    help="photometric refinement: off, only where PnP failed (default), or of every pose")
     g.add_argument("--min-inliers", type=int, default=20, help="PnP inliers needed (default 20)")
 
@@ -565,26 +602,27 @@ def _run_serve(args: argparse.Namespace) -> int:
 # --- track -------------------------------------------------------------------------------------------
 def _add_tracker_options(p: argparse.ArgumentParser) -> None:
     """The settings of photoloc.maploc.tracker.TrackerConfig, for `track` and `eval --map --track`."""
-    from photoloc.maploc.tracker import FEATURES, METHODS, MOTIONS, TrackerConfig
+    # the defaults are TrackerConfig's (None here: the tracker module loads OpenCV and torch, not needed for --help)
+    from photoloc.choices import FEATURES, METHODS, MOTIONS
 
-    d = TrackerConfig()
-    g = p.add_argument_group("tracker (track, eval --map --track)")
-    g.add_argument("--method", default=d.method, choices=METHODS, help=f"pose per frame (default {d.method})")
-    g.add_argument("--motion", default=d.motion, choices=MOTIONS, help=f"prediction (default {d.motion})")
-    g.add_argument("--anchor-every", type=int, default=d.anchor_every,
-                   help=f"flow: re-match features every N frames (0: when needed; default {d.anchor_every})")
-    g.add_argument("--track-keyframes", type=int, default=d.keyframes,
-                   help=f"keyframes the tracker matches against (default {d.keyframes})")
-    g.add_argument("--features", default=d.features, choices=FEATURES,
-                   help=f"the anchor's features (default {d.features}: the map's; xfeat needs photoloc[xfeat])")
+    g = p.add_argument_group("tracker (track, eval --map --track)",
+                          "an option not given keeps photoloc.maploc.tracker.TrackerConfig's default (docs/maploc.md)")
+    g.add_argument("--method", choices=METHODS, help="pose per frame")
+    g.add_argument("--motion", choices=MOTIONS, help="prediction")
+    g.add_argument("--anchor-every", type=int,
+                   help="flow: re-match features every N frames (0: when needed)")
+    g.add_argument("--track-keyframes", type=int, help="keyframes the tracker matches against")
+    g.add_argument("--features", choices=FEATURES,
+                   help="the anchor's features (sift: the map's; xfeat needs photoloc[xfeat])")
     g.add_argument("--fps", type=float, help="timestamps = index / FPS where the source has none (default 30)")
 
 
 def _tracker(args: argparse.Namespace, localizer):
     from photoloc.maploc.tracker import Tracker, TrackerConfig
 
-    cfg = TrackerConfig(method=args.method, motion=args.motion, anchor_every=args.anchor_every,
-                        keyframes=args.track_keyframes, features=args.features)
+    given = {"method": args.method, "motion": args.motion, "anchor_every": args.anchor_every,
+             "keyframes": args.track_keyframes, "features": args.features}
+    cfg = TrackerConfig(**{name: value for name, value in given.items() if value is not None})
     return Tracker(localizer, cfg)
 
 
@@ -633,7 +671,6 @@ def _run_track(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from photoloc.data.tum import write_trajectory
     from photoloc.errors import ConfigError, DataError
     from photoloc.maploc.localizer import MapLocalizer
     from photoloc.maploc.stream import IMAGE_SUFFIXES, open_source, store_sequences
@@ -641,6 +678,13 @@ def _run_track(args: argparse.Namespace) -> int:
     passed_over: list[Path] = []
     if bool(args.source) == bool(args.data):
         raise ConfigError("track: give SOURCE (a folder or a video) or --data ROOT --scene NAME, not both")
+    from photoloc.maploc.stream import check_fps
+
+    check_fps(args.fps)  # before the map loads and any frame is tracked
+    if args.trajectory:
+        from photoloc.data.files import check_output_file
+
+        check_output_file(args.trajectory, "--trajectory")
     K = None
     if args.intrinsics:
         fx, fy, cx, cy = args.intrinsics
@@ -670,6 +714,8 @@ def _run_track(args: argparse.Namespace) -> int:
     def flush() -> None:
         if not args.trajectory:
             return
+        from photoloc.data.tum import write_trajectory  # here: it loads scipy (~0.5 s), only a trajectory needs it
+
         target = Path(args.trajectory)
         for sequence, (times, poses) in written.items():
             path = target if len(sequences) == 1 else target.with_name(f"{target.stem}.{sequence}{target.suffix}")
@@ -681,16 +727,17 @@ def _run_track(args: argparse.Namespace) -> int:
         for sequence, frames in sequences:
             tracker.reset()
             times, poses = written.setdefault(sequence, ([], []))
-            for frame in frames:
+            for index, frame in enumerate(frames):
                 if frame.error:
                     failed += 1
                     print(f"photoloc track: error: {frame.error}", file=sys.stderr)
                     continue
                 try:
                     result = tracker.track(frame.image, frame.timestamp, frame.K)
-                except DataError as exc:  # out of order, another size: name the file, go on
+                except DataError as exc:  # out of order, another size: name the file and its index, go on
                     failed += 1
-                    print(f"photoloc track: error: {frame.name}: {exc}", file=sys.stderr)
+                    print(f"photoloc track: error: {frame.name} (frame {index} of {sequence}): {exc}",
+                          file=sys.stderr)
                     continue
                 times.append(frame.timestamp)
                 poses.append(result.pose)
@@ -710,7 +757,7 @@ def _run_track(args: argparse.Namespace) -> int:
 
 # --- recordings as they are (photoloc.data.formats: tum, scannet, nerfstudio, rosbag) -------------------
 def _datasets() -> list[str]:
-    from photoloc.config import DATASETS
+    from photoloc.choices import DATASETS
 
     return list(DATASETS)
 
@@ -772,7 +819,7 @@ def _add_info(sub: argparse._SubParsersAction) -> None:
 def _run_info(args: argparse.Namespace) -> int:
     import json
 
-    from photoloc.data.formats import FORMATS
+    from photoloc.choices import FORMATS
     from photoloc.data.inspect import describe, format_description
     from photoloc.errors import ConfigError
 
@@ -791,20 +838,27 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
                                    "world of the colour camera) listed in TrainSplit.txt / TestSplit.txt, camera.json "
                                    "(depth registered), a TUM trajectory per sequence and import.json. Written whole "
                                    "or not at all (docs/data.md).")
-    from photoloc.data.formats import FORMATS
+    from photoloc.choices import FORMATS
 
     p.add_argument("format", choices=list(FORMATS))
     p.add_argument("src", help="the recording's folder (or a folder of recordings)")
     p.add_argument("out", help="the scene folder to write (must not exist unless --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace OUT if photoloc import wrote it")
+    p.add_argument("--poses", metavar="TRAJECTORY",
+                   help="the poses from this TUM trajectory file (e.g. MAP/trajectory.txt of `photoloc map build "
+                        "--poses estimate`), interpolated at each frame's time: data.recording.poses")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="data.recording.* settings")
     p.set_defaults(func=_run_import)
 
 
 def _run_import(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from photoloc.data.inspect import import_recordings
 
     args.data, args.dataset, args.scene = args.src, args.format, None
+    if args.poses:
+        args.overrides = list(args.overrides) + [f"data.recording.poses={Path(args.poses).absolute()}"]
     out = import_recordings(_data_config(args), args.out, overwrite=args.overwrite)
     print(f"photoloc import: wrote {out} (7-Scenes layout + camera.json); train with "
           f"photoloc train --data {out.parent} --scene {out.name} --out RUN")
@@ -832,7 +886,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     command = "start-up"
-    try:  # building the parser imports torch (seconds): Ctrl-C there is handled like anywhere else
+    try:  # Ctrl-C while a command loads its libraries is handled like anywhere else
         parser = build_parser()
         # key=value overrides may stand anywhere among the options (argparse alone takes them in one run)
         args, extra = parser.parse_known_args(argv)

@@ -22,6 +22,7 @@ import torch
 from photoloc.data.files import is_disk_full, space_error, write_files_atomic
 from photoloc.errors import DataError
 from photoloc.geometry import rotation_error_deg, translation_error
+from photoloc.poses import project_to_so3
 
 #: (metres, degrees) thresholds of the recall figures: the usual 7-Scenes bins, and 2 cm / 2 deg for map localizers.
 RECALL_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.02, 2.0), (0.05, 5.0), (0.10, 10.0), (0.25, 10.0),
@@ -79,12 +80,34 @@ def pose_metrics(translation_m: np.ndarray, rotation_deg: np.ndarray) -> dict:
     }
 
 
+def _se3(poses: np.ndarray, what: str) -> np.ndarray:
+    """Nx4x4 poses as evo accepts them: rotation projected onto SO(3), last row exactly (0, 0, 0, 1). DataError
+    for a non-finite pose or a rotation part that is no rotation at all (det <= 0 or far from orthonormal)."""
+    poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
+    if not np.all(np.isfinite(poses)):
+        bad = int(np.flatnonzero(~np.isfinite(poses).all(axis=(1, 2)))[0])
+        raise DataError(f"the {what} pose {bad} holds NaN or inf")
+    R = poses[:, :3, :3]
+    off = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2)) if len(R) else np.zeros(0)
+    det = np.linalg.det(R) if len(R) else np.zeros(0)
+    bad = np.flatnonzero((off > 1e-2) | (det <= 0))
+    if len(bad):
+        raise DataError(f"the {what} pose {int(bad[0])} has no rotation part (R^T R off I by {off[bad[0]]:.3g}, "
+                        f"det {det[bad[0]]:.3g})")
+    out = poses.copy()
+    out[:, :3, :3] = project_to_so3(R)
+    out[:, 3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
 def trajectory_metrics(est_times: np.ndarray, est_poses: np.ndarray, ref_times: np.ndarray, ref_poses: np.ndarray,
                        max_diff_s: float = 0.02, align: bool = False, rpe_delta: float = 1.0,
-                       rpe_unit: str = "frames") -> dict:
+                       rpe_unit: str = "frames", series: bool = False) -> dict:
     """APE and RPE of an estimated trajectory against a reference, computed by the `evo` package.
 
-    est_times / ref_times: N / M float64 seconds; est_poses / ref_poses: Nx4x4 / Mx4x4 camera-to-world (metres).
+    est_times / ref_times: N / M float64 seconds; est_poses / ref_poses: Nx4x4 / Mx4x4 camera-to-world (metres),
+    their rotations projected onto SO(3) first (photoloc.poses.project_to_so3: evo refuses rotations orthonormal
+    only to ~1e-6).
     Poses are paired by nearest timestamp within `max_diff_s` (evo.core.sync.associate_trajectories, as
     `evo_ape --t_max_diff`). align=True first applies evo's SE(3) Umeyama alignment of the estimate to the
     reference (for odometry / SLAM; a relocalizer shares the reference's frame and is scored as is). RPE pairs
@@ -92,8 +115,10 @@ def trajectory_metrics(est_times: np.ndarray, est_poses: np.ndarray, ref_times: 
 
     Returns {"pairs": matched poses, "max_diff_s", "aligned", "ape_translation_m", "ape_rotation_deg",
     "rpe_translation_m", "rpe_rotation_deg", "rpe_delta", "rpe_unit"}; each error entry is evo's statistics
-    {rmse, mean, median, std, min, max} (None when too few poses for the RPE delta). DataError when no
-    timestamps match.
+    {rmse, mean, median, std, min, max} (None when too few poses for the RPE delta); with align also "alignment"
+    (the 4x4 applied to the estimate). series=True adds "series": numpy arrays per matched pose (not JSON):
+    timestamps, reference_xyz / estimate_xyz (Px3, the estimate aligned), ape_translation_m, ape_rotation_deg (P).
+    DataError when no timestamps match, or with align fewer than 3 matched poses.
     """
     from evo.core import metrics as evo_metrics
     from evo.core import sync
@@ -104,30 +129,41 @@ def trajectory_metrics(est_times: np.ndarray, est_poses: np.ndarray, ref_times: 
     units = {"frames": Unit.frames, "m": Unit.meters}
     if rpe_unit not in units:
         raise ValueError(f"rpe_unit must be 'frames' or 'm', got {rpe_unit!r}")
-    ref = PoseTrajectory3D(poses_se3=list(np.asarray(ref_poses, np.float64)), timestamps=np.asarray(ref_times),
+    # evo checks each pose is in SE(3) to 1e-6: recorded rotations are only that orthonormal (project_to_so3)
+    ref = PoseTrajectory3D(poses_se3=list(_se3(ref_poses, "reference")), timestamps=np.asarray(ref_times),
                            name="reference")
-    est = PoseTrajectory3D(poses_se3=list(np.asarray(est_poses, np.float64)), timestamps=np.asarray(est_times),
+    est = PoseTrajectory3D(poses_se3=list(_se3(est_poses, "estimated")), timestamps=np.asarray(est_times),
                            name="estimate")
     try:
         ref, est = sync.associate_trajectories(ref, est, max_diff=max_diff_s)
     except sync.SyncException as exc:
         raise DataError(f"no estimated pose within {max_diff_s} s of a reference pose ({exc})") from None
-    if align:
-        est.align(ref)
     out: dict = {"pairs": int(ref.num_poses), "max_diff_s": float(max_diff_s), "aligned": bool(align),
                  "rpe_delta": float(rpe_delta), "rpe_unit": rpe_unit}
+    if align:
+        if ref.num_poses < 3:
+            raise DataError(f"{ref.num_poses} matched poses: an SE(3) alignment needs 3 or more")
+        r_a, t_a, _ = est.align(ref, correct_scale=False)  # Umeyama, rotation + translation (metric depth: no scale)
+        out["alignment"] = np.block([[np.asarray(r_a), np.asarray(t_a).reshape(3, 1)], [np.zeros((1, 3)), 1.0]]
+                                    ).tolist()
+    per_pose: dict = {}
     relations = {"translation_m": evo_metrics.PoseRelation.translation_part,
                  "rotation_deg": evo_metrics.PoseRelation.rotation_angle_deg}
     for name, relation in relations.items():
         ape = evo_metrics.APE(relation)
         ape.process_data((ref, est))
         out[f"ape_{name}"] = {k: float(v) for k, v in ape.get_all_statistics().items()}
+        per_pose[f"ape_{name}"] = np.asarray(ape.error, np.float64)
         rpe = evo_metrics.RPE(relation, delta=rpe_delta, delta_unit=units[rpe_unit], all_pairs=False)
         try:
             rpe.process_data((ref, est))
             out[f"rpe_{name}"] = {k: float(v) for k, v in rpe.get_all_statistics().items()}
         except (FilterException, evo_metrics.MetricsException):  # fewer poses than the delta spans
             out[f"rpe_{name}"] = None
+    if series:
+        out["series"] = {"timestamps": np.asarray(ref.timestamps, np.float64),
+                         "reference_xyz": np.asarray(ref.positions_xyz, np.float64),
+                         "estimate_xyz": np.asarray(est.positions_xyz, np.float64), **per_pose}
     return out
 
 
@@ -246,11 +282,6 @@ def predictions_csv(pred: Predictions) -> str:
     return buf.getvalue()
 
 
-def write_predictions_csv(pred: Predictions, path: Path) -> None:
-    """Write predictions_csv(pred) to `path` atomically (DataError naming it on a full or unwritable disk)."""
-    write_files_atomic({Path(path): predictions_csv(pred).encode()}, "predictions.csv")
-
-
 def _png(fig) -> bytes:
     import matplotlib.pyplot as plt
 
@@ -306,17 +337,6 @@ def render_error_cdf(pred: Predictions, title: str = "") -> bytes:
         ax.axvline(np.median(err), color="gray", ls="--", lw=0.8)
     fig.suptitle(title or "error CDF")
     return _png(fig)
-
-
-def plot_trajectories(pred: Predictions, out_dir: Path, title: str = "") -> list[Path]:
-    """Write render_trajectories' PNGs into out_dir (atomically); returns their paths."""
-    files = {Path(out_dir) / name: data for name, data in render_trajectories(pred, title).items()}
-    return write_files_atomic(files, "trajectory plots")
-
-
-def plot_error_cdf(pred: Predictions, path: Path, title: str = "") -> Path:
-    """Write render_error_cdf's PNG to `path` (atomically); returns it."""
-    return write_files_atomic({Path(path): render_error_cdf(pred, title)}, "the error CDF plot")[0]
 
 
 def prepare_report_dir(out_dir: str | os.PathLike) -> Path:

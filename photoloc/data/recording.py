@@ -34,19 +34,18 @@ from typing import Optional
 
 import numpy as np
 
-from photoloc.data.cache import FrameStore, _stat, default_cache_dir
-from photoloc.data.camera import Calibration, Intrinsics
+from photoloc.data.cache import FrameStore, default_cache_dir, file_stat
+from photoloc.data.camera import MAX_TRANSLATION_M, Calibration, Intrinsics, check_translation
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, resize_depth, resize_depth_units
-from photoloc.data.images import fast_png, open_image, read_color
+from photoloc.data.depthunit import DEPTH_MEDIAN_RANGE_M  # re-exported: one definition
+from photoloc.data.images import read_color, read_depth_png
 from photoloc.data.sevenscenes import Frame, FrameRecord, FrameSettings, resize_image
 from photoloc.errors import ConfigError, DataError
 
 __all__ = ["RecordingSettings", "Recording", "RecordingFrame", "RecordingStore", "open_recordings", "select",
-           "read_text", "find_folders",
+           "read_text", "find_folders", "apply_pose_file", "listed_file",
            "read_depth_units", "check_depth_scale", "depth_coverage", "DEPTH_MEDIAN_RANGE_M"]
 
-#: plausible median depth of an RGB-D recording (m): outside it the depth unit is almost surely wrong
-DEPTH_MEDIAN_RANGE_M = (0.3, 10.0)
 
 
 @dataclass
@@ -55,13 +54,15 @@ class RecordingSettings:
 
     calibration: str = "auto"  #: tum: auto | ros | fr1 | fr2 | fr3 | "fx fy cx cy [k1 k2 p1 p2 k3]" | FILE (.json/.txt)
     depth_factor: float = 0.0  #: depth units per metre (0: the format's: TUM 5000, ScanNet 1000)
-    max_diff_s: float = 0.02  #: tum: colour-depth association limit (the benchmark's associate.py)
+    #: colour-depth association limit (s); None: the format's (0.02 s as the TUM benchmark's associate.py; a
+    #: RealSense SDK bag: one frame period of its slower stream, whose depth and colour run on their own clocks)
+    max_diff_s: Optional[float] = None
     offset_s: float = 0.0  #: tum: time offset added to the depth timestamps before associating
     gt_max_diff_s: float = 0.02  #: tum: ground truth needed within this of the colour time on both sides
     block_s: float = 10.0  #: train/test split: time blocks of this length (seconds)
     test_share: float = 0.25  #: ... the last share of each block is test
     test_list: Optional[str] = None  #: a file listing the test frames (colour file names or timestamps)
-    check_depth: bool = True  #: refuse depth whose median is outside 0.3-10 m (a wrong unit)
+    check_depth: bool = True  #: refuse a wrong depth unit (photoloc.data.depthunit: the warp, else the range)
     undistort: bool = True  #: undistort with the calibration's coefficients (False: refuse distorted cameras)
     # rosbag (photoloc.data.rosbag): which topics hold what; None = found by message type (exactly one candidate)
     color_topic: Optional[str] = None  #: rosbag: colour sensor_msgs/Image or CompressedImage topic
@@ -71,10 +72,16 @@ class RecordingSettings:
     tf_parent: Optional[str] = None  #: rosbag: poses from /tf (+ /tf_static): the world frame ...
     tf_child: Optional[str] = None  #: rosbag: ... and the camera frame (None: the colour images' frame_id)
     pose_file: Optional[str] = None  #: rosbag: a TUM trajectory file (relative to the bag's folder) for the poses
+    #: any format: the poses from this TUM trajectory file (e.g. MAP/trajectory.txt of `photoloc map build --poses
+    #: estimate`), interpolated at each frame's timestamp, instead of the recording's own (photoloc.data.formats)
+    poses: Optional[str] = None
+    allow_outside: bool = False  #: list files (rgb.txt, file_path) may name files outside the recording's folder
 
     def validate(self) -> None:
         for name in ("max_diff_s", "gt_max_diff_s", "block_s"):
             value = getattr(self, name)
+            if name == "max_diff_s" and value is None:
+                continue
             if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
                 raise ConfigError(f"data.recording.{name}={value!r}: must be a positive number (seconds)")
         if not (isinstance(self.depth_factor, (int, float)) and np.isfinite(self.depth_factor)
@@ -84,15 +91,19 @@ class RecordingSettings:
             raise ConfigError(f"data.recording.test_share={self.test_share!r}: must be in (0, 1)")
         if not (isinstance(self.offset_s, (int, float)) and np.isfinite(self.offset_s)):
             raise ConfigError(f"data.recording.offset_s={self.offset_s!r}: must be a finite number (seconds)")
-        given = [k for k in ("pose_topic", "tf_parent", "pose_file") if getattr(self, k)]
+        given = [k for k in ("pose_topic", "tf_parent", "pose_file", "poses") if getattr(self, k)]
         if len(given) > 1:
             raise ConfigError(f"data.recording: {' and '.join(given)} both set; the poses come from one of "
-                              "pose_topic, tf_parent (/tf), pose_file")
+                              "pose_topic, tf_parent (/tf), pose_file, poses")
         if self.tf_child and not self.tf_parent:
             raise ConfigError("data.recording.tf_child needs data.recording.tf_parent (the world frame of /tf)")
 
     def __post_init__(self) -> None:
         self.validate()
+
+    def association_s(self, default: float = 0.02) -> float:
+        """The colour-depth association limit (s): max_diff_s, or the format's `default` when it is None."""
+        return float(default if self.max_diff_s is None else self.max_diff_s)
 
 
 @dataclass(frozen=True)
@@ -106,7 +117,10 @@ class RecordingFrame(FrameRecord):
 
 @dataclass
 class Recording:
-    """One recording's kept frames. poses: Nx4x4 float64 camera-to-world of the colour camera (metres);
+    """One recording's kept frames. poses: Nx4x4 float64 camera-to-world of the colour camera (metres), or, with
+    has_poses False (a recording without poses: no groundtruth.txt, a bag without a pose source), identity
+    placeholders that nothing may use as poses (photoloc.data.formats.open_dataset refuses such a store unless asked
+    for frames only, e.g. by the mapper that estimates them);
     timestamps: N float64 s; intrinsics: the colour camera at its native size; distortion: OpenCV (k1, k2, p1,
     p2, k3) or None; depth_scale: metres per stored depth unit; skipped: {reason: count}; sources: files the
     listing read (for the cache key)."""
@@ -129,6 +143,12 @@ class Recording:
     #: frames held as messages, not files (photoloc.data.rosbag.BagFrames): .color(i) HxWx3 uint8 RGB,
     #: .depth_units(i) HxW as stored, .digest(i), .key (for the cache key); None: color_paths / depth_paths
     frames: object | None = None
+    has_poses: bool = True
+    #: depth in its own camera (a RealSense bag): the depth camera and depth-to-colour transform; the store
+    #: registers each depth image into the colour camera (photoloc.data.depth.register_depth, as 7-Scenes). None:
+    #: the depth is registered to colour already (1:1 pixels)
+    calibration: Calibration | None = None
+    extra: dict = field(default_factory=dict)  #: more facts for `photoloc info` (e.g. a RealSense bag's streams)
 
     def __post_init__(self) -> None:
         n = len(self.color_paths)
@@ -136,16 +156,32 @@ class Recording:
             raise ValueError("a recording's lists must have one length")
         if not self.names:
             self.names = [p.name for p in self.color_paths]
+        poses = np.asarray(self.poses, dtype=np.float64).reshape(-1, 4, 4)
+        far = np.flatnonzero(np.nanmax(np.abs(poses[:, :3, 3]), axis=1, initial=0.0) > MAX_TRANSLATION_M)
+        if len(far):  # every reader's poses pass here: one check (photoloc.data.camera.check_translation)
+            i = int(far[0])
+            check_translation(poses[i, :3, 3], f"{self.name}: frame {i} ({self.names[i]}): pose", self.pose_path)
+
+    def subset(self, keep: np.ndarray) -> "Recording":
+        """The recording with only frames `keep` (indices, increasing); a bag's frames follow (BagFrames.subset)."""
+        keep = np.asarray(keep, dtype=np.int64)
+        return dataclasses.replace(
+            self, color_paths=[self.color_paths[k] for k in keep], depth_paths=[self.depth_paths[k] for k in keep],
+            timestamps=self.timestamps[keep], poses=self.poses[keep], names=[self.names[k] for k in keep],
+            frames=self.frames.subset(keep) if self.frames is not None else None, skipped=dict(self.skipped),
+            sources=list(self.sources), extra=dict(self.extra))
 
     @property
     def summary(self) -> dict:
-        """What was kept and skipped, the time span and path length (m), for `photoloc info`."""
+        """What was kept and skipped, the time span and path length (m; None without poses), for `photoloc info`."""
         steps = np.linalg.norm(np.diff(self.poses[:, :3, 3], axis=0), axis=1) if len(self.poses) > 1 else [0.0]
         span = float(self.timestamps[-1] - self.timestamps[0]) if len(self.timestamps) else 0.0
         return {"recording": self.name, "format": self.format, "frames": len(self.color_paths),
-                "skipped": dict(self.skipped), "time_span_s": span, "path_length_m": float(np.sum(steps)),
+                "skipped": dict(self.skipped), "time_span_s": span,
+                "path_length_m": float(np.sum(steps)) if self.has_poses else None,
+                "poses": str(self.pose_path) if self.has_poses else None,
                 "intrinsics": self.intrinsics.to_dict(), "distortion": list(self.distortion or []),
-                "depth_scale_m_per_unit": self.depth_scale}
+                "depth_scale_m_per_unit": self.depth_scale, **self.extra}
 
 
 # --- reading one frame ----------------------------------------------------------------------------------
@@ -166,15 +202,7 @@ def read_depth_units(path: str | os.PathLike) -> np.ndarray:
         if arr.ndim != 2 or arr.dtype.kind not in "fiu":
             raise DataError(f"depth array must be HxW numbers, got {arr.shape} {arr.dtype}", path)
         return arr
-    pixels = fast_png(path)  # 16-bit greyscale PNG by OpenCV (same values); anything else by Pillow below
-    if pixels is not None and pixels.ndim == 2:
-        return pixels
-    with open_image(path, "depth image") as img:
-        if img.mode in ("I;16", "I;16L", "I;16B", "I;16N"):
-            img.load()
-            return np.array(img, dtype=np.uint16)
-        raise DataError(f"depth must be a 16-bit single-channel PNG of depth units, got PIL mode {img.mode} "
-                        "(a 32-bit float or 8-bit image is not this layout's depth)", path)
+    return read_depth_png(path)
 
 
 _MAPS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
@@ -208,27 +236,34 @@ class RecordingStore(FrameStore):
 
     recordings: dict[str, Recording]
 
+    @property
+    def has_poses(self) -> bool:
+        """Whether every recording of the store has poses (False: identity placeholders, Recording.has_poses)."""
+        return all(r.has_poses for r in self.recordings.values())
+
     def _keys(self, scene: str, split: str) -> tuple[str, str, str]:
         """As FrameStore's, with the camera (intrinsics, distortion, depth unit) and a bag's topics in the family:
         stores of one recording read with two calibrations (or topics) are two entries side by side, neither
         pruning the other."""
         prefix, short, key = super()._keys(scene, split)
         camera = [[r.intrinsics.to_dict(), list(r.distortion or []), r.depth_scale]
-                  + ([r.frames.topics] if r.frames is not None else []) for r in self.recordings.values()]
+                  + ([r.frames.topics] if r.frames is not None else [])
+                  + ([r.calibration.to_dict()] if r.calibration is not None else []) for r in self.recordings.values()]
         return f"{prefix}{hashlib.sha256(repr(camera).encode()).hexdigest()[:6]}", short, key
 
     def _source_key(self) -> list:
-        per_recording = [[r.name, r.format, r.depth_scale, list(r.distortion or []), [_stat(p) for p in r.sources],
+        per_recording = [[r.name, r.format, r.depth_scale, list(r.distortion or []), [file_stat(p) for p in r.sources],
                           hashlib.sha256(np.ascontiguousarray(r.poses).tobytes()).hexdigest(),
                           r.frames.key if r.frames is not None else None]
                          for r in self.recordings.values()]
-        return [[f.name, f.timestamp] + _stat(f.color_path) + _stat(f.depth_path) for f in self.records] + [
+        return [[f.name, f.timestamp] + file_stat(f.color_path) + file_stat(f.depth_path) for f in self.records] + [
             per_recording]
 
     def _where(self, record: RecordingFrame) -> tuple[Recording, int]:
         return self.recordings[record.sequence], record.frame
 
-    def _color(self, rec: Recording, i: int) -> np.ndarray:
+    def color_native(self, rec: Recording, i: int) -> np.ndarray:
+        """Frame i of `rec`: its colour at the camera's native size, HxWx3 uint8 RGB, undistorted."""
         image = rec.frames.color(i) if rec.frames is not None else read_color(rec.color_paths[i])
         intr = rec.intrinsics
         if rec.color_resize:
@@ -245,7 +280,7 @@ class RecordingStore(FrameStore):
 
     def _load_image(self, record: RecordingFrame) -> np.ndarray:
         rec, i = self._where(record)
-        return np.ascontiguousarray(resize_image(self._color(rec, i), self.settings.width, self.settings.height))
+        return np.ascontiguousarray(resize_image(self.color_native(rec, i), self.settings.width, self.settings.height))
 
     def _frame_pose(self, record: RecordingFrame) -> np.ndarray:
         rec, i = self._where(record)
@@ -254,7 +289,24 @@ class RecordingStore(FrameStore):
     def depth_m(self, rec: Recording, i: int) -> np.ndarray:
         """Frame i of `rec`: its depth at the colour camera's native size, float32 metres, 0 = invalid."""
         raw = rec.frames.depth_units(i) if rec.frames is not None else read_depth_units(rec.depth_paths[i])
+        if rec.calibration is not None:
+            return self._registered_m(rec, raw)
         return self._depth_native(rec, raw) * np.float32(rec.depth_scale)
+
+    @staticmethod
+    def _registered_m(rec: Recording, raw: np.ndarray) -> np.ndarray:
+        """Depth as stored in its own camera (rec.calibration) -> float32 metres in the colour camera at its native
+        size (register_depth_filled: back-projected, moved by depth_to_color, z-buffered, no holes where the depth
+        camera is the wider; the pinhole colour K, so it fits the undistorted colour image), 0 = invalid."""
+        from photoloc.data.depth import register_depth_filled
+
+        with np.errstate(invalid="ignore"):
+            metres = np.where(np.isfinite(raw) & (raw > 0), raw, 0).astype(np.float32) * np.float32(rec.depth_scale)
+        d = rec.calibration.depth
+        if metres.shape != (d.height, d.width):
+            raise DataError(f"depth image is {metres.shape[1]}x{metres.shape[0]}, the depth camera's calibration "
+                            f"says {d.width}x{d.height}", rec.depth_paths[0])
+        return register_depth_filled(metres, rec.calibration)
 
     def _depth_mm(self, rec: Recording, i: int) -> np.ndarray:
         """Frame i of `rec` as the cache stores its depth: HxW uint16 mm at the settings' size, 0 = invalid.
@@ -264,8 +316,9 @@ class RecordingStore(FrameStore):
         minimum of values, and units -> float32 m -> rounded mm, with max_depth_m, is monotone), ~4x faster."""
         raw = rec.frames.depth_units(i) if rec.frames is not None else read_depth_units(rec.depth_paths[i])
         w, h = self.settings.width, self.settings.height
-        if raw.dtype != np.uint16:  # float metres (.npy, a bag's 32FC1)
-            depth = resize_depth(self._depth_native(rec, raw) * np.float32(rec.depth_scale), w, h)
+        if raw.dtype != np.uint16 or rec.calibration is not None:  # float metres (.npy, 32FC1), or registered here
+            depth = resize_depth(self._registered_m(rec, raw) if rec.calibration is not None else
+                                 self._depth_native(rec, raw) * np.float32(rec.depth_scale), w, h)
             if self.settings.max_depth_m is not None:
                 depth[depth > self.settings.max_depth_m] = 0.0
             return depth_m_to_mm(depth)
@@ -313,6 +366,21 @@ def read_text(path: Path, what: str) -> str:
         raise DataError(f"cannot read the {what} ({exc})", path) from None
 
 
+def listed_file(folder: Path, name: object, options: RecordingSettings, where: str, list_path: Path) -> Path:
+    """FOLDER/NAME for a file that a list names (TUM rgb.txt / depth.txt, nerfstudio's file_path): DataError naming
+    the list and `where` when NAME is not a non-empty string, or when it leads outside FOLDER (an absolute path,
+    `..`: judged on the names, so a folder inside it that is a symbolic link still reads) unless
+    options.allow_outside (data.recording.allow_outside=true)."""
+    if not isinstance(name, str) or not name.strip():
+        raise DataError(f"{where}: the file name must be a non-empty string, got {name!r}", list_path)
+    root = Path(os.path.normpath(Path(folder).absolute()))
+    path = Path(os.path.normpath(root / name))
+    if not options.allow_outside and not path.is_relative_to(root):
+        raise DataError(f"{where} {name!r} is outside the recording's folder {root}; set "
+                        "data.recording.allow_outside=true to read files from elsewhere", list_path)
+    return path
+
+
 def find_folders(root: str | os.PathLike, is_recording, what: str) -> list[Path]:
     """[ROOT] when is_recording(ROOT), else ROOT's sub-folders that are (sorted): the recordings = sequences.
     DataError naming ROOT when it is absent or holds none (`what` describes the layout)."""
@@ -327,6 +395,48 @@ def find_folders(root: str | os.PathLike, is_recording, what: str) -> list[Path]
     return found
 
 
+# --- poses from a trajectory file -------------------------------------------------------------------------
+#: a trajectory sample this close to a frame's time (s) is the frame's own (TUM files keep 6 decimals)
+SAME_TIME_S = 1e-6
+
+
+def apply_pose_file(rec: Recording, path: str | os.PathLike, max_diff_s: float = 0.02) -> Recording:
+    """`rec` with the poses of the TUM trajectory file `path` (photoloc.data.tum.read_trajectory: a bad line is a
+    DataError naming the file and line), interpolated at each frame's timestamp (tum.interpolate_poses: linear +
+    Slerp, a sample within max_diff_s on both sides; a frame at a sample's time takes it as is). Frames outside the
+    file's time span or between samples farther apart are left out and counted in `skipped` (a sample within
+    SAME_TIME_S of a frame is its pose as is: the file's 6 decimals); DataError naming the
+    file when no frame is covered (e.g. the trajectory of another recording, or other timestamps)."""
+    from photoloc.data.tum import interpolate_poses, read_trajectory
+
+    path = Path(path).absolute()
+    times, poses = read_trajectory(path)
+    t = rec.timestamps
+    ok, out = interpolate_poses(times, poses, t, max_diff_s)
+    # a sample within the file's 6-decimal rounding of a frame's time is that frame's pose (a bag's nanosecond
+    # stamps written by write_trajectory): taken as is, not interpolated with neighbours a frame period away
+    j = np.clip(np.searchsorted(times, t), 1, len(times) - 1) if len(times) > 1 else np.zeros(len(t), np.int64)
+    nearest = np.where(np.abs(times[j - 1] - t) < np.abs(times[j] - t), j - 1, j) if len(times) > 1 else j
+    same = np.abs(times[nearest] - t) <= SAME_TIME_S
+    ok, out[same] = ok | same, poses[nearest[same]]
+    outside = (t < times[0] - 1e-9) | (t > times[-1] + 1e-9)
+    if not np.any(ok):
+        raise DataError(f"no frame of {rec.name} lies within its poses' time span with a pose within "
+                        f"{max_diff_s:g} s (frames {t.min():.3f}-{t.max():.3f} s, {len(t)} frames; poses "
+                        f"{times[0]:.3f}-{times[-1]:.3f} s, {len(times)} poses): not this recording's trajectory?",
+                        path)
+    keep = np.flatnonzero(ok)
+    new = rec.subset(keep) if len(keep) < len(t) else dataclasses.replace(rec, skipped=dict(rec.skipped),
+                                                                          sources=list(rec.sources))
+    new.poses = out[keep]
+    new.has_poses = True
+    new.pose_path = path
+    new.sources = new.sources + [path]
+    new.skipped[f"outside the poses' time span ({path.name})"] = int(np.count_nonzero(outside))
+    new.skipped[f"no pose within {max_diff_s:g} s in {path.name}"] = int(np.count_nonzero(~ok & ~outside))
+    return new
+
+
 # --- checks -----------------------------------------------------------------------------------------------
 def depth_coverage(depth_m: np.ndarray) -> float:
     """Fraction of pixels with valid (finite, > 0) depth."""
@@ -335,26 +445,12 @@ def depth_coverage(depth_m: np.ndarray) -> float:
 
 
 def check_depth_scale(store: RecordingStore, rec: Recording, samples: int = 5, factor_hint: str = "") -> float:
-    """The median valid depth (m) of `samples` frames spread over `rec`; DataError naming a depth file when it
-    lies outside DEPTH_MEDIAN_RANGE_M (a depth unit off by 5x, e.g. millimetres read as 1/5000 m) or when no
-    sampled frame has any depth."""
-    idx = np.unique(np.linspace(0, len(rec.depth_paths) - 1, min(samples, len(rec.depth_paths))).astype(int))
-    values = []
-    for i in idx:
-        d = store.depth_m(rec, int(i))
-        values.append(d[np.isfinite(d) & (d > 0)])
-    v = np.concatenate(values) if values else np.zeros(0)
-    path = rec.depth_paths[int(idx[0])]
-    if v.size == 0:
-        raise DataError(f"no valid depth in {len(idx)} sampled frames of {rec.name}", path)
-    median = float(np.median(v))
-    lo, hi = DEPTH_MEDIAN_RANGE_M
-    if not lo <= median <= hi:
-        raise DataError(f"median depth {median:.3f} m over {len(idx)} sampled frames is outside the plausible "
-                        f"{lo}-{hi} m of an RGB-D recording: the depth unit is likely wrong (read as "
-                        f"{rec.depth_scale:g} m per unit{factor_hint}); set data.recording.depth_factor "
-                        "(units per metre), or data.recording.check_depth=false if the scene really is so", path)
-    return median
+    """The median valid depth (m) of `rec`'s sampled frames once its depth unit passed
+    photoloc.data.depthunit.require_depth_unit (the warp where rec has poses, else the range); DataError naming a
+    depth file when it fails or when no sampled frame has any depth."""
+    from photoloc.data.depthunit import require_depth_unit
+
+    return require_depth_unit(store, rec, factor_hint).median_m
 
 
 # --- splits ---------------------------------------------------------------------------------------------
@@ -394,8 +490,9 @@ def open_recordings(recordings: list[Recording], split: str, options: RecordingS
                     cache_dir: str | os.PathLike | None = None, use_cache: bool = True, progress: bool = True,
                     workers: int | None = None, factor_hint: str = "") -> RecordingStore:
     """The RecordingStore of `split` ("all" | "train" | "test" | recording names, comma-separated) over
-    `recordings` (all of one camera: their intrinsics must agree). Checks the depth unit (check_depth_scale)
-    unless options.check_depth is off; prints each recording's summary when `progress`."""
+    `recordings` (all of one camera: their intrinsics must agree). Checks the depth unit (check_depth_scale:
+    the warp where there are poses, else the range) unless options.check_depth is off; prints each recording's
+    summary when `progress`."""
     if not recordings:
         raise DataError("no recording found", scene_dir)
     by_name = {r.name: r for r in recordings}
@@ -429,8 +526,9 @@ def open_recordings(recordings: list[Recording], split: str, options: RecordingS
     if progress:
         for s in store.summary:
             skipped = ", ".join(f"{v} {k}" for k, v in s["skipped"].items() if v) or "none"
+            path = f"path {s['path_length_m']:.2f} m" if s["path_length_m"] is not None else "no poses"
             print(f"{s['format']} {s['recording']}: {s['frames']} frames kept, skipped: {skipped}; "
-                  f"{s['time_span_s']:.1f} s, path {s['path_length_m']:.2f} m", file=sys.stderr)
+                  f"{s['time_span_s']:.1f} s, {path}", file=sys.stderr)
     if use_cache:
         base = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         store.cache_path = store._ensure_cache(base, records[0].scene, split.replace(",", "+"), progress, workers)

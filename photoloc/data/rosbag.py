@@ -36,6 +36,7 @@ import collections
 import functools
 import hashlib
 import os
+import re
 import threading
 import weakref
 from pathlib import Path
@@ -43,11 +44,12 @@ from pathlib import Path
 import numpy as np
 
 from photoloc.data.camera import Intrinsics
+from photoloc.data.images import read_depth_png
 from photoloc.data.recording import Recording, RecordingSettings, find_folders
 from photoloc.errors import ConfigError, DataError
 
 __all__ = ["recordings", "read_bag", "find_bags", "BagFrames", "COLOR_ENCODINGS", "DEPTH_ENCODINGS",
-           "POSE_TYPES", "write_bag"]
+           "POSE_TYPES"]
 
 IMAGE, COMPRESSED, INFO = "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo"
 TF = "tf2_msgs/msg/TFMessage"
@@ -137,13 +139,21 @@ _TO_RGB = {"rgb8": None, "bgr8": "COLOR_BGR2RGB", "rgba8": "COLOR_RGBA2RGB", "bg
            "mono8": "COLOR_GRAY2RGB"}
 
 
+def is_depth_format(fmt: str, topic: str = "") -> bool:
+    """Whether a CompressedImage holds depth: image_transport's "ENC; compressedDepth png|rvl" formats, a format
+    that starts with a depth encoding (16UC1, 32FC1), an RVL one, or a topic named .../compressedDepth."""
+    head = fmt.split(";")[0].strip()
+    return ("compresseddepth" in fmt.lower() or "rvl" in fmt.lower() or head in DEPTH_ENCODINGS
+            or topic.rstrip("/").endswith("compressedDepth"))
+
+
 def decode_color(msg, where: str) -> np.ndarray:
     """A colour Image / CompressedImage message -> HxWx3 uint8 RGB. DataError naming `where` otherwise."""
     if hasattr(msg, "format"):  # CompressedImage
         from photoloc.data.images import decode_color as decode_bytes
 
-        if "compressedDepth" in msg.format:
-            raise DataError(f"{where}: a compressedDepth message ({msg.format!r}) is not a colour image")
+        if is_depth_format(msg.format):
+            raise DataError(f"{where}: a compressed depth message ({msg.format!r}) is not a colour image")
         return decode_bytes(np.asarray(msg.data, np.uint8).tobytes(), where, formats=("JPEG", "PNG"))
     if msg.encoding not in COLOR_ENCODINGS:
         raise DataError(f"{where}: colour encoding {msg.encoding!r} is not supported ({', '.join(COLOR_ENCODINGS)})")
@@ -161,8 +171,9 @@ def _depth_kind(msg, where: str) -> tuple[str, float]:
     if hasattr(msg, "format"):
         if msg.format.replace(" ", "") == COMPRESSED_DEPTH_PNG.replace(" ", ""):
             return COMPRESSED_DEPTH_PNG, 1e-3
-        raise DataError(f"{where}: compressed depth of format {msg.format!r} is not supported (only "
-                        f"{COMPRESSED_DEPTH_PNG!r}; or record raw 16UC1 / 32FC1 depth Images)")
+        kind = "RVL-compressed depth, " if "rvl" in msg.format.lower() else ""
+        raise DataError(f"{where}: compressed depth of format {msg.format!r} is not supported ({kind}an unsupported "
+                        f"depth format; only {COMPRESSED_DEPTH_PNG!r}; or record raw 16UC1 / 32FC1 depth Images)")
     if msg.encoding not in DEPTH_ENCODINGS:
         raise DataError(f"{where}: depth encoding {msg.encoding!r} is not supported (16UC1 / mono16 millimetres, "
                         "32FC1 metres)")
@@ -173,14 +184,11 @@ def decode_depth(msg, where: str) -> np.ndarray:
     """A depth message -> HxW as stored: uint16 units (mm) or float32 metres (NaN kept: the store zeroes it)."""
     kind, _ = _depth_kind(msg, where)
     if kind == COMPRESSED_DEPTH_PNG:
-        import cv2
-
         data = np.asarray(msg.data, np.uint8).tobytes()
         png = data.find(b"\x89PNG")  # after image_transport's 12-byte ConfigHeader (format, depthQuantA, B)
-        image = cv2.imdecode(np.frombuffer(data[png:], np.uint8), cv2.IMREAD_UNCHANGED) if png >= 0 else None
-        if image is None or image.dtype != np.uint16 or image.ndim != 2:
-            raise DataError(f"{where}: compressedDepth data is not a 16-bit single-channel PNG")
-        return image
+        if png < 0:
+            raise DataError(f"{where}: compressedDepth data holds no PNG")
+        return read_depth_png(data[png:], f"{where}: compressedDepth")
     return _rows(msg, DEPTH_ENCODINGS[kind][0], 1, where)[..., 0].astype(
         np.uint16 if kind != "32FC1" else np.float32)
 
@@ -242,6 +250,12 @@ class BagFrames:
 
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_state": None}
+
+    def subset(self, keep: np.ndarray) -> "BagFrames":
+        """These frames' `keep` (indices) only, as a new BagFrames of the same bag and topics."""
+        keep = np.asarray(keep, dtype=np.int64)
+        return BagFrames(self.bag, self.color_topic, self.depth_topic, self.color_index[keep], self.depth_index[keep],
+                         self.times_ns[self.color_topic], self.times_ns[self.depth_topic])
 
     def _open(self):
         with _OPEN_LOCK:  # the cache's threads: one reader per process
@@ -313,7 +327,7 @@ def _classify(reader, topics: dict, bag: Path) -> tuple[list[str], list[str]]:
             continue
         msg = _first(reader, topics, name, bag)
         if info.msgtype == COMPRESSED:
-            (depth if "compressedDepth" in msg.format else color).append(name)
+            (depth if is_depth_format(msg.format, name) else color).append(name)
         elif msg.encoding in COLOR_ENCODINGS:
             color.append(name)
         elif msg.encoding in DEPTH_ENCODINGS:
@@ -366,6 +380,16 @@ def _camera(reader, topics: dict, options: RecordingSettings, color_topic: str, 
     if topic is None:
         raise DataError("no CameraInfo topic: give data.recording.calibration=\"fx fy cx cy [k1 k2 p1 p2 k3]\" (or "
                         f"a camera.json); its topics: {_topics_text(topics)}", bag)
+    return (*_camera_info(reader, topics, topic, size, bag), topic)
+
+
+#: CameraInfo distortion models read as OpenCV's k1 k2 p1 p2 k3 ("Brown Conrady": the RealSense SDK's name for it)
+PLUMB_BOB_MODELS = ("plumb_bob", "rational_polynomial", "Brown Conrady")
+
+
+def _camera_info(reader, topics: dict, topic: str, size: tuple[int, int], bag: Path
+                 ) -> tuple[Intrinsics, tuple[float, ...] | None]:
+    """(intrinsics, distortion or None) of a CameraInfo topic whose every message agrees, at the image `size`."""
     seen = set()
     for _, msg in _stream(reader, topics, topic, bag, (INFO,)):
         k = tuple(float(v) for v in getattr(msg, "k", getattr(msg, "K", ())))
@@ -385,12 +409,107 @@ def _camera(reader, topics: dict, options: RecordingSettings, color_topic: str, 
     except DataError as exc:
         raise DataError(f"topic {topic}: {exc}", bag) from None
     if not any(d):
-        return intr, None, topic
-    if model in ("plumb_bob", "rational_polynomial") and len(d) >= 5 and not any(d[5:]):
-        return intr, d[:5], topic
-    raise DataError(f"topic {topic}: distortion model {model!r} with D = {list(d)} is not supported (plumb_bob: "
-                    "k1 k2 p1 p2 k3; rational_polynomial only with k4-k6 = 0; fisheye images must be undistorted "
-                    "first)", bag)
+        return intr, None
+    if model in PLUMB_BOB_MODELS and len(d) >= 5 and not any(d[5:]):
+        return intr, d[:5]
+    raise DataError(f"topic {topic}: distortion model {model!r} with D = {list(d)} is not supported (plumb_bob / "
+                    "Brown Conrady: k1 k2 p1 p2 k3; rational_polynomial only with k4-k6 = 0; fisheye or inverse "
+                    "Brown Conrady images must be undistorted first)", bag)
+
+
+# --- the RealSense SDK's own bags (realsense-viewer, rs-record) -----------------------------------------------
+_RS_IMAGE = re.compile(r"^(/device_\d+/sensor_\d+)/(Color|Depth)_\d+/image/data$")
+
+
+def _realsense_topics(topics: dict) -> tuple[list[str], list[str]]:
+    """(Color_N, Depth_N) image topics of the RealSense SDK layout /device_D/sensor_S/<Stream>_N/image/data."""
+    found: dict[str, list[str]] = {"Color": [], "Depth": []}
+    for name in sorted(topics):
+        m = _RS_IMAGE.match(name)
+        if m and topics[name].msgtype == IMAGE and topics[name].msgcount:
+            found[m.group(2)].append(name)
+    return found["Color"], found["Depth"]
+
+
+def _last(reader, topics: dict, topic: str, bag: Path):
+    msg = None
+    for con, _, raw in reader.messages(connections=topics[topic].connections):
+        msg = _deserialize(reader, raw, con.msgtype, bag, topic)
+    return msg
+
+
+def _rs_extrinsics(reader, topics: dict, stream: str, bag: Path) -> tuple[str, np.ndarray]:
+    """(reference group, 4x4 reference-to-stream transform) of a RealSense stream from its `<stream>/tf/<group>`
+    geometry_msgs/Transform: librealsense's extrinsics from the group's reference stream (the depth sensor) to this
+    stream, p_stream = R p_ref + t, R the quaternion's rotation (as librealsense's own reader, quat2rot, reads it)."""
+    from scipy.spatial.transform import Rotation
+
+    tf = sorted(t for t in topics if t.startswith(f"{stream}/tf/"))
+    if len(tf) != 1:
+        raise DataError(f"RealSense bag: {len(tf)} extrinsics topics {stream}/tf/N (one expected): the depth cannot "
+                        "be registered to the colour camera without them", bag)
+    msg = _last(reader, topics, tf[0], bag)
+    q = np.array([msg.rotation.x, msg.rotation.y, msg.rotation.z, msg.rotation.w], np.float64)
+    t = np.array([msg.translation.x, msg.translation.y, msg.translation.z], np.float64)
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(t)) and abs(np.linalg.norm(q) - 1) < 1e-3):
+        raise DataError(f"topic {tf[0]}: not a rigid transform (translation {t.tolist()}, quaternion {q.tolist()})",
+                        bag)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(q).as_matrix()
+    T[:3, 3] = t
+    return tf[0].rsplit("/", 1)[1], T
+
+
+def _rs_value(reader, topics: dict, topic: str, bag: Path):
+    return _last(reader, topics, topic, bag) if topic in topics else None
+
+
+def _realsense(reader, topics: dict, color_topic: str, depth_topic: str, color: dict, depth: dict, bag: Path
+               ) -> dict:
+    """What a RealSense SDK bag says of its two streams: the colour and depth cameras (`<stream>/info/camera_info`,
+    "Brown Conrady" = OpenCV k1 k2 p1 p2 k3), depth_to_color (4x4, from the `<stream>/tf/<group>` extrinsics),
+    the depth unit (m per unit, `<depth sensor>/option/Depth Units/value`, else 1 mm) and each stream's frame rate
+    (`<stream>/info` StreamInfo.fps, else from the stamps)."""
+    from photoloc.data.camera import Calibration
+
+    streams = {"color": color_topic[: -len("/image/data")], "depth": depth_topic[: -len("/image/data")]}
+    info = {}
+    for key, stream in streams.items():
+        topic = f"{stream}/info/camera_info"
+        if topic not in topics:
+            raise DataError(f"RealSense bag: no {topic} (the {key} stream's intrinsics); its topics: "
+                            f"{_topics_text(topics)}", bag)
+        size = (color if key == "color" else depth)["size"]
+        info[key] = _camera_info(reader, topics, topic, size, bag)
+    if info["depth"][1] is not None:
+        raise DataError(f"RealSense bag: the depth stream {streams['depth']} has lens distortion {info['depth'][1]}; "
+                        "photoloc registers rectified depth only", bag)
+    (g_c, T_c), (g_d, T_d) = (_rs_extrinsics(reader, topics, streams[k], bag) for k in ("color", "depth"))
+    if g_c != g_d:
+        raise DataError(f"RealSense bag: the colour and depth extrinsics are of two reference groups ({g_c}, {g_d})",
+                        bag)
+    depth_to_color = T_c @ np.linalg.inv(T_d)
+    calibration = Calibration(color=info["color"][0], depth=info["depth"][0], depth_to_color=depth_to_color)
+    unit_msg = _rs_value(reader, topics, f"{streams['depth'].rsplit('/', 1)[0]}/option/Depth Units/value", bag)
+    unit = float(unit_msg.data) if unit_msg is not None else 1e-3
+    if not (np.isfinite(unit) and 0 < unit < 1):
+        raise DataError(f"RealSense bag: depth unit {unit!r} m is not plausible", bag)
+    fps = {}
+    for key, stream in streams.items():
+        msg = _rs_value(reader, topics, f"{stream}/info", bag)
+        stamps = (color if key == "color" else depth)["stamps"]
+        rate = float(getattr(msg, "fps", 0) or 0)
+        if rate <= 0 and len(stamps) > 1:
+            rate = 1.0 / float(np.median(np.diff(np.sort(stamps))))
+        fps[key] = rate if rate > 0 else 30.0
+    device = None
+    if "/device_0/info" in topics:
+        for con, _, raw in reader.messages(connections=topics["/device_0/info"].connections):
+            kv = _deserialize(reader, raw, con.msgtype, bag, "/device_0/info")
+            if getattr(kv, "key", "") == "Name":
+                device = kv.value
+    return {"calibration": calibration, "distortion": info["color"][1], "depth_unit_m": unit, "fps": fps,
+            "device": device, "streams": streams}
 
 
 def _pose_rows(msg, path: tuple[str, ...]) -> list[float]:
@@ -511,10 +630,8 @@ def _poses(reader, topics: dict, options: RecordingSettings, query: np.ndarray, 
         topic = _choose(topics, options.pose_topic, [], "pose", "pose_topic", bag)
     else:
         candidates = sorted(n for n, i in topics.items() if i.msgtype in POSE_TYPES) + [str(f) for f in _beside(bag)]
-        if not candidates:
-            raise DataError("no poses: no PoseStamped / Odometry / TransformStamped topic and no "
-                            "<bag>-groundtruth.txt beside it; set data.recording.pose_topic, tf_parent (+ tf_child) "
-                            f"or pose_file; its topics: {_topics_text(topics)}", bag)
+        if not candidates:  # no poses (yet): identity placeholders, the Recording's has_poses False
+            return np.ones(len(query), bool), np.tile(np.eye(4), (len(query), 1, 1)), 0, bag, ""
         choice = _choose(topics, None, candidates, "pose", "pose_topic (or pose_file)", bag)
         topic, file = (choice, None) if choice in topics else (None, Path(choice))
     if topic is None:
@@ -535,20 +652,33 @@ def _poses(reader, topics: dict, options: RecordingSettings, query: np.ndarray, 
 
 def read_bag(bag: str | os.PathLike, options: RecordingSettings = RecordingSettings()) -> Recording:
     """One bag -> its kept frames (module docstring): colour stamps paired with depth (tum.associate), poses
-    interpolated at them, intrinsics from CameraInfo; frames decoded later by the Recording's BagFrames."""
+    interpolated at them, intrinsics from CameraInfo; frames decoded later by the Recording's BagFrames. A bag
+    without a pose source (or with data.recording.poses, applied by photoloc.data.formats) gives its frames with
+    has_poses False. A RealSense SDK bag (/device_D/sensor_S/{Color,Depth}_N/...) is found by its topics: depth in
+    its own camera, registered to colour by the store (Recording.calibration), see _realsense."""
     from photoloc.data.tum import associate
 
     bag = Path(bag).absolute()
     reader = _open_reader(bag)
     try:
         topics = reader.topics
-        color_found, depth_found = ([], []) if options.color_topic and options.depth_topic else \
-            _classify(reader, topics, bag)
+        rs_color, rs_depth = _realsense_topics(topics)
+        realsense = bool(rs_color and rs_depth)
+        if realsense:  # the SDK's streams; an infrared stream (mono8) is not a colour candidate
+            color_found, depth_found = rs_color, rs_depth
+        else:
+            color_found, depth_found = ([], []) if options.color_topic and options.depth_topic else \
+                _classify(reader, topics, bag)
         color_topic = _choose(topics, options.color_topic, color_found, "colour image", "color_topic", bag)
         depth_topic = _choose(topics, options.depth_topic, depth_found, "depth image", "depth_topic", bag)
+        realsense = realsense and color_topic in rs_color and depth_topic in rs_depth
         color = _image_list(reader, topics, color_topic, bag, depth=False)
         depth = _image_list(reader, topics, depth_topic, bag, depth=True)
-        intr, dist, _ = _camera(reader, topics, options, color_topic, color["size"], bag)
+        rs = _realsense(reader, topics, color_topic, depth_topic, color, depth, bag) if realsense else None
+        if rs is not None and not (options.calibration and options.calibration != "auto"):
+            intr, dist = rs["calibration"].color, rs["distortion"]
+        else:
+            intr, dist, _ = _camera(reader, topics, options, color_topic, color["size"], bag)
         if dist is not None and not options.undistort:
             raise ConfigError(f"{bag}: the camera has distortion {dist} and data.recording.undistort is off")
         # colour frames in stamp order, a repeated stamp once
@@ -556,31 +686,55 @@ def read_bag(bag: str | os.PathLike, options: RecordingSettings = RecordingSetti
         unique = np.concatenate([[True], np.diff(color["stamps"][order]) > 0])
         ci = order[unique]
         skipped = {"colour messages with a repeated stamp": int(np.count_nonzero(~unique))}
-        pairs = associate(color["stamps"][ci], depth["stamps"], options.offset_s, options.max_diff_s)
-        skipped[f"without depth within {options.max_diff_s:g} s"] = len(ci) - len(pairs)
+        # a RealSense bag's streams run at their own rates: a colour frame takes the depth frame nearest in time
+        # within one frame period of the slower stream (unless data.recording.max_diff_s says otherwise)
+        max_diff = options.association_s(1.0 / min(rs["fps"].values()) if rs is not None else 0.02)
+        pairs = associate(color["stamps"][ci], depth["stamps"], options.offset_s, max_diff)
+        skipped[f"without depth within {max_diff:g} s"] = len(ci) - len(pairs)
         if not pairs:
             raise DataError(f"no colour message of {color_topic} has a depth message of {depth_topic} within "
-                            f"{options.max_diff_s:g} s (data.recording.max_diff_s / offset_s)", bag)
+                            f"{max_diff:g} s (data.recording.max_diff_s / offset_s)", bag)
         ci, di = ci[[i for i, _ in pairs]], np.array([j for _, j in pairs], np.int64)
         stamps = color["stamps"][ci]
-        ok, poses, dropped, pose_path, source = _poses(reader, topics, options, stamps, color["frame_id"], bag)
+        if options.poses:  # the poses come from that file (photoloc.data.formats.apply_pose_file)
+            ok, poses, dropped, pose_path, source = np.ones(len(ci), bool), np.tile(np.eye(4), (len(ci), 1, 1)), \
+                0, bag, ""
+        else:
+            ok, poses, dropped, pose_path, source = _poses(reader, topics, options, stamps, color["frame_id"], bag)
     finally:
         reader.close()
-    skipped[f"without ground truth within {options.gt_max_diff_s:g} s"] = int(np.count_nonzero(~ok))
+    has_poses = bool(source)
+    if has_poses:
+        skipped[f"without ground truth within {options.gt_max_diff_s:g} s"] = int(np.count_nonzero(~ok))
     if dropped:
         skipped["pose samples dropped (NaN or not a unit quaternion)"] = dropped
     if not np.any(ok):
         raise DataError(f"no pose from {source} within {options.gt_max_diff_s:g} s of any of the {len(stamps)} "
                         f"colour frames of {color_topic} (images {stamps.min():.3f}-{stamps.max():.3f} s)", bag)
+    gaps = np.abs(stamps - depth["stamps"][di] - options.offset_s)
     ci, di, stamps, poses = ci[ok], di[ok], stamps[ok], poses[ok]
-    scale = 1.0 / options.depth_factor if options.depth_factor else depth["kind"][1]
+    unit = rs["depth_unit_m"] if rs is not None else depth["kind"][1]
+    scale = 1.0 / options.depth_factor if options.depth_factor else unit
     frames = BagFrames(bag, color_topic, depth_topic, ci, di, color["times"], depth["times"])
     n = len(ci)
+    extra = {"depth_time_gap_s": {"median": float(np.median(gaps)), "max": float(np.max(gaps))}}
+    calibration = None
+    if rs is not None:
+        calibration = rs["calibration"]
+        if (calibration.color.fx, calibration.color.fy, calibration.color.cx, calibration.color.cy) != (
+                intr.fx, intr.fy, intr.cx, intr.cy):  # data.recording.calibration given for the colour camera
+            from photoloc.data.camera import Calibration
+
+            calibration = Calibration(color=intr, depth=calibration.depth, depth_to_color=calibration.depth_to_color)
+        extra["realsense"] = {"device": rs["device"], "fps": rs["fps"], "depth_unit_m": rs["depth_unit_m"],
+                              "depth_intrinsics": calibration.depth.to_dict(),
+                              "depth_to_color": calibration.depth_to_color.tolist(), "streams": rs["streams"]}
     return Recording(name=bag.stem if bag.is_file() else bag.name, folder=bag, color_paths=[bag] * n,
                      depth_paths=[bag] * n, timestamps=stamps, poses=poses, intrinsics=intr, depth_scale=scale,
                      pose_path=pose_path, distortion=dist, skipped=skipped,
                      sources=_sources(bag) + ([pose_path] if pose_path != bag else []),
-                     names=[f"{color_topic}#{int(i)}" for i in ci], format="rosbag", frames=frames)
+                     names=[f"{color_topic}#{int(i)}" for i in ci], format="rosbag", frames=frames,
+                     has_poses=has_poses, calibration=calibration, extra=extra)
 
 
 def recordings(root: str | os.PathLike, options: RecordingSettings | None = None) -> list[Recording]:
@@ -588,128 +742,3 @@ def recordings(root: str | os.PathLike, options: RecordingSettings | None = None
     options = options or RecordingSettings()
     options.validate()
     return [read_bag(b, options) for b in find_bags(root)]
-
-
-# --- writing (tests, benchmarks: photoloc frames as a bag) ------------------------------------------------
-def _ns(t: float) -> tuple[int, int]:
-    total = int(round(t * 1e9))
-    return total // 10**9, total % 10**9
-
-
-def write_bag(path: str | os.PathLike, images: list[np.ndarray], depths_m: list[np.ndarray], poses: np.ndarray,
-              K: np.ndarray, stamps: np.ndarray, *, ros2: bool = False, storage: str = "sqlite3",
-              color: str = "rgb8", depth: str = "16UC1", poses_as: str | None = "pose",
-              distortion: tuple[float, ...] | None = None, frame_id: str = "camera_color_optical_frame",
-              world: str = "map", base_T_camera: np.ndarray | None = None, extra_mono: bool = False) -> Path:
-    """Write frames as a bag (ROS 1 `.bag`, or with ros2 a ROS 2 folder, storage "sqlite3" | "mcap").
-
-    images: HxWx3 uint8 RGB; depths_m: HxW float metres (0 = none); poses: Nx4x4 camera-to-world; K 3x3 at HxW;
-    stamps: N s (header stamps and log times). Topics: /camera/color/image_raw (color "rgb8" | "bgr8" | "rgba8" |
-    "bgra8" | "mono8": Image; "jpeg" | "png": CompressedImage at .../compressed; None: none), with extra_mono also
-    /camera/color/image_mono (mono8), /camera/depth/image_raw (depth "16UC1" mm | "32FC1" m with NaN for none;
-    another string: a CompressedImage of that format at .../compressedDepth, "png" meaning "16UC1; compressedDepth
-    png"), /camera/color/camera_info (plumb_bob `distortion`), poses_as "pose" (/camera/pose PoseStamped),
-    "odometry" (/odom nav_msgs/Odometry), "tf" (/tf world -> base_link at every stamp, /tf_static base_link ->
-    frame_id = base_T_camera) or None. A non-finite pose is written as NaN fields."""
-    import cv2
-    from rosbags.typesys import Stores, get_typestore
-    from scipy.spatial.transform import Rotation
-
-    path = Path(path)
-    store = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
-    if TF not in store.types:  # not in rosbags' noetic store; its definition as in ROS 1's tf2_msgs
-        from rosbags.typesys import get_types_from_msg
-
-        store.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", TF))
-    T = store.types
-    serialize = store.serialize_cdr if ros2 else store.serialize_ros1
-    if ros2:
-        from rosbags.rosbag2 import StoragePlugin, Writer
-
-        writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP if storage == "mcap" else
-                        StoragePlugin.SQLITE3)
-    else:
-        from rosbags.rosbag1 import Writer
-
-        writer = Writer(path)
-
-    def header(t: float, frame: str, seq: int = 0):
-        sec, nsec = _ns(t)
-        kw = {"stamp": T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), "frame_id": frame}
-        return T["std_msgs/msg/Header"](**kw) if ros2 else T["std_msgs/msg/Header"](seq=seq, **kw)
-
-    def pose_fields(m: np.ndarray, transform: bool):
-        q = Rotation.from_matrix(m[:3, :3]).as_quat() if np.all(np.isfinite(m)) else np.full(4, np.nan)  # x y z w
-        vec = T["geometry_msgs/msg/Vector3" if transform else "geometry_msgs/msg/Point"](*m[:3, 3])
-        quat = T["geometry_msgs/msg/Quaternion"](*q)
-        return T["geometry_msgs/msg/Transform"](vec, quat) if transform else T["geometry_msgs/msg/Pose"](vec, quat)
-
-    def image(t, h, w, enc, data, step, frame, seq):
-        return T[IMAGE](header=header(t, frame, seq), height=h, width=w, encoding=enc, is_bigendian=0, step=step,
-                        data=np.ascontiguousarray(data).reshape(-1).view(np.uint8))
-
-    base_T_camera = np.eye(4) if base_T_camera is None else np.asarray(base_T_camera, np.float64)
-    with writer:
-        conns: dict[str, object] = {}
-
-        def put(topic: str, msgtype: str, msg, t: float) -> None:
-            if topic not in conns:
-                conns[topic] = writer.add_connection(topic, msgtype, typestore=store)
-            writer.write(conns[topic], int(round(t * 1e9)), serialize(msg, msgtype))
-
-        h, w = images[0].shape[:2]
-        if poses_as == "tf":
-            static = T["geometry_msgs/msg/TransformStamped"](header(float(stamps[0]), "base_link"), frame_id,
-                                                             pose_fields(base_T_camera, True))
-            put("/tf_static", TF, T[TF]([static]), float(stamps[0]))
-        for i, (rgb, dep, pose, t) in enumerate(zip(images, depths_m, poses, stamps)):
-            t = float(t)
-            if color is None:
-                pass
-            elif color in ("jpeg", "png"):
-                ok, enc = cv2.imencode(".jpg" if color == "jpeg" else ".png", np.ascontiguousarray(rgb[..., ::-1]))
-                put("/camera/color/image_raw/compressed", COMPRESSED,
-                    T[COMPRESSED](header(t, frame_id, i), color, enc.reshape(-1)), t)
-            else:
-                channels, order = COLOR_ENCODINGS[color]
-                pix = rgb[..., [order.index(c) for c in range(3)]] if channels >= 3 else rgb[..., :1]
-                if channels == 4:
-                    pix = np.concatenate([pix, np.full((h, w, 1), 255, np.uint8)], axis=2)
-                put("/camera/color/image_raw", IMAGE, image(t, h, w, color, pix, w * channels, frame_id, i), t)
-            if extra_mono:
-                put("/camera/color/image_mono", IMAGE, image(t, h, w, "mono8", cv2.cvtColor(
-                    np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY), w, frame_id, i), t)
-            dep = np.asarray(dep, np.float64)
-            if depth == "32FC1":
-                put("/camera/depth/image_raw", IMAGE, image(t, *dep.shape, "32FC1", np.where(
-                    dep > 0, dep, np.nan).astype("<f4"), dep.shape[1] * 4, frame_id, i), t)
-            else:
-                mm = np.round(dep * 1000).astype("<u2")
-                if depth == "16UC1":
-                    put("/camera/depth/image_raw", IMAGE, image(t, *dep.shape, depth, mm, dep.shape[1] * 2,
-                                                                frame_id, i), t)
-                else:
-                    ok, enc = cv2.imencode(".png", mm)
-                    data = np.concatenate([np.zeros(12, np.uint8), enc.reshape(-1)])
-                    put("/camera/depth/image_raw/compressedDepth", COMPRESSED, T[COMPRESSED](header(
-                        t, frame_id, i), COMPRESSED_DEPTH_PNG if depth == "png" else depth, data), t)
-            d = list(distortion or (0.0,) * 5)
-            k, r = np.asarray(K, np.float64).reshape(-1), np.eye(3).reshape(-1)
-            p = np.hstack([np.asarray(K, np.float64), np.zeros((3, 1))]).reshape(-1)
-            roi = T["sensor_msgs/msg/RegionOfInterest"](0, 0, 0, 0, False)
-            put("/camera/color/camera_info", INFO, T[INFO](header(t, frame_id, i), h, w, "plumb_bob",
-                                                            np.asarray(d, np.float64), k, r, p, 0, 0, roi), t)
-            if poses_as == "pose":
-                put("/camera/pose", "geometry_msgs/msg/PoseStamped",
-                    T["geometry_msgs/msg/PoseStamped"](header(t, world, i), pose_fields(pose, False)), t)
-            elif poses_as == "odometry":
-                cov = T["geometry_msgs/msg/PoseWithCovariance"](pose_fields(pose, False), np.zeros(36))
-                twist = T["geometry_msgs/msg/TwistWithCovariance"](T["geometry_msgs/msg/Twist"](
-                    T["geometry_msgs/msg/Vector3"](0, 0, 0), T["geometry_msgs/msg/Vector3"](0, 0, 0)), np.zeros(36))
-                put("/odom", "nav_msgs/msg/Odometry", T["nav_msgs/msg/Odometry"](header(t, world, i), frame_id, cov,
-                                                                                  twist), t)
-            elif poses_as == "tf":
-                moving = T["geometry_msgs/msg/TransformStamped"](header(t, world, i), "base_link", pose_fields(
-                    pose @ np.linalg.inv(base_T_camera), True))
-                put("/tf", TF, T[TF]([moving]), t)
-    return path

@@ -26,8 +26,8 @@ from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 import poselib
-import torch
 
+from photoloc.choices import REFINE_MODES, STAGES
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, LocalFeatures, extract, match
 from photoloc.maploc.map import DescriptorModel, Map, file_sha256
@@ -36,10 +36,6 @@ from photoloc.poses import nearest_poses
 __all__ = ["Correspondences", "LocalizerConfig", "LocalizeResult", "MapLocalizer", "PnPAnswer", "PnPEvidence", "Query",
            "REFINE_MODES", "STAGES", "no_points", "one_per_keypoint", "pnp_evidence", "solve_pnp"]
 
-#: What produced a pose, best first.
-STAGES = ("pnp+refine", "pnp", "prior+refine", "prior", "retrieval")
-#: When the photometric refinement runs: never, only when PnP gave no pose (from the prior), or on every pose.
-REFINE_MODES = ("off", "fallback", "always")
 
 
 @dataclass(frozen=True)
@@ -111,7 +107,7 @@ class LocalizerConfig:
             raise ConfigError(f"localizer.refine: must be one of {', '.join(REFINE_MODES)}, got {self.refine!r}")
         if self.refine != "off" and self.refine_keyframes < 1:
             raise ConfigError("localizer.refine_keyframes: must be >= 1 when refine is on")
-        from photoloc.maploc.map import DESCRIPTOR_ENGINES
+        from photoloc.choices import DESCRIPTOR_ENGINES
 
         if self.descriptor_engine not in DESCRIPTOR_ENGINES:
             raise ConfigError(f"localizer.descriptor_engine: must be one of {', '.join(DESCRIPTOR_ENGINES)}, got "
@@ -146,14 +142,14 @@ class LocalizerConfig:
             raise ConfigError(f"localizer.features: must be a FeatureConfig or None, got "
                               f"{type(self.features).__name__}")
         if self.refine_config is not None:
-            from photoloc.maploc.refine import RefineConfig
+            from photoloc.maploc.refine_config import RefineConfig
 
             if not isinstance(self.refine_config, RefineConfig):
                 raise ConfigError("localizer.refine_config: must be a RefineConfig or None, got "
                                   f"{type(self.refine_config).__name__}")
         if self.pnp and self.retrieval_k == 0 and self.prior_k == 0:
             raise ConfigError("localizer: pnp needs candidate keyframes: set retrieval_k or prior_k > 0")
-        from photoloc.export import ENGINES
+        from photoloc.choices import ENGINES
 
         if self.prior_engine not in ENGINES:
             raise ConfigError(f"localizer.prior_engine: unknown {self.prior_engine!r}; "
@@ -520,6 +516,8 @@ class MapLocalizer:
 
     def keyframe_view(self, i: int):
         """Keyframe i as a photoloc.maploc.refine.RefineView (image 3xHxW [0, 1], depth 1xHxW m, K, c2w), cached."""
+        import torch
+
         from photoloc.maploc.refine import RefineView
 
         if i not in self._keyframe_cache:
@@ -534,7 +532,10 @@ class MapLocalizer:
         """The paper's λ_P·L_P + λ_S·L_S between the query (HxWx3 uint8, K at its size) and the keyframes warped
         through their depth, minimised over the query pose from c2w -> photoloc.maploc.refine.RefineResult
         (cfg.refine_config, else RefineConfig's defaults)."""
-        from photoloc.maploc.refine import RefineConfig, refine_pose
+        import torch
+
+        from photoloc.maploc.refine import refine_pose
+        from photoloc.maploc.refine_config import RefineConfig
 
         query = torch.from_numpy(np.array(image)).permute(2, 0, 1).float().div_(255.0)
         views = [self.keyframe_view(i) for i in keyframes]

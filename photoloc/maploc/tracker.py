@@ -41,6 +41,7 @@ from typing import Any, NamedTuple
 import cv2
 import numpy as np
 
+from photoloc.choices import FEATURES, METHODS, MOTIONS
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, XFeatDetector, detect, extract, lift, match
 from photoloc.maploc.localizer import MapLocalizer, PnPAnswer, PnPEvidence, no_points
@@ -48,10 +49,7 @@ from photoloc.poses import rotation_angle_deg
 
 __all__ = ["FEATURES", "METHODS", "MOTIONS", "STATES", "TrackerConfig", "TrackResult", "Tracker"]
 
-METHODS = ("flow", "features", "photometric")
-MOTIONS = ("velocity", "constant")
 STATES = ("tracking", "relocalized", "lost")
-FEATURES = ("sift", "orb", "xfeat")
 
 
 @dataclass(frozen=True)
