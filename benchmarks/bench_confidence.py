@@ -460,12 +460,9 @@ def calibration_main(args, argv) -> int:
 
 
 def _machine_lines(info: dict) -> list[str]:
-    mc = info["machine"]
-    load = ", ".join(f"{x:.2f}" for x in mc["load_average_at_start"])
-    end = ", ".join(f"{x:.2f}" for x in info["load_average_at_end"])
-    return ["", f"Machine: {mc['cpu']}, {mc['cores']} cores, load average at start {load}, at the end {end} (shared "
-            f"with other sessions: timings are under load). Wall time {info['wall_seconds']:.0f} s.", "",
-            f"Command: `{info['command']}`", ""]
+    """The wall time (write_results' footer adds the machine, the load and the command)."""
+    return ["", f"Wall time {info['wall_seconds']:.0f} s; timings are under the load the footer names (a machine "
+            "shared with other sessions).", ""]
 
 
 def calibration_markdown(info: dict) -> str:
