@@ -19,6 +19,11 @@
                max_cost_ratio of the running median); else relocalize with the full MapLocalizer (reusing the
                anchor's SIFT): "relocalized" when its PnP accepts a pose, else "lost" with the last good pose and
                confidence 0.
+    intrinsics the last 6 anchors' and relocalizations' PnP inliers, pooled, check the frames' intrinsics
+               against the map (photoloc.maploc.calibration.check_views, LocalizerConfig.check_intrinsics; a
+               relocalization's own check counts too); once they disagree, the tracker
+               says so (the frame's note, once) and stops claiming: every frame with those intrinsics is "lost",
+               confidence 0, with the pose it estimated (not to be trusted) until reset() or another K.
 
 Poses are camera-to-world 4x4 float64, metres; timestamps seconds. Never a NaN: a lost frame carries the last
 good pose (the identity before any).
@@ -233,6 +238,8 @@ class Tracker:
         self._sift_features = None  # this frame's SIFT, when an anchor computed it
         self._relocalize_next = False  # the anchor's worker failed: the next anchor is a relocalization
         self.frames = 0
+        self._disagree: tuple[np.ndarray, str, int] | None = None  # intrinsics the map contradicts: K, why, frame
+        self._views: deque = deque(maxlen=6)  # the last anchors' (inliers 2D, 3D, pose): the pooled check
 
     # --- steps -------------------------------------------------------------------------------------
     def _check(self, image: np.ndarray, timestamp: float | None) -> np.ndarray:
@@ -460,6 +467,7 @@ class Tracker:
         clock["anchor_worker"] = round(ms, 2)
         if anchor.pose is None:
             return None, f"anchor of frame {frame}: {anchor.note}", None, t
+        self._check_intrinsics(outcome.job.data[1], outcome.job.data[2], anchor.points2d, anchor.points3d, anchor.pose)
         reference = outcome.job.data[0]
         if self.cfg.flow_chain:  # through the frames since the anchor's, one step at a time, into the last one
             since = [g for n, g in self._history if n > frame]
@@ -504,7 +512,16 @@ class Tracker:
         self._sift_features = None
         t = self._tick(clock, "check", t)
 
+        checked = self._disagree[0] if self._disagree is not None else (self._views_K if self._views else None)
+        if checked is not None and not np.allclose(checked, K):
+            self._disagree, self._views = None, deque(maxlen=6)  # other intrinsics: checked afresh
+
         def finish(result: TrackResult) -> TrackResult:
+            if self._disagree is not None:  # the map contradicts these intrinsics: claim nothing (issue 29)
+                said = self._disagree[2] != self.frames
+                result.state, result.confidence = "lost", 0.0
+                result.note = (f"intrinsics disagree with the map (frame {self._disagree[2] - 1}): not tracked"
+                               if said else self._disagree[1])
             if timestamp is not None:
                 self._last_dt = dt if dt is not None else self._last_dt
                 self._last_time = float(timestamp)
@@ -562,6 +579,8 @@ class Tracker:
             if estimate.pose is not None and method != "flow" and (jump := self._jump(estimate.pose, prediction)):
                 estimate = estimate._replace(pose=None, note=f"{method}: {jump}")
             if estimate.pose is not None:
+                if method == "features":
+                    self._check_intrinsics(K, size, estimate.points2d, estimate.points3d, estimate.pose)
                 self._accept(estimate.pose, grey, estimate, anchored, rereference=failed_anchor,
                              carried=carried_from if method == "flow" else None)
                 confidence = (self._cost_confidence(estimate.photometric) if method == "photometric"
@@ -582,6 +601,9 @@ class Tracker:
         clock["relocalize"] = result.timings_ms.get("total", 0.0)
         why = (note + "; " if note else "") + ("first frame" if self.frames == 1 else "relocalized")
         if result.stage.startswith("pnp"):  # the localizer accepted a PnP pose; its confidence says how sure
+            if result.intrinsics is not None and result.intrinsics.disagrees and self._disagree is None:
+                self._disagree = (K.copy(), result.intrinsics.reason, self.frames)
+            self._check_intrinsics(K, size, result.points2d, result.points3d, result.pose)
             self._lose()
             seed = _Estimate(result.pose, result.inliers, result.points2d.astype(np.float32),
                              result.points3d.astype(np.float32), list(result.keyframes), None, None, "")
@@ -591,6 +613,22 @@ class Tracker:
         self._lose()
         return finish(TrackResult(self._last_pose.copy(), "lost", 0.0, "none", keyframes=result.keyframes,
                                   note=(note + "; " if note else "") + f"relocalization failed ({result.note})"))
+
+    def _check_intrinsics(self, K: np.ndarray, size: tuple[int, int], p2: np.ndarray, p3: np.ndarray,
+                          pose: np.ndarray) -> None:
+        """Check the frames' intrinsics on the inliers of the last few anchors / relocalizations pooled
+        (photoloc.maploc.calibration.check_views; once they disagree, no more)."""
+        from photoloc.maploc.calibration import CalibrationConfig, check_views
+
+        cfg = self.localizer.cfg
+        calibration = cfg.calibration or CalibrationConfig()
+        if self._disagree is not None or not cfg.check_intrinsics or len(p2) < calibration.min_points:
+            return
+        self._views.append((p2, p3, pose))
+        self._views_K = K.copy()
+        check = check_views(list(self._views), K, size, calibration)
+        if check.disagrees:
+            self._disagree = (K.copy(), check.reason, self.frames)
 
     def _cost_confidence(self, cost: float | None) -> float:
         """"photometric": 1 at or below the running median error, falling as median / error above it."""
