@@ -376,7 +376,11 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--data", required=True, help="dataset root (with --dataset tum/...: the recording's folder)")
     b.add_argument("--scene", help="scene name (7-Scenes layout: required)")
     _add_dataset_options(b)
-    b.add_argument("--split", default="train", help="train | test | all (default: train)")
+    b.add_argument("--split", help="train | test | all (default: train; all with --poses estimate on a recording)")
+    b.add_argument("--poses", choices=("recorded", "estimate"), default="recorded",
+                   help="recorded: the data's own poses (default); estimate: ignore them and estimate every frame's "
+                        "pose (photoloc.mapping: tracking, loop closure, pose graph, bundle adjustment); writes "
+                        "MAP/trajectory.txt, mapping.json/.md and trajectory.png beside the map")
     b.add_argument("--out", required=True, help="map folder to write")
     b.add_argument("--checkpoint", help="global descriptors from this trained regressor (default: ImageNet Lite0)")
     b.add_argument("--every", type=int, default=1, help="keep every N-th frame as a keyframe (default: 1)")
@@ -403,19 +407,30 @@ def _run_map_build(args: argparse.Namespace) -> int:
     from photoloc.maploc.map import build_scene_map
 
     store = None
+    estimate = args.poses == "estimate"
+    split = args.split or ("all" if estimate and args.dataset != "7scenes" else "train")
     if args.dataset != "7scenes":  # a recording read as it is, at its own colour size
         from photoloc.data.formats import open_dataset
 
-        store = open_dataset(_data_config(args), args.split, native=True)
+        store = open_dataset(_data_config(args), split, native=True)
     elif not args.scene:
         from photoloc.errors import ConfigError
 
         raise ConfigError("map build: give --scene NAME (7-Scenes layout), or --dataset tum|scannet|nerfstudio|"
                           "rosbag")
-    built = build_scene_map(args.data, args.scene, args.out, split=args.split, checkpoint=args.checkpoint,
-                            every=args.every, image_scale=args.image_scale, max_keypoints=args.max_keypoints,
-                            overwrite=args.overwrite, store=store, jpeg_quality=args.jpeg_quality,
-                            jpeg_chroma=args.jpeg_chroma, max_overlap=args.max_overlap)
+
+    def build(frames, out):
+        return build_scene_map(args.data, args.scene, out, split=split, checkpoint=args.checkpoint,
+                               every=args.every, image_scale=args.image_scale, max_keypoints=args.max_keypoints,
+                               overwrite=args.overwrite or estimate, store=frames, jpeg_quality=args.jpeg_quality,
+                               jpeg_chroma=args.jpeg_chroma, max_overlap=args.max_overlap)
+
+    if estimate:
+        from photoloc.mapping import map_and_write
+
+        map_and_write(args.data, args.scene, split, args.out, build, store=store, overwrite=args.overwrite)
+        return 0
+    built = build(store, args.out)
     print(built.summary())
     print(f"built in {built.manifest['build_seconds']:.1f} s")
     return 0

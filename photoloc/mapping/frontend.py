@@ -1,0 +1,154 @@
+"""The mapper's front end: keyframes, and each frame's pose relative to a keyframe through its depth.
+
+A keyframe keeps its colour, depth (metres, registered), K, SIFT keypoints lifted to its own camera frame, KLT
+corners lifted the same way and (for retrieval) a global descriptor. A frame is tracked by KLT optical flow of the
+keyframe's corners from the keyframe image into the frame (started at their last positions, so no drift
+accumulates between keyframes), then PnP (photoloc.maploc.localizer.solve_pnp) against the corners' 3D points:
+the pose of the frame's camera in the keyframe's camera frame. SIFT against a keyframe (`relative_pose`) gives the
+same through descriptor matches: keyframe-to-keyframe edges, relocalization and loop verification.
+
+Conventions: a relative pose T_ab is camera b's pose in camera a's frame (c2w_a^-1 @ c2w_b), 4x4 float64, metres;
+pixels (u, v), the centre of the top-left pixel at (0, 0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from photoloc.maploc.features import FeatureConfig, extract, lift, match
+from photoloc.maploc.localizer import PnPEvidence, pnp_evidence, solve_pnp
+
+__all__ = ["Keyframe", "Edge", "Relative", "make_keyframe", "relative_pose", "track_flow", "rotation_deg"]
+
+_EYE = np.eye(4)
+
+
+def rotation_deg(T: np.ndarray) -> float:
+    """The rotation angle (deg) of a 4x4 rigid transform."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+@dataclass
+class Keyframe:
+    """One keyframe. id: its number (order of creation); frame: the input frame it is; segment: the segment it
+    started in; image HxWx3 uint8, grey HxW uint8, depth HxW float32 m (0 invalid), K 3x3; kp Mx2 px / desc MxD
+    RootSIFT / xyz Mx3 m (camera frame): its SIFT keypoints with valid depth; corners Cx2 px / corner_xyz Cx3 m:
+    the KLT corners with valid depth; global_desc: C float32 unit vector (or None before it is computed)."""
+
+    id: int
+    frame: int
+    segment: int
+    image: np.ndarray
+    grey: np.ndarray
+    depth: np.ndarray
+    K: np.ndarray
+    kp: np.ndarray
+    desc: np.ndarray
+    xyz: np.ndarray
+    corners: np.ndarray
+    corner_xyz: np.ndarray
+    global_desc: np.ndarray | None = None
+
+
+class Edge(NamedTuple):
+    """A relative-pose constraint between keyframes a and b: T_ab (b's camera in a's frame); kind: "track"
+    (b was created from a by the front end), "local" (SIFT against a recent keyframe), "reloc", "loop";
+    inliers / coverage: its PnP support; uv_b Nx2 px in b with xyz_a Nx3 m in a's camera frame and uv_a Nx2 px
+    in a: the inlier correspondences (bundle adjustment's observations)."""
+
+    a: int
+    b: int
+    T_ab: np.ndarray
+    kind: str
+    inliers: int
+    coverage: float
+    uv_a: np.ndarray
+    xyz_a: np.ndarray
+    uv_b: np.ndarray
+
+
+class Relative(NamedTuple):
+    """A PnP result against a keyframe: T (the frame's camera in the keyframe's frame) or None; evidence;
+    uv (frame px), xyz (keyframe camera m), uv_key (keyframe px) of the inliers."""
+
+    T: np.ndarray | None
+    evidence: PnPEvidence
+    uv: np.ndarray
+    xyz: np.ndarray
+    uv_key: np.ndarray
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+
+
+def make_keyframe(kid: int, frame: int, segment: int, image: np.ndarray, depth: np.ndarray, K: np.ndarray,
+                  features: FeatureConfig, corners: int, window: int, levels: int, grey: np.ndarray | None = None
+                  ) -> Keyframe:
+    """A Keyframe of frame `frame`: SIFT (features) and up to `corners` Shi-Tomasi corners, both kept where the
+    depth is valid (lift's edge test)."""
+    grey = _grey(image) if grey is None else grey
+    feats = extract(image, features)
+    keep, xyz = lift(feats.keypoints, depth, K, _EYE, features.edge_tolerance)
+    found = cv2.goodFeaturesToTrack(grey, maxCorners=corners, qualityLevel=0.005, minDistance=8, blockSize=5)
+    found = np.zeros((0, 2), np.float32) if found is None else found.reshape(-1, 2).astype(np.float32)
+    ckeep, cxyz = lift(found, depth, K, _EYE, features.edge_tolerance)
+    return Keyframe(kid, frame, segment, image, grey, depth, K, feats.keypoints[keep], feats.descriptors[keep], xyz,
+                    found[ckeep], cxyz, None)
+
+
+def relative_pose(key: Keyframe, kp: np.ndarray, desc: np.ndarray, K: np.ndarray, size: tuple[int, int],
+                  ratio: float, threshold_px: float, min_inliers: int, depth_range: tuple[float, float],
+                  extra: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> Relative:
+    """The pose of a frame (SIFT kp Nx2 px / desc NxD RootSIFT, intrinsics K at size (w, h)) in `key`'s camera
+    frame: ratio-test matches against key's lifted keypoints + PnP (solve_pnp: LO-RANSAC, min_inliers distinct
+    inliers within threshold_px, their depth in depth_range). extra: more correspondences (frame px, key camera
+    m, key px), e.g. the flow's, solved together with the matches."""
+    iq, ik = match(desc, key.desc, ratio)
+    uv, xyz, uv_key = kp[iq], key.xyz[ik], key.kp[ik]
+    if extra is not None and len(extra[0]):
+        uv, xyz, uv_key = (np.concatenate([a, b]) for a, b in zip((uv, xyz, uv_key), extra))
+    return _solve(uv, xyz, uv_key, K, size, threshold_px, min_inliers, depth_range)
+
+
+def _solve(uv, xyz, uv_key, K, size, threshold_px, min_inliers, depth_range) -> Relative:
+    T, inliers = solve_pnp(uv, xyz, K, size, threshold_px, min_inliers, depth_range)
+    if T is None:
+        return Relative(None, PnPEvidence(int(inliers.sum()), 0.0, 1.0), uv[:0], xyz[:0], uv_key[:0])
+    ev = pnp_evidence(uv[inliers], xyz[inliers], K, size, T, threshold_px)
+    return Relative(T, ev, uv[inliers], xyz[inliers], uv_key[inliers])
+
+
+def track_flow(key: Keyframe, grey: np.ndarray, idx: np.ndarray, last_uv: np.ndarray, K: np.ndarray,
+               size: tuple[int, int], window: int, levels: int, threshold_px: float, min_inliers: int,
+               depth_range: tuple[float, float]) -> tuple[Relative, np.ndarray, np.ndarray]:
+    """KLT flow of key's corners `idx` from the keyframe image into `grey`, started at their last positions
+    last_uv (Nx2 px), checked backwards (< 1 px), then PnP against their 3D points.
+    -> (Relative, the corner indices still followed (PnP inliers), their positions in this frame)."""
+    if len(idx) < 4:
+        return _solve(last_uv[:0], key.corner_xyz[:0], last_uv[:0], K, size, threshold_px, min_inliers,
+                      depth_range), idx[:0], last_uv[:0]
+    ref = key.corners[idx].reshape(-1, 1, 2)
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
+    moved, status, _ = cv2.calcOpticalFlowPyrLK(key.grey, grey, ref, last_uv.reshape(-1, 1, 2).copy(),
+                                                winSize=(window, window), maxLevel=levels, criteria=criteria,
+                                                flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    back, status_b, _ = cv2.calcOpticalFlowPyrLK(grey, key.grey, moved, ref.copy(), winSize=(window, window),
+                                                 maxLevel=levels, criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    moved, back = moved.reshape(-1, 2), back.reshape(-1, 2)
+    ok = (status.ravel() == 1) & (status_b.ravel() == 1) & np.all(np.isfinite(moved), axis=1)
+    ok &= np.linalg.norm(back - key.corners[idx], axis=1) < 1.0
+    ok &= (moved[:, 0] >= 0) & (moved[:, 0] <= size[0] - 1) & (moved[:, 1] >= 0) & (moved[:, 1] <= size[1] - 1)
+    sel = idx[ok]
+    uv = moved[ok].astype(np.float32)
+    T, inliers = solve_pnp(uv, key.corner_xyz[sel], K, size, threshold_px, min_inliers, depth_range)
+    if T is None:
+        return Relative(None, PnPEvidence(int(inliers.sum()), 0.0, 1.0), uv[:0], key.corner_xyz[:0],
+                        uv[:0]), sel[:0], uv[:0]
+    ev = pnp_evidence(uv[inliers], key.corner_xyz[sel[inliers]], K, size, T, threshold_px)
+    rel = Relative(T, ev, uv[inliers], key.corner_xyz[sel[inliers]], key.corners[sel[inliers]])
+    return rel, sel[inliers], uv[inliers]

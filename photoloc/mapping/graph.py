@@ -1,0 +1,162 @@
+"""The mapper's global optimisation through GTSAM 4.3: a pose graph over the keyframes, then a bundle adjustment of
+keyframe poses and points with the depth as a prior.
+
+Pose graph: one Pose3 per keyframe (camera-to-world), a BetweenFactorPose3 per edge (T_ab: b's camera in a's
+frame) with a Huber-robust diagonal noise (rotation sigma, translation sigma), a PriorFactorPose3 fixing the first
+keyframe of each connected component; Levenberg-Marquardt.
+Bundle adjustment: every edge's inlier correspondences become points (one per keyframe keypoint) observed in a
+through its depth as a virtual stereo measurement (GenericStereoFactor3D, uR = uL - fx * b / z: what ORB-SLAM
+does with RGB-D) and in b by projection (GenericProjectionFactorCal3_S2), or stereo where b's depth there is
+valid; Huber-robust pixel noise; the anchors' priors as in the pose graph; Levenberg-Marquardt.
+GTSAM rather than Open3D's pose graph or pycolmap: it does both the pose graph and the depth-prior BA with robust
+kernels in one library (Open3D has no BA; pycolmap's BA has no depth prior).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from photoloc.mapping.frontend import Edge, Keyframe
+
+__all__ = ["pose_graph", "bundle_adjust"]
+
+_STEREO_BASELINE_M = 0.1  #: the virtual stereo baseline of the depth factors (only its product with sigma matters)
+
+
+def _noise(sigmas: Sequence[float], huber: float):
+    import gtsam
+
+    base = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, np.float64))
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber), base)
+
+
+def _optimise(graph, values, iterations: int):
+    import gtsam
+
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(iterations)
+    params.setRelativeErrorTol(1e-6)
+    return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+
+
+def pose_graph(poses: dict[int, np.ndarray], edges: Sequence[Edge], anchors: Sequence[int], rot_sigma_rad: float,
+               trans_sigma_m: float, huber: float = 1.345, iterations: int = 100
+               ) -> tuple[dict[int, np.ndarray], dict]:
+    """Optimise keyframe poses {id: 4x4 c2w} under edges; anchors: keyframe ids held by a prior (one per
+    connected component). -> (optimised poses, {"error_before", "error_after", "edges", "iterations"})."""
+    import gtsam
+
+    X = gtsam.symbol_shorthand.X
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for k, T in poses.items():
+        values.insert(X(k), gtsam.Pose3(np.asarray(T, np.float64)))
+    prior = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+    for k in anchors:
+        graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(np.asarray(poses[k], np.float64)), prior))
+    noise = _noise([rot_sigma_rad] * 3 + [trans_sigma_m] * 3, huber)
+    for e in edges:
+        if e.a in poses and e.b in poses:
+            graph.add(gtsam.BetweenFactorPose3(X(e.a), X(e.b), gtsam.Pose3(np.asarray(e.T_ab, np.float64)), noise))
+    before = graph.error(values)
+    result = _optimise(graph, values, iterations)
+    out = {k: result.atPose3(X(k)).matrix() for k in poses}
+    return out, {"error_before": float(before), "error_after": float(graph.error(result)), "edges": len(edges)}
+
+
+def _depth_at(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    H, W = depth.shape
+    u = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, W - 1)
+    v = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, H - 1)
+    return depth[v, u].astype(np.float64)
+
+
+def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], edges: Sequence[Edge],
+                  anchors: Sequence[int], pixel_sigma: float = 1.0, depth_sigma_at_1m: float = 0.01,
+                  huber_px: float = 2.0, max_points_per_edge: int = 150, iterations: int = 30
+                  ) -> tuple[dict[int, np.ndarray], dict]:
+    """Bundle adjustment of keyframe poses {id: 4x4 c2w} and the edges' points (module docstring).
+    depth_sigma_at_1m: the depth's standard deviation at 1 m (m; it grows with z^2, the Kinect's noise).
+    -> (optimised poses, {"points", "observations", "reprojection_rms_px_before", "..._after", "error_before",
+    "error_after"})."""
+    import gtsam
+
+    X, L = gtsam.symbol_shorthand.X, gtsam.symbol_shorthand.L
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for k, T in poses.items():
+        values.insert(X(k), gtsam.Pose3(np.asarray(T, np.float64)))
+    prior = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+    for k in anchors:
+        graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(np.asarray(poses[k], np.float64)), prior))
+    cal_cache: dict[int, tuple] = {}
+
+    def cal(k: int):
+        if k not in cal_cache:
+            K = keyframes[k].K
+            cal_cache[k] = (gtsam.Cal3_S2(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2]),
+                            gtsam.Cal3_S2Stereo(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2], _STEREO_BASELINE_M))
+        return cal_cache[k]
+
+    fx = float(next(iter(keyframes.values())).K[0, 0])
+    disparity_sigma = fx * _STEREO_BASELINE_M * depth_sigma_at_1m  # sigma_z = s z^2 -> sigma_d = f b s (px)
+    stereo_noise = _noise([pixel_sigma, float(np.hypot(pixel_sigma, disparity_sigma)), pixel_sigma], huber_px)
+    mono_noise = _noise([pixel_sigma, pixel_sigma], huber_px)
+    points: dict[tuple, int] = {}
+    mono: list = []
+    n_obs = 0
+
+    def stereo_factor(k: int, uv: np.ndarray, z: float, lkey):
+        return gtsam.GenericStereoFactor3D(
+            gtsam.StereoPoint2(float(uv[0]), float(uv[0] - fx * _STEREO_BASELINE_M / z), float(uv[1])),
+            stereo_noise, X(k), lkey, cal(k)[1])
+
+    for e in edges:
+        if e.a not in poses or e.b not in poses or not len(e.uv_b):
+            continue
+        sel = np.arange(len(e.uv_b))
+        if len(sel) > max_points_per_edge:
+            sel = np.linspace(0, len(sel) - 1, max_points_per_edge).round().astype(int)
+        z_b = _depth_at(keyframes[e.b].depth, e.uv_b[sel])
+        Ta = np.asarray(poses[e.a], np.float64)
+        for j, i in enumerate(sel):
+            key = (e.a, round(float(e.uv_a[i, 0]), 1), round(float(e.uv_a[i, 1]), 1))
+            z_a = float(e.xyz_a[i, 2])
+            if z_a <= 0:
+                continue
+            if key not in points:
+                points[key] = len(points)
+                lkey = L(points[key])
+                values.insert(lkey, gtsam.Point3(Ta[:3, :3] @ e.xyz_a[i].astype(np.float64) + Ta[:3, 3]))
+                graph.add(stereo_factor(e.a, e.uv_a[i], z_a, lkey))
+                n_obs += 1
+            lkey = L(points[key])
+            if z_b[j] > 0:
+                graph.add(stereo_factor(e.b, e.uv_b[i], float(z_b[j]), lkey))
+            else:
+                f = gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(float(e.uv_b[i, 0]), float(e.uv_b[i, 1])),
+                                                          mono_noise, X(e.b), lkey, cal(e.b)[0])
+                graph.add(f)
+                mono.append(f)
+            n_obs += 1
+    if not points:
+        return dict(poses), {"points": 0, "observations": 0}
+    before, rms_before = graph.error(values), _reprojection_rms(graph, values)
+    result = _optimise(graph, values, iterations)
+    out = {k: result.atPose3(X(k)).matrix() for k in poses}
+    return out, {"points": len(points), "observations": n_obs, "error_before": float(before),
+                 "error_after": float(graph.error(result)), "reprojection_rms_px_before": rms_before,
+                 "reprojection_rms_px_after": _reprojection_rms(graph, result)}
+
+
+def _reprojection_rms(graph, values) -> float:
+    """RMS over the projection/stereo factors of their left-image pixel error (px, unwhitened)."""
+    import gtsam
+
+    errs = []
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if isinstance(f, (gtsam.GenericStereoFactor3D, gtsam.GenericProjectionFactorCal3_S2)):
+            e = np.asarray(f.unwhitenedError(values))
+            errs.append(e[0] ** 2 + e[-1] ** 2)
+    return float(np.sqrt(np.mean(errs))) if errs else 0.0

@@ -1,0 +1,545 @@
+"""Mapping without poses: an RGB-D frame sequence -> every frame's camera-to-world pose, as a short composition:
+
+    front end      each frame tracked against the current keyframe (KLT flow + PnP through the keyframe's depth,
+                   photoloc.mapping.frontend); a new keyframe when the view moved (translation / rotation) or the
+                   followed points thin out; its edge to the keyframe it came from re-solved with SIFT matches
+                   and the flow together, plus "local" edges to the few keyframes before; when tracking fails, a
+                   relocalization against the keyframes so far (the last ones and those the global descriptor
+                   retrieves); when that fails too, a new segment (joined to the others only by a verified loop)
+    photometric    (photometric=True) the paper's L_P + L_S (photoloc.maploc.refine) refining each
+                   keyframe-to-keyframe edge through the older keyframe's depth
+    loops          retrieval of older keyframes by the global descriptor (DescriptorModel.imagenet, as the map),
+                   verified by PnP through their depth (enough distinct inliers, the coverage check of
+                   pnp_evidence, a pose within loop_max_jump of the current estimate when in the same segment)
+    pose graph     GTSAM over the keyframes with Huber-robust edges (photoloc.mapping.graph)
+    bundle adj.    GTSAM over keyframe poses and points, the depth as a stereo-like prior
+    every frame    keyframes from the optimisation, the other frames through their pose relative to their keyframe
+
+Output poses are camera-to-world 4x4 float64 metres, the first frame of the largest segment at the origin; a frame
+that was never tracked (black, no texture, no keyframe to relocalize against) has none (NaN, tracked False).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from photoloc.errors import ConfigError, DataError
+from photoloc.maploc.features import FeatureConfig, extract
+from photoloc.mapping.frontend import Edge, Keyframe, Relative, make_keyframe, relative_pose, rotation_deg, track_flow
+
+__all__ = ["MapperConfig", "MappingResult", "Mapper"]
+
+
+@dataclass(frozen=True)
+class MapperConfig:
+    """Settings of the Mapper (defaults tuned on synthetic rooms and the 7-Scenes sample's training sequences:
+    benchmarks/bench_mapping.py).
+
+    features: SIFT of keyframes and relocalization; corners: KLT corners per keyframe; flow_window / flow_levels:
+    KLT's window (px) and pyramid levels; pnp_threshold_px: PnP's inlier threshold; min_inliers: tracking and
+    edges need this many distinct PnP inliers; depth_range: (near, far) m of plausible points;
+    keyframe_translation_m / keyframe_rotation_deg: a frame this far from its keyframe becomes one;
+    keyframe_min_tracked: ... or when fewer than this share of the keyframe's corners are still followed;
+    min_depth_fraction: a keyframe needs this share of valid depth pixels; local_window: edges to this many
+    keyframes before the parent; photometric: refine keyframe edges with L_P + L_S; loops: look for loop
+    closures; loop_candidates / loop_min_similarity: retrieval's top-k and its cosine floor; loop_min_gap:
+    keyframes closer in creation order than this are not loop candidates; loop_min_inliers / loop_min_coverage:
+    a loop's PnP support; loop_max_jump_m / loop_max_jump_deg: a loop inside a segment may move the estimate
+    at most this much; reloc_recent: keyframes tried first when relocalizing; pose_graph / bundle_adjustment:
+    the global optimisation steps; rot_sigma_deg / trans_sigma_m: the pose graph's edge noise;
+    depth_sigma_at_1m: the BA's depth noise at 1 m (m, grows with z^2); descriptor_size: the global
+    descriptor's input (width, height)."""
+
+    features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_keypoints=1500))
+    corners: int = 500
+    flow_window: int = 21
+    flow_levels: int = 3
+    pnp_threshold_px: float = 3.0
+    min_inliers: int = 30
+    depth_range: tuple[float, float] = (0.1, 10.0)
+    keyframe_translation_m: float = 0.10
+    keyframe_rotation_deg: float = 10.0
+    keyframe_min_tracked: float = 0.5
+    min_depth_fraction: float = 0.2
+    local_window: int = 3
+    photometric: bool = False
+    loops: bool = True
+    loop_candidates: int = 3
+    loop_min_similarity: float = 0.5
+    loop_min_gap: int = 8
+    loop_min_inliers: int = 40
+    loop_min_coverage: float = 0.25
+    loop_max_jump_m: float = 1.0
+    loop_max_jump_deg: float = 30.0
+    reloc_recent: int = 5
+    pose_graph: bool = True
+    bundle_adjustment: bool = True
+    rot_sigma_deg: float = 0.5
+    trans_sigma_m: float = 0.01
+    depth_sigma_at_1m: float = 0.01
+    descriptor_size: tuple[int, int] = (320, 240)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.features, dict):
+            object.__setattr__(self, "features", FeatureConfig(**self.features))
+        if not isinstance(self.features, FeatureConfig):
+            raise ConfigError(f"mapper.features: must be a FeatureConfig, got {type(self.features).__name__}")
+        ints = {"corners": 8, "flow_window": 5, "flow_levels": 0, "min_inliers": 6, "local_window": 0,
+                "loop_candidates": 1, "loop_min_gap": 1, "loop_min_inliers": 6, "reloc_recent": 1}
+        for name, low in ints.items():
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < low:
+                raise ConfigError(f"mapper.{name}: must be an integer >= {low}, got {v!r}")
+        positive = ("pnp_threshold_px", "keyframe_translation_m", "keyframe_rotation_deg", "loop_max_jump_m",
+                    "loop_max_jump_deg", "rot_sigma_deg", "trans_sigma_m", "depth_sigma_at_1m")
+        for name in positive:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ConfigError(f"mapper.{name}: must be a positive number, got {v!r}")
+        for name in ("keyframe_min_tracked", "min_depth_fraction", "loop_min_similarity", "loop_min_coverage"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
+                raise ConfigError(f"mapper.{name}: must be in [0, 1], got {v!r}")
+        for name in ("photometric", "loops", "pose_graph", "bundle_adjustment"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"mapper.{name}: must be a bool, got {getattr(self, name)!r}")
+        near, far = (float(v) for v in self.depth_range)
+        if not 0 <= near < far:
+            raise ConfigError(f"mapper.depth_range: must be (near, far) with 0 <= near < far, got {self.depth_range!r}")
+        object.__setattr__(self, "depth_range", (near, far))
+        size = tuple(self.descriptor_size)
+        if len(size) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 32 for s in size):
+            raise ConfigError(f"mapper.descriptor_size: must be (width, height) >= 32, got {self.descriptor_size!r}")
+        object.__setattr__(self, "descriptor_size", size)
+
+
+@dataclass
+class MappingResult:
+    """What the Mapper found. poses: Nx4x4 float64 camera-to-world of every frame in the main (largest)
+    segment's frame, its first frame at the identity; NaN where tracked is False (lost frames and frames of
+    segments never joined to the main one). segment: N int, each frame's segment (-1: lost); main_segment: the
+    one `poses` is in; segment_poses: {segment: Nx4x4 (NaN outside it)} for the others, each in its own frame;
+    keyframes: the frame index of each keyframe; keyframe_poses: Kx4x4 (main frame, NaN outside it); edges:
+    (a, b, kind) keyframe ids; report: the JSON-able report (mapping.json)."""
+
+    poses: np.ndarray
+    tracked: np.ndarray
+    segment: np.ndarray
+    main_segment: int
+    segment_poses: dict[int, np.ndarray]
+    keyframes: list[int]
+    keyframe_poses: np.ndarray
+    edges: list[tuple[int, int, str]]
+    report: dict[str, Any]
+
+    def frames_in_main(self) -> np.ndarray:
+        """Indices of the frames with a pose in `poses`."""
+        return np.flatnonzero(self.tracked)
+
+
+def _frames_of(source) -> tuple[int, Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """(count, iterator of (rgb, depth m, K)) of a FrameStore (its poses ignored) or a sequence of triples."""
+    if hasattr(source, "frame") and hasattr(source, "records"):
+        def frames():
+            for i in range(len(source)):
+                f = source.frame(i)
+                yield f.image, f.depth, f.K
+        return len(source), frames()
+    items = list(source)
+    return len(items), iter(items)
+
+
+class Mapper:
+    """RGB-D frames -> their camera-to-world poses, without any pose given (see the module docstring).
+
+        result = Mapper(MapperConfig()).run(store)          # a FrameStore: images, depth, K; poses ignored
+        result = Mapper().run([(rgb, depth_m, K), ...])      # rgb HxWx3 uint8, depth HxW float32 m, K 3x3
+    """
+
+    def __init__(self, cfg: MapperConfig = MapperConfig(), descriptor=None):
+        if not isinstance(cfg, MapperConfig):
+            raise ConfigError(f"Mapper: cfg must be a MapperConfig, got {type(cfg).__name__}")
+        self.cfg = cfg
+        self._descriptor = descriptor
+
+    # --- the composition --------------------------------------------------------------------------------------
+    def run(self, source, progress: bool = False) -> MappingResult:
+        """Map `source` (a FrameStore or a sequence of (rgb, depth, K)); DataError on frames that cannot be
+        mapped (no depth anywhere, mismatched sizes, non-finite values)."""
+        started = time.perf_counter()
+        n, frames = _frames_of(source)
+        if n == 0:
+            raise DataError("no frames to map")
+        self._reset(n)
+        from tqdm import tqdm
+
+        for i, (rgb, depth, K) in enumerate(tqdm(frames, total=n, desc="mapping", unit="frame", disable=not progress)):
+            self._frame(i, *self._check(i, rgb, depth, K))
+        if not self.keyframes:
+            raise DataError(f"no frame of {n} could become a keyframe (a keyframe needs valid depth on at least "
+                            f"{self.cfg.min_depth_fraction:.0%} of its pixels and {self.cfg.min_inliers} SIFT "
+                            "keypoints with depth): no depth (all zero), or images without texture")
+        self.seconds["front_end"] = time.perf_counter() - started
+        poses = self._optimise()
+        t = time.perf_counter()
+        result = self._every_frame(poses)
+        self.seconds["every_frame"] = time.perf_counter() - t
+        self.seconds["total"] = time.perf_counter() - started
+        result.report = self._report(result)
+        return result
+
+    # --- state -------------------------------------------------------------------------------------------------
+    def _reset(self, n: int) -> None:
+        self.n = n
+        self.keyframes: dict[int, Keyframe] = {}
+        self.edges: list[Edge] = []
+        self.init: dict[int, np.ndarray] = {}  # keyframe id -> c2w in its segment's (component's) frame
+        self.parent: dict[int, int] = {}  # segment union-find
+        self.rel: list[tuple[int, np.ndarray] | None] = [None] * n  # frame -> (keyframe id, T_key_frame)
+        self.method: list[str] = ["lost"] * n
+        self.residual_px: list[float] = []
+        self.active: Keyframe | None = None
+        self.track_idx = np.zeros(0, np.int64)
+        self.track_uv = np.zeros((0, 2), np.float32)
+        self.size: tuple[int, int] | None = None
+        self.counts = {"relocalized": 0, "segments_started": 0, "loop_candidates": 0, "loop_verified": 0,
+                       "loop_accepted": 0, "loop_rejected_jump": 0, "local_edges": 0, "depth_frames_zero": 0}
+        self.photometric: list[dict] = []
+        self.seconds = {"flow": 0.0, "keyframes": 0.0, "relocalization": 0.0, "loops": 0.0, "photometric": 0.0,
+                        "descriptor": 0.0}
+        self.stats: dict[str, Any] = {}
+
+    def _root(self, s: int) -> int:
+        while self.parent[s] != s:
+            s = self.parent[s]
+        return s
+
+    def _check(self, i: int, rgb, depth, K) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if depth is None:
+            raise DataError(f"frame {i}: no depth; the mapper needs registered depth (metres) with every frame")
+        rgb, depth, K = np.asarray(rgb), np.asarray(depth, np.float32), np.asarray(K, np.float64)
+        if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise DataError(f"frame {i}: image must be HxWx3 uint8, got {rgb.shape} {rgb.dtype}")
+        if depth.shape != rgb.shape[:2]:
+            raise DataError(f"frame {i}: depth {depth.shape} does not match the image {rgb.shape[:2]} "
+                            "(depth must be registered to the colour image)")
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise DataError(f"frame {i}: intrinsics must be a finite 3x3 with positive focal lengths, got {K.tolist()}")
+        size = (rgb.shape[1], rgb.shape[0])
+        if self.size is None:
+            self.size = size
+        elif size != self.size:
+            raise DataError(f"frame {i}: size {size[0]}x{size[1]} differs from the first frame's "
+                            f"{self.size[0]}x{self.size[1]}")
+        if not np.all(np.isfinite(depth)):
+            depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+        if not (depth > 0).any():
+            self.counts["depth_frames_zero"] += 1
+        return rgb, depth, K
+
+    # --- front end ---------------------------------------------------------------------------------------------
+    def _frame(self, i: int, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray) -> None:
+        cfg = self.cfg
+        grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        key = self.active
+        if key is not None and len(self.track_idx) >= cfg.min_inliers:
+            t = time.perf_counter()
+            rel, idx, uv = track_flow(key, grey, self.track_idx, self.track_uv, K, self.size, cfg.flow_window,
+                                      cfg.flow_levels, cfg.pnp_threshold_px, cfg.min_inliers, cfg.depth_range)
+            self.seconds["flow"] += time.perf_counter() - t
+            if rel.T is not None:
+                self.track_idx, self.track_uv = idx, uv
+                self.rel[i], self.method[i] = (key.id, rel.T), "flow"
+                self.residual_px.append(rel.evidence.residual * cfg.pnp_threshold_px)
+                moved = (np.linalg.norm(rel.T[:3, 3]) > cfg.keyframe_translation_m
+                         or rotation_deg(rel.T) > cfg.keyframe_rotation_deg
+                         or len(idx) < cfg.keyframe_min_tracked * len(key.corners))
+                if moved and self._has_depth(depth):
+                    self._new_keyframe(i, rgb, depth, K, grey, key, rel)
+                return
+        self._relocalize(i, rgb, depth, K, grey)
+
+    def _has_depth(self, depth: np.ndarray) -> bool:
+        return float((depth > 0).mean()) >= self.cfg.min_depth_fraction
+
+    def _new_keyframe(self, i: int, rgb, depth, K, grey, parent: Keyframe | None, flow: Relative | None,
+                      reloc: Relative | None = None) -> Keyframe | None:
+        """Frame i becomes a keyframe: from `parent` through the flow's (or relocalization's) pose, or (parent
+        None) the first keyframe of a new segment."""
+        cfg = self.cfg
+        t = time.perf_counter()
+        segment = parent.segment if parent is not None else len(self.parent)
+        new = make_keyframe(len(self.keyframes), i, segment, rgb, depth, K, cfg.features, cfg.corners,
+                            cfg.flow_window, cfg.flow_levels, grey)
+        if parent is None and len(new.kp) < cfg.min_inliers:
+            self.seconds["keyframes"] += time.perf_counter() - t
+            return None
+        if parent is not None:
+            extra = (flow.uv, flow.xyz, flow.uv_key) if flow is not None else None
+            rel = relative_pose(parent, new.kp, new.desc, K, self.size, cfg.features.ratio, cfg.pnp_threshold_px,
+                                cfg.min_inliers, cfg.depth_range, extra)
+            if rel.T is None:
+                rel = flow if flow is not None else reloc
+            T = rel.T
+            if cfg.photometric:
+                T = self._photometric_edge(parent, new, T)
+            kind = "track" if reloc is None else "reloc"
+            self.edges.append(Edge(parent.id, new.id, T, kind, rel.evidence.inliers, rel.evidence.coverage,
+                                   rel.uv_key, rel.xyz, rel.uv))
+            self.init[new.id] = self.init[parent.id] @ T
+        else:
+            self.parent[segment] = segment
+            self.init[new.id] = np.eye(4)
+            self.counts["segments_started"] += 1
+        self.keyframes[new.id] = new
+        self.rel[i], self.method[i] = (new.id, np.eye(4)), "keyframe" if parent is not None else "segment"
+        self.seconds["keyframes"] += time.perf_counter() - t
+        if parent is not None:
+            self._local_edges(new, parent)
+        t = time.perf_counter()
+        new.global_desc = self._describe(rgb)
+        self.seconds["descriptor"] += time.perf_counter() - t
+        self._loops(new)
+        self.active = new
+        self.track_idx = np.arange(len(new.corners))
+        self.track_uv = new.corners.copy()
+        return new
+
+    def _local_edges(self, new: Keyframe, parent: Keyframe) -> None:
+        cfg = self.cfg
+        t = time.perf_counter()
+        recent = [k for k in sorted(self.keyframes, reverse=True) if k not in (new.id, parent.id)
+                  and self._root(self.keyframes[k].segment) == self._root(new.segment)][:cfg.local_window]
+        for k in recent:
+            key = self.keyframes[k]
+            rel = relative_pose(key, new.kp, new.desc, new.K, self.size, cfg.features.ratio, cfg.pnp_threshold_px,
+                                cfg.min_inliers, cfg.depth_range)
+            if rel.T is not None and rel.evidence.coverage >= cfg.loop_min_coverage:
+                self.edges.append(Edge(k, new.id, rel.T, "local", rel.evidence.inliers, rel.evidence.coverage,
+                                       rel.uv_key, rel.xyz, rel.uv))
+                self.counts["local_edges"] += 1
+        self.seconds["keyframes"] += time.perf_counter() - t
+
+    def _describe(self, rgb: np.ndarray) -> np.ndarray:
+        if self._descriptor is None:
+            from photoloc.maploc.map import DescriptorModel
+
+            self._descriptor = DescriptorModel.imagenet(self.cfg.descriptor_size)
+        return self._descriptor(rgb[None])[0]
+
+    def _relocalize(self, i: int, rgb, depth, K, grey) -> None:
+        """Tracking failed (or nothing to track): PnP against the last keyframes and those the global descriptor
+        retrieves; a new keyframe from the best (with depth), else a new segment (with depth), else lost."""
+        cfg = self.cfg
+        t = time.perf_counter()
+        best: tuple[Keyframe, Relative] | None = None
+        if self.keyframes:
+            feats = extract(rgb, cfg.features)
+            if len(feats.keypoints) >= cfg.min_inliers:
+                order = sorted(self.keyframes, reverse=True)[:cfg.reloc_recent]
+                g = self._describe(rgb)
+                sims = sorted(((float(kf.global_desc @ g), k) for k, kf in self.keyframes.items()
+                               if kf.global_desc is not None and k not in order), reverse=True)
+                order += [k for _, k in sims[:cfg.loop_candidates]]
+                for k in order:
+                    rel = relative_pose(self.keyframes[k], feats.keypoints, feats.descriptors, K, self.size,
+                                        cfg.features.ratio, cfg.pnp_threshold_px, cfg.min_inliers, cfg.depth_range)
+                    if rel.T is not None and rel.evidence.coverage >= cfg.loop_min_coverage and (
+                            best is None or rel.evidence.inliers > best[1].evidence.inliers):
+                        best = (self.keyframes[k], rel)
+        self.seconds["relocalization"] += time.perf_counter() - t
+        if best is not None:
+            key, rel = best
+            self.counts["relocalized"] += 1
+            self.residual_px.append(rel.evidence.residual * cfg.pnp_threshold_px)
+            if self._has_depth(depth):
+                self._new_keyframe(i, rgb, depth, K, grey, key, None, rel)
+            else:
+                self.rel[i], self.method[i] = (key.id, rel.T), "relocalized"
+                self.active = key
+                cam = key.corner_xyz @ np.linalg.inv(rel.T)[:3, :3].T + np.linalg.inv(rel.T)[:3, 3]
+                front = cam[:, 2] > 1e-3
+                uv = (cam[front, :2] / cam[front, 2:]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+                self.track_idx, self.track_uv = np.flatnonzero(front), uv.astype(np.float32)
+            return
+        if self._has_depth(depth) and self._new_keyframe(i, rgb, depth, K, grey, None, None) is not None:
+            return
+        self.active, self.track_idx = None, np.zeros(0, np.int64)  # lost: the next frame relocalizes
+
+    # --- photometric edges -------------------------------------------------------------------------------------
+    def _photometric_edge(self, a: Keyframe, b: Keyframe, T: np.ndarray) -> np.ndarray:
+        """T_ab refined by L_P + L_S (photoloc.maploc.refine): b's image against a's through a's depth, at half
+        resolution (80x60 -> 320x240 for 640x480 frames)."""
+        from photoloc.data.depth import resize_depth
+        from photoloc.data.sevenscenes import resize_image
+        from photoloc.maploc.refine import RefineConfig, RefineView, refine_pose
+
+        t = time.perf_counter()
+        W, H = self.size
+        w, h = max(8, W // 2), max(8, H // 2)
+        S = np.diag([w / W, h / H, 1.0])
+        K = S @ a.K
+        K[0, 2], K[1, 2] = (a.K[0, 2] + 0.5) * w / W - 0.5, (a.K[1, 2] + 0.5) * h / H - 0.5
+
+        def tensor(image):
+            return torch.from_numpy(np.ascontiguousarray(resize_image(image, w, h))).permute(2, 0, 1).float() / 255.0
+
+        view = RefineView(tensor(a.image), torch.from_numpy(resize_depth(a.depth, w, h))[None],
+                          torch.from_numpy(K).float(), torch.from_numpy(np.eye(4)).double())
+        res = refine_pose(tensor(b.image), torch.from_numpy(K).float(), [view], T,
+                          RefineConfig(scales=(0.25, 0.5, 1.0)))
+        d = np.linalg.inv(T) @ res.c2w
+        self.photometric.append({"cost_before": res.cost_init, "cost_after": res.cost,
+                                 "shift_m": float(np.linalg.norm(d[:3, 3])), "shift_deg": rotation_deg(d)})
+        self.seconds["photometric"] += time.perf_counter() - t
+        return res.c2w
+
+    # --- loops -------------------------------------------------------------------------------------------------
+    def _loops(self, new: Keyframe) -> None:
+        cfg = self.cfg
+        if not cfg.loops or new.global_desc is None:
+            return
+        t = time.perf_counter()
+        linked = {e.a for e in self.edges if e.b == new.id} | {e.b for e in self.edges if e.a == new.id}
+        root = self._root(new.segment)
+        sims = []
+        for k, kf in self.keyframes.items():
+            if k == new.id or k in linked or kf.global_desc is None:
+                continue
+            if self._root(kf.segment) == root and new.id - k < cfg.loop_min_gap:
+                continue
+            s = float(kf.global_desc @ new.global_desc)
+            if s >= cfg.loop_min_similarity:
+                sims.append((s, k))
+        for _, k in sorted(sims, reverse=True)[:cfg.loop_candidates]:
+            key = self.keyframes[k]
+            self.counts["loop_candidates"] += 1
+            rel = relative_pose(key, new.kp, new.desc, new.K, self.size, cfg.features.ratio, cfg.pnp_threshold_px,
+                                cfg.loop_min_inliers, cfg.depth_range)
+            if rel.T is None or rel.evidence.coverage < cfg.loop_min_coverage:
+                continue
+            self.counts["loop_verified"] += 1
+            if self._root(key.segment) == self._root(new.segment):
+                d = np.linalg.inv(self.init[k] @ rel.T) @ self.init[new.id]
+                if np.linalg.norm(d[:3, 3]) > cfg.loop_max_jump_m or rotation_deg(d) > cfg.loop_max_jump_deg:
+                    self.counts["loop_rejected_jump"] += 1
+                    continue
+            else:  # joins two segments: the new keyframe's component moves into the older one's frame
+                self._join(key, new, rel.T)
+            self.edges.append(Edge(k, new.id, rel.T, "loop", rel.evidence.inliers, rel.evidence.coverage,
+                                   rel.uv_key, rel.xyz, rel.uv))
+            self.counts["loop_accepted"] += 1
+        self.seconds["loops"] += time.perf_counter() - t
+
+    def _join(self, old: Keyframe, new: Keyframe, T: np.ndarray) -> None:
+        ra, rb = self._root(old.segment), self._root(new.segment)
+        M = self.init[old.id] @ T @ np.linalg.inv(self.init[new.id])
+        for k, kf in self.keyframes.items():
+            if self._root(kf.segment) == rb:
+                self.init[k] = M @ self.init[k]
+        self.parent[rb] = ra
+
+    # --- global optimisation -----------------------------------------------------------------------------------
+    def _anchors(self) -> list[int]:
+        first: dict[int, int] = {}
+        for k in sorted(self.keyframes):
+            first.setdefault(self._root(self.keyframes[k].segment), k)
+        return list(first.values())
+
+    def _optimise(self) -> dict[int, np.ndarray]:
+        from photoloc.mapping.graph import bundle_adjust, pose_graph
+
+        cfg = self.cfg
+        poses = dict(self.init)
+        anchors = self._anchors()
+        if cfg.pose_graph and len(poses) > 1:
+            t = time.perf_counter()
+            poses, self.stats["pose_graph"] = pose_graph(poses, self.edges, anchors, math.radians(cfg.rot_sigma_deg),
+                                                         cfg.trans_sigma_m)
+            self.seconds["pose_graph"] = time.perf_counter() - t
+        if cfg.bundle_adjustment and len(poses) > 1:
+            t = time.perf_counter()
+            poses, self.stats["bundle_adjustment"] = bundle_adjust(poses, self.keyframes, self.edges, anchors,
+                                                                   depth_sigma_at_1m=cfg.depth_sigma_at_1m)
+            self.seconds["bundle_adjustment"] = time.perf_counter() - t
+        return poses
+
+    def _every_frame(self, kf_poses: dict[int, np.ndarray]) -> MappingResult:
+        n = self.n
+        raw = np.full((n, 4, 4), np.nan)
+        segment = np.full(n, -1, np.int64)
+        for i, r in enumerate(self.rel):
+            if r is not None:
+                raw[i] = kf_poses[r[0]] @ r[1]
+                segment[i] = self._root(self.keyframes[r[0]].segment)
+        found = [s for s in segment if s >= 0]
+        main = max(set(found), key=lambda s: (found.count(s), -s))
+        origin: dict[int, np.ndarray] = {}
+        for i in range(n):
+            if segment[i] >= 0 and segment[i] not in origin:
+                origin[segment[i]] = np.linalg.inv(raw[i])
+        poses = np.full((n, 4, 4), np.nan)
+        segment_poses: dict[int, np.ndarray] = {}
+        for s, W in origin.items():
+            sel = segment == s
+            out = np.full((n, 4, 4), np.nan)
+            out[sel] = W @ raw[sel]
+            if s == main:
+                poses = out
+            else:
+                segment_poses[int(s)] = out
+        kf_ids = sorted(self.keyframes)
+        kf_frames = [self.keyframes[k].frame for k in kf_ids]
+        return MappingResult(poses=poses, tracked=segment == main, segment=segment, main_segment=int(main),
+                             segment_poses=segment_poses, keyframes=kf_frames, keyframe_poses=poses[kf_frames],
+                             edges=[(e.a, e.b, e.kind) for e in self.edges], report={})
+
+    # --- report ------------------------------------------------------------------------------------------------
+    def _report(self, result: MappingResult) -> dict[str, Any]:
+        n = self.n
+        kinds: dict[str, int] = {}
+        for e in self.edges:
+            kinds[e.kind] = kinds.get(e.kind, 0) + 1
+        segments = []
+        for s in sorted({int(s) for s in result.segment if s >= 0}):
+            frames = np.flatnonzero(result.segment == s)
+            segments.append({"segment": s, "main": s == result.main_segment, "frames": int(len(frames)),
+                             "first_frame": int(frames[0]), "last_frame": int(frames[-1]),
+                             "keyframes": sum(1 for kf in self.keyframes.values() if self._root(kf.segment) == s)})
+        methods: dict[str, int] = {}
+        for m in self.method:
+            methods[m] = methods.get(m, 0) + 1
+        photometric = None
+        if self.photometric:
+            photometric = {"edges": len(self.photometric),
+                           "cost_before_mean": float(np.mean([p["cost_before"] for p in self.photometric])),
+                           "cost_after_mean": float(np.mean([p["cost_after"] for p in self.photometric])),
+                           "shift_m_median": float(np.median([p["shift_m"] for p in self.photometric])),
+                           "shift_deg_median": float(np.median([p["shift_deg"] for p in self.photometric]))}
+        total = self.seconds.get("total", 0.0)
+        return {
+            "frames": n, "tracked_in_main": int(result.tracked.sum()), "lost": int((result.segment < 0).sum()),
+            "frames_by_method": methods, "keyframes": len(self.keyframes), "edges": kinds,
+            "loops": {"candidates": self.counts["loop_candidates"], "verified": self.counts["loop_verified"],
+                      "accepted": self.counts["loop_accepted"], "rejected_jump": self.counts["loop_rejected_jump"]},
+            "relocalizations": self.counts["relocalized"], "segments": segments,
+            "unjoined_segments": [s for s in segments if not s["main"]],
+            "frames_without_depth": self.counts["depth_frames_zero"],
+            "residuals": {"tracking_pnp_px_median": float(np.median(self.residual_px)) if self.residual_px else None,
+                          "pnp_threshold_px": self.cfg.pnp_threshold_px,
+                          "pose_graph": self.stats.get("pose_graph"),
+                          "bundle_adjustment": self.stats.get("bundle_adjustment")},
+            "photometric": photometric,
+            "seconds": {k: round(v, 3) for k, v in self.seconds.items()},
+            "frames_per_s": round(n / total, 2) if total > 0 else None,
+            "config": {**asdict(self.cfg), "depth_range": list(self.cfg.depth_range),
+                       "descriptor_size": list(self.cfg.descriptor_size)},
+        }

@@ -1,0 +1,209 @@
+"""What `photoloc map build --poses estimate` writes: the photoloc map of the mapped frames (the same format,
+built by photoloc.maploc.map.build_map with the estimated poses), and beside its arrays
+
+    MAP/trajectory.txt       every mapped frame, TUM format `timestamp tx ty tz qx qy qz qw` (camera-to-world,
+                             the first frame's camera at the origin)
+    MAP/trajectory-segment-S.txt   each segment never joined to the main one, in its own frame
+    MAP/mapping.json         the Mapper's report (keyframes, edges, loops found / accepted, segments,
+                             residuals before / after, seconds per stage)
+    MAP/mapping.md           the same, readable
+    MAP/trajectory.png       top-down plot of the trajectory, keyframes and loop edges (matplotlib, Agg)
+
+The whole folder is written as a partial folder and renamed into place (photoloc.data.files.write_folder_atomic):
+Ctrl-C leaves no partial map.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from photoloc.data.files import write_folder_atomic
+from photoloc.errors import DataError
+from photoloc.mapping.mapper import MappingResult
+
+__all__ = ["MAPPING_FILES", "PosedStore", "frame_timestamps", "map_and_write", "plot_trajectory", "report_markdown",
+           "write_mapping"]
+
+MAPPING_FILES = ("trajectory.txt", "mapping.json", "mapping.md", "trajectory.png")
+
+
+class PosedStore:
+    """A FrameStore's frames `indices` with `poses` (Kx4x4 c2w) instead of its own: what build_map reads
+    (frame, records, calibration, settings, scene_dir, split, len)."""
+
+    def __init__(self, store, indices: np.ndarray, poses: np.ndarray):
+        self._store = store
+        self._indices = [int(i) for i in indices]
+        self._poses = np.asarray(poses, np.float64)
+        self.records = [store.records[i] for i in self._indices]
+
+    def __getattr__(self, name):
+        return getattr(self._store, name)
+
+    def __len__(self) -> int:
+        return len(self._indices)
+
+    def frame(self, i: int):
+        return dataclasses.replace(self._store.frame(self._indices[i]), pose=self._poses[i].copy())
+
+    def image(self, i: int) -> np.ndarray:
+        return self._store.image(self._indices[i])
+
+    def poses(self) -> np.ndarray:
+        return self._poses.copy()
+
+
+def frame_timestamps(store) -> tuple[np.ndarray, bool]:
+    """Each frame's timestamp (s): the recording's colour times, else frame index / 30 (7-Scenes is 30 Hz)
+    -> (N float64, whether they are the recording's)."""
+    ts = [getattr(r, "timestamp", None) for r in store.records]
+    if all(t is not None for t in ts) and len(set(ts)) == len(ts):
+        return np.asarray(ts, np.float64), True
+    return np.arange(len(store), dtype=np.float64) / 30.0, False
+
+
+def report_markdown(report: dict) -> str:
+    """The Mapper's report as readable Markdown."""
+    r = report
+    res = r["residuals"]
+    lines = ["# Mapping report (photoloc.mapping)", "",
+             f"- frames: {r['frames']}, in the map: {r['tracked_in_main']}, lost: {r['lost']}",
+             f"- frames by method: {r['frames_by_method']}",
+             f"- keyframes: {r['keyframes']}; edges: {r['edges']}",
+             f"- loops: {r['loops']['candidates']} candidates retrieved, {r['loops']['verified']} verified by PnP, "
+             f"{r['loops']['accepted']} accepted ({r['loops']['rejected_jump']} rejected: too far from the estimate)",
+             f"- relocalizations: {r['relocalizations']}; frames without depth: {r['frames_without_depth']}",
+             f"- segments: {len(r['segments'])}" + (f", NOT joined to the main one: "
+                                                   f"{[(s['segment'], s['frames']) for s in r['unjoined_segments']]}"
+                                                   if r["unjoined_segments"] else " (all joined)"),
+             "", "## Residuals", "",
+             f"- tracking PnP reprojection error, median: {_f(res['tracking_pnp_px_median'])} px "
+             f"(inlier threshold {res['pnp_threshold_px']} px; near it: wrong intrinsics or depth)"]
+    pg = res.get("pose_graph")
+    if pg:
+        lines.append(f"- pose graph error: {_f(pg['error_before'])} -> {_f(pg['error_after'])} ({pg['edges']} edges)")
+    ba = res.get("bundle_adjustment")
+    if ba and ba.get("points"):
+        lines.append(f"- bundle adjustment: {ba['points']} points, {ba['observations']} observations, reprojection "
+                     f"RMS {_f(ba['reprojection_rms_px_before'])} -> {_f(ba['reprojection_rms_px_after'])} px")
+    if r.get("photometric"):
+        p = r["photometric"]
+        lines.append(f"- photometric edges: {p['edges']}, cost {_f(p['cost_before_mean'])} -> "
+                     f"{_f(p['cost_after_mean'])}, median shift {_f(p['shift_m_median'] * 1000)} mm / "
+                     f"{_f(p['shift_deg_median'])} deg")
+    lines += ["", "## Seconds per stage", "", "| stage | s |", "|---|---|"]
+    lines += [f"| {k} | {v} |" for k, v in r["seconds"].items()]
+    lines += ["", f"{r['frames_per_s']} frames/s end to end", ""]
+    return "\n".join(lines)
+
+
+def _f(x) -> str:
+    return "n/a" if x is None else f"{x:.3g}"
+
+
+def plot_trajectory(result: MappingResult, path: Path, title: str = "") -> None:
+    """Top-down (x-z of the first camera: x right, z forward) plot of the frames' positions, the keyframes and the
+    loop edges, to `path` (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 6), dpi=100)
+    P = result.poses[result.tracked][:, :3, 3]
+    ax.plot(P[:, 0], P[:, 2], "-", lw=1, color="tab:blue", label="frames")
+    K = result.keyframe_poses[:, :3, 3]
+    ok = np.all(np.isfinite(K), axis=1)
+    ax.plot(K[ok, 0], K[ok, 2], "o", ms=3, color="tab:orange", label="keyframes")
+    loops = [(a, b) for a, b, kind in result.edges if kind == "loop"]
+    for n, (a, b) in enumerate(loops):
+        if ok[a] and ok[b]:
+            ax.plot([K[a, 0], K[b, 0]], [K[a, 2], K[b, 2]], "-", lw=0.8, color="tab:red",
+                    label="loop edges" if n == 0 else None)
+    ax.plot([0], [0], "k*", ms=10, label="first frame")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(title or f"{int(result.tracked.sum())} frames, {len(result.keyframes)} keyframes, {len(loops)} loops")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_mapping(store, result: MappingResult, out: str | os.PathLike, build=None, progress: bool = True,
+                  overwrite: bool = False) -> Path:
+    """Write the map of `store`'s frames with the estimated poses (the main segment's) into `out`, with
+    trajectory.txt, mapping.json / .md and trajectory.png (module docstring); all or nothing.
+    build(posed_store, folder): how the map is built (default: build_map with MapConfig())."""
+    from photoloc.data.tum import trajectory_text
+    from photoloc.maploc.map import MAP_FILES, MapConfig, build_map, check_map_target
+
+    out = Path(out)
+    own = out.is_dir() and all(e.name in MAP_FILES or e.name in MAPPING_FILES
+                               or e.name.startswith("trajectory-segment-") for e in out.iterdir())
+    check_map_target(out, overwrite or own)  # a mapped map (its trajectory, report) is replaced like a map
+    frames = result.frames_in_main()
+    if len(frames) == 0:
+        raise DataError("the mapper found no pose for any frame: nothing to build", out)
+    times, recorded = frame_timestamps(store)
+    report = dict(result.report, timestamps="recording" if recorded else "frame index / 30 Hz")
+
+    def write(tmp: Path) -> None:
+        posed = PosedStore(store, frames, result.poses[frames])
+        if build is None:
+            build_map(posed, tmp, MapConfig(), progress=progress, overwrite=True)
+        else:
+            build(posed, tmp)
+        (tmp / "trajectory.txt").write_text(trajectory_text(times[frames], result.poses[frames],
+                                                            "photoloc map build --poses estimate"))
+        for s, poses in result.segment_poses.items():
+            sel = np.flatnonzero(result.segment == s)
+            (tmp / f"trajectory-segment-{s}.txt").write_text(
+                trajectory_text(times[sel], poses[sel], f"segment {s}, not joined to the main one: its own frame"))
+        (tmp / "mapping.json").write_text(json.dumps(report, indent=2, default=_json))
+        (tmp / "mapping.md").write_text(report_markdown(report))
+        plot_trajectory(result, tmp / "trajectory.png")
+
+    write_folder_atomic(out, write, f"the map {out.name}")
+    return out
+
+
+def _json(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return str(x)
+
+
+def map_and_write(root, scene: str | None, split: str, out: str | os.PathLike, build=None, store=None,
+                  overwrite: bool = False, cfg=None, progress: bool = True) -> MappingResult:
+    """`photoloc map build --poses estimate`: map `store` (else ROOT/scene's split of a 7-Scenes-layout scene at
+    its colour size, depth registered; its pose files are not used) with the Mapper, write `out` (write_mapping)
+    and print the report's summary."""
+    from photoloc.mapping.mapper import Mapper, MapperConfig
+
+    if store is None:
+        from photoloc.data.cache import FrameStore
+        from photoloc.data.camera import load_calibration
+        from photoloc.data.sevenscenes import FrameSettings
+
+        W, H = load_calibration(Path(root) / scene).color.size
+        store = FrameStore.open(root, scene, split, FrameSettings(W, H, register_depth=True), progress=progress)
+    result = Mapper(cfg or MapperConfig()).run(store, progress=progress)
+    write_mapping(store, result, out, build, progress=progress, overwrite=overwrite)
+    r = result.report
+    print(f"mapped {r['tracked_in_main']} of {r['frames']} frames ({r['lost']} lost), {r['keyframes']} keyframes, "
+          f"loops {r['loops']['accepted']} accepted of {r['loops']['candidates']} candidates, "
+          f"{len(r['unjoined_segments'])} segments not joined; {r['frames_per_s']} frames/s")
+    for s in r["unjoined_segments"]:
+        print(f"  segment {s['segment']}: frames {s['first_frame']}-{s['last_frame']} ({s['frames']}) never joined "
+              f"the main one: left out of the map, its trajectory in trajectory-segment-{s['segment']}.txt")
+    print(f"wrote {out} (trajectory.txt, mapping.json, mapping.md, trajectory.png)")
+    return result

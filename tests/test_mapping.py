@@ -1,0 +1,151 @@
+"""photoloc.mapping: the Mapper on a small synthetic room whose trajectory returns to its start (exact ground
+truth): ATE after SE(3) alignment, a loop found and accepted, the first pose at the identity, a black burst
+relocalized, `photoloc map build --poses estimate` writing a map that MapLocalizer opens with trajectory.txt and
+the report, and bad input (no depth, zero depth, a size change, bad settings)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from photoloc.cli import main
+from photoloc.data.cache import FrameStore
+from photoloc.data.sevenscenes import FrameSettings
+from photoloc.data.synth import SynthConfig, SyntheticScene
+from photoloc.data.tum import read_trajectory
+from photoloc.errors import ConfigError, DataError
+from photoloc.evaluate import trajectory_metrics
+from photoloc.maploc import MapLocalizer
+from photoloc.mapping import Mapper, MapperConfig
+
+pytestmark = pytest.mark.slow  # a rendered room, ~50 frames mapped twice
+
+W, H, N = 320, 240, 48
+
+
+def loop_poses(base: np.ndarray, n: int, radius: float = 0.25, yaw_deg: float = 25.0) -> np.ndarray:
+    """n camera-to-world poses from `base` round a circle in the camera's x-z plane with a yaw sweep, the last
+    equal to the first (the view returns to its start)."""
+    out = []
+    for k in range(n):
+        t = 2 * np.pi * k / (n - 1)
+        a = np.radians(yaw_deg * np.sin(t))
+        T = np.eye(4)
+        T[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+        T[:3, 3] = [radius * (1 - np.cos(t)), 0.0, 0.6 * radius * np.sin(t)]
+        out.append(base @ T)
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory) -> tuple[Path, np.ndarray]:
+    """ROOT/loop in the 7-Scenes layout: N frames (Kinect-like depth) of a loop, seq-01 the training split."""
+    from photoloc.data.camera import save_calibration
+
+    scene = SyntheticScene(SynthConfig(width=W, height=H, kinect_depth=True), seed=0)
+    root = tmp_path_factory.mktemp("mapping") / "data"
+    folder = root / "loop"
+    (folder / "seq-01").mkdir(parents=True)
+    (folder / "TrainSplit.txt").write_text("sequence1\n")
+    (folder / "TestSplit.txt").write_text("sequence1\n")
+    save_calibration(scene.calibration, folder)
+    poses = loop_poses(scene.trajectories()[0][0], N)
+    rng = np.random.default_rng(0)
+    for i, pose in enumerate(poses):
+        hits, rgb = scene._trace(pose)
+        depth = scene.config.kinect.apply(hits.depth, scene.layout.scene.incidence_cos(hits), rng)
+        stem = folder / "seq-01" / f"frame-{i:06d}"
+        cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(f"{stem}.depth.png", np.round(depth * 1000).astype(np.uint16))
+        np.savetxt(f"{stem}.pose.txt", pose)
+    return root, poses
+
+
+@pytest.fixture(scope="module")
+def store(room, tmp_path_factory) -> FrameStore:
+    return FrameStore.open(room[0], "loop", "train", FrameSettings(W, H), cache_dir=tmp_path_factory.mktemp("c"),
+                           progress=False)
+
+
+def frames_of(store: FrameStore) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    return [(f.image, f.depth, f.K) for f in (store.frame(i) for i in range(len(store)))]
+
+
+def ate(poses: np.ndarray, gt: np.ndarray) -> float:
+    t = np.arange(len(gt), dtype=np.float64)
+    return trajectory_metrics(t, poses, t, gt, align=True)["ape_translation_m"]["rmse"]
+
+
+@pytest.fixture(scope="module")
+def mapped(store):
+    return Mapper(MapperConfig()).run(frames_of(store))
+
+
+def test_maps_a_loop_with_its_closure(mapped, room):
+    _, gt = room
+    r = mapped.report
+    assert mapped.tracked.all() and r["lost"] == 0 and not r["unjoined_segments"]
+    np.testing.assert_allclose(mapped.poses[0], np.eye(4), atol=1e-9)
+    assert r["loops"]["accepted"] >= 1 and r["edges"].get("loop", 0) >= 1, r["loops"]
+    err = ate(mapped.poses, gt)
+    assert err < 0.01, err  # the room is ~2-4 m across; the loop 1.6 m long
+    assert 4 <= r["keyframes"] < N
+    ba = r["residuals"]["bundle_adjustment"]
+    assert ba["points"] > 100 and ba["reprojection_rms_px_after"] <= ba["reprojection_rms_px_before"]
+    assert r["residuals"]["tracking_pnp_px_median"] < 1.0
+    assert set(r["seconds"]) >= {"front_end", "pose_graph", "bundle_adjustment", "total"}
+
+
+def test_a_black_burst_is_relocalized(store, room):
+    frames = frames_of(store)
+    for i in range(20, 23):
+        frames[i] = (np.zeros_like(frames[i][0]), frames[i][1], frames[i][2])
+    result = Mapper(MapperConfig(bundle_adjustment=False)).run(frames)
+    lost = np.flatnonzero(~result.tracked)
+    assert set(lost) == {20, 21, 22}, lost  # no pose guessed for a black frame
+    assert result.report["relocalizations"] >= 1 and not result.report["unjoined_segments"]
+    ok = result.tracked
+    assert ate(result.poses[ok], room[1][ok]) < 0.015
+
+
+def test_cli_map_build_estimate(room, tmp_path, monkeypatch):
+    monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
+    root, gt = room
+    out = tmp_path / "loop.map"
+    assert main(["map", "build", "--data", str(root), "--scene", "loop", "--poses", "estimate", "--out", str(out)]) == 0
+    report = json.loads((out / "mapping.json").read_text())
+    assert report["frames"] == N and report["loops"]["accepted"] >= 1
+    assert (out / "mapping.md").read_text().startswith("# Mapping report")
+    assert (out / "trajectory.png").stat().st_size > 1000
+    times, poses = read_trajectory(out / "trajectory.txt")
+    assert len(times) == N
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-6)
+    assert ate(poses, gt) < 0.01
+    loc = MapLocalizer(out)
+    assert len(loc.map) == N
+    frame = FrameStore.open(root, "loop", "train", FrameSettings(W, H), progress=False).frame(30)
+    res = loc.localize(frame.image, frame.K)
+    assert res.stage.startswith("pnp") and np.linalg.norm(res.pose[:3, 3] - poses[30][:3, 3]) < 0.02, res
+    # run again over the mapped map: replaced, no --overwrite needed for its own files
+    assert main(["map", "build", "--data", str(root), "--scene", "loop", "--poses", "estimate", "--out", str(out)]) == 0
+
+
+def test_bad_input(store):
+    frames = frames_of(store)[:6]
+    with pytest.raises(DataError, match="no depth"):
+        Mapper().run([(rgb, None, K) for rgb, _, K in frames])
+    with pytest.raises(DataError, match="could become a keyframe"):
+        Mapper().run([(rgb, np.zeros_like(d), K) for rgb, d, K in frames])
+    small = frames[:3] + [(frames[3][0][:120, :160], frames[3][1][:120, :160], frames[3][2])]
+    with pytest.raises(DataError, match="differs from the first"):
+        Mapper().run(small)
+    with pytest.raises(DataError, match="does not match the image"):
+        Mapper().run([(frames[0][0], frames[0][1][:10], frames[0][2])])
+    with pytest.raises(ConfigError, match="min_inliers"):
+        MapperConfig(min_inliers=2)
+    with pytest.raises(ConfigError, match="depth_range"):
+        MapperConfig(depth_range=(3.0, 1.0))
