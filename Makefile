@@ -3,7 +3,7 @@ PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo demo-real test lint install browser bench clean
+.PHONY: demo demo-real test lint install browser bench bench-deps clean
 
 $(BIN)/photoloc: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -22,6 +22,15 @@ browser:
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null; \
 	  else echo "make browser: not root: install chromium and chromium-driver to run the page test"; fi; \
 	fi
+
+# Open3D 0.20 (benchmarks/bench_mapping.py's library baseline, the `bench` extra) and the Debian libusb it links to
+bench-deps: install
+	@if ! ldconfig -p | grep -q libusb-1.0.so.0; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; \
+	  else echo "make bench-deps: not root: install libusb-1.0-0 for Open3D"; fi; \
+	fi
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[bench]'
 
 demo: install
 	$(BIN)/photoloc demo

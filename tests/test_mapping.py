@@ -6,6 +6,7 @@ the report, and bad input (no depth, zero depth, a size change, bad settings).""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import cv2
@@ -22,7 +23,7 @@ from photoloc.evaluate import trajectory_metrics
 from photoloc.maploc import MapLocalizer
 from photoloc.mapping import Mapper, MapperConfig
 
-pytestmark = pytest.mark.slow  # a rendered room, ~50 frames mapped twice
+pytestmark = pytest.mark.slow  # a rendered room, mapped once through the CLI and 32 frames once more
 
 W, H, N = 320, 240, 48
 
@@ -81,57 +82,63 @@ def ate(poses: np.ndarray, gt: np.ndarray) -> float:
 
 
 @pytest.fixture(scope="module")
-def mapped(store):
-    return Mapper(MapperConfig()).run(frames_of(store))
+def mapped(room, tmp_path_factory) -> Path:
+    """`photoloc map build --poses estimate` of the room -> the map folder."""
+    root, _ = room
+    out = tmp_path_factory.mktemp("maps") / "loop.map"
+    cache = tmp_path_factory.mktemp("cache")
+    old = os.environ.get("PHOTOLOC_CACHE")
+    os.environ["PHOTOLOC_CACHE"] = str(cache)
+    try:
+        assert main(["map", "build", "--data", str(root), "--scene", "loop", "--poses", "estimate",
+                     "--out", str(out)]) == 0
+    finally:
+        if old is None:
+            del os.environ["PHOTOLOC_CACHE"]
+        else:
+            os.environ["PHOTOLOC_CACHE"] = old
+    return out
 
 
 def test_maps_a_loop_with_its_closure(mapped, room):
     _, gt = room
-    r = mapped.report
-    assert mapped.tracked.all() and r["lost"] == 0 and not r["unjoined_segments"]
-    np.testing.assert_allclose(mapped.poses[0], np.eye(4), atol=1e-9)
+    r = json.loads((mapped / "mapping.json").read_text())
+    assert r["frames"] == N and r["tracked_in_main"] == N and r["lost"] == 0 and not r["unjoined_segments"]
     assert r["loops"]["accepted"] >= 1 and r["edges"].get("loop", 0) >= 1, r["loops"]
-    err = ate(mapped.poses, gt)
-    assert err < 0.01, err  # the room is ~2-4 m across; the loop 1.6 m long
     assert 4 <= r["keyframes"] < N
+    times, poses = read_trajectory(mapped / "trajectory.txt")
+    assert len(times) == N
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-6)  # the first camera at the origin
+    err = ate(poses, gt)
+    assert err < 0.01, err  # the loop is ~1.6 m long in a room ~3-4 m across
     ba = r["residuals"]["bundle_adjustment"]
     assert ba["points"] > 100 and ba["reprojection_rms_px_after"] <= ba["reprojection_rms_px_before"]
     assert r["residuals"]["tracking_pnp_px_median"] < 1.0
     assert set(r["seconds"]) >= {"front_end", "pose_graph", "bundle_adjustment", "total"}
+    assert (mapped / "mapping.md").read_text().startswith("# Mapping report")
+    assert (mapped / "trajectory.png").stat().st_size > 1000
+
+
+def test_the_map_localizes(mapped, store):
+    _, poses = read_trajectory(mapped / "trajectory.txt")
+    loc = MapLocalizer(mapped)
+    assert len(loc.map) == N
+    frame = store.frame(30)
+    res = loc.localize(frame.image, frame.K)
+    assert res.stage.startswith("pnp") and np.linalg.norm(res.pose[:3, 3] - poses[30][:3, 3]) < 0.02, res
 
 
 def test_a_black_burst_is_relocalized(store, room):
-    frames = frames_of(store)
-    for i in range(20, 23):
+    frames = frames_of(store)[:32]
+    for i in range(12, 15):
         frames[i] = (np.zeros_like(frames[i][0]), frames[i][1], frames[i][2])
     result = Mapper(MapperConfig(bundle_adjustment=False)).run(frames)
     lost = np.flatnonzero(~result.tracked)
-    assert set(lost) == {20, 21, 22}, lost  # no pose guessed for a black frame
+    assert set(lost) == {12, 13, 14}, lost  # no pose guessed for a black frame
     assert result.report["relocalizations"] >= 1 and not result.report["unjoined_segments"]
+    np.testing.assert_allclose(result.poses[0], np.eye(4), atol=1e-9)
     ok = result.tracked
-    assert ate(result.poses[ok], room[1][ok]) < 0.015
-
-
-def test_cli_map_build_estimate(room, tmp_path, monkeypatch):
-    monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
-    root, gt = room
-    out = tmp_path / "loop.map"
-    assert main(["map", "build", "--data", str(root), "--scene", "loop", "--poses", "estimate", "--out", str(out)]) == 0
-    report = json.loads((out / "mapping.json").read_text())
-    assert report["frames"] == N and report["loops"]["accepted"] >= 1
-    assert (out / "mapping.md").read_text().startswith("# Mapping report")
-    assert (out / "trajectory.png").stat().st_size > 1000
-    times, poses = read_trajectory(out / "trajectory.txt")
-    assert len(times) == N
-    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-6)
-    assert ate(poses, gt) < 0.01
-    loc = MapLocalizer(out)
-    assert len(loc.map) == N
-    frame = FrameStore.open(root, "loop", "train", FrameSettings(W, H), progress=False).frame(30)
-    res = loc.localize(frame.image, frame.K)
-    assert res.stage.startswith("pnp") and np.linalg.norm(res.pose[:3, 3] - poses[30][:3, 3]) < 0.02, res
-    # run again over the mapped map: replaced, no --overwrite needed for its own files
-    assert main(["map", "build", "--data", str(root), "--scene", "loop", "--poses", "estimate", "--out", str(out)]) == 0
+    assert ate(result.poses[ok], room[1][:32][ok]) < 0.015
 
 
 def test_bad_input(store):

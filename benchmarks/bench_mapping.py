@@ -1,0 +1,298 @@
+"""Mapping without poses (issue 26, photoloc.mapping): absolute trajectory error of the Mapper's poses against
+ground truth it never sees, beside Open3D's RGB-D odometry and the published rows on TUM fr1/rpy.
+
+    .venv/bin/python -m benchmarks.bench_mapping                    # everything (~40 min on the loaded 2-core box)
+    .venv/bin/python -m benchmarks.bench_mapping --quick            # the synthetic room only, fewer frames
+    .venv/bin/python -m benchmarks.bench_mapping --no-open3d        # without the library baseline
+    .venv/bin/python -m benchmarks.bench_mapping --only 7scenes     # one kind of recording (mapping_7scenes.*)
+
+Recordings (every frame at 640x480; the poses of the readers are hidden from the mapper and compared only at the
+end): the shared TUM fr1/rpy sample (120 frames, mocap ground truth, the ROS default calibration the benchmark
+recommends for its registered frames: not chosen by ATE), each sequence of the shared 7-Scenes sample
+(RedKitchen, depth registered, against KinectFusion's poses), and a synthetic room (photoloc.data.synth, exact
+ground truth, Kinect-like depth noise, the lighting changing half way, a loop that returns to its start).
+ATE: evo's APE translation RMSE after SE(3) Umeyama alignment (photoloc.evaluate.trajectory_metrics,
+align=True) over every frame with a pose (frames without one are counted).
+Rows per recording: the Mapper's steps (front end alone; + photometric L_P + L_S edges; + loops with the pose
+graph; + bundle adjustment = the default), Open3D 0.20 RGB-D odometry (hybrid term) frame to frame, and Open3D
+with its pose graph (odometry edges + keyframe pairs every 10 frames as uncertain loop edges, its global
+optimisation), and for fr1/rpy the published ATE RMSE of Kerl et al. 2013 (Table III, on the whole sequence).
+Frames per second: frames / wall time of the whole mapping (front end to every frame's pose, the global descriptor
+network warmed first), on this machine under the load recorded beside it.
+Tuned on: the synthetic rooms of tests/test_mapping.py and this script's synthetic room only (the defaults of
+MapperConfig); nothing on the TUM or 7-Scenes answers.
+Writes benchmarks/results/mapping.json and .md (mapping_quick.* with --quick).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import REPO, command_line, default_root, git_commit, load_average, machine, run, write_results
+from photoloc.evaluate import trajectory_metrics
+from photoloc.mapping import Mapper, MapperConfig
+
+PUBLISHED_FR1_RPY = {"DVO-SLAM": 0.020, "RGB-D SLAM": 0.026, "MRSMap": 0.027, "KinectFusion": 0.133}
+STEPS = {  # row -> MapperConfig overrides (cumulative steps)
+    "front end": dict(photometric=False, loops=False, pose_graph=False, bundle_adjustment=False),
+    "+ photometric": dict(photometric=True, loops=False, pose_graph=False, bundle_adjustment=False),
+    "+ loops, pose graph": dict(loops=True, pose_graph=True, bundle_adjustment=False),
+    "+ bundle adjustment (default)": dict(),
+}
+
+
+def default_tum() -> Path:
+    env = os.environ.get("PHOTOLOC_TUM_SAMPLE")
+    return Path(env) if env else REPO.parent / "shared" / "data" / "tum-fr1-rpy-sample"
+
+
+def loop_poses(base: np.ndarray, n: int, radius: float, yaw_deg: float) -> np.ndarray:
+    """n camera-to-world poses from `base` round a circle in its camera x-z plane with a yaw sweep; the last
+    equals the first."""
+    out = []
+    for k in range(n):
+        t = 2 * np.pi * k / (n - 1)
+        a = np.radians(yaw_deg * np.sin(t))
+        T = np.eye(4)
+        T[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+        T[:3, 3] = [radius * (1 - np.cos(t)), 0.0, 0.6 * radius * np.sin(t)]
+        out.append(base @ T)
+    return np.array(out)
+
+
+def synthetic(n: int, size: tuple[int, int], seed: int = 1) -> dict:
+    """A synthetic room: n frames of a loop, Kinect-like depth, the second half under another lighting."""
+    from photoloc.data.synth import SynthConfig, SyntheticScene
+
+    scene = SyntheticScene(SynthConfig(width=size[0], height=size[1], kinect_depth=True, lighting_change=True),
+                           seed=seed)
+    poses = loop_poses(scene.trajectories()[0][0], n, radius=0.4, yaw_deg=30.0)
+    rng = np.random.default_rng(seed)
+    frames = []
+    for i, pose in enumerate(poses):
+        hits, rgb = scene._trace(pose, None if i < n // 2 else 1)
+        depth = scene.config.kinect.apply(hits.depth, scene.layout.scene.incidence_cos(hits), rng)
+        frames.append((rgb, depth.astype(np.float32), scene.K.copy()))
+    return {"name": f"synthetic room ({n} frames, loop, lighting change)", "frames": frames, "gt": poses,
+            "times": np.arange(n) / 30.0}
+
+
+def tum(root: Path, cache: Path) -> dict:
+    from photoloc.data.recording import RecordingSettings
+    from photoloc.data.sevenscenes import FrameSettings
+    from photoloc.data.tum import open_tum
+
+    store = open_tum(root, "all", FrameSettings(640, 480), RecordingSettings(calibration="ros"), cache_dir=cache,
+                     progress=False)
+    frames = [(f.image, f.depth, f.K) for f in (store.frame(i) for i in range(len(store)))]
+    return {"name": f"TUM fr1/rpy sample ({len(frames)} frames)", "frames": frames, "gt": store.poses(),
+            "times": np.array([r.timestamp for r in store.records])}
+
+
+def sevenscenes(root: Path, cache: Path) -> list[dict]:
+    from photoloc.data.cache import FrameStore
+    from photoloc.data.camera import load_calibration
+    from photoloc.data.sevenscenes import FrameSettings, list_frames
+
+    out = []
+    records = list_frames(root, "redkitchen", "all")
+    calibration = load_calibration(root / "redkitchen")
+    for seq in sorted({r.sequence for r in records}):
+        recs = [r for r in records if r.sequence == seq]
+        store = FrameStore.from_records(recs, calibration, FrameSettings(640, 480, register_depth=True),
+                                        cache_dir=cache, progress=False, split=seq)
+        frames = [(f.image, f.depth, f.K) for f in (store.frame(i) for i in range(len(store)))]
+        out.append({"name": f"7-Scenes RedKitchen {seq} ({len(frames)} frames)", "frames": frames,
+                    "gt": store.poses(), "times": np.arange(len(frames)) / 30.0, "sequence": seq})
+    return out
+
+
+def ate(times, poses, ok, data) -> dict:
+    m = trajectory_metrics(times[ok], poses[ok], data["times"], data["gt"], align=True)
+    return {"ate_rmse_m": round(m["ape_translation_m"]["rmse"], 4), "ate_median_m": round(m["ape_translation_m"]
+                                                                                            ["median"], 4),
+            "rpe_rmse_m": round(m["rpe_translation_m"]["rmse"], 4) if m["rpe_translation_m"] else None,
+            "frames_with_pose": int(ok.sum()), "frames": len(ok)}
+
+
+def run_mapper(data: dict, overrides: dict, descriptor) -> dict:
+    cfg = MapperConfig(**overrides)
+    load = load_average()
+    t = time.perf_counter()
+    result = Mapper(cfg, descriptor=descriptor).run(data["frames"])
+    wall = time.perf_counter() - t
+    r = result.report
+    row = ate(data["times"], result.poses, result.tracked, data)
+    row.update(seconds=round(wall, 2), frames_per_s=round(len(data["frames"]) / wall, 2), load_before=load,
+               keyframes=r["keyframes"], edges=r["edges"], loops=r["loops"], relocalizations=r["relocalizations"],
+               unjoined_segments=len(r["unjoined_segments"]), stage_seconds=r["seconds"],
+               tracking_pnp_px=r["residuals"]["tracking_pnp_px_median"],
+               bundle_adjustment=r["residuals"]["bundle_adjustment"], photometric=r["photometric"])
+    return row
+
+
+def open3d_odometry(data: dict, every: int = 10) -> tuple[dict, dict]:
+    """Open3D 0.20 RGB-D odometry (hybrid term) frame to frame, then with its pose graph: keyframe pairs every
+    `every` frames (started from the odometry's estimate) as uncertain edges and Open3D's global optimisation (its
+    reconstruction system's fragment recipe) -> (frame-to-frame row, pose-graph row; its seconds include the
+    odometry's)."""
+    import open3d as o3d
+
+    frames = data["frames"]
+    H, W = frames[0][1].shape
+    K = frames[0][2]
+    intr = o3d.camera.PinholeCameraIntrinsic(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    odo = o3d.pipelines.odometry
+    option = odo.OdometryOption(depth_diff_max=0.07, depth_min=0.1, depth_max=4.0)
+    jac = odo.RGBDOdometryJacobianFromHybridTerm()
+    load = load_average()
+    t0 = time.perf_counter()
+
+    def rgbd(i):
+        rgb, depth, _ = frames[i]
+        return o3d.geometry.RGBDImage.create_from_color_and_depth(
+            o3d.geometry.Image(np.ascontiguousarray(rgb)), o3d.geometry.Image(np.ascontiguousarray(depth)),
+            depth_scale=1.0, depth_trunc=4.0, convert_rgb_to_intensity=True)
+
+    images = [rgbd(i) for i in range(len(frames))]
+    poses = [np.eye(4)]
+    ok = np.ones(len(frames), bool)
+    graph = o3d.pipelines.registration.PoseGraph()
+    graph.nodes.append(o3d.pipelines.registration.PoseGraphNode(np.eye(4)))
+    for i in range(1, len(frames)):
+        success, T, info = odo.compute_rgbd_odometry(images[i - 1], images[i], intr, np.eye(4), jac, option)
+        if not success:  # Open3D gives up: keep the last pose (what a frame-to-frame user gets)
+            T, info = np.eye(4), np.eye(6)
+        poses.append(poses[-1] @ np.linalg.inv(T))
+        graph.nodes.append(o3d.pipelines.registration.PoseGraphNode(poses[-1]))
+        graph.edges.append(o3d.pipelines.registration.PoseGraphEdge(i - 1, i, T, info, uncertain=False))
+    wall = time.perf_counter() - t0
+    first = ate(data["times"], np.asarray(poses), ok, data)
+    first.update(seconds=round(wall, 2), frames_per_s=round(len(frames) / wall, 2), load_before=load,
+                 edges=len(graph.edges))
+    if every:
+        keys = list(range(0, len(frames), every))
+        for a in keys:
+            for b in keys:
+                if b - a < 2 * every:
+                    continue
+                init = np.linalg.inv(poses[b]) @ poses[a]
+                success, T, info = odo.compute_rgbd_odometry(images[a], images[b], intr, init, jac, option)
+                if success:
+                    graph.edges.append(o3d.pipelines.registration.PoseGraphEdge(a, b, T, info, uncertain=True))
+        reg = o3d.pipelines.registration
+        reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
+                                reg.GlobalOptimizationConvergenceCriteria(),
+                                reg.GlobalOptimizationOption(max_correspondence_distance=0.07,
+                                                             edge_prune_threshold=0.25, reference_node=0))
+        poses = [np.asarray(n.pose) for n in graph.nodes]
+    wall = time.perf_counter() - t0
+    row = ate(data["times"], np.asarray(poses), ok, data)
+    row.update(seconds=round(wall, 2), frames_per_s=round(len(frames) / wall, 2), load_before=load,
+               edges=len(graph.edges))
+    return first, row
+
+
+def markdown(results: dict) -> str:
+    m = results["machine"]
+    lines = ["# Mapping without poses (photoloc.mapping, issue 26)", "",
+             f"Command: `{results['command']}`  ", f"Machine: {m['cpu']}, {m['cores']} cores; load average at start "
+             f"{m['load_average_at_start']} (other sessions share the machine: seconds and frames/s are under that "
+             f"load, each row's load before it is in the JSON); git {results['commit']}.", "",
+             "ATE: evo APE translation RMSE after SE(3) alignment, every frame with a pose, against ground truth the "
+             "mapper never saw. Tuned on synthetic rooms only (MapperConfig defaults).", ""]
+    for rec in results["recordings"]:
+        lines += [f"## {rec['name']}", "", "| method | ATE RMSE (m) | ATE median (m) | frames with pose | keyframes | "
+                  "loops accepted | frames/s | notes |", "|---|---|---|---|---|---|---|---|"]
+        for name, row in rec["rows"].items():
+            if "error" in row:
+                lines.append(f"| {name} | failed | | | | | | {row['error']} |")
+                continue
+            notes = []
+            if row.get("bundle_adjustment") and row["bundle_adjustment"].get("points"):
+                ba = row["bundle_adjustment"]
+                notes.append(f"BA reprojection {ba['reprojection_rms_px_before']:.2f} -> "
+                             f"{ba['reprojection_rms_px_after']:.2f} px")
+            if row.get("photometric"):
+                p = row["photometric"]
+                notes.append(f"photometric cost {p['cost_before_mean']:.4f} -> {p['cost_after_mean']:.4f}")
+            if row.get("relocalizations"):
+                notes.append(f"{row['relocalizations']} relocalizations")
+            if row.get("unjoined_segments"):
+                notes.append(f"{row['unjoined_segments']} unjoined segments")
+            loops = row.get("loops", {}).get("accepted", "") if isinstance(row.get("loops"), dict) else ""
+            lines.append(f"| {name} | {row['ate_rmse_m']:.4f} | {row['ate_median_m']:.4f} | "
+                         f"{row['frames_with_pose']}/{row['frames']} | {row.get('keyframes', '')} | {loops} | "
+                         f"{row['frames_per_s']} | {'; '.join(notes)} |")
+        if rec.get("published"):
+            for name, v in rec["published"].items():
+                lines.append(f"| {name} (Kerl et al. 2013, Table III, whole sequence) | {v:.3f} | | | | | | "
+                             "published |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="the synthetic room only, 60 frames")
+    p.add_argument("--no-open3d", action="store_true", help="skip the Open3D rows")
+    p.add_argument("--tum", type=Path, default=default_tum())
+    p.add_argument("--sevenscenes", type=Path, default=default_root())
+    p.add_argument("--synthetic-frames", type=int, default=120)
+    p.add_argument("--only", default="synthetic,tum,7scenes", help="recordings to run (default: all three kinds)")
+    p.add_argument("--steps-on", default="synthetic,tum",
+                   help="recordings (synthetic, tum, 7scenes) that get the loops / pose graph row too; the others "
+                        "get the front end and the default only")
+    p.add_argument("--photometric-on", default="",
+                   help="recordings that get the '+ photometric' row (default none: 20 s an edge under this load; "
+                        "--quick runs it on the synthetic room)")
+    p.add_argument("--open3d-sequences", default="seq-02,seq-05",
+                   help="7-Scenes sequences that get the Open3D rows (default: the two test sequences; Open3D runs at "
+                        "~0.5 frames/s under this load)")
+    p.add_argument("--cache", type=Path, default=Path("/tmp/photoloc-bench-mapping-cache"))
+    args = p.parse_args(argv)
+    from photoloc.maploc.map import DescriptorModel
+
+    descriptor = DescriptorModel.imagenet(MapperConfig().descriptor_size)
+    descriptor(np.zeros((1, 240, 320, 3), np.uint8))  # the ONNX session is built once, outside the timings
+    results = {"command": command_line("benchmarks.bench_mapping", argv), "machine": machine(), "recordings": []}
+    results["commit"] = git_commit()
+    only = set(args.only.split(","))
+    datasets = []
+    if "synthetic" in only or args.quick:
+        datasets.append(("synthetic", synthetic(60 if args.quick else args.synthetic_frames, (640, 480))))
+    if not args.quick:
+        if "tum" in only and args.tum.is_dir():
+            datasets.append(("tum", tum(args.tum, args.cache)))
+        if "7scenes" in only and args.sevenscenes.is_dir():
+            datasets += [("7scenes", d) for d in sevenscenes(args.sevenscenes, args.cache)]
+    steps_on = set(args.steps_on.split(","))
+    photometric_on = set(args.photometric_on.split(",")) | ({"synthetic"} if args.quick else set())
+    stem = "mapping_quick" if args.quick else "mapping" if only >= {"synthetic", "tum", "7scenes"} else \
+        "mapping_" + "_".join(sorted(only))
+    for kind, data in datasets:
+        rec = {"name": data["name"], "rows": {}}
+        if kind == "tum":
+            rec["published"] = PUBLISHED_FR1_RPY
+        steps = {k: v for k, v in STEPS.items() if (k != "+ photometric" or kind in photometric_on)
+                 and (k != "+ loops, pose graph" or kind in steps_on)}
+        for name, overrides in steps.items():
+            rec["rows"][f"photoloc Mapper: {name}"] = run_mapper(data, overrides, descriptor)
+            print(data["name"], name, rec["rows"][f"photoloc Mapper: {name}"]["ate_rmse_m"], flush=True)
+        if not args.no_open3d and (kind != "7scenes" or data["sequence"] in args.open3d_sequences.split(",")):
+            rows = open3d_odometry(data)
+            rec["rows"]["Open3D RGB-D odometry, frame to frame"] = rows[0]
+            rec["rows"]["Open3D RGB-D odometry + pose graph"] = rows[1]
+            print(data["name"], "open3d", {k: v["ate_rmse_m"] for k, v in rec["rows"].items()}, flush=True)
+        results["recordings"].append(rec)
+        write_results(REPO / "benchmarks" / "results", stem, results, markdown(results))
+    return 0
+
+
+if __name__ == "__main__":
+    run(main)
