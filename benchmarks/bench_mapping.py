@@ -5,6 +5,7 @@ ground truth it never sees, beside Open3D's RGB-D odometry and the published row
     .venv/bin/python -m benchmarks.bench_mapping --quick            # the synthetic room only, fewer frames
     .venv/bin/python -m benchmarks.bench_mapping --no-open3d        # without the library baseline
     .venv/bin/python -m benchmarks.bench_mapping --only 7scenes     # one kind of recording (mapping_7scenes.*)
+    .venv/bin/python -m benchmarks.bench_mapping --merge results/mapping_7scenes.json ...   # runs side by side
 
 Recordings (every frame at 640x480; the poses of the readers are hidden from the mapper and compared only at the
 end): the shared TUM fr1/rpy sample (120 frames, mocap ground truth, the ROS default calibration the benchmark
@@ -112,8 +113,19 @@ def sevenscenes(root: Path, cache: Path) -> list[dict]:
     return out
 
 
+def rigid(poses: np.ndarray) -> np.ndarray:
+    """Nx4x4 poses with their rotations projected onto SO(3) (SVD): KinectFusion's text poses are orthonormal to
+    ~1e-5 only, less than evo's check asks."""
+    out = np.array(poses, np.float64)
+    U, _, Vt = np.linalg.svd(out[:, :3, :3])
+    R = U @ Vt
+    R[np.linalg.det(R) < 0] *= -1
+    out[:, :3, :3] = R
+    return out
+
+
 def ate(times, poses, ok, data) -> dict:
-    m = trajectory_metrics(times[ok], poses[ok], data["times"], data["gt"], align=True)
+    m = trajectory_metrics(times[ok], rigid(poses[ok]), data["times"], rigid(data["gt"]), align=True)
     return {"ate_rmse_m": round(m["ape_translation_m"]["rmse"], 4), "ate_median_m": round(m["ape_translation_m"]
                                                                                             ["median"], 4),
             "rpe_rmse_m": round(m["rpe_translation_m"]["rmse"], 4) if m["rpe_translation_m"] else None,
@@ -255,7 +267,18 @@ def main(argv: list[str] | None = None) -> int:
                    help="7-Scenes sequences that get the Open3D rows (default: the two test sequences; Open3D runs at "
                         "~0.5 frames/s under this load)")
     p.add_argument("--cache", type=Path, default=Path("/tmp/photoloc-bench-mapping-cache"))
+    p.add_argument("--merge", nargs="+", type=Path,
+                   help="no run: merge these result JSONs (runs of --only ... side by side) into mapping.json / .md")
     args = p.parse_args(argv)
+    if args.merge:
+        import json
+
+        parts = [json.loads(f.read_text()) for f in args.merge]
+        merged = {"command": " + ".join(r["command"] for r in parts), "merged_from": [str(f) for f in args.merge],
+                  "machine": parts[0]["machine"], "commit": ", ".join(sorted({str(r["commit"]) for r in parts})),
+                  "recordings": [rec for r in parts for rec in r["recordings"]]}
+        write_results(REPO / "benchmarks" / "results", "mapping", merged, markdown(merged))
+        return 0
     from photoloc.maploc.map import DescriptorModel
 
     descriptor = DescriptorModel.imagenet(MapperConfig().descriptor_size)

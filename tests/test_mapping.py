@@ -156,3 +156,15 @@ def test_bad_input(store):
         MapperConfig(min_inliers=2)
     with pytest.raises(ConfigError, match="depth_range"):
         MapperConfig(depth_range=(3.0, 1.0))
+
+
+def test_wrong_intrinsics_show_as_residuals(store):
+    frames = frames_of(store)[:16]
+    right = Mapper(MapperConfig(loops=False)).run(frames).report["residuals"]
+    wrong_K = frames[0][2] @ np.diag([1.15, 1.15, 1.0])  # focal length 15 % too long
+    wrong = Mapper(MapperConfig(loops=False)).run([(rgb, d, wrong_K) for rgb, d, _ in frames]).report["residuals"]
+    summary = [(r["edge_depth_relative_median"], r["tracking_pnp_px_median"],
+                r["bundle_adjustment"]["reprojection_rms_px_after"]) for r in (right, wrong)]
+    # measured: depth disagreement 0.0024 -> 0.0039, tracking 0.18 -> 0.25 px: visible, not large (PnP absorbs much)
+    assert wrong["edge_depth_relative_median"] > 1.4 * right["edge_depth_relative_median"], summary
+    assert wrong["tracking_pnp_px_median"] > 1.2 * right["tracking_pnp_px_median"], summary

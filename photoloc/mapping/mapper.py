@@ -503,6 +503,24 @@ class Mapper:
                              edges=[(e.a, e.b, e.kind) for e in self.edges], report={})
 
     # --- report ------------------------------------------------------------------------------------------------
+    def _depth_residual(self) -> float | None:
+        """Median over the edges' inliers of |z of a's point moved into b - b's depth there| / b's depth: how well
+        the poses, the depth and the intrinsics agree (wrong intrinsics bend the geometry: this grows)."""
+        errs = []
+        for e in self.edges:
+            if not len(e.uv_b):
+                continue
+            inv = np.linalg.inv(e.T_ab)
+            z = (e.xyz_a.astype(np.float64) @ inv[:3, :3].T + inv[:3, 3])[:, 2]
+            depth = self.keyframes[e.b].depth
+            H, W = depth.shape
+            u = np.clip(np.rint(e.uv_b[:, 0]).astype(np.int64), 0, W - 1)
+            v = np.clip(np.rint(e.uv_b[:, 1]).astype(np.int64), 0, H - 1)
+            zb = depth[v, u].astype(np.float64)
+            ok = zb > 0
+            errs.append(np.abs(z[ok] - zb[ok]) / zb[ok])
+        return float(np.median(np.concatenate(errs))) if errs and sum(map(len, errs)) else None
+
     def _report(self, result: MappingResult) -> dict[str, Any]:
         n = self.n
         kinds: dict[str, int] = {}
@@ -534,6 +552,7 @@ class Mapper:
             "unjoined_segments": [s for s in segments if not s["main"]],
             "frames_without_depth": self.counts["depth_frames_zero"],
             "residuals": {"tracking_pnp_px_median": float(np.median(self.residual_px)) if self.residual_px else None,
+                          "edge_depth_relative_median": self._depth_residual(),
                           "pnp_threshold_px": self.cfg.pnp_threshold_px,
                           "pose_graph": self.stats.get("pose_graph"),
                           "bundle_adjustment": self.stats.get("bundle_adjustment")},

@@ -83,7 +83,10 @@ def report_markdown(report: dict) -> str:
                                                    if r["unjoined_segments"] else " (all joined)"),
              "", "## Residuals", "",
              f"- tracking PnP reprojection error, median: {_f(res['tracking_pnp_px_median'])} px "
-             f"(inlier threshold {res['pnp_threshold_px']} px; near it: wrong intrinsics or depth)"]
+             f"(inlier threshold {res['pnp_threshold_px']} px; near it: wrong intrinsics or depth)",
+             f"- depth agreement of the keyframe edges, median |z moved - z measured| / z: "
+             f"{_f(res.get('edge_depth_relative_median'))} (the depth's noise; wrong intrinsics or depth scale raise "
+             "it)"]
     pg = res.get("pose_graph")
     if pg:
         lines.append(f"- pose graph error: {_f(pg['error_before'])} -> {_f(pg['error_after'])} ({pg['edges']} edges)")
