@@ -412,7 +412,7 @@ def _run_map_build(args: argparse.Namespace) -> int:
     if args.dataset != "7scenes":  # a recording read as it is, at its own colour size
         from photoloc.data.formats import open_dataset
 
-        store = open_dataset(_data_config(args), split, native=True)
+        store = open_dataset(_data_config(args), split, native=True, require_poses=not estimate)
     elif not args.scene:
         from photoloc.errors import ConfigError
 

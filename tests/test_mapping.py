@@ -168,3 +168,24 @@ def test_wrong_intrinsics_show_as_residuals(store):
     # measured: depth disagreement 0.0024 -> 0.0039, tracking 0.18 -> 0.25 px: visible, not large (PnP absorbs much)
     assert wrong["edge_depth_relative_median"] > 1.4 * right["edge_depth_relative_median"], summary
     assert wrong["tracking_pnp_px_median"] > 1.2 * right["tracking_pnp_px_median"], summary
+
+
+def test_cli_tum_recording_without_poses(tum_sample, tmp_path, monkeypatch):
+    """The first 20 frames of the real fr1/rpy sample as a TUM folder with no groundtruth.txt: mapped from nothing
+    but colour, depth and the calibration; compared with the mocap poses only here."""
+    monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
+    rec = tmp_path / "rpy"
+    rec.mkdir()
+    for name in ("rgb", "depth"):
+        (rec / name).symlink_to(tum_sample / name)
+        lines = (tum_sample / f"{name}.txt").read_text().splitlines()
+        data = [ln for ln in lines if ln.strip() and not ln.startswith("#")]
+        (rec / f"{name}.txt").write_text("\n".join(data[:20]) + "\n")
+    out = tmp_path / "rpy.map"
+    assert main(["map", "build", "--data", str(rec), "--dataset", "tum", "--poses", "estimate", "--out", str(out)]) == 0
+    times, poses = read_trajectory(out / "trajectory.txt")
+    assert len(times) == 20
+    ref_t, ref_poses = read_trajectory(tum_sample / "groundtruth.txt")
+    m = trajectory_metrics(times, poses, ref_t, ref_poses, align=True)
+    assert m["pairs"] == 20 and m["ape_translation_m"]["rmse"] < 0.05, m["ape_translation_m"]
+    assert len(MapLocalizer(out).map) == 20
