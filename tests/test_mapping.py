@@ -1,0 +1,191 @@
+"""photoloc.mapping: the Mapper on a small synthetic room whose trajectory returns to its start (exact ground
+truth): ATE after SE(3) alignment, a loop found and accepted, the first pose at the identity, a black burst
+relocalized, `photoloc map build --poses estimate` writing a map that MapLocalizer opens with trajectory.txt and
+the report, and bad input (no depth, zero depth, a size change, bad settings)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from photoloc.cli import main
+from photoloc.data.cache import FrameStore
+from photoloc.data.sevenscenes import FrameSettings
+from photoloc.data.synth import SynthConfig, SyntheticScene
+from photoloc.data.tum import read_trajectory
+from photoloc.errors import ConfigError, DataError
+from photoloc.evaluate import trajectory_metrics
+from photoloc.maploc import MapLocalizer
+from photoloc.mapping import Mapper, MapperConfig
+
+pytestmark = pytest.mark.slow  # a rendered room, mapped once through the CLI and 32 frames once more
+
+W, H, N = 320, 240, 48
+
+
+def loop_poses(base: np.ndarray, n: int, radius: float = 0.25, yaw_deg: float = 25.0) -> np.ndarray:
+    """n camera-to-world poses from `base` round a circle in the camera's x-z plane with a yaw sweep, the last
+    equal to the first (the view returns to its start)."""
+    out = []
+    for k in range(n):
+        t = 2 * np.pi * k / (n - 1)
+        a = np.radians(yaw_deg * np.sin(t))
+        T = np.eye(4)
+        T[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+        T[:3, 3] = [radius * (1 - np.cos(t)), 0.0, 0.6 * radius * np.sin(t)]
+        out.append(base @ T)
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory) -> tuple[Path, np.ndarray]:
+    """ROOT/loop in the 7-Scenes layout: N frames (Kinect-like depth) of a loop, seq-01 the training split."""
+    from photoloc.data.camera import save_calibration
+
+    scene = SyntheticScene(SynthConfig(width=W, height=H, kinect_depth=True), seed=0)
+    root = tmp_path_factory.mktemp("mapping") / "data"
+    folder = root / "loop"
+    (folder / "seq-01").mkdir(parents=True)
+    (folder / "TrainSplit.txt").write_text("sequence1\n")
+    (folder / "TestSplit.txt").write_text("sequence1\n")
+    save_calibration(scene.calibration, folder)
+    poses = loop_poses(scene.trajectories()[0][0], N)
+    rng = np.random.default_rng(0)
+    for i, pose in enumerate(poses):
+        hits, rgb = scene._trace(pose)
+        depth = scene.config.kinect.apply(hits.depth, scene.layout.scene.incidence_cos(hits), rng)
+        stem = folder / "seq-01" / f"frame-{i:06d}"
+        cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(f"{stem}.depth.png", np.round(depth * 1000).astype(np.uint16))
+        np.savetxt(f"{stem}.pose.txt", pose)
+    return root, poses
+
+
+@pytest.fixture(scope="module")
+def store(room, tmp_path_factory) -> FrameStore:
+    return FrameStore.open(room[0], "loop", "train", FrameSettings(W, H), cache_dir=tmp_path_factory.mktemp("c"),
+                           progress=False)
+
+
+def frames_of(store: FrameStore) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    return [(f.image, f.depth, f.K) for f in (store.frame(i) for i in range(len(store)))]
+
+
+def ate(poses: np.ndarray, gt: np.ndarray) -> float:
+    t = np.arange(len(gt), dtype=np.float64)
+    return trajectory_metrics(t, poses, t, gt, align=True)["ape_translation_m"]["rmse"]
+
+
+@pytest.fixture(scope="module")
+def mapped(room, tmp_path_factory) -> Path:
+    """`photoloc map build --poses estimate` of the room -> the map folder."""
+    root, _ = room
+    out = tmp_path_factory.mktemp("maps") / "loop.map"
+    cache = tmp_path_factory.mktemp("cache")
+    old = os.environ.get("PHOTOLOC_CACHE")
+    os.environ["PHOTOLOC_CACHE"] = str(cache)
+    try:
+        assert main(["map", "build", "--data", str(root), "--scene", "loop", "--poses", "estimate",
+                     "--out", str(out)]) == 0
+    finally:
+        if old is None:
+            del os.environ["PHOTOLOC_CACHE"]
+        else:
+            os.environ["PHOTOLOC_CACHE"] = old
+    return out
+
+
+def test_maps_a_loop_with_its_closure(mapped, room):
+    _, gt = room
+    r = json.loads((mapped / "mapping.json").read_text())
+    assert r["frames"] == N and r["tracked_in_main"] == N and r["lost"] == 0 and not r["unjoined_segments"]
+    assert r["loops"]["accepted"] >= 1 and r["edges"].get("loop", 0) >= 1, r["loops"]
+    assert 4 <= r["keyframes"] < N
+    times, poses = read_trajectory(mapped / "trajectory.txt")
+    assert len(times) == N
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-6)  # the first camera at the origin
+    err = ate(poses, gt)
+    assert err < 0.01, err  # the loop is ~1.6 m long in a room ~3-4 m across
+    ba = r["residuals"]["bundle_adjustment"]
+    assert ba["points"] > 100 and ba["reprojection_rms_px_after"] <= ba["reprojection_rms_px_before"]
+    assert r["residuals"]["tracking_pnp_px_median"] < 1.0
+    assert set(r["seconds"]) >= {"front_end", "pose_graph", "bundle_adjustment", "total"}
+    assert (mapped / "mapping.md").read_text().startswith("# Mapping report")
+    assert (mapped / "trajectory.png").stat().st_size > 1000
+
+
+def test_the_map_localizes(mapped, store):
+    _, poses = read_trajectory(mapped / "trajectory.txt")
+    loc = MapLocalizer(mapped)
+    assert len(loc.map) == N
+    frame = store.frame(30)
+    res = loc.localize(frame.image, frame.K)
+    assert res.stage.startswith("pnp") and np.linalg.norm(res.pose[:3, 3] - poses[30][:3, 3]) < 0.02, res
+
+
+def test_a_black_burst_is_relocalized(store, room):
+    frames = frames_of(store)[:32]
+    for i in range(12, 15):
+        frames[i] = (np.zeros_like(frames[i][0]), frames[i][1], frames[i][2])
+    result = Mapper(MapperConfig(bundle_adjustment=False)).run(frames)
+    lost = np.flatnonzero(~result.tracked)
+    assert set(lost) == {12, 13, 14}, lost  # no pose guessed for a black frame
+    assert result.report["relocalizations"] >= 1 and not result.report["unjoined_segments"]
+    np.testing.assert_allclose(result.poses[0], np.eye(4), atol=1e-9)
+    ok = result.tracked
+    assert ate(result.poses[ok], room[1][:32][ok]) < 0.015
+
+
+def test_bad_input(store):
+    frames = frames_of(store)[:6]
+    with pytest.raises(DataError, match="no depth"):
+        Mapper().run([(rgb, None, K) for rgb, _, K in frames])
+    with pytest.raises(DataError, match="could become a keyframe"):
+        Mapper().run([(rgb, np.zeros_like(d), K) for rgb, d, K in frames])
+    small = frames[:3] + [(frames[3][0][:120, :160], frames[3][1][:120, :160], frames[3][2])]
+    with pytest.raises(DataError, match="differs from the first"):
+        Mapper().run(small)
+    with pytest.raises(DataError, match="does not match the image"):
+        Mapper().run([(frames[0][0], frames[0][1][:10], frames[0][2])])
+    with pytest.raises(ConfigError, match="min_inliers"):
+        MapperConfig(min_inliers=2)
+    with pytest.raises(ConfigError, match="depth_range"):
+        MapperConfig(depth_range=(3.0, 1.0))
+
+
+def test_wrong_intrinsics_show_as_residuals(store):
+    frames = frames_of(store)[:16]
+    right = Mapper(MapperConfig(loops=False)).run(frames).report["residuals"]
+    wrong_K = frames[0][2] @ np.diag([1.15, 1.15, 1.0])  # focal length 15 % too long
+    wrong = Mapper(MapperConfig(loops=False)).run([(rgb, d, wrong_K) for rgb, d, _ in frames]).report["residuals"]
+    summary = [(r["edge_depth_relative_median"], r["tracking_pnp_px_median"],
+                r["bundle_adjustment"]["reprojection_rms_px_after"]) for r in (right, wrong)]
+    # measured: depth disagreement 0.0024 -> 0.0039, tracking 0.18 -> 0.25 px: visible, not large (PnP absorbs much)
+    assert wrong["edge_depth_relative_median"] > 1.4 * right["edge_depth_relative_median"], summary
+    assert wrong["tracking_pnp_px_median"] > 1.2 * right["tracking_pnp_px_median"], summary
+
+
+def test_cli_tum_recording_without_poses(tum_sample, tmp_path, monkeypatch):
+    """The first 20 frames of the real fr1/rpy sample as a TUM folder with no groundtruth.txt: mapped from nothing
+    but colour, depth and the calibration; compared with the mocap poses only here."""
+    monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
+    rec = tmp_path / "rpy"
+    rec.mkdir()
+    for name in ("rgb", "depth"):
+        (rec / name).symlink_to(tum_sample / name)
+        lines = (tum_sample / f"{name}.txt").read_text().splitlines()
+        data = [ln for ln in lines if ln.strip() and not ln.startswith("#")]
+        (rec / f"{name}.txt").write_text("\n".join(data[:20]) + "\n")
+    out = tmp_path / "rpy.map"
+    assert main(["map", "build", "--data", str(rec), "--dataset", "tum", "--poses", "estimate", "--out", str(out)]) == 0
+    times, poses = read_trajectory(out / "trajectory.txt")
+    assert len(times) == 20
+    ref_t, ref_poses = read_trajectory(tum_sample / "groundtruth.txt")
+    m = trajectory_metrics(times, poses, ref_t, ref_poses, align=True)
+    assert m["pairs"] == 20 and m["ape_translation_m"]["rmse"] < 0.05, m["ape_translation_m"]
+    assert len(MapLocalizer(out).map) == 20
