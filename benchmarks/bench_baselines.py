@@ -33,7 +33,8 @@ from photoloc.baselines import (
 )
 from photoloc.data.cache import FrameStore
 from photoloc.data.camera import load_calibration
-from photoloc.data.sevenscenes import FrameSettings, list_frames
+from photoloc.data.frames import FrameSettings
+from photoloc.data.sevenscenes import list_frames
 from photoloc.evaluate import Predictions
 
 

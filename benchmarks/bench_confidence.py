@@ -37,7 +37,8 @@ import numpy as np
 from benchmarks.common import REPO, command_line, default_root, machine, write_results
 from photoloc.data.cache import FrameStore
 from photoloc.data.camera import load_calibration
-from photoloc.data.sevenscenes import FrameSettings, list_frames
+from photoloc.data.frames import FrameSettings
+from photoloc.data.sevenscenes import list_frames
 from photoloc.maploc import LocalizerConfig, Map, MapConfig, MapLocalizer, build_map
 from photoloc.maploc.evaluate import localize_store
 from photoloc.maploc.localizer import PnPEvidence

@@ -25,8 +25,10 @@ from torch.utils.data import DataLoader, Subset
 from benchmarks.common import REPO, default_root, record, run, write_results
 from photoloc.data.cache import FrameStore
 from photoloc.data.depth import depth_mm_to_m, register_depth, resize_depth
+from photoloc.data.frames import FrameSettings, resize_image
+from photoloc.data.images import read_color
 from photoloc.data.pairs import PairDataset
-from photoloc.data.sevenscenes import FrameSettings, read_color, read_depth_mm, read_pose, resize_image
+from photoloc.data.sevenscenes import read_depth_mm, read_pose
 
 
 def time_epoch(dataset, batch_size: int, workers: int, seed: int) -> tuple[float, int]:

@@ -45,7 +45,8 @@ STEP_MODES = ("fp32", "fp32 channels_last", "bf16 autocast channels_last")
 # --- the pair batch -----------------------------------------------------------------------------------
 def real_batch(root: Path, n_pairs: int, width: int, height: int) -> dict[str, torch.Tensor]:
     from photoloc.data.camera import load_calibration
-    from photoloc.data.sevenscenes import FrameSettings, list_frames, load_frame
+    from photoloc.data.frames import FrameSettings
+    from photoloc.data.sevenscenes import list_frames, load_frame
 
     records = list_frames(root, "redkitchen", "train")
     calibration = load_calibration(root / "redkitchen")

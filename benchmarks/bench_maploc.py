@@ -30,7 +30,8 @@ import torch
 from benchmarks.common import REPO, command_line, default_root, machine, write_results
 from photoloc.data.cache import FrameStore
 from photoloc.data.camera import load_calibration
-from photoloc.data.sevenscenes import FrameSettings, list_frames
+from photoloc.data.frames import FrameSettings
+from photoloc.data.sevenscenes import list_frames
 from photoloc.evaluate import Predictions, pose_metrics
 from photoloc.maploc import LocalizerConfig, MapConfig, MapLocalizer, build_map
 from photoloc.maploc.evaluate import localize_store, stage_summary

@@ -84,8 +84,8 @@ def synthetic(n: int, size: tuple[int, int], seed: int = 1) -> dict:
 
 
 def tum(root: Path, cache: Path) -> dict:
+    from photoloc.data.frames import FrameSettings
     from photoloc.data.recording import RecordingSettings
-    from photoloc.data.sevenscenes import FrameSettings
     from photoloc.data.tum import open_tum
 
     store = open_tum(root, "all", FrameSettings(640, 480), RecordingSettings(calibration="ros"), cache_dir=cache,
@@ -98,7 +98,8 @@ def tum(root: Path, cache: Path) -> dict:
 def sevenscenes(root: Path, cache: Path) -> list[dict]:
     from photoloc.data.cache import FrameStore
     from photoloc.data.camera import load_calibration
-    from photoloc.data.sevenscenes import FrameSettings, list_frames
+    from photoloc.data.frames import FrameSettings
+    from photoloc.data.sevenscenes import list_frames
 
     out = []
     records = list_frames(root, "redkitchen", "all")

@@ -66,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     from photoloc.data.cache import FrameStore
     from photoloc.data.camera import load_calibration
-    from photoloc.data.sevenscenes import FrameSettings, list_frames
+    from photoloc.data.frames import FrameSettings
+    from photoloc.data.sevenscenes import list_frames
     from photoloc.maploc import MapConfig, build_map
     from photoloc.mapping import Mapper, MapperConfig
     from photoloc.mapping.output import PosedStore

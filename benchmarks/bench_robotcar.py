@@ -30,8 +30,8 @@ from scipy.spatial.transform import Rotation
 
 from benchmarks.common import REPO, record, run, write_results
 from photoloc.data.depth import project_points_to_depth
+from photoloc.data.frames import FrameSettings
 from photoloc.data.robotcar import BAYER_TO_RGB, RobotCarSettings, open_robotcar, read_bayer
-from photoloc.data.sevenscenes import FrameSettings
 from photoloc.data.synth.robotcar import (
     NED_FROM_SYNTH,
     RobotCarSynth,

@@ -29,8 +29,8 @@ from benchmarks.common import REPO, command_line, load_average, machine, write_r
 from photoloc.config import DataConfig
 from photoloc.data import rosbag
 from photoloc.data.formats import open_dataset
+from photoloc.data.frames import FrameSettings
 from photoloc.data.recording import RecordingSettings
-from photoloc.data.sevenscenes import FrameSettings
 from photoloc.data.tum import open_tum
 from photoloc.testing import write_bag
 

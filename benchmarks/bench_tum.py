@@ -35,8 +35,8 @@ import numpy as np
 import torch
 
 from benchmarks.common import REPO, command_line, load_average, machine, write_results
+from photoloc.data.frames import FrameSettings
 from photoloc.data.recording import RecordingSettings
-from photoloc.data.sevenscenes import FrameSettings
 from photoloc.data.tum import open_tum
 
 CALIBRATIONS = {"ros": "ros", "fr1": "fr1", "fr1-K": "517.3 516.5 318.6 255.3"}
@@ -62,7 +62,7 @@ _SPEED_CHILD = """
 import json, sys, tempfile, time
 from pathlib import Path
 from photoloc.data.recording import RecordingSettings
-from photoloc.data.sevenscenes import FrameSettings
+from photoloc.data.frames import FrameSettings
 from photoloc.data.tum import open_tum
 root, w, h, cal = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 with tempfile.TemporaryDirectory() as cache:
@@ -111,9 +111,9 @@ def steps(root: Path, size: tuple[int, int], calibration: str) -> dict:
     """Median ms per frame of each step of the cache build, one thread, uncached store (no cache write):
     colour PNG decode, undistortion, colour resize, depth PNG decode, depth units -> mm (undistortion, min-pool
     resize, lookup table), and the whole frame."""
+    from photoloc.data.frames import resize_image
     from photoloc.data.images import read_color
     from photoloc.data.recording import read_depth_units
-    from photoloc.data.sevenscenes import resize_image
 
     store = open_tum(root, "all", FrameSettings(*size), RecordingSettings(calibration=calibration),
                      use_cache=False, progress=False)

@@ -162,7 +162,7 @@ def open_store(root: Path, scene: str, split: str, width: int, height: int, **op
     import dataclasses
 
     from photoloc.data.cache import FrameStore
-    from photoloc.data.sevenscenes import FrameSettings
+    from photoloc.data.frames import FrameSettings
 
     fields = {f.name for f in dataclasses.fields(FrameSettings)}
     settings = FrameSettings(width, height, **{k: v for k, v in options.items() if k in fields})
@@ -259,7 +259,8 @@ def stores(args):
     args.every-th test frame; with args.tune map = training split minus its last sequence, queries = that one."""
     from photoloc.data.cache import FrameStore
     from photoloc.data.camera import load_calibration
-    from photoloc.data.sevenscenes import FrameSettings, list_frames
+    from photoloc.data.frames import FrameSettings
+    from photoloc.data.sevenscenes import list_frames
 
     calibration = load_calibration(args.root / args.scene)
     settings = FrameSettings(*calibration.color.size)

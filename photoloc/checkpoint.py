@@ -31,7 +31,7 @@ from typing import Any, Mapping
 import torch
 
 from photoloc.config import DataConfig, TrainConfig, config_digest, config_from_dict, config_to_dict
-from photoloc.data.sevenscenes import FrameSettings
+from photoloc.data.frames import FrameSettings
 from photoloc.errors import ConfigError, DataError
 from photoloc.models import PoseRegressor, is_state_dict, load_strict
 

@@ -517,7 +517,7 @@ def _run_map_eval(args: argparse.Namespace) -> int:
     else:
         if not root or not scene:
             raise ConfigError("eval --map: give --data ROOT --scene NAME (the frames to localize)")
-        from photoloc.data.sevenscenes import FrameSettings
+        from photoloc.data.frames import FrameSettings
 
         store = FrameStore.open(root, scene, args.split, FrameSettings(int(W), int(H), register_depth=True))
     if store.records and store.records[0].scene != source["scene"]:
@@ -714,7 +714,7 @@ def _run_track(args: argparse.Namespace) -> int:
         if not args.scene:
             raise ConfigError("track --data: give --scene NAME")
         from photoloc.data.cache import FrameStore
-        from photoloc.data.sevenscenes import FrameSettings
+        from photoloc.data.frames import FrameSettings
 
         W, H = localizer.map.source_size
         store = FrameStore.open(args.data, args.scene, args.split, FrameSettings(W, H, register_depth=True))

@@ -20,9 +20,9 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from photoloc.choices import BACKBONES, DATASETS, FORMATS
+from photoloc.data.frames import FrameSettings
 from photoloc.data.recording import RecordingSettings
 from photoloc.data.robotcar import RobotCarSettings
-from photoloc.data.sevenscenes import FrameSettings
 from photoloc.errors import ConfigError
 from photoloc.losses import LossConfig
 

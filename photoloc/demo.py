@@ -76,7 +76,7 @@ def _map_localizer(root: Path, scene: str, run: Path, quick: bool) -> dict:
     """Build the map of the training split and localize the test split against it, the trained regressor
     giving the prior; print its table beside the regressor's."""
     from photoloc.data.cache import FrameStore
-    from photoloc.data.sevenscenes import FrameSettings
+    from photoloc.data.frames import FrameSettings
     from photoloc.evaluate import format_table
     from photoloc.maploc import LocalizerConfig, MapLocalizer, build_scene_map
     from photoloc.maploc.evaluate import evaluate_map

@@ -37,8 +37,8 @@ from photoloc.checkpoint import Checkpoint
 from photoloc.choices import ENGINES, PRECISIONS
 from photoloc.cpu import CpuFeatures, cpu_features
 from photoloc.data.files import is_disk_full, require_free, space_error, write_files_atomic
+from photoloc.data.frames import resize_image
 from photoloc.data.images import read_colors
-from photoloc.data.sevenscenes import resize_image
 from photoloc.enginecache import OPSET
 from photoloc.errors import ConfigError, DataError
 from photoloc.geometry import pose_to_matrix, rotation_error_deg, translation_error

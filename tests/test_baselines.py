@@ -25,7 +25,7 @@ from photoloc.baselines import (
 )
 from photoloc.data.cache import FrameStore
 from photoloc.data.camera import Calibration, Intrinsics, save_calibration
-from photoloc.data.sevenscenes import FrameSettings
+from photoloc.data.frames import FrameSettings
 from photoloc.errors import ConfigError, DataError
 from photoloc.evaluate import pose_metrics
 

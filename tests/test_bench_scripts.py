@@ -16,8 +16,8 @@ import torch
 import benchmarks.bench_training as bt
 from benchmarks.training import loops
 from photoloc.data.cache import FrameStore
+from photoloc.data.frames import FrameSettings
 from photoloc.data.pairs import PairDataset
-from photoloc.data.sevenscenes import FrameSettings
 from photoloc.data.synth import SynthConfig, write_scene
 
 TINY = ["--set", "model.backbone=resnet18", "--set", "model.pretrained=none", "--set", "data.width=64",

@@ -16,7 +16,8 @@ from test_sevenscenes import SCENE, make_scene
 
 from photoloc.data.cache import CACHE_FORMAT_VERSION, FrameStore, default_cache_dir
 from photoloc.data.camera import SEVEN_SCENES_CALIBRATION, Calibration, Intrinsics, save_calibration
-from photoloc.data.sevenscenes import FrameSettings, load_frame
+from photoloc.data.frames import FrameSettings
+from photoloc.data.sevenscenes import load_frame
 from photoloc.errors import DataError
 
 pytestmark = pytest.mark.real_data

@@ -13,7 +13,7 @@ from PIL import Image
 
 from photoloc.cli import main
 from photoloc.data.cache import FrameStore
-from photoloc.data.sevenscenes import FrameSettings
+from photoloc.data.frames import FrameSettings
 from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc import LocalizerConfig, MapConfig, MapLocalizer, build_map

@@ -18,7 +18,8 @@ from photoloc.data.depth import (
     sparsify_depth,
     zbuffer,
 )
-from photoloc.data.sevenscenes import list_frames, read_color, read_depth_mm
+from photoloc.data.images import read_color
+from photoloc.data.sevenscenes import list_frames, read_depth_mm
 from photoloc.errors import ConfigError, DataError
 
 SMALL = Intrinsics(100.0, 100.0, 49.5, 39.5, 100, 80)

@@ -12,9 +12,10 @@ import pytest
 from PIL import Image
 
 from photoloc.data.depth import MAX_DEPTH_MM, depth_m_to_mm, resize_depth, resize_depth_units
+from photoloc.data.frames import FrameSettings
 from photoloc.data.images import decode_color, fast_png, read_color
 from photoloc.data.recording import RecordingSettings, read_depth_units
-from photoloc.data.sevenscenes import FrameSettings, read_depth_mm
+from photoloc.data.sevenscenes import read_depth_mm
 from photoloc.data.tum import TUM_CALIBRATIONS, open_tum
 from photoloc.errors import DataError
 

@@ -26,8 +26,9 @@ from PIL import Image
 from photoloc.cli import main
 from photoloc.data.cache import FrameStore
 from photoloc.data.camera import load_calibration
+from photoloc.data.frames import FrameSettings
 from photoloc.data.images import read_color, read_colors
-from photoloc.data.sevenscenes import FrameSettings, list_frames, load_frame, read_depth_mm, read_pose
+from photoloc.data.sevenscenes import list_frames, load_frame, read_depth_mm, read_pose
 from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import DataError
 from photoloc.evaluate import Predictions, write_report
@@ -92,7 +93,7 @@ def _run(code: str, *args: str, timeout: float = 120) -> subprocess.CompletedPro
 _BUILD = """
 import sys
 from photoloc.data.cache import FrameStore
-from photoloc.data.sevenscenes import FrameSettings
+from photoloc.data.frames import FrameSettings
 from photoloc.errors import DataError
 try:
     FrameStore.open(sys.argv[1], "room", "train", FrameSettings(int(sys.argv[3]), int(sys.argv[4])),

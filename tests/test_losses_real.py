@@ -15,7 +15,8 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from photoloc import geometry as G
 from photoloc.data.camera import load_calibration
-from photoloc.data.sevenscenes import FrameSettings, list_frames, load_frame
+from photoloc.data.frames import FrameSettings
+from photoloc.data.sevenscenes import list_frames, load_frame
 from photoloc.losses import photometric_loss, ssim_kornia, ssim_loss
 
 pytestmark = pytest.mark.real_data

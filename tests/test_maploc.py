@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from photoloc.cli import main
 from photoloc.data.cache import FrameStore
-from photoloc.data.sevenscenes import FrameSettings
+from photoloc.data.frames import FrameSettings
 from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc import FeatureConfig, LocalizerConfig, Map, MapConfig, MapLocalizer, build_map
@@ -175,7 +175,7 @@ def test_version2_keyframes_round_trip_and_are_smaller_than_version1(scene_map, 
     map stores OpenCV's uint8 SIFT); version 1's raw arrays (images uint8, depth_mm uint16, kp_desc float16)
     took > 3x the bytes."""
     from photoloc.data.depth import depth_m_to_mm, resize_depth
-    from photoloc.data.sevenscenes import resize_image
+    from photoloc.data.frames import resize_image
 
     w, h = scene_map.image_size
     for j in (0, 3, len(scene_map) - 1):
@@ -353,7 +353,7 @@ def test_features_beside_retrieval_and_the_onnx_descriptor_give_the_same_answers
 
 
 def test_query_of_another_size_is_resized_with_the_map_intrinsics(scene_map, train_store):
-    from photoloc.data.sevenscenes import resize_image
+    from photoloc.data.frames import resize_image
 
     localizer = MapLocalizer(scene_map, cfg=LocalizerConfig(refine="off", retrieval_k=4))
     frame = train_store.frame(5)

@@ -19,7 +19,8 @@ import torch
 from photoloc.cli import main
 from photoloc.data.cache import FrameStore
 from photoloc.data.files import recover_replaced, write_folder_atomic
-from photoloc.data.sevenscenes import FrameSettings, read_pose
+from photoloc.data.frames import FrameSettings
+from photoloc.data.sevenscenes import read_pose
 from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc import LocalizerConfig, Map, MapConfig, MapLocalizer, build_map

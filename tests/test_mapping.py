@@ -15,7 +15,7 @@ import pytest
 
 from photoloc.cli import main
 from photoloc.data.cache import FrameStore
-from photoloc.data.sevenscenes import FrameSettings
+from photoloc.data.frames import FrameSettings
 from photoloc.data.synth import SynthConfig, SyntheticScene
 from photoloc.data.tum import read_trajectory
 from photoloc.errors import ConfigError, DataError

@@ -126,7 +126,7 @@ def test_a_bag_without_poses_and_with_a_trajectory(tmp_path):
 def test_cli_info_import_and_train_without_poses(tmp_path, capsys):
     from photoloc.cli import main
     from photoloc.data.cache import FrameStore
-    from photoloc.data.sevenscenes import FrameSettings
+    from photoloc.data.frames import FrameSettings
 
     rec_dir = _tum(tmp_path / "raw")
     assert main(["info", "--data", str(rec_dir), "--dataset", "tum"]) == 0

@@ -10,8 +10,8 @@ from torch.utils.data import DataLoader
 
 from photoloc.data.cache import FrameStore
 from photoloc.data.camera import SEVEN_SCENES_CALIBRATION
+from photoloc.data.frames import FrameSettings
 from photoloc.data.pairs import FrameDataset, PairDataset, frame_seed
-from photoloc.data.sevenscenes import FrameSettings
 from photoloc.errors import ConfigError, DataError
 
 pytestmark = pytest.mark.real_data
@@ -141,8 +141,9 @@ def test_no_pairs_and_bad_settings(sample_root, tmp_path):
 def test_pairs_with_a_repeated_colour_image_are_dropped(sample_root, tmp_path):
     """The real sample repeats colour images (the colour stream stalled while the pose moved on)."""
     from photoloc.data.cache import FrameStore
+    from photoloc.data.frames import FrameSettings
     from photoloc.data.pairs import PairDataset
-    from photoloc.data.sevenscenes import FrameSettings, list_frames
+    from photoloc.data.sevenscenes import list_frames
 
     records = [r for r in list_frames(sample_root, "redkitchen", "train") if r.sequence == "seq-03"][:40]
     store = FrameStore.from_records(records, load_calibration_for(records), FrameSettings(64, 48),

@@ -133,8 +133,8 @@ def test_nerfstudio_distortion_and_refusals(tmp_path):
 
 def test_import_to_sevenscenes_layout(tmp_path):
     from photoloc.data.cache import FrameStore
+    from photoloc.data.frames import FrameSettings
     from photoloc.data.inspect import import_recordings
-    from photoloc.data.sevenscenes import FrameSettings
 
     poses, K, depths = _nerfstudio(tmp_path / "cap", n=8)
     cfg = DataConfig(root=str(tmp_path / "cap"), dataset="nerfstudio", use_cache=False,

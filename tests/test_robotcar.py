@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from photoloc.data.frames import FrameSettings
 from photoloc.data.pairs import PairDataset
 from photoloc.data.robotcar import (
     BAYER_TO_RGB,
@@ -23,7 +24,6 @@ from photoloc.data.robotcar import (
     se3_from_xyzrpy,
     xyzrpy_from_se3,
 )
-from photoloc.data.sevenscenes import FrameSettings
 from photoloc.data.synth.robotcar import (
     NED_FROM_SYNTH,
     RobotCarSynth,

@@ -198,7 +198,7 @@ def test_decode_color_encodings():
 def test_cli_info_and_import(tmp_path, capsys):
     from photoloc.cli import main
     from photoloc.data.cache import FrameStore
-    from photoloc.data.sevenscenes import FrameSettings
+    from photoloc.data.frames import FrameSettings
 
     images, depths, poses = _scene(7)
     bag = write_bag(tmp_path / "cli", images, depths, poses, K, STAMPS, ros2=True)
@@ -217,8 +217,8 @@ def test_cli_info_and_import(tmp_path, capsys):
 
 def test_real_tum_frames_as_a_bag(tmp_path, tum_sample):
     """The real TUM sample's first 12 frames written as a ROS 1 bag read back as the TUM reader gives them."""
+    from photoloc.data.frames import FrameSettings
     from photoloc.data.recording import RecordingSettings
-    from photoloc.data.sevenscenes import FrameSettings
     from photoloc.data.tum import open_tum
 
     full = open_tum(tum_sample, "all", FrameSettings(640, 480), RecordingSettings(calibration="ros"),

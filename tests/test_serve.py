@@ -26,8 +26,8 @@ import uvicorn
 from PIL import Image
 
 from photoloc.data.cache import FrameStore
+from photoloc.data.frames import FrameSettings
 from photoloc.data.images import read_color
-from photoloc.data.sevenscenes import FrameSettings
 from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.localizer import LocalizerConfig, MapLocalizer

@@ -12,7 +12,9 @@ from PIL import Image
 
 from photoloc.data.camera import SEVEN_SCENES_CALIBRATION, Calibration, Intrinsics, save_calibration
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m
-from photoloc.data.sevenscenes import FrameSettings, list_frames, load_frame, read_color, read_depth_mm, read_pose
+from photoloc.data.frames import FrameSettings
+from photoloc.data.images import read_color
+from photoloc.data.sevenscenes import list_frames, load_frame, read_depth_mm, read_pose
 from photoloc.errors import ConfigError, DataError
 from photoloc.poses import (
     pose_from_position_quaternion,

@@ -97,7 +97,7 @@ def small_map(tmp_path_factory):
     """A map of a small synthetic room, its descriptor engine built (and cached) by the map build: the build is
     the first command to use the engine."""
     from photoloc.data.cache import FrameStore
-    from photoloc.data.sevenscenes import FrameSettings
+    from photoloc.data.frames import FrameSettings
     from photoloc.data.synth import SynthConfig, write_scene
     from photoloc.maploc.map import MapConfig, build_map
 

@@ -17,7 +17,9 @@ from scipy.spatial.transform import Rotation
 
 from photoloc.cli import main
 from photoloc.data.camera import load_calibration
-from photoloc.data.sevenscenes import FrameSettings, list_frames, load_frame, read_color, read_depth_mm, read_pose
+from photoloc.data.frames import FrameSettings
+from photoloc.data.images import read_color
+from photoloc.data.sevenscenes import list_frames, load_frame, read_depth_mm, read_pose
 from photoloc.data.synth import SYNTH_JSON, SynthConfig, SyntheticScene, read_synth_info, write_scene
 from photoloc.data.synth.motion import rotation_ypr
 from photoloc.data.synth.png import encode_png

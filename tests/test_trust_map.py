@@ -14,7 +14,7 @@ import photoloc.data.files as files
 from photoloc.cli import main
 from photoloc.data.cache import FrameStore
 from photoloc.data.files import read_json
-from photoloc.data.sevenscenes import FrameSettings
+from photoloc.data.frames import FrameSettings
 from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import DataError
 from photoloc.maploc import Map, MapConfig, build_map

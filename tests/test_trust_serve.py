@@ -14,7 +14,7 @@ import pytest
 import uvicorn
 
 from photoloc.data.cache import FrameStore
-from photoloc.data.sevenscenes import FrameSettings
+from photoloc.data.frames import FrameSettings
 from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.maploc import MapConfig, build_map
 from photoloc.serve.app import ServeOptions, create_app

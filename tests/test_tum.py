@@ -104,8 +104,8 @@ def test_trajectory_metrics_no_overlap():
 
 
 # --- the TUM layout as a dataset ------------------------------------------------------------------------------
+from photoloc.data.frames import FrameSettings  # noqa: E402
 from photoloc.data.recording import RecordingSettings  # noqa: E402
-from photoloc.data.sevenscenes import FrameSettings  # noqa: E402
 from photoloc.data.tum import (  # noqa: E402
     associate,
     interpolate_poses,

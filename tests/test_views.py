@@ -9,8 +9,8 @@ import torch
 
 from photoloc.data.augment import RandomZoomCrop, crop_intrinsics, photometric_jitter
 from photoloc.data.cache import FrameStore
+from photoloc.data.frames import FrameSettings
 from photoloc.data.pairs import PairDataset
-from photoloc.data.sevenscenes import FrameSettings
 from photoloc.data.synth import SynthConfig, SyntheticScene, write_scene
 from photoloc.data.views import (
     ViewPairs,

@@ -26,16 +26,10 @@ from torch.utils.data import DataLoader, Dataset
 from photoloc.data.cache import FrameStore
 from photoloc.data.camera import Calibration
 from photoloc.data.depth import depth_mm_to_m, register_depth
+from photoloc.data.frames import FrameRecord, FrameSettings, resize_image
+from photoloc.data.images import read_color
 from photoloc.data.pairs import PairDataset
-from photoloc.data.sevenscenes import (
-    FrameRecord,
-    FrameSettings,
-    frame_pose,
-    read_color,
-    read_depth_mm,
-    registers_depth,
-    resize_image,
-)
+from photoloc.data.sevenscenes import frame_pose, read_depth_mm, registers_depth
 from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import ConfigError
 from photoloc.losses import GeometryAwareLoss

@@ -21,8 +21,9 @@ from benchmarks.training.loops import (
 )
 from photoloc.data.cache import FrameStore
 from photoloc.data.camera import load_calibration
+from photoloc.data.frames import FrameSettings
 from photoloc.data.pairs import PairDataset
-from photoloc.data.sevenscenes import FrameSettings, list_frames
+from photoloc.data.sevenscenes import list_frames
 from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import ConfigError
 from photoloc.train import TrainConfig

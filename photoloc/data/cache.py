@@ -57,16 +57,8 @@ from photoloc.data.files import (
     space_error,
     verified_sha256,
 )
-from photoloc.data.sevenscenes import (
-    Frame,
-    FrameRecord,
-    FrameSettings,
-    Split,
-    frame_pose,
-    list_frames,
-    load_frame,
-    load_image,
-)
+from photoloc.data.frames import Frame, FrameRecord, FrameSettings
+from photoloc.data.sevenscenes import Split, frame_pose, list_frames, load_frame, load_image
 from photoloc.errors import DataError
 from photoloc.poses import quaternion_from_rotation
 

@@ -98,7 +98,7 @@ def check_depth_unit(store, rec, pairs: int = 4, samples: int = 5) -> UnitCheck:
     import torch
 
     from photoloc.data.depth import resize_depth
-    from photoloc.data.sevenscenes import resize_image
+    from photoloc.data.frames import resize_image
     from photoloc.geometry import relative_transform, warp
     from photoloc.losses import photometric_loss
 

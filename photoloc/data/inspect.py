@@ -141,7 +141,7 @@ def import_recordings(data: object, out: str | Path, overwrite: bool = False) ->
     only if it holds import.json (a folder photoloc import wrote)."""
     import dataclasses
 
-    from photoloc.data.sevenscenes import FrameSettings
+    from photoloc.data.frames import FrameSettings
     from photoloc.data.tum import trajectory_text
 
     d = data if isinstance(data, dict) else dataclasses.asdict(data)

@@ -20,7 +20,7 @@ from torch.utils.data import Dataset
 
 from photoloc.data.cache import FrameStore
 from photoloc.data.depth import check_fraction, sparsify_depth
-from photoloc.data.sevenscenes import Frame, FrameRecord
+from photoloc.data.frames import Frame, FrameRecord
 from photoloc.errors import ConfigError, DataError
 from photoloc.poses import quaternion_from_rotation
 

@@ -38,8 +38,8 @@ from photoloc.data.cache import FrameStore, default_cache_dir, file_stat
 from photoloc.data.camera import MAX_TRANSLATION_M, Calibration, Intrinsics, check_translation
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, resize_depth, resize_depth_units
 from photoloc.data.depthunit import DEPTH_MEDIAN_RANGE_M  # re-exported: one definition
+from photoloc.data.frames import Frame, FrameRecord, FrameSettings, resize_image
 from photoloc.data.images import read_color, read_depth_png
-from photoloc.data.sevenscenes import Frame, FrameRecord, FrameSettings, resize_image
 from photoloc.errors import ConfigError, DataError
 
 __all__ = ["RecordingSettings", "Recording", "RecordingFrame", "RecordingStore", "open_recordings", "select",

@@ -10,22 +10,19 @@ intrinsics (docs/architecture.md). With registration off, depth and pose are use
 
 from __future__ import annotations
 
-import math
 import os
 import re
 import warnings
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from PIL import Image
 
 from photoloc.data.camera import Calibration, load_calibration, validate_rigid
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m, register_depth, resize_depth
+from photoloc.data.frames import Frame, FrameRecord, FrameSettings, resize_image  # noqa: F401  (re-exported)
 from photoloc.data.images import fast_png, open_image, read_color, read_depth_png  # noqa: F401  (read_color: re-exported)
 from photoloc.errors import ConfigError, DataError
-from photoloc.poses import quaternion_from_rotation
 
 Split = Literal["train", "test", "all"]
 SPLIT_FILES = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
@@ -34,21 +31,6 @@ _SPLIT_LINE = re.compile(r"^sequence(\d+)$")
 
 
 # --- listing --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class FrameRecord:
-    """Where one frame's files are. `sequence` is the folder name (e.g. "seq-01"), `frame` its number."""
-
-    scene: str
-    sequence: str
-    frame: int
-    color_path: Path
-    depth_path: Path
-    pose_path: Path
-
-    @property
-    def name(self) -> str:
-        """"seq-01/frame-000000"-style identifier, unique within a scene."""
-        return f"{self.sequence}/frame-{self.frame:06d}"
 
 
 def _split_sequences(split_file: Path) -> list[str]:
@@ -161,66 +143,12 @@ def read_depth_mm(path: str | os.PathLike) -> np.ndarray:
 
 
 # --- frames --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class FrameSettings:
-    """How frames are prepared for training.
-
-    width, height: output size in pixels (paper: 320x240). register_depth: re-project depth into the
-    colour camera (ignored when the calibration says depth is already registered). max_depth_m: depths
-    beyond this become invalid (None: keep all).
-    """
-
-    width: int = 320
-    height: int = 240
-    register_depth: bool = True
-    max_depth_m: float | None = None
-
-    def __post_init__(self) -> None:
-        for name in ("width", "height"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-                raise ConfigError(f"FrameSettings.{name} must be a positive integer, got {value!r}")
-        if not isinstance(self.register_depth, bool):
-            raise ConfigError(f"FrameSettings.register_depth must be a bool, got {self.register_depth!r}")
-        if self.max_depth_m is not None and not (math.isfinite(self.max_depth_m) and self.max_depth_m > 0):
-            raise ConfigError(f"FrameSettings.max_depth_m must be positive or None, got {self.max_depth_m!r}")
-
-
-@dataclass(frozen=True, eq=False)
-class Frame:
-    """One prepared frame.
-
-    image: HxWx3 uint8 RGB; depth: HxW float32 metres of z, 0 = invalid, whole millimetres; pose: 4x4
-    float64 camera-to-world (of the colour camera when depth was registered); K: 3x3 float64 at HxW.
-    """
-
-    image: np.ndarray
-    depth: np.ndarray
-    pose: np.ndarray
-    K: np.ndarray
-
-    @property
-    def position(self) -> np.ndarray:
-        """Camera centre in the world, (3,) float64 metres."""
-        return self.pose[:3, 3].copy()
-
-    @property
-    def quaternion(self) -> np.ndarray:
-        """Orientation (camera-to-world rotation) as (w, x, y, z), w >= 0, float64."""
-        return quaternion_from_rotation(self.pose[:3, :3])
 
 
 def _check_size(array: np.ndarray, width: int, height: int, what: str, path: Path) -> None:
     if array.shape[:2] != (height, width):
         raise DataError(f"{what} is {array.shape[1]}x{array.shape[0]}, expected {width}x{height} "
                         f"(camera calibration)", path)
-
-
-def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Resize HxWx3 uint8 with PIL's antialiased bilinear filter (pixel centres as Intrinsics.scaled)."""
-    if image.shape[:2] == (height, width):
-        return image
-    return np.array(Image.fromarray(image).resize((width, height), Image.Resampling.BILINEAR))
 
 
 def registers_depth(calibration: Calibration, settings: FrameSettings) -> bool:

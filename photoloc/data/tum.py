@@ -31,6 +31,7 @@ from scipy.spatial.transform import Rotation
 
 from photoloc.data.camera import Intrinsics, check_translation
 from photoloc.data.files import write_files_atomic
+from photoloc.data.frames import FrameSettings
 from photoloc.data.recording import (
     Recording,
     RecordingSettings,
@@ -40,7 +41,6 @@ from photoloc.data.recording import (
     open_recordings,
     read_text,
 )
-from photoloc.data.sevenscenes import FrameSettings
 from photoloc.errors import ConfigError, DataError
 from photoloc.poses import interpolate_poses as _interpolate
 

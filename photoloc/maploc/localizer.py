@@ -405,7 +405,7 @@ class MapLocalizer:
         source width is downscaled to it (K scaled). Without K, a query of another aspect ratio than the map's
         is refused (resizing would stretch it)."""
         from photoloc.data.camera import Intrinsics
-        from photoloc.data.sevenscenes import resize_image
+        from photoloc.data.frames import resize_image
 
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:

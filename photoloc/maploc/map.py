@@ -57,7 +57,7 @@ from photoloc.data.files import (
     verified_sha256,
     write_folder_atomic,
 )
-from photoloc.data.sevenscenes import resize_image
+from photoloc.data.frames import resize_image
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, LocalFeatures, lift, root_sift, sift
 
@@ -794,7 +794,7 @@ def build_scene_map(root: str | os.PathLike, scene: str, out: str | os.PathLike,
     checkpoint: global descriptors from that trained regressor's trunk at its input size (else ImageNet
     EfficientNet-Lite0 at MapConfig.descriptor_size)."""
     from photoloc.data.camera import load_calibration
-    from photoloc.data.sevenscenes import FrameSettings
+    from photoloc.data.frames import FrameSettings
 
     if store is None:
         calibration = load_calibration(Path(root) / scene)

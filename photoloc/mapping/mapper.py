@@ -379,7 +379,7 @@ class Mapper:
         """T_ab refined by L_P + L_S (photoloc.maploc.refine): b's image against a's through a's depth, at half
         resolution (80x60 -> 320x240 for 640x480 frames)."""
         from photoloc.data.depth import resize_depth
-        from photoloc.data.sevenscenes import resize_image
+        from photoloc.data.frames import resize_image
         from photoloc.maploc.refine import RefineConfig, RefineView, refine_pose
 
         t = time.perf_counter()

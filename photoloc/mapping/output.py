@@ -195,7 +195,7 @@ def map_and_write(root, scene: str | None, split: str, out: str | os.PathLike, b
     if store is None:
         from photoloc.data.cache import FrameStore
         from photoloc.data.camera import load_calibration
-        from photoloc.data.sevenscenes import FrameSettings
+        from photoloc.data.frames import FrameSettings
 
         W, H = load_calibration(Path(root) / scene).color.size
         store = FrameStore.open(root, scene, split, FrameSettings(W, H, register_depth=True), progress=progress)

@@ -51,6 +51,7 @@ import numpy as np
 from photoloc.data.cache import FrameStore, default_cache_dir, file_stat
 from photoloc.data.camera import Calibration
 from photoloc.data.depth import depth_m_to_mm, depth_mm_to_m
+from photoloc.data.frames import Frame, FrameSettings
 from photoloc.data.robotcar.formats import (
     BAYER_TO_RGB,
     CAMERA_FOLDER,
@@ -69,7 +70,6 @@ from photoloc.data.robotcar.formats import (
     xyzrpy_from_se3,
 )
 from photoloc.data.robotcar.traversal import RobotCarRecord, RobotCarSettings, Traversal
-from photoloc.data.sevenscenes import Frame, FrameSettings
 from photoloc.errors import ConfigError, DataError
 
 

@@ -13,6 +13,7 @@ import numpy as np
 
 from photoloc.data.cache import file_stat
 from photoloc.data.depth import project_points_to_depth
+from photoloc.data.frames import FrameRecord
 from photoloc.data.robotcar.formats import (
     CAMERA_FOLDER,
     CAMERA_MODEL,
@@ -24,7 +25,6 @@ from photoloc.data.robotcar.formats import (
     read_ins,
     read_vo,
 )
-from photoloc.data.sevenscenes import FrameRecord
 from photoloc.errors import ConfigError, DataError
 
 
