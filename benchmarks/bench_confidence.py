@@ -98,7 +98,7 @@ def code_digest() -> str:
 
 
 def open_or_build(path: Path, frames: FrameStore) -> Map:
-    from benchmarks.bench_maploc import reusable_map
+    from benchmarks.common import reusable_map
 
     return reusable_map(path, frames) or build_map(frames, path, MapConfig(), progress=False)
 

@@ -27,84 +27,23 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.common import REPO, command_line, default_root, machine, write_results
+from benchmarks.common import (
+    REPO,
+    SYNTH,
+    command_line,
+    machine,
+    reusable_map,
+    stores,
+    summary,
+    use_synth,
+    write_results,
+)
 from photoloc.data.cache import FrameStore
-from photoloc.data.camera import load_calibration
-from photoloc.data.frames import FrameSettings
-from photoloc.data.sevenscenes import list_frames
-from photoloc.evaluate import Predictions, pose_metrics
+from photoloc.evaluate import Predictions
 from photoloc.maploc import LocalizerConfig, MapConfig, MapLocalizer, build_map
 from photoloc.maploc.evaluate import localize_store, stage_summary
 from photoloc.maploc.features import FeatureConfig, extract, match
 from photoloc.poses import quaternion_from_rotation
-
-SYNTH = {  # the demo's room (photoloc.demo.DEMO_SYNTH), and one with Kinect-like depth and a lighting change
-    "demo": dict(width=640, height=480, sequences=6, frames=150, test_sequences=(5, 6)),
-    "kinect": dict(width=640, height=480, sequences=4, frames=150, test_sequences=(4,), kinect_depth=True,
-                   lighting_change=True),
-}
-
-
-def summary(pred: Predictions) -> dict:
-    t, r = pred.errors()
-    seqs = np.array(pred.sequences)
-    out = pose_metrics(t, r)
-    out["per_sequence"] = {s: pose_metrics(t[seqs == s], r[seqs == s]) for s in sorted(set(pred.sequences))}
-    return out
-
-
-def stores(args) -> tuple[FrameStore, FrameStore, str]:
-    calibration = load_calibration(args.root / args.scene)
-    W, H = calibration.color.size
-    settings = FrameSettings(W, H)
-    train = list_frames(args.root, args.scene, "train")
-    if args.tune:  # held-out training sequence as queries
-        last = train[-1].sequence
-        map_records = [r for r in train if r.sequence != last]
-        query_records = [r for r in train if r.sequence == last]
-        what = f"tune: map = training split without {last}, queries = {last}"
-    else:
-        map_records, query_records = train, list_frames(args.root, args.scene, "test")
-        what = "map = training split, queries = test split"
-    query_records = query_records[::args.every]
-    mk = lambda recs, name: FrameStore.from_records(recs, calibration, settings, progress=False, split=name)  # noqa: E731
-    return (mk(map_records, "train-map" if args.tune else "train"),
-            mk(query_records, f"tune-queries-{args.every}" if args.tune else f"test-every{args.every}"), what)
-
-
-def use_synth(args) -> None:
-    """With --synth: render that room into --synth-dir once and point args.root / args.scene at it; else the
-    real sample by default."""
-    if args.synth:
-        from photoloc.data.synth import SynthConfig, write_scene
-
-        args.scene = f"room-{args.synth}"
-        args.root = args.synth_dir
-        if not (args.root / args.scene / "TrainSplit.txt").is_file():
-            write_scene(args.root, args.scene, SynthConfig(**SYNTH[args.synth]), seed=0)
-    args.root = args.root or default_root()
-
-
-def reusable_map(path: Path, store: FrameStore, descriptor_size: tuple[int, int] | None = None,
-                 features: FeatureConfig | None = None, jpeg_quality: int | None = None, max_overlap: float = 1.0,
-                 jpeg_chroma: str | None = None):
-    """The map at `path` if it was built (with today's defaults, or these features) from exactly these frames
-    (those select_keyframes keeps at max_overlap), else None."""
-    from photoloc.maploc import Map
-    from photoloc.maploc.map import select_keyframes
-
-    try:
-        the_map = Map.open(path)
-    except Exception:
-        return None
-    poses = store.poses()[select_keyframes(store, 1, max_overlap)] if max_overlap < 1 else store.poses()
-    same = (len(the_map) == len(poses) and np.array_equal(the_map.poses(), poses)
-            and the_map.manifest["settings"].get("max_overlap", 1.0) == max_overlap
-            and the_map.manifest["settings"]["features"] == vars(features or FeatureConfig())
-            and (descriptor_size is None or the_map.manifest["descriptor"]["size"] == list(descriptor_size))
-            and (jpeg_quality is None or the_map.manifest["encoding"]["jpeg_quality"] == jpeg_quality)
-            and (jpeg_chroma is None or the_map.manifest["encoding"].get("jpeg_chroma", "420") == jpeg_chroma))
-    return the_map if same else None
 
 
 def classical(localizer: MapLocalizer, store: FrameStore) -> tuple[Predictions, list[float]]:

@@ -24,8 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.bench_tum import default_tum
-from benchmarks.common import REPO, command_line, load_average, machine, write_results
+from benchmarks.common import REPO, command_line, default_tum, load_average, machine, write_results
 from photoloc.config import DataConfig
 from photoloc.data import rosbag
 from photoloc.data.formats import open_dataset

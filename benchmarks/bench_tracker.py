@@ -31,8 +31,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.bench_maploc import SYNTH, reusable_map, stores, summary, use_synth
-from benchmarks.common import REPO, command_line, load_average, machine, write_results
+from benchmarks.common import (
+    REPO,
+    SYNTH,
+    command_line,
+    load_average,
+    machine,
+    reusable_map,
+    stores,
+    summary,
+    use_synth,
+    write_results,
+)
 from photoloc.data.cache import FrameStore
 from photoloc.maploc import LocalizerConfig, MapConfig, MapLocalizer, build_map
 from photoloc.maploc.evaluate import localize_store, stage_summary

@@ -34,17 +34,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.common import REPO, command_line, load_average, machine, write_results
+from benchmarks.common import REPO, command_line, default_tum, load_average, machine, write_results
 from photoloc.data.frames import FrameSettings
 from photoloc.data.recording import RecordingSettings
 from photoloc.data.tum import open_tum
 
 CALIBRATIONS = {"ros": "ros", "fr1": "fr1", "fr1-K": "517.3 516.5 318.6 255.3"}
-
-
-def default_tum() -> Path:
-    env = os.environ.get("PHOTOLOC_TUM_SAMPLE")
-    return Path(env) if env else REPO.parent / "shared" / "data" / "tum-fr1-rpy-sample"
 
 
 def speed(root: Path, size: tuple[int, int], calibration: str, workers: int | None = None) -> dict:

@@ -225,8 +225,8 @@ def test_harness_makes_a_synthetic_room_once_and_opens_its_stores(tmp_path):
     assert not test.settings.register_depth
 
 
-#: benchmarks that still import another one: their own branches move that to common.py (issue 28); empty it then
-STILL_IMPORTING = {"bench_confidence", "bench_rosbag", "bench_tracker"}
+#: benchmarks that still import another one (none: what they share lives in benchmarks/common.py)
+STILL_IMPORTING: set[str] = set()
 
 
 def test_no_benchmark_imports_another():
