@@ -684,21 +684,62 @@ def _add_track(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_track)
 
 
+def _track_sources(args: argparse.Namespace, localizer, K, passed_over: list) -> list:
+    """`track`'s streams: [(sequence name, frames)] from --data ROOT --scene NAME or from SOURCE (a folder or a
+    video); files that are not colour frames go to passed_over (the first few named on stderr)."""
+    from pathlib import Path
+
+    from photoloc.errors import ConfigError
+    from photoloc.maploc.stream import IMAGE_SUFFIXES, open_source, store_sequences
+
+    if args.data:
+        if not args.scene:
+            raise ConfigError("track --data: give --scene NAME")
+        from photoloc.data.cache import FrameStore
+        from photoloc.data.frames import FrameSettings
+
+        W, H = localizer.map.source_size
+        store = FrameStore.open(args.data, args.scene, args.split, FrameSettings(W, H, register_depth=True))
+        return list(store_sequences(store, args.fps or 30.0))
+
+    def skipped(path: Path) -> None:  # the first few named, then counted (a 7-Scenes folder has 2 per frame)
+        passed_over.append(path)
+        if len(passed_over) <= 3:
+            what = "not a colour frame" if path.suffix.lower() in IMAGE_SUFFIXES else "not an image file"
+            print(f"photoloc track: {path}: {what} ({path.suffix or 'no suffix'}), skipped", file=sys.stderr)
+
+    return [(Path(args.source).stem, open_source(args.source, args.fps, K, skipped))]
+
+
+def _write_tracks(trajectory: str | None, written: dict, sequences: int) -> None:
+    """--trajectory: each sequence's poses as a TUM file (TRAJ, or TRAJ.<sequence>.txt for several)."""
+    if not trajectory:
+        return
+    from pathlib import Path
+
+    import numpy as np
+
+    from photoloc.data.tum import write_trajectory  # here: it loads scipy (~0.5 s), only a trajectory needs it
+
+    target = Path(trajectory)
+    for sequence, (times, poses) in written.items():
+        path = target if sequences == 1 else target.with_name(f"{target.stem}.{sequence}{target.suffix}")
+        if times:
+            write_trajectory(path, np.array(times), np.stack(poses), f"photoloc track {sequence}")
+            print(f"photoloc track: wrote {path} ({len(times)} poses)", file=sys.stderr)
+
+
 def _run_track(args: argparse.Namespace) -> int:
     import json
-    from pathlib import Path
 
     import numpy as np
 
     from photoloc.errors import ConfigError, DataError
     from photoloc.maploc.localizer import MapLocalizer
-    from photoloc.maploc.stream import IMAGE_SUFFIXES, open_source, store_sequences
-
-    passed_over: list[Path] = []
-    if bool(args.source) == bool(args.data):
-        raise ConfigError("track: give SOURCE (a folder or a video) or --data ROOT --scene NAME, not both")
     from photoloc.maploc.stream import check_fps
 
+    if bool(args.source) == bool(args.data):
+        raise ConfigError("track: give SOURCE (a folder or a video) or --data ROOT --scene NAME, not both")
     check_fps(args.fps)  # before the map loads and any frame is tracked
     if args.trajectory:
         from photoloc.data.files import check_output_file
@@ -710,38 +751,10 @@ def _run_track(args: argparse.Namespace) -> int:
         K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
     localizer = MapLocalizer(args.map, args.checkpoint, _localizer_config(args))
     tracker = _tracker(args, localizer)
-    if args.data:
-        if not args.scene:
-            raise ConfigError("track --data: give --scene NAME")
-        from photoloc.data.cache import FrameStore
-        from photoloc.data.frames import FrameSettings
-
-        W, H = localizer.map.source_size
-        store = FrameStore.open(args.data, args.scene, args.split, FrameSettings(W, H, register_depth=True))
-        sequences = list(store_sequences(store, args.fps or 30.0))
-    else:
-        def skipped(path: Path) -> None:  # the first few named, then counted (a 7-Scenes folder has 2 per frame)
-            passed_over.append(path)
-            if len(passed_over) <= 3:
-                what = "not a colour frame" if path.suffix.lower() in IMAGE_SUFFIXES else "not an image file"
-                print(f"photoloc track: {path}: {what} ({path.suffix or 'no suffix'}), skipped", file=sys.stderr)
-
-        sequences = [(Path(args.source).stem, open_source(args.source, args.fps, K, skipped))]
+    passed_over: list = []
+    sequences = _track_sources(args, localizer, K, passed_over)
     written: dict[str, tuple[list, list]] = {}
     failed = 0
-
-    def flush() -> None:
-        if not args.trajectory:
-            return
-        from photoloc.data.tum import write_trajectory  # here: it loads scipy (~0.5 s), only a trajectory needs it
-
-        target = Path(args.trajectory)
-        for sequence, (times, poses) in written.items():
-            path = target if len(sequences) == 1 else target.with_name(f"{target.stem}.{sequence}{target.suffix}")
-            if times:
-                write_trajectory(path, np.array(times), np.stack(poses), f"photoloc track {sequence}")
-                print(f"photoloc track: wrote {path} ({len(times)} poses)", file=sys.stderr)
-
     try:
         for sequence, frames in sequences:
             tracker.reset()
@@ -762,16 +775,19 @@ def _run_track(args: argparse.Namespace) -> int:
                 poses.append(result.pose)
                 print(json.dumps({"frame": frame.name, "sequence": sequence, **result.to_dict()}), flush=True)
     except KeyboardInterrupt:
-        flush()
+        _write_tracks(args.trajectory, written, len(sequences))
         print("photoloc track: interrupted (SIGINT); the trajectory so far was written", file=sys.stderr)
         return 130
-    flush()
+    finally:
+        tracker.close()  # the asynchronous anchor's thread
+    _write_tracks(args.trajectory, written, len(sequences))
     if len(passed_over) > 3:
         print(f"photoloc track: {len(passed_over) - 3} more files that are not colour frames were skipped",
               file=sys.stderr)
     if failed:
         print(f"photoloc track: {failed} frames had no pose (see the errors above)", file=sys.stderr)
         return 2
+    return 0
 
 
 # --- recordings as they are (photoloc.data.formats: tum, scannet, nerfstudio, rosbag) -------------------

@@ -497,6 +497,46 @@ class Tracker:
         self._anchor.submit(AnchorJob(self._epoch, self.frames, (grey, K, size, scale, pose.copy(), image)))
         self._since_anchor = 0
 
+    def _flow_step(self, grey, K, size, scale, prediction, query, clock, t):
+        """"flow": a finished asynchronous anchor carried into this frame, else KLT + PnP from the reference; an
+        anchor submitted beside the next frames when due (asynchronous) or run here (in line, or when the flow
+        failed) -> (estimate, method, anchored, failed_anchor, carried_from, note, t)."""
+        cfg = self.cfg
+        method, anchored, failed_anchor = "flow", False, False
+        carried, note, carried_from, t = (self._carry(grey, K, size, scale, prediction, clock, t)
+                                          if cfg.asynchronous else (None, "", None, t))
+        if carried is not None:
+            estimate = carried
+        else:
+            estimate, t = self._flow(grey, K, size, scale, clock, t)
+            if estimate.pose is not None and (jump := self._jump(estimate.pose, prediction)):
+                estimate = estimate._replace(pose=None, note=f"flow: {jump}")
+        flowing = estimate.pose is not None
+        thin = len(estimate.points2d) < cfg.min_flow_points and self._since_anchor >= 2
+        due = thin or (cfg.anchor_every and self._since_anchor >= cfg.anchor_every)
+        if cfg.asynchronous and flowing and not self._relocalize_next:
+            if due and not self._anchor.busy:  # beside the next frames' flow, applied when it is done
+                self._submit_anchor(grey, K, size, scale, estimate.pose, query)
+            due = False
+        if self._relocalize_next and (due or not flowing):  # the anchor's worker failed: the localizer
+            note = "; ".join(x for x in (note, "the anchor's worker failed: relocalizing") if x)
+            estimate = estimate._replace(pose=None, note="")
+        # an anchor before any relocalization: checked against the prediction, it held more frames on
+        # the held-out sequence than the localizer alone (which then reuses its SIFT features)
+        elif not flowing or due:
+            # anchor: features matched against the keyframes alone (the flow's 2D tracks drift; with
+            # them in its PnP the anchor followed the drift: 7.3 cm instead of 3.3 on the test frames)
+            anchor, t = self._features(grey, K, size, scale, estimate.pose if flowing else prediction,
+                                       clock, t, image=query)
+            if anchor.pose is not None and (jump := self._jump(anchor.pose, prediction)):
+                anchor = anchor._replace(pose=None, note=f"features: {jump}")
+            if anchor.pose is not None or not flowing:
+                note = "; ".join(x for x in (note, estimate.note if not flowing else "") if x)
+                estimate, method, anchored = anchor, "features", True
+            else:  # the flow holds where the anchor failed: keep it, try again later
+                note, failed_anchor = "; ".join(x for x in (note, anchor.note) if x), True
+        return estimate, method, anchored, failed_anchor, carried_from, note, t
+
     # --- the stream --------------------------------------------------------------------------------
     def track(self, image: np.ndarray, timestamp: float | None = None, K: np.ndarray | None = None) -> TrackResult:
         """The next frame of the stream (HxWx3 uint8 RGB; timestamp in seconds, increasing; K its 3x3
@@ -540,38 +580,8 @@ class Tracker:
         if self._good:  # tracking: estimate against the map from the prediction
             method, anchored, failed_anchor, carried_from = cfg.method, cfg.method != "flow", False, None
             if method == "flow":
-                carried, note, carried_from, t = (self._carry(grey, K, size, scale, prediction, clock, t)
-                                                  if cfg.asynchronous else (None, "", None, t))
-                if carried is not None:
-                    estimate = carried
-                else:
-                    estimate, t = self._flow(grey, K, size, scale, clock, t)
-                    if estimate.pose is not None and (jump := self._jump(estimate.pose, prediction)):
-                        estimate = estimate._replace(pose=None, note=f"flow: {jump}")
-                flowing = estimate.pose is not None
-                thin = len(estimate.points2d) < cfg.min_flow_points and self._since_anchor >= 2
-                due = thin or (cfg.anchor_every and self._since_anchor >= cfg.anchor_every)
-                if cfg.asynchronous and flowing and not self._relocalize_next:
-                    if due and not self._anchor.busy:  # beside the next frames' flow, applied when it is done
-                        self._submit_anchor(grey, K, size, scale, estimate.pose, query)
-                    due = False
-                if self._relocalize_next and (due or not flowing):  # the anchor's worker failed: the localizer
-                    note = "; ".join(x for x in (note, "the anchor's worker failed: relocalizing") if x)
-                    estimate = estimate._replace(pose=None, note="")
-                # an anchor before any relocalization: checked against the prediction, it held more frames on
-                # the held-out sequence than the localizer alone (which then reuses its SIFT features)
-                elif not flowing or due:
-                    # anchor: features matched against the keyframes alone (the flow's 2D tracks drift; with
-                    # them in its PnP the anchor followed the drift: 7.3 cm instead of 3.3 on the test frames)
-                    anchor, t = self._features(grey, K, size, scale, estimate.pose if flowing else prediction,
-                                               clock, t, image=query)
-                    if anchor.pose is not None and (jump := self._jump(anchor.pose, prediction)):
-                        anchor = anchor._replace(pose=None, note=f"features: {jump}")
-                    if anchor.pose is not None or not flowing:
-                        note = "; ".join(x for x in (note, estimate.note if not flowing else "") if x)
-                        estimate, method, anchored = anchor, "features", True
-                    else:  # the flow holds where the anchor failed: keep it, try again later
-                        note, failed_anchor = "; ".join(x for x in (note, anchor.note) if x), True
+                estimate, method, anchored, failed_anchor, carried_from, note, t = self._flow_step(
+                    grey, K, size, scale, prediction, query, clock, t)
             elif method == "features":
                 estimate, t = self._features(grey, K, size, scale, prediction, clock, t)
             else:
@@ -590,9 +600,16 @@ class Tracker:
                 return finish(TrackResult(estimate.pose.copy(), "tracking", confidence, method, estimate.inliers,
                                           estimate.photometric, estimate.keyframes, note=note))
             note = "; ".join(x for x in (note, estimate.note) if x)
+        return finish(self._relocalize(query, K, size, grey, note, clock))
+
+    def _relocalize(self, query: np.ndarray, K: np.ndarray, size: tuple[int, int], grey: np.ndarray, note: str,
+                    clock: dict) -> TrackResult:
+        """Tracking failed (or the first frame): the full MapLocalizer, reusing this frame's SIFT -> "relocalized"
+        when its PnP accepts a pose (its inliers seed the flow), else "lost" with the last good pose."""
+        cfg = self.cfg
         if not cfg.relocalize:
             self._lose()
-            return finish(TrackResult(self._last_pose.copy(), "lost", 0.0, "none", note=note or "not tracked"))
+            return TrackResult(self._last_pose.copy(), "lost", 0.0, "none", note=note or "not tracked")
         self._relocalize_next = False
         result = self.localizer.localize(query, K, features=self._sift_features)
         for name, ms in result.timings_ms.items():
@@ -608,11 +625,11 @@ class Tracker:
             seed = _Estimate(result.pose, result.inliers, result.points2d.astype(np.float32),
                              result.points3d.astype(np.float32), list(result.keyframes), None, None, "")
             self._accept(result.pose, grey, seed, True)  # a fresh anchor: its inliers are the next frame's flow points
-            return finish(TrackResult(result.pose.copy(), "relocalized", float(result.confidence), "relocalize",
-                                      result.inliers, result.photometric_error, result.keyframes, note=why))
+            return TrackResult(result.pose.copy(), "relocalized", float(result.confidence), "relocalize",
+                               result.inliers, result.photometric_error, result.keyframes, note=why)
         self._lose()
-        return finish(TrackResult(self._last_pose.copy(), "lost", 0.0, "none", keyframes=result.keyframes,
-                                  note=(note + "; " if note else "") + f"relocalization failed ({result.note})"))
+        return TrackResult(self._last_pose.copy(), "lost", 0.0, "none", keyframes=result.keyframes,
+                           note=(note + "; " if note else "") + f"relocalization failed ({result.note})")
 
     def _check_intrinsics(self, K: np.ndarray, size: tuple[int, int], p2: np.ndarray, p3: np.ndarray,
                           pose: np.ndarray) -> None:

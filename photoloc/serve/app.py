@@ -173,27 +173,9 @@ async def _error(status: int, detail: str) -> JSONResponse:
     return JSONResponse({"detail": detail}, status_code=status)
 
 
-def create_app(options: ServeOptions, service: LocalizationService | None = None) -> FastAPI:
-    """The app; loads the map (and checkpoint) into a LocalizationService unless one is given. Map or checkpoint
-    errors (DataError / ConfigError naming the file) are raised here, before anything is served."""
-    service = service or LocalizationService(options.map, options.checkpoint, options.limits())
-    disable_created_metrics()  # no *_created series: the counters' start time is /health's uptime
-
-    @contextlib.asynccontextmanager
-    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        yield
-        service.metrics.close()
-
-    app = FastAPI(title="photoloc serve", version="1", lifespan=lifespan, description=(
-        "Camera relocalization against a photoloc map: send an image, get its camera-to-world pose (metres, "
-        "quaternion w-first). See docs/serve.md."))
-    app.state.service = service
+def _localize_route(app: FastAPI, service: LocalizationService) -> None:
+    """POST /localize: one image (multipart or raw JPEG / PNG) -> its pose."""
     metrics = service.metrics
-
-    @app.exception_handler(BodyTooLarge)
-    async def _too_large(request: Request, exc: BodyTooLarge) -> JSONResponse:
-        metrics.rejected.labels("too_large").inc()
-        return await _error(413, f"request body is larger than the limit {service.limits.max_body_bytes} bytes")
 
     @app.post("/localize", summary="localize one image", openapi_extra=_LOCALIZE_BODY)
     async def localize(request: Request,
@@ -231,6 +213,11 @@ def create_app(options: ServeOptions, service: LocalizationService | None = None
         result["service_ms"]["body"] = round(1000 * (read - started), 2)  # reading (and parsing) the upload
         return JSONResponse(result)
 
+
+def _stream_routes(app: FastAPI, service: LocalizationService) -> None:
+    """WebSocket /track (frames in, poses out) and /events (every answer, for the live page)."""
+    metrics = service.metrics
+
     @app.websocket("/track")
     async def track(ws: WebSocket, mode: str = "track") -> None:
         """Frames in (binary), one pose per processed frame out; mode "track" (a Tracker per connection) or
@@ -267,6 +254,11 @@ def create_app(options: ServeOptions, service: LocalizationService | None = None
             service.listeners.discard(queue)
             closed.cancel()
 
+
+def _info_routes(app: FastAPI, service: LocalizationService) -> None:
+    """GET /health, /metrics (Prometheus), /map (the map for the page) and / (the live page)."""
+    metrics = service.metrics
+
     @app.get("/health", summary="liveness and what is loaded")
     async def health() -> dict[str, Any]:
         return service.health()
@@ -283,9 +275,33 @@ def create_app(options: ServeOptions, service: LocalizationService | None = None
     async def page() -> FileResponse:
         return FileResponse(STATIC / "index.html")
 
+
+def create_app(options: ServeOptions, service: LocalizationService | None = None) -> FastAPI:
+    """The app; loads the map (and checkpoint) into a LocalizationService unless one is given. Map or checkpoint
+    errors (DataError / ConfigError naming the file) are raised here, before anything is served."""
+    service = service or LocalizationService(options.map, options.checkpoint, options.limits())
+    disable_created_metrics()  # no *_created series: the counters' start time is /health's uptime
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        yield
+        service.metrics.close()
+
+    app = FastAPI(title="photoloc serve", version="1", lifespan=lifespan, description=(
+        "Camera relocalization against a photoloc map: send an image, get its camera-to-world pose (metres, "
+        "quaternion w-first). See docs/serve.md."))
+    app.state.service = service
+
+    @app.exception_handler(BodyTooLarge)
+    async def _too_large(request: Request, exc: BodyTooLarge) -> JSONResponse:
+        service.metrics.rejected.labels("too_large").inc()
+        return await _error(413, f"request body is larger than the limit {service.limits.max_body_bytes} bytes")
+
+    for add_routes in (_localize_route, _stream_routes, _info_routes):
+        add_routes(app, service)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
     app.add_middleware(Guard, token=options.token, loopback=options.loopback,
-                       max_body_bytes=service.limits.max_body_bytes, metrics=metrics)
+                       max_body_bytes=service.limits.max_body_bytes, metrics=service.metrics)
     return app
 
 
