@@ -123,7 +123,7 @@ def steps(root: Path, size: tuple[int, int], calibration: str) -> dict:
 
     for i, record in enumerate(store.records):
         timed("colour PNG decode", read_color, rec.color_paths[i])
-        color = timed("colour decode + undistort", store._color, rec, i)
+        color = timed("colour decode + undistort", store.color_native, rec, i)
         timed("colour resize (PIL bilinear)", resize_image, color, *size)
         timed("depth PNG decode", read_depth_units, rec.depth_paths[i])
         timed("depth decode + to mm", store._depth_mm, rec, i)
