@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import REPO, command_line, default_root, git_commit, load_average, machine, run, write_results
+from photoloc.poses import pose_error
 
 
 def align(est: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -48,9 +49,9 @@ def localize(map_path: Path, queries) -> dict:
     for i in range(len(queries)):
         f = queries.frame(i)
         P = loc.localize(f.image, f.K).pose
-        t_err.append(float(np.linalg.norm(P[:3, 3] - gt[i][:3, 3])))
-        c = (np.trace(P[:3, :3].T @ gt[i][:3, :3]) - 1) / 2
-        r_err.append(float(np.degrees(np.arccos(np.clip(c, -1, 1)))))
+        t, r = pose_error(P, gt[i])
+        t_err.append(float(t))
+        r_err.append(float(r))
     t_err, r_err = np.array(t_err), np.array(r_err)
     return {"queries": len(t_err), "median_t_m": round(float(np.median(t_err)), 4),
             "median_r_deg": round(float(np.median(r_err)), 3),

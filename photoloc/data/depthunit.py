@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from photoloc.errors import DataError
+from photoloc.poses import rotation_angle_deg
 
 __all__ = ["UnitCheck", "check_depth_unit", "require_depth_unit", "SCALES", "WARP_MARGIN", "WARP_SIZE",
            "DEPTH_MEDIAN_RANGE_M"]
@@ -50,10 +51,6 @@ class UnitCheck:
         return f"{'ok' if self.ok else 'FAILED'} ({self.method}: {self.message})"
 
 
-def _angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
-
-
 def _pairs(poses: np.ndarray, count: int) -> list[tuple[int, int]]:
     """Up to `count` pairs (a, b) spread over the recording, each with its centres PAIR_BASELINE_M apart and
     rotated less than PAIR_MAX_ANGLE_DEG: for each anchor a, the nearest later frame that moved far enough."""
@@ -69,7 +66,7 @@ def _pairs(poses: np.ndarray, count: int) -> list[tuple[int, int]]:
             if not ok[b]:
                 continue
             dist = float(np.linalg.norm(poses[b, :3, 3] - poses[a, :3, 3]))
-            if dist > hi or _angle_deg(poses[a, :3, :3].T @ poses[b, :3, :3]) > PAIR_MAX_ANGLE_DEG:
+            if dist > hi or rotation_angle_deg(poses[a, :3, :3], poses[b, :3, :3]) > PAIR_MAX_ANGLE_DEG:
                 break
             if dist >= lo:
                 found.append((int(a), b))

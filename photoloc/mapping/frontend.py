@@ -22,14 +22,9 @@ import numpy as np
 from photoloc.maploc.features import FeatureConfig, extract, lift, match
 from photoloc.maploc.localizer import PnPEvidence, pnp_evidence, solve_pnp
 
-__all__ = ["Keyframe", "Edge", "Relative", "make_keyframe", "relative_pose", "track_flow", "rotation_deg"]
+__all__ = ["Keyframe", "Edge", "Relative", "make_keyframe", "relative_pose", "track_flow"]
 
 _EYE = np.eye(4)
-
-
-def rotation_deg(T: np.ndarray) -> float:
-    """The rotation angle (deg) of a 4x4 rigid transform."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 @dataclass

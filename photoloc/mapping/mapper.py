@@ -33,7 +33,8 @@ import torch
 
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, extract
-from photoloc.mapping.frontend import Edge, Keyframe, Relative, make_keyframe, relative_pose, rotation_deg, track_flow
+from photoloc.mapping.frontend import Edge, Keyframe, Relative, make_keyframe, relative_pose, track_flow
+from photoloc.poses import pose_error, rotation_angle_deg
 
 __all__ = ["MapperConfig", "MappingResult", "Mapper"]
 
@@ -260,7 +261,7 @@ class Mapper:
                 self.rel[i], self.method[i] = (key.id, rel.T), "flow"
                 self.residual_px.append(rel.evidence.residual * cfg.pnp_threshold_px)
                 moved = (np.linalg.norm(rel.T[:3, 3]) > cfg.keyframe_translation_m
-                         or rotation_deg(rel.T) > cfg.keyframe_rotation_deg
+                         or float(rotation_angle_deg(rel.T[:3, :3], np.eye(3))) > cfg.keyframe_rotation_deg
                          or len(idx) < cfg.keyframe_min_tracked * len(key.corners))
                 if moved and self._has_depth(depth):
                     self._new_keyframe(i, rgb, depth, K, grey, key, rel)
@@ -396,9 +397,9 @@ class Mapper:
                           torch.from_numpy(K).float(), torch.from_numpy(np.eye(4)).double())
         res = refine_pose(tensor(b.image), torch.from_numpy(K).float(), [view], T,
                           RefineConfig(scales=(0.25, 0.5, 1.0)))
-        d = np.linalg.inv(T) @ res.c2w
+        shift_m, shift_deg = pose_error(res.c2w, T)
         self.photometric.append({"cost_before": res.cost_init, "cost_after": res.cost,
-                                 "shift_m": float(np.linalg.norm(d[:3, 3])), "shift_deg": rotation_deg(d)})
+                                 "shift_m": float(shift_m), "shift_deg": float(shift_deg)})
         self.seconds["photometric"] += time.perf_counter() - t
         return res.c2w
 
@@ -428,8 +429,8 @@ class Mapper:
                 continue
             self.counts["loop_verified"] += 1
             if self._root(key.segment) == self._root(new.segment):
-                d = np.linalg.inv(self.init[k] @ rel.T) @ self.init[new.id]
-                if np.linalg.norm(d[:3, 3]) > cfg.loop_max_jump_m or rotation_deg(d) > cfg.loop_max_jump_deg:
+                jump_m, jump_deg = pose_error(self.init[new.id], self.init[k] @ rel.T)  # the loop vs the chain
+                if jump_m > cfg.loop_max_jump_m or jump_deg > cfg.loop_max_jump_deg:
                     self.counts["loop_rejected_jump"] += 1
                     continue
             else:  # joins two segments: the new keyframe's component moves into the older one's frame
