@@ -28,13 +28,23 @@ Writes benchmarks/results/mapping.json and .md (mapping_quick.* with --quick).
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import REPO, command_line, default_root, git_commit, load_average, machine, run, write_results
+from benchmarks.common import (
+    REPO,
+    command_line,
+    default_root,
+    default_tum,
+    git_commit,
+    load_average,
+    machine,
+    run,
+    write_results,
+)
+from photoloc.data.synth.motion import loop_poses
 from photoloc.evaluate import trajectory_metrics
 from photoloc.mapping import Mapper, MapperConfig
 
@@ -45,25 +55,6 @@ STEPS = {  # row -> MapperConfig overrides (cumulative steps)
     "+ loops, pose graph": dict(loops=True, pose_graph=True, bundle_adjustment=False),
     "+ bundle adjustment (default)": dict(),
 }
-
-
-def default_tum() -> Path:
-    env = os.environ.get("PHOTOLOC_TUM_SAMPLE")
-    return Path(env) if env else REPO.parent / "shared" / "data" / "tum-fr1-rpy-sample"
-
-
-def loop_poses(base: np.ndarray, n: int, radius: float, yaw_deg: float) -> np.ndarray:
-    """n camera-to-world poses from `base` round a circle in its camera x-z plane with a yaw sweep; the last
-    equals the first."""
-    out = []
-    for k in range(n):
-        t = 2 * np.pi * k / (n - 1)
-        a = np.radians(yaw_deg * np.sin(t))
-        T = np.eye(4)
-        T[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
-        T[:3, 3] = [radius * (1 - np.cos(t)), 0.0, 0.6 * radius * np.sin(t)]
-        out.append(base @ T)
-    return np.array(out)
 
 
 def synthetic(n: int, size: tuple[int, int], seed: int = 1) -> dict:

@@ -17,6 +17,7 @@ from photoloc.cli import main
 from photoloc.data.cache import FrameStore
 from photoloc.data.frames import FrameSettings
 from photoloc.data.synth import SynthConfig, SyntheticScene
+from photoloc.data.synth.motion import loop_poses
 from photoloc.data.tum import read_trajectory
 from photoloc.errors import ConfigError, DataError
 from photoloc.evaluate import trajectory_metrics
@@ -26,20 +27,6 @@ from photoloc.mapping import Mapper, MapperConfig
 pytestmark = pytest.mark.slow  # a rendered room, mapped once through the CLI and 32 frames once more
 
 W, H, N = 320, 240, 48
-
-
-def loop_poses(base: np.ndarray, n: int, radius: float = 0.25, yaw_deg: float = 25.0) -> np.ndarray:
-    """n camera-to-world poses from `base` round a circle in the camera's x-z plane with a yaw sweep, the last
-    equal to the first (the view returns to its start)."""
-    out = []
-    for k in range(n):
-        t = 2 * np.pi * k / (n - 1)
-        a = np.radians(yaw_deg * np.sin(t))
-        T = np.eye(4)
-        T[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
-        T[:3, 3] = [radius * (1 - np.cos(t)), 0.0, 0.6 * radius * np.sin(t)]
-        out.append(base @ T)
-    return np.array(out)
 
 
 @pytest.fixture(scope="module")

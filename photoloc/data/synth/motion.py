@@ -142,6 +142,21 @@ def handheld_trajectory(rng: np.random.Generator, tour: Tour, region: tuple[np.n
     return poses_from(rotation_ypr(yaw, pitch, roll), pos)
 
 
+def loop_poses(base: np.ndarray, n: int, radius: float = 0.25, yaw_deg: float = 25.0) -> np.ndarray:
+    """n camera-to-world poses (nx4x4) from `base` (4x4) round a circle of `radius` m in its camera's x-z plane
+    with a yaw sweep of +-yaw_deg, the last equal to the first: the view returns to its start, so a mapper's loop
+    can close (tests and benchmarks of photoloc.mapping)."""
+    out = []
+    for k in range(n):
+        t = 2 * np.pi * k / (n - 1)
+        a = np.radians(yaw_deg * np.sin(t))
+        T = np.eye(4)
+        T[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+        T[:3, 3] = [radius * (1 - np.cos(t)), 0.0, 0.6 * radius * np.sin(t)]
+        out.append(base @ T)
+    return np.array(out)
+
+
 def rounded_rectangle(half_x: float, half_y: float, radius: float, spacing: float = 0.25) -> np.ndarray:
     """A closed, counter-clockwise rounded-rectangle polyline (N, 2) centred at the origin, points about
     `spacing` metres apart (the last point is not repeated)."""
