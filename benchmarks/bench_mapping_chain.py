@@ -11,11 +11,25 @@ SE(3) Umeyama alignment (no scale) over the frames both have, and the map of tho
 default MapLocalizer (retrieval + PnP, refinement where PnP fails); median translation / rotation error and recall
 at 5 cm / 5 deg against the test split's ground truth. Target: the estimated-pose map within 10 % of the other.
 Writes benchmarks/results/mapping_chain.json and .md.
+
+    .venv/bin/python -m benchmarks.bench_mapping_chain --regressor --work /work/exp-chain/regressor   (~35 min)
+
+--regressor: the regressor half of the chain. The same mapping and alignment (over the training frames only), then
+the paper suite's "ours, L_D + L_P + L_S" training (benchmarks.paper_settings: PRESET, COMMON, EPOCHS, seed 0,
+runtime.threads=1, validation each epoch as its cell) on the aligned estimated poses, through photoloc.train.train,
+evaluated on the test split against its recorded poses. The estimated poses reach training as a 7-Scenes-layout
+scene in WORK/scene (colour / depth files and the test split's pose files: symlinks to the sample; the training
+split's pose files: the aligned estimate, converted back to the depth camera as the reader expects, pose_depth =
+pose_color @ depth_to_color, and checked by reading them back); frames outside the main segment are left out.
+Compared with the recorded-pose seed spread in benchmarks/results/paper_suite.json (cell t2_ours_full).
+Writes benchmarks/results/mapping_chain_regressor.json and .md.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -58,12 +72,160 @@ def localize(map_path: Path, queries) -> dict:
             "recall_5cm_5deg": round(float(np.mean((t_err < 0.05) & (r_err < 5))), 4)}
 
 
+REFERENCE_CELL = "t2_ours_full"  #: the paper suite's cell trained the same way on the recorded poses
+
+
+def write_scene(src: Path, scene: str, out: Path, train_records, frames: np.ndarray, poses: np.ndarray,
+                calibration) -> Path:
+    """OUT/scene: a 7-Scenes-layout copy of SRC/scene whose training split holds only `train_records[frames]` with
+    the colour-camera poses `poses` (Kx4x4 c2w) written as the depth camera's (the reader's convention), every
+    colour / depth file and the test split's pose files symlinked to SRC. Written whole or not at all."""
+    from photoloc.data.files import write_folder_atomic
+    from photoloc.data.sevenscenes import SPLIT_FILES, list_frames
+
+    written = {(train_records[i].sequence, train_records[i].frame): poses[k] @ calibration.depth_to_color
+               for k, i in enumerate(frames)}
+
+    def write(tmp: Path) -> None:
+        for name in SPLIT_FILES.values():
+            (tmp / name).write_text((src / scene / name).read_text())
+        for r in list_frames(src, scene, "all"):
+            train = r.sequence in {t.sequence for t in train_records}
+            if train and (r.sequence, r.frame) not in written:
+                continue  # not in the main segment: left out
+            d = tmp / r.sequence
+            d.mkdir(exist_ok=True)
+            for path in (r.color_path, r.depth_path):
+                os.symlink(Path(path).resolve(), d / Path(path).name)
+            if train:
+                np.savetxt(d / Path(r.pose_path).name, written[(r.sequence, r.frame)], fmt="%.12f")
+            else:
+                os.symlink(Path(r.pose_path).resolve(), d / Path(r.pose_path).name)
+
+    return write_folder_atomic(out / scene, write, "the estimated-pose scene")
+
+
+def check_scene(root: Path, scene: str, train_records, frames: np.ndarray, poses: np.ndarray, calibration,
+                settings, ref_root: Path) -> dict:
+    """Read the written scene back with the 7-Scenes reader: its training frames must be `frames` with `poses`,
+    its test frames the reference's with their poses. Returns the largest matrix-element differences."""
+    from photoloc.data.sevenscenes import frame_pose, list_frames
+
+    got = list_frames(root, scene, "train")
+    want = [train_records[i] for i in frames]
+    if [(r.sequence, r.frame) for r in got] != [(r.sequence, r.frame) for r in want]:
+        raise RuntimeError(f"{root / scene}: its training frames are not the main segment's")
+    train_diff = max(float(np.abs(frame_pose(g, calibration, settings) - P).max()) for g, P in zip(got, poses))
+    test, ref = list_frames(root, scene, "test"), list_frames(ref_root, scene, "test")
+    test_diff = max(float(np.abs(frame_pose(a, calibration, settings) - frame_pose(b, calibration, settings)).max())
+                    for a, b in zip(test, ref, strict=True))
+    out = {"train_frames": len(got), "test_frames": len(test), "max_train_pose_difference": train_diff,
+           "max_test_pose_difference": test_diff}
+    if train_diff > 1e-9 or test_diff != 0.0:
+        raise RuntimeError(f"{root / scene}: the poses read back differ from those written: {out}")
+    return out
+
+
+def reference_spread() -> dict:
+    """The recorded-pose runs of REFERENCE_CELL in benchmarks/results/paper_suite.json: per seed the metrics,
+    overrides, wall time; the machine."""
+    suite = json.loads((REPO / "benchmarks" / "results" / "paper_suite.json").read_text())
+    cell = suite["cells"][REFERENCE_CELL]
+    runs = [suite["runs"][k] for k in cell["runs"]]
+    return {"cell": REFERENCE_CELL, "source": "benchmarks/results/paper_suite.json", "machine": suite["machine"],
+            "finished": suite["finished"],
+            "runs": [{"seed": r["seed"], "overrides": r["overrides"], "wall_seconds": r["wall_seconds"],
+                      "started": r["sessions"][0]["started"] if r["sessions"] else None,
+                      "median_translation_m": r["metrics"]["median_translation_m"],
+                      "median_rotation_deg": r["metrics"]["median_rotation_deg"],
+                      "recall": r["metrics"]["recall"]} for r in runs]}
+
+
+def regressor_chain(args, train, frames: np.ndarray, aligned: np.ndarray, calibration, settings, info: dict) -> None:
+    """Train the suite's REFERENCE_CELL configuration (seed 0) on the aligned estimated poses; fill `info`."""
+    from benchmarks.paper_settings import COMMON, EPOCHS, PRESET
+    from photoloc.train import resolve_config
+    from photoloc.train import train as train_run
+
+    work = args.work.absolute()
+    if (work / "run").exists():
+        raise SystemExit(f"{work / 'run'} exists: give another --work (runs are not overwritten)")
+    left_out = sorted(set(range(len(train))) - set(int(i) for i in frames))
+    info["training_frames"] = {"main_segment": len(frames), "left_out": len(left_out),
+                               "left_out_frames": [f"{train.records[i].sequence}/{train.records[i].frame}"
+                                                   for i in left_out]}
+    write_scene(args.root, args.scene, work / "scene", train.records, frames, aligned, calibration)
+    info["scene_check"] = check_scene(work / "scene", args.scene, train.records, frames, aligned, calibration,
+                                      settings, args.root)
+    # the cell's overrides as benchmarks.paper_suite.cell_overrides composes them (data <- COMMON <- epochs <-
+    # ours (none) <- full loss (none) <- the cell's validation curves <- --set runtime.threads=1 <- seed)
+    overrides = [f"data.root={work / 'scene'}", f"data.scene={args.scene}", f"data.cache_dir={work / 'cache'}",
+                 *COMMON, f"optim.epochs={EPOCHS['real']}", "runtime.val_every=1", "runtime.threads=1",
+                 "runtime.seed=0"]
+    info["training"] = {"preset": PRESET, "overrides": overrides, "run": str(work / "run")}
+    cfg = resolve_config(PRESET, overrides=overrides)
+    t = time.perf_counter()
+    metrics = train_run(cfg, work / "run")
+    info["training"]["wall_seconds"] = round(time.perf_counter() - t, 1)
+    info["training"]["load_after"] = load_average()
+    info["estimated_poses"] = {k: metrics[k] for k in ("frames", "median_translation_m", "median_rotation_deg",
+                                                        "mean_translation_m", "mean_rotation_deg", "recall")}
+    ref = reference_spread()
+    info["recorded_poses"] = ref
+    e = info["estimated_poses"]
+    spread = {}
+    for m in ("median_translation_m", "median_rotation_deg"):
+        values = [r[m] for r in ref["runs"]]
+        spread[m] = {"min": min(values), "max": max(values), "value": e[m],
+                     "within": min(values) <= e[m] <= max(values)}
+    info["within_seed_spread"] = spread
+
+
+def regressor_markdown(info: dict, train_len: int) -> str:
+    e, ref, sp = info["estimated_poses"], info["recorded_poses"], info["within_seed_spread"]
+    tr = info["training"]
+    m = info["mapping"]
+
+    def row(name, d, wall):
+        rc = d["recall"]
+        return (f"| {name} | {d['median_translation_m']:.3f} | {d['median_rotation_deg']:.2f} | "
+                f"{rc['5cm_5deg']:.1%} | {rc['10cm_10deg']:.1%} | {wall:.0f} |")
+
+    lines = ["# The chain, regressor half: trained on the Mapper's poses vs on the recorded poses (7-Scenes RedKitchen "
+             "sample)", "", f"Command: `{info['command']}`  ",
+             f"Machine: {info['machine']['cpu']}, load at start {info['machine']['load_average_at_start']}, after "
+             f"training {tr['load_after']}; git {info['commit']}.", "",
+             f"Mapper on the training split ({train_len} frames, one stream, pose files unused): "
+             f"{m['in_main_segment']} in the main segment, {len(m['segments'])} segments, ATE after SE(3) alignment "
+             f"(training frames only) {m['ate_rmse_m_main_segment']} m, {m['seconds']} s. Trained on the "
+             f"{info['training_frames']['main_segment']} main-segment frames with their aligned estimated poses "
+             f"({info['training_frames']['left_out']} left out); read back by the 7-Scenes reader: largest pose "
+             f"matrix-element difference {info['scene_check']['max_train_pose_difference']:.1e}.", "",
+             f"Training: the paper suite's cell `{ref['cell']}` (preset {tr['preset']}, overrides "
+             f"`{' '.join(o for o in tr['overrides'] if not o.startswith('data.'))}`), seed 0, photoloc.train.train; "
+             f"evaluated on the {e['frames']} test frames against their recorded poses. The recorded-pose rows are "
+             f"from {ref['source']} (finished {ref['finished']}, on {ref['machine']['cpu']}; this run on "
+             f"{info['machine']['cpu']}: wall times are not comparable).", "",
+             "| training poses | median t (m) | median r (deg) | 5 cm / 5 deg | 10 cm / 10 deg | wall (s) |",
+             "|---|---|---|---|---|---|",
+             row("Mapper, aligned (seed 0)", e, tr["wall_seconds"])]
+    lines += [row(f"recorded (seed {r['seed']})", r, r["wall_seconds"]) for r in ref["runs"]]
+    lines += ["", "Within the recorded-pose seed spread (min-max): "
+              + "; ".join(f"{k}: {v['value']:.3f} in [{v['min']:.3f}, {v['max']:.3f}]: {'yes' if v['within'] else 'NO'}"
+                          for k, v in sp.items()), ""]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--root", type=Path, default=default_root())
     p.add_argument("--scene", default="redkitchen")
     p.add_argument("--every", type=int, default=2, help="every N-th mapped frame is a keyframe of both maps")
     p.add_argument("--query-every", type=int, default=2, help="every N-th test query")
+    p.add_argument("--regressor", action="store_true",
+                   help="train the regressor on the aligned estimated poses instead of building the maps")
+    p.add_argument("--work", type=Path, default=Path("runs/mapping_chain"),
+                   help="with --regressor: WORK/scene (the estimated-pose scene), WORK/cache, WORK/run")
     args = p.parse_args(argv)
     from photoloc.data.cache import FrameStore
     from photoloc.data.camera import load_calibration
@@ -77,10 +239,9 @@ def main(argv: list[str] | None = None) -> int:
     settings = FrameSettings(640, 480, register_depth=True)
     train = FrameStore.from_records(list_frames(args.root, args.scene, "train"), calibration, settings,
                                     progress=False, split="train")
-    queries = FrameStore.from_records(list_frames(args.root, args.scene, "test")[::args.query_every], calibration,
-                                      settings, progress=False, split=f"test-every{args.query_every}")
     info = {"command": command_line("benchmarks.bench_mapping_chain", argv), "machine": machine(),
-            "commit": git_commit(), "settings": vars(args) | {"root": str(args.root)}}
+            "commit": git_commit(),
+            "settings": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}}
     t = time.perf_counter()
     result = Mapper(MapperConfig()).run(train)
     info["mapping"] = {"seconds": round(time.perf_counter() - t, 1), "load_after": load_average(),
@@ -92,6 +253,13 @@ def main(argv: list[str] | None = None) -> int:
     aligned = align(result.poses[frames], gt[frames])
     info["mapping"]["ate_rmse_m_main_segment"] = round(float(np.sqrt(np.mean(
         np.sum((aligned[:, :3, 3] - gt[frames][:, :3, 3]) ** 2, axis=1)))), 4)
+    if args.regressor:
+        regressor_chain(args, train, frames, aligned, calibration, settings, info)
+        write_results(REPO / "benchmarks" / "results", "mapping_chain_regressor", info,
+                      regressor_markdown(info, len(train)))
+        return 0
+    queries = FrameStore.from_records(list_frames(args.root, args.scene, "test")[::args.query_every], calibration,
+                                      settings, progress=False, split=f"test-every{args.query_every}")
     cfg = MapConfig(every=args.every)
     with tempfile.TemporaryDirectory() as tmp:
         build_map(PosedStore(train, frames, gt[frames]), Path(tmp) / "gt.map", cfg, progress=False)
