@@ -17,9 +17,16 @@ __all__ = ["interpolate_poses", "nearest_poses", "pose_error", "pose_from_positi
 
 
 def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
-    """Angles (degrees) between rotations ...x3x3 (broadcast), from the trace of Ra^T Rb."""
-    cos = (np.einsum("...ij,...ij->...", np.asarray(Ra, np.float64), np.asarray(Rb, np.float64)) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    """Angles (degrees) between rotations ...x3x3 (broadcast), from the trace of Ra^T Rb projected onto SO(3).
+
+    The projection matters for recorded rotations: 7-Scenes' KinectFusion poses are orthonormal to ~2e-4 only,
+    and the raw trace would put a floor of ~1.4 deg under the angle between such a rotation and itself."""
+    Ra, Rb = np.asarray(Ra, np.float64), np.asarray(Rb, np.float64)
+    relative = np.swapaxes(Ra, -1, -2) @ Rb
+    finite = np.isfinite(relative).all(axis=(-2, -1))  # a NaN pose (a frame never tracked) gives NaN, as before
+    relative = project_to_so3(np.where(finite[..., None, None], relative, np.eye(3)))
+    cos = (np.trace(relative, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.where(finite, np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))), np.nan)
 
 
 def pose_error(estimate: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
