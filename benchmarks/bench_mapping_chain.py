@@ -12,6 +12,12 @@ default MapLocalizer (retrieval + PnP, refinement where PnP fails); median trans
 at 5 cm / 5 deg against the test split's ground truth. Target: the estimated-pose map within 10 % of the other.
 Writes benchmarks/results/mapping_chain.json and .md.
 
+    .venv/bin/python -m benchmarks.bench_mapping_chain --synthetic --work /work/exp-chain/synthetic   (~15 min)
+
+--synthetic: the same on a synthetic room (benchmarks.common.synth_room, Kinect-like depth, a lighting per sequence)
+whose ground truth is exact, so that the gap shows what the chain itself loses (7-Scenes' KinectFusion poses have an
+error of their own of a few cm). Writes benchmarks/results/mapping_chain_synthetic.json and .md.
+
     .venv/bin/python -m benchmarks.bench_mapping_chain --regressor --work /work/exp-chain/regressor   (~35 min)
 
 --regressor: the regressor half of the chain. The same mapping and alignment (over the training frames only), then
@@ -72,6 +78,9 @@ def localize(map_path: Path, queries) -> dict:
             "recall_5cm_5deg": round(float(np.mean((t_err < 0.05) & (r_err < 5))), 4)}
 
 
+#: --synthetic: benchmarks.common.synth_room's room (640x480, 4 sequences x 200 frames: 3 train, 1 test) with
+#: Kinect-like depth (noise, holes, range) and a lighting of its own per sequence; poses exact
+SYNTHETIC = {"kinect_depth": True, "lighting_change": True}
 REFERENCE_CELL = "t2_ours_full"  #: the paper suite's cell trained the same way on the recorded poses
 
 
@@ -224,9 +233,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--query-every", type=int, default=2, help="every N-th test query")
     p.add_argument("--regressor", action="store_true",
                    help="train the regressor on the aligned estimated poses instead of building the maps")
+    p.add_argument("--synthetic", action="store_true",
+                   help="the maps' chain on a synthetic room with exact ground truth (rendered into WORK/synthetic)")
     p.add_argument("--work", type=Path, default=Path("runs/mapping_chain"),
-                   help="with --regressor: WORK/scene (the estimated-pose scene), WORK/cache, WORK/run")
+                   help="with --regressor: WORK/scene (the estimated-pose scene), WORK/cache, WORK/run; with "
+                        "--synthetic: WORK/synthetic/room")
     args = p.parse_args(argv)
+    if args.synthetic and args.regressor:
+        p.error("--synthetic and --regressor: one at a time")
+    name, title = "mapping_chain", "7-Scenes RedKitchen sample"
+    if args.synthetic:
+        from benchmarks.common import synth_room
+
+        args.root = synth_room(args.work.absolute() / "synthetic", "room", **SYNTHETIC)
+        args.scene = "room"
+        name, title = "mapping_chain_synthetic", "synthetic room, Kinect-like depth, exact ground truth"
     from photoloc.data.cache import FrameStore
     from photoloc.data.camera import load_calibration
     from photoloc.data.frames import FrameSettings
@@ -270,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     info["within_10_percent"] = {
         "median_t": e["median_t_m"] <= 1.1 * g["median_t_m"], "median_r": e["median_r_deg"] <= 1.1 * g["median_r_deg"],
         "recall": e["recall_5cm_5deg"] >= 0.9 * g["recall_5cm_5deg"]}
-    md = ["# The chain: a map from estimated poses vs one from ground-truth poses (7-Scenes RedKitchen sample)", "",
+    md = [f"# The chain: a map from estimated poses vs one from ground-truth poses ({title})", "",
           f"Command: `{info['command']}`  ", f"Machine: {info['machine']['cpu']}, load at start "
           f"{info['machine']['load_average_at_start']}; git {info['commit']}.", "",
           f"Mapper on the training split ({len(train)} frames, one stream): {info['mapping']['in_main_segment']} "
@@ -282,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
           f"| ground-truth poses | {g['median_t_m']} | {g['median_r_deg']} | {g['recall_5cm_5deg']:.1%} |",
           f"| estimated poses (aligned) | {e['median_t_m']} | {e['median_r_deg']} | {e['recall_5cm_5deg']:.1%} |",
           "", f"Within 10 %: {info['within_10_percent']}", ""]
-    write_results(REPO / "benchmarks" / "results", "mapping_chain", info, "\n".join(md))
+    write_results(REPO / "benchmarks" / "results", name, info, "\n".join(md))
     return 0
 
 
