@@ -28,7 +28,8 @@ scene in WORK/scene (colour / depth files and the test split's pose files: symli
 split's pose files: the aligned estimate, converted back to the depth camera as the reader expects, pose_depth =
 pose_color @ depth_to_color, and checked by reading them back); frames outside the main segment are left out.
 Compared with the recorded-pose seed spread in benchmarks/results/paper_suite.json (cell t2_ours_full).
-Writes benchmarks/results/mapping_chain_regressor.json and .md.
+Writes benchmarks/results/mapping_chain_regressor.json and .md. --regressor --recorded: the control, the same
+training on the recorded poses on this machine (no mapping) -> mapping_chain_regressor_recorded.json and .md.
 """
 
 from __future__ import annotations
@@ -81,6 +82,7 @@ def localize(map_path: Path, queries) -> dict:
 #: --synthetic: benchmarks.common.synth_room's room (640x480, 4 sequences x 200 frames: 3 train, 1 test) with
 #: Kinect-like depth (noise, holes, range) and a lighting of its own per sequence; poses exact
 SYNTHETIC = {"kinect_depth": True, "lighting_change": True}
+DATA_KEYS = ("data.root", "data.scene", "data.cache_dir")  #: where the data is, left out of the reports' overrides
 REFERENCE_CELL = "t2_ours_full"  #: the paper suite's cell trained the same way on the recorded poses
 
 
@@ -150,15 +152,42 @@ def reference_spread() -> dict:
                       "recall": r["metrics"]["recall"]} for r in runs]}
 
 
-def regressor_chain(args, train, frames: np.ndarray, aligned: np.ndarray, calibration, settings, info: dict) -> None:
-    """Train the suite's REFERENCE_CELL configuration (seed 0) on the aligned estimated poses; fill `info`."""
+def train_cell(data_root: Path, scene: str, work: Path) -> dict:
+    """Train the suite's REFERENCE_CELL configuration (seed 0) on DATA_ROOT/scene into WORK/run (cache WORK/cache)
+    through photoloc.train.train; returns the settings, wall time and the test split's metrics."""
     from benchmarks.paper_settings import COMMON, EPOCHS, PRESET
     from photoloc.train import resolve_config
     from photoloc.train import train as train_run
 
+    # the cell's overrides as benchmarks.paper_suite.cell_overrides composes them (data <- COMMON <- epochs <-
+    # ours (none) <- full loss (none) <- the cell's validation curves <- --set runtime.threads=1 <- seed)
+    overrides = [f"data.root={data_root}", f"data.scene={scene}", f"data.cache_dir={work / 'cache'}",
+                 *COMMON, f"optim.epochs={EPOCHS['real']}", "runtime.val_every=1", "runtime.threads=1",
+                 "runtime.seed=0"]
+    out = {"preset": PRESET, "overrides": overrides, "run": str(work / "run")}
+    cfg = resolve_config(PRESET, overrides=overrides)
+    t = time.perf_counter()
+    metrics = train_run(cfg, work / "run")
+    out["wall_seconds"] = round(time.perf_counter() - t, 1)
+    out["load_after"] = load_average()
+    out["metrics"] = {k: metrics[k] for k in ("frames", "median_translation_m", "median_rotation_deg",
+                                              "mean_translation_m", "mean_rotation_deg", "recall")}
+    return out
+
+
+def spread(value: dict, ref: dict) -> dict:
+    """Per metric: the recorded-pose seeds' min and max and whether `value` lies in [min, max]."""
+    out = {}
+    for m in ("median_translation_m", "median_rotation_deg"):
+        values = [r[m] for r in ref["runs"]]
+        out[m] = {"min": min(values), "max": max(values), "value": value[m],
+                  "within": min(values) <= value[m] <= max(values)}
+    return out
+
+
+def regressor_chain(args, train, frames: np.ndarray, aligned: np.ndarray, calibration, settings, info: dict) -> None:
+    """Train the suite's REFERENCE_CELL configuration (seed 0) on the aligned estimated poses; fill `info`."""
     work = args.work.absolute()
-    if (work / "run").exists():
-        raise SystemExit(f"{work / 'run'} exists: give another --work (runs are not overwritten)")
     left_out = sorted(set(range(len(train))) - set(int(i) for i in frames))
     info["training_frames"] = {"main_segment": len(frames), "left_out": len(left_out),
                                "left_out_frames": [f"{train.records[i].sequence}/{train.records[i].frame}"
@@ -166,28 +195,46 @@ def regressor_chain(args, train, frames: np.ndarray, aligned: np.ndarray, calibr
     write_scene(args.root, args.scene, work / "scene", train.records, frames, aligned, calibration)
     info["scene_check"] = check_scene(work / "scene", args.scene, train.records, frames, aligned, calibration,
                                       settings, args.root)
-    # the cell's overrides as benchmarks.paper_suite.cell_overrides composes them (data <- COMMON <- epochs <-
-    # ours (none) <- full loss (none) <- the cell's validation curves <- --set runtime.threads=1 <- seed)
-    overrides = [f"data.root={work / 'scene'}", f"data.scene={args.scene}", f"data.cache_dir={work / 'cache'}",
-                 *COMMON, f"optim.epochs={EPOCHS['real']}", "runtime.val_every=1", "runtime.threads=1",
-                 "runtime.seed=0"]
-    info["training"] = {"preset": PRESET, "overrides": overrides, "run": str(work / "run")}
-    cfg = resolve_config(PRESET, overrides=overrides)
-    t = time.perf_counter()
-    metrics = train_run(cfg, work / "run")
-    info["training"]["wall_seconds"] = round(time.perf_counter() - t, 1)
-    info["training"]["load_after"] = load_average()
-    info["estimated_poses"] = {k: metrics[k] for k in ("frames", "median_translation_m", "median_rotation_deg",
-                                                        "mean_translation_m", "mean_rotation_deg", "recall")}
-    ref = reference_spread()
-    info["recorded_poses"] = ref
-    e = info["estimated_poses"]
-    spread = {}
-    for m in ("median_translation_m", "median_rotation_deg"):
-        values = [r[m] for r in ref["runs"]]
-        spread[m] = {"min": min(values), "max": max(values), "value": e[m],
-                     "within": min(values) <= e[m] <= max(values)}
-    info["within_seed_spread"] = spread
+    info["training"] = train_cell(work / "scene", args.scene, work)
+    info["estimated_poses"] = info["training"].pop("metrics")
+    info["recorded_poses"] = ref = reference_spread()
+    info["within_seed_spread"] = spread(info["estimated_poses"], ref)
+
+
+def recorded_markdown(info: dict) -> str:
+    """--regressor --recorded: the control run beside the suite's seeds and (when written) the estimated-pose run."""
+    c, ref, tr = info["recorded_poses_here"], info["recorded_poses"], info["training"]
+    est_path = REPO / "benchmarks" / "results" / "mapping_chain_regressor.json"
+    est = json.loads(est_path.read_text()) if est_path.is_file() else None
+
+    def row(name, d, wall):
+        rc = d["recall"]
+        return (f"| {name} | {d['median_translation_m']:.3f} | {d['median_rotation_deg']:.2f} | "
+                f"{rc['5cm_5deg']:.1%} | {rc['10cm_10deg']:.1%} | {wall:.0f} |")
+
+    lines = ["# The chain, regressor half, control: the same training on the recorded poses on this machine", "",
+             f"Command: `{info['command']}`  ",
+             f"Machine: {info['machine']['cpu']}, load at start {info['machine']['load_average_at_start']}, after "
+             f"training {tr['load_after']}; git {info['commit']}.", "",
+             f"The training of benchmarks/results/mapping_chain_regressor.md (the paper suite's cell `{ref['cell']}`, "
+             "seed 0, photoloc.train.train) on the sample's recorded poses, here and with today's code: what the "
+             f"suite's seeds ({ref['source']}, on {ref['machine']['cpu']}, finished {ref['finished']}) do not "
+             "control for.", "",
+             "| training poses | median t (m) | median r (deg) | 5 cm / 5 deg | 10 cm / 10 deg | wall (s) |",
+             "|---|---|---|---|---|---|", row("recorded (seed 0, this machine)", c, tr["wall_seconds"])]
+    if est is not None:
+        lines.append(row(f"Mapper, aligned (seed 0, this machine; from {est_path.name}, git {est['commit']})",
+                         est["estimated_poses"], est["training"]["wall_seconds"]))
+    lines += [row(f"recorded (seed {r['seed']}, paper suite)", r, r["wall_seconds"]) for r in ref["runs"]]
+    lines += ["", "This control within the suite's recorded-pose seed spread (min-max): "
+              + "; ".join(f"{k}: {v['value']:.3f} in [{v['min']:.3f}, {v['max']:.3f}]: {'yes' if v['within'] else 'NO'}"
+                          for k, v in info["within_seed_spread"].items()), ""]
+    if est is not None:
+        e = est["estimated_poses"]
+        lines += [f"Estimated minus recorded, both seed 0 on this machine: median t "
+                  f"{e['median_translation_m'] - c['median_translation_m']:+.3f} m, median r "
+                  f"{e['median_rotation_deg'] - c['median_rotation_deg']:+.2f} deg.", ""]
+    return "\n".join(lines)
 
 
 def regressor_markdown(info: dict, train_len: int) -> str:
@@ -211,7 +258,8 @@ def regressor_markdown(info: dict, train_len: int) -> str:
              f"({info['training_frames']['left_out']} left out); read back by the 7-Scenes reader: largest pose "
              f"matrix-element difference {info['scene_check']['max_train_pose_difference']:.1e}.", "",
              f"Training: the paper suite's cell `{ref['cell']}` (preset {tr['preset']}, overrides "
-             f"`{' '.join(o for o in tr['overrides'] if not o.startswith('data.'))}`), seed 0, photoloc.train.train; "
+             f"`{' '.join(o for o in tr['overrides'] if o.split('=')[0] not in DATA_KEYS)}`), seed 0, "
+             "photoloc.train.train; "
              f"evaluated on the {e['frames']} test frames against their recorded poses. The recorded-pose rows are "
              f"from {ref['source']} (finished {ref['finished']}, on {ref['machine']['cpu']}; this run on "
              f"{info['machine']['cpu']}: wall times are not comparable).", "",
@@ -233,6 +281,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--query-every", type=int, default=2, help="every N-th test query")
     p.add_argument("--regressor", action="store_true",
                    help="train the regressor on the aligned estimated poses instead of building the maps")
+    p.add_argument("--recorded", action="store_true",
+                   help="with --regressor: the control, the same training on the recorded poses (no mapping)")
     p.add_argument("--synthetic", action="store_true",
                    help="the maps' chain on a synthetic room with exact ground truth (rendered into WORK/synthetic)")
     p.add_argument("--work", type=Path, default=Path("runs/mapping_chain"),
@@ -241,6 +291,10 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.synthetic and args.regressor:
         p.error("--synthetic and --regressor: one at a time")
+    if args.recorded and not args.regressor:
+        p.error("--recorded goes with --regressor")
+    if args.regressor and (args.work / "run").exists():
+        p.error(f"{args.work / 'run'} exists: give another --work (runs are not overwritten)")
     name, title = "mapping_chain", "7-Scenes RedKitchen sample"
     if args.synthetic:
         from benchmarks.common import synth_room
@@ -263,6 +317,14 @@ def main(argv: list[str] | None = None) -> int:
     info = {"command": command_line("benchmarks.bench_mapping_chain", argv), "machine": machine(),
             "commit": git_commit(),
             "settings": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}}
+    if args.recorded:
+        info["training"] = train_cell(args.root.absolute(), args.scene, args.work.absolute())
+        info["recorded_poses_here"] = info["training"].pop("metrics")
+        info["recorded_poses"] = ref = reference_spread()
+        info["within_seed_spread"] = spread(info["recorded_poses_here"], ref)
+        write_results(REPO / "benchmarks" / "results", "mapping_chain_regressor_recorded", info,
+                      recorded_markdown(info))
+        return 0
     t = time.perf_counter()
     result = Mapper(MapperConfig()).run(train)
     info["mapping"] = {"seconds": round(time.perf_counter() - t, 1), "load_after": load_average(),
