@@ -43,7 +43,7 @@ from photoloc.evaluate import Predictions
 from photoloc.maploc import LocalizerConfig, MapConfig, MapLocalizer, build_map
 from photoloc.maploc.evaluate import localize_store, stage_summary
 from photoloc.maploc.features import FeatureConfig, extract, match
-from photoloc.poses import quaternion_from_rotation
+from photoloc.poses import pose_error, quaternion_from_rotation
 
 
 def classical(localizer: MapLocalizer, store: FrameStore) -> tuple[Predictions, list[float]]:
@@ -96,9 +96,9 @@ def floor(localizer: MapLocalizer, store: FrameStore, keyframes: int = 3) -> dic
         frame = store.frame(i)
         best = localizer.nearest_keyframes(frame.pose, keyframes)
         result = localizer.refine(frame.image, frame.K, frame.pose, best)
-        dR = result.c2w[:3, :3].T @ frame.pose[:3, :3]
-        t.append(float(np.linalg.norm(result.c2w[:3, 3] - frame.pose[:3, 3])))
-        r.append(float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))))
+        dt, dr = pose_error(result.c2w, frame.pose)
+        t.append(float(dt))
+        r.append(float(dr))
     t, r = np.array(t), np.array(r)
     return {"median_translation_m": float(np.median(t)), "median_rotation_deg": float(np.median(r)),
             "quartiles_translation_m": np.percentile(t, [25, 75]).tolist(),

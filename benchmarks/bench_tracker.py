@@ -161,9 +161,10 @@ def row_of(label: str, pred, results, cpu: list[float]) -> dict:
 
 
 def _error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    dR = a[:3, :3].T @ b[:3, :3]
-    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2,
-                                                                                            -1, 1))))
+    from photoloc.poses import pose_error
+
+    t, r = pose_error(a, b)
+    return float(t), float(r)
 
 
 def recovery(tracker: Tracker, store: FrameStore, kind: str) -> dict:
