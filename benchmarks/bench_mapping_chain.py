@@ -152,9 +152,14 @@ def reference_spread() -> dict:
                       "recall": r["metrics"]["recall"]} for r in runs]}
 
 
-def train_cell(data_root: Path, scene: str, work: Path) -> dict:
-    """Train the suite's REFERENCE_CELL configuration (seed 0) on DATA_ROOT/scene into WORK/run (cache WORK/cache)
-    through photoloc.train.train; returns the settings, wall time and the test split's metrics."""
+def suffix(seed: int) -> str:
+    """The results files' suffix of a seed: none for seed 0 (the first runs), _seedN otherwise."""
+    return "" if seed == 0 else f"_seed{seed}"
+
+
+def train_cell(data_root: Path, scene: str, work: Path, seed: int) -> dict:
+    """Train the suite's REFERENCE_CELL configuration (seed `seed`) on DATA_ROOT/scene into WORK/run (cache
+    WORK/cache) through photoloc.train.train; returns the settings, wall time and the test split's metrics."""
     from benchmarks.paper_settings import COMMON, EPOCHS, PRESET
     from photoloc.train import resolve_config
     from photoloc.train import train as train_run
@@ -163,7 +168,7 @@ def train_cell(data_root: Path, scene: str, work: Path) -> dict:
     # ours (none) <- full loss (none) <- the cell's validation curves <- --set runtime.threads=1 <- seed)
     overrides = [f"data.root={data_root}", f"data.scene={scene}", f"data.cache_dir={work / 'cache'}",
                  *COMMON, f"optim.epochs={EPOCHS['real']}", "runtime.val_every=1", "runtime.threads=1",
-                 "runtime.seed=0"]
+                 f"runtime.seed={seed}"]
     out = {"preset": PRESET, "overrides": overrides, "run": str(work / "run")}
     cfg = resolve_config(PRESET, overrides=overrides)
     t = time.perf_counter()
@@ -186,7 +191,8 @@ def spread(value: dict, ref: dict) -> dict:
 
 
 def regressor_chain(args, train, frames: np.ndarray, aligned: np.ndarray, calibration, settings, info: dict) -> None:
-    """Train the suite's REFERENCE_CELL configuration (seed 0) on the aligned estimated poses; fill `info`."""
+    """Train the suite's REFERENCE_CELL configuration (seed args.seed) on the aligned estimated poses; fill
+    `info`."""
     work = args.work.absolute()
     left_out = sorted(set(range(len(train))) - set(int(i) for i in frames))
     info["training_frames"] = {"main_segment": len(frames), "left_out": len(left_out),
@@ -195,7 +201,7 @@ def regressor_chain(args, train, frames: np.ndarray, aligned: np.ndarray, calibr
     write_scene(args.root, args.scene, work / "scene", train.records, frames, aligned, calibration)
     info["scene_check"] = check_scene(work / "scene", args.scene, train.records, frames, aligned, calibration,
                                       settings, args.root)
-    info["training"] = train_cell(work / "scene", args.scene, work)
+    info["training"] = train_cell(work / "scene", args.scene, work, args.seed)
     info["estimated_poses"] = info["training"].pop("metrics")
     info["recorded_poses"] = ref = reference_spread()
     info["within_seed_spread"] = spread(info["estimated_poses"], ref)
@@ -204,7 +210,8 @@ def regressor_chain(args, train, frames: np.ndarray, aligned: np.ndarray, calibr
 def recorded_markdown(info: dict) -> str:
     """--regressor --recorded: the control run beside the suite's seeds and (when written) the estimated-pose run."""
     c, ref, tr = info["recorded_poses_here"], info["recorded_poses"], info["training"]
-    est_path = REPO / "benchmarks" / "results" / "mapping_chain_regressor.json"
+    seed = info["settings"]["seed"]
+    est_path = REPO / "benchmarks" / "results" / f"mapping_chain_regressor{suffix(seed)}.json"
     est = json.loads(est_path.read_text()) if est_path.is_file() else None
 
     def row(name, d, wall):
@@ -217,13 +224,13 @@ def recorded_markdown(info: dict) -> str:
              f"Machine: {info['machine']['cpu']}, load at start {info['machine']['load_average_at_start']}, after "
              f"training {tr['load_after']}; git {info['commit']}.", "",
              f"The training of benchmarks/results/mapping_chain_regressor.md (the paper suite's cell `{ref['cell']}`, "
-             "seed 0, photoloc.train.train) on the sample's recorded poses, here and with today's code: what the "
+             f"seed {seed}, photoloc.train.train) on the sample's recorded poses, here and with today's code: what the "
              f"suite's seeds ({ref['source']}, on {ref['machine']['cpu']}, finished {ref['finished']}) do not "
              "control for.", "",
              "| training poses | median t (m) | median r (deg) | 5 cm / 5 deg | 10 cm / 10 deg | wall (s) |",
-             "|---|---|---|---|---|---|", row("recorded (seed 0, this machine)", c, tr["wall_seconds"])]
+             "|---|---|---|---|---|---|", row(f"recorded (seed {seed}, this machine)", c, tr["wall_seconds"])]
     if est is not None:
-        lines.append(row(f"Mapper, aligned (seed 0, this machine; from {est_path.name}, git {est['commit']})",
+        lines.append(row(f"Mapper, aligned (seed {seed}, this machine; from {est_path.name}, git {est['commit']})",
                          est["estimated_poses"], est["training"]["wall_seconds"]))
     lines += [row(f"recorded (seed {r['seed']}, paper suite)", r, r["wall_seconds"]) for r in ref["runs"]]
     lines += ["", "This control within the suite's recorded-pose seed spread (min-max): "
@@ -231,7 +238,7 @@ def recorded_markdown(info: dict) -> str:
                           for k, v in info["within_seed_spread"].items()), ""]
     if est is not None:
         e = est["estimated_poses"]
-        lines += [f"Estimated minus recorded, both seed 0 on this machine: median t "
+        lines += [f"Estimated minus recorded, both seed {seed} on this machine: median t "
                   f"{e['median_translation_m'] - c['median_translation_m']:+.3f} m, median r "
                   f"{e['median_rotation_deg'] - c['median_rotation_deg']:+.2f} deg.", ""]
     return "\n".join(lines)
@@ -241,6 +248,7 @@ def regressor_markdown(info: dict, train_len: int) -> str:
     e, ref, sp = info["estimated_poses"], info["recorded_poses"], info["within_seed_spread"]
     tr = info["training"]
     m = info["mapping"]
+    seed = info["settings"].get("seed", 0)
 
     def row(name, d, wall):
         rc = d["recall"]
@@ -258,19 +266,80 @@ def regressor_markdown(info: dict, train_len: int) -> str:
              f"({info['training_frames']['left_out']} left out); read back by the 7-Scenes reader: largest pose "
              f"matrix-element difference {info['scene_check']['max_train_pose_difference']:.1e}.", "",
              f"Training: the paper suite's cell `{ref['cell']}` (preset {tr['preset']}, overrides "
-             f"`{' '.join(o for o in tr['overrides'] if o.split('=')[0] not in DATA_KEYS)}`), seed 0, "
+             f"`{' '.join(o for o in tr['overrides'] if o.split('=')[0] not in DATA_KEYS)}`), seed {seed}, "
              "photoloc.train.train; "
              f"evaluated on the {e['frames']} test frames against their recorded poses. The recorded-pose rows are "
              f"from {ref['source']} (finished {ref['finished']}, on {ref['machine']['cpu']}; this run on "
              f"{info['machine']['cpu']}: wall times are not comparable).", "",
              "| training poses | median t (m) | median r (deg) | 5 cm / 5 deg | 10 cm / 10 deg | wall (s) |",
              "|---|---|---|---|---|---|",
-             row("Mapper, aligned (seed 0)", e, tr["wall_seconds"])]
+             row(f"Mapper, aligned (seed {seed})", e, tr["wall_seconds"])]
     lines += [row(f"recorded (seed {r['seed']})", r, r["wall_seconds"]) for r in ref["runs"]]
     lines += ["", "Within the recorded-pose seed spread (min-max): "
               + "; ".join(f"{k}: {v['value']:.3f} in [{v['min']:.3f}, {v['max']:.3f}]: {'yes' if v['within'] else 'NO'}"
                           for k, v in sp.items()), ""]
     return "\n".join(lines)
+
+
+def summary() -> int:
+    """--summary: the regressor runs of every seed (estimated poses; recorded poses on this machine) beside the
+    paper suite's recorded-pose seeds; within which min-max ranges the estimated-pose median lies."""
+    results = REPO / "benchmarks" / "results"
+    runs: dict[str, dict[int, dict]] = {"estimated": {}, "recorded_here": {}}
+    for path in sorted(results.glob("mapping_chain_regressor*.json")):
+        if path.stem.endswith("_summary"):
+            continue
+        d = json.loads(path.read_text())
+        seed = d["settings"].get("seed", 0)
+        kind = "recorded_here" if d["settings"].get("recorded") else "estimated"
+        metrics = d["recorded_poses_here"] if kind == "recorded_here" else d["estimated_poses"]
+        runs[kind][seed] = {"file": path.name, "commit": d["commit"], "machine": d["machine"]["cpu"],
+                            "load_at_start": d["machine"]["load_average_at_start"],
+                            "wall_seconds": d["training"]["wall_seconds"], **metrics}
+    if not runs["estimated"]:
+        raise SystemExit(f"no mapping_chain_regressor*.json with estimated poses in {results}")
+    ref = reference_spread()
+    info = {"command": command_line("benchmarks.bench_mapping_chain", ["--summary"]), "machine": machine(),
+            "commit": git_commit(), "runs": runs, "paper_suite": ref}
+    metric_names = ("median_translation_m", "median_rotation_deg")
+
+    def median_of(rows):
+        return {m: float(np.median([r[m] for r in rows])) for m in metric_names}
+
+    est = median_of(runs["estimated"].values())
+    info["estimated_median_over_seeds"] = est
+    info["within"] = {"paper_suite_seeds": spread(est, ref)}
+    if runs["recorded_here"]:
+        here = {"runs": list(runs["recorded_here"].values())}
+        info["recorded_here_median_over_seeds"] = median_of(here["runs"])
+        info["within"]["recorded_here_seeds"] = spread(est, here)
+
+    def row(name, d):
+        rc = d["recall"]
+        return (f"| {name} | {d['median_translation_m']:.3f} | {d['median_rotation_deg']:.2f} | {rc['5cm_5deg']:.1%} | "
+                f"{rc['10cm_10deg']:.1%} | {d['wall_seconds']:.0f} |")
+
+    md = ["# The chain, regressor half: every seed (7-Scenes RedKitchen sample)", "",
+          f"Command: `{info['command']}` (reads the results files below; trains nothing)  ",
+          f"git {info['commit']}.", "",
+          f"Each row: the paper suite's cell `{ref['cell']}` trained by benchmarks.bench_mapping_chain --regressor "
+          "(on the Mapper's aligned training poses) or --regressor --recorded (on the recorded poses, the same "
+          f"machine), evaluated on the 200 test frames; the suite's own seeds ran on {ref['machine']['cpu']} "
+          f"(finished {ref['finished']}).", "",
+          "| training poses | median t (m) | median r (deg) | 5 cm / 5 deg | 10 cm / 10 deg | wall (s) |",
+          "|---|---|---|---|---|---|"]
+    for label, kind in (("Mapper, aligned", "estimated"), ("recorded", "recorded_here")):
+        md += [row(f"{label}, seed {s} ({r['machine']}, {r['file']})", r) for s, r in sorted(runs[kind].items())]
+    md += [row(f"recorded, seed {r['seed']} (paper suite, {ref['machine']['cpu']})", r) for r in ref["runs"]]
+    md += ["", f"Median over the estimated-pose seeds: {est['median_translation_m']:.3f} m, "
+               f"{est['median_rotation_deg']:.2f} deg."]
+    for name, sp in info["within"].items():
+        md.append(f"Within the min-max of the {name.replace('_', ' ')}: " + "; ".join(
+            f"{k}: {v['value']:.3f} in [{v['min']:.3f}, {v['max']:.3f}]: {'yes' if v['within'] else 'NO'}"
+            for k, v in sp.items()) + ".")
+    md.append("")
+    write_results(results, "mapping_chain_regressor_summary", info, "\n".join(md))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -283,6 +352,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="train the regressor on the aligned estimated poses instead of building the maps")
     p.add_argument("--recorded", action="store_true",
                    help="with --regressor: the control, the same training on the recorded poses (no mapping)")
+    p.add_argument("--seed", type=int, default=0, help="with --regressor: the training seed (results of seed N > 0: "
+                   "mapping_chain_regressor[_recorded]_seedN)")
+    p.add_argument("--summary", action="store_true", help="train nothing: every seed's mapping_chain_regressor*.json "
+                   "side by side -> mapping_chain_regressor_summary.json and .md")
     p.add_argument("--synthetic", action="store_true",
                    help="the maps' chain on a synthetic room with exact ground truth (rendered into WORK/synthetic)")
     p.add_argument("--work", type=Path, default=Path("runs/mapping_chain"),
@@ -293,6 +366,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--synthetic and --regressor: one at a time")
     if args.recorded and not args.regressor:
         p.error("--recorded goes with --regressor")
+    if args.summary:
+        return summary()
     if args.regressor and (args.work / "run").exists():
         p.error(f"{args.work / 'run'} exists: give another --work (runs are not overwritten)")
     name, title = "mapping_chain", "7-Scenes RedKitchen sample"
@@ -318,11 +393,11 @@ def main(argv: list[str] | None = None) -> int:
             "commit": git_commit(),
             "settings": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}}
     if args.recorded:
-        info["training"] = train_cell(args.root.absolute(), args.scene, args.work.absolute())
+        info["training"] = train_cell(args.root.absolute(), args.scene, args.work.absolute(), args.seed)
         info["recorded_poses_here"] = info["training"].pop("metrics")
         info["recorded_poses"] = ref = reference_spread()
         info["within_seed_spread"] = spread(info["recorded_poses_here"], ref)
-        write_results(REPO / "benchmarks" / "results", "mapping_chain_regressor_recorded", info,
+        write_results(REPO / "benchmarks" / "results", f"mapping_chain_regressor_recorded{suffix(args.seed)}", info,
                       recorded_markdown(info))
         return 0
     t = time.perf_counter()
@@ -338,7 +413,7 @@ def main(argv: list[str] | None = None) -> int:
         np.sum((aligned[:, :3, 3] - gt[frames][:, :3, 3]) ** 2, axis=1)))), 4)
     if args.regressor:
         regressor_chain(args, train, frames, aligned, calibration, settings, info)
-        write_results(REPO / "benchmarks" / "results", "mapping_chain_regressor", info,
+        write_results(REPO / "benchmarks" / "results", f"mapping_chain_regressor{suffix(args.seed)}", info,
                       regressor_markdown(info, len(train)))
         return 0
     queries = FrameStore.from_records(list_frames(args.root, args.scene, "test")[::args.query_every], calibration,
