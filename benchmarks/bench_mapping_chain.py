@@ -337,6 +337,18 @@ def summary() -> int:
         md.append(f"Within the min-max of the {name.replace('_', ' ')}: " + "; ".join(
             f"{k}: {v['value']:.3f} in [{v['min']:.3f}, {v['max']:.3f}]: {'yes' if v['within'] else 'NO'}"
             for k, v in sp.items()) + ".")
+    # the paper suite's rule (benchmarks.experiments.compare): a difference of medians no larger than the larger
+    # of the two min-max ranges over seeds is "no difference"
+    from benchmarks.experiments import aggregate, compare
+
+    sets = {"recorded_here": list(runs["recorded_here"].values()), "paper_suite": ref["runs"]}
+    info["suite_rule"] = {
+        name: {m: compare(aggregate([r[m] for r in runs["estimated"].values()]), aggregate([r[m] for r in rows]))
+               for m in metric_names} for name, rows in sets.items() if rows}
+    for name, res in info["suite_rule"].items():
+        md.append(f"The suite's rule, estimated (a) vs {name.replace('_', ' ')} (b): " + "; ".join(
+            f"{m}: difference {v['difference']:+.3f}, spread {v['spread']:.3f}: {v['verdict']}" for m, v in res.items())
+            + ".")
     md.append("")
     write_results(results, "mapping_chain_regressor_summary", info, "\n".join(md))
     return 0
