@@ -454,6 +454,9 @@ def _add_localizer_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--refine", default="fallback", choices=REFINE_MODES,
                    help="photometric refinement: off, only where PnP failed (default), or of every pose")
     g.add_argument("--min-inliers", type=int, default=20, help="PnP inliers needed (default 20)")
+    g.add_argument("--trust-intrinsics", action="store_true",
+                   help="take --intrinsics that are not the map's camera as right (checked with `photoloc "
+                        "calibrate`); without it such answers are unsure")
 
 
 def _localizer_config(args: argparse.Namespace):
@@ -464,7 +467,8 @@ def _localizer_config(args: argparse.Namespace):
         raise ConfigError(f"--prior-k: must be a non-negative integer, got {args.prior_k}")
     return LocalizerConfig(retrieval_k=args.retrieval_k, prior_k=args.prior_k if args.checkpoint else 0,
                            pnp=not args.no_pnp, refine=args.refine, min_inliers=args.min_inliers,
-                           prior_engine=getattr(args, "engine", "auto") or "auto")
+                           prior_engine=getattr(args, "engine", "auto") or "auto",
+                           trust_intrinsics=bool(getattr(args, "trust_intrinsics", False)))
 
 
 def _run_map_localize(args: argparse.Namespace) -> int:
@@ -604,6 +608,8 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-body-mb", type=float, default=16.0, help="largest upload or frame, MiB (default 16)")
     p.add_argument("--max-queue", type=int, default=32, help="queries allowed to wait; more get 503 (default 32)")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument("--trust-intrinsics", action="store_true",
+                   help="take query intrinsics that are not the map's camera as right (else those answers are unsure)")
     p.set_defaults(func=_run_serve)
 
 
@@ -611,7 +617,8 @@ def _run_serve(args: argparse.Namespace) -> int:
     from photoloc.serve import serve
 
     return serve(args.map, args.checkpoint, host=args.host, port=args.port, workers=args.workers, token=args.token,
-                 max_body_mb=args.max_body_mb, max_queue=args.max_queue, log_level=args.log_level)
+                 max_body_mb=args.max_body_mb, max_queue=args.max_queue, log_level=args.log_level,
+                 trust_intrinsics=args.trust_intrinsics)
 
 
 # --- track -------------------------------------------------------------------------------------------

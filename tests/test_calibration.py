@@ -136,7 +136,41 @@ def test_the_localizer_marks_an_answer_unsure_when_the_intrinsics_disagree(room)
     off = MapLocalizer(localizer.map, None, LocalizerConfig(check_intrinsics=False))
     frame = frames.frame(9)
     unchecked = off.localize(frame.image, scaled(frame.K, 0.9))
-    assert unchecked.intrinsics is None and unchecked.note == ""  # the switch
+    assert unchecked.intrinsics is None and "not the map's camera" in unchecked.note  # no check; still not ours
+    trusted = MapLocalizer(localizer.map, None, LocalizerConfig(check_intrinsics=False, trust_intrinsics=True))
+    assert trusted.localize(frame.image, scaled(frame.K, 0.9)).note == ""  # the two switches
+
+
+@slow
+def test_another_cameras_intrinsics_are_unsure_until_trusted(room):
+    localizer, frames, _ = room
+    frame = frames.frame(7)
+    gt = frames.poses()[7]
+    near = localizer.localize(frame.image, scaled(frame.K, 1.004))  # within FOREIGN_K_TOLERANCE: the map's camera
+    assert near.stage == "pnp" and not near.unsure and localizer.prepare_query(frame.image, scaled(frame.K, 1.004)
+                                                                               ).foreign == ""
+    big = np.ascontiguousarray(np.repeat(np.repeat(frame.image, 2, axis=0), 2, axis=1))  # 2x: the map's K, scaled
+    K2 = frame.K.copy()
+    K2[:2, :2] *= 2
+    K2[:2, 2] = (K2[:2, 2] + 0.5) * 2 - 0.5
+    assert localizer.prepare_query(big, K2).foreign == ""
+    # a 3 % focal error: below what the check flags (rel_focal 5 %), yet not the map's camera -> unsure, and why
+    off = localizer.localize(frame.image, scaled(frame.K, 1.03))
+    assert off.stage == "pnp" and off.unsure and off.confidence <= localizer.cfg.intrinsics_confidence
+    assert "not the map's camera" in off.note and "--trust-intrinsics" in off.note, off.note
+    # another camera, rightly calibrated (a crop: the principal point moves): unsure by default, sure when trusted
+    crop = np.ascontiguousarray(frame.image[20:, 30:])
+    Kc = frame.K.copy()
+    Kc[0, 2] -= 30
+    Kc[1, 2] -= 20
+    unsure = localizer.localize(crop, Kc)
+    assert unsure.stage == "pnp" and unsure.unsure and "not the map's camera" in unsure.note
+    trusting = MapLocalizer(localizer.map, None, LocalizerConfig(trust_intrinsics=True))
+    sure = trusting.localize(crop, Kc)
+    assert sure.stage == "pnp" and not sure.unsure and sure.note == "", sure.note
+    assert np.linalg.norm(sure.pose[:3, 3] - gt[:3, 3]) < 0.05
+    with pytest.raises(ConfigError, match="trust_intrinsics"):
+        LocalizerConfig(trust_intrinsics="yes")
 
 
 @slow

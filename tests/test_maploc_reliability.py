@@ -168,7 +168,7 @@ def test_case04_other_aspect_ratio_refused_without_K(localizer):
 def test_case15_big_query_with_K_is_downscaled_to_the_map(localizer):
     big = np.zeros((1500, 2000, 3), np.uint8)
     K = np.array([[1600.0, 0, 999.5], [0, 1600.0, 749.5], [0, 0, 1]])
-    image, Kq, scale = localizer.prepare_query(big, K)
+    image, Kq, scale, _ = localizer.prepare_query(big, K)
     assert image.shape[1] == W and Kq[0, 0] == pytest.approx(1600 * W / 2000) and scale == pytest.approx(1.0)
 
 

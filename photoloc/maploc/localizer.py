@@ -34,8 +34,11 @@ from photoloc.maploc.map import DescriptorModel, Map, file_sha256
 from photoloc.poses import nearest_poses
 
 __all__ = ["Correspondences", "LocalizerConfig", "LocalizeResult", "MapLocalizer", "PnPAnswer", "PnPEvidence", "Query",
-           "REFINE_MODES", "STAGES", "no_points", "one_per_keypoint", "pnp_evidence", "solve_pnp"]
+           "FOREIGN_K_TOLERANCE", "REFINE_MODES", "STAGES", "no_points", "one_per_keypoint", "pnp_evidence", "solve_pnp"]
 
+#: a query K within this of the map's camera (relative focal; principal point as a share of the width) is the map's
+#: camera: an image rescaled by another tool lands within it
+FOREIGN_K_TOLERANCE = 0.01
 
 
 @dataclass(frozen=True)
@@ -64,7 +67,12 @@ class LocalizerConfig:
     check_intrinsics: a PnP answer's inliers also estimate the query's intrinsics
     (photoloc.maploc.calibration.check_intrinsics, 5-8 ms of CPU); when the given ones disagree with the map, the
     answer's confidence is capped at intrinsics_confidence (below unsure_below: "unsure") and `note` says why;
-    calibration: that check's thresholds (photoloc.maploc.calibration.CalibrationConfig; None: defaults)."""
+    calibration: that check's thresholds (photoloc.maploc.calibration.CalibrationConfig; None: defaults);
+    trust_intrinsics: a query K other than the map's camera (Query.foreign: focal or principal point more than
+    1 % apart) is taken as right; off (the default), such an answer is capped at intrinsics_confidence ("unsure",
+    `note` says why): a wrong K is the commonest mistake and one frame's inliers seldom show a focal 10-25 % off
+    (benchmarks/results/confidence_calibration.md), so another camera's K must be vouched for (`photoloc
+    calibrate` checks it against the map; then --trust-intrinsics)."""
 
     retrieval_k: int = 5
     prior_k: int = 3
@@ -85,6 +93,7 @@ class LocalizerConfig:
     check_intrinsics: bool = True
     intrinsics_confidence: float = 0.5
     calibration: Any = None
+    trust_intrinsics: bool = False
 
     def confidence(self, evidence: PnPEvidence | None, min_inliers: int | None = None) -> float:
         """P(answer within 10 cm / 10 deg | its PnP evidence), a logistic of (1, ln inliers, coverage,
@@ -116,8 +125,9 @@ class LocalizerConfig:
             raise ConfigError(f"localizer.overlap: must be a bool, got {self.overlap!r}")
         if not isinstance(self.pnp, bool):
             raise ConfigError(f"localizer.pnp: must be a bool, got {self.pnp!r}")
-        if not isinstance(self.check_intrinsics, bool):
-            raise ConfigError(f"localizer.check_intrinsics: must be a bool, got {self.check_intrinsics!r}")
+        for name in ("check_intrinsics", "trust_intrinsics"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"localizer.{name}: must be a bool, got {getattr(self, name)!r}")
         if self.calibration is not None:
             from photoloc.maploc.calibration import CalibrationConfig
 
@@ -209,11 +219,13 @@ def no_points() -> tuple[np.ndarray, np.ndarray]:
 
 class Query(NamedTuple):
     """A query as it is matched (MapLocalizer.prepare_query): image HxWx3 uint8 RGB, K 3x3 at that size, scale:
-    its width over the map's source width (the RANSAC threshold scales with it)."""
+    its width over the map's source width (the RANSAC threshold scales with it); foreign: why K is not the map's
+    camera at that size (focal or principal point more than FOREIGN_K_TOLERANCE apart; "" when it is)."""
 
     image: np.ndarray
     K: np.ndarray
     scale: float
+    foreign: str = ""
 
     @property
     def size(self) -> tuple[int, int]:
@@ -428,13 +440,32 @@ class MapLocalizer:
             if w > 2 * W:  # matching at the map's resolution; a 12-MP query would take GBs and find nothing more
                 small = (W, max(8, round(h * W / w)))
                 image, intrinsics = resize_image(image, *small), intrinsics.scaled(*small)
-            return Query(image, intrinsics.matrix(), image.shape[1] / W)
+            K = intrinsics.matrix()
+            return Query(image, K, image.shape[1] / W, self._foreign(K, image.shape[1], image.shape[0]))
         if abs(w / h - W / H) > 0.01 * (W / H):
             raise DataError(f"query is {w}x{h} (aspect {w / h:.3f}), the map's camera {W}x{H} ({W / H:.3f}): "
                             "resizing would stretch it; give the query's intrinsics (--intrinsics FX FY CX CY)")
         if (h, w) != (H, W):  # the map's camera, resized: scale its intrinsics
             image = resize_image(image, W, H)
         return Query(image, self.map.source_K, 1.0)
+
+    def _foreign(self, K: np.ndarray, w: int, h: int) -> str:
+        """Why K (3x3 at w x h) is not the map's camera scaled to that size ("" when it is, within
+        FOREIGN_K_TOLERANCE of the width in principal point and relatively in focal)."""
+        from photoloc.data.camera import Intrinsics
+
+        W, H = self.map.source_size
+        S = self.map.source_K
+        ours = Intrinsics(S[0, 0], S[1, 1], S[0, 2], S[1, 2], W, H)
+        ours = ours.scaled(w, h) if (w, h) != (W, H) else ours
+        tol = FOREIGN_K_TOLERANCE
+        focal = max(abs(K[0, 0] / ours.fx - 1.0), abs(K[1, 1] / ours.fy - 1.0))
+        pp = max(abs(K[0, 2] - ours.cx), abs(K[1, 2] - ours.cy)) / w
+        if focal <= tol and pp <= tol:
+            return ""
+        return (f"intrinsics (fx {K[0, 0]:.1f}, cx {K[0, 2]:.1f}, cy {K[1, 2]:.1f}) are not the map's camera's "
+                f"(fx {ours.fx:.1f}, cx {ours.cx:.1f}, cy {ours.cy:.1f} at {w}x{h}) and one frame cannot confirm "
+                "them: unsure (check them with `photoloc calibrate`, then --trust-intrinsics)")
 
     def prior(self, image: np.ndarray) -> np.ndarray | None:
         """The regressor's camera-to-world 4x4 pose of a query image (None without a checkpoint)."""
@@ -605,6 +636,10 @@ class MapLocalizer:
             if intrinsics.disagrees:  # a pose under intrinsics the map contradicts: not to be trusted (issue 29)
                 confidence = min(confidence, cfg.intrinsics_confidence)
                 note = intrinsics.reason
+        if (pose is not None and query.foreign and not cfg.trust_intrinsics
+                and not (intrinsics is not None and intrinsics.disagrees)):
+            confidence = min(confidence, cfg.intrinsics_confidence)  # another camera's K, not vouched for
+            note = query.foreign
         if pose is None and prior is not None:
             pose, stage = prior, "prior"
         photometric = None

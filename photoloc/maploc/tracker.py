@@ -544,7 +544,7 @@ class Tracker:
         cfg, clock = self.cfg, {}
         started = t = time.perf_counter()
         grey_full = self._check(image, timestamp)
-        query, K, scale = self.localizer.prepare_query(image, K)
+        query, K, scale, _ = self.localizer.prepare_query(image, K)
         grey = grey_full if query is image else cv2.cvtColor(query, cv2.COLOR_RGB2GRAY)
         size = (query.shape[1], query.shape[0])
         dt = None if timestamp is None or self._last_time is None else float(timestamp) - self._last_time

@@ -52,7 +52,8 @@ _LOCALIZE_BODY = {"requestBody": {"required": True, "content": {
 @dataclass(frozen=True)
 class ServeOptions:
     """What create_app needs: the map and checkpoint, the token (None: no token), whether the bind address is
-    loopback only (then only loopback Host headers are served: no DNS rebinding), and the limits."""
+    loopback only (then only loopback Host headers are served: no DNS rebinding), the limits, and whether query
+    intrinsics other than the map's camera are taken as right (LocalizerConfig.trust_intrinsics)."""
 
     map: str
     checkpoint: str | None = None
@@ -61,6 +62,7 @@ class ServeOptions:
     max_body_bytes: int = ServiceLimits.max_body_bytes
     max_pixels: int = ServiceLimits.max_pixels
     max_queue: int = ServiceLimits.max_queue
+    trust_intrinsics: bool = False
 
     def limits(self) -> ServiceLimits:
         return ServiceLimits(max_body_bytes=self.max_body_bytes, max_pixels=self.max_pixels, max_queue=self.max_queue)
@@ -279,7 +281,8 @@ def _info_routes(app: FastAPI, service: LocalizationService) -> None:
 def create_app(options: ServeOptions, service: LocalizationService | None = None) -> FastAPI:
     """The app; loads the map (and checkpoint) into a LocalizationService unless one is given. Map or checkpoint
     errors (DataError / ConfigError naming the file) are raised here, before anything is served."""
-    service = service or LocalizationService(options.map, options.checkpoint, options.limits())
+    service = service or LocalizationService(options.map, options.checkpoint, options.limits(),
+                                              trust_intrinsics=options.trust_intrinsics)
     disable_created_metrics()  # no *_created series: the counters' start time is /health's uptime
 
     @contextlib.asynccontextmanager

@@ -86,7 +86,7 @@ def _check_loads(options: ServeOptions) -> None:
 
 def serve(map_path: str, checkpoint: str | None = None, host: str = "127.0.0.1", port: int = 8000, workers: int = 1,
           token: str | None = None, max_body_mb: float = 16.0, max_queue: int = 32, graceful_s: float = 30.0,
-          log_level: str = "info") -> int:
+          log_level: str = "info", trust_intrinsics: bool = False) -> int:
     """Run the service until SIGTERM/SIGINT; returns 0 after a graceful stop. ConfigError / DataError for a bad
     map, checkpoint, address or setting (before anything is served)."""
     token = token or os.environ.get(ENV_TOKEN) or None
@@ -101,7 +101,8 @@ def serve(map_path: str, checkpoint: str | None = None, host: str = "127.0.0.1",
     if not os.path.isdir(map_path):
         raise DataError("no such map folder (build one with `photoloc map build`)", map_path)
     options = ServeOptions(map=str(map_path), checkpoint=str(checkpoint) if checkpoint else None, token=token,
-                           loopback=loopback, max_body_bytes=int(max_body_mb * 1024 * 1024), max_queue=max_queue)
+                           loopback=loopback, max_body_bytes=int(max_body_mb * 1024 * 1024), max_queue=max_queue,
+                           trust_intrinsics=bool(trust_intrinsics))
     options.limits()  # checks the limits
     if workers == 1:
         config = uvicorn_config(create_app(options), options, log_level, graceful_s)  # loads map + checkpoint

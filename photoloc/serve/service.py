@@ -125,14 +125,16 @@ class LocalizationService:
     intrinsics, Busy when the queue is full. `map_summary()` -> what GET /map sends."""
 
     def __init__(self, map_path: str | os.PathLike, checkpoint: str | os.PathLike | None = None,
-                 limits: ServiceLimits = ServiceLimits(), localizer_config: Any = None):
+                 limits: ServiceLimits = ServiceLimits(), localizer_config: Any = None,
+                 trust_intrinsics: bool = False):
         from photoloc.maploc.localizer import LocalizerConfig, MapLocalizer
 
         self.limits = limits
         self.map_path = Path(map_path)
         self.checkpoint = Path(checkpoint) if checkpoint is not None else None
         if localizer_config is None:
-            localizer_config = LocalizerConfig(prior_k=3 if checkpoint is not None else 0)
+            localizer_config = LocalizerConfig(prior_k=3 if checkpoint is not None else 0,
+                                               trust_intrinsics=trust_intrinsics)
         self.localizer = MapLocalizer(self.map_path, self.checkpoint, localizer_config)
         self.metrics = Metrics()
         self.started = time.time()
