@@ -272,9 +272,12 @@ def markdown(info: dict, cfg: LocalizerConfig) -> str:
 
 
 # --- wrong calibrations (issue 29) ---------------------------------------------------------------------------
-#: name -> (focal factor, principal-point offset in px at 640 px width)
+#: name -> (focal factor, principal-point offset in px at 640 px width[, crop px at 640 px width from the left and
+#: top (another camera: the image cropped, its K the right one for the crop), trust_intrinsics])
 WRONG_K = {"right": (1.0, 0.0), "focal -10%": (0.9, 0.0), "focal +10%": (1.1, 0.0), "focal -25%": (0.75, 0.0),
-           "focal +25%": (1.25, 0.0), "pp +100 px": (1.0, 100.0)}
+           "focal +25%": (1.25, 0.0), "pp +100 px": (1.0, 100.0), "focal -10%, trusted": (0.9, 0.0, 0, True),
+           "another camera (crop 40 px, right K)": (1.0, 0.0, 40, False),
+           "another camera (crop 40 px, right K), trusted": (1.0, 0.0, 40, True)}
 #: the tuning variants (--calibration-tune): finer, to see where the check starts to see the error
 TUNE_K = {"right": (1.0, 0.0), "focal -5%": (0.95, 0.0), "focal +5%": (1.05, 0.0), "focal -10%": (0.9, 0.0),
           "focal +10%": (1.1, 0.0), "focal -25%": (0.75, 0.0), "focal +25%": (1.25, 0.0), "pp +50 px": (1.0, 50.0),
@@ -282,15 +285,31 @@ TUNE_K = {"right": (1.0, 0.0), "focal -5%": (0.95, 0.0), "focal +5%": (1.05, 0.0
 CLOSE_M, CLOSE_DEG = 0.05, 5.0
 
 
-def wrong_K(K: np.ndarray, width: int, variant: tuple[float, float]) -> np.ndarray:
+def wrong_K(K: np.ndarray, width: int, variant: tuple) -> np.ndarray:
     """K with its focal scaled and its principal point moved (px at 640 width, scaled to `width`)."""
-    factor, offset = variant
+    factor, offset = variant[:2]
     out = np.array(K, np.float64)
     out[0, 0] *= factor
     out[1, 1] *= factor
     out[0, 2] += offset * width / 640
     out[1, 2] += offset * width / 640
     return out
+
+
+def variant_query(image: np.ndarray, K: np.ndarray, variant: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """(image, K) of a variant: K made wrong (wrong_K), or the image cropped by variant[2] px (at 640 px width)
+    from the left and top with its K moved to match (the right K of another camera, not the map's)."""
+    crop = round(variant[2] * image.shape[1] / 640) if len(variant) > 2 else 0
+    K = wrong_K(K, image.shape[1], variant)
+    if crop:
+        image = np.ascontiguousarray(image[crop:, crop:])
+        K[0, 2] -= crop
+        K[1, 2] -= crop
+    return image, K
+
+
+def _trusted(variant: tuple) -> bool:
+    return bool(variant[3]) if len(variant) > 3 else False
 
 
 def tum_sets(args) -> tuple[Map, FrameStore] | None:
@@ -325,21 +344,23 @@ def _error(pose: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
 def calibration_frames(the_map: Map, queries: FrameStore, variants: dict) -> dict[str, list[dict]]:
     """Every query localized (MapLocalizer.localize, default settings) with each K variant -> variant -> records
     (error, confidence before / after the check, the check's statistics)."""
-    localizer = MapLocalizer(the_map, None, LocalizerConfig())
-    cfg, gt = localizer.cfg, queries.poses()
+    localizers = {trust: MapLocalizer(the_map, None, LocalizerConfig(trust_intrinsics=trust))
+                  for trust in (False, True)}
+    cfg, gt = localizers[False].cfg, queries.poses()
     out: dict[str, list[dict]] = {name: [] for name in variants}
     for i in range(len(queries)):
         frame = queries.frame(i)
         for name, variant in variants.items():
-            K = wrong_K(frame.K, frame.image.shape[1], variant)
+            image, K = variant_query(frame.image, frame.K, variant)
+            localizer = localizers[_trusted(variant)]
             cpu = time.process_time()
-            res = localizer.localize(frame.image, K)
+            res = localizer.localize(image, K)
             cpu = 1000 * (time.process_time() - cpu)
             check_cpu = None
             if res.intrinsics is not None:  # the check's own CPU time (the stage's wall time includes waiting)
                 from photoloc.maploc.calibration import check_intrinsics
 
-                size = (frame.image.shape[1], frame.image.shape[0])
+                size = (image.shape[1], image.shape[0])
                 check_cpu = time.process_time()
                 for _ in range(3):
                     check_intrinsics(res.points2d, res.points3d, K, size, res.pose)
@@ -353,6 +374,7 @@ def calibration_frames(the_map: Map, queries: FrameStore, variants: dict) -> dic
                               "error_m": te, "error_deg": re, "right": bool(te < RIGHT_M and re < RIGHT_DEG),
                               "close": bool(te < CLOSE_M and re < CLOSE_DEG),
                               "verdict": check.verdict if check else None,
+                              "foreign": "not the map's camera" in res.note,
                               "ratio": check.ratio if check else None, "z": list(check.z) if check else None,
                               "F": list(check.F) if check else None,
                               "pp": [check.cx - check.given[2], check.cy - check.given[3]] if check else None,
@@ -366,15 +388,17 @@ def calibration_tracks(the_map: Map, queries: FrameStore, variants: dict) -> dic
     from photoloc.maploc.stream import store_sequences
     from photoloc.maploc.tracker import Tracker
 
-    tracker = Tracker(MapLocalizer(the_map, None, LocalizerConfig()))
-    unsure_below = tracker.localizer.cfg.unsure_below
+    trackers = {trust: Tracker(MapLocalizer(the_map, None, LocalizerConfig(trust_intrinsics=trust)))
+                for trust in (False, True)}
+    unsure_below = trackers[False].localizer.cfg.unsure_below
     out: dict[str, list[dict]] = {name: [] for name in variants}
     for name, variant in variants.items():
+        tracker = trackers[_trusted(variant)]
         for _, frames in store_sequences(queries):
             tracker.reset()
             for frame in frames:
-                K = wrong_K(frame.K, frame.image.shape[1], variant)
-                r = tracker.track(frame.image, frame.timestamp, K)
+                image, K = variant_query(frame.image, frame.K, variant)
+                r = tracker.track(image, frame.timestamp, K)
                 te, re = _error(r.pose, frame.gt)
                 out[name].append({"state": r.state, "confidence": r.confidence, "error_m": te, "error_deg": re,
                                   "right": bool(te < RIGHT_M and re < RIGHT_DEG),
@@ -396,7 +420,7 @@ def calibration_rows(records: dict[str, list[dict]], unsure_below: float, tracki
         else:
             sure = [r["confidence"] >= unsure_below and r["stage"].startswith("pnp") for r in recs]
             before = [r["confidence_unchecked"] >= unsure_below and r["stage"].startswith("pnp") for r in recs]
-            flagged = sum(r["verdict"] == "disagree" for r in recs)
+            flagged = sum(r["verdict"] == "disagree" or r.get("foreign", False) for r in recs)
         right = [r["right"] for r in recs]
         far = [not r["close"] for r in recs]
         rows.append({"variant": name, "n": len(recs), "flagged": flagged,
@@ -469,7 +493,10 @@ def _machine_lines(info: dict) -> list[str]:
 def calibration_markdown(info: dict) -> str:
     s = info["settings"]
     lines = ["# Wrong calibrations: the intrinsics check against the map (issue 29)", "",
-             f"Each query given a wrong K; sure = confidence >= {s['unsure_below']} (per frame) / not lost and "
+             "Each query given a wrong K (or, \"another camera\", cropped with the right K for the crop: not the map's "
+             "camera; \"trusted\": LocalizerConfig(trust_intrinsics=True)); flagged: the check disagreed, or (per "
+             "frame) the K is not the map's camera and was not trusted; "
+             f"sure = confidence >= {s['unsure_below']} (per frame) / not lost and "
              f"confidence >= it (tracking); far = more than 5 cm or 5 deg off; right = within 10 cm / 10 deg. "
              "\"before\": the same answers with the check off (per frame: the confidence without the cap; tracking: "
              "every frame it claimed, tracking or relocalized, before the check stopped it). Check: "

@@ -217,7 +217,7 @@ def photometric_step(tracker: Tracker, store: FrameStore, frames: int = 60, ever
         r = tracker.track(frame.image, n / 30.0, frame.K)
         if n % every != every - 1 or r.state != "tracking":
             continue
-        query, K, _ = tracker.localizer.prepare_query(frame.image, frame.K)
+        query, K, _, _ = tracker.localizer.prepare_query(frame.image, frame.K)
         start = time.process_time()
         out = tracker.localizer.refine(query, K, r.pose, r.keyframes[:3] or tracker.localizer.nearest_keyframes(
             r.pose, 3))

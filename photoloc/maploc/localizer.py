@@ -33,8 +33,9 @@ from photoloc.maploc.features import FeatureConfig, LocalFeatures, extract, matc
 from photoloc.maploc.map import DescriptorModel, Map, file_sha256
 from photoloc.poses import nearest_poses
 
-__all__ = ["Correspondences", "LocalizerConfig", "LocalizeResult", "MapLocalizer", "PnPAnswer", "PnPEvidence", "Query",
-           "FOREIGN_K_TOLERANCE", "REFINE_MODES", "STAGES", "no_points", "one_per_keypoint", "pnp_evidence", "solve_pnp"]
+__all__ = ["Correspondences", "FOREIGN_K_TOLERANCE", "LocalizerConfig", "LocalizeResult", "MapLocalizer", "PnPAnswer",
+           "PnPEvidence", "Query", "REFINE_MODES", "STAGES", "no_points", "one_per_keypoint", "pnp_evidence",
+           "solve_pnp"]
 
 #: a query K within this of the map's camera (relative focal; principal point as a share of the width) is the map's
 #: camera: an image rescaled by another tool lands within it
