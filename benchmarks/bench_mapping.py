@@ -74,16 +74,19 @@ def synthetic(n: int, size: tuple[int, int], seed: int = 1) -> dict:
             "times": np.arange(n) / 30.0}
 
 
-def tum(root: Path, cache: Path) -> dict:
+def tum(root: Path, cache: Path, calibration: str = "ros") -> dict:
+    """The TUM sample read with `calibration` ("ros": the benchmark's recommended 525 px pinhole, as recorded; a
+    distorted one such as "fr1": undistorted on read)."""
     from photoloc.data.frames import FrameSettings
     from photoloc.data.recording import RecordingSettings
     from photoloc.data.tum import open_tum
 
-    store = open_tum(root, "all", FrameSettings(640, 480), RecordingSettings(calibration="ros"), cache_dir=cache,
-                     progress=False)
+    options = RecordingSettings(calibration=calibration, undistort=calibration != "ros")
+    store = open_tum(root, "all", FrameSettings(640, 480), options, cache_dir=cache / calibration, progress=False)
     frames = [(f.image, f.depth, f.K) for f in (store.frame(i) for i in range(len(store)))]
-    return {"name": f"TUM fr1/rpy sample ({len(frames)} frames)", "frames": frames, "gt": store.poses(),
-            "times": np.array([r.timestamp for r in store.records])}
+    how = "the ROS default 525 px, as recorded" if calibration == "ros" else f"{calibration}, undistorted"
+    return {"name": f"TUM fr1/rpy sample ({len(frames)} frames), calibration {how}", "frames": frames,
+            "gt": store.poses(), "times": np.array([r.timestamp for r in store.records])}
 
 
 def sevenscenes(root: Path, cache: Path) -> list[dict]:
@@ -136,6 +139,7 @@ def run_mapper(data: dict, overrides: dict, descriptor) -> dict:
                keyframes=r["keyframes"], edges=r["edges"], loops=r["loops"], relocalizations=r["relocalizations"],
                unjoined_segments=len(r["unjoined_segments"]), stage_seconds=r["seconds"],
                tracking_pnp_px=r["residuals"]["tracking_pnp_px_median"],
+               edge_depth_relative=r["residuals"]["edge_depth_relative_median"],
                bundle_adjustment=r["residuals"]["bundle_adjustment"], photometric=r["photometric"])
     return row
 
@@ -222,6 +226,8 @@ def markdown(results: dict) -> str:
                 ba = row["bundle_adjustment"]
                 notes.append(f"BA reprojection {ba['reprojection_rms_px_before']:.2f} -> "
                              f"{ba['reprojection_rms_px_after']:.2f} px")
+            if row.get("edge_depth_relative") is not None:
+                notes.append(f"edge depth residual {100 * row['edge_depth_relative']:.2f} %")
             if row.get("photometric"):
                 p = row["photometric"]
                 notes.append(f"photometric cost {p['cost_before_mean']:.4f} -> {p['cost_after_mean']:.4f}")
@@ -246,6 +252,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="the synthetic room only, 60 frames")
     p.add_argument("--no-open3d", action="store_true", help="skip the Open3D rows")
     p.add_argument("--tum", type=Path, default=default_tum())
+    p.add_argument("--tum-calibrations", default="ros,fr1",
+                   help="the TUM sample is mapped once per calibration (photoloc.data.tum.TUM_CALIBRATIONS; other than "
+                        "ros: undistorted); the residuals (no ground truth) say which fits")
     p.add_argument("--sevenscenes", type=Path, default=default_root())
     p.add_argument("--synthetic-frames", type=int, default=120)
     p.add_argument("--only", default="synthetic,tum,7scenes", help="recordings to run (default: all three kinds)")
@@ -283,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
         datasets.append(("synthetic", synthetic(60 if args.quick else args.synthetic_frames, (640, 480))))
     if not args.quick:
         if "tum" in only and args.tum.is_dir():
-            datasets.append(("tum", tum(args.tum, args.cache)))
+            datasets += [("tum", tum(args.tum, args.cache, c)) for c in args.tum_calibrations.split(",")]
         if "7scenes" in only and args.sevenscenes.is_dir():
             datasets += [("7scenes", d) for d in sevenscenes(args.sevenscenes, args.cache)]
     steps_on = set(args.steps_on.split(","))

@@ -23,6 +23,7 @@ from photoloc.errors import ConfigError, DataError
 from photoloc.evaluate import trajectory_metrics
 from photoloc.maploc import MapLocalizer
 from photoloc.mapping import Mapper, MapperConfig
+from photoloc.poses import pose_error
 
 pytestmark = pytest.mark.slow  # a rendered room, mapped once through the CLI and 32 frames once more
 
@@ -126,6 +127,20 @@ def test_a_black_burst_is_relocalized(store, room):
     np.testing.assert_allclose(result.poses[0], np.eye(4), atol=1e-9)
     ok = result.tracked
     assert ate(result.poses[ok], room[1][:32][ok]) < 0.015
+
+
+def test_frames_out_of_order_or_duplicated_are_relocalized_not_guessed(store, room):
+    """A block of frames played backwards after a jump ahead, and repeated frames: every frame keeps a pose from
+    tracking or relocalization against the keyframes so far, in one segment, as accurate as in order."""
+    frames = frames_of(store)[:32]
+    order = list(range(12)) + list(range(24, 16, -1)) + [16, 16, 16] + list(range(12, 16)) + list(range(24, 32))
+    result = Mapper(MapperConfig(bundle_adjustment=False)).run([frames[i] for i in order])
+    assert result.tracked.all() and not result.report["unjoined_segments"], result.report["segments"]
+    gt = room[1][:32][order]
+    assert ate(result.poses, gt) < 0.015
+    dup = [k for k, i in enumerate(order) if i == 16]
+    t, r = pose_error(result.poses[dup[0]], result.poses[dup[-1]])
+    assert t < 0.005 and r < 0.5  # the same frame, the same pose
 
 
 def test_bad_input(store):
