@@ -1,6 +1,8 @@
 """`photoloc demo`: the README's first command. Synthesise a room (or use the real 7-Scenes sample), train
 the cpu preset with the full loss L_D + L_P + L_S, evaluate on the test split, build the map of the training
-split and localize the test split against it, print both tables and say where the plots are."""
+split and localize / track the test split against it, print the tables and say where the plots are; then the path
+from a raw recording: the first training sequence mapped with no pose file (photoloc.mapping, `map build --poses
+estimate`), its trajectory scored against the ground truth it never saw."""
 
 from __future__ import annotations
 
@@ -8,6 +10,8 @@ import os
 import shutil
 import time
 from pathlib import Path
+
+import numpy as np
 
 from photoloc.errors import DataError
 
@@ -69,6 +73,7 @@ def run_demo(real: bool = False, out: str | os.PathLike = "runs/demo", quick: bo
     print(f"total {time.perf_counter() - started:.0f} s; metrics, predictions and plots in {run / 'eval'} "
           f"(regressor) and {run / 'eval-map'} (map localizer): " + ", ".join(metrics.get("plots", [])))
     metrics["map_localizer"] = map_metrics
+    metrics["mapping"] = _raw_path(root, scene, run)
     return metrics
 
 
@@ -112,6 +117,34 @@ def _track(the_map, checkpoint: Path, store, run: Path) -> dict:
           + f"; median {metrics['latency_ms']['total']['median_ms']:.1f} ms per frame, "
           f"{metrics['frames_per_second']:.1f} frames/s")
     return {k: metrics[k] for k in ("median_translation_m", "median_rotation_deg", "states", "frames_per_second")}
+
+
+def _raw_path(root: Path, scene: str, run: Path) -> dict:
+    """The first training sequence mapped without its pose files (`photoloc map build --poses estimate`) into
+    RUN/map-estimated; its trajectory against the ground truth (evo APE, SE(3)-aligned); print the row."""
+    from photoloc.data.cache import FrameStore
+    from photoloc.data.camera import load_calibration
+    from photoloc.data.frames import FrameSettings
+    from photoloc.data.sevenscenes import list_frames
+    from photoloc.evaluate import trajectory_metrics
+    from photoloc.mapping import map_and_write
+
+    records = list_frames(root, scene, "train")
+    first = [r for r in records if r.sequence == records[0].sequence]
+    calibration = load_calibration(root / scene)
+    store = FrameStore.from_records(first, calibration, FrameSettings(*calibration.color.size), progress=False,
+                                    split=first[0].sequence)
+    print(f"mapping {len(store)} frames of {first[0].sequence} without poses (photoloc map build --poses estimate):")
+    result = map_and_write(root, scene, "train", run / "map-estimated", store=store, overwrite=True, progress=False)
+    ok = result.tracked
+    t = np.arange(len(store), dtype=np.float64) / 30.0
+    m = trajectory_metrics(t[ok], result.poses[ok], t, store.poses(), align=True)
+    ate = m["ape_translation_m"]
+    print(f"its trajectory against the ground truth it never saw: ATE RMSE {ate['rmse']:.4f} m, median "
+          f"{ate['median']:.4f} m (SE(3)-aligned, {int(ok.sum())} of {len(store)} frames); "
+          f"{result.report['frames_per_s']} frames/s")
+    return {"frames": len(store), "with_pose": int(ok.sum()), "ate_rmse_m": float(ate["rmse"]),
+            "ate_median_m": float(ate["median"]), "frames_per_s": result.report["frames_per_s"]}
 
 
 def _synth_params(scene_dir: Path) -> dict | None:

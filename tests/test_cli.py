@@ -120,3 +120,7 @@ def test_demo_quick_end_to_end(tmp_path, capsys, monkeypatch):
     track_metrics = json.loads((tmp_path / "demo" / "run" / "eval-track" / "metrics.json").read_text())
     assert track_metrics["frames"] == 30 and abs(sum(track_metrics["states"].values()) - 1) < 1e-9
     assert np.isfinite(map_metrics["median_translation_m"])
+    # the path from a raw recording: the first training sequence mapped without its pose files
+    assert "without poses" in out and "ATE RMSE" in out
+    assert (tmp_path / "demo" / "run" / "map-estimated" / "trajectory.txt").is_file()
+    assert (tmp_path / "demo" / "run" / "map-estimated" / "manifest.json").is_file()
