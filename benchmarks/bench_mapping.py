@@ -268,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="7-Scenes sequences that get the Open3D rows (default: the two test sequences; Open3D runs at "
                         "~0.5 frames/s under this load)")
     p.add_argument("--cache", type=Path, default=Path("/tmp/photoloc-bench-mapping-cache"))
+    p.add_argument("--stem", help="result file name (default: mapping, mapping_quick or mapping_<only>)")
     p.add_argument("--merge", nargs="+", type=Path,
                    help="no run: merge these result JSONs (runs of --only ... side by side) into mapping.json / .md")
     args = p.parse_args(argv)
@@ -297,8 +298,8 @@ def main(argv: list[str] | None = None) -> int:
             datasets += [("7scenes", d) for d in sevenscenes(args.sevenscenes, args.cache)]
     steps_on = set(args.steps_on.split(","))
     photometric_on = set(args.photometric_on.split(",")) | ({"synthetic"} if args.quick else set())
-    stem = "mapping_quick" if args.quick else "mapping" if only >= {"synthetic", "tum", "7scenes"} else \
-        "mapping_" + "_".join(sorted(only))
+    stem = args.stem or ("mapping_quick" if args.quick else "mapping" if only >= {"synthetic", "tum", "7scenes"}
+                         else "mapping_" + "_".join(sorted(only)))
     for kind, data in datasets:
         rec = {"name": data["name"], "rows": {}}
         if kind == "tum":
