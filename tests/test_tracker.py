@@ -278,12 +278,13 @@ def test_bad_stream_input(localizer, stores):
     test = stores[0]
     tracker = Tracker(localizer, CFG)
     tracker.track(test.frame(0).image, 1.0, test.frame(0).K)
-    for stamp in (1.0, 0.5, float("nan")):
-        with pytest.raises(DataError, match="timestamp"):
+    for k, stamp in enumerate((1.0, 0.5, float("nan"))):  # each message names the frame's own index
+        with pytest.raises(DataError, match=f"frame {k + 1}: timestamp"):
             tracker.track(test.frame(1).image, stamp, test.frame(1).K)
-    with pytest.raises(DataError, match="stream started at 320x240"):
+    with pytest.raises(DataError, match="frame 4 is 160x120, the stream started at 320x240"):
         tracker.track(np.zeros((120, 160, 3), np.uint8), 2.0)
     assert tracker.track(test.frame(1).image, 2.0, test.frame(1).K).state == "tracking"  # the stream goes on
+    assert (tracker.received, tracker.frames) == (6, 2)
     for bad in ({"method": "slam"}, {"motion": "jerk"}, {"keyframes": 0}, {"max_jump_m": -1.0},
                 {"feature_width": -1}, {"features": "surf"}, {"min_inliers": 3}, {"asynchronous": 1},
                 {"flow_check_px": -1.0}, {"flow_sets": 0}, {"anchor_retrieval": -1}, {"flow_chain": "yes"}):

@@ -237,25 +237,29 @@ class Tracker:
         self._lose()  # no motion, no flow points
         self._sift_features = None  # this frame's SIFT, when an anchor computed it
         self._relocalize_next = False  # the anchor's worker failed: the next anchor is a relocalization
-        self.frames = 0
+        self.frames = 0  # frames accepted since the reset
+        self.received = 0  # frames given since the reset, refused ones included: the index messages name
         self._disagree: tuple[np.ndarray, str, int] | None = None  # intrinsics the map contradicts: K, why, frame
         self._views: deque = deque(maxlen=6)  # the last anchors' (inliers 2D, 3D, pose): the pooled check
 
     # --- steps -------------------------------------------------------------------------------------
     def _check(self, image: np.ndarray, timestamp: float | None) -> np.ndarray:
-        """The frame's grey image; a frame of another size or a timestamp not after the last -> DataError."""
+        """The frame's grey image; a frame of another size or a timestamp not after the last -> DataError naming
+        the frame's index in the stream (refused frames counted)."""
+        index = self.received
+        self.received += 1
         image = np.asarray(image)
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-            raise DataError(f"frame {self.frames}: must be HxWx3 uint8 RGB, got {image.shape} {image.dtype}")
+            raise DataError(f"frame {index}: must be HxWx3 uint8 RGB, got {image.shape} {image.dtype}")
         size = (image.shape[1], image.shape[0])
         if self._size is not None and size != self._size:
-            raise DataError(f"frame {self.frames} is {size[0]}x{size[1]}, the stream started at "
+            raise DataError(f"frame {index} is {size[0]}x{size[1]}, the stream started at "
                             f"{self._size[0]}x{self._size[1]}")
         if timestamp is not None:
             if not math.isfinite(float(timestamp)):
-                raise DataError(f"frame {self.frames}: timestamp {timestamp!r} is not a finite number")
+                raise DataError(f"frame {index}: timestamp {timestamp!r} is not a finite number")
             if self._last_time is not None and float(timestamp) <= self._last_time:
-                raise DataError(f"frame {self.frames}: timestamp {timestamp} is not after the previous frame's "
+                raise DataError(f"frame {index}: timestamp {timestamp} is not after the previous frame's "
                                 f"{self._last_time} (frames out of order or duplicated)")
         self._size = size
         return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
