@@ -143,6 +143,42 @@ def test_frames_out_of_order_or_duplicated_are_relocalized_not_guessed(store, ro
     assert t < 0.005 and r < 0.5  # the same frame, the same pose
 
 
+def test_an_edge_that_contradicts_the_chain_is_dropped(store, room, monkeypatch):
+    """A wrong PnP between keyframes (here: every local edge moved 0.5 m, as repeated texture can do) must not pull
+    the graph: such edges disagree with the front end's chain and are dropped, the trajectory stays right; with
+    the check made blind (a bound of 10 m) the same edges wreck it."""
+    import photoloc.mapping.mapper as mapper_module
+
+    frames = frames_of(store)[:32]
+    real, inside = mapper_module.relative_pose, {"local": False}
+
+    def wrong(*args, **kwargs):
+        rel = real(*args, **kwargs)
+        if inside["local"] and rel.T is not None:
+            T = rel.T.copy()
+            T[0, 3] += 0.5
+            rel = rel._replace(T=T)
+        return rel
+
+    original = Mapper._local_edges
+
+    def local_edges(self, new, parent):
+        inside["local"] = True
+        try:
+            return original(self, new, parent)
+        finally:
+            inside["local"] = False
+
+    monkeypatch.setattr(mapper_module, "relative_pose", wrong)
+    monkeypatch.setattr(Mapper, "_local_edges", local_edges)
+    checked = Mapper(MapperConfig(bundle_adjustment=False)).run(frames)
+    blind = Mapper(MapperConfig(bundle_adjustment=False, edge_max_jump_m=10.0, edge_max_jump_deg=90.0)).run(frames)
+    gt = room[1][:32]
+    assert checked.report["edges_rejected_jump"] > 0 and "local" not in checked.report["edges"]
+    assert ate(checked.poses, gt) < 0.015, ate(checked.poses, gt)
+    assert blind.report["edges_rejected_jump"] == 0 and ate(blind.poses, gt) > 0.05, ate(blind.poses, gt)
+
+
 def test_bad_input(store):
     frames = frames_of(store)[:6]
     with pytest.raises(DataError, match="no depth"):

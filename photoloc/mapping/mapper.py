@@ -49,6 +49,10 @@ class MapperConfig:
     edges need this many distinct PnP inliers; depth_range: (near, far) m of plausible points;
     keyframe_translation_m / keyframe_rotation_deg: a frame this far from its keyframe becomes one;
     keyframe_min_tracked: ... or when fewer than this share of the keyframe's corners are still followed;
+    edge_max_jump_m / edge_max_jump_deg: a keyframe's edge to its parent re-solved with SIFT, and its local edges,
+    must agree with the front end's chain this well, else they are dropped (the parent's keeps the flow's pose): a
+    wrong PnP among repeated texture would otherwise pull the whole graph (a 1.3 m local edge did, on a synthetic
+    room);
     min_depth_fraction: a keyframe needs this share of valid depth pixels; local_window: edges to this many
     keyframes before the parent; photometric: refine keyframe edges with L_P + L_S; loops: look for loop
     closures; loop_candidates / loop_min_similarity: retrieval's top-k and its cosine floor; loop_min_gap:
@@ -69,6 +73,8 @@ class MapperConfig:
     keyframe_translation_m: float = 0.10
     keyframe_rotation_deg: float = 10.0
     keyframe_min_tracked: float = 0.5
+    edge_max_jump_m: float = 0.05
+    edge_max_jump_deg: float = 3.0
     min_depth_fraction: float = 0.2
     local_window: int = 3
     photometric: bool = False
@@ -100,6 +106,7 @@ class MapperConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ConfigError(f"mapper.{name}: must be an integer >= {low}, got {v!r}")
         positive = ("pnp_threshold_px", "keyframe_translation_m", "keyframe_rotation_deg", "loop_max_jump_m",
+                    "edge_max_jump_m", "edge_max_jump_deg",
                     "loop_max_jump_deg", "rot_sigma_deg", "trans_sigma_m", "depth_sigma_at_1m")
         for name in positive:
             v = getattr(self, name)
@@ -212,7 +219,8 @@ class Mapper:
         self.track_uv = np.zeros((0, 2), np.float32)
         self.size: tuple[int, int] | None = None
         self.counts = {"relocalized": 0, "segments_started": 0, "loop_candidates": 0, "loop_verified": 0,
-                       "loop_accepted": 0, "loop_rejected_jump": 0, "local_edges": 0, "depth_frames_zero": 0}
+                       "loop_accepted": 0, "loop_rejected_jump": 0, "local_edges": 0, "depth_frames_zero": 0,
+                       "edges_rejected_jump": 0}
         self.photometric: list[dict] = []
         self.seconds = {"flow": 0.0, "keyframes": 0.0, "relocalization": 0.0, "loops": 0.0, "photometric": 0.0,
                         "descriptor": 0.0}
@@ -287,8 +295,12 @@ class Mapper:
             extra = (flow.uv, flow.xyz, flow.uv_key) if flow is not None else None
             rel = relative_pose(parent, new.kp, new.desc, K, self.size, cfg.features.ratio, cfg.pnp_threshold_px,
                                 cfg.min_inliers, cfg.depth_range, extra)
+            base = flow if flow is not None else reloc
+            if rel.T is not None and base is not None and base.T is not None and not self._agrees(rel.T, base.T):
+                self.counts["edges_rejected_jump"] += 1
+                rel = base
             if rel.T is None:
-                rel = flow if flow is not None else reloc
+                rel = base
             T = rel.T
             if cfg.photometric:
                 T = self._photometric_edge(parent, new, T)
@@ -324,10 +336,18 @@ class Mapper:
             rel = relative_pose(key, new.kp, new.desc, new.K, self.size, cfg.features.ratio, cfg.pnp_threshold_px,
                                 cfg.min_inliers, cfg.depth_range)
             if rel.T is not None and rel.evidence.coverage >= cfg.loop_min_coverage:
+                if not self._agrees(self.init[k] @ rel.T, self.init[new.id]):
+                    self.counts["edges_rejected_jump"] += 1
+                    continue
                 self.edges.append(Edge(k, new.id, rel.T, "local", rel.evidence.inliers, rel.evidence.coverage,
                                        rel.uv_key, rel.xyz, rel.uv))
                 self.counts["local_edges"] += 1
         self.seconds["keyframes"] += time.perf_counter() - t
+
+    def _agrees(self, T: np.ndarray, reference: np.ndarray) -> bool:
+        """Whether pose T lies within edge_max_jump_m / edge_max_jump_deg of `reference` (4x4 each)."""
+        jump_m, jump_deg = pose_error(T, reference)
+        return jump_m <= self.cfg.edge_max_jump_m and jump_deg <= self.cfg.edge_max_jump_deg
 
     def _describe(self, rgb: np.ndarray) -> np.ndarray:
         if self._descriptor is None:
@@ -550,6 +570,7 @@ class Mapper:
             "loops": {"candidates": self.counts["loop_candidates"], "verified": self.counts["loop_verified"],
                       "accepted": self.counts["loop_accepted"], "rejected_jump": self.counts["loop_rejected_jump"]},
             "relocalizations": self.counts["relocalized"], "segments": segments,
+            "edges_rejected_jump": self.counts["edges_rejected_jump"],
             "unjoined_segments": [s for s in segments if not s["main"]],
             "frames_without_depth": self.counts["depth_frames_zero"],
             "residuals": {"tracking_pnp_px_median": float(np.median(self.residual_px)) if self.residual_px else None,
