@@ -56,6 +56,11 @@ ROWS = {  # key -> (label, TrackerConfig); rows whose config is asynchronous are
              "keyframes) every 3 frames on a second thread", TrackerConfig()),
     "flow_sync": ("tracker, default settings, the anchor in line (tracker.asynchronous=false)",
                   TrackerConfig(asynchronous=False)),
+    "flow_chained": ("tracker, default, the asynchronous anchor carried through the frames since (flow_chain)",
+                     TrackerConfig(flow_chain=True)),
+    "flow_every1": ("tracker, default, the asynchronous anchor resubmitted as soon as it is back (anchor_every=1)",
+                    TrackerConfig(anchor_every=1)),
+    "flow_every1_chained": ("tracker, anchor_every=1 and flow_chain", TrackerConfig(anchor_every=1, flow_chain=True)),
     "before": ("tracker, the previous default (issue 19: anchor in line every 10 frames, 2 chosen keyframes, no "
                "forward-backward check)", BEFORE),
     "step_check": ("tracker, the previous default + the forward-backward check (1 px)",
