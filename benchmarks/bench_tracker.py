@@ -56,6 +56,11 @@ ROWS = {  # key -> (label, TrackerConfig); rows whose config is asynchronous are
              "keyframes) every 3 frames on a second thread", TrackerConfig()),
     "flow_sync": ("tracker, default settings, the anchor in line (tracker.asynchronous=false)",
                   TrackerConfig(asynchronous=False)),
+    "flow_chained": ("tracker, default, the asynchronous anchor carried through the frames since (flow_chain)",
+                     TrackerConfig(flow_chain=True)),
+    "flow_every1": ("tracker, default, the asynchronous anchor resubmitted as soon as it is back (anchor_every=1)",
+                    TrackerConfig(anchor_every=1)),
+    "flow_every1_chained": ("tracker, anchor_every=1 and flow_chain", TrackerConfig(anchor_every=1, flow_chain=True)),
     "before": ("tracker, the previous default (issue 19: anchor in line every 10 frames, 2 chosen keyframes, no "
                "forward-backward check)", BEFORE),
     "step_check": ("tracker, the previous default + the forward-backward check (1 px)",
@@ -218,7 +223,7 @@ def photometric_step(tracker: Tracker, store: FrameStore, frames: int = 60, ever
         r = tracker.track(frame.image, n / 30.0, frame.K)
         if n % every != every - 1 or r.state != "tracking":
             continue
-        query, K, _ = tracker.localizer.prepare_query(frame.image, frame.K)
+        query, K, _, _ = tracker.localizer.prepare_query(frame.image, frame.K)
         start = time.process_time()
         out = tracker.localizer.refine(query, K, r.pose, r.keyframes[:3] or tracker.localizer.nearest_keyframes(
             r.pose, 3))

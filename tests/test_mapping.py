@@ -23,6 +23,7 @@ from photoloc.errors import ConfigError, DataError
 from photoloc.evaluate import trajectory_metrics
 from photoloc.maploc import MapLocalizer
 from photoloc.mapping import Mapper, MapperConfig
+from photoloc.poses import pose_error
 
 pytestmark = pytest.mark.slow  # a rendered room, mapped once through the CLI and 32 frames once more
 
@@ -126,6 +127,56 @@ def test_a_black_burst_is_relocalized(store, room):
     np.testing.assert_allclose(result.poses[0], np.eye(4), atol=1e-9)
     ok = result.tracked
     assert ate(result.poses[ok], room[1][:32][ok]) < 0.015
+
+
+def test_frames_out_of_order_or_duplicated_are_relocalized_not_guessed(store, room):
+    """A block of frames played backwards after a jump ahead, and repeated frames: every frame keeps a pose from
+    tracking or relocalization against the keyframes so far, in one segment, as accurate as in order."""
+    frames = frames_of(store)[:32]
+    order = list(range(12)) + list(range(24, 16, -1)) + [16, 16, 16] + list(range(12, 16)) + list(range(24, 32))
+    result = Mapper(MapperConfig(bundle_adjustment=False)).run([frames[i] for i in order])
+    assert result.tracked.all() and not result.report["unjoined_segments"], result.report["segments"]
+    gt = room[1][:32][order]
+    assert ate(result.poses, gt) < 0.015
+    dup = [k for k, i in enumerate(order) if i == 16]
+    t, r = pose_error(result.poses[dup[0]], result.poses[dup[-1]])
+    assert t < 0.005 and r < 0.5  # the same frame, the same pose
+
+
+def test_an_edge_that_contradicts_the_chain_is_dropped(store, room, monkeypatch):
+    """A wrong PnP between keyframes (here: every local edge moved 0.5 m, as repeated texture can do) must not pull
+    the graph: such edges disagree with the front end's chain and are dropped, the trajectory stays right; with
+    the check made blind (a bound of 10 m) the same edges wreck it."""
+    import photoloc.mapping.mapper as mapper_module
+
+    frames = frames_of(store)[:32]
+    real, inside = mapper_module.relative_pose, {"local": False}
+
+    def wrong(*args, **kwargs):
+        rel = real(*args, **kwargs)
+        if inside["local"] and rel.T is not None:
+            T = rel.T.copy()
+            T[0, 3] += 0.5
+            rel = rel._replace(T=T)
+        return rel
+
+    original = Mapper._local_edges
+
+    def local_edges(self, new, parent):
+        inside["local"] = True
+        try:
+            return original(self, new, parent)
+        finally:
+            inside["local"] = False
+
+    monkeypatch.setattr(mapper_module, "relative_pose", wrong)
+    monkeypatch.setattr(Mapper, "_local_edges", local_edges)
+    checked = Mapper(MapperConfig(bundle_adjustment=False)).run(frames)
+    blind = Mapper(MapperConfig(bundle_adjustment=False, edge_max_jump_m=10.0, edge_max_jump_deg=90.0)).run(frames)
+    gt = room[1][:32]
+    assert checked.report["edges_rejected_jump"] > 0 and "local" not in checked.report["edges"]
+    assert ate(checked.poses, gt) < 0.015, ate(checked.poses, gt)
+    assert blind.report["edges_rejected_jump"] == 0 and ate(blind.poses, gt) > 0.05, ate(blind.poses, gt)
 
 
 def test_bad_input(store):
