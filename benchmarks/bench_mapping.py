@@ -57,20 +57,29 @@ STEPS = {  # row -> MapperConfig overrides (cumulative steps)
 }
 
 
-def synthetic(n: int, size: tuple[int, int], seed: int = 1) -> dict:
-    """A synthetic room: n frames of a loop, Kinect-like depth, the second half under another lighting."""
+def synthetic(n: int, size: tuple[int, int], seed: int = 1, depth_lag: float = 0.0) -> dict:
+    """A synthetic room: n frames of a loop, Kinect-like depth, the second half under another lighting.
+    depth_lag: each depth image is rendered this many frames later than its colour image (the pose interpolated),
+    as an unsynchronised RGB-D camera pairs them; the ground truth stays the colour camera's."""
     from photoloc.data.synth import SynthConfig, SyntheticScene
+    from photoloc.poses import interpolate_poses
 
     scene = SyntheticScene(SynthConfig(width=size[0], height=size[1], kinect_depth=True, lighting_change=True),
                            seed=seed)
     poses = loop_poses(scene.trajectories()[0][0], n, radius=0.4, yaw_deg=30.0)
+    t = np.arange(n, dtype=np.float64)
+    _, lagged = interpolate_poses(t, poses, np.clip(t + depth_lag, 0, n - 1))
     rng = np.random.default_rng(seed)
     frames = []
     for i, pose in enumerate(poses):
-        hits, rgb = scene._trace(pose, None if i < n // 2 else 1)
+        light = None if i < n // 2 else 1
+        hits, rgb = scene._trace(pose, light)
+        if depth_lag:
+            hits, _ = scene._trace(lagged[i], light)
         depth = scene.config.kinect.apply(hits.depth, scene.layout.scene.incidence_cos(hits), rng)
         frames.append((rgb, depth.astype(np.float32), scene.K.copy()))
-    return {"name": f"synthetic room ({n} frames, loop, lighting change)", "frames": frames, "gt": poses,
+    lag = f", depth {depth_lag:g} frames late" if depth_lag else ""
+    return {"name": f"synthetic room ({n} frames, loop, lighting change{lag})", "frames": frames, "gt": poses,
             "times": np.arange(n) / 30.0}
 
 
@@ -257,6 +266,9 @@ def main(argv: list[str] | None = None) -> int:
                         "ros: undistorted); the residuals (no ground truth) say which fits")
     p.add_argument("--sevenscenes", type=Path, default=default_root())
     p.add_argument("--synthetic-frames", type=int, default=120)
+    p.add_argument("--depth-lags", default="",
+                   help="also the synthetic room with its depth rendered this many frames late (comma-separated, "
+                        "e.g. 0.5,1,2: an unsynchronised RGB-D camera)")
     p.add_argument("--only", default="synthetic,tum,7scenes", help="recordings to run (default: all three kinds)")
     p.add_argument("--steps-on", default="synthetic,tum",
                    help="recordings (synthetic, tum, 7scenes) that get the loops / pose graph row too; the others "
@@ -291,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
     datasets = []
     if "synthetic" in only or args.quick:
         datasets.append(("synthetic", synthetic(60 if args.quick else args.synthetic_frames, (640, 480))))
+        datasets += [("synthetic", synthetic(args.synthetic_frames, (640, 480), depth_lag=float(lag)))
+                     for lag in args.depth_lags.split(",") if lag]
     if not args.quick:
         if "tum" in only and args.tum.is_dir():
             datasets += [("tum", tum(args.tum, args.cache, c)) for c in args.tum_calibrations.split(",")]
