@@ -131,6 +131,16 @@ def _gated(tracker: Tracker) -> threading.Event:
     return gate
 
 
+def _anchor_held(localizer, test) -> tuple[Tracker, threading.Event]:
+    """A tracker anchoring every frame, three frames in, its anchor held in flight (the event releases it)."""
+    tracker = Tracker(localizer, TrackerConfig(anchor_every=1))
+    gate = _gated(tracker)
+    for i in range(3):
+        _track(tracker, test, i)
+    assert tracker._anchor.busy
+    return tracker, gate
+
+
 def _track(tracker: Tracker, store, i: int, stamp: float | None = None):
     return tracker.track(store.frame(i).image, i / 30 if stamp is None else stamp, store.frame(i).K)
 
@@ -159,11 +169,7 @@ def test_the_async_anchor_is_applied_to_its_frame_and_carried_forward(localizer,
 @pytest.mark.parametrize("event", ["reset", "lost"])
 def test_an_anchor_arriving_after_a_reset_or_a_lost_frame_and_relocalization_is_dropped(localizer, stores, event):
     test = stores[0]
-    tracker = Tracker(localizer, TrackerConfig(anchor_every=1))
-    gate = _gated(tracker)
-    for i in range(3):
-        _track(tracker, test, i)
-    assert tracker._anchor.busy
+    tracker, gate = _anchor_held(localizer, test)
     if event == "reset":
         tracker.reset()
         assert _track(tracker, test, 3).state == "relocalized"  # a first frame again
@@ -202,11 +208,7 @@ def test_a_crash_in_the_anchor_worker_is_reported_then_the_localizer_anchors(loc
 def test_a_frame_size_change_with_an_anchor_in_flight(localizer, stores):
     """The frame of another size is refused (DataError); the stream and its anchor go on."""
     test = stores[0]
-    tracker = Tracker(localizer, TrackerConfig(anchor_every=1))
-    gate = _gated(tracker)
-    for i in range(3):
-        _track(tracker, test, i)
-    assert tracker._anchor.busy
+    tracker, gate = _anchor_held(localizer, test)
     with pytest.raises(DataError, match="stream started at 320x240"):
         tracker.track(np.zeros((120, 160, 3), np.uint8), 3 / 30)
     gate.set()

@@ -22,7 +22,7 @@ import numpy as np
 from photoloc.maploc.features import FeatureConfig, extract, lift, match
 from photoloc.maploc.localizer import PnPEvidence, pnp_evidence, solve_pnp
 
-__all__ = ["Keyframe", "Edge", "Relative", "make_keyframe", "relative_pose", "track_flow"]
+__all__ = ["Keyframe", "Edge", "Relative", "depth_at", "make_keyframe", "relative_pose", "track_flow"]
 
 _EYE = np.eye(4)
 
@@ -75,6 +75,14 @@ class Relative(NamedTuple):
     uv: np.ndarray
     xyz: np.ndarray
     uv_key: np.ndarray
+
+
+def depth_at(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Depth (HxW, m, 0 invalid) at the nearest pixel of each of uv Nx2 px (clipped to the image) -> N float64."""
+    H, W = depth.shape
+    u = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, W - 1)
+    v = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, H - 1)
+    return depth[v, u].astype(np.float64)
 
 
 def _grey(image: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from photoloc.mapping.frontend import Edge, Keyframe
+from photoloc.mapping.frontend import Edge, Keyframe, depth_at
 
 __all__ = ["pose_graph", "bundle_adjust"]
 
@@ -41,11 +41,9 @@ def _optimise(graph, values, iterations: int):
     return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
 
 
-def pose_graph(poses: dict[int, np.ndarray], edges: Sequence[Edge], anchors: Sequence[int], rot_sigma_rad: float,
-               trans_sigma_m: float, huber: float = 1.345, iterations: int = 100
-               ) -> tuple[dict[int, np.ndarray], dict]:
-    """Optimise keyframe poses {id: 4x4 c2w} under edges; anchors: keyframe ids held by a prior (one per
-    connected component). -> (optimised poses, {"error_before", "error_after", "edges", "iterations"})."""
+def _posed_graph(poses: dict[int, np.ndarray], anchors: Sequence[int]):
+    """(graph, values): every keyframe pose {id: 4x4 c2w} as a Pose3 value X(id), each anchor held by a tight
+    prior (the gauge of its connected component)."""
     import gtsam
 
     X = gtsam.symbol_shorthand.X
@@ -55,6 +53,18 @@ def pose_graph(poses: dict[int, np.ndarray], edges: Sequence[Edge], anchors: Seq
     prior = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
     for k in anchors:
         graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(np.asarray(poses[k], np.float64)), prior))
+    return graph, values
+
+
+def pose_graph(poses: dict[int, np.ndarray], edges: Sequence[Edge], anchors: Sequence[int], rot_sigma_rad: float,
+               trans_sigma_m: float, huber: float = 1.345, iterations: int = 100
+               ) -> tuple[dict[int, np.ndarray], dict]:
+    """Optimise keyframe poses {id: 4x4 c2w} under edges; anchors: keyframe ids held by a prior (one per
+    connected component). -> (optimised poses, {"error_before", "error_after", "edges", "iterations"})."""
+    import gtsam
+
+    X = gtsam.symbol_shorthand.X
+    graph, values = _posed_graph(poses, anchors)
     noise = _noise([rot_sigma_rad] * 3 + [trans_sigma_m] * 3, huber)
     for e in edges:
         if e.a in poses and e.b in poses:
@@ -63,13 +73,6 @@ def pose_graph(poses: dict[int, np.ndarray], edges: Sequence[Edge], anchors: Seq
     result = _optimise(graph, values, iterations)
     out = {k: result.atPose3(X(k)).matrix() for k in poses}
     return out, {"error_before": float(before), "error_after": float(graph.error(result)), "edges": len(edges)}
-
-
-def _depth_at(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    H, W = depth.shape
-    u = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, W - 1)
-    v = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, H - 1)
-    return depth[v, u].astype(np.float64)
 
 
 def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], edges: Sequence[Edge],
@@ -83,12 +86,7 @@ def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], 
     import gtsam
 
     X, L = gtsam.symbol_shorthand.X, gtsam.symbol_shorthand.L
-    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    for k, T in poses.items():
-        values.insert(X(k), gtsam.Pose3(np.asarray(T, np.float64)))
-    prior = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
-    for k in anchors:
-        graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(np.asarray(poses[k], np.float64)), prior))
+    graph, values = _posed_graph(poses, anchors)
     cal_cache: dict[int, tuple] = {}
 
     def cal(k: int):
@@ -117,7 +115,7 @@ def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], 
         sel = np.arange(len(e.uv_b))
         if len(sel) > max_points_per_edge:
             sel = np.linspace(0, len(sel) - 1, max_points_per_edge).round().astype(int)
-        z_b = _depth_at(keyframes[e.b].depth, e.uv_b[sel])
+        z_b = depth_at(keyframes[e.b].depth, e.uv_b[sel])
         Ta = np.asarray(poses[e.a], np.float64)
         for j, i in enumerate(sel):
             key = (e.a, round(float(e.uv_a[i, 0]), 1), round(float(e.uv_a[i, 1]), 1))

@@ -33,7 +33,7 @@ import torch
 
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, extract
-from photoloc.mapping.frontend import Edge, Keyframe, Relative, make_keyframe, relative_pose, track_flow
+from photoloc.mapping.frontend import Edge, Keyframe, Relative, depth_at, make_keyframe, relative_pose, track_flow
 from photoloc.poses import pose_error, rotation_angle_deg
 
 __all__ = ["MapperConfig", "MappingResult", "Mapper"]
@@ -344,10 +344,12 @@ class Mapper:
                 self.counts["local_edges"] += 1
         self.seconds["keyframes"] += time.perf_counter() - t
 
-    def _agrees(self, T: np.ndarray, reference: np.ndarray) -> bool:
-        """Whether pose T lies within edge_max_jump_m / edge_max_jump_deg of `reference` (4x4 each)."""
+    def _agrees(self, T: np.ndarray, reference: np.ndarray, max_m: float | None = None,
+                max_deg: float | None = None) -> bool:
+        """Whether pose T lies within max_m / max_deg (default: edge_max_jump_m / _deg) of `reference` (4x4)."""
         jump_m, jump_deg = pose_error(T, reference)
-        return jump_m <= self.cfg.edge_max_jump_m and jump_deg <= self.cfg.edge_max_jump_deg
+        return (jump_m <= (self.cfg.edge_max_jump_m if max_m is None else max_m)
+                and jump_deg <= (self.cfg.edge_max_jump_deg if max_deg is None else max_deg))
 
     def _describe(self, rgb: np.ndarray) -> np.ndarray:
         if self._descriptor is None:
@@ -449,8 +451,8 @@ class Mapper:
                 continue
             self.counts["loop_verified"] += 1
             if self._root(key.segment) == self._root(new.segment):
-                jump_m, jump_deg = pose_error(self.init[new.id], self.init[k] @ rel.T)  # the loop vs the chain
-                if jump_m > cfg.loop_max_jump_m or jump_deg > cfg.loop_max_jump_deg:
+                if not self._agrees(self.init[k] @ rel.T, self.init[new.id], cfg.loop_max_jump_m,
+                                    cfg.loop_max_jump_deg):  # the loop vs the chain
                     self.counts["loop_rejected_jump"] += 1
                     continue
             else:  # joins two segments: the new keyframe's component moves into the older one's frame
@@ -533,11 +535,7 @@ class Mapper:
                 continue
             inv = np.linalg.inv(e.T_ab)
             z = (e.xyz_a.astype(np.float64) @ inv[:3, :3].T + inv[:3, 3])[:, 2]
-            depth = self.keyframes[e.b].depth
-            H, W = depth.shape
-            u = np.clip(np.rint(e.uv_b[:, 0]).astype(np.int64), 0, W - 1)
-            v = np.clip(np.rint(e.uv_b[:, 1]).astype(np.int64), 0, H - 1)
-            zb = depth[v, u].astype(np.float64)
+            zb = depth_at(self.keyframes[e.b].depth, e.uv_b)
             ok = zb > 0
             errs.append(np.abs(z[ok] - zb[ok]) / zb[ok])
         return float(np.median(np.concatenate(errs))) if errs and sum(map(len, errs)) else None
