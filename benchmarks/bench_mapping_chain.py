@@ -190,6 +190,24 @@ def spread(value: dict, ref: dict) -> dict:
     return out
 
 
+#: the regressor tables' head
+TABLE = ["| training poses | median t (m) | median r (deg) | 5 cm / 5 deg | 10 cm / 10 deg | wall (s) |",
+         "|---|---|---|---|---|---|"]
+
+
+def row(name: str, d: dict, wall: float) -> str:
+    """One regressor run (its metrics d: medians, recall) as a row of TABLE."""
+    rc = d["recall"]
+    return (f"| {name} | {d['median_translation_m']:.3f} | {d['median_rotation_deg']:.2f} | "
+            f"{rc['5cm_5deg']:.1%} | {rc['10cm_10deg']:.1%} | {wall:.0f} |")
+
+
+def within(sp: dict) -> str:
+    """spread()'s answer in words: each metric's value, the seeds' [min, max], inside or not."""
+    return "; ".join(f"{k}: {v['value']:.3f} in [{v['min']:.3f}, {v['max']:.3f}]: {'yes' if v['within'] else 'NO'}"
+                     for k, v in sp.items())
+
+
 def regressor_chain(args, train, frames: np.ndarray, aligned: np.ndarray, calibration, settings, info: dict) -> None:
     """Train the suite's REFERENCE_CELL configuration (seed args.seed) on the aligned estimated poses; fill
     `info`."""
@@ -214,11 +232,6 @@ def recorded_markdown(info: dict) -> str:
     est_path = REPO / "benchmarks" / "results" / f"mapping_chain_regressor{suffix(seed)}.json"
     est = json.loads(est_path.read_text()) if est_path.is_file() else None
 
-    def row(name, d, wall):
-        rc = d["recall"]
-        return (f"| {name} | {d['median_translation_m']:.3f} | {d['median_rotation_deg']:.2f} | "
-                f"{rc['5cm_5deg']:.1%} | {rc['10cm_10deg']:.1%} | {wall:.0f} |")
-
     lines = ["# The chain, regressor half, control: the same training on the recorded poses on this machine", "",
              f"Command: `{info['command']}`  ",
              f"Machine: {info['machine']['cpu']}, load at start {info['machine']['load_average_at_start']}, after "
@@ -227,15 +240,13 @@ def recorded_markdown(info: dict) -> str:
              f"seed {seed}, photoloc.train.train) on the sample's recorded poses, here and with today's code: what the "
              f"suite's seeds ({ref['source']}, on {ref['machine']['cpu']}, finished {ref['finished']}) do not "
              "control for.", "",
-             "| training poses | median t (m) | median r (deg) | 5 cm / 5 deg | 10 cm / 10 deg | wall (s) |",
-             "|---|---|---|---|---|---|", row(f"recorded (seed {seed}, this machine)", c, tr["wall_seconds"])]
+             *TABLE, row(f"recorded (seed {seed}, this machine)", c, tr["wall_seconds"])]
     if est is not None:
         lines.append(row(f"Mapper, aligned (seed {seed}, this machine; from {est_path.name}, git {est['commit']})",
                          est["estimated_poses"], est["training"]["wall_seconds"]))
     lines += [row(f"recorded (seed {r['seed']}, paper suite)", r, r["wall_seconds"]) for r in ref["runs"]]
     lines += ["", "This control within the suite's recorded-pose seed spread (min-max): "
-              + "; ".join(f"{k}: {v['value']:.3f} in [{v['min']:.3f}, {v['max']:.3f}]: {'yes' if v['within'] else 'NO'}"
-                          for k, v in info["within_seed_spread"].items()), ""]
+              + within(info["within_seed_spread"]), ""]
     if est is not None:
         e = est["estimated_poses"]
         lines += [f"Estimated minus recorded, both seed {seed} on this machine: median t "
@@ -249,11 +260,6 @@ def regressor_markdown(info: dict, train_len: int) -> str:
     tr = info["training"]
     m = info["mapping"]
     seed = info["settings"].get("seed", 0)
-
-    def row(name, d, wall):
-        rc = d["recall"]
-        return (f"| {name} | {d['median_translation_m']:.3f} | {d['median_rotation_deg']:.2f} | "
-                f"{rc['5cm_5deg']:.1%} | {rc['10cm_10deg']:.1%} | {wall:.0f} |")
 
     lines = ["# The chain, regressor half: trained on the Mapper's poses vs on the recorded poses (7-Scenes RedKitchen "
              "sample)", "", f"Command: `{info['command']}`  ",
@@ -271,13 +277,10 @@ def regressor_markdown(info: dict, train_len: int) -> str:
              f"evaluated on the {e['frames']} test frames against their recorded poses. The recorded-pose rows are "
              f"from {ref['source']} (finished {ref['finished']}, on {ref['machine']['cpu']}; this run on "
              f"{info['machine']['cpu']}: wall times are not comparable).", "",
-             "| training poses | median t (m) | median r (deg) | 5 cm / 5 deg | 10 cm / 10 deg | wall (s) |",
-             "|---|---|---|---|---|---|",
-             row(f"Mapper, aligned (seed {seed})", e, tr["wall_seconds"])]
+             *TABLE, row(f"Mapper, aligned (seed {seed})", e, tr["wall_seconds"])]
     lines += [row(f"recorded (seed {r['seed']})", r, r["wall_seconds"]) for r in ref["runs"]]
     lines += ["", "Within the recorded-pose seed spread (min-max): "
-              + "; ".join(f"{k}: {v['value']:.3f} in [{v['min']:.3f}, {v['max']:.3f}]: {'yes' if v['within'] else 'NO'}"
-                          for k, v in sp.items()), ""]
+              + within(sp), ""]
     return "\n".join(lines)
 
 
@@ -314,11 +317,6 @@ def summary() -> int:
         info["recorded_here_median_over_seeds"] = median_of(here["runs"])
         info["within"]["recorded_here_seeds"] = spread(est, here)
 
-    def row(name, d):
-        rc = d["recall"]
-        return (f"| {name} | {d['median_translation_m']:.3f} | {d['median_rotation_deg']:.2f} | {rc['5cm_5deg']:.1%} | "
-                f"{rc['10cm_10deg']:.1%} | {d['wall_seconds']:.0f} |")
-
     md = ["# The chain, regressor half: every seed (7-Scenes RedKitchen sample)", "",
           f"Command: `{info['command']}` (reads the results files below; trains nothing)  ",
           f"git {info['commit']}.", "",
@@ -326,17 +324,16 @@ def summary() -> int:
           "(on the Mapper's aligned training poses) or --regressor --recorded (on the recorded poses, the same "
           f"machine), evaluated on the 200 test frames; the suite's own seeds ran on {ref['machine']['cpu']} "
           f"(finished {ref['finished']}).", "",
-          "| training poses | median t (m) | median r (deg) | 5 cm / 5 deg | 10 cm / 10 deg | wall (s) |",
-          "|---|---|---|---|---|---|"]
+          *TABLE]
     for label, kind in (("Mapper, aligned", "estimated"), ("recorded", "recorded_here")):
-        md += [row(f"{label}, seed {s} ({r['machine']}, {r['file']})", r) for s, r in sorted(runs[kind].items())]
-    md += [row(f"recorded, seed {r['seed']} (paper suite, {ref['machine']['cpu']})", r) for r in ref["runs"]]
+        md += [row(f"{label}, seed {s} ({r['machine']}, {r['file']})", r, r["wall_seconds"])
+               for s, r in sorted(runs[kind].items())]
+    md += [row(f"recorded, seed {r['seed']} (paper suite, {ref['machine']['cpu']})", r, r["wall_seconds"])
+           for r in ref["runs"]]
     md += ["", f"Median over the estimated-pose seeds: {est['median_translation_m']:.3f} m, "
                f"{est['median_rotation_deg']:.2f} deg."]
     for name, sp in info["within"].items():
-        md.append(f"Within the min-max of the {name.replace('_', ' ')}: " + "; ".join(
-            f"{k}: {v['value']:.3f} in [{v['min']:.3f}, {v['max']:.3f}]: {'yes' if v['within'] else 'NO'}"
-            for k, v in sp.items()) + ".")
+        md.append(f"Within the min-max of the {name.replace('_', ' ')}: " + within(sp) + ".")
     # the paper suite's rule (benchmarks.experiments.compare): a difference of medians no larger than the larger
     # of the two min-max ranges over seeds is "no difference"
     from benchmarks.experiments import aggregate, compare
