@@ -459,6 +459,16 @@ def _add_localizer_options(p: argparse.ArgumentParser) -> None:
                         "calibrate`); without it such answers are unsure")
 
 
+def _intrinsics_matrix(args: argparse.Namespace):
+    """--intrinsics FX FY CX CY as a 3x3 float64 K (None when not given; checked by MapLocalizer.prepare_query)."""
+    if not args.intrinsics:
+        return None
+    import numpy as np
+
+    fx, fy, cx, cy = args.intrinsics
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+
+
 def _localizer_config(args: argparse.Namespace):
     from photoloc.errors import ConfigError
     from photoloc.maploc.localizer import LocalizerConfig
@@ -474,17 +484,12 @@ def _localizer_config(args: argparse.Namespace):
 def _run_map_localize(args: argparse.Namespace) -> int:
     import json
 
-    import numpy as np
-
     from photoloc.data.images import read_color
     from photoloc.errors import DataError
     from photoloc.maploc.localizer import MapLocalizer
 
     localizer = MapLocalizer(args.map, args.checkpoint, _localizer_config(args))
-    K = None
-    if args.intrinsics:
-        fx, fy, cx, cy = args.intrinsics
-        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    K = _intrinsics_matrix(args)
     failed = 0
     for path in args.images:  # as the regressor's localize: answer the good images, report the bad ones, exit 2
         try:
@@ -563,8 +568,6 @@ def _add_calibrate(sub: argparse._SubParsersAction) -> None:
 def _run_calibrate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    import numpy as np
-
     from photoloc.data.camera import Calibration, Intrinsics, save_calibration
     from photoloc.data.images import read_color
     from photoloc.errors import ConfigError
@@ -574,10 +577,7 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else None
     if out is not None and out.exists() and not args.overwrite:
         raise ConfigError(f"{out}: exists; pass --overwrite to replace it")
-    K = None
-    if args.intrinsics:
-        fx, fy, cx, cy = args.intrinsics
-        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    K = _intrinsics_matrix(args)
     images = [read_color(path) for path in args.images]
     found = calibrate_images(MapLocalizer(args.map, None, LocalizerConfig(prior_k=0)), images, K)
     h, w = images[0].shape[:2]
@@ -739,8 +739,6 @@ def _write_tracks(trajectory: str | None, written: dict, sequences: int) -> None
 def _run_track(args: argparse.Namespace) -> int:
     import json
 
-    import numpy as np
-
     from photoloc.errors import ConfigError, DataError
     from photoloc.maploc.localizer import MapLocalizer
     from photoloc.maploc.stream import check_fps
@@ -752,10 +750,7 @@ def _run_track(args: argparse.Namespace) -> int:
         from photoloc.data.files import check_output_file
 
         check_output_file(args.trajectory, "--trajectory")
-    K = None
-    if args.intrinsics:
-        fx, fy, cx, cy = args.intrinsics
-        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    K = _intrinsics_matrix(args)
     localizer = MapLocalizer(args.map, args.checkpoint, _localizer_config(args))
     tracker = _tracker(args, localizer)
     passed_over: list = []
