@@ -74,7 +74,8 @@ def sequence_row(name: str, store: FrameStore, gap: int, min_deg: float, step: i
 
 def row_of(name: str, ratios: list[float], diffs: list[float], refs: list[float]) -> dict:
     q = np.percentile(ratios, [25, 50, 75]) if ratios else [float("nan")] * 3
-    return {"sequence": name, "pairs": len(ratios), "values": [ratios, diffs, refs], "ratio_median": float(q[1]), "ratio_p25": float(q[0]),
+    return {"sequence": name, "pairs": len(ratios), "values": [ratios, diffs, refs], "ratio_median": float(q[1]),
+            "ratio_p25": float(q[0]),
             "ratio_p75": float(q[2]), "angle_between_median_deg": float(np.median(diffs)) if diffs else None,
             "reference_angle_median_deg": float(np.median(refs)) if refs else None}
 
@@ -109,7 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     started = time.perf_counter()
     info = {"machine": machine(), "command": command_line("benchmarks.bench_reference_consistency", argv),
-            "settings": {"gap": args.gap, "synth_gap": args.synth_gap, "min_deg": args.min_deg, "step": args.step}, "scenes": {}}
+            "settings": {"gap": args.gap, "synth_gap": args.synth_gap, "min_deg": args.min_deg, "step": args.step},
+            "scenes": {}}
     root = args.root or default_root()
     info["scenes"]["7-Scenes RedKitchen (KinectFusion, depth camera, moved by the published extrinsics)"] = (
         scene_rows(root, "redkitchen", args, args.gap))
@@ -128,8 +130,8 @@ def markdown(info: dict) -> str:
              f"{s['step']}), reference rotation >= {s['min_deg']} deg: "
              "the relative rotation from the colour images alone (SIFT, five-point essential matrix, no depth) "
              "against the reference poses'. A median ratio of 1 is a reference that tracked the colour camera.", "",
-             "| scene | sequence | pairs | angle ratio colour / reference, median (p25-p75) | angle between, median deg "
-             "| reference angle, median deg |", "|---|---|---:|---:|---:|---:|"]
+             "| scene | sequence | pairs | angle ratio colour / reference, median (p25-p75) "
+             "| angle between, median deg | reference angle, median deg |", "|---|---|---:|---:|---:|---:|"]
     for scene, rows in info["scenes"].items():
         for r in rows:
             between = r["angle_between_median_deg"]
