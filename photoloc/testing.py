@@ -1,5 +1,6 @@
 """Writers of test data that no user needs: photoloc frames as ROS 1 / ROS 2 bags (write_bag) and as a RealSense
-SDK recording (write_realsense_bag), for the tests and benchmarks of the readers (photoloc.data.rosbag)."""
+SDK recording (write_realsense_bag), for the tests and benchmarks of the readers (photoloc.data.rosbag); a small
+synthetic room with its map (room_map), for the tests of the localizer, the tracker and the service."""
 
 from __future__ import annotations
 
@@ -10,7 +11,24 @@ import numpy as np
 
 from photoloc.data.rosbag import COLOR_ENCODINGS, COMPRESSED, COMPRESSED_DEPTH_PNG, IMAGE, INFO, TF
 
-__all__ = ["write_bag", "write_realsense_bag"]
+__all__ = ["room_map", "write_bag", "write_realsense_bag"]
+
+
+def room_map(folder: str | os.PathLike, width: int, height: int, frames: int, every: int = 2):
+    """A synthetic room (photoloc.data.synth, seed 0: 2 sequences of `frames` frames at width x height, the second
+    the test split) written to FOLDER/data/room, its training frames stored (FOLDER/cache) and mapped with every
+    `every`-th frame a keyframe (FOLDER/room.map) -> (scene root FOLDER/data, training FrameStore, Map)."""
+    from photoloc.data.cache import FrameStore
+    from photoloc.data.frames import FrameSettings
+    from photoloc.data.synth import SynthConfig, write_scene
+    from photoloc.maploc import MapConfig, build_map
+
+    folder = Path(folder)
+    write_scene(folder / "data", "room", SynthConfig(width=width, height=height, sequences=2, frames=frames,
+                                                     test_sequences=(2,)), seed=0)
+    store = FrameStore.open(folder / "data", "room", "train", FrameSettings(width, height),
+                            cache_dir=folder / "cache", progress=False)
+    return folder / "data", store, build_map(store, folder / "room.map", MapConfig(every=every), progress=False)
 
 
 def _ns(t: float) -> tuple[int, int]:

@@ -21,33 +21,35 @@ from photoloc.data.cache import FrameStore
 from photoloc.data.files import recover_replaced, write_folder_atomic
 from photoloc.data.frames import FrameSettings
 from photoloc.data.sevenscenes import read_pose
-from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc import LocalizerConfig, Map, MapConfig, MapLocalizer, build_map
 from photoloc.maploc.localizer import PnPEvidence, one_per_keypoint, solve_pnp
 from photoloc.maploc.refine import RefineResult
 from photoloc.poses import pose_error
+from photoloc.testing import room_map
 
 W, H = 320, 240
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory) -> tuple[Path, str]:
-    root = tmp_path_factory.mktemp("rel") / "data"
-    write_scene(root, "room", SynthConfig(width=W, height=H, sequences=2, frames=8, test_sequences=(2,)), seed=0)
-    return root, "room"
+def room(tmp_path_factory) -> tuple[Path, FrameStore, Map]:
+    """photoloc.testing.room_map: 8 frames per sequence at W x H."""
+    return room_map(tmp_path_factory.mktemp("rel"), W, H, 8)
 
 
 @pytest.fixture(scope="module")
-def store(scene, tmp_path_factory) -> FrameStore:
-    root, name = scene
-    return FrameStore.open(root, name, "train", FrameSettings(W, H), cache_dir=tmp_path_factory.mktemp("cache"),
-                           progress=False)
+def scene(room) -> tuple[Path, str]:
+    return room[0], "room"
 
 
 @pytest.fixture(scope="module")
-def the_map(store, tmp_path_factory) -> Map:
-    return build_map(store, tmp_path_factory.mktemp("map") / "room.map", MapConfig(every=2), progress=False)
+def store(room) -> FrameStore:
+    return room[1]
+
+
+@pytest.fixture(scope="module")
+def the_map(room) -> Map:
+    return room[2]
 
 
 @pytest.fixture(scope="module")

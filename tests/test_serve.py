@@ -25,15 +25,12 @@ import pytest
 import uvicorn
 from PIL import Image
 
-from photoloc.data.cache import FrameStore
-from photoloc.data.frames import FrameSettings
 from photoloc.data.images import read_color
-from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.localizer import LocalizerConfig, MapLocalizer
-from photoloc.maploc.map import MapConfig, build_map
 from photoloc.serve import LocalizationService, ServeOptions, create_app
 from photoloc.serve.server import bind, serve, uvicorn_config
+from photoloc.testing import room_map
 
 REPO = Path(__file__).resolve().parents[1]
 W, H = 160, 120
@@ -65,12 +62,8 @@ class ThreadServer:
 def scene_map(tmp_path_factory) -> tuple[Path, Path]:
     """(scene root, map folder): 2 sequences of 8 frames at 160x120; every second training frame a keyframe."""
     tmp = tmp_path_factory.mktemp("serve")
-    write_scene(tmp / "data", "room", SynthConfig(width=W, height=H, sequences=2, frames=8, test_sequences=(2,)),
-                seed=0)
-    store = FrameStore.open(tmp / "data", "room", "train", FrameSettings(W, H), cache_dir=tmp / "cache",
-                            progress=False)
-    build_map(store, tmp / "room.map", MapConfig(every=2), progress=False)
-    return tmp / "data" / "room", tmp / "room.map"
+    root, _, _ = room_map(tmp, W, H, 8)
+    return root / "room", tmp / "room.map"
 
 
 @pytest.fixture(scope="module")

@@ -15,31 +15,33 @@ from photoloc.cli import main
 from photoloc.data.cache import FrameStore
 from photoloc.data.files import read_json
 from photoloc.data.frames import FrameSettings
-from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import DataError
 from photoloc.maploc import Map, MapConfig, build_map
 from photoloc.maploc.map import check_map_target
+from photoloc.testing import room_map
 
 W, H = 160, 120
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory) -> tuple[Path, str]:
-    root = tmp_path_factory.mktemp("trust") / "data"
-    write_scene(root, "room", SynthConfig(width=W, height=H, sequences=2, frames=6, test_sequences=(2,)), seed=0)
-    return root, "room"
+def room(tmp_path_factory) -> tuple[Path, FrameStore, Map]:
+    """photoloc.testing.room_map: 6 frames per sequence at W x H."""
+    return room_map(tmp_path_factory.mktemp("trust"), W, H, 6)
 
 
 @pytest.fixture(scope="module")
-def store(scene, tmp_path_factory) -> FrameStore:
-    root, name = scene
-    return FrameStore.open(root, name, "train", FrameSettings(W, H), cache_dir=tmp_path_factory.mktemp("cache"),
-                           progress=False)
+def scene(room) -> tuple[Path, str]:
+    return room[0], "room"
 
 
 @pytest.fixture(scope="module")
-def the_map(store, tmp_path_factory) -> Map:
-    return build_map(store, tmp_path_factory.mktemp("map") / "room.map", MapConfig(every=2), progress=False)
+def store(room) -> FrameStore:
+    return room[1]
+
+
+@pytest.fixture(scope="module")
+def the_map(room) -> Map:
+    return room[2]
 
 
 def _copy(the_map: Map, tmp_path: Path) -> Path:

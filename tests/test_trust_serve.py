@@ -13,14 +13,11 @@ import httpx
 import pytest
 import uvicorn
 
-from photoloc.data.cache import FrameStore
-from photoloc.data.frames import FrameSettings
-from photoloc.data.synth import SynthConfig, write_scene
-from photoloc.maploc import MapConfig, build_map
 from photoloc.serve.app import ServeOptions, create_app
 from photoloc.serve.connections import RedactTokens, _Guard, redact
 from photoloc.serve.server import KEEP_ALIVE_S, bind, uvicorn_config
 from photoloc.serve.service import LocalizationService
+from photoloc.testing import room_map
 
 W, H = 160, 120
 
@@ -52,11 +49,7 @@ class ThreadServer:
 @pytest.fixture(scope="module")
 def service(tmp_path_factory) -> LocalizationService:
     tmp = tmp_path_factory.mktemp("trust-serve")
-    write_scene(tmp / "data", "room", SynthConfig(width=W, height=H, sequences=2, frames=4, test_sequences=(2,)),
-                seed=0)
-    store = FrameStore.open(tmp / "data", "room", "train", FrameSettings(W, H), cache_dir=tmp / "cache",
-                            progress=False)
-    build_map(store, tmp / "room.map", MapConfig(every=2), progress=False)
+    room_map(tmp, W, H, 4)
     return LocalizationService(tmp / "room.map")
 
 

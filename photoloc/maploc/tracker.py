@@ -46,7 +46,7 @@ from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.anchor import AnchorJob, AnchorWorker
 from photoloc.maploc.features import FeatureConfig, XFeatDetector, detect, extract, lift, match
 from photoloc.maploc.localizer import MapLocalizer, PnPAnswer, PnPEvidence, no_points
-from photoloc.poses import rotation_angle_deg
+from photoloc.poses import pose_error
 
 __all__ = ["FEATURES", "METHODS", "MOTIONS", "STATES", "TrackerConfig", "TrackResult", "Tracker"]
 
@@ -434,8 +434,7 @@ class Tracker:
 
     def _jump(self, pose: np.ndarray, prediction: np.ndarray) -> str:
         """Why `pose` is too far from the prediction ("" when it is not)."""
-        dist = float(np.linalg.norm(pose[:3, 3] - prediction[:3, 3]))
-        angle = float(rotation_angle_deg(pose[:3, :3], prediction[:3, :3]))
+        dist, angle = (float(x) for x in pose_error(pose, prediction))
         if dist > self.cfg.max_jump_m or angle > self.cfg.max_jump_deg:
             return f"{dist:.3f} m / {angle:.1f} deg from the prediction"
         return ""
