@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from benchmarks.common import REPO, SYNTH, command_line, default_root, machine, synth_room, write_results
+from benchmarks.common import REPO, SYNTH, default_root, record, synth_room, write_results
 from photoloc.data.cache import FrameStore
 from photoloc.data.camera import load_calibration
 from photoloc.data.frames import FrameSettings
@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
     started = time.perf_counter()
-    info = {"machine": machine(), "command": command_line("benchmarks.bench_reference_consistency", argv),
+    info = {**record(__spec__.name, argv),
             "settings": {"gap": args.gap, "synth_gap": args.synth_gap, "min_deg": args.min_deg, "step": args.step},
             "scenes": {}}
     root = args.root or default_root()
