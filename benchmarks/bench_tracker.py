@@ -4,6 +4,7 @@ sequences (map = training split) or a synthetic room with Kinect-like depth and 
     .venv/bin/python -m benchmarks.bench_tracker                  # real sample: map = train, streams = test
     .venv/bin/python -m benchmarks.bench_tracker --synth kinect   # synthetic room (exact ground truth)
     .venv/bin/python -m benchmarks.bench_tracker --tune           # map = train minus its last sequence, stream = it
+    .venv/bin/python -m benchmarks.bench_tracker --held seq-04    # map = train minus seq-04, stream = seq-04
     .venv/bin/python -m benchmarks.bench_tracker --frames 40      # the first 40 frames of each sequence
     .venv/bin/python -m benchmarks.bench_tracker --tum ../shared/data/tum-fr1-rpy-sample  # map 2 s, track 2 s
 
@@ -73,6 +74,10 @@ ROWS = {  # key -> (label, TrackerConfig); rows whose config is asynchronous are
     "flow_half": ("tracker: KLT flow + PnP, SIFT at 320 px (1000) as the anchor",
                   TrackerConfig(feature_width=320, max_keypoints=1000)),
     "flow_min12": ("tracker: default, 12 inliers suffice for a tracked frame", TrackerConfig(min_inliers=12)),
+    "flow_min20": ("tracker, default but the flow needs 20 PnP inliers as an anchor does (the previous default)",
+                   TrackerConfig(flow_min_inliers=20)),
+    "flow_min20_sync": ("tracker, in line, the flow needs 20 PnP inliers (the previous in-line default)",
+                        TrackerConfig(asynchronous=False, flow_min_inliers=20)),
     "flow_min30": ("tracker: KLT flow + PnP, anchor every 10 frames or under 30 points",
                    TrackerConfig(min_flow_points=30)),
     "flow_needed": ("tracker: KLT flow + PnP, features anchor only when needed", TrackerConfig(anchor_every=0)),
@@ -243,6 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--synth", choices=sorted(SYNTH), help="the synthetic room of benchmarks.bench_maploc")
     p.add_argument("--synth-dir", type=Path, default=REPO / "runs" / "bench_maploc")
     p.add_argument("--tune", action="store_true", help="stream = the last training sequence (never the test split)")
+    p.add_argument("--held", help="with --tune: this training sequence is the stream (default: the last one)")
     p.add_argument("--tum", type=Path, help="the TUM RGB-D sample (map = its first 2 s, stream = the rest)")
     p.add_argument("--fps", type=float, default=30.0,
                    help="asynchronous rows: frames fed at this rate, a camera's (0: as fast as they go)")
@@ -261,6 +267,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.tum:
         use_synth(args)
     args.every = 1
+    args.tune = args.tune or bool(args.held)
     wanted = (["localizer_reference", "localizer", *ROWS, "files", "recovery"] if args.rows == "all"
               else args.rows.split(","))
     unknown = set(wanted) - {"localizer", "localizer_reference", "recovery", "files", "photometric_step", *ROWS}
@@ -275,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     queries = limited(full, args.frames)
     info["what"] = what
     info["frames"] = {"map": len(map_store), "stream": len(queries)}
-    map_dir = args.synth_dir / ("tum-fr1-rpy.map" if args.tum else f"{args.scene}{'-tune' if args.tune else ''}.map")
+    map_dir = args.synth_dir / ("tum-fr1-rpy.map" if args.tum else f"{args.scene}{'-tune' if args.tune else ''}{'-' + args.held if args.held else ''}.map")
     the_map = reusable_map(map_dir, map_store)
     if the_map is None and args.tum:  # `photoloc map build --dataset tum`'s path: the recording at its own size
         from photoloc.maploc.map import build_scene_map

@@ -256,7 +256,8 @@ def summary(pred) -> dict:
 
 def stores(args):
     """(map store, query store, what) at the scene's own resolution: map = training split, queries = every
-    args.every-th test frame; with args.tune map = training split minus its last sequence, queries = that one."""
+    args.every-th test frame; with args.tune map = training split minus its last sequence (or args.held, when
+    given), queries = that one."""
     from photoloc.data.cache import FrameStore
     from photoloc.data.camera import load_calibration
     from photoloc.data.frames import FrameSettings
@@ -266,7 +267,7 @@ def stores(args):
     settings = FrameSettings(*calibration.color.size)
     train = list_frames(args.root, args.scene, "train")
     if args.tune:  # held-out training sequence as queries
-        last = train[-1].sequence
+        last = getattr(args, "held", None) or train[-1].sequence
         map_records = [r for r in train if r.sequence != last]
         query_records = [r for r in train if r.sequence == last]
         what = f"tune: map = training split without {last}, queries = {last}"
@@ -275,8 +276,9 @@ def stores(args):
         what = "map = training split, queries = test split"
     query_records = query_records[::args.every]
     mk = lambda recs, name: FrameStore.from_records(recs, calibration, settings, progress=False, split=name)  # noqa: E731
-    return (mk(map_records, "train-map" if args.tune else "train"),
-            mk(query_records, f"tune-queries-{args.every}" if args.tune else f"test-every{args.every}"), what)
+    held = f"-{last}" if args.tune and getattr(args, "held", None) else ""
+    return (mk(map_records, f"train-map{held}" if args.tune else "train"),
+            mk(query_records, f"tune-queries{held}-{args.every}" if args.tune else f"test-every{args.every}"), what)
 
 
 def use_synth(args) -> None:

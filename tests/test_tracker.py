@@ -120,6 +120,33 @@ def test_a_failed_anchor_keeps_the_flow_and_restarts_it_from_that_frame(localize
         assert error(r.pose, test.frame(i).pose)[0] < 0.03
 
 
+@pytest.mark.parametrize("flow_min_inliers", [15, 20])
+def test_a_thinned_flow_is_tracked_down_to_flow_min_inliers_and_said_unsure(localizer, stores, monkeypatch,
+                                                                           flow_min_inliers):
+    """At frame 5 the flow keeps 17 of its points (the rest lost, as in a blur): with flow_min_inliers 15 (the
+    default) the frame is still tracked by flow, right, with a confidence below the localizer's unsure bar; with 20
+    the flow fails and the frame is anchored by features in line."""
+    test = stores[0]
+    cfg = TrackerConfig(asynchronous=False, anchor_every=0, min_flow_points=4, flow_min_inliers=flow_min_inliers)
+    tracker = Tracker(localizer, cfg)
+    real = tracker._klt
+
+    def thinned(*args):
+        moved, ok = real(*args)
+        if tracker.frames == 6:  # the 6th frame given: index 5
+            ok[np.flatnonzero(ok)[17:]] = False
+        return moved, ok
+    monkeypatch.setattr(tracker, "_klt", thinned)
+    results = [_track(tracker, test, i) for i in range(7)]
+    r = results[5]
+    assert r.state == "tracking" and error(r.pose, test.frame(5).pose)[0] < 0.03, (r.state, r.method, r.note)
+    if flow_min_inliers <= 17:
+        assert r.method == "flow" and 15 <= r.inliers <= 17, (r.method, r.inliers, r.note)
+        assert 0 < r.confidence < localizer.cfg.unsure_below, r.confidence
+    else:
+        assert r.method == "features" and "flow: PnP failed" in r.note, (r.method, r.note)
+
+
 def _gated(tracker: Tracker) -> threading.Event:
     """Hold the tracker's anchor worker until the event is set (a slow anchor, at a known frame)."""
     gate, run = threading.Event(), tracker._anchor._run

@@ -65,7 +65,10 @@ class TrackerConfig:
     once per keyframe from its stored image and depth);
     feature_width: the frame is resized to this width (px) for features, never enlarged (0: its own size);
     max_keypoints: features per frame; min_inliers: PnP inliers a tracked frame needs (it must also agree with
-    the prediction; relocalization keeps the localizer's own bar); max_jump_m / max_jump_deg: a pose farther
+    the prediction; relocalization keeps the localizer's own bar); flow_min_inliers: the same for the flow's PnP (its
+points are an accepted anchor's inliers, checked forward-backward and against the prediction: 15 held every frame
+of the held-out seq-04 stream where 20 lost 2-6, benchmarks/results/tracker_flow_min_inliers_seq-04.md; such a frame's
+confidence stays below the localizer's unsure bar); max_jump_m / max_jump_deg: a pose farther
     from the prediction is rejected;
     max_cost_ratio: "photometric" rejects an error above this times the running median (of the last
     `cost_window` tracked frames); min_contrast: a frame whose grey standard deviation (0-255) is below this,
@@ -91,6 +94,7 @@ class TrackerConfig:
     feature_width: int = 0
     max_keypoints: int = 2000
     min_inliers: int = 20
+    flow_min_inliers: int = 15
     max_jump_m: float = 0.1
     max_jump_deg: float = 10.0
     max_cost_ratio: float = 3.0
@@ -113,7 +117,7 @@ class TrackerConfig:
         if self.features not in FEATURES:
             raise ConfigError(f"tracker.features: must be one of {', '.join(FEATURES)}, got {self.features!r}")
         for name, low in (("keyframes", 1), ("candidates", 1), ("anchor_every", 0), ("min_flow_points", 4),
-                          ("min_inliers", 4),
+                          ("min_inliers", 4), ("flow_min_inliers", 4),
                           ("max_keypoints", 8), ("cost_window", 1), ("flow_window", 5), ("flow_levels", 0),
                           ("flow_sets", 1), ("anchor_retrieval", 0),
                           ("feature_width", 0)):
@@ -298,10 +302,10 @@ class Tracker:
         order = sorted(range(len(candidates)), key=lambda j: (-scores[j], j))
         return [candidates[j] for j in order[: self.cfg.keyframes]]
 
-    def _pnp(self, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, size: tuple[int, int], scale: float
-             ) -> PnPAnswer:
-        """The localizer's PnP acceptance (MapLocalizer.accept_pnp) with the tracker's min_inliers."""
-        return self.localizer.accept_pnp(p2d, p3d, K, size, scale, self.cfg.min_inliers)
+    def _pnp(self, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, size: tuple[int, int], scale: float,
+             need: int | None = None) -> PnPAnswer:
+        """The localizer's PnP acceptance (MapLocalizer.accept_pnp) with the tracker's min_inliers (or `need`)."""
+        return self.localizer.accept_pnp(p2d, p3d, K, size, scale, self.cfg.min_inliers if need is None else need)
 
     def _keyframe_features(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Keyframe i's (descriptors, world points) for the configured feature kind."""
@@ -397,7 +401,7 @@ class Tracker:
         p3d = np.concatenate([tr.points3d[ok] for tr, (_, ok) in zip(tracks, moved)])
         owner = np.concatenate(owner)
         t = self._tick(clock, "flow", t)
-        answer = self._pnp(p2d, p3d, K, size, scale)
+        answer = self._pnp(p2d, p3d, K, size, scale, self.cfg.flow_min_inliers)
         t = self._tick(clock, "pnp", t)
         inliers = answer.inliers
         kept = []
@@ -597,7 +601,8 @@ class Tracker:
                 self._accept(estimate.pose, grey, estimate, anchored, rereference=failed_anchor,
                              carried=carried_from if method == "flow" else None)
                 confidence = (self._cost_confidence(estimate.photometric) if method == "photometric"
-                              else self.localizer.cfg.confidence(estimate.evidence, cfg.min_inliers))
+                              else self.localizer.cfg.confidence(
+                                  estimate.evidence, cfg.flow_min_inliers if method == "flow" else cfg.min_inliers))
                 if estimate.photometric is not None:
                     self._costs.append(estimate.photometric)
                 return finish(TrackResult(estimate.pose.copy(), "tracking", confidence, method, estimate.inliers,
