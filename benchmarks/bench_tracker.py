@@ -282,7 +282,8 @@ def main(argv: list[str] | None = None) -> int:
     queries = limited(full, args.frames)
     info["what"] = what
     info["frames"] = {"map": len(map_store), "stream": len(queries)}
-    map_dir = args.synth_dir / ("tum-fr1-rpy.map" if args.tum else f"{args.scene}{'-tune' if args.tune else ''}{'-' + args.held if args.held else ''}.map")
+    held = f"-{args.held}" if args.held else ""
+    map_dir = args.synth_dir / ("tum-fr1-rpy.map" if args.tum else f"{args.scene}{'-tune' if args.tune else ''}{held}.map")
     the_map = reusable_map(map_dir, map_store)
     if the_map is None and args.tum:  # `photoloc map build --dataset tum`'s path: the recording at its own size
         from photoloc.maploc.map import build_scene_map
