@@ -283,7 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     info["what"] = what
     info["frames"] = {"map": len(map_store), "stream": len(queries)}
     held = f"-{args.held}" if args.held else ""
-    map_dir = args.synth_dir / ("tum-fr1-rpy.map" if args.tum else f"{args.scene}{'-tune' if args.tune else ''}{held}.map")
+    name = f"{args.scene}{'-tune' if args.tune else ''}{held}.map"
+    map_dir = args.synth_dir / ("tum-fr1-rpy.map" if args.tum else name)
     the_map = reusable_map(map_dir, map_store)
     if the_map is None and args.tum:  # `photoloc map build --dataset tum`'s path: the recording at its own size
         from photoloc.maploc.map import build_scene_map
