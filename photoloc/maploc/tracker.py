@@ -65,10 +65,10 @@ class TrackerConfig:
     once per keyframe from its stored image and depth);
     feature_width: the frame is resized to this width (px) for features, never enlarged (0: its own size);
     max_keypoints: features per frame; min_inliers: PnP inliers a tracked frame needs (it must also agree with
-    the prediction; relocalization keeps the localizer's own bar); flow_min_inliers: the same for the flow's PnP (its
-points are an accepted anchor's inliers, checked forward-backward and against the prediction: 15 held every frame
-of the held-out seq-04 stream where 20 lost 2-6, benchmarks/results/tracker_flow_min_inliers_seq-04.md; such a frame's
-confidence stays below the localizer's unsure bar); max_jump_m / max_jump_deg: a pose farther
+    the prediction; relocalization keeps the localizer's own bar); flow_min_inliers: the same for the flow's PnP
+    (its points are an accepted anchor's inliers, checked forward-backward and against the prediction: 15 held every
+    frame of the held-out seq-04 stream where 20 lost 2-6, benchmarks/results/tracker_flow_min_inliers_seq-04.md;
+    such a frame's confidence stays below the localizer's unsure bar); max_jump_m / max_jump_deg: a pose farther
     from the prediction is rejected;
     max_cost_ratio: "photometric" rejects an error above this times the running median (of the last
     `cost_window` tracked frames); min_contrast: a frame whose grey standard deviation (0-255) is below this,
