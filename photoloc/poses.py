@@ -11,7 +11,7 @@ import numpy as np
 
 from photoloc.errors import DataError
 
-__all__ = ["interpolate_poses", "nearest_poses", "pose_error", "pose_from_position_quaternion",
+__all__ = ["Posed", "interpolate_poses", "nearest_poses", "pose_error", "pose_from_position_quaternion",
            "pose_to_position_quaternion", "project_to_so3", "quaternion_from_rotation", "rotation_angle_deg",
            "rotation_from_quaternion"]
 
@@ -131,3 +131,19 @@ def nearest_poses(poses: np.ndarray, c2w: np.ndarray, k: int, max_angle_deg: flo
     angle = rotation_angle_deg(poses[:, :3, :3], np.asarray(c2w, np.float64)[None, :3, :3])
     dist = np.where(angle <= max_angle_deg, dist, dist + 1e3)
     return [int(i) for i in np.argsort(dist, kind="stable")[:k]]
+
+
+class Posed:
+    """What a record with a 4x4 float64 camera-to-world `pose` says of it: `position` (3,) float64 metres (the
+    camera centre) and `quaternion` (w, x, y, z), w >= 0 (the camera-to-world rotation). Frame, LocalizeResult and
+    TrackResult take it, so the two are computed in one place."""
+
+    pose: np.ndarray
+
+    @property
+    def position(self) -> np.ndarray:
+        return np.asarray(self.pose, np.float64)[:3, 3].copy()
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        return quaternion_from_rotation(np.asarray(self.pose, np.float64)[:3, :3])

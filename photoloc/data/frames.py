@@ -12,7 +12,7 @@ import numpy as np
 from PIL import Image
 
 from photoloc.errors import ConfigError
-from photoloc.poses import quaternion_from_rotation
+from photoloc.poses import Posed
 
 __all__ = ["Frame", "FrameRecord", "FrameSettings", "resize_image"]
 
@@ -60,7 +60,7 @@ class FrameSettings:
 
 
 @dataclass(frozen=True, eq=False)
-class Frame:
+class Frame(Posed):
     """One prepared frame.
 
     image: HxWx3 uint8 RGB; depth: HxW float32 metres of z, 0 = invalid, whole millimetres; pose: 4x4
@@ -71,16 +71,6 @@ class Frame:
     depth: np.ndarray
     pose: np.ndarray
     K: np.ndarray
-
-    @property
-    def position(self) -> np.ndarray:
-        """Camera centre in the world, (3,) float64 metres."""
-        return self.pose[:3, 3].copy()
-
-    @property
-    def quaternion(self) -> np.ndarray:
-        """Orientation (camera-to-world rotation) as (w, x, y, z), w >= 0, float64."""
-        return quaternion_from_rotation(self.pose[:3, :3])
 
 
 def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:

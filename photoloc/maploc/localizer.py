@@ -31,7 +31,7 @@ from photoloc.choices import REFINE_MODES, STAGES
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, LocalFeatures, extract, match
 from photoloc.maploc.map import DescriptorModel, Map, file_sha256
-from photoloc.poses import nearest_poses
+from photoloc.poses import Posed, nearest_poses
 
 __all__ = ["Correspondences", "FOREIGN_K_TOLERANCE", "LocalizerConfig", "LocalizeResult", "MapLocalizer", "PnPAnswer",
            "PnPEvidence", "Query", "REFINE_MODES", "STAGES", "no_points", "one_per_keypoint", "pnp_evidence",
@@ -168,7 +168,7 @@ class LocalizerConfig:
 
 
 @dataclass
-class LocalizeResult:
+class LocalizeResult(Posed):
     """One query's answer. pose: 4x4 float64 camera-to-world; stage: one of STAGES; confidence in [0, 1]
     (0: a fallback no geometric check supports; with PnP LocalizerConfig.confidence of its evidence);
     unsure: confidence < LocalizerConfig.unsure_below (do not trust the pose); inliers: distinct PnP inliers
@@ -193,16 +193,6 @@ class LocalizeResult:
     points2d: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32), repr=False)
     points3d: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32), repr=False)
     intrinsics: Any = None
-
-    @property
-    def position(self) -> np.ndarray:
-        return self.pose[:3, 3].copy()
-
-    @property
-    def quaternion(self) -> np.ndarray:
-        from photoloc.poses import quaternion_from_rotation
-
-        return quaternion_from_rotation(self.pose[:3, :3])
 
     def to_dict(self) -> dict[str, Any]:
         return {"position": self.position.tolist(), "quaternion": self.quaternion.tolist(), "pose": self.pose.tolist(),

@@ -46,7 +46,7 @@ from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.anchor import AnchorJob, AnchorWorker
 from photoloc.maploc.features import FeatureConfig, XFeatDetector, detect, extract, lift, match
 from photoloc.maploc.localizer import MapLocalizer, PnPAnswer, PnPEvidence, no_points
-from photoloc.poses import pose_error
+from photoloc.poses import Posed, pose_error
 
 __all__ = ["FEATURES", "METHODS", "MOTIONS", "STATES", "TrackerConfig", "TrackResult", "Tracker"]
 
@@ -137,7 +137,7 @@ class TrackerConfig:
 
 
 @dataclass
-class TrackResult:
+class TrackResult(Posed):
     """One frame's answer. pose: 4x4 float64 camera-to-world; state: one of STATES; confidence in [0, 1]
     (0 when lost; with PnP the localizer's LocalizerConfig.confidence of its PnPEvidence); method: what gave
     the pose ("flow", "features", "photometric", "relocalize", or "none" when lost); inliers: PnP inliers
@@ -156,11 +156,9 @@ class TrackResult:
     note: str = ""
 
     def to_dict(self) -> dict[str, Any]:
-        from photoloc.poses import quaternion_from_rotation
-
         return {"timestamp": self.timestamp, "state": self.state, "confidence": self.confidence,
-                "method": self.method, "position": self.pose[:3, 3].tolist(),
-                "quaternion": quaternion_from_rotation(self.pose[:3, :3]).tolist(), "pose": self.pose.tolist(),
+                "method": self.method, "position": self.position.tolist(),
+                "quaternion": self.quaternion.tolist(), "pose": self.pose.tolist(),
                 "inliers": self.inliers, "photometric_error": self.photometric_error, "keyframes": self.keyframes,
                 "timings_ms": self.timings_ms, "note": self.note}
 
