@@ -54,7 +54,13 @@ def colour_rotation(a, b, K: np.ndarray, threshold_px: float = 0.75) -> tuple[np
 
 def sequence_row(name: str, store: FrameStore, gap: int, min_deg: float, step: int) -> dict:
     K = store.frame(0).K
-    feats = [extract(store.image(i), FEATURES) for i in range(len(store))]
+    feats: dict[int, object] = {}  # the frames a kept pair uses, each extracted once
+
+    def features(i: int):
+        if i not in feats:
+            feats[i] = extract(store.image(i), FEATURES)
+        return feats[i]
+
     poses = store.poses()
     ratios, diffs, refs = [], [], []
     for a in range(0, len(store) - gap, step):
@@ -63,7 +69,7 @@ def sequence_row(name: str, store: FrameStore, gap: int, min_deg: float, step: i
         ref = rotation_angle_deg(T[:3, :3], np.eye(3))
         if ref < min_deg:
             continue
-        R, n = colour_rotation(feats[a], feats[b], K)
+        R, n = colour_rotation(features(a), features(b), K)
         if R is None or n < 50:
             continue
         ratios.append(rotation_angle_deg(R, np.eye(3)) / ref)

@@ -266,8 +266,9 @@ def stores(args):
     calibration = load_calibration(args.root / args.scene)
     settings = FrameSettings(*calibration.color.size)
     train = list_frames(args.root, args.scene, "train")
+    held = getattr(args, "held", None)
     if args.tune:  # held-out training sequence as queries
-        last = getattr(args, "held", None) or train[-1].sequence
+        last = held or train[-1].sequence
         map_records = [r for r in train if r.sequence != last]
         query_records = [r for r in train if r.sequence == last]
         what = f"tune: map = training split without {last}, queries = {last}"
@@ -276,9 +277,9 @@ def stores(args):
         what = "map = training split, queries = test split"
     query_records = query_records[::args.every]
     mk = lambda recs, name: FrameStore.from_records(recs, calibration, settings, progress=False, split=name)  # noqa: E731
-    held = f"-{last}" if args.tune and getattr(args, "held", None) else ""
-    return (mk(map_records, f"train-map{held}" if args.tune else "train"),
-            mk(query_records, f"tune-queries{held}-{args.every}" if args.tune else f"test-every{args.every}"), what)
+    tag = f"-{last}" if args.tune and held else ""
+    return (mk(map_records, f"train-map{tag}" if args.tune else "train"),
+            mk(query_records, f"tune-queries{tag}-{args.every}" if args.tune else f"test-every{args.every}"), what)
 
 
 def use_synth(args) -> None:
