@@ -20,6 +20,7 @@ from photoloc.data.tum import read_trajectory
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc import MapConfig, MapLocalizer, build_map
 from photoloc.maploc.tracker import Tracker, TrackerConfig
+from photoloc.poses import pose_error
 
 pytestmark = pytest.mark.slow  # a synthetic scene, its map and a few hundred tracked frames
 
@@ -28,9 +29,9 @@ CFG = TrackerConfig(asynchronous=False)  # the anchor in line: the same answers 
 
 
 def error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    dR = a[:3, :3].T @ b[:3, :3]
-    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2,
-                                                                                            -1, 1))))
+    """(m, deg) between two camera-to-world poses: photoloc.poses.pose_error as floats."""
+    t, r = pose_error(a, b)
+    return float(t), float(r)
 
 
 @pytest.fixture(scope="module")
