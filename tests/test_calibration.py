@@ -18,7 +18,7 @@ from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc import LocalizerConfig, MapConfig, MapLocalizer, build_map
 from photoloc.maploc.calibration import CalibrationConfig, calibrate, check_intrinsics, check_views
-from photoloc.maploc.tracker import Tracker
+from photoloc.maploc.tracker import Tracker, TrackerConfig
 
 K_TRUE = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
 SIZE = (640, 480)
@@ -171,6 +171,22 @@ def test_another_cameras_intrinsics_are_unsure_until_trusted(room):
     assert np.linalg.norm(sure.pose[:3, 3] - gt[:3, 3]) < 0.05
     with pytest.raises(ConfigError, match="trust_intrinsics"):
         LocalizerConfig(trust_intrinsics="yes")
+
+
+@slow
+def test_an_anchor_computed_under_other_intrinsics_is_dropped(room):
+    """The stream's intrinsics change while an anchor computed under the old ones is on its way: it is dropped when
+    it arrives (its check speaks of the old K), so the first frame with the right K is not called wrong."""
+    localizer, frames, _ = room
+    tracker = Tracker(localizer, TrackerConfig(anchor_every=1))
+    wrong = scaled(frames.frame(0).K, 0.9)
+    for i in range(4):
+        tracker.track(frames.frame(i).image, i / 30, wrong)
+    assert tracker._anchor.busy and tracker._anchor.wait(60)  # an anchor under the wrong K, finished, not yet applied
+    other = tracker.track(frames.frame(4).image, 4 / 30, frames.frame(4).K)
+    assert other.state != "lost" and "intrinsics" not in other.note, other.note
+    assert "dropped" in other.note, other.note
+    tracker.close()
 
 
 @slow

@@ -219,7 +219,8 @@ class Tracker:
         self._detector = {"sift": lambda: None, "orb": lambda: cv2.ORB_create(nfeatures=cfg.max_keypoints),
                           "xfeat": lambda: XFeatDetector(cfg.max_keypoints)}[cfg.features]()
         self._keyframe_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._epoch = 0  # bumped by every reset, lost frame and relocalization: an anchor from before is dropped
+        self._epoch = 0  # bumped by every reset, lost frame, relocalization and change of intrinsics: an anchor from
+        # before is dropped
         self._anchor = AnchorWorker(self._anchor_job, cfg.asynchronous)
         self.reset()
 
@@ -233,6 +234,7 @@ class Tracker:
         self._last_time: float | None = None
         self._last_dt: float | None = None
         self._last_pose = np.eye(4)
+        self._K: np.ndarray | None = None  # the last frame's intrinsics (at the size it is matched at)
         self._since_anchor = 0
         self._keyframes: list[int] = []
         self._costs: deque[float] = deque(maxlen=self.cfg.cost_window)
@@ -462,7 +464,8 @@ class Tracker:
             return None, "", None, t
         frame = outcome.job.frame
         if outcome.stale:
-            return None, f"anchor of frame {frame} dropped (the stream was reset, lost or relocalized since)", None, t
+            return None, (f"anchor of frame {frame} dropped (the stream was reset, lost, relocalized or its camera "
+                          "matrix changed since)"), None, t
         if frame <= self._ref_frame:
             return None, f"anchor of frame {frame} dropped (the flow was anchored again since)", None, t
         if outcome.error:
@@ -557,6 +560,9 @@ class Tracker:
         self._sift_features = None
         t = self._tick(clock, "check", t)
 
+        if self._K is not None and not np.allclose(self._K, K):
+            self._epoch += 1  # an anchor computed under the other intrinsics (and its check of them) is dropped
+        self._K = K
         checked = self._disagree[0] if self._disagree is not None else (self._views_K if self._views else None)
         if checked is not None and not np.allclose(checked, K):
             self._disagree, self._views = None, deque(maxlen=6)  # other intrinsics: checked afresh
