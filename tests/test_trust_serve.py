@@ -200,3 +200,47 @@ def test_an_idle_kept_alive_connection_is_closed(service, short_limits):
         sock.close()
     finally:
         quick.stop()
+
+
+def _read_response(sock: socket.socket, limit_s: float = 10) -> bytes:
+    """One HTTP response (head + a content-length body) from `sock`."""
+    sock.settimeout(limit_s)
+    data = b""
+    while b"\r\n\r\n" not in data:
+        chunk = sock.recv(4096)
+        assert chunk, f"closed before a whole response head: {data!r}"
+        data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    length = next(int(line.split(b":", 1)[1]) for line in head.split(b"\r\n")
+                  if line.lower().startswith(b"content-length"))
+    while len(body) < length:
+        chunk = sock.recv(4096)
+        assert chunk, "closed inside a response body"
+        body += chunk
+    return head + b"\r\n\r\n" + body
+
+
+@pytest.mark.parametrize("protocol", ["httptools", "h11"])
+def test_a_body_arriving_after_its_early_answer_is_not_counted_as_the_next_head(service, protocol, monkeypatch):
+    """The app answers 415 from the headers alone; the rest of that 60 kB body arrives afterwards. It is still the
+    request's body, not the next request's head: before, the guard counted it as head bytes and answered the next
+    request on the connection with 431 (seen as an intermittent failure of test_serve's bad-request cases)."""
+    import photoloc.serve.connections as connections
+    from photoloc.serve.connections import GuardedH11, GuardedHttpTools
+
+    monkeypatch.setattr(connections, "http_protocol", lambda: GuardedH11 if protocol == "h11" else GuardedHttpTools)
+    options = ServeOptions(map="unused")
+    running = ThreadServer(create_app(options, service), options)
+    try:
+        sock = _raw(running.port)
+        body = b"{" + b"x" * 59_999
+        sock.sendall(b"POST /localize HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+                     b"Content-Length: 60000\r\n\r\n" + body[:1000])
+        assert _read_response(sock).startswith(b"HTTP/1.1 415")
+        sock.sendall(body[1000:])
+        sock.sendall(b"GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        answer = _read_response(sock)
+        assert answer.startswith(b"HTTP/1.1 200"), answer[:200]
+        sock.close()
+    finally:
+        running.stop()

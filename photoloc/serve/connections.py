@@ -106,8 +106,9 @@ class _Guard:
         self._timer = self.loop.call_later(tick, self._check)
 
     def _waiting_head(self) -> bool:
-        cycle = getattr(self, "cycle", None)
-        return cycle is None or cycle.response_complete
+        """Whether the bytes arriving now are (the start of) a request's head: no request cycle is running and no
+        body of one answered early (from its headers alone) is still arriving. Each protocol says it its way."""
+        raise NotImplementedError
 
     def _check(self) -> None:
         self._timer = None
@@ -154,6 +155,11 @@ from uvicorn.protocols.http.h11_impl import H11Protocol  # noqa: E402
 class GuardedH11(_Guard, H11Protocol):
     """uvicorn's h11 protocol with the guards of _Guard."""
 
+    def _waiting_head(self) -> bool:
+        import h11
+
+        return self.conn.their_state is h11.IDLE  # SEND_BODY until the client's body is in, answered or not
+
 
 try:
     from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
@@ -161,7 +167,22 @@ except ImportError:  # httptools not installed: h11 serves
     GuardedHttpTools = None
 else:
     class GuardedHttpTools(_Guard, HttpToolsProtocol):
-        """uvicorn's httptools protocol with the guards of _Guard."""
+        """uvicorn's httptools protocol with the guards of _Guard; the parser's callbacks say where a message is
+        (uvicorn's cycle cannot: once answered, its more_body stays True while the body still arrives)."""
+
+        _in_body = False
+
+        def on_headers_complete(self) -> None:
+            super().on_headers_complete()
+            self._in_body = True
+
+        def on_message_complete(self) -> None:
+            self._in_body = False
+            super().on_message_complete()
+
+        def _waiting_head(self) -> bool:
+            cycle = getattr(self, "cycle", None)
+            return not self._in_body and (cycle is None or cycle.response_complete)
 
 
 def http_protocol() -> type:
