@@ -1,6 +1,7 @@
 """Writers of test data that no user needs: photoloc frames as ROS 1 / ROS 2 bags (write_bag) and as a RealSense
 SDK recording (write_realsense_bag), for the tests and benchmarks of the readers (photoloc.data.rosbag); a small
-synthetic room with its map (room_map), for the tests of the localizer, the tracker and the service."""
+synthetic room with its map (room_map), for the tests of the localizer, the tracker and the service; the service
+served in a thread on a free loopback port (ThreadServer), for its tests and benchmarks."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import numpy as np
 
 from photoloc.data.rosbag import COLOR_ENCODINGS, COMPRESSED, COMPRESSED_DEPTH_PNG, IMAGE, INFO, TF
 
-__all__ = ["room_map", "write_bag", "write_realsense_bag"]
+__all__ = ["ThreadServer", "room_map", "write_bag", "write_realsense_bag"]
 
 
 def room_map(folder: str | os.PathLike, width: int, height: int, frames: int, every: int = 2):
@@ -29,6 +30,42 @@ def room_map(folder: str | os.PathLike, width: int, height: int, frames: int, ev
     store = FrameStore.open(folder / "data", "room", "train", FrameSettings(width, height),
                             cache_dir=folder / "cache", progress=False)
     return folder / "data", store, build_map(store, folder / "room.map", MapConfig(every=every), progress=False)
+
+
+class ThreadServer:
+    """uvicorn serving `app` (photoloc.serve.create_app) in a daemon thread on a free 127.0.0.1 port, with the
+    service's own settings (photoloc.serve.server.uvicorn_config); .port, .url; stop() shuts it down (graceful
+    within graceful_s). keep_alive_s: uvicorn's timeout_keep_alive instead of the service's (a quick test)."""
+
+    def __init__(self, app, options, log_level: str = "warning", graceful_s: float = 5.0,
+                 keep_alive_s: float | None = None, start_s: float = 30.0):
+        import threading
+        import time
+
+        import uvicorn
+
+        from photoloc.serve.server import bind, uvicorn_config
+
+        sock = bind("127.0.0.1", 0)
+        self.port = sock.getsockname()[1]
+        self.url = f"http://127.0.0.1:{self.port}"
+        config = uvicorn_config(app, options, log_level=log_level, graceful_s=graceful_s)
+        if keep_alive_s is not None:
+            config.timeout_keep_alive = keep_alive_s
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]}, daemon=True)
+        self.thread.start()
+        deadline = time.time() + start_s
+        while not self.server.started:
+            if time.time() > deadline or not self.thread.is_alive():
+                raise RuntimeError("the server did not start")
+            time.sleep(0.05)
+
+    def stop(self, within_s: float = 15.0) -> None:
+        self.server.should_exit = True
+        self.thread.join(within_s)
+        if self.thread.is_alive():
+            raise RuntimeError(f"the server did not stop within {within_s:g} s")
 
 
 def _ns(t: float) -> tuple[int, int]:

@@ -22,40 +22,18 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 from PIL import Image
 
 from photoloc.data.images import read_color
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.localizer import LocalizerConfig, MapLocalizer
 from photoloc.serve import LocalizationService, ServeOptions, create_app
-from photoloc.serve.server import bind, serve, uvicorn_config
-from photoloc.testing import room_map
+from photoloc.serve.server import bind, serve
+from photoloc.testing import ThreadServer, room_map
 
 REPO = Path(__file__).resolve().parents[1]
 W, H = 160, 120
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
-
-
-class ThreadServer:
-    """uvicorn serving `app` in a thread on a free 127.0.0.1 port; stop() shuts it down (graceful)."""
-
-    def __init__(self, app, options: ServeOptions):
-        sock = bind("127.0.0.1", 0)
-        self.port = sock.getsockname()[1]
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.server = uvicorn.Server(uvicorn_config(app, options, log_level="warning", graceful_s=5))
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]}, daemon=True)
-        self.thread.start()
-        deadline = time.time() + 30
-        while not self.server.started:
-            assert time.time() < deadline and self.thread.is_alive(), "the server did not start"
-            time.sleep(0.05)
-
-    def stop(self) -> None:
-        self.server.should_exit = True
-        self.thread.join(15)
-        assert not self.thread.is_alive()
 
 
 @pytest.fixture(scope="module")

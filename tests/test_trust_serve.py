@@ -6,44 +6,18 @@ from __future__ import annotations
 
 import logging
 import socket
-import threading
 import time
 
 import httpx
 import pytest
-import uvicorn
 
 from photoloc.serve.app import ServeOptions, create_app
 from photoloc.serve.connections import RedactTokens, _Guard, redact
-from photoloc.serve.server import KEEP_ALIVE_S, bind, uvicorn_config
+from photoloc.serve.server import KEEP_ALIVE_S, uvicorn_config
 from photoloc.serve.service import LocalizationService
-from photoloc.testing import room_map
+from photoloc.testing import ThreadServer, room_map
 
 W, H = 160, 120
-
-
-class ThreadServer:
-    """uvicorn serving `app` in a thread on a free 127.0.0.1 port (as tests/test_serve.py's)."""
-
-    def __init__(self, app, options: ServeOptions, log_level: str = "warning", keep_alive_s: float | None = None):
-        sock = bind("127.0.0.1", 0)
-        self.port = sock.getsockname()[1]
-        self.url = f"http://127.0.0.1:{self.port}"
-        config = uvicorn_config(app, options, log_level=log_level, graceful_s=2)
-        if keep_alive_s is not None:  # uvicorn's timeout_keep_alive, lowered for a quick test
-            config.timeout_keep_alive = keep_alive_s
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]}, daemon=True)
-        self.thread.start()
-        deadline = time.time() + 30
-        while not self.server.started:
-            assert time.time() < deadline and self.thread.is_alive(), "the server did not start"
-            time.sleep(0.05)
-
-    def stop(self) -> None:
-        self.server.should_exit = True
-        self.thread.join(15)
-        assert not self.thread.is_alive()
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +30,7 @@ def service(tmp_path_factory) -> LocalizationService:
 @pytest.fixture(scope="module")
 def server(service):
     options = ServeOptions(map="unused")
-    running = ThreadServer(create_app(options, service), options)
+    running = ThreadServer(create_app(options, service), options, graceful_s=2)
     yield running
     running.stop()
 
@@ -95,7 +69,7 @@ def test_tokens_never_reach_the_server_log(service):
     from websockets.sync.client import connect
 
     options = ServeOptions(map="unused", token="s3cret")
-    guarded = ThreadServer(create_app(options, service), options, log_level="debug")  # access log on too
+    guarded = ThreadServer(create_app(options, service), options, log_level="debug", graceful_s=2)  # access log on too
     seen: list[str] = []
 
     class Keep(logging.Handler):
@@ -191,7 +165,7 @@ def test_open_connections_per_client_are_capped(server, monkeypatch):
 
 def test_an_idle_kept_alive_connection_is_closed(service, short_limits):
     options = ServeOptions(map="unused")
-    quick = ThreadServer(create_app(options, service), options, keep_alive_s=1)
+    quick = ThreadServer(create_app(options, service), options, graceful_s=2, keep_alive_s=1)
     try:
         sock = _raw(quick.port)
         sock.sendall(b"GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
@@ -230,7 +204,7 @@ def test_a_body_arriving_after_its_early_answer_is_not_counted_as_the_next_head(
 
     monkeypatch.setattr(connections, "http_protocol", lambda: GuardedH11 if protocol == "h11" else GuardedHttpTools)
     options = ServeOptions(map="unused")
-    running = ThreadServer(create_app(options, service), options)
+    running = ThreadServer(create_app(options, service), options, graceful_s=2)
     try:
         sock = _raw(running.port)
         body = b"{" + b"x" * 59_999
