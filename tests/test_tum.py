@@ -275,6 +275,25 @@ def test_calibrations_by_name_and_file(tmp_path):
     assert parse_calibration("500 501 320 240", tmp_path)[0].fy == 501.0
 
 
+def test_auto_takes_fr3_for_a_freiburg3_recording_and_ros_for_the_others(tmp_path, tum_sample):
+    """freiburg3 images are undistorted already, with their own intrinsics (ORB-SLAM's TUM3 settings): "auto"
+    finds the Kinect in the folder's name or in rgb.txt's "# file:" line; fr1 / fr2 keep the ROS default."""
+    named = tmp_path / "rgbd_dataset_freiburg3_long_office_household"
+    named.mkdir()
+    intr, dist, source = parse_calibration("auto", named)
+    assert (intr.fx, intr.fy, intr.cx, intr.cy) == (535.4, 539.2, 320.1, 247.6) and dist is None
+    assert source == "fr3 (auto)"
+    renamed = tmp_path / "office"
+    renamed.mkdir()
+    (renamed / "rgb.txt").write_text("# color images\n# file: 'rgbd_dataset_freiburg3_long_office_household.bag'\n"
+                                     "# timestamp filename\n1341847980.722988 rgb/1341847980.722988.png\n")
+    assert parse_calibration("auto", renamed)[0].fx == 535.4
+    (renamed / "rgb.txt").write_text("# file: 'rgbd_dataset_freiburg2_xyz.bag'\n")
+    assert parse_calibration("auto", renamed)[:2] == parse_calibration("ros", renamed)[:2]
+    assert parse_calibration("auto", tum_sample)[0].fx == 525.0  # the shared sample is freiburg1: ROS default
+    assert parse_calibration("ros", named)[0].fx == 525.0  # a name given is taken as given
+
+
 @pytest.mark.slow
 def test_map_of_the_first_2s_localizes_the_last_2s(tum_sample, tmp_path):
     """The map localizer on real frames with motion-capture ground truth: a map of the first 2 s (every 3rd

@@ -24,6 +24,7 @@ the frames are read without poses (Recording.has_poses False; data.recording.pos
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -209,25 +210,44 @@ def interpolate_poses(times: np.ndarray, poses: np.ndarray, query: np.ndarray, m
     return _interpolate(times, poses, query, max_diff_s)
 
 
+def _freiburg(folder: Path) -> int | None:
+    """Which TUM Kinect (1, 2, 3) recorded `folder`: "freiburgN" in its name, else in the "# file: '...bag'"
+    comment of its rgb.txt (the benchmark writes the bag's name there); None when neither says."""
+    texts = [folder.name]
+    try:
+        with open(folder / "rgb.txt", encoding="utf-8", errors="replace") as f:
+            texts += [line for _, line in zip(range(3), f) if line.startswith("#")]
+    except OSError:
+        pass
+    for text in texts:
+        found = re.search(r"freiburg([123])", text)
+        if found:
+            return int(found.group(1))
+    return None
+
+
 def parse_calibration(spec: str, folder: Path) -> tuple[Intrinsics, tuple[float, ...] | None, str]:
     """A TUM-family calibration -> (640x480-or-given intrinsics, distortion or None, where it came from).
 
     spec: a name of TUM_CALIBRATIONS; "fx fy cx cy [k1 k2 p1 p2 k3]"; a camera.json (photoloc.data.camera) or
     an ETH3D calibration.txt ("fx fy cx cy") path; "auto": FOLDER/calibration.txt (ETH3D SLAM), else
-    FOLDER/camera.json, else "ros". Image size: TUM's 640x480 (a camera.json gives its own)."""
+    FOLDER/camera.json, else "fr3" for a freiburg3 recording (its folder name or rgb.txt's "# file:" line: those
+    images are undistorted already, with their own intrinsics, as ORB-SLAM's TUM3 settings take them), else "ros".
+    Image size: TUM's 640x480 (a camera.json gives its own)."""
     from photoloc.data.camera import read_calibration_json
 
     spec = (spec or "auto").strip()
-    if spec == "auto":
+    auto = spec == "auto"
+    if auto:
         if (folder / "calibration.txt").is_file():
             spec = str(folder / "calibration.txt")
         elif (folder / "camera.json").is_file():
             spec = str(folder / "camera.json")
         else:
-            spec = "ros"
+            spec = "fr3" if _freiburg(folder) == 3 else "ros"
     if spec in TUM_CALIBRATIONS:
         (fx, fy, cx, cy), dist = TUM_CALIBRATIONS[spec]
-        return Intrinsics(fx, fy, cx, cy, *TUM_SIZE), dist, spec
+        return Intrinsics(fx, fy, cx, cy, *TUM_SIZE), dist, spec + (" (auto)" if auto else "")
     numbers: list[float] | None = None
     try:
         numbers = [float(x) for x in spec.split()]
