@@ -3,7 +3,7 @@ PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo demo-real test lint install browser bench bench-deps clean
+.PHONY: demo demo-real test lint install browser bench bench-deps bench-orbslam3 clean
 
 $(BIN)/photoloc: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -31,6 +31,17 @@ bench-deps: install
 	  else echo "make bench-deps: not root: install libusb-1.0-0 for Open3D"; fi; \
 	fi
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[bench]'
+
+# ORB-SLAM3 (pyorbslam3, GPL-3.0: benchmarks/bench_mapping.py --orbslam3 only, never imported by photoloc) and the
+# Debian libraries its wheel links to
+bench-orbslam3: install
+	@if ! ldconfig -p | grep -q libOpenGL.so.0 || ! ldconfig -p | grep -q libSM.so.6; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libgl1 libegl1 libopengl0 \
+	      libsm6 libice6 libx11-6 libxext6 >/dev/null; \
+	  else echo "make bench-orbslam3: not root: install libgl1 libegl1 libopengl0 libsm6 libice6 libx11-6 libxext6"; fi; \
+	fi
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[bench-gpl]'
 
 demo: install
 	$(BIN)/photoloc demo

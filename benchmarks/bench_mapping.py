@@ -17,7 +17,9 @@ align=True) over every frame with a pose (frames without one are counted).
 Rows per recording: the Mapper's steps (front end alone; + photometric L_P + L_S edges; + loops with the pose
 graph; + bundle adjustment = the default), Open3D 0.20 RGB-D odometry (hybrid term) frame to frame, and Open3D
 with its pose graph (odometry edges + keyframe pairs every 10 frames as uncertain loop edges, its global
-optimisation), and for fr1/rpy the published ATE RMSE of Kerl et al. 2013 (Table III, on the whole sequence).
+optimisation), with --orbslam3 ORB-SLAM3's RGB-D mode on the same frames (benchmarks/orbslam3_baseline.py: paced
+at the camera's rate, its own vocabulary, the median of several runs), and for fr1/rpy the published ATE RMSE of
+Kerl et al. 2013 (Table III, on the whole sequence).
 Frames per second: frames / wall time of the whole mapping (front end to every frame's pose, the global descriptor
 network warmed first), on this machine under the load recorded beside it.
 Tuned on: the synthetic rooms of tests/test_mapping.py and this script's synthetic room only (the defaults of
@@ -215,6 +217,29 @@ def open3d_odometry(data: dict, every: int = 10) -> tuple[dict, dict]:
     return first, row
 
 
+def orbslam3_row(data: dict, vocabulary: Path, runs: int) -> dict:
+    """ORB-SLAM3 RGB-D (benchmarks.orbslam3_baseline) on the same frames, `runs` times (its threads make each run
+    differ): the run of median ATE RMSE as the row, every run's ATE in "runs_ate_rmse_m"."""
+    from benchmarks.orbslam3_baseline import run_orbslam3
+
+    done = []
+    for _ in range(runs):
+        load = load_average()
+        poses, info = run_orbslam3(data["frames"], data["times"], vocabulary)
+        ok = np.isfinite(poses[:, 0, 0])
+        row = ate(data["times"], poses, ok, data) if ok.sum() >= 3 else {
+            "ate_rmse_m": float("nan"), "ate_median_m": float("nan"), "frames_with_pose": int(ok.sum()),
+            "frames": len(ok)}
+        done.append({**row, **info, "load_before": load})
+    ordered = sorted(done, key=lambda r: (np.nan_to_num(r["ate_rmse_m"], nan=np.inf), -r["frames_with_pose"]))
+    row = dict(ordered[(len(ordered) - 1) // 2])
+    row["runs_ate_rmse_m"] = [r["ate_rmse_m"] for r in done]
+    row["frames_per_s"] = "paced at 30"
+    row["note"] = (f"median of {runs} runs ({', '.join(f'{r:.4f}' for r in row['runs_ate_rmse_m'])}); tracking "
+                   f"{row['tracking_ms_per_frame']} ms/frame; its own vocabulary (weaker place recognition)")
+    return row
+
+
 def markdown(results: dict) -> str:
     m = results["machine"]
     lines = ["# Mapping without poses (photoloc.mapping, issue 26)", "",
@@ -244,6 +269,8 @@ def markdown(results: dict) -> str:
                 notes.append(f"{row['relocalizations']} relocalizations")
             if row.get("unjoined_segments"):
                 notes.append(f"{row['unjoined_segments']} unjoined segments")
+            if row.get("note"):
+                notes.append(row["note"])
             loops = row.get("loops", {}).get("accepted", "") if isinstance(row.get("loops"), dict) else ""
             lines.append(f"| {name} | {row['ate_rmse_m']:.4f} | {row['ate_median_m']:.4f} | "
                          f"{row['frames_with_pose']}/{row['frames']} | {row.get('keyframes', '')} | {loops} | "
@@ -279,6 +306,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--open3d-sequences", default="seq-02,seq-05",
                    help="7-Scenes sequences that get the Open3D rows (default: the two test sequences; Open3D runs at "
                         "~0.5 frames/s under this load)")
+    p.add_argument("--orbslam3", type=int, default=0, metavar="RUNS",
+                   help="also ORB-SLAM3 RGB-D on every recording, RUNS runs each (the median reported; needs "
+                        "`make bench-orbslam3`, GPL-3.0, benchmarks only)")
     p.add_argument("--cache", type=Path, default=Path("/tmp/photoloc-bench-mapping-cache"))
     p.add_argument("--stem", help="result file name (default: mapping, mapping_quick or mapping_<only>)")
     p.add_argument("--merge", nargs="+", type=Path,
@@ -314,6 +344,13 @@ def main(argv: list[str] | None = None) -> int:
     photometric_on = set(args.photometric_on.split(",")) | ({"synthetic"} if args.quick else set())
     stem = args.stem or ("mapping_quick" if args.quick else "mapping" if only >= {"synthetic", "tum", "7scenes"}
                          else "mapping_" + "_".join(sorted(only)))
+    vocabulary = None
+    if args.orbslam3:
+        from benchmarks.orbslam3_baseline import available, vocabulary_for
+
+        if (why := available()) is not None:
+            raise SystemExit(f"--orbslam3: {why}")
+        vocabulary = vocabulary_for([f[0] for _, d in datasets for f in d["frames"][::4]], args.cache / "orbslam3")
     for kind, data in datasets:
         rec = {"name": data["name"], "rows": {}}
         if kind == "tum":
@@ -328,6 +365,10 @@ def main(argv: list[str] | None = None) -> int:
             rec["rows"]["Open3D RGB-D odometry, frame to frame"] = rows[0]
             rec["rows"]["Open3D RGB-D odometry + pose graph"] = rows[1]
             print(data["name"], "open3d", {k: v["ate_rmse_m"] for k, v in rec["rows"].items()}, flush=True)
+        if vocabulary is not None:
+            rec["rows"]["ORB-SLAM3 RGB-D (pyorbslam3 0.1.1)"] = orbslam3_row(data, vocabulary, args.orbslam3)
+            print(data["name"], "orbslam3", rec["rows"]["ORB-SLAM3 RGB-D (pyorbslam3 0.1.1)"]["runs_ate_rmse_m"],
+                  flush=True)
         results["recordings"].append(rec)
         write_results(REPO / "benchmarks" / "results", stem, results, markdown(results))
     return 0
