@@ -241,6 +241,58 @@ def photometric_step(tracker: Tracker, store: FrameStore, frames: int = 60, ever
     return {"sequence": sequence, "frames": rows, "median": med}
 
 
+def orbslam3_row(map_store: FrameStore, stream: FrameStore, runs: int = 3) -> dict:
+    """ORB-SLAM3's localization mode (benchmarks.orbslam3_baseline) as a tracker row: SLAM over the map's frames,
+    then localization over the stream, both at 30 frames/s; its frame aligned to the ground truth's over the map
+    frames' final poses (rotations, then positions); a frame it does not track keeps the last pose (as the
+    tracker's lost frames do). The run of median translation error of `runs` (its threads make runs differ)."""
+    from benchmarks.orbslam3_baseline import available, localize_orbslam3, vocabulary_for
+    from photoloc.evaluate import Predictions
+    from photoloc.poses import quaternion_from_rotation
+
+    if (why := available()) is not None:
+        raise SystemExit(f"--rows orbslam3: {why}")
+
+    def frames(store):
+        items = [store.frame(i) for i in range(len(store))]
+        times = np.array([r.timestamp if r.timestamp is not None else i / 30 for i, r in enumerate(store.records)])
+        return [(f.image, f.depth, f.K) for f in items], times, np.stack([f.pose for f in items])
+
+    mf, mt, mgt = frames(map_store)
+    sf, st, sgt = frames(stream)
+    vocabulary = vocabulary_for([f[0] for f in mf + sf][::2], REPO / "runs" / "orbslam3")
+    done = []
+    for _ in range(runs):
+        final, live, ms = localize_orbslam3(mf, mt, sf, st, vocabulary)
+        ok = np.isfinite(final[:, 0, 0])
+        # the frames' rotations align the two worlds (chordal mean of R_gt R_est^T: the map's 2 s turn more than
+        # they move, positions alone leave the rotation loose), then the positions the translation
+        U, _, Vt = np.linalg.svd(np.einsum("nij,nkj->ik", mgt[ok, :3, :3], final[ok, :3, :3]))
+        R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+        A = np.eye(4)
+        A[:3, :3], A[:3, 3] = R, (mgt[ok, :3, 3] - final[ok, :3, 3] @ R.T).mean(0)
+        lost = ~np.isfinite(live[:, 0, 0])
+        poses, last = np.empty_like(live), np.eye(4)
+        for i, pose in enumerate(live):
+            last = A @ pose if np.isfinite(pose[0, 0]) else last
+            poses[i] = last
+        pred = Predictions(poses[:, :3, 3], quaternion_from_rotation(poses[:, :3, :3]).reshape(-1, 4), sgt[:, :3, 3],
+                           quaternion_from_rotation(sgt[:, :3, :3]).reshape(-1, 4),
+                           [r.sequence for r in stream.records], list(range(len(poses))))
+        row = {**summary(pred), "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
+               "cpu_median_ms": float("nan"), "cpu_p99_ms": float("nan"), "cpu_frames_per_second": float("nan"),
+               "frames_per_second": 1000 / max(float(np.mean(ms)), 1e-9), "map_frames_tracked": int(ok.sum()),
+               "states": {"tracking": float(np.mean(~lost)), "lost": float(np.mean(lost))}}
+        done.append(row)
+    done.sort(key=lambda r: r["median_translation_m"])
+    row = dict(done[(len(done) - 1) // 2])
+    row["runs_median_translation_m"] = [r["median_translation_m"] for r in done]
+    row["label"] = (f"ORB-SLAM3 localization mode (pyorbslam3 0.1.1; its map: SLAM over the map's frames; fed at 30 "
+                    f"frames/s; own vocabulary; median of {runs} runs: "
+                    + ", ".join(f"{m:.4f}" for m in row["runs_median_translation_m"]) + " m)")
+    return row
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--root", type=Path, default=None, help="dataset root (default: the real sample)")
@@ -255,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, help="only the first N frames of each sequence")
     p.add_argument("--rows", default="all",
                    help=f"comma-separated: localizer_reference,localizer,{','.join(ROWS)},files,recovery,"
-                        "photometric_step")
+                        "photometric_step,orbslam3 (ORB-SLAM3's localization mode: make bench-orbslam3)")
     p.add_argument("--threads", type=int, default=1, help="torch / OpenCV threads (default 1)")
     p.add_argument("--stem", help="result file name (default: tracker[_SYNTH][_tune])")
     p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
@@ -270,7 +322,8 @@ def main(argv: list[str] | None = None) -> int:
     args.tune = args.tune or bool(args.held)
     wanted = (["localizer_reference", "localizer", *ROWS, "files", "recovery"] if args.rows == "all"
               else args.rows.split(","))
-    unknown = set(wanted) - {"localizer", "localizer_reference", "recovery", "files", "photometric_step", *ROWS}
+    unknown = set(wanted) - {"localizer", "localizer_reference", "recovery", "files", "photometric_step", "orbslam3",
+                             *ROWS}
     if unknown:
         p.error(f"--rows: unknown {sorted(unknown)}")
     info = {"machine": machine(), "command": command_line("benchmarks.bench_tracker", argv),
@@ -330,6 +383,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{key}: {row['median_translation_m']:.4f} m, {row['median_ms']:.1f} ms median, "
               f"{row['p99_ms']:.1f} p99, CPU {row['cpu_median_ms']:.1f} / {row['cpu_p99_ms']:.1f} ms, "
               f"states {row['states']}", flush=True)
+    if "orbslam3" in wanted:
+        info["rows"]["orbslam3"] = orbslam3_row(map_store, queries)
+        print(f"orbslam3: {info['rows']['orbslam3']['label']}", flush=True)
     if "files" in wanted:  # the CLI's path: each stream's colour files decoded as they are tracked, at once
         from photoloc.maploc.stream import folder_frames
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["available", "train_vocabulary", "run_orbslam3"]
+__all__ = ["available", "train_vocabulary", "vocabulary_for", "run_orbslam3", "localize_orbslam3"]
 
 _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], np.uint8)
 STEREO_BASELINE_M = 0.07732  #: ORB-SLAM3's TUM1.yaml virtual baseline (close points: < 40 baselines)
@@ -142,6 +142,57 @@ def _settings(K: np.ndarray, size: tuple[int, int], distortion=None) -> str:
         ""])
 
 
+def _paced(slam, frames, times, started: float, offset: float, out: np.ndarray, ms: list) -> None:
+    """Feed frames at the pace of `times` (s; frame i due at started + times[i] - offset); out[i] = its pose_wc
+    where ORB-SLAM3 says it is valid and tracking is OK, ms[i] = track_rgbd's wall time."""
+    from pyorbslam3 import TrackingState
+
+    for i, ((rgb, depth, _), t) in enumerate(zip(frames, times)):
+        due = started + float(t - offset)  # at the camera's pace, as ORB-SLAM3's rgbd_tum example feeds it:
+        if (wait := due - time.perf_counter()) > 0:  # its local mapping and loop closing run on their own
+            time.sleep(wait)  # threads and fall behind a stream fed as fast as tracking goes
+        t0 = time.perf_counter()
+        r = slam.track_rgbd(np.ascontiguousarray(rgb), np.ascontiguousarray(depth, np.float32), float(t))
+        ms.append(1000 * (time.perf_counter() - t0))
+        if r.pose_valid and r.state in (TrackingState.OK, TrackingState.OK_KLT):
+            out[i] = np.asarray(r.pose_wc, np.float64)
+
+
+def localize_orbslam3(map_frames: list, map_times: np.ndarray, stream: list, stream_times: np.ndarray,
+                      vocabulary: Path) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """ORB-SLAM3's localization mode, the baseline of the tracker: SLAM over map_frames (its map), then
+    localization mode (no new keyframes or map points) over `stream`, both paced at their timestamps ->
+    (map frames' final poses Nx4x4 from its trajectory file, the stream's live poses Mx4x4 (NaN where not OK), ms
+    per stream frame). Poses are camera-to-world in ORB-SLAM3's frame (its first frame at the origin)."""
+    from pyorbslam3 import Sensor, Slam
+
+    from photoloc.data.tum import read_trajectory
+
+    K = map_frames[0][2]
+    size = (map_frames[0][0].shape[1], map_frames[0][0].shape[0])
+    with tempfile.TemporaryDirectory(prefix="orbslam3-") as tmp:
+        settings = Path(tmp) / "settings.yaml"
+        settings.write_text(_settings(K, size))
+        slam = Slam(vocabulary, settings, Sensor.RGBD, use_viewer=False)
+        live_map = np.full((len(map_frames), 4, 4), np.nan)
+        _paced(slam, map_frames, map_times, time.perf_counter(), map_times[0], live_map, [])
+        time.sleep(1.0)  # its local mapping finishes the last keyframes
+        slam.activate_localization_mode()
+        poses = np.full((len(stream), 4, 4), np.nan)
+        ms: list[float] = []
+        _paced(slam, stream, stream_times, time.perf_counter(), stream_times[0], poses, ms)
+        slam.shutdown()
+        out = Path(tmp) / "trajectory.txt"
+        slam.save_trajectory_tum(str(out))
+        final = np.full((len(map_frames), 4, 4), np.nan)
+        if out.is_file() and out.stat().st_size:
+            for s, pose in zip(*read_trajectory(out)):
+                i = int(np.argmin(np.abs(map_times - s)))
+                if abs(map_times[i] - s) < 1e-3:
+                    final[i] = pose
+    return final, poses, ms
+
+
 def run_orbslam3(frames: list, times: np.ndarray, vocabulary: Path, distortion=None) -> tuple[np.ndarray, dict]:
     """ORB-SLAM3 RGB-D over frames [(rgb HxWx3 uint8, depth HxW float32 m, K)] at `times` (s) -> (Nx4x4
     camera-to-world, NaN where it gave no pose; {"seconds" (paced: the stream's duration at least),
@@ -158,16 +209,11 @@ def run_orbslam3(frames: list, times: np.ndarray, vocabulary: Path, distortion=N
         settings.write_text(_settings(K, size, distortion))
         slam = Slam(vocabulary, settings, Sensor.RGBD, use_viewer=False)
         started = time.perf_counter()
-        busy = 0.0
-        for (rgb, depth, _), t in zip(frames, times):
-            due = started + float(t - times[0])  # at the camera's pace, as ORB-SLAM3's rgbd_tum example feeds it:
-            if (wait := due - time.perf_counter()) > 0:  # its local mapping and loop closing run on their own
-                time.sleep(wait)  # threads and fall behind a stream fed as fast as tracking goes
-            t0 = time.perf_counter()
-            slam.track_rgbd(np.ascontiguousarray(rgb), np.ascontiguousarray(depth, np.float32), float(t))
-            busy += time.perf_counter() - t0
+        ms: list[float] = []
+        _paced(slam, frames, times, started, times[0], np.full((len(frames), 4, 4), np.nan), ms)
         slam.shutdown()
         seconds = time.perf_counter() - started
+        busy = sum(ms) / 1000
         out = Path(tmp) / "trajectory.txt"
         slam.save_trajectory_tum(str(out))
         poses = np.full((len(frames), 4, 4), np.nan)
