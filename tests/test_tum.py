@@ -292,6 +292,9 @@ def test_auto_takes_fr3_for_a_freiburg3_recording_and_ros_for_the_others(tmp_pat
     assert parse_calibration("auto", renamed)[:2] == parse_calibration("ros", renamed)[:2]
     assert parse_calibration("auto", tum_sample)[0].fx == 525.0  # the shared sample is freiburg1: ROS default
     assert parse_calibration("ros", named)[0].fx == 525.0  # a name given is taken as given
+    from photoloc.data.tum import read_tum_recording
+
+    assert read_tum_recording(tum_sample).summary["calibration"] == "ros (auto)"  # `photoloc info` prints it
 
 
 @pytest.mark.slow

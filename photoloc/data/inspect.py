@@ -105,6 +105,7 @@ def format_description(info: dict) -> str:
                "no poses (estimate them: photoloc map build ... --poses estimate)"),
             f"    intrinsics {k['width']}x{k['height']} fx {k['fx']:g} fy {k['fy']:g} cx {k['cx']:g} cy {k['cy']:g}"
             + (f", distortion {s['distortion']} (undistorted)" if s["distortion"] else ", no distortion")
+            + (f", calibration {s['calibration']}" if s.get("calibration") else "")
             + f"; depth {s['depth_scale_m_per_unit']:g} m per unit",
             f"    depth over {dep['frames_sampled']} frames: coverage {100 * dep['coverage_mean']:.1f} % (min "
             f"{100 * dep['coverage_min']:.1f} %), range "

@@ -297,7 +297,7 @@ def read_tum_recording(folder: str | os.PathLike, options: RecordingSettings = R
     has_poses = gt_path.exists() and not options.poses
     if has_poses:
         gt_t, gt_poses = read_trajectory(gt_path)
-    intrinsics, distortion, _ = parse_calibration(options.calibration, folder)
+    intrinsics, distortion, calibration = parse_calibration(options.calibration, folder)
     if distortion is not None and not options.undistort:
         raise ConfigError(f"calibration {options.calibration!r} has lens distortion {distortion} and "
                           "data.recording.undistort is off")
@@ -332,7 +332,8 @@ def read_tum_recording(folder: str | os.PathLike, options: RecordingSettings = R
                      intrinsics=intrinsics, depth_scale=1.0 / factor, pose_path=gt_path if has_poses else folder,
                      distortion=distortion, skipped=skipped,
                      sources=[folder / "rgb.txt", folder / "depth.txt"] + ([gt_path] if has_poses else []),
-                     names=[rgb_names[ci[k]] for k in keep], format="tum", has_poses=has_poses)
+                     names=[rgb_names[ci[k]] for k in keep], format="tum", has_poses=has_poses,
+                     extra={"calibration": calibration})
 
 
 def find_recordings(root: str | os.PathLike) -> list[Path]:
