@@ -119,19 +119,8 @@ def sevenscenes(root: Path, cache: Path) -> list[dict]:
     return out
 
 
-def rigid(poses: np.ndarray) -> np.ndarray:
-    """Nx4x4 poses with their rotations projected onto SO(3) (SVD): KinectFusion's text poses are orthonormal to
-    ~1e-5 only, less than evo's check asks."""
-    out = np.array(poses, np.float64)
-    U, _, Vt = np.linalg.svd(out[:, :3, :3])
-    R = U @ Vt
-    R[np.linalg.det(R) < 0] *= -1
-    out[:, :3, :3] = R
-    return out
-
-
 def ate(times, poses, ok, data) -> dict:
-    m = trajectory_metrics(times[ok], rigid(poses[ok]), data["times"], rigid(data["gt"]), align=True)
+    m = trajectory_metrics(times[ok], poses[ok], data["times"], data["gt"], align=True)  # rotations onto SO(3) there
     return {"ate_rmse_m": round(m["ape_translation_m"]["rmse"], 4), "ate_median_m": round(m["ape_translation_m"]
                                                                                             ["median"], 4),
             "rpe_rmse_m": round(m["rpe_translation_m"]["rmse"], 4) if m["rpe_translation_m"] else None,
