@@ -227,3 +227,25 @@ def test_cli_tum_recording_without_poses(tum_sample, tmp_path, monkeypatch):
     m = trajectory_metrics(times, poses, ref_t, ref_poses, align=True)
     assert m["pairs"] == 20 and m["ape_translation_m"]["rmse"] < 0.05, m["ape_translation_m"]
     assert len(MapLocalizer(out).map) == 20
+
+
+def test_keyframe_corners_ignore_an_undistorted_images_black_border(store):
+    """An undistorted image has a black border (no depth there); the corners' quality bar is relative to the
+    strongest corner, and the border's edge was the strongest: most real corners fell below it (TUM fr1 undistorted,
+    a blurred frame: 94 of 500). Corners are found 3 px or more inside the valid depth, as many as without it."""
+    from photoloc.maploc.features import FeatureConfig
+    from photoloc.mapping.frontend import make_keyframe
+
+    f = store.frame(3)
+    soft = (120 + (f.image.astype(np.float32) - 120) * 0.15).astype(np.uint8)  # a blurred, low-contrast view
+    image, depth = soft.copy(), f.depth.copy()
+    image[:, :10], image[-10:], depth[:, :10], depth[-10:] = 0, 0, 0.0, 0.0
+    cfg = FeatureConfig(max_keypoints=500)
+    kf = make_keyframe(0, 3, 0, image, depth, f.K, cfg, 300, 21, 3)
+    reference = make_keyframe(0, 3, 0, soft, f.depth, f.K, cfg, 300, 21, 3)  # the same view without the border
+    inside = reference.corners[(reference.corners[:, 0] >= 13) & (reference.corners[:, 1] <= H - 14)]
+    plain = cv2.goodFeaturesToTrack(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), maxCorners=300, qualityLevel=0.005,
+                                    minDistance=8, blockSize=5)
+    assert len(plain) < 0.5 * len(inside), "the border does not dominate the corners: the case is not built"
+    assert len(kf.corners) >= 0.8 * len(inside)
+    assert kf.corners[:, 0].min() >= 13 and kf.corners[:, 1].max() <= H - 14

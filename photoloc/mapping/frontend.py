@@ -97,7 +97,12 @@ def make_keyframe(kid: int, frame: int, segment: int, image: np.ndarray, depth: 
     grey = _grey(image) if grey is None else grey
     feats = extract(image, features)
     keep, xyz = lift(feats.keypoints, depth, K, _EYE, features.edge_tolerance)
-    found = cv2.goodFeaturesToTrack(grey, maxCorners=corners, qualityLevel=0.005, minDistance=8, blockSize=5)
+    # only 3 px or more inside the valid depth (a corner without depth is dropped by the lift anyway): the quality
+    # bar is then relative to the strongest corner there, not to the edge of an undistorted image's black border,
+    # whose corners had set it: 94 of 500 corners were found on a TUM fr1 frame undistorted, 500 with the mask
+    mask = cv2.erode((depth > 0).astype(np.uint8), np.ones((7, 7), np.uint8))
+    found = cv2.goodFeaturesToTrack(grey, maxCorners=corners, qualityLevel=0.005, minDistance=8, blockSize=5,
+                                    mask=mask)
     found = np.zeros((0, 2), np.float32) if found is None else found.reshape(-1, 2).astype(np.float32)
     ckeep, cxyz = lift(found, depth, K, _EYE, features.edge_tolerance)
     return Keyframe(kid, frame, segment, image, grey, depth, K, feats.keypoints[keep], feats.descriptors[keep], xyz,
