@@ -92,8 +92,8 @@ def _grey(image: np.ndarray) -> np.ndarray:
 def make_keyframe(kid: int, frame: int, segment: int, image: np.ndarray, depth: np.ndarray, K: np.ndarray,
                   features: FeatureConfig, corners: int, window: int, levels: int, grey: np.ndarray | None = None
                   ) -> Keyframe:
-    """A Keyframe of frame `frame`: SIFT (features) and up to `corners` Shi-Tomasi corners, both kept where the
-    depth is valid (lift's edge test)."""
+    """A Keyframe of frame `frame`: SIFT (features) and up to `corners` Shi-Tomasi corners (searched 3 px or more
+    inside the valid depth), both kept where the depth is valid (lift's edge test)."""
     grey = _grey(image) if grey is None else grey
     feats = extract(image, features)
     keep, xyz = lift(feats.keypoints, depth, K, _EYE, features.edge_tolerance)
