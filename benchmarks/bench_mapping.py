@@ -5,6 +5,7 @@ ground truth it never sees, beside Open3D's RGB-D odometry and the published row
     .venv/bin/python -m benchmarks.bench_mapping --quick            # the synthetic room only, fewer frames
     .venv/bin/python -m benchmarks.bench_mapping --no-open3d        # without the library baseline
     .venv/bin/python -m benchmarks.bench_mapping --only 7scenes     # one kind of recording (mapping_7scenes.*)
+    .venv/bin/python -m benchmarks.bench_mapping --only 7scenes-stream --no-open3d   # 850 frames in one stream
     .venv/bin/python -m benchmarks.bench_mapping --merge results/mapping_7scenes.json ...   # runs side by side
 
 Recordings (every frame at 640x480; the poses of the readers are hidden from the mapper and compared only at the
@@ -285,7 +286,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--depth-lags", default="",
                    help="also the synthetic room with its depth rendered this many frames late (comma-separated, "
                         "e.g. 0.5,1,2: an unsynchronised RGB-D camera)")
-    p.add_argument("--only", default="synthetic,tum,7scenes", help="recordings to run (default: all three kinds)")
+    p.add_argument("--only", default="synthetic,tum,7scenes",
+                   help="recordings to run (default: all three kinds; 7scenes-stream: the 7-Scenes sample's six "
+                        "sequences as one long stream, for the speed target)")
     p.add_argument("--steps-on", default="synthetic,tum",
                    help="recordings (synthetic, tum, 7scenes) that get the loops / pose graph row too; the others "
                         "get the front end and the default only")
@@ -329,6 +332,14 @@ def main(argv: list[str] | None = None) -> int:
             datasets += [("tum", tum(args.tum, args.cache, c)) for c in args.tum_calibrations.split(",")]
         if "7scenes" in only and args.sevenscenes.is_dir():
             datasets += [("7scenes", d) for d in sevenscenes(args.sevenscenes, args.cache)]
+        if "7scenes-stream" in only and args.sevenscenes.is_dir():  # a long recording: the six in one stream
+            parts = sevenscenes(args.sevenscenes, args.cache)
+            frames = [f for d in parts for f in d["frames"]]
+            datasets.append(("7scenes", {
+                "name": f"7-Scenes RedKitchen, all six sequences as one stream ({len(frames)} frames, 10-frame jumps "
+                        "where the test chunks were cut out)", "frames": frames,
+                "gt": np.concatenate([d["gt"] for d in parts]), "times": np.arange(len(frames)) / 30.0,
+                "sequence": "all"}))
     steps_on = set(args.steps_on.split(","))
     photometric_on = set(args.photometric_on.split(",")) | ({"synthetic"} if args.quick else set())
     stem = args.stem or ("mapping_quick" if args.quick else "mapping" if only >= {"synthetic", "tum", "7scenes"}
