@@ -43,7 +43,7 @@ from photoloc.evaluate import Predictions
 from photoloc.maploc import LocalizerConfig, MapConfig, MapLocalizer, build_map
 from photoloc.maploc.evaluate import localize_store, stage_summary
 from photoloc.maploc.features import FeatureConfig, extract, match
-from photoloc.poses import pose_error, quaternion_from_rotation
+from photoloc.poses import pose_error
 
 
 def classical(localizer: MapLocalizer, store: FrameStore) -> tuple[Predictions, list[float]]:
@@ -83,9 +83,7 @@ def classical(localizer: MapLocalizer, store: FrameStore) -> tuple[Predictions, 
 
 def _predictions(poses: np.ndarray, store: FrameStore) -> Predictions:
     gt = store.poses()
-    return Predictions(poses[:, :3, 3], quaternion_from_rotation(poses[:, :3, :3]).reshape(-1, 4), gt[:, :3, 3],
-                       quaternion_from_rotation(gt[:, :3, :3]).reshape(-1, 4), [r.sequence for r in store.records],
-                       [r.frame for r in store.records])
+    return Predictions.from_poses(poses, gt, [r.sequence for r in store.records], [r.frame for r in store.records])
 
 
 def floor(localizer: MapLocalizer, store: FrameStore, keyframes: int = 3) -> dict:

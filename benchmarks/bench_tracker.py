@@ -248,7 +248,6 @@ def orbslam3_row(map_store: FrameStore, stream: FrameStore, runs: int = 3) -> di
     tracker's lost frames do). The run of median translation error of `runs` (its threads make runs differ)."""
     from benchmarks.orbslam3_baseline import available, localize_orbslam3, vocabulary_for
     from photoloc.evaluate import Predictions
-    from photoloc.poses import quaternion_from_rotation
 
     if (why := available()) is not None:
         raise SystemExit(f"--rows orbslam3: {why}")
@@ -276,9 +275,7 @@ def orbslam3_row(map_store: FrameStore, stream: FrameStore, runs: int = 3) -> di
         for i, pose in enumerate(live):
             last = A @ pose if np.isfinite(pose[0, 0]) else last
             poses[i] = last
-        pred = Predictions(poses[:, :3, 3], quaternion_from_rotation(poses[:, :3, :3]).reshape(-1, 4), sgt[:, :3, 3],
-                           quaternion_from_rotation(sgt[:, :3, :3]).reshape(-1, 4),
-                           [r.sequence for r in stream.records], list(range(len(poses))))
+        pred = Predictions.from_poses(poses, sgt, [r.sequence for r in stream.records], list(range(len(poses))))
         row = {**summary(pred), "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
                "cpu_median_ms": float("nan"), "cpu_p99_ms": float("nan"), "cpu_frames_per_second": float("nan"),
                "frames_per_second": 1000 / max(float(np.mean(ms)), 1e-9), "map_frames_tracked": int(ok.sum()),

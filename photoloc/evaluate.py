@@ -22,7 +22,7 @@ import torch
 from photoloc.data.files import is_disk_full, space_error, write_files_atomic
 from photoloc.errors import DataError
 from photoloc.geometry import rotation_error_deg, translation_error
-from photoloc.poses import project_to_so3
+from photoloc.poses import project_to_so3, quaternion_from_rotation
 
 #: (metres, degrees) thresholds of the recall figures: the usual 7-Scenes bins, and 2 cm / 2 deg for map localizers.
 RECALL_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.02, 2.0), (0.05, 5.0), (0.10, 10.0), (0.25, 10.0),
@@ -49,6 +49,14 @@ class Predictions:
     seconds: float = 0.0
     columns: dict[str, list] | None = None
     timestamps: np.ndarray | None = None
+
+    @classmethod
+    def from_poses(cls, poses: np.ndarray, gt: np.ndarray, sequences: list[str], frames: list[int],
+                   **extra) -> "Predictions":
+        """From Nx4x4 camera-to-world estimated and ground-truth poses (positions and w-first quaternions taken
+        from them); extra: seconds, columns, timestamps."""
+        return cls(poses[:, :3, 3], quaternion_from_rotation(poses[:, :3, :3]).reshape(-1, 4), gt[:, :3, 3],
+                   quaternion_from_rotation(gt[:, :3, :3]).reshape(-1, 4), sequences, frames, **extra)
 
     def errors(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-frame (translation error m, rotation error deg), each of shape N."""

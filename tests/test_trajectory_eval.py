@@ -6,7 +6,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from photoloc.errors import DataError
-from photoloc.evaluate import trajectory_metrics
+from photoloc.evaluate import Predictions, trajectory_metrics
 from photoloc.poses import project_to_so3
 
 
@@ -165,3 +165,17 @@ def test_real_7scenes_pose_files_go_through_evo(sample_root):
     m = trajectory_metrics(times, est, times, ref)
     assert m["pairs"] == len(ref) and m["ape_translation_m"]["rmse"] == pytest.approx(0.01, abs=1e-9)
     assert m["ape_rotation_deg"]["max"] < 1e-5  # both projected the same way: no rotation error appears
+
+
+def test_predictions_from_poses_give_each_frames_errors():
+    """Predictions.from_poses: positions and w-first quaternions from 4x4 camera-to-world poses; errors() per frame."""
+    gt = np.tile(np.eye(4), (3, 1, 1))
+    gt[:, :3, 3] = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 2.0, 0.0]]
+    est = gt.copy()
+    est[1, :3, 3] += [0.0, 0.03, 0.04]  # 5 cm off
+    est[2, :3, :3] = Rotation.from_euler("z", 10, degrees=True).as_matrix()  # 10 deg off
+    pred = Predictions.from_poses(est, gt, ["a", "a", "b"], [0, 1, 0], seconds=1.5)
+    t, r = pred.errors()
+    assert np.allclose(t, [0.0, 0.05, 0.0]) and np.allclose(r, [0.0, 0.0, 10.0], atol=1e-4)
+    assert pred.quaternions.shape == (3, 4) and pred.quaternions[0, 0] == pytest.approx(1.0)
+    assert pred.sequences == ["a", "a", "b"] and pred.seconds == 1.5

@@ -13,7 +13,6 @@ import numpy as np
 from photoloc.data.cache import FrameStore
 from photoloc.evaluate import Predictions, prepare_report_dir, record_timestamps, write_report
 from photoloc.maploc.localizer import STAGES, LocalizeResult, MapLocalizer
-from photoloc.poses import quaternion_from_rotation
 
 __all__ = ["localize_store", "stage_summary", "evaluate_map"]
 
@@ -35,13 +34,12 @@ def localize_store(localizer: MapLocalizer, store: FrameStore, progress: bool = 
             on_result(i, result)
     poses = np.stack([r.pose for r in results])
     gt = store.poses()
-    pred = Predictions(positions=poses[:, :3, 3], quaternions=quaternion_from_rotation(poses[:, :3, :3]).reshape(-1, 4),
-                       gt_positions=gt[:, :3, 3], gt_quaternions=quaternion_from_rotation(gt[:, :3, :3]).reshape(-1, 4),
-                       sequences=[r.sequence for r in store.records], frames=[r.frame for r in store.records],
-                       seconds=time.perf_counter() - started, timestamps=record_timestamps(store.records),
-                       columns={"stage": [r.stage for r in results],
-                                "confidence": [f"{r.confidence:.4f}" for r in results],
-                                "unsure": [int(r.unsure) for r in results], "inliers": [r.inliers for r in results]})
+    pred = Predictions.from_poses(poses, gt, [r.sequence for r in store.records], [r.frame for r in store.records],
+                                  seconds=time.perf_counter() - started, timestamps=record_timestamps(store.records),
+                                  columns={"stage": [r.stage for r in results],
+                                           "confidence": [f"{r.confidence:.4f}" for r in results],
+                                           "unsure": [int(r.unsure) for r in results],
+                                           "inliers": [r.inliers for r in results]})
     return pred, results
 
 

@@ -171,7 +171,6 @@ def track_store(tracker, store, fps: float = 30.0, progress: bool = False):
     """Track each sequence of `store` in order (the tracker reset between sequences) -> (Predictions against the
     store's ground truth, the TrackResults, {sequence: (timestamps N, poses Nx4x4, ground truth Nx4x4)})."""
     from photoloc.evaluate import Predictions
-    from photoloc.poses import quaternion_from_rotation
 
     results, sequences, frames_idx, gts, trajectories = [], [], [], [], {}
     started = time.perf_counter()
@@ -193,9 +192,7 @@ def track_store(tracker, store, fps: float = 30.0, progress: bool = False):
     if progress:
         print()
     poses, gt = np.stack([r.pose for r in results]), np.stack(gts)
-    pred = Predictions(poses[:, :3, 3], quaternion_from_rotation(poses[:, :3, :3]).reshape(-1, 4), gt[:, :3, 3],
-                       quaternion_from_rotation(gt[:, :3, :3]).reshape(-1, 4), sequences, frames_idx,
-                       seconds=time.perf_counter() - started)
+    pred = Predictions.from_poses(poses, gt, sequences, frames_idx, seconds=time.perf_counter() - started)
     return pred, results, trajectories
 
 
