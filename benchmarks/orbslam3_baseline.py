@@ -8,7 +8,8 @@ make, so a vocabulary is trained here from the benchmark's own images and writte
 (`train_vocabulary`; no Python package trains one: hierarchical k-majority as DBoW2 does, by hand). It is weaker
 at place recognition (loops, relocalization) than the published one: the benchmark says so beside each figure.
 
-    rows = orbslam3_rows(data, vocabulary)   # data: bench_mapping's {"frames": [(rgb, depth m, K)], "times", ...}
+    poses, info = run_orbslam3(frames, times, vocabulary_for(images, cache))   # SLAM over [(rgb, depth m, K)]
+    final, live, ms = localize_orbslam3(map_frames, map_times, stream, stream_times, vocabulary)
 """
 
 from __future__ import annotations
@@ -158,38 +159,47 @@ def _paced(slam, frames, times, started: float, offset: float, out: np.ndarray, 
             out[i] = np.asarray(r.pose_wc, np.float64)
 
 
+def _slam(tmp: str, frames: list, vocabulary: Path, distortion=None):
+    """An RGB-D ORB-SLAM3 system for frames of frames[0]'s size and K, its settings written in `tmp`."""
+    from pyorbslam3 import Sensor, Slam
+
+    settings = Path(tmp) / "settings.yaml"
+    settings.write_text(_settings(frames[0][2], (frames[0][0].shape[1], frames[0][0].shape[0]), distortion))
+    return Slam(vocabulary, settings, Sensor.RGBD, use_viewer=False)
+
+
+def _saved(slam, tmp: str, times: np.ndarray) -> np.ndarray:
+    """Its final trajectory (save_trajectory_tum, after shutdown) at `times` -> Nx4x4, NaN where it has none."""
+    from photoloc.data.tum import read_trajectory
+
+    out = Path(tmp) / "trajectory.txt"
+    slam.save_trajectory_tum(str(out))
+    poses = np.full((len(times), 4, 4), np.nan)
+    if out.is_file() and out.stat().st_size:
+        for s, pose in zip(*read_trajectory(out)):
+            i = int(np.argmin(np.abs(times - s)))
+            if abs(times[i] - s) < 1e-3:
+                poses[i] = pose
+    return poses
+
+
 def localize_orbslam3(map_frames: list, map_times: np.ndarray, stream: list, stream_times: np.ndarray,
                       vocabulary: Path) -> tuple[np.ndarray, np.ndarray, list[float]]:
     """ORB-SLAM3's localization mode, the baseline of the tracker: SLAM over map_frames (its map), then
     localization mode (no new keyframes or map points) over `stream`, both paced at their timestamps ->
     (map frames' final poses Nx4x4 from its trajectory file, the stream's live poses Mx4x4 (NaN where not OK), ms
     per stream frame). Poses are camera-to-world in ORB-SLAM3's frame (its first frame at the origin)."""
-    from pyorbslam3 import Sensor, Slam
-
-    from photoloc.data.tum import read_trajectory
-
-    K = map_frames[0][2]
-    size = (map_frames[0][0].shape[1], map_frames[0][0].shape[0])
     with tempfile.TemporaryDirectory(prefix="orbslam3-") as tmp:
-        settings = Path(tmp) / "settings.yaml"
-        settings.write_text(_settings(K, size))
-        slam = Slam(vocabulary, settings, Sensor.RGBD, use_viewer=False)
-        live_map = np.full((len(map_frames), 4, 4), np.nan)
-        _paced(slam, map_frames, map_times, time.perf_counter(), map_times[0], live_map, [])
+        slam = _slam(tmp, map_frames, vocabulary)
+        _paced(slam, map_frames, map_times, time.perf_counter(), map_times[0], np.full((len(map_frames), 4, 4), np.nan),
+               [])
         time.sleep(1.0)  # its local mapping finishes the last keyframes
         slam.activate_localization_mode()
         poses = np.full((len(stream), 4, 4), np.nan)
         ms: list[float] = []
         _paced(slam, stream, stream_times, time.perf_counter(), stream_times[0], poses, ms)
         slam.shutdown()
-        out = Path(tmp) / "trajectory.txt"
-        slam.save_trajectory_tum(str(out))
-        final = np.full((len(map_frames), 4, 4), np.nan)
-        if out.is_file() and out.stat().st_size:
-            for s, pose in zip(*read_trajectory(out)):
-                i = int(np.argmin(np.abs(map_times - s)))
-                if abs(map_times[i] - s) < 1e-3:
-                    final[i] = pose
+        final = _saved(slam, tmp, map_times)
     return final, poses, ms
 
 
@@ -198,31 +208,15 @@ def run_orbslam3(frames: list, times: np.ndarray, vocabulary: Path, distortion=N
     camera-to-world, NaN where it gave no pose; {"seconds" (paced: the stream's duration at least),
     "tracking_ms_per_frame", "tracked"}). Fed at the pace of `times`. distortion: OpenCV k1 k2 p1 p2 k3 of the
     images (None: already pinhole)."""
-    from pyorbslam3 import Sensor, Slam
-
-    from photoloc.data.tum import read_trajectory
-
-    K = frames[0][2]
-    size = (frames[0][0].shape[1], frames[0][0].shape[0])
     with tempfile.TemporaryDirectory(prefix="orbslam3-") as tmp:
-        settings = Path(tmp) / "settings.yaml"
-        settings.write_text(_settings(K, size, distortion))
-        slam = Slam(vocabulary, settings, Sensor.RGBD, use_viewer=False)
+        slam = _slam(tmp, frames, vocabulary, distortion)
         started = time.perf_counter()
         ms: list[float] = []
         _paced(slam, frames, times, started, times[0], np.full((len(frames), 4, 4), np.nan), ms)
         slam.shutdown()
         seconds = time.perf_counter() - started
         busy = sum(ms) / 1000
-        out = Path(tmp) / "trajectory.txt"
-        slam.save_trajectory_tum(str(out))
-        poses = np.full((len(frames), 4, 4), np.nan)
-        if out.is_file() and out.stat().st_size:
-            stamps, found = read_trajectory(out)
-            for s, pose in zip(stamps, found):
-                i = int(np.argmin(np.abs(times - s)))
-                if abs(times[i] - s) < 1e-3:
-                    poses[i] = pose
+        poses = _saved(slam, tmp, times)
     tracked = int(np.isfinite(poses[:, 0, 0]).sum())
     return poses, {"seconds": round(seconds, 2), "tracking_ms_per_frame": round(1000 * busy / len(frames), 1),
                    "tracked": tracked}
