@@ -330,10 +330,11 @@ def main(argv: list[str] | None = None) -> int:
     if not args.quick:
         if "tum" in only and args.tum.is_dir():
             datasets += [("tum", tum(args.tum, args.cache, c)) for c in args.tum_calibrations.split(",")]
-        if "7scenes" in only and args.sevenscenes.is_dir():
-            datasets += [("7scenes", d) for d in sevenscenes(args.sevenscenes, args.cache)]
-        if "7scenes-stream" in only and args.sevenscenes.is_dir():  # a long recording: the six in one stream
-            parts = sevenscenes(args.sevenscenes, args.cache)
+        parts = (sevenscenes(args.sevenscenes, args.cache) if only & {"7scenes", "7scenes-stream"}
+                 and args.sevenscenes.is_dir() else [])
+        if "7scenes" in only:
+            datasets += [("7scenes", d) for d in parts]
+        if "7scenes-stream" in only and parts:  # a long recording: the six in one stream
             frames = [f for d in parts for f in d["frames"]]
             datasets.append(("7scenes", {
                 "name": f"7-Scenes RedKitchen, all six sequences as one stream ({len(frames)} frames, 10-frame jumps "
