@@ -44,6 +44,7 @@ import numpy as np
 from photoloc.choices import FEATURES, METHODS, MOTIONS
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.anchor import AnchorJob, AnchorWorker
+from photoloc.maploc.calibration import CalibrationConfig
 from photoloc.maploc.features import FeatureConfig, XFeatDetector, detect, extract, lift, match
 from photoloc.maploc.localizer import MapLocalizer, PnPAnswer, PnPEvidence, no_points
 from photoloc.poses import Posed, pose_error
@@ -213,6 +214,7 @@ class Tracker:
         self.map = self.localizer.map
         self.cfg = cfg
         self._poses = self.map.poses()
+        self._calibration = self.localizer.cfg.calibration or CalibrationConfig()
         self._feature_cfg = FeatureConfig(kind="sift", max_keypoints=cfg.max_keypoints,
                                           ratio=self.localizer.features.ratio, width=cfg.feature_width)
         # sift: the map's own descriptors; orb / xfeat: an OpenCV-shaped detector run on the stored keyframes too
@@ -446,13 +448,21 @@ class Tracker:
     # --- the anchor beside the flow (cfg.asynchronous) ---------------------------------------------
     def _anchor_job(self, data: tuple) -> tuple[_Estimate, float]:
         """On the anchor's thread: features of the frame (grey, K, size, scale, its pose) matched against the
-        keyframes that best see its pose + PnP, and checked against that pose -> (estimate, ms)."""
-        grey, K, size, scale, pose, image = data
+        keyframes that best see its pose + PnP, and checked against that pose; with `views` (the tracker's pooled
+        views at submission; None: no check due) the intrinsics check of them and this anchor's inliers
+        -> (estimate, ms, IntrinsicsCheck or None)."""
+        grey, K, size, scale, pose, image, views = data
         start = time.perf_counter()
         estimate, _ = self._features(grey, K, size, scale, pose, {}, start, keep=False, image=image)
         if estimate.pose is not None and (jump := self._jump(estimate.pose, pose)):
             estimate = estimate._replace(pose=None, note=f"features: {jump}")
-        return estimate, 1000 * (time.perf_counter() - start)
+        check = None  # the pooled intrinsics check here, not on the stream's thread (25-50 ms of scipy per anchor)
+        if estimate.pose is not None and views is not None and len(estimate.points2d) >= self._calibration.min_points:
+            from photoloc.maploc.calibration import check_views
+
+            check = check_views([*views, (estimate.points2d, estimate.points3d, estimate.pose)][-6:], K, size,
+                                self._calibration)
+        return estimate, 1000 * (time.perf_counter() - start), check
 
     def _carry(self, grey, K, size, scale, prediction, clock, t) -> tuple[_Estimate | None, str, Any, float]:
         """A finished anchor: dropped when stale (a reset, lost frame or relocalization since it was submitted)
@@ -471,11 +481,12 @@ class Tracker:
         if outcome.error:
             self._relocalize_next = True
             return None, f"anchor worker failed on frame {frame}: {outcome.error}", None, t
-        anchor, ms = outcome.result
+        anchor, ms, check = outcome.result
         clock["anchor_worker"] = round(ms, 2)
         if anchor.pose is None:
             return None, f"anchor of frame {frame}: {anchor.note}", None, t
-        self._check_intrinsics(outcome.job.data[1], outcome.job.data[2], anchor.points2d, anchor.points3d, anchor.pose)
+        self._check_intrinsics(outcome.job.data[1], outcome.job.data[2], anchor.points2d, anchor.points3d, anchor.pose,
+                               check)
         reference = outcome.job.data[0]
         if self.cfg.flow_chain:  # through the frames since the anchor's, one step at a time, into the last one
             since = [g for n, g in self._history if n > frame]
@@ -502,7 +513,8 @@ class Tracker:
         return carried, "", (reference, frame), t
 
     def _submit_anchor(self, grey, K, size, scale, pose, image) -> None:
-        self._anchor.submit(AnchorJob(self._epoch, self.frames, (grey, K, size, scale, pose.copy(), image)))
+        views = list(self._views) if self._checking() else None
+        self._anchor.submit(AnchorJob(self._epoch, self.frames, (grey, K, size, scale, pose.copy(), image, views)))
         self._since_anchor = 0
 
     def _flow_step(self, grey, K, size, scale, prediction, query, clock, t):
@@ -643,19 +655,23 @@ class Tracker:
         return TrackResult(self._last_pose.copy(), "lost", 0.0, "none", keyframes=result.keyframes,
                            note=(note + "; " if note else "") + f"relocalization failed ({result.note})")
 
-    def _check_intrinsics(self, K: np.ndarray, size: tuple[int, int], p2: np.ndarray, p3: np.ndarray,
-                          pose: np.ndarray) -> None:
-        """Check the frames' intrinsics on the inliers of the last few anchors / relocalizations pooled
-        (photoloc.maploc.calibration.check_views; once they disagree, no more)."""
-        from photoloc.maploc.calibration import CalibrationConfig, check_views
+    def _checking(self) -> bool:
+        """The intrinsics are still to be checked (the localizer checks them, and they do not disagree yet)."""
+        return self._disagree is None and self.localizer.cfg.check_intrinsics
 
-        cfg = self.localizer.cfg
-        calibration = cfg.calibration or CalibrationConfig()
-        if self._disagree is not None or not cfg.check_intrinsics or len(p2) < calibration.min_points:
+    def _check_intrinsics(self, K: np.ndarray, size: tuple[int, int], p2: np.ndarray, p3: np.ndarray,
+                          pose: np.ndarray, check=None) -> None:
+        """Check the frames' intrinsics on the inliers of the last few anchors / relocalizations pooled
+        (photoloc.maploc.calibration.check_views; once they disagree, no more); `check`: that check, computed
+        already (on the anchor's thread)."""
+        from photoloc.maploc.calibration import check_views
+
+        if not self._checking() or len(p2) < self._calibration.min_points:
             return
         self._views.append((p2, p3, pose))
         self._views_K = K.copy()
-        check = check_views(list(self._views), K, size, calibration)
+        if check is None:
+            check = check_views(list(self._views), K, size, self._calibration)
         if check.disagrees:
             self._disagree = (K.copy(), check.reason, self.frames)
 
