@@ -47,7 +47,7 @@ from benchmarks.common import (
 from photoloc.data.cache import FrameStore
 from photoloc.maploc import LocalizerConfig, MapConfig, MapLocalizer, build_map
 from photoloc.maploc.evaluate import localize_store, stage_summary
-from photoloc.maploc.stream import track_store, track_summary
+from photoloc.maploc.stream import stream_starts, track_store, track_summary
 from photoloc.maploc.tracker import Tracker, TrackerConfig
 
 BEFORE = TrackerConfig(asynchronous=False, anchor_every=10, flow_check_px=0.0, anchor_retrieval=0)  # issue 19's
@@ -163,11 +163,13 @@ def tum_stores(path: Path) -> tuple:
             "TUM fr1/rpy sample: map = its first 2 s, stream = the last 2 s")
 
 
-def row_of(label: str, pred, results, cpu: list[float]) -> dict:
-    s = track_summary(results)
+def row_of(label: str, pred, results, cpu: list[float], trajectories: dict) -> dict:
+    s = track_summary(results, stream_starts(trajectories))
     total = s["latency_ms"]["total"]
     return {"label": label, **summary(pred), **s, "frames_per_second": len(results) / max(pred.seconds, 1e-9),
-            "median_ms": total["median_ms"], "p99_ms": total["p99_ms"], **cpu_stats(cpu)}
+            "median_ms": total["median_ms"], "p99_ms": total["p99_ms"],
+            "p99_after_first_ms": s["after_first_ms"]["p99_ms"], "first_frame_ms": s["first_frame_ms"],
+            **cpu_stats(cpu)}
 
 
 def _error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
@@ -372,10 +374,10 @@ def main(argv: list[str] | None = None) -> int:
         clock = CpuClock(tracker, "track", time.thread_time)
         if cfg.asynchronous:
             Paced(tracker, args.fps)
-        pred, results, _ = track_store(tracker, queries)
+        pred, results, trajectories = track_store(tracker, queries)
         tracker.close()
         info["rows"][key] = row_of(label + (f" (fed at {args.fps:g} frames/s)" if cfg.asynchronous and args.fps
-                                            else ""), pred, results, clock.ms)
+                                            else ""), pred, results, clock.ms, trajectories)
         row = info["rows"][key]
         print(f"{key}: {row['median_translation_m']:.4f} m, {row['median_ms']:.1f} ms median, "
               f"{row['p99_ms']:.1f} p99, CPU {row['cpu_median_ms']:.1f} / {row['cpu_p99_ms']:.1f} ms, "
@@ -425,19 +427,28 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def first_fix(row: dict) -> str:
+    """A tracker row's p99 after each stream's first frame, with the first frames' ms ("-" for per-frame rows:
+    every frame is a full localization)."""
+    if "p99_after_first_ms" not in row:
+        return "-"
+    return f"{row['p99_after_first_ms']:.1f} ({', '.join(f'{x:.0f}' for x in row['first_frame_ms'])})"
+
+
 def markdown(info: dict) -> str:
     lines = [f"# Tracker vs per-frame localizer: {info['settings']['scene']} ({info['what']})", "",
              f"Map: {info['map']['keyframes']} keyframes. Stream: {info['frames']['stream']} frames"
              + (f" (the first {info['settings']['frames']} of each sequence)" if info['settings']['frames'] else "")
              + ".", "",
-             "| row | median m | median deg | 5 cm / 5 deg | median ms | p99 ms | CPU median ms | CPU p99 ms | "
-             "CPU frames/s | states |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+             "| row | median m | median deg | 5 cm / 5 deg | median ms | p99 ms | p99 ms after each stream's first "
+             "frame (its first fix ms) | CPU median ms | CPU p99 ms | CPU frames/s | states |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for row in info["rows"].values():
         states = ", ".join(f"{k} {100 * v:.0f}%" for k, v in row.get("states", {}).items() if v)
         lines.append(f"| {row['label']} | {row['median_translation_m']:.4f} | {row['median_rotation_deg']:.3f} | "
                      f"{100 * row['recall']['5cm_5deg']:.1f}% | {row['median_ms']:.1f} | {row['p99_ms']:.1f} | "
-                     f"{row['cpu_median_ms']:.1f} | {row['cpu_p99_ms']:.1f} | {row['cpu_frames_per_second']:.1f} | "
+                     f"{first_fix(row)} | {row['cpu_median_ms']:.1f} | {row['cpu_p99_ms']:.1f} | "
+                     f"{row['cpu_frames_per_second']:.1f} | "
                      f"{states} |")
     if "files" in info:
         lines += ["", "Default tracker on the stream's colour files, decoded as they are tracked, as fast as they go "

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from photoloc.errors import ConfigError
 
-__all__ = ["FLAGS", "ENV", "CpuFeatures", "cpu_features", "parse_cpuinfo", "emulated_bf16_warning"]
+__all__ = ["FLAGS", "ENV", "CpuFeatures", "cpu_features", "parse_cpuinfo", "emulated_bf16_warning", "one_blas_thread"]
 
 FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8")
 ENV = "PHOTOLOC_CPU_FEATURES"
@@ -113,3 +113,17 @@ def emulated_bf16_warning(features: CpuFeatures | None = None) -> str | None:
     return (f"runtime.bf16=true on a CPU without native bf16 ({features.model}: no amx_bf16 / avx512_bf16): bf16 "
             f"autocast is emulated here and slower than fp32 (a step's network measured {measured} on "
             "such a CPU, benchmarks/results/bf16_emulated.md); leave runtime.bf16=false on this machine")
+
+
+@lru_cache(maxsize=1)
+def one_blas_thread() -> int:
+    """Numpy's OpenBLAS to one thread, for the rest of the process (threadpoolctl; torch's threads untouched) ->
+    the OpenBLAS libraries limited. Called where photoloc starts its own second thread (the localizer's SIFT, the
+    tracker's anchor): that thread takes the other core, and OpenBLAS's idle threads spin on the cores after each
+    product, stalling the stream's thread (a flow frame waited ~8 ms for its core beside the anchor on 2 cores;
+    none with one BLAS thread: benchmarks/results/blas_threads.md)."""
+    from threadpoolctl import ThreadpoolController
+
+    chosen = ThreadpoolController().select(internal_api="openblas")
+    chosen.limit(limits=1)
+    return len(chosen.lib_controllers)

@@ -192,6 +192,11 @@ def test_the_async_anchor_is_applied_to_its_frame_and_carried_forward(localizer,
     for i, r in enumerate(results):
         assert error(r.pose, test.frame(i).pose)[0] < 0.03, (i, r.note)
     tracker.close()
+    # the anchor's thread took the second core: numpy's OpenBLAS (whose idle threads spin) runs on one thread
+    from threadpoolctl import threadpool_info
+
+    openblas = [lib for lib in threadpool_info() if lib["internal_api"] == "openblas"]
+    assert openblas and all(lib["num_threads"] == 1 for lib in openblas), openblas
 
 
 @pytest.mark.parametrize("event", ["reset", "lost"])
@@ -430,3 +435,22 @@ def test_cli_eval_map_track(map_dir, scene, tmp_path, capsys):
     seq = next(iter(metrics["trajectory_metrics"].values()))
     assert seq["ape_translation_m"]["rmse"] < 0.05
     assert len(read_trajectory(next(out.glob("trajectory_*.txt")))[0]) == 24
+
+
+def test_track_summary_reports_each_streams_first_fix_apart_from_the_frames_after_it():
+    from photoloc.maploc.stream import stream_starts, track_summary
+    from photoloc.maploc.tracker import TrackResult
+
+    def result(ms, state="tracking"):
+        return TrackResult(np.eye(4), state, 1.0, "flow", timings_ms={"total": ms})
+
+    results = [result(300.0, "relocalized")] + [result(10.0) for _ in range(9)]
+    results += [result(250.0, "relocalized")] + [result(12.0) for _ in range(9)]
+    trajectories = {"a": (np.zeros(10), None, None), "b": (np.zeros(10), None, None)}
+    starts = stream_starts(trajectories)
+    assert starts == [0, 10]
+    summary = track_summary(results, starts)
+    assert summary["first_frame_ms"] == [300.0, 250.0]
+    assert summary["after_first_ms"]["frames"] == 18 and summary["after_first_ms"]["p99_ms"] <= 12.0
+    assert summary["latency_ms"]["total"]["p99_ms"] > 200  # all frames: the first fixes set it
+    assert "after_first_ms" not in track_summary(results)

@@ -9,7 +9,8 @@ relocalization), so that a result is only ever applied to the stream it was comp
 
 Synchronous (asynchronous=False): submit runs the job at once on the caller's thread and poll returns it: the
 same answers, in the same order, every run (tests). OpenCV's SIFT, the matcher's BLAS and PoseLib release the GIL:
-on two cores the anchor costs the flow little wall time.
+on two cores the anchor costs the flow little wall time once numpy's OpenBLAS runs on one thread
+(photoloc.cpu.one_blas_thread, set when the worker starts).
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ import traceback
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Callable
+
+from photoloc.cpu import one_blas_thread
 
 __all__ = ["AnchorJob", "AnchorOutcome", "AnchorWorker"]
 
@@ -67,6 +70,7 @@ class AnchorWorker:
             self._future, self._done = None, self._call(job)
             return
         if self._pool is None:
+            one_blas_thread()  # OpenBLAS's spinning threads would take the core the stream's thread needs
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="photoloc-anchor")
         self._future = self._pool.submit(self._call, job)
 

@@ -569,6 +569,9 @@ class MapLocalizer:
         if self._pool is None:
             from concurrent.futures import ThreadPoolExecutor
 
+            from photoloc.cpu import one_blas_thread
+
+            one_blas_thread()  # OpenBLAS's spinning threads would take the core SIFT's thread needs
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="photoloc-features")
         return self._pool
 

@@ -15,7 +15,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -148,8 +148,10 @@ def open_source(source: str | os.PathLike, fps: float | None = None, K: np.ndarr
     return video_frames(source, fps, K)
 
 
-def track_summary(results) -> dict:
-    """Share of frames in each state, median / p90 / p99 latency (ms) of every stage, frames/s of the tracker."""
+def track_summary(results, starts: Sequence[int] = ()) -> dict:
+    """Share of frames in each state, median / p90 / p99 latency (ms) of every stage, frames/s of the tracker;
+    given `starts` (the index of each stream's first frame in `results`), also the first frames' latency (the
+    first fix: a full localization) and the latency of the frames after them ("after_first_ms")."""
     from photoloc.maploc.tracker import STATES
 
     n = max(1, len(results))
@@ -162,9 +164,22 @@ def track_summary(results) -> dict:
     methods: dict[str, int] = {}
     for r in results:
         methods[r.method] = methods.get(r.method, 0) + 1
-    return {"states": {s: sum(r.state == s for r in results) / n for s in STATES},
-            "methods": methods, "latency_ms": latency,
-            "median_confidence": float(np.median([r.confidence for r in results])) if results else 0.0}
+    out = {"states": {s: sum(r.state == s for r in results) / n for s in STATES},
+           "methods": methods, "latency_ms": latency,
+           "median_confidence": float(np.median([r.confidence for r in results])) if results else 0.0}
+    first = {int(i) for i in starts if 0 <= int(i) < len(results)}
+    rest = np.array([r.timings_ms["total"] for i, r in enumerate(results) if i not in first])
+    if first and len(rest):
+        out["first_frame_ms"] = [results[i].timings_ms["total"] for i in sorted(first)]
+        out["after_first_ms"] = {"median_ms": float(np.median(rest)), "p90_ms": float(np.percentile(rest, 90)),
+                                 "p99_ms": float(np.percentile(rest, 99)), "frames": int(len(rest))}
+    return out
+
+
+def stream_starts(trajectories: dict) -> list[int]:
+    """The index of each stream's first frame in track_store's results, from its trajectories."""
+    lengths = [len(times) for times, _, _ in trajectories.values()]
+    return [int(x) for x in np.cumsum([0, *lengths[:-1]])] if lengths else []
 
 
 def track_store(tracker, store, fps: float = 30.0, progress: bool = False):
@@ -213,5 +228,5 @@ def evaluate_tracker(tracker, store, out_dir: str | Path, progress: bool = True,
     scene = store.records[0].scene
     extra = {"map": str(tracker.map.path), "split": store.split, "scene": scene, "tracker": vars(tracker.cfg),
              "frames_per_second": len(results) / max(pred.seconds, 1e-9), "trajectory_metrics": trajectory,
-             **track_summary(results)}
+             **track_summary(results, stream_starts(trajectories))}
     return write_report(pred, out_dir, title=f"{scene} {store.split} (tracker)", extra=extra)

@@ -20,9 +20,9 @@
                anchor's SIFT): "relocalized" when its PnP accepts a pose, else "lost" with the last good pose and
                confidence 0.
     intrinsics the last 6 anchors' and relocalizations' PnP inliers, pooled, check the frames' intrinsics
-               against the map (photoloc.maploc.calibration.check_views, LocalizerConfig.check_intrinsics; a
-               relocalization's own check counts too); once they disagree, the tracker
-               says so (the frame's note, once) and stops claiming: every frame with those intrinsics is "lost",
+               against the map (photoloc.maploc.calibration.check_views, LocalizerConfig.check_intrinsics; at each
+               of the first 6 views, then every third; an asynchronous anchor's check on its thread; a
+               relocalization's own check counts too); once they disagree, the tracker says so (the frame's note, once) and stops claiming: every frame with those intrinsics is "lost",
                confidence 0, with the pose it estimated (not to be trusted) until reset() or another K.
 
 Poses are camera-to-world 4x4 float64, metres; timestamps seconds. Never a NaN: a lost frame carries the last
@@ -246,7 +246,7 @@ class Tracker:
         self.frames = 0  # frames accepted since the reset
         self.received = 0  # frames given since the reset, refused ones included: the index messages name
         self._disagree: tuple[np.ndarray, str, int] | None = None  # intrinsics the map contradicts: K, why, frame
-        self._views: deque = deque(maxlen=6)  # the last anchors' (inliers 2D, 3D, pose): the pooled check
+        self._new_views()
 
     # --- steps -------------------------------------------------------------------------------------
     def _check(self, image: np.ndarray, timestamp: float | None) -> np.ndarray:
@@ -486,7 +486,7 @@ class Tracker:
         if anchor.pose is None:
             return None, f"anchor of frame {frame}: {anchor.note}", None, t
         self._check_intrinsics(outcome.job.data[1], outcome.job.data[2], anchor.points2d, anchor.points3d, anchor.pose,
-                               check)
+                               check, elsewhere=True)
         reference = outcome.job.data[0]
         if self.cfg.flow_chain:  # through the frames since the anchor's, one step at a time, into the last one
             since = [g for n, g in self._history if n > frame]
@@ -513,7 +513,7 @@ class Tracker:
         return carried, "", (reference, frame), t
 
     def _submit_anchor(self, grey, K, size, scale, pose, image) -> None:
-        views = list(self._views) if self._checking() else None
+        views = list(self._views) if self._checking() and self._check_due() else None
         self._anchor.submit(AnchorJob(self._epoch, self.frames, (grey, K, size, scale, pose.copy(), image, views)))
         self._since_anchor = 0
 
@@ -577,7 +577,8 @@ class Tracker:
         self._K = K
         checked = self._disagree[0] if self._disagree is not None else (self._views_K if self._views else None)
         if checked is not None and not np.allclose(checked, K):
-            self._disagree, self._views = None, deque(maxlen=6)  # other intrinsics: checked afresh
+            self._disagree = None  # other intrinsics: checked afresh
+            self._new_views()
 
         def finish(result: TrackResult) -> TrackResult:
             if self._disagree is not None:  # the map contradicts these intrinsics: claim nothing (issue 29)
@@ -655,24 +656,36 @@ class Tracker:
         return TrackResult(self._last_pose.copy(), "lost", 0.0, "none", keyframes=result.keyframes,
                            note=(note + "; " if note else "") + f"relocalization failed ({result.note})")
 
+    def _new_views(self) -> None:
+        self._views: deque = deque(maxlen=6)  # the last anchors' (inliers 2D, 3D, pose): the pooled check
+        self._views_added = 0  # views pooled since the last reset or change of intrinsics
+
     def _checking(self) -> bool:
         """The intrinsics are still to be checked (the localizer checks them, and they do not disagree yet)."""
         return self._disagree is None and self.localizer.cfg.check_intrinsics
 
+    def _check_due(self) -> bool:
+        """The next pooled view is checked: each while the pool fills, then every third (the pool of 6 barely
+        moves between two; the three nested fits cost 25-150 ms of the anchor's thread each)."""
+        return len(self._views) < (self._views.maxlen or 0) - 1 or self._views_added % 3 == 2
+
     def _check_intrinsics(self, K: np.ndarray, size: tuple[int, int], p2: np.ndarray, p3: np.ndarray,
-                          pose: np.ndarray, check=None) -> None:
-        """Check the frames' intrinsics on the inliers of the last few anchors / relocalizations pooled
-        (photoloc.maploc.calibration.check_views; once they disagree, no more); `check`: that check, computed
-        already (on the anchor's thread)."""
+                          pose: np.ndarray, check=None, elsewhere: bool = False) -> None:
+        """Pool this view (inliers, pose) and check the frames' intrinsics on the last few anchors' and
+        relocalizations' inliers when due (photoloc.maploc.calibration.check_views; once they disagree, no more);
+        `elsewhere`: the check was due at the anchor's submission and is `check` (computed on its thread; None:
+        not due)."""
         from photoloc.maploc.calibration import check_views
 
         if not self._checking() or len(p2) < self._calibration.min_points:
             return
+        due = self._check_due()
         self._views.append((p2, p3, pose))
+        self._views_added += 1
         self._views_K = K.copy()
-        if check is None:
+        if not elsewhere and due:
             check = check_views(list(self._views), K, size, self._calibration)
-        if check.disagrees:
+        if check is not None and check.disagrees:
             self._disagree = (K.copy(), check.reason, self.frames)
 
     def _cost_confidence(self, cost: float | None) -> float:
