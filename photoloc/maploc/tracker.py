@@ -22,8 +22,9 @@
     intrinsics the last 6 anchors' and relocalizations' PnP inliers, pooled, check the frames' intrinsics
                against the map (photoloc.maploc.calibration.check_views, LocalizerConfig.check_intrinsics; at each
                of the first 6 views, then every third; an asynchronous anchor's check on its thread; a
-               relocalization's own check counts too); once they disagree, the tracker says so (the frame's note, once) and stops claiming: every frame with those intrinsics is "lost",
-               confidence 0, with the pose it estimated (not to be trusted) until reset() or another K.
+               relocalization's own check counts too); once they disagree, the tracker says so (the frame's
+               note, once) and stops claiming: every frame with those intrinsics is "lost", confidence 0, with the
+               pose it estimated (not to be trusted) until reset() or another K.
 
 Poses are camera-to-world 4x4 float64, metres; timestamps seconds. Never a NaN: a lost frame carries the last
 good pose (the identity before any).
