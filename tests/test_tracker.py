@@ -199,6 +199,31 @@ def test_the_async_anchor_is_applied_to_its_frame_and_carried_forward(localizer,
     assert openblas and all(lib["num_threads"] == 1 for lib in openblas), openblas
 
 
+def test_a_failed_async_anchor_restarts_the_flow_from_the_frame_it_arrives_at(localizer, stores):
+    """As in line: an asynchronous anchor that finds nothing leaves the flow's pose, and the flow then follows its
+    points from the frame the failure arrived at (a fresh KLT reference, not the old anchor's frame)."""
+    test = stores[0]
+    tracker = Tracker(localizer, TrackerConfig(anchor_every=3))
+    run = tracker._anchor._run
+
+    def nothing(data):
+        estimate, ms, check = run(data)
+        return estimate._replace(pose=None, note="features: PnP failed (test)"), ms, None
+    tracker._anchor._run = nothing
+    results, held = [], 0
+    for i in range(16):
+        results.append(_track(tracker, test, i))
+        if "PnP failed (test)" in results[-1].note and results[-1].method == "flow":  # the flow held
+            assert results[-1].state == "tracking", results[-1].note
+            assert tracker._ref_frame == tracker.frames  # and restarts here
+            held += 1
+        assert tracker._anchor.wait(60)
+    assert held >= 1, [(r.method, r.note) for r in results]
+    for i, r in enumerate(results):
+        assert r.state != "lost" and error(r.pose, test.frame(i).pose)[0] < 0.03, (i, r.note)
+    tracker.close()
+
+
 @pytest.mark.parametrize("event", ["reset", "lost"])
 def test_an_anchor_arriving_after_a_reset_or_a_lost_frame_and_relocalization_is_dropped(localizer, stores, event):
     test = stores[0]
@@ -322,6 +347,7 @@ def test_bad_stream_input(localizer, stores):
     assert (tracker.received, tracker.frames) == (6, 2)
     for bad in ({"method": "slam"}, {"motion": "jerk"}, {"keyframes": 0}, {"max_jump_m": -1.0},
                 {"feature_width": -1}, {"features": "surf"}, {"min_inliers": 3}, {"asynchronous": 1},
+                {"flow_min_coverage": 1.5}, {"flow_min_coverage": True},
                 {"flow_check_px": -1.0}, {"flow_sets": 0}, {"anchor_retrieval": -1}, {"flow_chain": "yes"}):
         with pytest.raises(ConfigError):
             TrackerConfig(**bad)
@@ -454,3 +480,20 @@ def test_track_summary_reports_each_streams_first_fix_apart_from_the_frames_afte
     assert summary["after_first_ms"]["frames"] == 18 and summary["after_first_ms"]["p99_ms"] <= 12.0
     assert summary["latency_ms"]["total"]["p99_ms"] > 200  # all frames: the first fixes set it
     assert "after_first_ms" not in track_summary(results)
+
+
+def test_accept_pnp_takes_a_lower_coverage_when_asked(localizer):
+    """The localizer's coverage bar rejects inliers in one corner; the tracker's flow may ask for a lower one
+    (TrackerConfig.flow_min_coverage)."""
+    rng = np.random.default_rng(0)
+    K = np.array([[300.0, 0, W / 2], [0, 300.0, H / 2], [0, 0, 1]])
+    near, far = localizer.map.depth_range
+    uv = rng.uniform([0, 0], [W / 4 - 1, H / 4 - 1], (60, 2))  # one cell of the 4x4 grid
+    z = rng.uniform(near, min(far, 2 * near + 1), 60)
+    xyz = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z])
+    rejected = localizer.accept_pnp(uv, xyz, K, (W, H))
+    assert rejected.pose is None and "cover" in rejected.note
+    taken = localizer.accept_pnp(uv, xyz, K, (W, H), min_coverage=0.0)
+    assert taken.pose is not None and np.allclose(taken.pose, np.eye(4), atol=1e-3), taken.note
+    with pytest.raises(ConfigError):
+        TrackerConfig(flow_min_coverage=-0.1)

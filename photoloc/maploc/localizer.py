@@ -508,12 +508,15 @@ class MapLocalizer:
                                np.concatenate(owner))
 
     def accept_pnp(self, points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, size: tuple[int, int],
-                   scale: float = 1.0, min_inliers: int | None = None) -> PnPAnswer:
+                   scale: float = 1.0, min_inliers: int | None = None, min_coverage: float | None = None
+                   ) -> PnPAnswer:
         """The localizer's PnP acceptance: solve_pnp with the RANSAC threshold max_reproj_error_px * scale, the
         map's depth range (halved / doubled), min_inliers (default cfg.min_inliers) distinct inliers, then their
-        PnPEvidence; a pose whose inliers cover less than cfg.min_coverage of the image is rejected."""
+        PnPEvidence; a pose whose inliers cover less than min_coverage (default cfg.min_coverage) of the image is
+        rejected."""
         cfg = self.cfg
         need = cfg.min_inliers if min_inliers is None else min_inliers
+        least = cfg.min_coverage if min_coverage is None else min_coverage
         threshold = cfg.max_reproj_error_px * scale
         near, far = self.map.depth_range
         c2w, inliers = solve_pnp(points2d, points3d, K, size, threshold, need, (near / 2, far * 2))
@@ -521,9 +524,9 @@ class MapLocalizer:
             return PnPAnswer(None, inliers, None, f"PnP failed ({int(inliers.sum())} distinct inliers of "
                                                   f"{len(points2d)} matches < {need})")
         evidence = pnp_evidence(points2d[inliers], points3d[inliers], K, size, c2w, threshold)
-        if evidence.coverage < cfg.min_coverage:
+        if evidence.coverage < least:
             return PnPAnswer(None, inliers, evidence, f"PnP rejected: its {evidence.inliers} inliers cover "
-                             f"{evidence.coverage:.0%} of the image (< {cfg.min_coverage:.0%})")
+                             f"{evidence.coverage:.0%} of the image (< {least:.0%})")
         return PnPAnswer(c2w, inliers, evidence, "")
 
     def check_intrinsics(self, query: Query, answer: PnPAnswer, corr: Correspondences):

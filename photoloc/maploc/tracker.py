@@ -70,7 +70,10 @@ class TrackerConfig:
     the prediction; relocalization keeps the localizer's own bar); flow_min_inliers: the same for the flow's PnP
     (its points are an accepted anchor's inliers, checked forward-backward and against the prediction: 15 held every
     frame of the held-out seq-04 stream where 20 lost 2-6, benchmarks/results/tracker_flow_min_inliers_seq-04.md;
-    such a frame's confidence stays below the localizer's unsure bar); max_jump_m / max_jump_deg: a pose farther
+    such a frame's confidence stays below the localizer's unsure bar); flow_min_coverage: the share of the image
+    (4x4 cells) the flow's inliers must cover (None: the localizer's min_coverage; 0.125 kept the held-out seq-03
+    stream in line (lost 19 -> 0 frames), left seq-04 and the Kinect room unchanged, and was no better
+    asynchronously: not the default); max_jump_m / max_jump_deg: a pose farther
     from the prediction is rejected;
     max_cost_ratio: "photometric" rejects an error above this times the running median (of the last
     `cost_window` tracked frames); min_contrast: a frame whose grey standard deviation (0-255) is below this,
@@ -97,6 +100,7 @@ class TrackerConfig:
     max_keypoints: int = 2000
     min_inliers: int = 20
     flow_min_inliers: int = 15
+    flow_min_coverage: float | None = None
     max_jump_m: float = 0.1
     max_jump_deg: float = 10.0
     max_cost_ratio: float = 3.0
@@ -133,6 +137,11 @@ class TrackerConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise ConfigError(f"tracker.{name}: must be a positive number, got {value!r}")
+        if self.flow_min_coverage is not None and (
+                isinstance(self.flow_min_coverage, bool) or not isinstance(self.flow_min_coverage, (int, float))
+                or not 0.0 <= self.flow_min_coverage <= 1.0):
+            raise ConfigError(f"tracker.flow_min_coverage: must be None or a number in [0, 1], got "
+                              f"{self.flow_min_coverage!r}")
         for name in ("relocalize", "asynchronous", "flow_chain"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"tracker.{name}: must be a bool, got {getattr(self, name)!r}")
@@ -244,6 +253,7 @@ class Tracker:
         self._lose()  # no motion, no flow points
         self._sift_features = None  # this frame's SIFT, when an anchor computed it
         self._relocalize_next = False  # the anchor's worker failed: the next anchor is a relocalization
+        self._anchor_failed = False  # this frame's finished asynchronous anchor failed (the flow restarts here)
         self.frames = 0  # frames accepted since the reset
         self.received = 0  # frames given since the reset, refused ones included: the index messages name
         self._disagree: tuple[np.ndarray, str, int] | None = None  # intrinsics the map contradicts: K, why, frame
@@ -306,9 +316,11 @@ class Tracker:
         return [candidates[j] for j in order[: self.cfg.keyframes]]
 
     def _pnp(self, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, size: tuple[int, int], scale: float,
-             need: int | None = None) -> PnPAnswer:
-        """The localizer's PnP acceptance (MapLocalizer.accept_pnp) with the tracker's min_inliers (or `need`)."""
-        return self.localizer.accept_pnp(p2d, p3d, K, size, scale, self.cfg.min_inliers if need is None else need)
+             need: int | None = None, coverage: float | None = None) -> PnPAnswer:
+        """The localizer's PnP acceptance (MapLocalizer.accept_pnp) with the tracker's min_inliers (or `need`)
+        and the localizer's min_coverage (or `coverage`)."""
+        return self.localizer.accept_pnp(p2d, p3d, K, size, scale, self.cfg.min_inliers if need is None else need,
+                                         coverage)
 
     def _keyframe_features(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Keyframe i's (descriptors, world points) for the configured feature kind."""
@@ -404,7 +416,7 @@ class Tracker:
         p3d = np.concatenate([tr.points3d[ok] for tr, (_, ok) in zip(tracks, moved)])
         owner = np.concatenate(owner)
         t = self._tick(clock, "flow", t)
-        answer = self._pnp(p2d, p3d, K, size, scale, self.cfg.flow_min_inliers)
+        answer = self._pnp(p2d, p3d, K, size, scale, self.cfg.flow_min_inliers, self.cfg.flow_min_coverage)
         t = self._tick(clock, "pnp", t)
         inliers = answer.inliers
         kept = []
@@ -485,6 +497,7 @@ class Tracker:
         anchor, ms, check = outcome.result
         clock["anchor_worker"] = round(ms, 2)
         if anchor.pose is None:
+            self._anchor_failed = True
             return None, f"anchor of frame {frame}: {anchor.note}", None, t
         self._check_intrinsics(outcome.job.data[1], outcome.job.data[2], anchor.points2d, anchor.points3d, anchor.pose,
                                check, elsewhere=True)
@@ -510,6 +523,7 @@ class Tracker:
         if carried.pose is not None and (jump := self._jump(carried.pose, prediction)):
             carried = carried._replace(pose=None, note=f"flow: {jump}")
         if carried.pose is None:
+            self._anchor_failed = True
             return None, f"anchor of frame {frame} not carried ({carried.note})", None, t
         return carried, "", (reference, frame), t
 
@@ -524,6 +538,7 @@ class Tracker:
         failed) -> (estimate, method, anchored, failed_anchor, carried_from, note, t)."""
         cfg = self.cfg
         method, anchored, failed_anchor = "flow", False, False
+        self._anchor_failed = False  # set by _carry: a finished anchor failed or could not be carried
         carried, note, carried_from, t = (self._carry(grey, K, size, scale, prediction, clock, t)
                                           if cfg.asynchronous else (None, "", None, t))
         if carried is not None:
@@ -533,6 +548,8 @@ class Tracker:
             if estimate.pose is not None and (jump := self._jump(estimate.pose, prediction)):
                 estimate = estimate._replace(pose=None, note=f"flow: {jump}")
         flowing = estimate.pose is not None
+        # a failed asynchronous anchor restarts the flow from this frame, as a failed anchor in line does
+        failed_anchor = flowing and self._anchor_failed
         thin = len(estimate.points2d) < cfg.min_flow_points and self._since_anchor >= 2
         due = thin or (cfg.anchor_every and self._since_anchor >= cfg.anchor_every)
         if cfg.asynchronous and flowing and not self._relocalize_next:
