@@ -347,7 +347,7 @@ def test_bad_stream_input(localizer, stores):
     assert (tracker.received, tracker.frames) == (6, 2)
     for bad in ({"method": "slam"}, {"motion": "jerk"}, {"keyframes": 0}, {"max_jump_m": -1.0},
                 {"feature_width": -1}, {"features": "surf"}, {"min_inliers": 3}, {"asynchronous": 1},
-                {"flow_min_coverage": 1.5}, {"flow_min_coverage": True},
+                {"flow_min_coverage": 1.5}, {"flow_min_coverage": True}, {"flow_ransac_iterations": 0},
                 {"flow_check_px": -1.0}, {"flow_sets": 0}, {"anchor_retrieval": -1}, {"flow_chain": "yes"}):
         with pytest.raises(ConfigError):
             TrackerConfig(**bad)
@@ -497,3 +497,23 @@ def test_accept_pnp_takes_a_lower_coverage_when_asked(localizer):
     assert taken.pose is not None and np.allclose(taken.pose, np.eye(4), atol=1e-3), taken.note
     with pytest.raises(ConfigError):
         TrackerConfig(flow_min_coverage=-0.1)
+
+
+def test_the_flow_runs_fewer_ransac_hypotheses_than_anchors_and_relocalization(localizer, stores, monkeypatch):
+    """The flow's points are mostly inliers: its PnP asks PoseLib for 100 hypotheses at least (its adaptive stop
+    still applies), the anchors and the localizer keep PoseLib's own floor."""
+    import photoloc.maploc.localizer as loc_module
+
+    calls, real = [], loc_module.poselib.estimate_absolute_pose
+
+    def recorded(p2, p3, camera, ransac, bundle):
+        calls.append(dict(ransac))
+        return real(p2, p3, camera, ransac, bundle)
+    monkeypatch.setattr(loc_module.poselib, "estimate_absolute_pose", recorded)
+    test = stores[0]
+    tracker = Tracker(localizer, TrackerConfig(asynchronous=False, anchor_every=3))
+    results = [_track(tracker, test, i) for i in range(7)]
+    methods = [r.method for r in results]
+    assert methods[0] == "relocalize" and "flow" in methods and "features" in methods, methods
+    assert {c.get("min_iterations") for c in calls} == {None, 100}, calls
+    assert "min_iterations" not in calls[0]  # the first frame's relocalization

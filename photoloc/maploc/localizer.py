@@ -304,13 +304,15 @@ def pnp_evidence(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, size
 
 def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, size: tuple[int, int],
               max_reproj_error_px: float = 4.0, min_inliers: int = 20,
-              depth_range: tuple[float, float] | None = None) -> tuple[np.ndarray | None, np.ndarray]:
+              depth_range: tuple[float, float] | None = None, min_iterations: int | None = None
+              ) -> tuple[np.ndarray | None, np.ndarray]:
     """Camera pose from 2D-3D correspondences: PoseLib's LO-RANSAC (P3P) with non-linear refinement of the
     inliers (Cauchy loss). points2d Nx2 (u, v) px, points3d Nx3 world metres, K 3x3, size (width, height).
 
     Inliers are distinct 2D points: a 2D point given several times (with several 3D candidates) enters RANSAC
     once (one_per_keypoint). depth_range (near, far) metres: inliers whose camera-frame depth lies outside it
     do not count (a pose that puts its points behind the camera or hundreds of metres away is no support).
+    min_iterations: RANSAC's least hypotheses (None: PoseLib's 1000; its adaptive stop still applies above it).
     -> (4x4 float64 camera-to-world, or None when fewer than min_inliers inliers; inlier mask N bool)."""
     points2d = np.asarray(points2d, np.float64).reshape(-1, 2)
     points3d = np.asarray(points3d, np.float64).reshape(-1, 3)
@@ -321,8 +323,10 @@ def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, size: t
         return None, none
     camera = {"model": "PINHOLE", "width": int(size[0]), "height": int(size[1]),
               "params": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]}
-    pose, info = poselib.estimate_absolute_pose(points2d[keep], points3d[keep], camera,
-                                                {"max_reproj_error": float(max_reproj_error_px)}, {})
+    ransac = {"max_reproj_error": float(max_reproj_error_px)}
+    if min_iterations is not None:
+        ransac["min_iterations"] = int(min_iterations)
+    pose, info = poselib.estimate_absolute_pose(points2d[keep], points3d[keep], camera, ransac, {})
     inliers = none.copy()
     inliers[keep] = np.asarray(info.get("inliers", np.zeros(len(keep), bool)), bool)
     R, t = np.asarray(pose.R), np.asarray(pose.t)
@@ -508,18 +512,18 @@ class MapLocalizer:
                                np.concatenate(owner))
 
     def accept_pnp(self, points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, size: tuple[int, int],
-                   scale: float = 1.0, min_inliers: int | None = None, min_coverage: float | None = None
-                   ) -> PnPAnswer:
+                   scale: float = 1.0, min_inliers: int | None = None, min_coverage: float | None = None,
+                   min_iterations: int | None = None) -> PnPAnswer:
         """The localizer's PnP acceptance: solve_pnp with the RANSAC threshold max_reproj_error_px * scale, the
         map's depth range (halved / doubled), min_inliers (default cfg.min_inliers) distinct inliers, then their
         PnPEvidence; a pose whose inliers cover less than min_coverage (default cfg.min_coverage) of the image is
-        rejected."""
+        rejected. min_iterations: RANSAC's least hypotheses (solve_pnp)."""
         cfg = self.cfg
         need = cfg.min_inliers if min_inliers is None else min_inliers
         least = cfg.min_coverage if min_coverage is None else min_coverage
         threshold = cfg.max_reproj_error_px * scale
         near, far = self.map.depth_range
-        c2w, inliers = solve_pnp(points2d, points3d, K, size, threshold, need, (near / 2, far * 2))
+        c2w, inliers = solve_pnp(points2d, points3d, K, size, threshold, need, (near / 2, far * 2), min_iterations)
         if c2w is None:
             return PnPAnswer(None, inliers, None, f"PnP failed ({int(inliers.sum())} distinct inliers of "
                                                   f"{len(points2d)} matches < {need})")

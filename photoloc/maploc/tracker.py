@@ -73,8 +73,10 @@ class TrackerConfig:
     such a frame's confidence stays below the localizer's unsure bar); flow_min_coverage: the share of the image
     (4x4 cells) the flow's inliers must cover (None: the localizer's min_coverage; 0.125 kept the held-out seq-03
     stream in line (lost 19 -> 0 frames), left seq-04 and the Kinect room unchanged, and was no better
-    asynchronously: not the default); max_jump_m / max_jump_deg: a pose farther
-    from the prediction is rejected;
+    asynchronously: not the default); flow_ransac_iterations: the flow's least RANSAC hypotheses (None: PoseLib's
+    1000; its adaptive stop still applies: the flow's points are mostly inliers; 100 gave the same poses on the
+    held-out seq-03 / seq-04 streams and the Kinect room in line, its PnP ~5 -> ~1 ms); max_jump_m / max_jump_deg:
+    a pose farther from the prediction is rejected;
     max_cost_ratio: "photometric" rejects an error above this times the running median (of the last
     `cost_window` tracked frames); min_contrast: a frame whose grey standard deviation (0-255) is below this,
     or with more than 90 % of its pixels at 0 or 255, is not tracked; flow_window / flow_levels: KLT's window
@@ -101,6 +103,7 @@ class TrackerConfig:
     min_inliers: int = 20
     flow_min_inliers: int = 15
     flow_min_coverage: float | None = None
+    flow_ransac_iterations: int | None = 100
     max_jump_m: float = 0.1
     max_jump_deg: float = 10.0
     max_cost_ratio: float = 3.0
@@ -137,6 +140,11 @@ class TrackerConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise ConfigError(f"tracker.{name}: must be a positive number, got {value!r}")
+        if self.flow_ransac_iterations is not None and (
+                isinstance(self.flow_ransac_iterations, bool) or not isinstance(self.flow_ransac_iterations, int)
+                or self.flow_ransac_iterations < 1):
+            raise ConfigError(f"tracker.flow_ransac_iterations: must be None or an integer >= 1, got "
+                              f"{self.flow_ransac_iterations!r}")
         if self.flow_min_coverage is not None and (
                 isinstance(self.flow_min_coverage, bool) or not isinstance(self.flow_min_coverage, (int, float))
                 or not 0.0 <= self.flow_min_coverage <= 1.0):
@@ -316,11 +324,11 @@ class Tracker:
         return [candidates[j] for j in order[: self.cfg.keyframes]]
 
     def _pnp(self, p2d: np.ndarray, p3d: np.ndarray, K: np.ndarray, size: tuple[int, int], scale: float,
-             need: int | None = None, coverage: float | None = None) -> PnPAnswer:
-        """The localizer's PnP acceptance (MapLocalizer.accept_pnp) with the tracker's min_inliers (or `need`)
-        and the localizer's min_coverage (or `coverage`)."""
+             need: int | None = None, coverage: float | None = None, iterations: int | None = None) -> PnPAnswer:
+        """The localizer's PnP acceptance (MapLocalizer.accept_pnp) with the tracker's min_inliers (or `need`),
+        the localizer's min_coverage (or `coverage`) and PoseLib's least RANSAC hypotheses (or `iterations`)."""
         return self.localizer.accept_pnp(p2d, p3d, K, size, scale, self.cfg.min_inliers if need is None else need,
-                                         coverage)
+                                         coverage, iterations)
 
     def _keyframe_features(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Keyframe i's (descriptors, world points) for the configured feature kind."""
@@ -416,7 +424,8 @@ class Tracker:
         p3d = np.concatenate([tr.points3d[ok] for tr, (_, ok) in zip(tracks, moved)])
         owner = np.concatenate(owner)
         t = self._tick(clock, "flow", t)
-        answer = self._pnp(p2d, p3d, K, size, scale, self.cfg.flow_min_inliers, self.cfg.flow_min_coverage)
+        answer = self._pnp(p2d, p3d, K, size, scale, self.cfg.flow_min_inliers, self.cfg.flow_min_coverage,
+                           self.cfg.flow_ransac_iterations)
         t = self._tick(clock, "pnp", t)
         inliers = answer.inliers
         kept = []
