@@ -80,8 +80,10 @@ class TrackerConfig:
     max_cost_ratio: "photometric" rejects an error above this times the running median (of the last
     `cost_window` tracked frames); min_contrast: a frame whose grey standard deviation (0-255) is below this,
     or with more than 90 % of its pixels at 0 or 255, is not tracked; flow_window / flow_levels: KLT's window
-    (px) and pyramid levels; flow_check_px: a flow point whose KLT track, run back into the reference frame,
-    lands farther than this (px) from where it started is dropped (0: no check); flow_sets: the flow follows
+    (px; 15 vs 21: as accurate or more on the held-out seq-03 / seq-04 streams and the Kinect room, its KLT ~30 %
+    cheaper, benchmarks/results/tracker_flow_window_*.md) and pyramid levels; flow_check_px: a flow point whose
+    KLT track, run back into the reference frame, lands farther than this (px) from where it started is dropped
+    (0: no check); flow_sets: the flow follows
     the points of this many anchors (the last one's and those before it, while they last) in one PnP;
     anchor_retrieval: "flow"'s anchor also matches the keyframes the localizer retrieves (this many, by global
     descriptor; 0: none); flow_chain: KLT from the previous frame (a carried anchor's points stepped through the
@@ -109,7 +111,7 @@ class TrackerConfig:
     max_cost_ratio: float = 3.0
     cost_window: int = 30
     min_contrast: float = 4.0
-    flow_window: int = 21
+    flow_window: int = 15
     flow_levels: int = 3
     flow_check_px: float = 1.0
     flow_sets: int = 1
