@@ -45,7 +45,7 @@ import numpy as np
 from photoloc.choices import FEATURES, METHODS, MOTIONS
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.anchor import AnchorJob, AnchorWorker
-from photoloc.maploc.calibration import CalibrationConfig
+from photoloc.maploc.calibration import CalibrationConfig, check_views
 from photoloc.maploc.features import FeatureConfig, XFeatDetector, detect, extract, lift, match
 from photoloc.maploc.localizer import MapLocalizer, PnPAnswer, PnPEvidence, no_points
 from photoloc.poses import Posed, pose_error
@@ -53,6 +53,7 @@ from photoloc.poses import Posed, pose_error
 __all__ = ["FEATURES", "METHODS", "MOTIONS", "STATES", "TrackerConfig", "TrackResult", "Tracker"]
 
 STATES = ("tracking", "relocalized", "lost")
+_POOLED_VIEWS = 6  # the anchors' and relocalizations' views the intrinsics check pools
 
 
 @dataclass(frozen=True)
@@ -263,7 +264,6 @@ class Tracker:
         self._lose()  # no motion, no flow points
         self._sift_features = None  # this frame's SIFT, when an anchor computed it
         self._relocalize_next = False  # the anchor's worker failed: the next anchor is a relocalization
-        self._anchor_failed = False  # this frame's finished asynchronous anchor failed (the flow restarts here)
         self.frames = 0  # frames accepted since the reset
         self.received = 0  # frames given since the reset, refused ones included: the index messages name
         self._disagree: tuple[np.ndarray, str, int] | None = None  # intrinsics the map contradicts: K, why, frame
@@ -482,41 +482,38 @@ class Tracker:
             estimate = estimate._replace(pose=None, note=f"features: {jump}")
         check = None  # the pooled intrinsics check here, not on the stream's thread (25-50 ms of scipy per anchor)
         if estimate.pose is not None and views is not None and len(estimate.points2d) >= self._calibration.min_points:
-            from photoloc.maploc.calibration import check_views
-
-            check = check_views([*views, (estimate.points2d, estimate.points3d, estimate.pose)][-6:], K, size,
-                                self._calibration)
+            check = check_views([*views, (estimate.points2d, estimate.points3d, estimate.pose)][-_POOLED_VIEWS:], K,
+                                size, self._calibration)
         return estimate, 1000 * (time.perf_counter() - start), check
 
-    def _carry(self, grey, K, size, scale, prediction, clock, t) -> tuple[_Estimate | None, str, Any, float]:
+    def _carry(self, grey, K, size, scale, prediction, clock, t) -> tuple[_Estimate | None, str, Any, bool, float]:
         """A finished anchor: dropped when stale (a reset, lost frame or relocalization since it was submitted)
         or older than the flow's reference; else its inliers followed by KLT from the frame it was computed on
         into this one, started at their projections through the prediction, + PnP -> (estimate or None, note,
-        (the anchor's grey frame, its index) when carried, t)."""
+        (the anchor's grey frame, its index) when carried, whether the anchor failed or could not be carried, t)."""
         outcome = self._anchor.poll(self._epoch)
         if outcome is None:
-            return None, "", None, t
+            return None, "", None, False, t
         frame = outcome.job.frame
         if outcome.stale:
             return None, (f"anchor of frame {frame} dropped (the stream was reset, lost, relocalized or its camera "
-                          "matrix changed since)"), None, t
+                          "matrix changed since)"), None, False, t
         if frame <= self._ref_frame:
-            return None, f"anchor of frame {frame} dropped (the flow was anchored again since)", None, t
+            return None, f"anchor of frame {frame} dropped (the flow was anchored again since)", None, False, t
         if outcome.error:
             self._relocalize_next = True
-            return None, f"anchor worker failed on frame {frame}: {outcome.error}", None, t
+            return None, f"anchor worker failed on frame {frame}: {outcome.error}", None, False, t
         anchor, ms, check = outcome.result
         clock["anchor_worker"] = round(ms, 2)
         if anchor.pose is None:
-            self._anchor_failed = True
-            return None, f"anchor of frame {frame}: {anchor.note}", None, t
+            return None, f"anchor of frame {frame}: {anchor.note}", None, True, t
         self._check_intrinsics(outcome.job.data[1], outcome.job.data[2], anchor.points2d, anchor.points3d, anchor.pose,
                                check, elsewhere=True)
         reference = outcome.job.data[0]
         if self.cfg.flow_chain:  # through the frames since the anchor's, one step at a time, into the last one
             since = [g for n, g in self._history if n > frame]
             if len(since) + 1 < self.frames - frame:
-                return None, f"anchor of frame {frame} dropped (older than the frames kept)", None, t
+                return None, f"anchor of frame {frame} dropped (older than the frames kept)", None, False, t
             points2d, points3d = anchor.points2d, anchor.points3d
             for g in since:
                 moved, ok = self._klt(reference, points2d, points2d, g, size)
@@ -534,9 +531,8 @@ class Tracker:
         if carried.pose is not None and (jump := self._jump(carried.pose, prediction)):
             carried = carried._replace(pose=None, note=f"flow: {jump}")
         if carried.pose is None:
-            self._anchor_failed = True
-            return None, f"anchor of frame {frame} not carried ({carried.note})", None, t
-        return carried, "", (reference, frame), t
+            return None, f"anchor of frame {frame} not carried ({carried.note})", None, True, t
+        return carried, "", (reference, frame), False, t
 
     def _submit_anchor(self, grey, K, size, scale, pose, image) -> None:
         views = list(self._views) if self._checking() and self._check_due() else None
@@ -549,9 +545,8 @@ class Tracker:
         failed) -> (estimate, method, anchored, failed_anchor, carried_from, note, t)."""
         cfg = self.cfg
         method, anchored, failed_anchor = "flow", False, False
-        self._anchor_failed = False  # set by _carry: a finished anchor failed or could not be carried
-        carried, note, carried_from, t = (self._carry(grey, K, size, scale, prediction, clock, t)
-                                          if cfg.asynchronous else (None, "", None, t))
+        carried, note, carried_from, anchor_failed, t = (self._carry(grey, K, size, scale, prediction, clock, t)
+                                                         if cfg.asynchronous else (None, "", None, False, t))
         if carried is not None:
             estimate = carried
         else:
@@ -560,7 +555,7 @@ class Tracker:
                 estimate = estimate._replace(pose=None, note=f"flow: {jump}")
         flowing = estimate.pose is not None
         # a failed asynchronous anchor restarts the flow from this frame, as a failed anchor in line does
-        failed_anchor = flowing and self._anchor_failed
+        failed_anchor = flowing and anchor_failed
         thin = len(estimate.points2d) < cfg.min_flow_points and self._since_anchor >= 2
         due = thin or (cfg.anchor_every and self._since_anchor >= cfg.anchor_every)
         if cfg.asynchronous and flowing and not self._relocalize_next:
@@ -686,7 +681,7 @@ class Tracker:
                            note=(note + "; " if note else "") + f"relocalization failed ({result.note})")
 
     def _new_views(self) -> None:
-        self._views: deque = deque(maxlen=6)  # the last anchors' (inliers 2D, 3D, pose): the pooled check
+        self._views: deque = deque(maxlen=_POOLED_VIEWS)  # the last anchors' (inliers 2D, 3D, pose): the pooled check
         self._views_added = 0  # views pooled since the last reset or change of intrinsics
 
     def _checking(self) -> bool:
@@ -696,7 +691,7 @@ class Tracker:
     def _check_due(self) -> bool:
         """The next pooled view is checked: each while the pool fills, then every third (the pool of 6 barely
         moves between two; the three nested fits cost 25-150 ms of the anchor's thread each)."""
-        return len(self._views) < (self._views.maxlen or 0) - 1 or self._views_added % 3 == 2
+        return len(self._views) < _POOLED_VIEWS - 1 or self._views_added % 3 == 2
 
     def _check_intrinsics(self, K: np.ndarray, size: tuple[int, int], p2: np.ndarray, p3: np.ndarray,
                           pose: np.ndarray, check=None, elsewhere: bool = False) -> None:
@@ -704,8 +699,6 @@ class Tracker:
         relocalizations' inliers when due (photoloc.maploc.calibration.check_views; once they disagree, no more);
         `elsewhere`: the check was due at the anchor's submission and is `check` (computed on its thread; None:
         not due)."""
-        from photoloc.maploc.calibration import check_views
-
         if not self._checking() or len(p2) < self._calibration.min_points:
             return
         due = self._check_due()
