@@ -136,21 +136,34 @@ def cpu_stats(ms: list[float]) -> dict:
 
 
 class Paced:
-    """Feeds the tracker's frames no faster than `fps` (a camera: a frame every 1/fps s; a late frame is taken
-    at once), so that an asynchronous anchor sees the time a live stream gives it. 0: as fast as it goes."""
+    """Feeds the tracker's frames as a camera does: frame i of a stream at its start + i / fps (a frame due while
+    the tracker is still busy waits in the queue and is taken at once: a stall delays the frames after it too);
+    `arrival_ms`: each frame's latency from its arrival to its answer (the stall's whole cost). fps 0: as fast as
+    it goes (the latency is then the call's own). The schedule restarts at every reset() (a new stream) and starts
+    when the stream's first frame is answered (its first fix, a full localization, is reported apart)."""
 
     def __init__(self, tracker: Tracker, fps: float):
-        original, self.due = tracker.track, None
+        original, original_reset = tracker.track, tracker.reset
+        self.start, self.count, self.arrival_ms = None, 0, []
 
         def track(*a, **k):
-            if fps:
-                now = time.perf_counter()
-                self.due = now if self.due is None or self.due < now else self.due
-                time.sleep(max(0.0, self.due - now))
-                self.due += 1.0 / fps
-            return original(*a, **k)
+            now = time.perf_counter()
+            due = self.start + self.count / fps if fps and self.start is not None else now
+            self.count += 1
+            time.sleep(max(0.0, due - now))
+            try:
+                return original(*a, **k)
+            finally:
+                end = time.perf_counter()
+                self.arrival_ms.append(1000 * (end - due))
+                if self.start is None and fps:  # the next frame arrives as the first fix is done
+                    self.start = end - 1.0 / fps
 
-        tracker.track = track
+        def reset(*a, **k):
+            self.start, self.count = None, 0
+            return original_reset(*a, **k)
+
+        tracker.track, tracker.reset = track, reset
 
 
 def tum_stores(path: Path) -> tuple:
@@ -375,13 +388,17 @@ def main(argv: list[str] | None = None) -> int:
             continue
         tracker = Tracker(localizer, cfg)
         clock = CpuClock(tracker, "track", time.thread_time)
-        if cfg.asynchronous:
-            Paced(tracker, args.fps)
+        paced = Paced(tracker, args.fps) if cfg.asynchronous else None
         pred, results, trajectories = track_store(tracker, queries)
         tracker.close()
         info["rows"][key] = row_of(label + (f" (fed at {args.fps:g} frames/s)" if cfg.asynchronous and args.fps
                                             else ""), pred, results, clock.ms, trajectories)
         row = info["rows"][key]
+        if paced is not None:  # from each frame's arrival (a stall delays the frames queued behind it)
+            first = set(stream_starts(trajectories))
+            arrival = [ms for i, ms in enumerate(paced.arrival_ms) if i not in first]
+            row["arrival_p99_after_first_ms"] = float(np.percentile(arrival, 99))
+            row["arrival_median_after_first_ms"] = float(np.median(arrival))
         print(f"{key}: {row['median_translation_m']:.4f} m, {row['median_ms']:.1f} ms median, "
               f"{row['p99_ms']:.1f} p99, CPU {row['cpu_median_ms']:.1f} / {row['cpu_p99_ms']:.1f} ms, "
               f"states {row['states']}", flush=True)
@@ -438,19 +455,28 @@ def first_fix(row: dict) -> str:
     return f"{row['p99_after_first_ms']:.1f} ({', '.join(f'{x:.0f}' for x in row['first_frame_ms'])})"
 
 
+def from_arrival(row: dict) -> str:
+    """A paced row's median / p99 latency from each frame's arrival, after each stream's first fix ("-": not
+    paced)."""
+    if "arrival_p99_after_first_ms" not in row:
+        return "-"
+    return f"{row['arrival_median_after_first_ms']:.1f} / {row['arrival_p99_after_first_ms']:.1f}"
+
+
 def markdown(info: dict) -> str:
     lines = [f"# Tracker vs per-frame localizer: {info['settings']['scene']} ({info['what']})", "",
              f"Map: {info['map']['keyframes']} keyframes. Stream: {info['frames']['stream']} frames"
              + (f" (the first {info['settings']['frames']} of each sequence)" if info['settings']['frames'] else "")
              + ".", "",
              "| row | median m | median deg | 5 cm / 5 deg | median ms | p99 ms | p99 ms after each stream's first "
-             "frame (its first fix ms) | CPU median ms | CPU p99 ms | CPU frames/s | states |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+             "frame (its first fix ms) | median / p99 ms from the frame's arrival (paced rows, after the first fix) "
+             "| CPU median ms | CPU p99 ms | CPU frames/s | states |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for row in info["rows"].values():
         states = ", ".join(f"{k} {100 * v:.0f}%" for k, v in row.get("states", {}).items() if v)
         lines.append(f"| {row['label']} | {row['median_translation_m']:.4f} | {row['median_rotation_deg']:.3f} | "
                      f"{100 * row['recall']['5cm_5deg']:.1f}% | {row['median_ms']:.1f} | {row['p99_ms']:.1f} | "
-                     f"{first_fix(row)} | {row['cpu_median_ms']:.1f} | {row['cpu_p99_ms']:.1f} | "
+                     f"{first_fix(row)} | {from_arrival(row)} | {row['cpu_median_ms']:.1f} | {row['cpu_p99_ms']:.1f} | "
                      f"{row['cpu_frames_per_second']:.1f} | "
                      f"{states} |")
     if "files" in info:
