@@ -16,7 +16,8 @@ ground truth, Kinect-like depth noise, the lighting changing half way, a loop th
 ATE: evo's APE translation RMSE after SE(3) Umeyama alignment (photoloc.evaluate.trajectory_metrics,
 align=True) over every frame with a pose (frames without one are counted).
 Rows per recording: the Mapper's steps (front end alone; + photometric L_P + L_S edges; + loops with the pose
-graph; + bundle adjustment = the default), Open3D 0.20 RGB-D odometry (hybrid term) frame to frame, and Open3D
+graph; + bundle adjustment (a global shutter); + the rolling shutter's readout estimated by the BA's residual = the
+default), Open3D 0.20 RGB-D odometry (hybrid term) frame to frame, and Open3D
 with its pose graph (odometry edges + keyframe pairs every 10 frames as uncertain loop edges, its global
 optimisation), with --orbslam3 ORB-SLAM3's RGB-D mode on the same frames (benchmarks/orbslam3_baseline.py: paced
 at the camera's rate, its own vocabulary, the median of several runs), and for fr1/rpy the published ATE RMSE of
@@ -56,7 +57,8 @@ STEPS = {  # row -> MapperConfig overrides (cumulative steps)
     "front end": dict(photometric=False, loops=False, pose_graph=False, bundle_adjustment=False),
     "+ photometric": dict(photometric=True, loops=False, pose_graph=False, bundle_adjustment=False),
     "+ loops, pose graph": dict(loops=True, pose_graph=True, bundle_adjustment=False),
-    "+ bundle adjustment (default)": dict(),
+    "+ bundle adjustment": dict(readout_s=0.0),
+    "+ rolling shutter (default)": dict(),
 }
 
 
@@ -132,7 +134,7 @@ def run_mapper(data: dict, overrides: dict, descriptor) -> dict:
     cfg = MapperConfig(**overrides)
     load = load_average()
     t = time.perf_counter()
-    result = Mapper(cfg, descriptor=descriptor).run(data["frames"])
+    result = Mapper(cfg, descriptor=descriptor).run(data["frames"], times=data["times"])
     wall = time.perf_counter() - t
     r = result.report
     row = ate(data["times"], result.poses, result.tracked, data)
@@ -141,7 +143,8 @@ def run_mapper(data: dict, overrides: dict, descriptor) -> dict:
                unjoined_segments=len(r["unjoined_segments"]), stage_seconds=r["seconds"],
                tracking_pnp_px=r["residuals"]["tracking_pnp_px_median"],
                edge_depth_relative=r["residuals"]["edge_depth_relative_median"],
-               bundle_adjustment=r["residuals"]["bundle_adjustment"], photometric=r["photometric"])
+               bundle_adjustment=r["residuals"]["bundle_adjustment"], photometric=r["photometric"],
+               rolling_shutter=r["rolling_shutter"])
     return row
 
 
@@ -250,6 +253,10 @@ def markdown(results: dict) -> str:
                 ba = row["bundle_adjustment"]
                 notes.append(f"BA reprojection {ba['reprojection_rms_px_before']:.2f} -> "
                              f"{ba['reprojection_rms_px_after']:.2f} px")
+            shutter = row.get("rolling_shutter") or {}
+            if shutter.get("estimated"):
+                notes.append(f"readout {1000 * shutter['readout_s']:.0f} ms (estimated), {shutter['frames_resolved']}"
+                             " frames re-solved")
             if row.get("edge_depth_relative") is not None:
                 notes.append(f"edge depth residual {100 * row['edge_depth_relative']:.2f} %")
             if row.get("photometric"):

@@ -103,6 +103,7 @@ def test_maps_a_loop_with_its_closure(mapped, room):
     assert ba["points"] > 100 and ba["reprojection_rms_px_after"] <= ba["reprojection_rms_px_before"]
     assert r["residuals"]["tracking_pnp_px_median"] < 1.0
     assert set(r["seconds"]) >= {"front_end", "pose_graph", "bundle_adjustment", "total"}
+    assert r["rolling_shutter"]["readout_s"] <= 0.005, r["rolling_shutter"]  # rendered with a global shutter
     assert (mapped / "mapping.md").read_text().startswith("# Mapping report")
     assert (mapped / "trajectory.png").stat().st_size > 1000
 
@@ -194,6 +195,49 @@ def test_bad_input(store):
         MapperConfig(min_inliers=2)
     with pytest.raises(ConfigError, match="depth_range"):
         MapperConfig(depth_range=(3.0, 1.0))
+    with pytest.raises(ConfigError, match="readout_s"):
+        MapperConfig(readout_s=-0.01)
+    with pytest.raises(DataError, match="increasing timestamps"):
+        Mapper().run(frames, times=np.zeros(len(frames)))
+
+
+def test_a_rolling_shutter_is_estimated_and_corrected():
+    """A fast turn (up to ~100 deg/s) rendered row band by row band, the rows exposed over 30 ms (Kinect-like
+    depth taken with them): the readout estimated from the bundle adjustment's residual is ~30 ms, and with it the
+    trajectory is several times more accurate than mapped as a global shutter (44 -> 5 mm when written)."""
+    import cv2 as _cv2
+
+    scene = SyntheticScene(SynthConfig(width=W, height=H, kinect_depth=True), seed=0)
+    start, readout, fps, n, bands = scene.trajectories()[0][0], 0.03, 30.0, 48, 16
+
+    def pose(t: float) -> np.ndarray:
+        yaw, pitch = np.radians(20) * np.sin(2 * np.pi * t / 1.6), np.radians(8) * np.sin(2 * np.pi * t / 1.1)
+        T = np.eye(4)
+        T[:3, :3] = _cv2.Rodrigues(np.array([0.0, yaw, 0.0]))[0] @ _cv2.Rodrigues(np.array([pitch, 0.0, 0.0]))[0]
+        T[:3, 3] = [0.06 * np.sin(2 * np.pi * t / 1.6), 0.04 * np.sin(2 * np.pi * t / 1.1),
+                    0.05 * (1 - np.cos(np.pi * t))]
+        return start @ T
+
+    rng = np.random.default_rng(0)
+    frames, times = [], np.arange(n) / fps
+    for t in times:
+        rgb, depth = np.zeros((H, W, 3), np.uint8), np.zeros((H, W), np.float32)
+        for b in range(bands):
+            rows = slice(b * H // bands, (b + 1) * H // bands)
+            hits, image = scene._trace(pose(t + readout * ((rows.start + rows.stop - 1) / 2 - (H - 1) / 2) / H))
+            rgb[rows] = image[rows]
+            depth[rows] = scene.config.kinect.apply(hits.depth, scene.layout.scene.incidence_cos(hits), rng)[rows]
+        frames.append((rgb, depth, scene.K.copy()))
+    gt = np.stack([pose(t) for t in times])
+    errors = {}
+    for setting in (0.0, None):
+        result = Mapper(MapperConfig(readout_s=setting)).run(frames, times=times)
+        assert result.tracked.all()
+        errors[setting] = trajectory_metrics(times, result.poses, times, gt, align=True)["ape_translation_m"]["rmse"]
+    shutter = result.report["rolling_shutter"]
+    assert abs(shutter["readout_s"] - readout) < 0.005, shutter
+    assert shutter["frames_resolved"] > n // 2
+    assert errors[None] < 0.3 * errors[0.0] and errors[None] < 0.01, errors
 
 
 def test_wrong_intrinsics_show_as_residuals(store):

@@ -7,7 +7,8 @@ keyframe of each connected component; Levenberg-Marquardt.
 Bundle adjustment: every edge's inlier correspondences become points (one per keyframe keypoint) observed in a
 through its depth as a virtual stereo measurement (GenericStereoFactor3D, uR = uL - fx * b / z: what ORB-SLAM
 does with RGB-D) and in b by projection (GenericProjectionFactorCal3_S2), or stereo where b's depth there is
-valid; Huber-robust pixel noise; the anchors' priors as in the pose graph; Levenberg-Marquardt.
+valid; Huber-robust pixel noise; the anchors' priors as in the pose graph; Levenberg-Marquardt. With a rolling
+shutter's readout, each observation first moves to its keyframe's middle row's instant (photoloc.mapping.shutter).
 GTSAM rather than Open3D's pose graph or pycolmap: it does both the pose graph and the depth-prior BA with robust
 kernels in one library (Open3D has no BA; pycolmap's BA has no depth prior).
 """
@@ -19,6 +20,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from photoloc.mapping.frontend import Edge, Keyframe, depth_at
+from photoloc.mapping.shutter import to_mid_row
 
 __all__ = ["pose_graph", "bundle_adjust"]
 
@@ -77,10 +79,13 @@ def pose_graph(poses: dict[int, np.ndarray], edges: Sequence[Edge], anchors: Seq
 
 def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], edges: Sequence[Edge],
                   anchors: Sequence[int], pixel_sigma: float = 1.0, depth_sigma_at_1m: float = 0.01,
-                  huber_px: float = 2.0, max_points_per_edge: int = 150, iterations: int = 30
+                  huber_px: float = 2.0, max_points_per_edge: int = 150, iterations: int = 30,
+                  motion: dict[int, tuple[np.ndarray, np.ndarray]] | None = None, readout_s: float = 0.0
                   ) -> tuple[dict[int, np.ndarray], dict]:
     """Bundle adjustment of keyframe poses {id: 4x4 c2w} and the edges' points (module docstring).
-    depth_sigma_at_1m: the depth's standard deviation at 1 m (m; it grows with z^2, the Kinect's noise).
+    depth_sigma_at_1m: the depth's standard deviation at 1 m (m; it grows with z^2, the Kinect's noise);
+    motion {id: (omega, v)} and readout_s: each observation moved to its keyframe's middle row's instant
+    (photoloc.mapping.shutter.to_mid_row; 0: a global shutter).
     -> (optimised poses, {"points", "observations", "reprojection_rms_px_before", "..._after", "error_before",
     "error_after"})."""
     import gtsam
@@ -109,6 +114,11 @@ def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], 
             gtsam.StereoPoint2(float(uv[0]), float(uv[0] - fx * _STEREO_BASELINE_M / z), float(uv[1])),
             stereo_noise, X(k), lkey, cal(k)[1])
 
+    def moved(k: int, uv: np.ndarray, z: np.ndarray | None):
+        if not readout_s or motion is None or k not in motion:
+            return uv.astype(np.float64), None
+        return to_mid_row(uv, z, keyframes[k].K, motion[k], readout_s, keyframes[k].depth.shape[0])
+
     for e in edges:
         if e.a not in poses or e.b not in poses or not len(e.uv_b):
             continue
@@ -116,23 +126,30 @@ def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], 
         if len(sel) > max_points_per_edge:
             sel = np.linspace(0, len(sel) - 1, max_points_per_edge).round().astype(int)
         z_b = depth_at(keyframes[e.b].depth, e.uv_b[sel])
+        uv_a, xyz_a = moved(e.a, e.uv_a[sel], e.xyz_a[sel, 2].astype(np.float64))
+        xyz_a = e.xyz_a[sel].astype(np.float64) if xyz_a is None else xyz_a
+        has = z_b > 0
+        uv_b, xyz_b = moved(e.b, e.uv_b[sel], np.where(has, z_b, 1.0))
+        z_b = np.where(has, z_b if xyz_b is None else xyz_b[:, 2], 0.0)
+        if (~has).any() and xyz_b is not None:  # no depth: the bearing moved by the rotation alone
+            uv_b[~has] = moved(e.b, e.uv_b[sel][~has], None)[0]
         Ta = np.asarray(poses[e.a], np.float64)
         for j, i in enumerate(sel):
             key = (e.a, round(float(e.uv_a[i, 0]), 1), round(float(e.uv_a[i, 1]), 1))
-            z_a = float(e.xyz_a[i, 2])
+            z_a = float(xyz_a[j, 2])
             if z_a <= 0:
                 continue
             if key not in points:
                 points[key] = len(points)
                 lkey = L(points[key])
-                values.insert(lkey, gtsam.Point3(Ta[:3, :3] @ e.xyz_a[i].astype(np.float64) + Ta[:3, 3]))
-                graph.add(stereo_factor(e.a, e.uv_a[i], z_a, lkey))
+                values.insert(lkey, gtsam.Point3(Ta[:3, :3] @ xyz_a[j] + Ta[:3, 3]))
+                graph.add(stereo_factor(e.a, uv_a[j], z_a, lkey))
                 n_obs += 1
             lkey = L(points[key])
             if z_b[j] > 0:
-                graph.add(stereo_factor(e.b, e.uv_b[i], float(z_b[j]), lkey))
+                graph.add(stereo_factor(e.b, uv_b[j], float(z_b[j]), lkey))
             else:
-                f = gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(float(e.uv_b[i, 0]), float(e.uv_b[i, 1])),
+                f = gtsam.GenericProjectionFactorCal3_S2(gtsam.Point2(float(uv_b[j, 0]), float(uv_b[j, 1])),
                                                           mono_noise, X(e.b), lkey, cal(e.b)[0])
                 graph.add(f)
                 mono.append(f)

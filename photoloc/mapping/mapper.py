@@ -12,8 +12,11 @@
                    verified by PnP through their depth (enough distinct inliers, the coverage check of
                    pnp_evidence, a pose within loop_max_jump of the current estimate when in the same segment)
     pose graph     GTSAM over the keyframes with Huber-robust edges (photoloc.mapping.graph)
-    bundle adj.    GTSAM over keyframe poses and points, the depth as a stereo-like prior
+    bundle adj.    GTSAM over keyframe poses and points, the depth as a stereo-like prior; a rolling shutter's
+                   readout (estimated: the one whose BA leaves the least reprojection RMS) moves each observation
+                   to its frame's middle row's instant (photoloc.mapping.shutter)
     every frame    keyframes from the optimisation, the other frames through their pose relative to their keyframe
+                   (re-solved from their tracked points moved to the middle row's instant under a rolling shutter)
 
 Output poses are camera-to-world 4x4 float64 metres, the first frame of the largest segment at the origin; a frame
 that was never tracked (black, no texture, no keyframe to relocalize against) has none (NaN, tracked False).
@@ -34,9 +37,10 @@ import torch
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, extract
 from photoloc.mapping.frontend import Edge, Keyframe, Relative, depth_at, make_keyframe, relative_pose, track_flow
+from photoloc.mapping.shutter import choose_readout, to_mid_row, velocities
 from photoloc.poses import pose_error, rotation_angle_deg
 
-__all__ = ["MapperConfig", "MappingResult", "Mapper"]
+__all__ = ["MapperConfig", "MappingResult", "Mapper", "frame_timestamps"]
 
 
 @dataclass(frozen=True)
@@ -61,7 +65,10 @@ class MapperConfig:
     at most this much; reloc_recent: keyframes tried first when relocalizing; pose_graph / bundle_adjustment:
     the global optimisation steps; rot_sigma_deg / trans_sigma_m: the pose graph's edge noise;
     depth_sigma_at_1m: the BA's depth noise at 1 m (m, grows with z^2); descriptor_size: the global
-    descriptor's input (width, height)."""
+    descriptor's input (width, height); readout_s: the colour camera's rolling-shutter readout, top row to bottom
+    (s; 0: a global shutter; None: estimated, the one of photoloc.mapping.shutter.READOUT_GRID_S, refined, whose
+    bundle adjustment leaves the least reprojection RMS: 20 ms on the TUM fr1 sample and 7-Scenes' Kinect, 0 on
+    the synthetic rooms)."""
 
     features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_keypoints=1500))
     corners: int = 500
@@ -93,6 +100,7 @@ class MapperConfig:
     trans_sigma_m: float = 0.01
     depth_sigma_at_1m: float = 0.01
     descriptor_size: tuple[int, int] = (320, 240)
+    readout_s: float | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.features, dict):
@@ -127,6 +135,9 @@ class MapperConfig:
         if len(size) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 32 for s in size):
             raise ConfigError(f"mapper.descriptor_size: must be (width, height) >= 32, got {self.descriptor_size!r}")
         object.__setattr__(self, "descriptor_size", size)
+        r = self.readout_s
+        if r is not None and (isinstance(r, bool) or not isinstance(r, (int, float)) or not 0 <= r <= 0.1):
+            raise ConfigError(f"mapper.readout_s: must be None (estimated) or seconds in [0, 0.1], got {r!r}")
 
 
 @dataclass
@@ -151,6 +162,23 @@ class MappingResult:
     def frames_in_main(self) -> np.ndarray:
         """Indices of the frames with a pose in `poses`."""
         return np.flatnonzero(self.tracked)
+
+
+def _rms(xyz: np.ndarray, uv: np.ndarray, K: np.ndarray, w2c: np.ndarray) -> float:
+    """RMS reprojection error (px) of points xyz Nx3 m through w2c (4x4) and K against uv Nx2 px."""
+    cam = xyz @ w2c[:3, :3].T + w2c[:3, 3]
+    z = np.maximum(cam[:, 2:], 1e-6)
+    proj = cam[:, :2] / z * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    return float(np.sqrt(np.mean(np.sum((proj - uv) ** 2, axis=1))))
+
+
+def frame_timestamps(store) -> tuple[np.ndarray, bool]:
+    """Each frame's timestamp (s): the recording's colour times, else frame index / 30 (7-Scenes is 30 Hz)
+    -> (N float64, whether they are the recording's)."""
+    ts = [getattr(r, "timestamp", None) for r in store.records]
+    if all(t is not None for t in ts) and len(set(ts)) == len(ts):
+        return np.asarray(ts, np.float64), True
+    return np.arange(len(store), dtype=np.float64) / 30.0, False
 
 
 def _frames_of(source) -> tuple[int, Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
@@ -179,14 +207,21 @@ class Mapper:
         self._descriptor = descriptor
 
     # --- the composition --------------------------------------------------------------------------------------
-    def run(self, source, progress: bool = False) -> MappingResult:
-        """Map `source` (a FrameStore or a sequence of (rgb, depth, K)); DataError on frames that cannot be
-        mapped (no depth anywhere, mismatched sizes, non-finite values)."""
+    def run(self, source, progress: bool = False, times: np.ndarray | None = None) -> MappingResult:
+        """Map `source` (a FrameStore or a sequence of (rgb, depth, K)); times: each frame's timestamp (s; a
+        FrameStore's own by default, else 30 Hz), for the rolling shutter's velocities. DataError on frames that
+        cannot be mapped (no depth anywhere, mismatched sizes, non-finite values)."""
         started = time.perf_counter()
         n, frames = _frames_of(source)
         if n == 0:
             raise DataError("no frames to map")
+        if times is None:
+            times = frame_timestamps(source)[0] if hasattr(source, "records") else np.arange(n) / 30.0
+        times = np.asarray(times, np.float64)
+        if times.shape != (n,) or not np.all(np.isfinite(times)) or np.any(np.diff(times) <= 0):
+            raise DataError(f"times: must be {n} finite, increasing timestamps (s), got shape {times.shape}")
         self._reset(n)
+        self.times = times
         from tqdm import tqdm
 
         for i, (rgb, depth, K) in enumerate(tqdm(frames, total=n, desc="mapping", unit="frame", disable=not progress)):
@@ -212,6 +247,8 @@ class Mapper:
         self.init: dict[int, np.ndarray] = {}  # keyframe id -> c2w in its segment's (component's) frame
         self.parent: dict[int, int] = {}  # segment union-find
         self.rel: list[tuple[int, np.ndarray] | None] = [None] * n  # frame -> (keyframe id, T_key_frame)
+        self.obs: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = [None] * n  # its PnP inliers: frame
+        # px, keyframe camera m, keyframe px (re-solved under a rolling shutter)
         self.method: list[str] = ["lost"] * n
         self.residual_px: list[float] = []
         self.active: Keyframe | None = None
@@ -220,7 +257,7 @@ class Mapper:
         self.size: tuple[int, int] | None = None
         self.counts = {"relocalized": 0, "segments_started": 0, "loop_candidates": 0, "loop_verified": 0,
                        "loop_accepted": 0, "loop_rejected_jump": 0, "local_edges": 0, "depth_frames_zero": 0,
-                       "edges_rejected_jump": 0}
+                       "edges_rejected_jump": 0, "frames_resolved_readout": 0}
         self.photometric: list[dict] = []
         self.seconds = {"flow": 0.0, "keyframes": 0.0, "relocalization": 0.0, "loops": 0.0, "photometric": 0.0,
                         "descriptor": 0.0}
@@ -267,6 +304,7 @@ class Mapper:
             if rel.T is not None:
                 self.track_idx, self.track_uv = idx, uv
                 self.rel[i], self.method[i] = (key.id, rel.T), "flow"
+                self.obs[i] = (rel.uv, rel.xyz, rel.uv_key)
                 self.residual_px.append(rel.evidence.residual * cfg.pnp_threshold_px)
                 moved = (np.linalg.norm(rel.T[:3, 3]) > cfg.keyframe_translation_m
                          or float(rotation_angle_deg(rel.T[:3, :3], np.eye(3))) > cfg.keyframe_rotation_deg
@@ -314,6 +352,7 @@ class Mapper:
             self.counts["segments_started"] += 1
         self.keyframes[new.id] = new
         self.rel[i], self.method[i] = (new.id, np.eye(4)), "keyframe" if parent is not None else "segment"
+        self.obs[i] = None  # the frame is its own keyframe now (its flow inliers were against the parent)
         self.seconds["keyframes"] += time.perf_counter() - t
         if parent is not None:
             self._local_edges(new, parent)
@@ -387,6 +426,7 @@ class Mapper:
                 self._new_keyframe(i, rgb, depth, K, grey, key, None, rel)
             else:
                 self.rel[i], self.method[i] = (key.id, rel.T), "relocalized"
+                self.obs[i] = (rel.uv, rel.xyz, rel.uv_key)
                 self.active = key
                 cam = key.corner_xyz @ np.linalg.inv(rel.T)[:3, :3].T + np.linalg.inv(rel.T)[:3, 3]
                 front = cam[:, 2] > 1e-3
@@ -490,18 +530,78 @@ class Mapper:
             self.seconds["pose_graph"] = time.perf_counter() - t
         if cfg.bundle_adjustment and len(poses) > 1:
             t = time.perf_counter()
+            readout, motion = cfg.readout_s or 0.0, None
+            if cfg.readout_s != 0:
+                omega, v = self._velocities(poses)
+                motion = {k: (omega[kf.frame], v[kf.frame]) for k, kf in self.keyframes.items()}
+                if cfg.readout_s is None:  # the readout whose (lighter) BA leaves the least reprojection RMS
+                    def rms(r: float) -> float:
+                        return bundle_adjust(poses, self.keyframes, self.edges, anchors, max_points_per_edge=40,
+                                             iterations=10, depth_sigma_at_1m=cfg.depth_sigma_at_1m, motion=motion,
+                                             readout_s=r)[1].get("reprojection_rms_px_after", 0.0)
+                    readout, tried = choose_readout(rms)
+                    self.stats["readout"] = {"readout_s": readout, "rms_px_by_readout_s": tried}
+                    self.seconds["readout"] = time.perf_counter() - t
+                    t = time.perf_counter()
             poses, self.stats["bundle_adjustment"] = bundle_adjust(poses, self.keyframes, self.edges, anchors,
-                                                                   depth_sigma_at_1m=cfg.depth_sigma_at_1m)
+                                                                   depth_sigma_at_1m=cfg.depth_sigma_at_1m,
+                                                                   motion=motion, readout_s=readout)
+            self.stats["bundle_adjustment"]["readout_s"] = readout
             self.seconds["bundle_adjustment"] = time.perf_counter() - t
+            if readout:
+                self._resolve_frames(omega, v, readout)
         return poses
+
+    def _raw_poses(self, kf_poses: dict[int, np.ndarray]) -> np.ndarray:
+        """Every frame's c2w in its component's frame (Nx4x4, NaN where it has none)."""
+        raw = np.full((self.n, 4, 4), np.nan)
+        for i, r in enumerate(self.rel):
+            if r is not None and r[0] in kf_poses:
+                raw[i] = kf_poses[r[0]] @ r[1]
+        return raw
+
+    def _velocities(self, kf_poses: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Each frame's (omega Nx3 rad/s, v Nx3 m/s) in its camera frame, from the frames of its own segment."""
+        raw = self._raw_poses(kf_poses)
+        roots = np.array([self._root(self.keyframes[r[0]].segment) if r is not None else -1 for r in self.rel])
+        omega, v = np.zeros((self.n, 3)), np.zeros((self.n, 3))
+        for s in set(roots.tolist()) - {-1}:
+            mine = np.where((roots == s)[:, None, None], raw, np.nan)
+            w, u = velocities(self.times, mine)
+            omega[roots == s], v[roots == s] = w[roots == s], u[roots == s]
+        return omega, v
+
+    def _resolve_frames(self, omega: np.ndarray, v: np.ndarray, readout: float) -> None:
+        """Each tracked frame's pose relative to its keyframe re-solved (LM from the front end's) on its PnP inliers
+        moved to the two frames' middle rows' instants; kept where it reprojects them better than the old one (a
+        frame of a fast turn is off by several cm uncorrected: no jump bar)."""
+        resolved = 0
+        for i, (r, o) in enumerate(zip(self.rel, self.obs)):
+            if r is None or o is None or len(o[0]) < 6:
+                continue
+            key, (uv, xyz, uv_key) = self.keyframes[r[0]], o
+            H = key.depth.shape[0]
+            _, xyz_mid = to_mid_row(uv_key, xyz[:, 2].astype(np.float64), key.K, (omega[key.frame], v[key.frame]),
+                                    readout, H)
+            w2c = np.linalg.inv(r[1])
+            z = xyz.astype(np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
+            uv_mid, _ = to_mid_row(uv, z[:, 2], key.K, (omega[i], v[i]), readout, H)
+            rvec, tvec = cv2.Rodrigues(w2c[:3, :3])[0], w2c[:3, 3].reshape(3, 1).copy()
+            rvec, tvec = cv2.solvePnPRefineLM(xyz_mid.astype(np.float64), uv_mid.astype(np.float64), key.K, None,
+                                              rvec, tvec)
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+            if np.all(np.isfinite(T)) and _rms(xyz_mid, uv_mid, key.K, T) < _rms(xyz_mid, uv_mid, key.K, w2c):
+                self.rel[i] = (r[0], np.linalg.inv(T))  # the LM step from the front end's pose fits better
+                resolved += 1
+        self.counts["frames_resolved_readout"] = resolved
 
     def _every_frame(self, kf_poses: dict[int, np.ndarray]) -> MappingResult:
         n = self.n
-        raw = np.full((n, 4, 4), np.nan)
+        raw = self._raw_poses(kf_poses)
         segment = np.full(n, -1, np.int64)
         for i, r in enumerate(self.rel):
             if r is not None:
-                raw[i] = kf_poses[r[0]] @ r[1]
                 segment[i] = self._root(self.keyframes[r[0]].segment)
         found = [s for s in segment if s >= 0]
         main = max(set(found), key=lambda s: (found.count(s), -s))
@@ -576,6 +676,9 @@ class Mapper:
                           "pnp_threshold_px": self.cfg.pnp_threshold_px,
                           "pose_graph": self.stats.get("pose_graph"),
                           "bundle_adjustment": self.stats.get("bundle_adjustment")},
+            "rolling_shutter": {"readout_s": (self.stats.get("bundle_adjustment") or {}).get("readout_s"),
+                                "estimated": self.stats.get("readout"),
+                                "frames_resolved": self.counts["frames_resolved_readout"]},
             "photometric": photometric,
             "seconds": {k: round(v, 3) for k, v in self.seconds.items()},
             "frames_per_s": round(n / total, 2) if total > 0 else None,

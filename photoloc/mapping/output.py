@@ -24,9 +24,9 @@ import numpy as np
 
 from photoloc.data.files import write_folder_atomic
 from photoloc.errors import DataError
-from photoloc.mapping.mapper import MappingResult
+from photoloc.mapping.mapper import MappingResult, frame_timestamps
 
-__all__ = ["MAPPING_FILES", "PosedStore", "frame_timestamps", "map_and_write", "plot_trajectory", "report_markdown",
+__all__ = ["MAPPING_FILES", "PosedStore", "map_and_write", "plot_trajectory", "report_markdown",
            "write_mapping"]
 
 MAPPING_FILES = ("trajectory.txt", "mapping.json", "mapping.md", "trajectory.png")
@@ -58,15 +58,6 @@ class PosedStore:
         return self._poses.copy()
 
 
-def frame_timestamps(store) -> tuple[np.ndarray, bool]:
-    """Each frame's timestamp (s): the recording's colour times, else frame index / 30 (7-Scenes is 30 Hz)
-    -> (N float64, whether they are the recording's)."""
-    ts = [getattr(r, "timestamp", None) for r in store.records]
-    if all(t is not None for t in ts) and len(set(ts)) == len(ts):
-        return np.asarray(ts, np.float64), True
-    return np.arange(len(store), dtype=np.float64) / 30.0, False
-
-
 def report_markdown(report: dict) -> str:
     """The Mapper's report as readable Markdown."""
     r = report
@@ -94,6 +85,14 @@ def report_markdown(report: dict) -> str:
     if ba and ba.get("points"):
         lines.append(f"- bundle adjustment: {ba['points']} points, {ba['observations']} observations, reprojection "
                      f"RMS {_f(ba['reprojection_rms_px_before'])} -> {_f(ba['reprojection_rms_px_after'])} px")
+    shutter = r.get("rolling_shutter") or {}
+    if shutter.get("readout_s") is not None:
+        how = "estimated: least BA reprojection RMS" if shutter.get("estimated") else "given"
+        lines.append(f"- rolling shutter: readout {_f(1000 * shutter['readout_s'])} ms ({how}; 0: a global shutter), "
+                     f"{shutter['frames_resolved']} frames re-solved at their middle row's instant")
+        if shutter.get("estimated"):
+            lines.append("  - BA reprojection RMS by readout: " + ", ".join(
+                f"{1000 * float(k):.0f} ms {v:.3f} px" for k, v in shutter["estimated"]["rms_px_by_readout_s"].items()))
     if r.get("photometric"):
         p = r["photometric"]
         lines.append(f"- photometric edges: {p['edges']}, cost {_f(p['cost_before_mean'])} -> "

@@ -1,0 +1,100 @@
+"""The colour camera's rolling shutter (issue 26): its rows are exposed one after another over `readout_s` (top row
+first), so a camera that turns or moves sees the scene skewed (TUM fr1/rpy turns at up to ~50 deg/s: 20 ms of
+readout skew the top and bottom rows by ~1 deg against each other). The bundle adjustment moves every observation
+to the instant of the frame's middle row, with the camera's velocity over the frame from the trajectory (first
+order: constant velocity within a frame). No library models it for GTSAM's Python factors or pycolmap's BA of
+RGB-D points: the first-order correction here is a few lines of numpy.
+
+    velocities(times, poses)     per frame (omega, v): the camera's angular (rad/s) and linear (m/s) velocity in its
+                                 own frame, central differences over the neighbouring frames with a pose
+    to_mid_row(uv, z, K, motion, readout_s, height)
+                                 pixels (and their depth) of one frame -> where the middle row's camera sees them
+    choose_readout(rms, grid)    the readout whose bundle adjustment leaves the least reprojection RMS (the
+                                 residual is the criterion: no ground truth), the grid's best refined by a parabola
+
+Conventions: camera-to-world 4x4 poses (metres), pixels (u, v) with row v, seconds; a row v is exposed
+readout_s * (v - (H - 1) / 2) / H after the middle row.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+__all__ = ["READOUT_GRID_S", "choose_readout", "to_mid_row", "velocities"]
+
+READOUT_GRID_S = (0.0, 0.01, 0.02, 0.03, 0.04)  # a global shutter to a slow 30 Hz sensor (Kinect v1 ~20 ms)
+
+
+def _rodrigues(rotvec: np.ndarray) -> np.ndarray:
+    """N rotation vectors (rad) -> Nx3x3 rotation matrices."""
+    theta = np.linalg.norm(rotvec, axis=1)
+    k = rotvec / np.maximum(theta, 1e-12)[:, None]
+    Kx = np.zeros((len(rotvec), 3, 3))
+    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    Kx[:, 1, 0], Kx[:, 2, 0], Kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
+    return np.eye(3)[None] + s * Kx + (1 - c) * (Kx @ Kx)
+
+
+def velocities(times: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """times N s, poses Nx4x4 camera-to-world (NaN: no pose) -> (omega Nx3 rad/s, v Nx3 m/s), each in the frame's
+    own camera frame, from its neighbours with a pose (zero where it has none on either side)."""
+    times, poses = np.asarray(times, np.float64), np.asarray(poses, np.float64)
+    n = len(poses)
+    ok = np.all(np.isfinite(poses.reshape(n, -1)), axis=1)
+    omega, v = np.zeros((n, 3)), np.zeros((n, 3))
+    for i in np.flatnonzero(ok):
+        a = i - 1 if i > 0 and ok[i - 1] else i
+        b = i + 1 if i + 1 < n and ok[i + 1] else i
+        dt = times[b] - times[a]
+        if b == a or dt <= 0:
+            continue
+        d = np.linalg.inv(poses[a]) @ poses[b]
+        cos = np.clip((np.trace(d[:3, :3]) - 1) / 2, -1.0, 1.0)
+        angle = np.arccos(cos)
+        axis = np.array([d[2, 1] - d[1, 2], d[0, 2] - d[2, 0], d[1, 0] - d[0, 1]])
+        rotvec = axis * (angle / (2 * np.sin(angle))) if angle > 1e-9 else axis / 2
+        omega[i] = rotvec / dt
+        v[i] = poses[i][:3, :3].T @ (poses[b][:3, 3] - poses[a][:3, 3]) / dt
+    return omega, v
+
+
+def to_mid_row(uv: np.ndarray, z: np.ndarray | None, K: np.ndarray, motion: tuple[np.ndarray, np.ndarray],
+               readout_s: float, height: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """uv Nx2 px of one frame (z N m their depth, or None: bearings only, the rotation alone), K 3x3, motion the
+    frame's (omega, v) -> (uv' Nx2 px, xyz' Nx3 m or None): where the camera at the middle row's instant sees them."""
+    uv = np.asarray(uv, np.float64)
+    omega, v = (np.asarray(x, np.float64) for x in motion)
+    if readout_s == 0 or not len(uv) or not (omega.any() or v.any()):
+        rays = np.c_[(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))]
+        return uv.copy(), (rays * np.asarray(z, np.float64)[:, None] if z is not None else None)
+    dt = readout_s * (uv[:, 1] - (height - 1) / 2) / height
+    rays = np.c_[(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))]
+    R = _rodrigues(omega[None] * dt[:, None])
+    if z is None:
+        p = np.einsum("nij,nj->ni", R, rays)
+        xyz = None
+    else:
+        p = np.einsum("nij,nj->ni", R, rays * np.asarray(z, np.float64)[:, None]) + v[None] * dt[:, None]
+        xyz = p
+    out = np.c_[K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]]
+    return out, xyz
+
+
+def choose_readout(rms: Callable[[float], float], grid: Sequence[float] = READOUT_GRID_S
+                   ) -> tuple[float, dict[float, float]]:
+    """The readout (s) whose rms(readout) is least: the grid's best, refined to the vertex of the parabola through it
+    and its two neighbours (a grid end stays itself) -> (readout, {readout: rms} of the grid)."""
+    grid = sorted(float(r) for r in grid)
+    tried = {r: float(rms(r)) for r in grid}
+    j = min(range(len(grid)), key=lambda k: tried[grid[k]])
+    if 0 < j < len(grid) - 1:
+        (x0, x1, x2), (y0, y1, y2) = grid[j - 1:j + 2], (tried[r] for r in grid[j - 1:j + 2])
+        den = (x0 - x1) * (x0 - x2) * (x1 - x2)
+        a = (x2 * (y1 - y0) + x1 * (y0 - y2) + x0 * (y2 - y1)) / den
+        b = (x2 * x2 * (y0 - y1) + x1 * x1 * (y2 - y0) + x0 * x0 * (y1 - y2)) / den
+        if a > 0:
+            return float(min(max(-b / (2 * a), x0), x2)), tried
+    return grid[j], tried

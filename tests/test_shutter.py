@@ -1,0 +1,71 @@
+"""photoloc.mapping.shutter: a camera's velocity from its trajectory, observations of a rolling shutter moved to the
+middle row's instant (against points projected row by row with a known motion), and the readout's choice."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from photoloc.mapping.shutter import choose_readout, to_mid_row, velocities
+
+K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+H = 480
+
+
+def _pose(t: float, omega: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Camera-to-world at time t: turning at omega (rad/s, the camera's frame), moving at v (m/s, the world's),
+    the identity at t = 0."""
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(omega * t)[0]
+    T[:3, 3] = v * t
+    return T
+
+
+def test_velocities_of_a_constant_twist():
+    omega, v = np.array([0.3, -0.8, 0.1]), np.array([0.2, 0.0, -0.1])
+    times = np.arange(10) / 30.0
+    poses = np.stack([_pose(t, omega, v) for t in times])
+    w, u = velocities(times, poses)
+    np.testing.assert_allclose(w[1:-1], np.tile(omega, (8, 1)), atol=1e-6)
+    np.testing.assert_allclose(u[1:-1], [p[:3, :3].T @ v for p in poses[1:-1]], atol=1e-3)  # in each camera's frame
+    poses[4] = np.nan  # a frame without a pose has no velocity; its neighbours use one side
+    w, _ = velocities(times, poses)
+    assert not w[4].any() and np.allclose(w[3], omega, atol=1e-6) and np.allclose(w[5], omega, atol=1e-6)
+
+
+@pytest.mark.parametrize("readout", [0.02, 0.04])
+def test_rolling_shutter_pixels_move_to_the_middle_rows_view(readout):
+    """Points seen by a turning, moving camera whose row v is exposed readout * (v - (H-1)/2) / H after the middle
+    row: moved back, they are where the middle row's camera projects them (to < 0.05 px; they moved several px)."""
+    rng = np.random.default_rng(0)
+    omega, v = np.array([0.2, 0.9, -0.1]), np.array([0.3, -0.1, 0.2])  # ~52 deg/s, 0.4 m/s
+    X = np.c_[rng.uniform(-1.5, 1.5, 200), rng.uniform(-1.0, 1.0, 200), rng.uniform(1.5, 4.0, 200)]  # mid camera
+    seen, z = [], []
+    for x in X:
+        row = 239.5
+        for _ in range(20):  # the row that sees the point at the instant it is exposed
+            dt = readout * (row - (H - 1) / 2) / H
+            w2c = np.linalg.inv(_pose(dt, omega, v))
+            p = w2c[:3, :3] @ x + w2c[:3, 3]
+            uv = (K @ p)[:2] / p[2]
+            row = uv[1]
+        seen.append(uv)
+        z.append(p[2])
+    seen, z = np.array(seen), np.array(z)
+    mid = (X @ K.T)[:, :2] / X[:, 2:]
+    assert np.median(np.linalg.norm(seen - mid, axis=1)) > 2.0  # the rolling shutter moved them
+    moved, xyz = to_mid_row(seen, z, K, (omega, v), readout, H)
+    assert np.max(np.linalg.norm(moved - mid, axis=1)) < 0.05
+    np.testing.assert_allclose(xyz, X, atol=2e-3)
+    bearing, none = to_mid_row(seen, None, K, (omega, np.zeros(3)), readout, H)  # the rotation alone, no depth
+    assert none is None  # most of the skew is the turn's: the bearings alone remove most of it
+    assert np.median(np.linalg.norm(bearing - mid, axis=1)) < 0.3 * np.median(np.linalg.norm(seen - mid, axis=1))
+    same, _ = to_mid_row(seen, z, K, (omega, v), 0.0, H)  # a global shutter: unchanged
+    np.testing.assert_array_equal(same, seen)
+
+
+def test_choose_readout_finds_the_least_residual():
+    best, tried = choose_readout(lambda r: 1.0 + 400 * (r - 0.023) ** 2)
+    assert abs(best - 0.023) < 1e-6 and sorted(tried) == [0.0, 0.01, 0.02, 0.03, 0.04]
+    assert choose_readout(lambda r: 1.0 + r)[0] == 0.0  # a global shutter: the grid's end
