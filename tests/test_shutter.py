@@ -32,6 +32,11 @@ def test_velocities_of_a_constant_twist():
     poses[4] = np.nan  # a frame without a pose has no velocity; its neighbours use one side
     w, _ = velocities(times, poses)
     assert not w[4].any() and np.allclose(w[3], omega, atol=1e-6) and np.allclose(w[5], omega, atol=1e-6)
+    poses[4] = _pose(times[4], omega, v)
+    poses[6:] = _pose(1.0, np.array([0.0, 2.0, 0.0]), np.ones(3)) @ poses[6:]  # a jump: another place from frame 6
+    for breaks in (None, np.arange(10) == 6):  # the jump shows on one side only (or is told): not a velocity
+        w, _ = velocities(times, poses, breaks)
+        np.testing.assert_allclose(w, np.tile(omega, (10, 1)), atol=1e-6)
 
 
 @pytest.mark.parametrize("readout", [0.02, 0.04])

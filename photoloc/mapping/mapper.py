@@ -249,6 +249,7 @@ class Mapper:
         self.rel: list[tuple[int, np.ndarray] | None] = [None] * n  # frame -> (keyframe id, T_key_frame)
         self.obs: list[tuple[np.ndarray, np.ndarray, np.ndarray] | None] = [None] * n  # its PnP inliers: frame
         # px, keyframe camera m, keyframe px (re-solved under a rolling shutter)
+        self.breaks = np.zeros(n, bool)  # frame i was not tracked from frame i - 1 (a relocalization, a new segment)
         self.method: list[str] = ["lost"] * n
         self.residual_px: list[float] = []
         self.active: Keyframe | None = None
@@ -401,6 +402,7 @@ class Mapper:
         """Tracking failed (or nothing to track): PnP against the last keyframes and those the global descriptor
         retrieves; a new keyframe from the best (with depth), else a new segment (with depth), else lost."""
         cfg = self.cfg
+        self.breaks[i] = True  # no motion to carry across (the rolling shutter's velocities)
         t = time.perf_counter()
         best: tuple[Keyframe, Relative] | None = None
         if self.keyframes:
@@ -567,7 +569,7 @@ class Mapper:
         omega, v = np.zeros((self.n, 3)), np.zeros((self.n, 3))
         for s in set(roots.tolist()) - {-1}:
             mine = np.where((roots == s)[:, None, None], raw, np.nan)
-            w, u = velocities(self.times, mine)
+            w, u = velocities(self.times, mine, self.breaks)
             omega[roots == s], v[roots == s] = w[roots == s], u[roots == s]
         return omega, v
 

@@ -38,26 +38,38 @@ def _rodrigues(rotvec: np.ndarray) -> np.ndarray:
     return np.eye(3)[None] + s * Kx + (1 - c) * (Kx @ Kx)
 
 
-def velocities(times: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """times N s, poses Nx4x4 camera-to-world (NaN: no pose) -> (omega Nx3 rad/s, v Nx3 m/s), each in the frame's
-    own camera frame, from its neighbours with a pose (zero where it has none on either side)."""
+def velocities(times: np.ndarray, poses: np.ndarray, breaks: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """times N s, poses Nx4x4 camera-to-world (NaN: no pose), breaks N bool (frame i does not follow frame i - 1:
+    a relocalization, another sequence) -> (omega Nx3 rad/s, v Nx3 m/s), each in the frame's own camera frame: the
+    mean of the motions from the frame before and to the frame after (with a pose, no break between), the slower
+    alone where one turns over 3 times as fast as the other (a jump on one side: a cut, dropped frames); zero with
+    neither."""
     times, poses = np.asarray(times, np.float64), np.asarray(poses, np.float64)
     n = len(poses)
     ok = np.all(np.isfinite(poses.reshape(n, -1)), axis=1)
+    cut = np.zeros(n + 1, bool) if breaks is None else np.r_[np.asarray(breaks, bool), False]
     omega, v = np.zeros((n, 3)), np.zeros((n, 3))
-    for i in np.flatnonzero(ok):
-        a = i - 1 if i > 0 and ok[i - 1] else i
-        b = i + 1 if i + 1 < n and ok[i + 1] else i
+
+    def twist(a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
         dt = times[b] - times[a]
-        if b == a or dt <= 0:
-            continue
         d = np.linalg.inv(poses[a]) @ poses[b]
-        cos = np.clip((np.trace(d[:3, :3]) - 1) / 2, -1.0, 1.0)
-        angle = np.arccos(cos)
+        angle = np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1.0, 1.0))
         axis = np.array([d[2, 1] - d[1, 2], d[0, 2] - d[2, 0], d[1, 0] - d[0, 1]])
         rotvec = axis * (angle / (2 * np.sin(angle))) if angle > 1e-9 else axis / 2
-        omega[i] = rotvec / dt
-        v[i] = poses[i][:3, :3].T @ (poses[b][:3, 3] - poses[a][:3, 3]) / dt
+        return rotvec / dt, (poses[b][:3, 3] - poses[a][:3, 3]) / dt  # the translation in the world's frame
+
+    for i in np.flatnonzero(ok):
+        back = twist(i - 1, i) if i > 0 and ok[i - 1] and not cut[i] and times[i] > times[i - 1] else None
+        ahead = twist(i, i + 1) if i + 1 < n and ok[i + 1] and not cut[i + 1] and times[i + 1] > times[i] else None
+        sides = [x for x in (back, ahead) if x is not None]
+        if len(sides) == 2:  # a jump (a cut, a dropped frame) shows on one side only: keep the slower one
+            w0, w1 = (np.linalg.norm(x[0]) for x in sides)
+            if max(w0, w1) > 3 * min(w0, w1) + 0.1:  # rad/s
+                sides = [sides[0] if w0 < w1 else sides[1]]
+        if sides:
+            omega[i] = np.mean([x[0] for x in sides], axis=0)
+            v[i] = poses[i][:3, :3].T @ np.mean([x[1] for x in sides], axis=0)
     return omega, v
 
 
