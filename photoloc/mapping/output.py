@@ -204,6 +204,10 @@ def map_and_write(root, scene: str | None, split: str, out: str | os.PathLike, b
     print(f"mapped {r['tracked_in_main']} of {r['frames']} frames ({r['lost']} lost), {r['keyframes']} keyframes, "
           f"loops {r['loops']['accepted']} accepted of {r['loops']['candidates']} candidates, "
           f"{len(r['unjoined_segments'])} segments not joined; {r['frames_per_s']} frames/s")
+    readout = (r.get("rolling_shutter") or {}).get("readout_s")
+    if readout is not None:
+        how = "estimated" if r["rolling_shutter"]["estimated"] else "given"
+        print(f"rolling shutter: readout {1000 * readout:.0f} ms ({how}; 0: a global shutter)")
     for s in r["unjoined_segments"]:
         print(f"  segment {s['segment']}: frames {s['first_frame']}-{s['last_frame']} ({s['frames']}) never joined "
               f"the main one: left out of the map, its trajectory in trajectory-segment-{s['segment']}.txt")
