@@ -8,17 +8,17 @@ sequences (map = training split) or a synthetic room with Kinect-like depth and 
     .venv/bin/python -m benchmarks.bench_tracker --frames 40      # the first 40 frames of each sequence
     .venv/bin/python -m benchmarks.bench_tracker --tum ../shared/data/tum-fr1-rpy-sample  # map 2 s, track 2 s
 
-Asynchronous rows (the anchor on a second thread) are fed at --fps as a camera is (30: frame i due at start + i / 30
-s, a frame due while the tracker is busy waits in the queue; the anchor's thread gets the time a live stream gives
-it) and report each frame's latency from its arrival too; in-line rows as fast as they go. Rows: the per-frame
-localizer (today's default), then the tracker: the default, the same in line, the previous default and each step
-from it to today's, then with each method (KLT flow anchored by features every N frames or only when needed, features only (SIFT at half size, ORB), the photometric
-constraint from the prediction), constant velocity vs constant pose. Each row: median m / deg, recall at
-5 cm / 5 deg, median / p99 ms per frame, frames/s, share of frames per state. Recovery rows: the default tracker
-on the first sequence with 30 frames cut out, and with 10 black frames inserted, in its middle: the states
-around the event, frames until a pose within 5 cm / 5 deg again, and whether any frame in between gave a
-confident (>= 0.5) pose more than 10 cm / 10 deg off. Maps come from benchmarks.bench_maploc (reused when
-built from the same frames).
+Asynchronous rows (the anchor on a second thread) are fed at --fps as a camera is (30: frame i due at start + i /
+30 s, a frame due while the tracker is busy waits in the queue; the anchor's thread gets the time a live stream
+gives it) and report each frame's latency from its arrival too; in-line rows as fast as they go. Rows: the
+per-frame localizer (today's default), then the tracker: the default, the same in line, the previous default and each
+step from it to today's, then with each method (KLT flow anchored by features every N frames or only when needed,
+features only (SIFT at half size, ORB), the photometric constraint from the prediction), constant velocity vs
+constant pose. Each row: median m / deg, recall at 5 cm / 5 deg, median / p99 ms per frame, frames/s, share of
+frames per state. Recovery rows: the default tracker on the first sequence with 30 frames cut out, and with 10
+black frames inserted, in its middle: the states around the event, frames until a pose within 5 cm / 5 deg again,
+and whether any frame in between gave a confident (>= 0.5) pose more than 10 cm / 10 deg off. Maps come from
+benchmarks.bench_maploc (reused when built from the same frames).
 """
 
 from __future__ import annotations
