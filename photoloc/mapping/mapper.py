@@ -67,8 +67,8 @@ class MapperConfig:
     depth_sigma_at_1m: the BA's depth noise at 1 m (m, grows with z^2); descriptor_size: the global
     descriptor's input (width, height); readout_s: the colour camera's rolling-shutter readout, top row to bottom
     (s; 0: a global shutter; None: estimated, the one of photoloc.mapping.shutter.READOUT_GRID_S, refined, whose
-    bundle adjustment leaves the least reprojection RMS: 20 ms on the TUM fr1 sample and 7-Scenes' Kinect, 0 on
-    the synthetic rooms)."""
+    bundle adjustment leaves the least reprojection RMS: 22-23 ms on the TUM fr1 sample, 12-30 ms on the 7-Scenes
+    sample's sequences (both Kinect v1), 0 on the synthetic rooms: benchmarks/results/mapping.md)."""
 
     features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_keypoints=1500))
     corners: int = 500
