@@ -122,10 +122,12 @@ def trajectory_metrics(est_times: np.ndarray, est_poses: np.ndarray, ref_times: 
     poses `rpe_delta` apart in `rpe_unit` ("frames" or "m", evo's --delta / --delta_unit f|m), consecutive pairs.
 
     Returns {"pairs": matched poses, "max_diff_s", "aligned", "ape_translation_m", "ape_rotation_deg",
-    "rpe_translation_m", "rpe_rotation_deg", "rpe_delta", "rpe_unit"}; each error entry is evo's statistics
-    {rmse, mean, median, std, min, max} (None when too few poses for the RPE delta); with align also "alignment"
-    (the 4x4 applied to the estimate). series=True adds "series": numpy arrays per matched pose (not JSON):
-    timestamps, reference_xyz / estimate_xyz (Px3, the estimate aligned), ape_translation_m, ape_rotation_deg (P).
+    "rpe_translation_m", "rpe_rotation_deg", "rpe_delta", "rpe_unit"}; each error entry is evo's statistics {rmse,
+    mean, median, std, min, max} (None when too few poses for the RPE delta); with align also "alignment" (the 4x4
+    applied to the estimate), "ape_rotation_deg_orientation_aligned" and "orientation_offset_deg"
+    (_orientation_aligned: evo's rotation APE keeps what the positions' alignment leaves of the rotation).
+    series=True adds "series": numpy arrays per matched pose (not JSON): timestamps, reference_xyz / estimate_xyz
+    (Px3, the estimate aligned), ape_translation_m, ape_rotation_deg (P).
     DataError when no timestamps match, or with align fewer than 3 matched poses.
     """
     from evo.core import metrics as evo_metrics
@@ -168,11 +170,32 @@ def trajectory_metrics(est_times: np.ndarray, est_poses: np.ndarray, ref_times: 
             out[f"rpe_{name}"] = {k: float(v) for k, v in rpe.get_all_statistics().items()}
         except (FilterException, evo_metrics.MetricsException):  # fewer poses than the delta spans
             out[f"rpe_{name}"] = None
+    if align:
+        out.update(_orientation_aligned(np.asarray(ref.poses_se3), np.asarray(est.poses_se3)))
     if series:
         out["series"] = {"timestamps": np.asarray(ref.timestamps, np.float64),
                          "reference_xyz": np.asarray(ref.positions_xyz, np.float64),
                          "estimate_xyz": np.asarray(est.positions_xyz, np.float64), **per_pose}
     return out
+
+
+def _orientation_aligned(ref: np.ndarray, est: np.ndarray) -> dict:
+    """The rotation APE once the (position-aligned) estimate's orientations are also aligned: the world rotation
+    delta = argmin sum ||R_ref - delta R_est||_F (SVD), then each angle(R_ref^T delta R_est) in degrees. Umeyama
+    aligns positions only: a trajectory that turns on the spot (TUM fr1/rpy) leaves its rotation undetermined and
+    evo's rotation APE then holds that offset (34 deg on the TUM sample for a 1.8 cm ATE) -> {"ape_rotation_deg_
+    orientation_aligned": statistics, "orientation_offset_deg": angle of delta}."""
+    R_ref, R_est = ref[:, :3, :3], est[:, :3, :3]
+    U, _, Vt = np.linalg.svd(np.einsum("nij,nkj->ik", R_ref, R_est))
+    delta = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+
+    def angle(R: np.ndarray) -> np.ndarray:
+        return np.degrees(np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)))
+
+    err = angle(np.einsum("nji,jk,nkl->nil", R_ref, delta, R_est))
+    stats = {"rmse": float(np.sqrt(np.mean(err ** 2))), "mean": float(err.mean()), "median": float(np.median(err)),
+             "std": float(err.std()), "min": float(err.min()), "max": float(err.max())}
+    return {"ape_rotation_deg_orientation_aligned": stats, "orientation_offset_deg": float(angle(delta))}
 
 
 def record_timestamps(records: list) -> np.ndarray | None:
@@ -242,7 +265,10 @@ def format_trajectory_metrics(m: dict) -> str:
     def part(key: str, scale: float, unit: str) -> str:
         return "-" if m.get(key) is None else f"{scale * m[key]['rmse']:.2f} {unit}"
 
-    return (f"evo APE rmse {part('ape_translation_m', 100, 'cm')} / {part('ape_rotation_deg', 1, 'deg')}, "
+    offset = m.get("orientation_offset_deg")
+    turned = (f" ({part('ape_rotation_deg_orientation_aligned', 1, 'deg')} with the orientations aligned too: the "
+              f"positions' alignment leaves them {offset:.1f} deg off)" if offset is not None and offset > 1.0 else "")
+    return (f"evo APE rmse {part('ape_translation_m', 100, 'cm')} / {part('ape_rotation_deg', 1, 'deg')}{turned}, "
             f"RPE rmse (delta {m['rpe_delta']:g} {m['rpe_unit']}) {part('rpe_translation_m', 100, 'cm')} / "
             f"{part('rpe_rotation_deg', 1, 'deg')}, {m['pairs']} poses" + (", SE(3)-aligned" if m["aligned"] else ""))
 

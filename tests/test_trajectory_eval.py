@@ -179,3 +179,28 @@ def test_predictions_from_poses_give_each_frames_errors():
     assert np.allclose(t, [0.0, 0.05, 0.0]) and np.allclose(r, [0.0, 0.0, 10.0], atol=1e-4)
     assert pred.quaternions.shape == (3, 4) and pred.quaternions[0, 0] == pytest.approx(1.0)
     assert pred.sequences == ["a", "a", "b"] and pred.seconds == 1.5
+
+
+def test_rotation_ape_with_the_orientations_aligned_too():
+    """A camera turning on the spot (positions within 1 mm, a 1 cm error on them): the positions' Umeyama leaves the
+    rotation undetermined and evo's rotation APE holds that offset; with the orientations aligned too it is the
+    estimate's own 0.5 deg. A trajectory that travels: both the same."""
+    rng = np.random.default_rng(3)
+    n, times = 60, np.arange(60) / 30.0
+    ref = np.tile(np.eye(4), (n, 1, 1))
+    turns = np.c_[0.4 * np.sin(times * 3), 0.3 * np.cos(times * 2), 0.2 * times]
+    ref[:, :3, :3] = Rotation.from_rotvec(turns).as_matrix()
+    ref[:, :3, 3] = rng.normal(0, 0.001, (n, 3))
+    est = ref.copy()
+    noise = Rotation.from_rotvec(rng.normal(0, np.radians(0.5) / np.sqrt(3), (n, 3))).as_matrix()
+    est[:, :3, :3] = noise @ ref[:, :3, :3]
+    est[:, :3, 3] += rng.normal(0, 0.01, (n, 3))
+    m = trajectory_metrics(times, est, times, ref, align=True)
+    assert m["ape_rotation_deg_orientation_aligned"]["rmse"] < 0.8
+    assert m["orientation_offset_deg"] > 5 and m["ape_rotation_deg"]["rmse"] > 5  # the positions fit noise
+    travels = _poses(60)
+    noisy = travels.copy()
+    noisy[:, :3, 3] += rng.normal(0, 0.005, (60, 3))
+    m = trajectory_metrics(times, noisy, times, travels, align=True)
+    assert m["orientation_offset_deg"] < 1.0
+    assert abs(m["ape_rotation_deg_orientation_aligned"]["rmse"] - m["ape_rotation_deg"]["rmse"]) < 1.0
