@@ -22,7 +22,7 @@ import torch
 from photoloc.data.files import is_disk_full, space_error, write_files_atomic
 from photoloc.errors import DataError
 from photoloc.geometry import rotation_error_deg, translation_error
-from photoloc.poses import project_to_so3, quaternion_from_rotation
+from photoloc.poses import project_to_so3, quaternion_from_rotation, rotation_angle_deg
 
 #: (metres, degrees) thresholds of the recall figures: the usual 7-Scenes bins, and 2 cm / 2 deg for map localizers.
 RECALL_THRESHOLDS: tuple[tuple[float, float], ...] = ((0.02, 2.0), (0.05, 5.0), (0.10, 10.0), (0.25, 10.0),
@@ -186,16 +186,12 @@ def _orientation_aligned(ref: np.ndarray, est: np.ndarray) -> dict:
     evo's rotation APE then holds that offset (34 deg on the TUM sample for a 1.8 cm ATE) -> {"ape_rotation_deg_
     orientation_aligned": statistics, "orientation_offset_deg": angle of delta}."""
     R_ref, R_est = ref[:, :3, :3], est[:, :3, :3]
-    U, _, Vt = np.linalg.svd(np.einsum("nij,nkj->ik", R_ref, R_est))
-    delta = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-
-    def angle(R: np.ndarray) -> np.ndarray:
-        return np.degrees(np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)))
-
-    err = angle(np.einsum("nji,jk,nkl->nil", R_ref, delta, R_est))
+    delta = project_to_so3(np.einsum("nij,nkj->ik", R_ref, R_est))
+    err = rotation_angle_deg(R_ref, delta @ R_est)
     stats = {"rmse": float(np.sqrt(np.mean(err ** 2))), "mean": float(err.mean()), "median": float(np.median(err)),
              "std": float(err.std()), "min": float(err.min()), "max": float(err.max())}
-    return {"ape_rotation_deg_orientation_aligned": stats, "orientation_offset_deg": float(angle(delta))}
+    return {"ape_rotation_deg_orientation_aligned": stats,
+            "orientation_offset_deg": float(rotation_angle_deg(np.eye(3), delta))}
 
 
 def record_timestamps(records: list) -> np.ndarray | None:

@@ -128,11 +128,8 @@ def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], 
         z_b = depth_at(keyframes[e.b].depth, e.uv_b[sel])
         uv_a, xyz_a = moved(e.a, e.uv_a[sel], e.xyz_a[sel, 2].astype(np.float64))
         xyz_a = e.xyz_a[sel].astype(np.float64) if xyz_a is None else xyz_a
-        has = z_b > 0
-        uv_b, xyz_b = moved(e.b, e.uv_b[sel], np.where(has, z_b, 1.0))
-        z_b = np.where(has, z_b if xyz_b is None else xyz_b[:, 2], 0.0)
-        if (~has).any() and xyz_b is not None:  # no depth: the bearing moved by the rotation alone
-            uv_b[~has] = moved(e.b, e.uv_b[sel][~has], None)[0]
+        uv_b, xyz_b = moved(e.b, e.uv_b[sel], z_b)  # where b has no depth: its bearing, turned
+        z_b = z_b if xyz_b is None else xyz_b[:, 2]
         Ta = np.asarray(poses[e.a], np.float64)
         for j, i in enumerate(sel):
             key = (e.a, round(float(e.uv_a[i, 0]), 1), round(float(e.uv_a[i, 1]), 1))

@@ -21,21 +21,11 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 __all__ = ["READOUT_GRID_S", "choose_readout", "to_mid_row", "velocities"]
 
 READOUT_GRID_S = (0.0, 0.01, 0.02, 0.03, 0.04)  # a global shutter to a slow 30 Hz sensor (Kinect v1 ~20 ms)
-
-
-def _rodrigues(rotvec: np.ndarray) -> np.ndarray:
-    """N rotation vectors (rad) -> Nx3x3 rotation matrices."""
-    theta = np.linalg.norm(rotvec, axis=1)
-    k = rotvec / np.maximum(theta, 1e-12)[:, None]
-    Kx = np.zeros((len(rotvec), 3, 3))
-    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    Kx[:, 1, 0], Kx[:, 2, 0], Kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
-    return np.eye(3)[None] + s * Kx + (1 - c) * (Kx @ Kx)
 
 
 def velocities(times: np.ndarray, poses: np.ndarray, breaks: np.ndarray | None = None
@@ -53,10 +43,7 @@ def velocities(times: np.ndarray, poses: np.ndarray, breaks: np.ndarray | None =
 
     def twist(a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
         dt = times[b] - times[a]
-        d = np.linalg.inv(poses[a]) @ poses[b]
-        angle = np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1.0, 1.0))
-        axis = np.array([d[2, 1] - d[1, 2], d[0, 2] - d[2, 0], d[1, 0] - d[0, 1]])
-        rotvec = axis * (angle / (2 * np.sin(angle))) if angle > 1e-9 else axis / 2
+        rotvec = Rotation.from_matrix(poses[a][:3, :3].T @ poses[b][:3, :3]).as_rotvec()
         return rotvec / dt, (poses[b][:3, 3] - poses[a][:3, 3]) / dt  # the translation in the world's frame
 
     for i in np.flatnonzero(ok):
@@ -75,24 +62,23 @@ def velocities(times: np.ndarray, poses: np.ndarray, breaks: np.ndarray | None =
 
 def to_mid_row(uv: np.ndarray, z: np.ndarray | None, K: np.ndarray, motion: tuple[np.ndarray, np.ndarray],
                readout_s: float, height: int) -> tuple[np.ndarray, np.ndarray | None]:
-    """uv Nx2 px of one frame (z N m their depth, or None: bearings only, the rotation alone), K 3x3, motion the
-    frame's (omega, v) -> (uv' Nx2 px, xyz' Nx3 m or None): where the camera at the middle row's instant sees them."""
+    """uv Nx2 px of one frame, z N m their depth (0 where none: that point's bearing by the rotation alone; None:
+    bearings only), K 3x3, motion the frame's (omega, v) -> (uv' Nx2 px, xyz' Nx3 m (zero rows where z is 0) or
+    None): where the camera at the middle row's instant sees them."""
     uv = np.asarray(uv, np.float64)
     omega, v = (np.asarray(x, np.float64) for x in motion)
-    if readout_s == 0 or not len(uv) or not (omega.any() or v.any()):
-        rays = np.c_[(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))]
-        return uv.copy(), (rays * np.asarray(z, np.float64)[:, None] if z is not None else None)
-    dt = readout_s * (uv[:, 1] - (height - 1) / 2) / height
     rays = np.c_[(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))]
-    R = _rodrigues(omega[None] * dt[:, None])
-    if z is None:
-        p = np.einsum("nij,nj->ni", R, rays)
-        xyz = None
-    else:
-        p = np.einsum("nij,nj->ni", R, rays * np.asarray(z, np.float64)[:, None]) + v[None] * dt[:, None]
-        xyz = p
+    depth = None if z is None else np.asarray(z, np.float64)
+    if readout_s == 0 or not len(uv) or not (omega.any() or v.any()):
+        return uv.copy(), (None if depth is None else rays * depth[:, None])
+    dt = readout_s * (uv[:, 1] - (height - 1) / 2) / height
+    turned = Rotation.from_rotvec(omega[None] * dt[:, None]).apply(rays)
+    known = np.zeros(len(uv), bool) if depth is None else depth > 0
+    p = turned.copy()
+    if known.any():
+        p[known] = turned[known] * depth[known, None] + v[None] * dt[known, None]
     out = np.c_[K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]]
-    return out, xyz
+    return out, (None if depth is None else np.where(known[:, None], p, 0.0))
 
 
 def choose_readout(rms: Callable[[float], float], grid: Sequence[float] = READOUT_GRID_S
