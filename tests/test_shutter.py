@@ -66,6 +66,11 @@ def test_rolling_shutter_pixels_move_to_the_middle_rows_view(readout):
     bearing, none = to_mid_row(seen, None, K, (omega, np.zeros(3)), readout, H)  # the rotation alone, no depth
     assert none is None  # most of the skew is the turn's: the bearings alone remove most of it
     assert np.median(np.linalg.norm(bearing - mid, axis=1)) < 0.3 * np.median(np.linalg.norm(seen - mid, axis=1))
+    partly = np.where(np.arange(len(z)) % 2 == 0, z, 0.0)  # no depth at every other point: its bearing, turned
+    mixed, xyz_mixed = to_mid_row(seen, partly, K, (omega, v), readout, H)
+    np.testing.assert_allclose(mixed[::2], moved[::2])
+    np.testing.assert_allclose(mixed[1::2], to_mid_row(seen[1::2], None, K, (omega, v), readout, H)[0])
+    assert not xyz_mixed[1::2].any()
     same, _ = to_mid_row(seen, z, K, (omega, v), 0.0, H)  # a global shutter: unchanged
     np.testing.assert_array_equal(same, seen)
 
