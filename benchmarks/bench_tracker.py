@@ -57,6 +57,10 @@ ROWS = {  # key -> (label, TrackerConfig); rows whose config is asynchronous are
              "keyframes) every 3 frames on a second thread", TrackerConfig()),
     "flow_sync": ("tracker, default settings, the anchor in line (tracker.asynchronous=false)",
                   TrackerConfig(asynchronous=False)),
+    "flow_global": ("tracker, default, no rolling-shutter unroll (tracker.readout_s=0: a global shutter)",
+                    TrackerConfig(readout_s=0.0)),
+    "flow_sync_global": ("tracker, the anchor in line, no rolling-shutter unroll (tracker.readout_s=0)",
+                         TrackerConfig(asynchronous=False, readout_s=0.0)),
     "flow_window21": ("tracker, default but KLT's window 21 px (the previous default)", TrackerConfig(flow_window=21)),
     "flow_window21_sync": ("tracker, in line, KLT's window 21 px (the previous default)",
                            TrackerConfig(asynchronous=False, flow_window=21)),
@@ -323,6 +327,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rows", default="all",
                    help=f"comma-separated: localizer_reference,localizer,{','.join(ROWS)},files,recovery,"
                         "photometric_step,orbslam3 (ORB-SLAM3's localization mode: make bench-orbslam3)")
+    p.add_argument("--readout", default="0",
+                   help="the map's rolling-shutter readout (`map build --readout`), which the tracker unrolls its "
+                        "poses with: seconds, or 'estimate': the Mapper's estimate on the map's frames (their poses "
+                        "unused; `map build --poses estimate`'s); default 0")
     p.add_argument("--threads", type=int, default=1, help="torch / OpenCV threads (default 1)")
     p.add_argument("--stem", help="result file name (default: tracker[_SYNTH][_tune])")
     p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
@@ -353,14 +361,20 @@ def main(argv: list[str] | None = None) -> int:
     held = f"-{args.held}" if args.held else ""
     name = f"{args.scene}{'-tune' if args.tune else ''}{held}.map"
     map_dir = args.synth_dir / ("tum-fr1-rpy.map" if args.tum else name)
+    readout = estimate_readout(map_store) if args.readout == "estimate" else float(args.readout)
     the_map = reusable_map(map_dir, map_store)
+    if the_map is not None and the_map.readout_s != readout:
+        the_map = None
     if the_map is None and args.tum:  # `photoloc map build --dataset tum`'s path: the recording at its own size
         from photoloc.maploc.map import build_scene_map
 
-        the_map = build_scene_map(args.tum, "", map_dir, store=map_store, progress=False, overwrite=True)
+        the_map = build_scene_map(args.tum, "", map_dir, store=map_store, progress=False, overwrite=True,
+                                  readout_s=readout)
     elif the_map is None:
-        the_map = build_map(map_store, map_dir, MapConfig(), progress=False)
-    info["map"] = {"path": str(map_dir), "keyframes": len(the_map), "bytes": the_map.nbytes()}
+        the_map = build_map(map_store, map_dir, MapConfig(readout_s=readout), progress=False, overwrite=True)
+    info["map"] = {"path": str(map_dir), "keyframes": len(the_map), "bytes": the_map.nbytes(),
+                   "readout_s": the_map.readout_s, "readout": args.readout}
+    print(f"map: {len(the_map)} keyframes, readout {1000 * the_map.readout_s:.1f} ms ({args.readout})", flush=True)
     localizer = MapLocalizer(the_map, None, LocalizerConfig())
     localizer.localize(queries.frame(0).image, queries.frame(0).K)  # warm-up
     per_frame_rows = (
@@ -447,6 +461,14 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def estimate_readout(store: FrameStore) -> float:
+    """The rolling-shutter readout (s) the Mapper estimates on `store`'s frames (their poses unused)."""
+    from photoloc.mapping.mapper import Mapper
+
+    result = Mapper().run(store, progress=False)
+    return float(result.report["rolling_shutter"]["readout_s"] or 0.0)
+
+
 def first_fix(row: dict) -> str:
     """A tracker row's p99 after each stream's first frame, with the first frames' ms ("-" for per-frame rows:
     every frame is a full localization)."""
@@ -467,7 +489,10 @@ def markdown(info: dict) -> str:
     lines = [f"# Tracker vs per-frame localizer: {info['settings']['scene']} ({info['what']})", "",
              f"Map: {info['map']['keyframes']} keyframes. Stream: {info['frames']['stream']} frames"
              + (f" (the first {info['settings']['frames']} of each sequence)" if info['settings']['frames'] else "")
-             + ".", "",
+             + ". Rolling-shutter readout of the map (which the tracker unrolls its poses with): "
+             + f"{1000 * info['map'].get('readout_s', 0.0):.1f} ms"
+             + (" (the Mapper's estimate on the map's frames, their poses unused)"
+                if info['map'].get('readout') == "estimate" else "") + ".", "",
              "| row | median m | median deg | 5 cm / 5 deg | median ms | p99 ms | p99 ms after each stream's first "
              "frame (its first fix ms) | median / p99 ms from the frame's arrival (paced rows, after the first fix) "
              "| CPU median ms | CPU p99 ms | CPU frames/s | states |",

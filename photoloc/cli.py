@@ -393,6 +393,11 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--max-overlap", type=float, default=1.0,
                    help="drop a frame when this fraction of its view is seen by the last keyframe kept "
                         "(default: 1, keep every N-th)")
+    b.add_argument("--readout", type=float, metavar="SECONDS",
+                   help="the colour camera's rolling-shutter readout, top row to bottom (e.g. 0.022 for a Kinect v1: "
+                        "what --poses estimate reports for the camera), kept in the map for the tracker; 0: a "
+                        "global shutter (default with recorded poses); with --poses estimate: used instead of the "
+                        "estimate")
     b.add_argument("--overwrite", action="store_true",
                    help="replace a map whose arrays differ from what photoloc wrote (edited, damaged); a folder "
                         "holding files photoloc did not write is never replaced")
@@ -419,16 +424,18 @@ def _run_map_build(args: argparse.Namespace) -> int:
         raise ConfigError("map build: give --scene NAME (7-Scenes layout), or --dataset tum|scannet|nerfstudio|"
                           "rosbag")
 
-    def build(frames, out):
+    def build(frames, out, readout_s=args.readout or 0.0):
         return build_scene_map(args.data, args.scene, out, split=split, checkpoint=args.checkpoint,
                                every=args.every, image_scale=args.image_scale, max_keypoints=args.max_keypoints,
                                overwrite=args.overwrite or estimate, store=frames, jpeg_quality=args.jpeg_quality,
-                               jpeg_chroma=args.jpeg_chroma, max_overlap=args.max_overlap)
+                               jpeg_chroma=args.jpeg_chroma, max_overlap=args.max_overlap, readout_s=readout_s)
 
     if estimate:
         from photoloc.mapping import map_and_write
+        from photoloc.mapping.mapper import MapperConfig
 
-        map_and_write(args.data, args.scene, split, args.out, build, store=store, overwrite=args.overwrite)
+        map_and_write(args.data, args.scene, split, args.out, build, store=store, overwrite=args.overwrite,
+                      cfg=MapperConfig(readout_s=args.readout))
         return 0
     built = build(store, args.out)
     print(built.summary())

@@ -378,8 +378,13 @@ def test_cli_map_build_localize_and_eval(scene, tmp_path, capsys, monkeypatch):
     root, name = scene
     monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "cli.map"
-    assert main(["map", "build", "--data", str(root), "--scene", name, "--out", str(out), "--every", "3"]) == 0
+    assert main(["map", "build", "--data", str(root), "--scene", name, "--out", str(out), "--every", "3",
+                 "--readout", "0.025"]) == 0
     assert "keyframes" in capsys.readouterr().out
+    assert Map.open(out).readout_s == 0.025  # the camera's rolling shutter, for the tracker
+    assert main(["map", "build", "--data", str(root), "--scene", name, "--out", str(tmp_path / "bad.map"),
+                 "--readout", "-0.01"]) == 2
+    assert "readout_s" in capsys.readouterr().err
     assert main(["map", "info", str(out), "--verify"]) == 0
     image = next((root / name / "seq-01").glob("frame-000004.color.png"))
     assert main(["localize", "--map", str(out), "--refine", "off", str(image)]) == 0

@@ -1,4 +1,4 @@
-"""photoloc.mapping.shutter: a camera's velocity from its trajectory, observations of a rolling shutter moved to the
+"""photoloc.shutter: a camera's velocity from its trajectory, observations of a rolling shutter moved to the
 middle row's instant (against points projected row by row with a known motion), and the readout's choice."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from photoloc.mapping.shutter import choose_readout, to_mid_row, velocities
+from photoloc.shutter import choose_readout, to_mid_row, unroll, velocities
 
 K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
 H = 480
@@ -39,13 +39,9 @@ def test_velocities_of_a_constant_twist():
         np.testing.assert_allclose(w, np.tile(omega, (10, 1)), atol=1e-6)
 
 
-@pytest.mark.parametrize("readout", [0.02, 0.04])
-def test_rolling_shutter_pixels_move_to_the_middle_rows_view(readout):
-    """Points seen by a turning, moving camera whose row v is exposed readout * (v - (H-1)/2) / H after the middle
-    row: moved back, they are where the middle row's camera projects them (to < 0.05 px; they moved several px)."""
-    rng = np.random.default_rng(0)
-    omega, v = np.array([0.2, 0.9, -0.1]), np.array([0.3, -0.1, 0.2])  # ~52 deg/s, 0.4 m/s
-    X = np.c_[rng.uniform(-1.5, 1.5, 200), rng.uniform(-1.0, 1.0, 200), rng.uniform(1.5, 4.0, 200)]  # mid camera
+def _rolling(X: np.ndarray, omega: np.ndarray, v: np.ndarray, readout: float) -> tuple[np.ndarray, np.ndarray]:
+    """World points X Nx3 seen by the camera _pose(dt, omega, v) whose row v is exposed readout * (v - (H-1)/2) / H
+    after the middle row (at dt = 0) -> (pixels Nx2, depths N)."""
     seen, z = [], []
     for x in X:
         row = 239.5
@@ -57,7 +53,17 @@ def test_rolling_shutter_pixels_move_to_the_middle_rows_view(readout):
             row = uv[1]
         seen.append(uv)
         z.append(p[2])
-    seen, z = np.array(seen), np.array(z)
+    return np.array(seen), np.array(z)
+
+
+@pytest.mark.parametrize("readout", [0.02, 0.04])
+def test_rolling_shutter_pixels_move_to_the_middle_rows_view(readout):
+    """Points seen by a turning, moving camera whose row v is exposed readout * (v - (H-1)/2) / H after the middle
+    row: moved back, they are where the middle row's camera projects them (to < 0.05 px; they moved several px)."""
+    rng = np.random.default_rng(0)
+    omega, v = np.array([0.2, 0.9, -0.1]), np.array([0.3, -0.1, 0.2])  # ~52 deg/s, 0.4 m/s
+    X = np.c_[rng.uniform(-1.5, 1.5, 200), rng.uniform(-1.0, 1.0, 200), rng.uniform(1.5, 4.0, 200)]  # mid camera
+    seen, z = _rolling(X, omega, v, readout)
     mid = (X @ K.T)[:, :2] / X[:, 2:]
     assert np.median(np.linalg.norm(seen - mid, axis=1)) > 2.0  # the rolling shutter moved them
     moved, xyz = to_mid_row(seen, z, K, (omega, v), readout, H)
@@ -78,4 +84,31 @@ def test_rolling_shutter_pixels_move_to_the_middle_rows_view(readout):
 def test_choose_readout_finds_the_least_residual():
     best, tried = choose_readout(lambda r: 1.0 + 400 * (r - 0.023) ** 2)
     assert abs(best - 0.023) < 1e-6 and sorted(tried) == [0.0, 0.01, 0.02, 0.03, 0.04]
+    flat = {0.0: 5.2736, 0.01: 5.3302, 0.02: 5.2752, 0.03: 5.2709, 0.04: 15.33}  # a real global-shutter map's BA
+    assert choose_readout(flat.get)[0] == 0.0  # 0.05 % lower at 30 ms is no evidence of a rolling shutter
+    assert choose_readout(lambda r: 1.0 + 400 * (r - 0.023) ** 2, min_gain=0.5)[0] == 0.0
     assert choose_readout(lambda r: 1.0 + r)[0] == 0.0  # a global shutter: the grid's end
+
+
+def test_unroll_recovers_the_middle_rows_pose_and_refuses_a_wrong_motion():
+    """A global-shutter PnP of a rolling-shutter view (30 ms, ~52 deg/s) is off by 3.3 mm and 0.5 deg; unrolled
+    with the camera's motion it is the middle row's pose (0.01 mm, 0.0001 deg when written); with the motion
+    reversed or no readout, the pose is kept as it was (None: the global-shutter model fits better)."""
+    from photoloc.maploc.localizer import solve_pnp
+    from photoloc.poses import pose_error
+
+    rng = np.random.default_rng(1)
+    omega, v, readout = np.array([0.2, 0.9, -0.1]), np.array([0.3, -0.1, 0.2]), 0.03
+    X = np.c_[rng.uniform(-1.5, 1.5, 300), rng.uniform(-1.0, 1.0, 300), rng.uniform(1.5, 4.0, 300)]
+    seen, _ = _rolling(X, omega, v, readout)
+    inside = (seen[:, 0] >= 0) & (seen[:, 0] < 640) & (seen[:, 1] >= 0) & (seen[:, 1] < H)
+    seen, X = seen[inside], X[inside]
+    c2w, inliers = solve_pnp(seen, X, K, (640, H), 8.0, 20)
+    assert c2w is not None and inliers.mean() > 0.9
+    before = [float(x) for x in pose_error(c2w, np.eye(4))]
+    fixed = unroll(seen, X, K, c2w, (omega, v), readout, H)
+    assert fixed is not None
+    after = [float(x) for x in pose_error(fixed, np.eye(4))]
+    assert after[0] < 0.1 * before[0] and after[1] < 0.1 * before[1], (before, after)
+    assert unroll(seen, X, K, c2w, (-omega, -v), readout, H) is None
+    assert unroll(seen, X, K, c2w, (omega, v), 0.0, H) is None

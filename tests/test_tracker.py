@@ -348,9 +348,26 @@ def test_bad_stream_input(localizer, stores):
     for bad in ({"method": "slam"}, {"motion": "jerk"}, {"keyframes": 0}, {"max_jump_m": -1.0},
                 {"feature_width": -1}, {"features": "surf"}, {"min_inliers": 3}, {"asynchronous": 1},
                 {"flow_min_coverage": 1.5}, {"flow_min_coverage": True}, {"flow_ransac_iterations": 0},
-                {"flow_check_px": -1.0}, {"flow_sets": 0}, {"anchor_retrieval": -1}, {"flow_chain": "yes"}):
+                {"flow_check_px": -1.0}, {"flow_sets": 0}, {"anchor_retrieval": -1}, {"flow_chain": "yes"},
+                {"readout_s": -0.01}, {"readout_s": 0.5}, {"readout_s": True}):
         with pytest.raises(ConfigError):
             TrackerConfig(**bad)
+
+
+def test_a_readout_told_for_a_global_shutter_stream_changes_little(localizer, stores, tracked):
+    """The room is rendered with a global shutter (the map's readout: 0, nothing unrolled); told a 30 ms readout,
+    the tracker re-solves its poses only where that model fits their inliers better than the global shutter's:
+    as accurate as without it (photoloc.shutter.unroll's guard)."""
+    test = stores[0]
+    assert localizer.map.readout_s == 0.0 and Tracker(localizer, CFG).readout_s == 0.0
+    assert not any("unroll" in r.timings_ms for r in tracked)
+    told = Tracker(localizer, TrackerConfig(asynchronous=False, readout_s=0.03))
+    out = [told.track(test.frame(i).image, i / 30, test.frame(i).K) for i in range(len(test))]
+    assert sum("unroll" in r.timings_ms for r in out) >= len(out) // 2  # tried on the tracked frames
+    before = np.median([error(r.pose, test.frame(i).pose)[0] for i, r in enumerate(tracked)])
+    after = np.median([error(r.pose, test.frame(i).pose)[0] for i, r in enumerate(out)])
+    assert after <= 1.25 * before + 5e-4, (before, after)
+    assert [r.state for r in out] == [r.state for r in tracked]
 
 
 def test_constant_velocity_prediction(localizer):

@@ -87,7 +87,9 @@ class MapConfig:
     (depth is stored losslessly); jpeg_chroma: "444" (colour at full resolution: what refinement's colour
     loss needs, +20 % JPEG bytes) or "420" (half, JPEG's usual); max_overlap: of those every-th frames, drop
     one when at least this fraction of its view is already seen by the last keyframe kept (select_keyframes;
-    1.0 keeps them all)."""
+    1.0 keeps them all); readout_s: the colour camera's rolling-shutter readout (s, top row to bottom; 0: a global
+    shutter or not known), recorded for the tracker (photoloc.shutter; `map build --poses estimate` writes its
+    estimate); the keyframes' points are stored as lifted."""
 
     every: int = 1
     image_scale: float = 0.5
@@ -96,7 +98,7 @@ class MapConfig:
     jpeg_quality: int = 95
     jpeg_chroma: str = "444"
     max_overlap: float = 1.0
-
+    readout_s: float = 0.0
 
     def __post_init__(self) -> None:
         if isinstance(self.every, bool) or not isinstance(self.every, int) or self.every < 1:
@@ -110,6 +112,9 @@ class MapConfig:
             raise ConfigError(f"map.jpeg_chroma: must be one of {sorted(_CHROMA)}, got {self.jpeg_chroma!r}")
         if isinstance(self.max_overlap, bool) or not 0.0 < float(self.max_overlap) <= 1.0:
             raise ConfigError(f"map.max_overlap: must be in (0, 1], got {self.max_overlap!r}")
+        r = self.readout_s
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= float(r) <= 0.1:
+            raise ConfigError(f"map.readout_s: must be seconds in [0, 0.1], got {r!r}")
         size = tuple(self.descriptor_size)
         if len(size) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 32 for s in size):
             raise ConfigError("map.descriptor_size: must be (width, height), integers >= 32, "
@@ -429,6 +434,13 @@ class Map:
     def source_K(self) -> np.ndarray:
         """3x3 float64 intrinsics of the source frames (those of the first keyframe, at source_size)."""
         return np.asarray(self.manifest["source"]["K"], dtype=np.float64)
+
+    @property
+    def readout_s(self) -> float:
+        """The colour camera's rolling-shutter readout (s) the map was built with (MapConfig.readout_s; 0 for maps
+        from before it)."""
+        r = self.manifest["settings"].get("readout_s", 0.0)
+        return float(r) if isinstance(r, (int, float)) and not isinstance(r, bool) and 0.0 <= r <= 0.1 else 0.0
 
     @property
     def depth_range(self) -> tuple[float, float]:
@@ -787,7 +799,7 @@ def build_scene_map(root: str | os.PathLike, scene: str, out: str | os.PathLike,
                     checkpoint: str | os.PathLike | None = None, every: int = 1, image_scale: float = 0.5,
                     max_keypoints: int = 2000, progress: bool = True, overwrite: bool = False,
                     store: FrameStore | None = None, jpeg_quality: int = 95, max_overlap: float = 1.0,
-                    jpeg_chroma: str = "444") -> Map:
+                    jpeg_chroma: str = "444", readout_s: float = 0.0) -> Map:
     """`photoloc map build`: the map of ROOT/scene's `split` at the scene's colour resolution, depth registered
     (or of `store`, e.g. a recording opened by photoloc.data.formats at its own size; root/scene then unused).
 
@@ -801,7 +813,7 @@ def build_scene_map(root: str | os.PathLike, scene: str, out: str | os.PathLike,
         W, H = calibration.color.size
         store = FrameStore.open(root, scene, split, FrameSettings(W, H, register_depth=True), progress=progress)
     cfg = MapConfig(every=every, image_scale=image_scale, features=FeatureConfig(max_keypoints=max_keypoints),
-                    jpeg_quality=jpeg_quality, jpeg_chroma=jpeg_chroma, max_overlap=max_overlap)
+                    jpeg_quality=jpeg_quality, jpeg_chroma=jpeg_chroma, max_overlap=max_overlap, readout_s=readout_s)
     descriptor = None
     if checkpoint is not None:
         from photoloc.checkpoint import Checkpoint

@@ -14,6 +14,9 @@
                              keyframes, lifted through their map points + PnP
                "photometric" the paper's L_P + L_S against the chosen keyframes through their depth
                              (photoloc.maploc.refine), started from the prediction
+    unroll     with a rolling-shutter readout (TrackerConfig.readout_s, else the map's; timestamps given), the pose
+               re-solved on its inliers moved to the middle row's instant with the camera's velocity (from the last
+               two poses and this one), kept where that reprojects them better (photoloc.shutter.unroll)
     decide     "tracking" when the estimate passes the localizer's own PnP acceptance (solve_pnp, min_inliers)
                and lies within max_jump_m / max_jump_deg of the prediction (photometric: its error within
                max_cost_ratio of the running median); else relocalize with the full MapLocalizer (reusing the
@@ -49,6 +52,7 @@ from photoloc.maploc.calibration import CalibrationConfig, check_views
 from photoloc.maploc.features import FeatureConfig, XFeatDetector, detect, extract, lift, match
 from photoloc.maploc.localizer import MapLocalizer, PnPAnswer, PnPEvidence, no_points
 from photoloc.poses import Posed, pose_error
+from photoloc.shutter import unroll, velocities
 
 __all__ = ["FEATURES", "METHODS", "MOTIONS", "STATES", "TrackerConfig", "TrackResult", "Tracker"]
 
@@ -92,7 +96,9 @@ class TrackerConfig:
     try the full localizer when tracking fails (else "lost");
     asynchronous: "flow" runs its periodic anchor on a second thread (photoloc.maploc.anchor) and applies it to
     the frame it was computed on, carried forward through the flow into the frame it arrives at (no stall); False:
-    the anchor runs in line with its frame (the same answers every run: tests)."""
+    the anchor runs in line with its frame (the same answers every run: tests); readout_s: the colour camera's
+    rolling-shutter readout (s; None: the map's, Map.readout_s; 0: none), each estimate unrolled with it (the TUM
+    sample in line 3.91 -> 2.00 cm against its motion capture, benchmarks/results/tracker_tum_*.md)."""
 
     method: str = "flow"
     motion: str = "velocity"
@@ -120,6 +126,7 @@ class TrackerConfig:
     flow_chain: bool = False
     relocalize: bool = True
     asynchronous: bool = True
+    readout_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -153,6 +160,9 @@ class TrackerConfig:
                 or not 0.0 <= self.flow_min_coverage <= 1.0):
             raise ConfigError(f"tracker.flow_min_coverage: must be None or a number in [0, 1], got "
                               f"{self.flow_min_coverage!r}")
+        r = self.readout_s
+        if r is not None and (isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= float(r) <= 0.1):
+            raise ConfigError(f"tracker.readout_s: must be None (the map's) or seconds in [0, 0.1], got {r!r}")
         for name in ("relocalize", "asynchronous", "flow_chain"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"tracker.{name}: must be a bool, got {getattr(self, name)!r}")
@@ -234,6 +244,7 @@ class Tracker:
         self.localizer = localizer if isinstance(localizer, MapLocalizer) else MapLocalizer(localizer, checkpoint)
         self.map = self.localizer.map
         self.cfg = cfg
+        self.readout_s = float(self.map.readout_s if cfg.readout_s is None else cfg.readout_s)
         self._poses = self.map.poses()
         self._calibration = self.localizer.cfg.calibration or CalibrationConfig()
         self._feature_cfg = FeatureConfig(kind="sift", max_keypoints=cfg.max_keypoints,
@@ -255,6 +266,7 @@ class Tracker:
         """Forget the stream (the next frame is a first frame)."""
         self._size: tuple[int, int] | None = None
         self._last_time: float | None = None
+        self._now: float | None = None  # this frame's timestamp (s)
         self._last_dt: float | None = None
         self._last_pose = np.eye(4)
         self._K: np.ndarray | None = None  # the last frame's intrinsics (at the size it is matched at)
@@ -462,6 +474,19 @@ class Tracker:
         clock[name] = round(clock.get(name, 0.0) + 1000 * (now - t0), 2)
         return now
 
+    def _unroll(self, estimate: _Estimate, K: np.ndarray, size: tuple[int, int], clock, t) -> tuple[_Estimate, float]:
+        """The estimate's pose re-solved for the rolling shutter (photoloc.shutter.unroll) with the velocity at the
+        last frame (central, over the last two poses and this estimate; one pose: from it to this one); unchanged
+        without a readout, timestamps or a pose before."""
+        if not self.readout_s or self._now is None or not self._good or None in self._good_t:
+            return estimate, t
+        times = np.array([*self._good_t, self._now])
+        omega, v = velocities(times, np.array([*self._good, estimate.pose]))
+        pose = unroll(estimate.points2d, estimate.points3d, K, estimate.pose, (omega[1], v[1]), self.readout_s,
+                      size[1])  # [1]: the last frame's (central) or, with one pose before, this one's
+        t = self._tick(clock, "unroll", t)
+        return (estimate if pose is None else estimate._replace(pose=pose)), t
+
     def _jump(self, pose: np.ndarray, prediction: np.ndarray) -> str:
         """Why `pose` is too far from the prediction ("" when it is not)."""
         dist, angle = (float(x) for x in pose_error(pose, prediction))
@@ -594,6 +619,7 @@ class Tracker:
         dt = None if timestamp is None or self._last_time is None else float(timestamp) - self._last_time
         self.frames += 1
         self._sift_features = None
+        self._now = None if timestamp is None else float(timestamp)
         t = self._tick(clock, "check", t)
 
         if self._K is not None and not np.allclose(self._K, K):
@@ -637,6 +663,7 @@ class Tracker:
             if estimate.pose is not None and method != "flow" and (jump := self._jump(estimate.pose, prediction)):
                 estimate = estimate._replace(pose=None, note=f"{method}: {jump}")
             if estimate.pose is not None:
+                estimate, t = self._unroll(estimate, K, size, clock, t)
                 if method == "features":
                     self._check_intrinsics(K, size, estimate.points2d, estimate.points3d, estimate.pose)
                 self._accept(estimate.pose, grey, estimate, anchored, rereference=failed_anchor,
@@ -723,6 +750,7 @@ class Tracker:
         (or `rereference`: an anchor failed, the flow's own points restart here), from the anchor's frame when
         they were `carried` (its grey image, its index) from it, else from the same reference."""
         self._good = (self._good + [pose.copy()])[-2:]
+        self._good_t = (self._good_t + [self._now])[-2:]
         self._last_pose = pose.copy()
         if anchored and self._grey is not None and len(self._points2d) >= 4:  # the anchor before: an older track
             older = (_Track(self._grey, self._ref_frame, self._ref2d, self._points2d, self._points3d), *estimate.older)
@@ -751,6 +779,7 @@ class Tracker:
     def _lose(self) -> None:
         """Forget the motion and the flow points (the last good pose stays the answer)."""
         self._good: list[np.ndarray] = []  # the last two accepted poses, oldest first
+        self._good_t: list[float | None] = []  # their timestamps (s)
         self._grey: np.ndarray | None = None  # the flow's reference frame (grey)
         self._points2d, self._points3d = no_points()  # the flow points' last pixels, their world points
         self._ref2d = self._points2d  # their pixels in the reference frame

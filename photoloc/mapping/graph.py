@@ -8,7 +8,7 @@ Bundle adjustment: every edge's inlier correspondences become points (one per ke
 through its depth as a virtual stereo measurement (GenericStereoFactor3D, uR = uL - fx * b / z: what ORB-SLAM
 does with RGB-D) and in b by projection (GenericProjectionFactorCal3_S2), or stereo where b's depth there is
 valid; Huber-robust pixel noise; the anchors' priors as in the pose graph; Levenberg-Marquardt. With a rolling
-shutter's readout, each observation first moves to its keyframe's middle row's instant (photoloc.mapping.shutter).
+shutter's readout, each observation first moves to its keyframe's middle row's instant (photoloc.shutter).
 GTSAM rather than Open3D's pose graph or pycolmap: it does both the pose graph and the depth-prior BA with robust
 kernels in one library (Open3D has no BA; pycolmap's BA has no depth prior).
 """
@@ -20,7 +20,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from photoloc.mapping.frontend import Edge, Keyframe, depth_at
-from photoloc.mapping.shutter import to_mid_row
+from photoloc.shutter import to_mid_row
 
 __all__ = ["pose_graph", "bundle_adjust"]
 
@@ -85,7 +85,7 @@ def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], 
     """Bundle adjustment of keyframe poses {id: 4x4 c2w} and the edges' points (module docstring).
     depth_sigma_at_1m: the depth's standard deviation at 1 m (m; it grows with z^2, the Kinect's noise);
     motion {id: (omega, v)} and readout_s: each observation moved to its keyframe's middle row's instant
-    (photoloc.mapping.shutter.to_mid_row; 0: a global shutter).
+    (photoloc.shutter.to_mid_row; 0: a global shutter).
     -> (optimised poses, {"points", "observations", "reprojection_rms_px_before", "..._after", "error_before",
     "error_after"})."""
     import gtsam

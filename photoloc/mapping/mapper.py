@@ -14,7 +14,7 @@
     pose graph     GTSAM over the keyframes with Huber-robust edges (photoloc.mapping.graph)
     bundle adj.    GTSAM over keyframe poses and points, the depth as a stereo-like prior; a rolling shutter's
                    readout (estimated: the one whose BA leaves the least reprojection RMS) moves each observation
-                   to its frame's middle row's instant (photoloc.mapping.shutter)
+                   to its frame's middle row's instant (photoloc.shutter)
     every frame    keyframes from the optimisation, the other frames through their pose relative to their keyframe
                    (re-solved from their tracked points moved to the middle row's instant under a rolling shutter)
 
@@ -37,7 +37,7 @@ import torch
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, extract
 from photoloc.mapping.frontend import Edge, Keyframe, Relative, depth_at, make_keyframe, relative_pose, track_flow
-from photoloc.mapping.shutter import choose_readout, to_mid_row, velocities
+from photoloc.shutter import choose_readout, refine_pose, reprojection_rms, to_mid_row, velocities
 from photoloc.poses import pose_error, rotation_angle_deg
 
 __all__ = ["MapperConfig", "MappingResult", "Mapper", "frame_timestamps"]
@@ -66,7 +66,7 @@ class MapperConfig:
     the global optimisation steps; rot_sigma_deg / trans_sigma_m: the pose graph's edge noise;
     depth_sigma_at_1m: the BA's depth noise at 1 m (m, grows with z^2); descriptor_size: the global
     descriptor's input (width, height); readout_s: the colour camera's rolling-shutter readout, top row to bottom
-    (s; 0: a global shutter; None: estimated, the one of photoloc.mapping.shutter.READOUT_GRID_S, refined, whose
+    (s; 0: a global shutter; None: estimated, the one of photoloc.shutter.READOUT_GRID_S, refined, whose
     bundle adjustment leaves the least reprojection RMS: 22-23 ms on the TUM fr1 sample, 12-30 ms on the 7-Scenes
     sample's sequences (both Kinect v1), 0 on the synthetic rooms: benchmarks/results/mapping.md)."""
 
@@ -162,14 +162,6 @@ class MappingResult:
     def frames_in_main(self) -> np.ndarray:
         """Indices of the frames with a pose in `poses`."""
         return np.flatnonzero(self.tracked)
-
-
-def _rms(xyz: np.ndarray, uv: np.ndarray, K: np.ndarray, w2c: np.ndarray) -> float:
-    """RMS reprojection error (px) of points xyz Nx3 m through w2c (4x4) and K against uv Nx2 px."""
-    cam = xyz @ w2c[:3, :3].T + w2c[:3, 3]
-    z = np.maximum(cam[:, 2:], 1e-6)
-    proj = cam[:, :2] / z * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-    return float(np.sqrt(np.mean(np.sum((proj - uv) ** 2, axis=1))))
 
 
 def frame_timestamps(store) -> tuple[np.ndarray, bool]:
@@ -588,12 +580,9 @@ class Mapper:
             w2c = np.linalg.inv(r[1])
             z = xyz.astype(np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
             uv_mid, _ = to_mid_row(uv, z[:, 2], key.K, (omega[i], v[i]), readout, H)
-            rvec, tvec = cv2.Rodrigues(w2c[:3, :3])[0], w2c[:3, 3].reshape(3, 1).copy()
-            rvec, tvec = cv2.solvePnPRefineLM(xyz_mid.astype(np.float64), uv_mid.astype(np.float64), key.K, None,
-                                              rvec, tvec)
-            T = np.eye(4)
-            T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
-            if np.all(np.isfinite(T)) and _rms(xyz_mid, uv_mid, key.K, T) < _rms(xyz_mid, uv_mid, key.K, w2c):
+            T = refine_pose(xyz_mid, uv_mid, key.K, w2c)
+            if T is not None and reprojection_rms(xyz_mid, uv_mid, key.K, T) < reprojection_rms(xyz_mid, uv_mid, key.K,
+                                                                                                 w2c):
                 self.rel[i] = (r[0], np.linalg.inv(T))  # the LM step from the front end's pose fits better
                 resolved += 1
         self.counts["frames_resolved_readout"] = resolved

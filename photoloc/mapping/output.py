@@ -142,7 +142,8 @@ def write_mapping(store, result: MappingResult, out: str | os.PathLike, build=No
                   overwrite: bool = False) -> Path:
     """Write the map of `store`'s frames with the estimated poses (the main segment's) into `out`, with
     trajectory.txt, mapping.json / .md and trajectory.png (module docstring); all or nothing.
-    build(posed_store, folder): how the map is built (default: build_map with MapConfig())."""
+    build(posed_store, folder, readout_s): how the map is built (default: build_map with MapConfig()), with the
+    readout the mapper used (its estimate; 0: none)."""
     from photoloc.data.tum import trajectory_text
     from photoloc.maploc.map import MAP_FILES, MapConfig, build_map, check_map_target
 
@@ -155,13 +156,14 @@ def write_mapping(store, result: MappingResult, out: str | os.PathLike, build=No
         raise DataError("the mapper found no pose for any frame: nothing to build", out)
     times, recorded = frame_timestamps(store)
     report = dict(result.report, timestamps="recording" if recorded else "frame index / 30 Hz")
+    readout = float((report.get("rolling_shutter") or {}).get("readout_s") or 0.0)
 
     def write(tmp: Path) -> None:
         posed = PosedStore(store, frames, result.poses[frames])
         if build is None:
-            build_map(posed, tmp, MapConfig(), progress=progress, overwrite=True)
+            build_map(posed, tmp, MapConfig(readout_s=readout), progress=progress, overwrite=True)
         else:
-            build(posed, tmp)
+            build(posed, tmp, readout)
         (tmp / "trajectory.txt").write_text(trajectory_text(times[frames], result.poses[frames],
                                                             "photoloc map build --poses estimate"))
         for s, poses in result.segment_poses.items():

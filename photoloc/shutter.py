@@ -11,6 +11,11 @@ RGB-D points: the first-order correction here is a few lines of numpy.
                                  pixels (and their depth) of one frame -> where the middle row's camera sees them
     choose_readout(rms, grid)    the readout whose bundle adjustment leaves the least reprojection RMS (the
                                  residual is the criterion: no ground truth), the grid's best refined by a parabola
+    reprojection_rms, refine_pose
+                                 a pose's RMS reprojection error; OpenCV's LM step of a pose on 2D-3D points
+    unroll(uv, xyz, K, c2w, motion, readout_s, height)
+                                 one frame's pose re-solved on its observations moved to the middle row, kept only
+                                 where that model reprojects them better than the global-shutter one (the tracker)
 
 Conventions: camera-to-world 4x4 poses (metres), pixels (u, v) with row v, seconds; a row v is exposed
 readout_s * (v - (H - 1) / 2) / H after the middle row.
@@ -21,9 +26,11 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import numpy as np
+import cv2
 from scipy.spatial.transform import Rotation
 
-__all__ = ["READOUT_GRID_S", "choose_readout", "to_mid_row", "velocities"]
+__all__ = ["READOUT_GRID_S", "choose_readout", "refine_pose", "reprojection_rms", "to_mid_row", "unroll",
+           "velocities"]
 
 READOUT_GRID_S = (0.0, 0.01, 0.02, 0.03, 0.04)  # a global shutter to a slow 30 Hz sensor (Kinect v1 ~20 ms)
 
@@ -41,15 +48,18 @@ def velocities(times: np.ndarray, poses: np.ndarray, breaks: np.ndarray | None =
     cut = np.zeros(n + 1, bool) if breaks is None else np.r_[np.asarray(breaks, bool), False]
     omega, v = np.zeros((n, 3)), np.zeros((n, 3))
 
-    def twist(a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
-        dt = times[b] - times[a]
-        rotvec = Rotation.from_matrix(poses[a][:3, :3].T @ poses[b][:3, :3]).as_rotvec()
-        return rotvec / dt, (poses[b][:3, 3] - poses[a][:3, 3]) / dt  # the translation in the world's frame
-
+    # each neighbouring pair's motion once (scipy's Rotation, batched): rotation vector / dt in the earlier frame's
+    # camera frame, translation / dt in the world's
+    pair = ok[:-1] & ok[1:] & ~cut[1:n] & (np.diff(times) > 0) if n > 1 else np.zeros(0, bool)
+    rot, lin = np.zeros((max(n - 1, 0), 3)), np.zeros((max(n - 1, 0), 3))
+    if pair.any():
+        j = np.flatnonzero(pair)
+        dt = (times[j + 1] - times[j])[:, None]
+        rel = np.einsum("nji,njk->nik", poses[j, :3, :3], poses[j + 1, :3, :3])
+        rot[j] = Rotation.from_matrix(rel).as_rotvec() / dt
+        lin[j] = (poses[j + 1, :3, 3] - poses[j, :3, 3]) / dt
     for i in np.flatnonzero(ok):
-        back = twist(i - 1, i) if i > 0 and ok[i - 1] and not cut[i] and times[i] > times[i - 1] else None
-        ahead = twist(i, i + 1) if i + 1 < n and ok[i + 1] and not cut[i + 1] and times[i + 1] > times[i] else None
-        sides = [x for x in (back, ahead) if x is not None]
+        sides = [(rot[k], lin[k]) for k in (i - 1, i) if 0 <= k < n - 1 and pair[k]]
         if len(sides) == 2:  # a jump (a cut, a dropped frame) shows on one side only: keep the slower one
             w0, w1 = (np.linalg.norm(x[0]) for x in sides)
             if max(w0, w1) > 3 * min(w0, w1) + 0.1:  # rad/s
@@ -81,13 +91,18 @@ def to_mid_row(uv: np.ndarray, z: np.ndarray | None, K: np.ndarray, motion: tupl
     return out, (None if depth is None else np.where(known[:, None], p, 0.0))
 
 
-def choose_readout(rms: Callable[[float], float], grid: Sequence[float] = READOUT_GRID_S
+def choose_readout(rms: Callable[[float], float], grid: Sequence[float] = READOUT_GRID_S, min_gain: float = 0.01
                    ) -> tuple[float, dict[float, float]]:
     """The readout (s) whose rms(readout) is least: the grid's best, refined to the vertex of the parabola through it
-    and its two neighbours (a grid end stays itself) -> (readout, {readout: rms} of the grid)."""
+    and its two neighbours (a grid end stays itself); 0 (a global shutter) unless that best is at least `min_gain`
+    (a fraction) below rms(0): a flat curve says nothing (the 7-Scenes and TUM Kinects gain 1.5-28 %, a synthetic
+    global-shutter room's 450-frame map 0.05 %, where the least fell at 25 ms) -> (readout, {readout: rms} of the
+    grid)."""
     grid = sorted(float(r) for r in grid)
     tried = {r: float(rms(r)) for r in grid}
     j = min(range(len(grid)), key=lambda k: tried[grid[k]])
+    if 0.0 in tried and tried[grid[j]] > (1.0 - min_gain) * tried[0.0]:
+        return 0.0, tried
     if 0 < j < len(grid) - 1:
         (x0, x1, x2), (y0, y1, y2) = grid[j - 1:j + 2], (tried[r] for r in grid[j - 1:j + 2])
         den = (x0 - x1) * (x0 - x2) * (x1 - x2)
@@ -96,3 +111,40 @@ def choose_readout(rms: Callable[[float], float], grid: Sequence[float] = READOU
         if a > 0:
             return float(min(max(-b / (2 * a), x0), x2)), tried
     return grid[j], tried
+
+
+def reprojection_rms(xyz: np.ndarray, uv: np.ndarray, K: np.ndarray, w2c: np.ndarray) -> float:
+    """RMS reprojection error (px) of points xyz Nx3 m through w2c (4x4 world-to-camera) and K against uv Nx2 px."""
+    cam = np.asarray(xyz, np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
+    z = np.maximum(cam[:, 2:], 1e-6)
+    proj = cam[:, :2] / z * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    return float(np.sqrt(np.mean(np.sum((proj - uv) ** 2, axis=1))))
+
+
+def refine_pose(xyz: np.ndarray, uv: np.ndarray, K: np.ndarray, w2c: np.ndarray) -> np.ndarray | None:
+    """OpenCV's Levenberg-Marquardt (solvePnPRefineLM) of the 4x4 world-to-camera w2c on xyz Nx3 m <-> uv Nx2 px
+    -> the refined w2c (None when it is not finite)."""
+    rvec, tvec = cv2.Rodrigues(np.asarray(w2c[:3, :3], np.float64))[0], np.asarray(w2c[:3, 3], np.float64).reshape(3, 1)
+    rvec, tvec = cv2.solvePnPRefineLM(np.asarray(xyz, np.float64), np.asarray(uv, np.float64), K, None, rvec,
+                                      tvec.copy())
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    return out if np.all(np.isfinite(out)) else None
+
+
+def unroll(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, c2w: np.ndarray, motion: tuple[np.ndarray, np.ndarray],
+           readout_s: float, height: int) -> np.ndarray | None:
+    """A frame's pose c2w (4x4, from a global-shutter PnP on uv Nx2 px <-> world points xyz Nx3 m) re-solved with
+    its observations moved to the middle row's instant (to_mid_row, the depths through c2w; motion its (omega,
+    v)) -> the new c2w where it reprojects the moved observations better than c2w reprojects the recorded ones
+    (the better model of the camera; a wrong velocity loses), else None."""
+    if readout_s == 0 or len(uv) < 6:
+        return None
+    w2c = np.linalg.inv(c2w)
+    xyz = np.asarray(xyz, np.float64)
+    z = (xyz @ w2c[:3, :3].T + w2c[:3, 3])[:, 2]
+    moved, _ = to_mid_row(uv, z, K, motion, readout_s, height)
+    refined = refine_pose(xyz, moved, K, w2c)
+    if refined is None or reprojection_rms(xyz, moved, K, refined) >= reprojection_rms(xyz, uv, K, w2c):
+        return None
+    return np.linalg.inv(refined)
