@@ -58,15 +58,18 @@ def velocities(times: np.ndarray, poses: np.ndarray, breaks: np.ndarray | None =
         rel = np.einsum("nji,njk->nik", poses[j, :3, :3], poses[j + 1, :3, :3])
         rot[j] = Rotation.from_matrix(rel).as_rotvec() / dt
         lin[j] = (poses[j + 1, :3, 3] - poses[j, :3, 3]) / dt
-    for i in np.flatnonzero(ok):
-        sides = [(rot[k], lin[k]) for k in (i - 1, i) if 0 <= k < n - 1 and pair[k]]
-        if len(sides) == 2:  # a jump (a cut, a dropped frame) shows on one side only: keep the slower one
-            w0, w1 = (np.linalg.norm(x[0]) for x in sides)
-            if max(w0, w1) > 3 * min(w0, w1) + 0.1:  # rad/s
-                sides = [sides[0] if w0 < w1 else sides[1]]
-        if sides:
-            omega[i] = np.mean([x[0] for x in sides], axis=0)
-            v[i] = poses[i][:3, :3].T @ np.mean([x[1] for x in sides], axis=0)
+    zero, no = np.zeros((1, 3)), np.zeros(1, bool)
+    back, ahead = np.r_[no, pair], np.r_[pair, no]  # frame i's motion from i - 1 / to i + 1
+    rot_b, rot_a, lin_b, lin_a = np.r_[zero, rot], np.r_[rot, zero], np.r_[zero, lin], np.r_[lin, zero]
+    wb, wa = np.linalg.norm(rot_b, axis=1), np.linalg.norm(rot_a, axis=1)
+    jump = back & ahead & (np.maximum(wb, wa) > 3 * np.minimum(wb, wa) + 0.1)  # rad/s: a jump (a cut, a dropped
+    back, ahead = back & ~(jump & (wa < wb)), ahead & ~(jump & (wb <= wa))  # frame) shows on one side: the slower
+    count = np.maximum(back.astype(int) + ahead, 1)[:, None]
+    omega = (rot_b * back[:, None] + rot_a * ahead[:, None]) / count
+    world = (lin_b * back[:, None] + lin_a * ahead[:, None]) / count
+    keep = ok & (back | ahead)
+    omega[~keep] = 0.0
+    v[keep] = np.einsum("nji,nj->ni", poses[keep, :3, :3], world[keep])  # into each frame's camera frame
     return omega, v
 
 
