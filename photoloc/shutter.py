@@ -136,11 +136,11 @@ def refine_pose(xyz: np.ndarray, uv: np.ndarray, K: np.ndarray, w2c: np.ndarray)
 
 
 def unroll(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, c2w: np.ndarray, motion: tuple[np.ndarray, np.ndarray],
-           readout_s: float, height: int) -> np.ndarray | None:
+           readout_s: float, height: int) -> tuple[np.ndarray, np.ndarray] | None:
     """A frame's pose c2w (4x4, from a global-shutter PnP on uv Nx2 px <-> world points xyz Nx3 m) re-solved with
     its observations moved to the middle row's instant (to_mid_row, the depths through c2w; motion its (omega,
-    v)) -> the new c2w where it reprojects the moved observations better than c2w reprojects the recorded ones
-    (the better model of the camera; a wrong velocity loses), else None."""
+    v)) -> (the new c2w, the moved uv Nx2) where it reprojects the moved observations better than c2w reprojects
+    the recorded ones (the better model of the camera; a wrong velocity loses), else None."""
     if readout_s == 0 or len(uv) < 6:
         return None
     w2c = np.linalg.inv(c2w)
@@ -150,4 +150,4 @@ def unroll(uv: np.ndarray, xyz: np.ndarray, K: np.ndarray, c2w: np.ndarray, moti
     refined = refine_pose(xyz, moved, K, w2c)
     if refined is None or reprojection_rms(xyz, moved, K, refined) >= reprojection_rms(xyz, uv, K, w2c):
         return None
-    return np.linalg.inv(refined)
+    return np.linalg.inv(refined), moved

@@ -112,6 +112,8 @@ def test_the_map_localizes(mapped, store):
     _, poses = read_trajectory(mapped / "trajectory.txt")
     loc = MapLocalizer(mapped)
     assert len(loc.map) == N
+    report = json.loads((mapped / "mapping.json").read_text())
+    assert loc.map.readout_s == report["rolling_shutter"]["readout_s"]  # the tracker unrolls with the estimate
     frame = store.frame(30)
     res = loc.localize(frame.image, frame.K)
     assert res.stage.startswith("pnp") and np.linalg.norm(res.pose[:3, 3] - poses[30][:3, 3]) < 0.02, res

@@ -106,8 +106,9 @@ def test_unroll_recovers_the_middle_rows_pose_and_refuses_a_wrong_motion():
     c2w, inliers = solve_pnp(seen, X, K, (640, H), 8.0, 20)
     assert c2w is not None and inliers.mean() > 0.9
     before = [float(x) for x in pose_error(c2w, np.eye(4))]
-    fixed = unroll(seen, X, K, c2w, (omega, v), readout, H)
-    assert fixed is not None
+    fixed, moved = unroll(seen, X, K, c2w, (omega, v), readout, H)
+    mid = (X @ K.T)[:, :2] / X[:, 2:]  # the middle row's camera is the identity
+    assert np.max(np.linalg.norm(moved - mid, axis=1)) < 0.1
     after = [float(x) for x in pose_error(fixed, np.eye(4))]
     assert after[0] < 0.1 * before[0] and after[1] < 0.1 * before[1], (before, after)
     assert unroll(seen, X, K, c2w, (-omega, -v), readout, H) is None

@@ -207,8 +207,8 @@ def test_a_failed_async_anchor_restarts_the_flow_from_the_frame_it_arrives_at(lo
     run = tracker._anchor._run
 
     def nothing(data):
-        estimate, ms, check = run(data)
-        return estimate._replace(pose=None, note="features: PnP failed (test)"), ms, None
+        estimate, ms, check, view = run(data)
+        return estimate._replace(pose=None, note="features: PnP failed (test)"), ms, None, None
     tracker._anchor._run = nothing
     results, held = [], 0
     for i in range(16):
@@ -368,6 +368,36 @@ def test_a_readout_told_for_a_global_shutter_stream_changes_little(localizer, st
     after = np.median([error(r.pose, test.frame(i).pose)[0] for i, r in enumerate(out)])
     assert after <= 1.25 * before + 5e-4, (before, after)
     assert [r.state for r in out] == [r.state for r in tracked]
+
+
+def test_a_rolling_shutter_stream_is_unrolled_with_its_readout(localizer, stores):
+    """The training sequence (1-3 deg a frame) rendered again with a rolling shutter (16 row bands, each at its own
+    instant, 30 ms top to bottom): tracked with tracker.readout_s=0.03 its poses are closer to the middle rows' (the
+    frames' own instants) than tracked as a global shutter (3.5 vs 17 mm when written), and every frame is tracked:
+    the skew, unrolled, is no evidence of other intrinsics (before, the intrinsics check saw "focal 282 px, 262
+    given" and every frame after the third was lost)."""
+    from photoloc.data.synth import SynthConfig, SyntheticScene
+    from photoloc.poses import interpolate_poses
+
+    train = stores[0]
+    scene = SyntheticScene(SynthConfig(width=W, height=H, sequences=2, frames=24, test_sequences=(2,)), seed=0)
+    poses = train.poses()
+    times, readout, bands = np.arange(len(poses)) / 30.0, 0.03, 16
+    frames = []
+    for t in times[1:-1]:  # the first and last frames' outer rows lie outside the trajectory
+        rgb = np.zeros((H, W, 3), np.uint8)
+        for b in range(bands):
+            rows = slice(b * H // bands, (b + 1) * H // bands)
+            _, at = interpolate_poses(times, poses, [t + readout * ((rows.start + rows.stop - 1) / 2 - (H - 1) / 2) / H])
+            rgb[rows] = scene._trace(at[0])[1][rows]
+        frames.append(rgb)
+    errors = {}
+    for told in (0.0, readout):
+        tracker = Tracker(localizer, TrackerConfig(asynchronous=False, readout_s=told))
+        out = [tracker.track(rgb, t, train.frame(0).K) for rgb, t in zip(frames, times[1:-1])]
+        assert [r.state for r in out[1:]] == ["tracking"] * (len(out) - 1), [r.note for r in out]
+        errors[told] = np.median([error(r.pose, p)[0] for r, p in zip(out, poses[1:-1])])
+    assert errors[readout] < 0.4 * errors[0.0], errors
 
 
 def test_constant_velocity_prediction(localizer):

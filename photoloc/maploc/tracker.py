@@ -474,18 +474,29 @@ class Tracker:
         clock[name] = round(clock.get(name, 0.0) + 1000 * (now - t0), 2)
         return now
 
-    def _unroll(self, estimate: _Estimate, K: np.ndarray, size: tuple[int, int], clock, t) -> tuple[_Estimate, float]:
-        """The estimate's pose re-solved for the rolling shutter (photoloc.shutter.unroll) with the velocity at the
-        last frame (central, over the last two poses and this estimate; one pose: from it to this one); unchanged
-        without a readout, timestamps or a pose before."""
+    def _motion(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The camera's (omega rad/s, v m/s) at the last frame (central, over the last two poses and `pose`, this
+        frame's; one pose before: from it to this one) when there is a readout to unroll with, timestamps and a pose
+        before, else None."""
         if not self.readout_s or self._now is None or not self._good or None in self._good_t:
-            return estimate, t
-        times = np.array([*self._good_t, self._now])
-        omega, v = velocities(times, np.array([*self._good, estimate.pose]))
-        pose = unroll(estimate.points2d, estimate.points3d, K, estimate.pose, (omega[1], v[1]), self.readout_s,
-                      size[1])  # [1]: the last frame's (central) or, with one pose before, this one's
+            return None
+        omega, v = velocities(np.array([*self._good_t, self._now]), np.array([*self._good, pose]))
+        return omega[1], v[1]
+
+    def _unroll(self, estimate: _Estimate, K: np.ndarray, size: tuple[int, int], clock, t) -> tuple[_Estimate, tuple,
+                                                                                                  float]:
+        """The estimate's pose re-solved for the rolling shutter (photoloc.shutter.unroll) -> (the estimate with
+        it, the view (pixels, world points, pose) the intrinsics check pools: the moved pixels with the new pose,
+        else the recorded ones with the old, t)."""
+        view = (estimate.points2d, estimate.points3d, estimate.pose)
+        motion = self._motion(estimate.pose)
+        if motion is None:
+            return estimate, view, t
+        out = unroll(estimate.points2d, estimate.points3d, K, estimate.pose, motion, self.readout_s, size[1])
         t = self._tick(clock, "unroll", t)
-        return (estimate if pose is None else estimate._replace(pose=pose)), t
+        if out is None:
+            return estimate, view, t
+        return estimate._replace(pose=out[0]), (out[1], estimate.points3d, out[0]), t
 
     def _jump(self, pose: np.ndarray, prediction: np.ndarray) -> str:
         """Why `pose` is too far from the prediction ("" when it is not)."""
@@ -498,18 +509,22 @@ class Tracker:
     def _anchor_job(self, data: tuple) -> tuple[_Estimate, float]:
         """On the anchor's thread: features of the frame (grey, K, size, scale, its pose) matched against the
         keyframes that best see its pose + PnP, and checked against that pose; with `views` (the tracker's pooled
-        views at submission; None: no check due) the intrinsics check of them and this anchor's inliers
-        -> (estimate, ms, IntrinsicsCheck or None)."""
-        grey, K, size, scale, pose, image, views = data
+        views at submission; None: no check due) the intrinsics check of them and this anchor's inliers (unrolled
+        with `motion`, the camera's at submission) -> (estimate, ms, IntrinsicsCheck or None, the view it pools)."""
+        grey, K, size, scale, pose, image, views, motion = data
         start = time.perf_counter()
         estimate, _ = self._features(grey, K, size, scale, pose, {}, start, keep=False, image=image)
         if estimate.pose is not None and (jump := self._jump(estimate.pose, pose)):
             estimate = estimate._replace(pose=None, note=f"features: {jump}")
-        check = None  # the pooled intrinsics check here, not on the stream's thread (25-50 ms of scipy per anchor)
-        if estimate.pose is not None and views is not None and len(estimate.points2d) >= self._calibration.min_points:
-            check = check_views([*views, (estimate.points2d, estimate.points3d, estimate.pose)][-_POOLED_VIEWS:], K,
-                                size, self._calibration)
-        return estimate, 1000 * (time.perf_counter() - start), check
+        check, view = None, None  # the pooled intrinsics check here, not on the stream's thread (25-50 ms of scipy)
+        if estimate.pose is not None:
+            view = (estimate.points2d, estimate.points3d, estimate.pose)
+            out = None if motion is None else unroll(*view[:2], K, estimate.pose, motion, self.readout_s, size[1])
+            if out is not None:  # the view unrolled, as the stream's thread pools its own
+                view = (out[1], estimate.points3d, out[0])
+            if views is not None and len(estimate.points2d) >= self._calibration.min_points:
+                check = check_views([*views, view][-_POOLED_VIEWS:], K, size, self._calibration)
+        return estimate, 1000 * (time.perf_counter() - start), check, view
 
     def _carry(self, grey, K, size, scale, prediction, clock, t) -> tuple[_Estimate | None, str, Any, bool, float]:
         """A finished anchor: dropped when stale (a reset, lost frame or relocalization since it was submitted)
@@ -528,12 +543,11 @@ class Tracker:
         if outcome.error:
             self._relocalize_next = True
             return None, f"anchor worker failed on frame {frame}: {outcome.error}", None, False, t
-        anchor, ms, check = outcome.result
+        anchor, ms, check, view = outcome.result
         clock["anchor_worker"] = round(ms, 2)
         if anchor.pose is None:
             return None, f"anchor of frame {frame}: {anchor.note}", None, True, t
-        self._check_intrinsics(outcome.job.data[1], outcome.job.data[2], anchor.points2d, anchor.points3d, anchor.pose,
-                               check, elsewhere=True)
+        self._check_intrinsics(outcome.job.data[1], outcome.job.data[2], *view, check, elsewhere=True)
         reference = outcome.job.data[0]
         if self.cfg.flow_chain:  # through the frames since the anchor's, one step at a time, into the last one
             since = [g for n, g in self._history if n > frame]
@@ -561,7 +575,8 @@ class Tracker:
 
     def _submit_anchor(self, grey, K, size, scale, pose, image) -> None:
         views = list(self._views) if self._checking() and self._check_due() else None
-        self._anchor.submit(AnchorJob(self._epoch, self.frames, (grey, K, size, scale, pose.copy(), image, views)))
+        self._anchor.submit(AnchorJob(self._epoch, self.frames, (grey, K, size, scale, pose.copy(), image, views,
+                                                                 self._motion(pose))))
         self._since_anchor = 0
 
     def _flow_step(self, grey, K, size, scale, prediction, query, clock, t):
@@ -663,9 +678,9 @@ class Tracker:
             if estimate.pose is not None and method != "flow" and (jump := self._jump(estimate.pose, prediction)):
                 estimate = estimate._replace(pose=None, note=f"{method}: {jump}")
             if estimate.pose is not None:
-                estimate, t = self._unroll(estimate, K, size, clock, t)
-                if method == "features":
-                    self._check_intrinsics(K, size, estimate.points2d, estimate.points3d, estimate.pose)
+                estimate, view, t = self._unroll(estimate, K, size, clock, t)
+                if method == "features":  # a rolling shutter's skew is no evidence of other intrinsics: unrolled
+                    self._check_intrinsics(K, size, *view)
                 self._accept(estimate.pose, grey, estimate, anchored, rereference=failed_anchor,
                              carried=carried_from if method == "flow" else None)
                 confidence = (self._cost_confidence(estimate.photometric) if method == "photometric"
