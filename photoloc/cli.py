@@ -646,6 +646,9 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--in-line-anchor", action="store_true",
                    help="run the anchor in line, not beside the flow on a second thread (tracker.asynchronous=false:"
                         " slower, and the same answers run after run)")
+    g.add_argument("--readout", type=float, metavar="SECONDS",
+                   help="the camera's rolling-shutter readout the poses are unrolled with (default: the map's, "
+                        "`map build --readout`; 0: off)")
     g.add_argument("--fps", type=float, help="timestamps = index / FPS where the source has none (default 30)")
 
 
@@ -654,7 +657,7 @@ def _tracker(args: argparse.Namespace, localizer):
 
     given = {"method": args.method, "motion": args.motion, "anchor_every": args.anchor_every,
              "keyframes": args.track_keyframes, "features": args.features,
-             "asynchronous": False if args.in_line_anchor else None}
+             "asynchronous": False if args.in_line_anchor else None, "readout_s": args.readout}
     cfg = TrackerConfig(**{name: value for name, value in given.items() if value is not None})
     return Tracker(localizer, cfg)
 

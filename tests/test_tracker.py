@@ -432,6 +432,12 @@ def test_cli_track_folder_writes_json_lines_and_tum(map_dir, stores, tmp_path, c
     assert rows[1]["timestamp"] == pytest.approx(1 / 30)
     times, poses = read_trajectory(out)
     assert len(times) == 6 and np.allclose(poses[3], np.array(rows[3]["pose"]), atol=1e-5)
+    assert not any("unroll" in r["timings_ms"] for r in rows)  # the map's readout: 0
+    assert main(["track", "--map", str(map_dir), str(folder), "--readout", "0.02", "--in-line-anchor"]) == 2
+    told = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert all("unroll" in r["timings_ms"] for r in told[1:])  # from the second frame (a pose before it)
+    assert main(["track", "--map", str(map_dir), str(folder), "--readout", "-1"]) == 2
+    assert "tracker.readout_s" in capsys.readouterr().err
 
 
 def test_cli_track_ctrl_c_flushes_the_trajectory(map_dir, scene, tmp_path, monkeypatch, capsys):
