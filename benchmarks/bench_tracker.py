@@ -361,7 +361,12 @@ def main(argv: list[str] | None = None) -> int:
     held = f"-{args.held}" if args.held else ""
     name = f"{args.scene}{'-tune' if args.tune else ''}{held}.map"
     map_dir = args.synth_dir / ("tum-fr1-rpy.map" if args.tum else name)
-    readout = estimate_readout(map_store) if args.readout == "estimate" else float(args.readout)
+    if args.readout == "estimate":  # `map build --readout estimate`'s
+        from photoloc.mapping.mapper import estimate_readout
+
+        readout = estimate_readout(map_store)
+    else:
+        readout = float(args.readout)
     the_map = reusable_map(map_dir, map_store)
     if the_map is not None and the_map.readout_s != readout:
         the_map = None
@@ -459,14 +464,6 @@ def main(argv: list[str] | None = None) -> int:
                          + (f"_first{args.frames}" if args.frames else ""))
     write_results(args.out, stem, info, markdown(info))
     return 0
-
-
-def estimate_readout(store: FrameStore) -> float:
-    """The rolling-shutter readout (s) the Mapper estimates on `store`'s frames (their poses unused)."""
-    from photoloc.mapping.mapper import Mapper
-
-    result = Mapper().run(store, progress=False)
-    return float(result.report["rolling_shutter"]["readout_s"] or 0.0)
 
 
 def first_fix(row: dict) -> str:

@@ -393,11 +393,11 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--max-overlap", type=float, default=1.0,
                    help="drop a frame when this fraction of its view is seen by the last keyframe kept "
                         "(default: 1, keep every N-th)")
-    b.add_argument("--readout", type=float, metavar="SECONDS",
-                   help="the colour camera's rolling-shutter readout, top row to bottom (e.g. 0.022 for a Kinect v1: "
-                        "what --poses estimate reports for the camera), kept in the map for the tracker; 0: a "
-                        "global shutter (default with recorded poses); with --poses estimate: used instead of the "
-                        "estimate")
+    b.add_argument("--readout", metavar="SECONDS|estimate",
+                   help="the colour camera's rolling-shutter readout, top row to bottom, kept in the map for the "
+                        "tracker: seconds (a Kinect v1: ~0.022), or 'estimate' (the mapper's estimate from the frames "
+                        "alone, as --poses estimate makes it: a mapping's time); default: 0 (a global shutter) with "
+                        "recorded poses, estimated with --poses estimate")
     b.add_argument("--overwrite", action="store_true",
                    help="replace a map whose arrays differ from what photoloc wrote (edited, damaged); a folder "
                         "holding files photoloc did not write is never replaced")
@@ -424,7 +424,23 @@ def _run_map_build(args: argparse.Namespace) -> int:
         raise ConfigError("map build: give --scene NAME (7-Scenes layout), or --dataset tum|scannet|nerfstudio|"
                           "rosbag")
 
-    def build(frames, out, readout_s=args.readout or 0.0):
+    readout = args.readout
+    if readout is not None and readout != "estimate":
+        try:
+            readout = float(readout)
+        except ValueError:
+            from photoloc.errors import ConfigError
+
+            raise ConfigError(f"map build --readout: seconds or 'estimate', got {readout!r}") from None
+    if readout == "estimate" and not estimate:  # the frames mapped once for their camera's readout
+        from photoloc.maploc.map import scene_store
+        from photoloc.mapping.mapper import estimate_readout
+
+        store = store if store is not None else scene_store(args.data, args.scene, split)
+        readout = estimate_readout(store, progress=True)
+        print(f"rolling shutter: readout {1000 * readout:.1f} ms (estimated from the frames)")
+
+    def build(frames, out, readout_s=readout if isinstance(readout, float) else 0.0):
         return build_scene_map(args.data, args.scene, out, split=split, checkpoint=args.checkpoint,
                                every=args.every, image_scale=args.image_scale, max_keypoints=args.max_keypoints,
                                overwrite=args.overwrite or estimate, store=frames, jpeg_quality=args.jpeg_quality,
@@ -435,7 +451,7 @@ def _run_map_build(args: argparse.Namespace) -> int:
         from photoloc.mapping.mapper import MapperConfig
 
         map_and_write(args.data, args.scene, split, args.out, build, store=store, overwrite=args.overwrite,
-                      cfg=MapperConfig(readout_s=args.readout))
+                      cfg=MapperConfig(readout_s=readout if isinstance(readout, float) else None))
         return 0
     built = build(store, args.out)
     print(built.summary())

@@ -25,8 +25,8 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-import numpy as np
 import cv2
+import numpy as np
 from scipy.spatial.transform import Rotation
 
 __all__ = ["READOUT_GRID_S", "choose_readout", "refine_pose", "reprojection_rms", "to_mid_row", "unroll",

@@ -385,6 +385,9 @@ def test_cli_map_build_localize_and_eval(scene, tmp_path, capsys, monkeypatch):
     assert main(["map", "build", "--data", str(root), "--scene", name, "--out", str(tmp_path / "bad.map"),
                  "--readout", "-0.01"]) == 2
     assert "readout_s" in capsys.readouterr().err
+    assert main(["map", "build", "--data", str(root), "--scene", name, "--out", str(tmp_path / "bad.map"),
+                 "--readout", "fast"]) == 2
+    assert "seconds or 'estimate'" in capsys.readouterr().err
     assert main(["map", "info", str(out), "--verify"]) == 0
     image = next((root / name / "seq-01").glob("frame-000004.color.png"))
     assert main(["localize", "--map", str(out), "--refine", "off", str(image)]) == 0

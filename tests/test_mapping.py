@@ -295,3 +295,27 @@ def test_keyframe_corners_ignore_an_undistorted_images_black_border(store):
     assert len(plain) < 0.5 * len(inside), "the border does not dominate the corners: the case is not built"
     assert len(kf.corners) >= 0.8 * len(inside)
     assert kf.corners[:, 0].min() >= 13 and kf.corners[:, 1].max() <= H - 14
+
+
+def test_cli_map_build_estimates_the_readout_for_recorded_poses(tum_sample, tmp_path, monkeypatch, capsys):
+    """`map build --readout estimate` with the recording's own (motion-capture) poses: the frames are mapped once for
+    their camera's readout (a Kinect v1 rolling shutter: the mapper's ~22 ms on the whole sample), which the map keeps
+    for the tracker; its keyframes keep the recorded poses."""
+    monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
+    rec = tmp_path / "rpy"
+    rec.mkdir()
+    for name in ("rgb", "depth"):
+        (rec / name).symlink_to(tum_sample / name)
+        lines = (tum_sample / f"{name}.txt").read_text().splitlines()
+        data = [ln for ln in lines if ln.strip() and not ln.startswith("#")]
+        (rec / f"{name}.txt").write_text("\n".join(data[:60]) + "\n")  # 2 s (the first 40: too slow to tell)
+    (rec / "groundtruth.txt").symlink_to(tum_sample / "groundtruth.txt")
+    out = tmp_path / "rpy.map"
+    assert main(["map", "build", "--data", str(rec), "--dataset", "tum", "--readout", "estimate",
+                 "--out", str(out)]) == 0
+    assert "rolling shutter: readout" in capsys.readouterr().out
+    the_map = MapLocalizer(out).map
+    assert 0.012 <= the_map.readout_s <= 0.035, the_map.readout_s
+    _, ref_poses = read_trajectory(tum_sample / "groundtruth.txt")
+    first = the_map.poses()[0]
+    assert min(float(pose_error(first, p)[0]) for p in ref_poses) < 0.01  # a recorded pose, not an estimated one

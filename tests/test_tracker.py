@@ -388,7 +388,8 @@ def test_a_rolling_shutter_stream_is_unrolled_with_its_readout(localizer, stores
         rgb = np.zeros((H, W, 3), np.uint8)
         for b in range(bands):
             rows = slice(b * H // bands, (b + 1) * H // bands)
-            _, at = interpolate_poses(times, poses, [t + readout * ((rows.start + rows.stop - 1) / 2 - (H - 1) / 2) / H])
+            instant = t + readout * ((rows.start + rows.stop - 1) / 2 - (H - 1) / 2) / H
+            _, at = interpolate_poses(times, poses, [instant])
             rgb[rows] = scene._trace(at[0])[1][rows]
         frames.append(rgb)
     errors = {}

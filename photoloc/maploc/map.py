@@ -63,7 +63,7 @@ from photoloc.maploc.features import FeatureConfig, LocalFeatures, lift, root_si
 
 __all__ = ["file_sha256", "MAP_FILES", "MAP_FORMAT", "MAP_VERSION", "MapConfig", "Map", "build_map",
            "check_map_target",
-           "DescriptorModel", "select_keyframes", "view_overlap"]
+           "DescriptorModel", "scene_store", "select_keyframes", "view_overlap"]
 
 MAP_FORMAT = "photoloc-map"
 MAP_VERSION = 2
@@ -795,6 +795,16 @@ def build_map(store: FrameStore, out: str | os.PathLike, cfg: MapConfig = MapCon
     return Map.open(out, verify=False)  # its digests were computed from these files a moment ago
 
 
+def scene_store(root: str | os.PathLike, scene: str, split: str = "train", progress: bool = True) -> FrameStore:
+    """ROOT/scene's `split` (a 7-Scenes-layout scene) at its colour camera's size, depth registered: what a map is
+    built from."""
+    from photoloc.data.camera import load_calibration
+    from photoloc.data.frames import FrameSettings
+
+    W, H = load_calibration(Path(root) / scene).color.size
+    return FrameStore.open(root, scene, split, FrameSettings(W, H, register_depth=True), progress=progress)
+
+
 def build_scene_map(root: str | os.PathLike, scene: str, out: str | os.PathLike, split: str = "train",
                     checkpoint: str | os.PathLike | None = None, every: int = 1, image_scale: float = 0.5,
                     max_keypoints: int = 2000, progress: bool = True, overwrite: bool = False,
@@ -805,13 +815,7 @@ def build_scene_map(root: str | os.PathLike, scene: str, out: str | os.PathLike,
 
     checkpoint: global descriptors from that trained regressor's trunk at its input size (else ImageNet
     EfficientNet-Lite0 at MapConfig.descriptor_size)."""
-    from photoloc.data.camera import load_calibration
-    from photoloc.data.frames import FrameSettings
-
-    if store is None:
-        calibration = load_calibration(Path(root) / scene)
-        W, H = calibration.color.size
-        store = FrameStore.open(root, scene, split, FrameSettings(W, H, register_depth=True), progress=progress)
+    store = scene_store(root, scene, split, progress) if store is None else store
     cfg = MapConfig(every=every, image_scale=image_scale, features=FeatureConfig(max_keypoints=max_keypoints),
                     jpeg_quality=jpeg_quality, jpeg_chroma=jpeg_chroma, max_overlap=max_overlap, readout_s=readout_s)
     descriptor = None

@@ -37,10 +37,10 @@ import torch
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, extract
 from photoloc.mapping.frontend import Edge, Keyframe, Relative, depth_at, make_keyframe, relative_pose, track_flow
-from photoloc.shutter import choose_readout, refine_pose, reprojection_rms, to_mid_row, velocities
 from photoloc.poses import pose_error, rotation_angle_deg
+from photoloc.shutter import choose_readout, refine_pose, reprojection_rms, to_mid_row, velocities
 
-__all__ = ["MapperConfig", "MappingResult", "Mapper", "frame_timestamps"]
+__all__ = ["MapperConfig", "MappingResult", "Mapper", "estimate_readout", "frame_timestamps"]
 
 
 @dataclass(frozen=True)
@@ -162,6 +162,14 @@ class MappingResult:
     def frames_in_main(self) -> np.ndarray:
         """Indices of the frames with a pose in `poses`."""
         return np.flatnonzero(self.tracked)
+
+
+def estimate_readout(source, progress: bool = False) -> float:
+    """The colour camera's rolling-shutter readout (s) as the Mapper estimates it from `source`'s frames alone (a
+    FrameStore's poses unused: the trajectory is mapped, the readout the one its bundle adjustment's residual
+    chose; 0: a global shutter, or too little motion to tell)."""
+    result = Mapper().run(source, progress=progress)
+    return float((result.report.get("rolling_shutter") or {}).get("readout_s") or 0.0)
 
 
 def frame_timestamps(store) -> tuple[np.ndarray, bool]:

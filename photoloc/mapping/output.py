@@ -194,12 +194,9 @@ def map_and_write(root, scene: str | None, split: str, out: str | os.PathLike, b
     from photoloc.mapping.mapper import Mapper, MapperConfig
 
     if store is None:
-        from photoloc.data.cache import FrameStore
-        from photoloc.data.camera import load_calibration
-        from photoloc.data.frames import FrameSettings
+        from photoloc.maploc.map import scene_store
 
-        W, H = load_calibration(Path(root) / scene).color.size
-        store = FrameStore.open(root, scene, split, FrameSettings(W, H, register_depth=True), progress=progress)
+        store = scene_store(root, scene, split, progress)
     result = Mapper(cfg or MapperConfig()).run(store, progress=progress)
     write_mapping(store, result, out, build, progress=progress, overwrite=overwrite)
     r = result.report
