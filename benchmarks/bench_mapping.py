@@ -88,6 +88,20 @@ def synthetic(n: int, size: tuple[int, int], seed: int = 1, depth_lag: float = 0
             "times": np.arange(n) / 30.0}
 
 
+def kinect_room(synth_dir: Path) -> dict:
+    """benchmarks.bench_maploc's synthetic Kinect room (Kinect-like depth, a lighting change; rendered into
+    synth_dir when absent): its training split's three sequences as one stream, returns and look-alike places
+    (a loop 0.85 m off passed the front end's drift bound there)."""
+    from benchmarks.common import stores, use_synth
+
+    args = argparse.Namespace(root=None, scene="redkitchen", synth="kinect", synth_dir=synth_dir, tune=False, every=1)
+    use_synth(args)
+    store, _, _ = stores(args)
+    frames = [(f.image, f.depth, f.K) for f in (store.frame(i) for i in range(len(store)))]
+    return {"name": f"synthetic Kinect room, its training split as one stream ({len(frames)} frames, 3 sequences)",
+            "frames": frames, "gt": store.poses(), "times": np.arange(len(frames)) / 30.0}
+
+
 def tum(root: Path, cache: Path, calibration: str = "ros") -> dict:
     """The TUM sample read with `calibration` ("ros": the benchmark's recommended 525 px pinhole, as recorded; a
     distorted one such as "fr1": undistorted on read)."""
@@ -140,6 +154,7 @@ def run_mapper(data: dict, overrides: dict, descriptor) -> dict:
     row = ate(data["times"], result.poses, result.tracked, data)
     row.update(seconds=round(wall, 2), frames_per_s=round(len(data["frames"]) / wall, 2), load_before=load,
                keyframes=r["keyframes"], edges=r["edges"], loops=r["loops"], relocalizations=r["relocalizations"],
+               rejected_by_pose_graph=r.get("edges_rejected_by_pose_graph") or {},
                unjoined_segments=len(r["unjoined_segments"]), stage_seconds=r["seconds"],
                tracking_pnp_px=r["residuals"]["tracking_pnp_px_median"],
                edge_depth_relative=r["residuals"]["edge_depth_relative_median"],
@@ -264,6 +279,9 @@ def markdown(results: dict) -> str:
                 notes.append(f"photometric cost {p['cost_before_mean']:.4f} -> {p['cost_after_mean']:.4f}")
             if row.get("relocalizations"):
                 notes.append(f"{row['relocalizations']} relocalizations")
+            if row.get("rejected_by_pose_graph"):
+                notes.append("dropped after the pose graph (it contradicts them): " + ", ".join(
+                    f"{n} {kind}" for kind, n in row["rejected_by_pose_graph"].items()))
             if row.get("unjoined_segments"):
                 notes.append(f"{row['unjoined_segments']} unjoined segments")
             if row.get("note"):
@@ -295,7 +313,8 @@ def main(argv: list[str] | None = None) -> int:
                         "e.g. 0.5,1,2: an unsynchronised RGB-D camera)")
     p.add_argument("--only", default="synthetic,tum,7scenes",
                    help="recordings to run (default: all three kinds; 7scenes-stream: the 7-Scenes sample's six "
-                        "sequences as one long stream, for the speed target)")
+                        "sequences as one long stream, for the speed target; kinect-room: bench_maploc's synthetic "
+                        "Kinect room's training split as one stream)")
     p.add_argument("--steps-on", default="synthetic,tum",
                    help="recordings (synthetic, tum, 7scenes) that get the loops / pose graph row too; the others "
                         "get the front end and the default only")
@@ -309,6 +328,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="also ORB-SLAM3 RGB-D on every recording, RUNS runs each (the median reported; needs "
                         "`make bench-orbslam3`, GPL-3.0, benchmarks only)")
     p.add_argument("--cache", type=Path, default=Path("/tmp/photoloc-bench-mapping-cache"))
+    p.add_argument("--synth-dir", type=Path, default=REPO / "runs" / "bench_maploc",
+                   help="where bench_maploc's synthetic rooms are (--only kinect-room)")
     p.add_argument("--stem", help="result file name (default: mapping, mapping_quick or mapping_<only>)")
     p.add_argument("--merge", nargs="+", type=Path,
                    help="no run: merge these result JSONs (runs of --only ... side by side) into mapping.json / .md")
@@ -330,6 +351,8 @@ def main(argv: list[str] | None = None) -> int:
     results["commit"] = git_commit()
     only = set(args.only.split(","))
     datasets = []
+    if "kinect-room" in only:
+        datasets.append(("synthetic", kinect_room(args.synth_dir)))
     if "synthetic" in only or args.quick:
         datasets.append(("synthetic", synthetic(60 if args.quick else args.synthetic_frames, (640, 480))))
         datasets += [("synthetic", synthetic(args.synthetic_frames, (640, 480), depth_lag=float(lag)))

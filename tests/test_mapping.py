@@ -182,6 +182,50 @@ def test_an_edge_that_contradicts_the_chain_is_dropped(store, room, monkeypatch)
     assert blind.report["edges_rejected_jump"] == 0 and ate(blind.poses, gt) > 0.05, ate(blind.poses, gt)
 
 
+def test_a_loop_the_pose_graph_outvotes_is_kept_out_of_the_bundle_adjustment(store, room, monkeypatch):
+    """A wrong loop closure inside the drift bound (here: the first accepted loop moved 0.4 m with its matches, as
+    two look-alike places give; a synthetic room's 450 frames had three such, 0.85 m off): the robust pose graph
+    outvotes it, then it is dropped before the bundle adjustment and the graph optimised again (3.6 mm when
+    written); with the drop turned off the same loop's pixels drag the bundle adjustment (139 mm; the 450-frame
+    room: 6 mm after the pose graph -> 41 cm)."""
+    import photoloc.mapping.mapper as mapper_module
+
+    real, inside, moved = mapper_module.relative_pose, {"loops": False}, []
+
+    def wrong(*args, **kwargs):
+        rel = real(*args, **kwargs)
+        if inside["loops"] and rel.T is not None and not moved:
+            T = rel.T.copy()
+            T[0, 3] += 0.4  # and b's pixels where that pose sees a's points: a consistent, wrong match
+            K, w2c = args[3], np.linalg.inv(T)
+            cam = rel.xyz.astype(np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
+            uv = (cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]).astype(rel.uv.dtype)
+            moved.append(1)
+            rel = rel._replace(T=T, uv=uv)
+        return rel
+
+    original = Mapper._loops
+
+    def loops(self, new):
+        inside["loops"] = True
+        try:
+            return original(self, new)
+        finally:
+            inside["loops"] = False
+
+    monkeypatch.setattr(mapper_module, "relative_pose", wrong)
+    monkeypatch.setattr(Mapper, "_loops", loops)
+    frames, gt = frames_of(store), room[1]
+    checked = Mapper(MapperConfig(readout_s=0.0)).run(frames)
+    assert moved and checked.report["edges_rejected_by_pose_graph"].get("loop", 0) >= 1, checked.report
+    moved.clear()
+    monkeypatch.setattr(Mapper, "_drop_contradicted", lambda self, poses: 0)
+    blind = Mapper(MapperConfig(readout_s=0.0)).run(frames)
+    assert moved and blind.report["edges_rejected_by_pose_graph"] == {}
+    assert ate(checked.poses, gt) < 0.005 and ate(blind.poses, gt) > 3 * ate(checked.poses, gt), (
+        ate(checked.poses, gt), ate(blind.poses, gt))
+
+
 def test_bad_input(store):
     frames = frames_of(store)[:6]
     with pytest.raises(DataError, match="no depth"):
@@ -299,23 +343,15 @@ def test_keyframe_corners_ignore_an_undistorted_images_black_border(store):
 
 def test_cli_map_build_estimates_the_readout_for_recorded_poses(tum_sample, tmp_path, monkeypatch, capsys):
     """`map build --readout estimate` with the recording's own (motion-capture) poses: the frames are mapped once for
-    their camera's readout (a Kinect v1 rolling shutter: the mapper's ~22 ms on the whole sample), which the map keeps
-    for the tracker; its keyframes keep the recorded poses."""
+    their camera's readout (a Kinect v1 rolling shutter: 22 ms on the whole 4 s sample), which the map keeps for the
+    tracker; its keyframes keep the recorded poses."""
     monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
-    rec = tmp_path / "rpy"
-    rec.mkdir()
-    for name in ("rgb", "depth"):
-        (rec / name).symlink_to(tum_sample / name)
-        lines = (tum_sample / f"{name}.txt").read_text().splitlines()
-        data = [ln for ln in lines if ln.strip() and not ln.startswith("#")]
-        (rec / f"{name}.txt").write_text("\n".join(data[:60]) + "\n")  # 2 s (the first 40: too slow to tell)
-    (rec / "groundtruth.txt").symlink_to(tum_sample / "groundtruth.txt")
     out = tmp_path / "rpy.map"
-    assert main(["map", "build", "--data", str(rec), "--dataset", "tum", "--readout", "estimate",
-                 "--out", str(out)]) == 0
+    assert main(["map", "build", "--data", str(tum_sample), "--dataset", "tum", "--split", "all", "--readout",
+                 "estimate", "--out", str(out)]) == 0
     assert "rolling shutter: readout" in capsys.readouterr().out
     the_map = MapLocalizer(out).map
-    assert 0.012 <= the_map.readout_s <= 0.035, the_map.readout_s
+    assert 0.015 <= the_map.readout_s <= 0.035, the_map.readout_s
     _, ref_poses = read_trajectory(tum_sample / "groundtruth.txt")
     first = the_map.poses()[0]
     assert min(float(pose_error(first, p)[0]) for p in ref_poses) < 0.01  # a recorded pose, not an estimated one

@@ -519,6 +519,45 @@ class Mapper:
             first.setdefault(self._root(self.keyframes[k].segment), k)
         return list(first.values())
 
+    def _drop_contradicted(self, poses: dict[int, np.ndarray]) -> int:
+        """Remove the loop and relocalization edges the optimised pose graph contradicts (T_ab farther than
+        edge_max_jump_m / edge_max_jump_deg from the optimised poses' relative pose: the robust kernel outvoted
+        them, e.g. a loop between two look-alike places; in the bundle adjustment their hundreds of pixels of
+        residual would drag the keyframes: a synthetic room's 450 frames, 6 mm -> 41 cm), where the keyframes stay
+        connected without them -> how many (report: edges_rejected_by_pose_graph, by kind). Not the front end's
+        edges: checked against the chain as they were made (TUM's fast turns: a local edge 3 deg off is real)."""
+        cfg = self.cfg
+
+        def off(e: Edge) -> bool:
+            dist, angle = pose_error(e.T_ab, np.linalg.inv(poses[e.a]) @ poses[e.b])
+            return dist > cfg.edge_max_jump_m or angle > cfg.edge_max_jump_deg
+
+        def components(edges: list[Edge]) -> int:
+            parent = {k: k for k in poses}
+
+            def root(k: int) -> int:
+                while parent[k] != k:
+                    parent[k] = parent[parent[k]]
+                    k = parent[k]
+                return k
+            for e in edges:
+                if e.a in parent and e.b in parent:
+                    parent[root(e.a)] = root(e.b)
+            return len({root(k) for k in poses})
+
+        # loops and relocalizations only: the front end's edges were checked against the chain as they were made
+        suspect = [e for e in self.edges if e.kind in ("loop", "reloc") and e.a in poses and e.b in poses and off(e)]
+        if not suspect:
+            return 0
+        kept = [e for e in self.edges if not any(e is x for x in suspect)]
+        if components(kept) > components(self.edges):  # only they join some keyframes: nothing to check them by
+            return 0
+        self.edges = kept
+        rejected = self.stats.setdefault("edges_rejected_by_pose_graph", {})
+        for e in suspect:
+            rejected[e.kind] = rejected.get(e.kind, 0) + 1
+        return len(suspect)
+
     def _optimise(self) -> dict[int, np.ndarray]:
         from photoloc.mapping.graph import bundle_adjust, pose_graph
 
@@ -529,6 +568,9 @@ class Mapper:
             t = time.perf_counter()
             poses, self.stats["pose_graph"] = pose_graph(poses, self.edges, anchors, math.radians(cfg.rot_sigma_deg),
                                                          cfg.trans_sigma_m)
+            if self._drop_contradicted(poses):  # optimised again without them (the BA must not see them)
+                poses, self.stats["pose_graph"] = pose_graph(dict(self.init), self.edges, anchors,
+                                                             math.radians(cfg.rot_sigma_deg), cfg.trans_sigma_m)
             self.seconds["pose_graph"] = time.perf_counter() - t
         if cfg.bundle_adjustment and len(poses) > 1:
             t = time.perf_counter()
@@ -668,6 +710,7 @@ class Mapper:
                       "accepted": self.counts["loop_accepted"], "rejected_jump": self.counts["loop_rejected_jump"]},
             "relocalizations": self.counts["relocalized"], "segments": segments,
             "edges_rejected_jump": self.counts["edges_rejected_jump"],
+            "edges_rejected_by_pose_graph": self.stats.get("edges_rejected_by_pose_graph", {}),
             "unjoined_segments": [s for s in segments if not s["main"]],
             "frames_without_depth": self.counts["depth_frames_zero"],
             "residuals": {"tracking_pnp_px_median": float(np.median(self.residual_px)) if self.residual_px else None,

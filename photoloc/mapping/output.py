@@ -67,7 +67,9 @@ def report_markdown(report: dict) -> str:
              f"- frames by method: {r['frames_by_method']}",
              f"- keyframes: {r['keyframes']}; edges: {r['edges']}",
              f"- loops: {r['loops']['candidates']} candidates retrieved, {r['loops']['verified']} verified by PnP, "
-             f"{r['loops']['accepted']} accepted ({r['loops']['rejected_jump']} rejected: too far from the estimate)",
+             f"{r['loops']['accepted']} accepted ({r['loops']['rejected_jump']} rejected: too far from the estimate)"
+             + "".join(f"; {n} {kind} edges dropped after the pose graph (it contradicts them)"
+                       for kind, n in (r.get("edges_rejected_by_pose_graph") or {}).items()),
              f"- relocalizations: {r['relocalizations']}; frames without depth: {r['frames_without_depth']}",
              f"- segments: {len(r['segments'])}" + (f", NOT joined to the main one: "
                                                    f"{[(s['segment'], s['frames']) for s in r['unjoined_segments']]}"
@@ -201,8 +203,10 @@ def map_and_write(root, scene: str | None, split: str, out: str | os.PathLike, b
     write_mapping(store, result, out, build, progress=progress, overwrite=overwrite)
     r = result.report
     print(f"mapped {r['tracked_in_main']} of {r['frames']} frames ({r['lost']} lost), {r['keyframes']} keyframes, "
-          f"loops {r['loops']['accepted']} accepted of {r['loops']['candidates']} candidates, "
-          f"{len(r['unjoined_segments'])} segments not joined; {r['frames_per_s']} frames/s")
+          f"loops {r['loops']['accepted']} accepted of {r['loops']['candidates']} candidates"
+          + "".join(f" ({n} {kind} edges dropped after the pose graph)"
+                    for kind, n in (r.get("edges_rejected_by_pose_graph") or {}).items())
+          + f", {len(r['unjoined_segments'])} segments not joined; {r['frames_per_s']} frames/s")
     readout = (r.get("rolling_shutter") or {}).get("readout_s")
     if readout is not None:
         how = "estimated" if r["rolling_shutter"]["estimated"] else "given"
