@@ -11,7 +11,9 @@
     loops          retrieval of older keyframes by the global descriptor (DescriptorModel.imagenet, as the map),
                    verified by PnP through their depth (enough distinct inliers, the coverage check of
                    pnp_evidence, a pose within loop_max_jump of the current estimate when in the same segment)
-    pose graph     GTSAM over the keyframes with Huber-robust edges (photoloc.mapping.graph)
+    pose graph     GTSAM over the keyframes with Huber-robust edges (photoloc.mapping.graph); the loop and
+                   relocalization edges it then contradicts are dropped and the graph optimised again (a look-alike
+                   place's matches would drag the bundle adjustment)
     bundle adj.    GTSAM over keyframe poses and points, the depth as a stereo-like prior; a rolling shutter's
                    readout (estimated: the one whose BA leaves the least reprojection RMS) moves each observation
                    to its frame's middle row's instant (photoloc.shutter)
