@@ -380,7 +380,7 @@ def test_cli_map_build_localize_and_eval(scene, tmp_path, capsys, monkeypatch):
     out = tmp_path / "cli.map"
     assert main(["map", "build", "--data", str(root), "--scene", name, "--out", str(out), "--every", "3",
                  "--readout", "0.025"]) == 0
-    assert "keyframes" in capsys.readouterr().out
+    assert "rolling-shutter readout 25.0 ms" in capsys.readouterr().out  # the summary says it
     assert Map.open(out).readout_s == 0.025  # the camera's rolling shutter, for the tracker
     assert main(["map", "build", "--data", str(root), "--scene", name, "--out", str(tmp_path / "bad.map"),
                  "--readout", "-0.01"]) == 2

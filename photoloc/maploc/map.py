@@ -511,7 +511,8 @@ class Map:
         m = self.manifest
         return (f"{self.path}: {len(self)} keyframes of {m['source']['scene']} {m['source']['split']}, "
                 f"{len(self.arrays['kp_xyz'])} 3D points, {self.nbytes() / 1e6:.1f} MB, "
-                f"keyframes {self.image_size[0]}x{self.image_size[1]}, descriptor {m['descriptor']['kind']}")
+                f"keyframes {self.image_size[0]}x{self.image_size[1]}, descriptor {m['descriptor']['kind']}"
+                + (f", rolling-shutter readout {1000 * self.readout_s:.1f} ms" if self.readout_s else ""))
 
     def overview(self, max_points: int) -> dict[str, Any]:
         """What a viewer draws (GET /map): keyframe positions and quaternions (w-first, camera-to-world), a
