@@ -98,7 +98,7 @@ class TrackerConfig:
     the frame it was computed on, carried forward through the flow into the frame it arrives at (no stall); False:
     the anchor runs in line with its frame (the same answers every run: tests); readout_s: the colour camera's
     rolling-shutter readout (s; None: the map's, Map.readout_s; 0: none), each estimate unrolled with it (the TUM
-    sample in line 3.91 -> 2.00 cm against its motion capture, benchmarks/results/tracker_tum_*.md)."""
+    sample in line 3.91 -> 2.05 cm against its motion capture, benchmarks/results/tracker_tum_readout.md)."""
 
     method: str = "flow"
     motion: str = "velocity"
@@ -506,7 +506,7 @@ class Tracker:
         return ""
 
     # --- the anchor beside the flow (cfg.asynchronous) ---------------------------------------------
-    def _anchor_job(self, data: tuple) -> tuple[_Estimate, float]:
+    def _anchor_job(self, data: tuple) -> tuple:
         """On the anchor's thread: features of the frame (grey, K, size, scale, its pose) matched against the
         keyframes that best see its pose + PnP, and checked against that pose; with `views` (the tracker's pooled
         views at submission; None: no check due) the intrinsics check of them and this anchor's inliers (unrolled
