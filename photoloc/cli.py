@@ -688,7 +688,8 @@ def _print_track_eval(args: argparse.Namespace, the_map, store, out, cfg) -> int
     print(format_table(metrics))
     print("states: " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in metrics["states"].items())
           + f"; median latency {metrics['latency_ms']['total']['median_ms']:.1f} ms, p99 "
-          f"{metrics['latency_ms']['total']['p99_ms']:.1f} ms; {metrics['frames_per_second']:.1f} frames/s")
+          f"{metrics['latency_ms']['total']['p99_ms']:.1f} ms; {metrics['frames_per_second']:.1f} frames/s"
+          + (f"; unrolled for a {1000 * metrics['readout_s']:.0f} ms rolling shutter" if metrics["readout_s"] else ""))
     for sequence, m in metrics["trajectory_metrics"].items():
         print(f"{sequence}: {format_trajectory_metrics(m)}")
     print(f"wrote {out}/metrics.json, predictions.csv, trajectory_*.txt and plots: " + ", ".join(metrics["plots"]))

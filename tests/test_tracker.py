@@ -510,10 +510,14 @@ def test_cli_eval_map_track(map_dir, scene, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "states:" in text and "evo APE" in text
     metrics = json.loads((out / "metrics.json").read_text())
-    assert set(metrics["states"]) == {"tracking", "relocalized", "lost"}
+    assert set(metrics["states"]) == {"tracking", "relocalized", "lost"} and metrics["readout_s"] == 0.0
     assert abs(sum(metrics["states"].values()) - 1) < 1e-9 and metrics["states"]["tracking"] > 0.8
     seq = next(iter(metrics["trajectory_metrics"].values()))
     assert seq["ape_translation_m"]["rmse"] < 0.05
+    assert main(["eval", "--map", str(map_dir), "--track", "--data", str(root), "--scene", name, "--split", "train",
+                 "--readout", "0.02", "--out", str(tmp_path / "eval2")]) == 0
+    assert "unrolled for a 20 ms rolling shutter" in capsys.readouterr().out
+    assert json.loads((tmp_path / "eval2" / "metrics.json").read_text())["readout_s"] == 0.02
     assert len(read_trajectory(next(out.glob("trajectory_*.txt")))[0]) == 24
 
 

@@ -227,6 +227,7 @@ def evaluate_tracker(tracker, store, out_dir: str | Path, progress: bool = True,
         write_trajectory(out_dir / f"trajectory_{sequence}.txt", times, est, f"photoloc track, {sequence}")
     scene = store.records[0].scene
     extra = {"map": str(tracker.map.path), "split": store.split, "scene": scene, "tracker": vars(tracker.cfg),
+             "readout_s": tracker.readout_s,  # the rolling-shutter readout the poses were unrolled with (0: none)
              "frames_per_second": len(results) / max(pred.seconds, 1e-9), "trajectory_metrics": trajectory,
              **track_summary(results, stream_starts(trajectories))}
     return write_report(pred, out_dir, title=f"{scene} {store.split} (tracker)", extra=extra)
