@@ -27,12 +27,17 @@ from collections.abc import Callable, Sequence
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-__all__ = ["READOUT_GRID_S", "choose_readout", "refine_pose", "reprojection_rms", "to_mid_row", "unroll",
-           "velocities"]
+__all__ = ["READOUT_GRID_S", "READOUT_MAX_S", "choose_readout", "refine_pose", "reprojection_rms", "to_mid_row",
+           "unroll", "valid_readout", "velocities"]
 
 READOUT_GRID_S = (0.0, 0.01, 0.02, 0.03, 0.04)  # a global shutter to a slow 30 Hz sensor (Kinect v1 ~20 ms)
+READOUT_MAX_S = 0.1  # the longest readout a setting may give (a 10 Hz sensor's whole frame)
+
+
+def valid_readout(value) -> bool:
+    """Whether `value` is a readout a setting may hold: seconds in [0, READOUT_MAX_S] (not a bool, not NaN)."""
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and 0.0 <= float(value) <= READOUT_MAX_S
 
 
 def velocities(times: np.ndarray, poses: np.ndarray, breaks: np.ndarray | None = None
@@ -50,6 +55,8 @@ def velocities(times: np.ndarray, poses: np.ndarray, breaks: np.ndarray | None =
 
     # each neighbouring pair's motion once (scipy's Rotation, batched): rotation vector / dt in the earlier frame's
     # camera frame, translation / dt in the world's
+    from scipy.spatial.transform import Rotation  # here: 0.35-0.6 s to import, not on the tracker's start-up
+
     pair = ok[:-1] & ok[1:] & ~cut[1:n] & (np.diff(times) > 0) if n > 1 else np.zeros(0, bool)
     rot, lin = np.zeros((max(n - 1, 0), 3)), np.zeros((max(n - 1, 0), 3))
     if pair.any():
@@ -84,6 +91,8 @@ def to_mid_row(uv: np.ndarray, z: np.ndarray | None, K: np.ndarray, motion: tupl
     depth = None if z is None else np.asarray(z, np.float64)
     if readout_s == 0 or not len(uv) or not (omega.any() or v.any()):
         return uv.copy(), (None if depth is None else rays * depth[:, None])
+    from scipy.spatial.transform import Rotation
+
     dt = readout_s * (uv[:, 1] - (height - 1) / 2) / height
     turned = Rotation.from_rotvec(omega[None] * dt[:, None]).apply(rays)
     known = np.zeros(len(uv), bool) if depth is None else depth > 0

@@ -60,6 +60,7 @@ from photoloc.data.files import (
 from photoloc.data.frames import resize_image
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, LocalFeatures, lift, root_sift, sift
+from photoloc.shutter import READOUT_MAX_S, valid_readout
 
 __all__ = ["file_sha256", "MAP_FILES", "MAP_FORMAT", "MAP_VERSION", "MapConfig", "Map", "build_map",
            "check_map_target",
@@ -112,9 +113,8 @@ class MapConfig:
             raise ConfigError(f"map.jpeg_chroma: must be one of {sorted(_CHROMA)}, got {self.jpeg_chroma!r}")
         if isinstance(self.max_overlap, bool) or not 0.0 < float(self.max_overlap) <= 1.0:
             raise ConfigError(f"map.max_overlap: must be in (0, 1], got {self.max_overlap!r}")
-        r = self.readout_s
-        if isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= float(r) <= 0.1:
-            raise ConfigError(f"map.readout_s: must be seconds in [0, 0.1], got {r!r}")
+        if not valid_readout(self.readout_s):
+            raise ConfigError(f"map.readout_s: must be seconds in [0, {READOUT_MAX_S}], got {self.readout_s!r}")
         size = tuple(self.descriptor_size)
         if len(size) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 32 for s in size):
             raise ConfigError("map.descriptor_size: must be (width, height), integers >= 32, "
@@ -440,7 +440,7 @@ class Map:
         """The colour camera's rolling-shutter readout (s) the map was built with (MapConfig.readout_s; 0 for maps
         from before it)."""
         r = self.manifest["settings"].get("readout_s", 0.0)
-        return float(r) if isinstance(r, (int, float)) and not isinstance(r, bool) and 0.0 <= r <= 0.1 else 0.0
+        return float(r) if valid_readout(r) else 0.0
 
     @property
     def depth_range(self) -> tuple[float, float]:

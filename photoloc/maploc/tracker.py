@@ -52,7 +52,7 @@ from photoloc.maploc.calibration import CalibrationConfig, check_views
 from photoloc.maploc.features import FeatureConfig, XFeatDetector, detect, extract, lift, match
 from photoloc.maploc.localizer import MapLocalizer, PnPAnswer, PnPEvidence, no_points
 from photoloc.poses import Posed, pose_error
-from photoloc.shutter import unroll, velocities
+from photoloc.shutter import READOUT_MAX_S, unroll, valid_readout, velocities
 
 __all__ = ["FEATURES", "METHODS", "MOTIONS", "STATES", "TrackerConfig", "TrackResult", "Tracker"]
 
@@ -160,9 +160,9 @@ class TrackerConfig:
                 or not 0.0 <= self.flow_min_coverage <= 1.0):
             raise ConfigError(f"tracker.flow_min_coverage: must be None or a number in [0, 1], got "
                               f"{self.flow_min_coverage!r}")
-        r = self.readout_s
-        if r is not None and (isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= float(r) <= 0.1):
-            raise ConfigError(f"tracker.readout_s: must be None (the map's) or seconds in [0, 0.1], got {r!r}")
+        if self.readout_s is not None and not valid_readout(self.readout_s):
+            raise ConfigError(f"tracker.readout_s: must be None (the map's) or seconds in [0, {READOUT_MAX_S}], got "
+                              f"{self.readout_s!r}")
         for name in ("relocalize", "asynchronous", "flow_chain"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"tracker.{name}: must be a bool, got {getattr(self, name)!r}")

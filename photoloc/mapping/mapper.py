@@ -40,7 +40,15 @@ from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, extract
 from photoloc.mapping.frontend import Edge, Keyframe, Relative, depth_at, make_keyframe, relative_pose, track_flow
 from photoloc.poses import pose_error, rotation_angle_deg
-from photoloc.shutter import choose_readout, refine_pose, reprojection_rms, to_mid_row, velocities
+from photoloc.shutter import (
+    READOUT_MAX_S,
+    choose_readout,
+    refine_pose,
+    reprojection_rms,
+    to_mid_row,
+    valid_readout,
+    velocities,
+)
 
 __all__ = ["MapperConfig", "MappingResult", "Mapper", "estimate_readout", "frame_timestamps"]
 
@@ -137,9 +145,9 @@ class MapperConfig:
         if len(size) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 32 for s in size):
             raise ConfigError(f"mapper.descriptor_size: must be (width, height) >= 32, got {self.descriptor_size!r}")
         object.__setattr__(self, "descriptor_size", size)
-        r = self.readout_s
-        if r is not None and (isinstance(r, bool) or not isinstance(r, (int, float)) or not 0 <= r <= 0.1):
-            raise ConfigError(f"mapper.readout_s: must be None (estimated) or seconds in [0, 0.1], got {r!r}")
+        if self.readout_s is not None and not valid_readout(self.readout_s):
+            raise ConfigError(f"mapper.readout_s: must be None (estimated) or seconds in [0, {READOUT_MAX_S}], got "
+                              f"{self.readout_s!r}")
 
 
 @dataclass
@@ -528,36 +536,30 @@ class Mapper:
         residual would drag the keyframes: a synthetic room's 450 frames, 6 mm -> 41 cm), where the keyframes stay
         connected without them -> how many (report: edges_rejected_by_pose_graph, by kind). Not the front end's
         edges: checked against the chain as they were made (TUM's fast turns: a local edge 3 deg off is real)."""
-        cfg = self.cfg
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
 
-        def off(e: Edge) -> bool:
-            dist, angle = pose_error(e.T_ab, np.linalg.inv(poses[e.a]) @ poses[e.b])
-            return dist > cfg.edge_max_jump_m or angle > cfg.edge_max_jump_deg
+        ids = {k: j for j, k in enumerate(poses)}
 
         def components(edges: list[Edge]) -> int:
-            parent = {k: k for k in poses}
-
-            def root(k: int) -> int:
-                while parent[k] != k:
-                    parent[k] = parent[parent[k]]
-                    k = parent[k]
-                return k
-            for e in edges:
-                if e.a in parent and e.b in parent:
-                    parent[root(e.a)] = root(e.b)
-            return len({root(k) for k in poses})
+            pairs = np.array([(ids[e.a], ids[e.b]) for e in edges if e.a in ids and e.b in ids],
+                             np.int64).reshape(-1, 2)
+            graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(ids), len(ids)))
+            return connected_components(graph, directed=False)[0]
 
         # loops and relocalizations only: the front end's edges were checked against the chain as they were made
-        suspect = [e for e in self.edges if e.kind in ("loop", "reloc") and e.a in poses and e.b in poses and off(e)]
+        suspect = {id(e) for e in self.edges if e.kind in ("loop", "reloc") and e.a in poses and e.b in poses
+                   and not self._agrees(e.T_ab, np.linalg.inv(poses[e.a]) @ poses[e.b])}
         if not suspect:
             return 0
-        kept = [e for e in self.edges if not any(e is x for x in suspect)]
+        kept = [e for e in self.edges if id(e) not in suspect]
         if components(kept) > components(self.edges):  # only they join some keyframes: nothing to check them by
             return 0
-        self.edges = kept
         rejected = self.stats.setdefault("edges_rejected_by_pose_graph", {})
-        for e in suspect:
-            rejected[e.kind] = rejected.get(e.kind, 0) + 1
+        for e in self.edges:
+            if id(e) in suspect:
+                rejected[e.kind] = rejected.get(e.kind, 0) + 1
+        self.edges = kept
         return len(suspect)
 
     def _optimise(self) -> dict[int, np.ndarray]:
