@@ -247,6 +247,80 @@ def test_bad_input(store):
         Mapper().run(frames, times=np.zeros(len(frames)))
 
 
+def _write_sequence(folder: Path, scene: SyntheticScene, poses: np.ndarray, rng, inverted: bool = False) -> None:
+    folder.mkdir(parents=True)
+    for i, pose in enumerate(poses):
+        hits, rgb = scene._trace(pose)
+        rgb = 255 - rgb if inverted else rgb
+        depth = scene.config.kinect.apply(hits.depth, scene.layout.scene.incidence_cos(hits), rng)
+        stem = folder / f"frame-{i:06d}"
+        cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(f"{stem}.depth.png", np.round(depth * 1000).astype(np.uint16))
+        np.savetxt(f"{stem}.pose.txt", pose)
+
+
+@pytest.fixture(scope="module")
+def two_rooms(tmp_path_factory) -> tuple[Path, np.ndarray, np.ndarray]:
+    """ROOT/tworooms: seq-01 24 frames of one room, seq-02 14 frames of another, its colours inverted (the
+    synthetic rooms share their wall textures: look-alikes that geometry cannot refute; inverted, nothing matches),
+    both in the training split -> (root, poses of seq-01, poses of seq-02)."""
+    from photoloc.data.camera import save_calibration
+
+    root = tmp_path_factory.mktemp("tworooms") / "data"
+    folder = root / "tworooms"
+    a = SyntheticScene(SynthConfig(width=W, height=H, kinect_depth=True), seed=0)
+    b = SyntheticScene(SynthConfig(width=W, height=H, kinect_depth=True), seed=7)
+    pa = loop_poses(a.trajectories()[0][0], N)[:24]
+    pb = loop_poses(b.trajectories()[0][0], N)[:14]
+    rng = np.random.default_rng(0)
+    _write_sequence(folder / "seq-01", a, pa, rng)
+    _write_sequence(folder / "seq-02", b, pb, rng, inverted=True)
+    (folder / "TrainSplit.txt").write_text("sequence1\nsequence2\n")
+    (folder / "TestSplit.txt").write_text("sequence1\n")
+    save_calibration(a.calibration, folder)
+    return root, pa, pb
+
+
+def test_a_segment_that_never_joins_gets_its_own_map_and_a_mapped_map_is_rebuilt_in_place(two_rooms, tmp_path,
+                                                                                           monkeypatch, capsys):
+    """Two rooms in one recording: the second cannot be relocalized against the first nor joined by a loop, so it
+    is a segment of its own: reported with its size, its trajectory in its own frame and its own map, which
+    localizes its frames; the main map holds the first room only. The same command again replaces the mapped map
+    (its trajectory, report and segment maps are photoloc's); a user's file in it is refused before any mapping."""
+    root, pa, pb = two_rooms
+    monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "two.map"
+    cmd = ["map", "build", "--data", str(root), "--scene", "tworooms", "--poses", "estimate", "--out", str(out)]
+    assert main(cmd) == 0
+    r = json.loads((out / "mapping.json").read_text())
+    assert r["tracked_in_main"] == 24 and len(r["unjoined_segments"]) == 1, r["segments"]
+    seg = r["unjoined_segments"][0]
+    assert (seg["first_frame"], seg["last_frame"], seg["frames"]) == (24, 37, 14)
+    assert seg["map"] == f"segment-{seg['segment']}"
+    printed = capsys.readouterr().out
+    assert "never joined the main one" in printed and f"its own map in segment-{seg['segment']}" in printed
+    _, main_poses = read_trajectory(out / "trajectory.txt")
+    assert len(main_poses) == 24 and ate(main_poses, pa) < 0.01
+    _, seg_poses = read_trajectory(out / f"trajectory-segment-{seg['segment']}.txt")
+    assert len(seg_poses) == 14 and ate(seg_poses, pb) < 0.01  # right in its own frame
+    loc = MapLocalizer(out / seg["map"])
+    assert len(loc.map) <= 14
+    store = FrameStore.open(root, "tworooms", "train", FrameSettings(W, H), cache_dir=tmp_path / "c", progress=False)
+    frame = store.frame(24 + 9)
+    res = loc.localize(frame.image, frame.K)
+    assert res.stage.startswith("pnp") and np.linalg.norm(res.pose[:3, 3] - seg_poses[9][:3, 3]) < 0.02, res
+    assert MapLocalizer(out).localize(frame.image, frame.K).confidence < 0.5  # not a place of the main map
+
+    assert main(cmd) == 0  # again: a mapped map is replaced, segment maps and all
+    assert json.loads((out / "mapping.json").read_text())["unjoined_segments"][0]["map"] == seg["map"]
+    (out / "notes.txt").write_text("mine")
+    capsys.readouterr()
+    assert main(cmd) == 2
+    err = capsys.readouterr()
+    assert "notes.txt" in err.err and "refusing to replace it" in err.err and "mapping:" not in err.err + err.out
+    assert (out / "notes.txt").read_text() == "mine"
+
+
 def test_a_rolling_shutter_is_estimated_and_corrected():
     """A fast turn (up to ~100 deg/s) rendered row band by row band, the rows exposed over 30 ms (Kinect-like
     depth taken with them): the readout estimated from the bundle adjustment's residual is ~30 ms, and with it the

@@ -38,6 +38,7 @@ import os
 import shutil
 import time
 import zlib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -554,13 +555,14 @@ class Map:
 MAP_FILES = frozenset({"manifest.json", *(f"{name}.npy" for name in _ARRAYS), *_V1_FILES})
 
 
-def check_map_target(out: Path, overwrite: bool = False) -> None:
+def check_map_target(out: Path, overwrite: bool = False, also: Callable[[Path], bool] | None = None) -> None:
     """Whether `out` may be (re)placed by a map -> DataError naming it if not. Only a folder photoloc wrote is
     replaced: a photoloc map's manifest.json and the map's own array files (MAP_FILES), nothing else (a
     user's index.html, notes, an eval report: refused even with `overwrite`, nothing is deleted), and its
     arrays must match the SHA-256 digests its manifest records of what photoloc wrote (the marker); one that
-    does not (edited or damaged) is replaced only with `overwrite`. Called before the build, not after an hour
-    of it."""
+    does not (edited or damaged) is replaced only with `overwrite`. also(path): True for an entry the caller
+    writes into the map folder itself (photoloc.mapping's trajectory and report), replaced with it. Called before
+    the build, not after an hour of it."""
     if not out.exists() and not out.is_symlink():
         return
     if not out.is_dir():
@@ -579,7 +581,8 @@ def check_map_target(out: Path, overwrite: bool = False) -> None:
     if tag != MAP_FORMAT:
         raise DataError(f"holds a manifest.json that is not a photoloc map's (format {tag!r}): refusing to replace "
                         "the folder", out)
-    foreign = [e for e in entries if e not in MAP_FILES or not (out / e).is_file() or (out / e).is_symlink()]
+    foreign = [e for e in entries if (e not in MAP_FILES or not (out / e).is_file() or (out / e).is_symlink())
+               and not (also is not None and not (out / e).is_symlink() and also(out / e))]
     if foreign:
         raise DataError(f"is a photoloc map folder that also holds files photoloc did not write "
                         f"({', '.join(foreign[:5])}{', ...' if len(foreign) > 5 else ''}): refusing to replace it "

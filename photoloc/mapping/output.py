@@ -4,6 +4,8 @@ built by photoloc.maploc.map.build_map with the estimated poses), and beside its
     MAP/trajectory.txt       every mapped frame, TUM format `timestamp tx ty tz qx qy qz qw` (camera-to-world,
                              the first frame's camera at the origin)
     MAP/trajectory-segment-S.txt   each segment never joined to the main one, in its own frame
+    MAP/segment-S/           ... and of those with SEGMENT_MAP_MIN_FRAMES frames or more, their own photoloc map
+                             (in their own frame; `photoloc localize --map MAP/segment-S`)
     MAP/mapping.json         the Mapper's report (keyframes, edges, loops found / accepted, segments,
                              residuals before / after, seconds per stage)
     MAP/mapping.md           the same, readable
@@ -26,10 +28,36 @@ from photoloc.data.files import write_folder_atomic
 from photoloc.errors import DataError
 from photoloc.mapping.mapper import MappingResult, frame_timestamps
 
-__all__ = ["MAPPING_FILES", "PosedStore", "map_and_write", "plot_trajectory", "report_markdown",
-           "write_mapping"]
+__all__ = ["MAPPING_FILES", "SEGMENT_MAP_MIN_FRAMES", "PosedStore", "check_mapping_target", "map_and_write",
+           "plot_trajectory", "report_markdown", "write_mapping"]
 
 MAPPING_FILES = ("trajectory.txt", "mapping.json", "mapping.md", "trajectory.png")
+SEGMENT_MAP_MIN_FRAMES = 10  #: an unjoined segment this long gets its own map (shorter: its trajectory only)
+
+
+def _own(path: Path) -> bool:
+    """Whether `path`, inside a map folder, is what write_mapping writes beside the map's arrays: the trajectory,
+    the report, a segment's trajectory, a segment's map (a replaceable photoloc map itself)."""
+    from photoloc.maploc.map import check_map_target
+
+    name = path.name
+    if path.is_file():
+        return name in MAPPING_FILES or (name.startswith("trajectory-segment-") and name.endswith(".txt"))
+    if path.is_dir() and name.startswith("segment-") and name[8:].isdigit():
+        try:
+            check_map_target(path, False, _own)
+        except DataError:
+            return False
+        return True
+    return False
+
+
+def check_mapping_target(out: str | os.PathLike, overwrite: bool = False) -> None:
+    """Whether `out` may be (re)placed by write_mapping (photoloc.maploc.map.check_map_target, with the mapping's
+    own files: a mapped map is replaced like a map) -> DataError naming it if not. Before the mapping, not after."""
+    from photoloc.maploc.map import check_map_target
+
+    check_map_target(Path(out), overwrite, _own)
 
 
 class PosedStore:
@@ -71,9 +99,10 @@ def report_markdown(report: dict) -> str:
              + "".join(f"; {n} {kind} edges dropped after the pose graph (it contradicts them)"
                        for kind, n in (r.get("edges_rejected_by_pose_graph") or {}).items()),
              f"- relocalizations: {r['relocalizations']}; frames without depth: {r['frames_without_depth']}",
-             f"- segments: {len(r['segments'])}" + (f", NOT joined to the main one: "
-                                                   f"{[(s['segment'], s['frames']) for s in r['unjoined_segments']]}"
-                                                   if r["unjoined_segments"] else " (all joined)"),
+             f"- segments: {len(r['segments'])}" + (", NOT joined to the main one: " + "; ".join(
+                 f"segment {s['segment']} ({s['frames']} frames" + (f", its own map {s['map']})" if s.get("map")
+                                                                     else ")") for s in r["unjoined_segments"])
+                 if r["unjoined_segments"] else " (all joined)"),
              "", "## Residuals", "",
              f"- tracking PnP reprojection error, median: {_f(res['tracking_pnp_px_median'])} px "
              f"(inlier threshold {res['pnp_threshold_px']} px; near it: wrong intrinsics or depth)",
@@ -147,12 +176,10 @@ def write_mapping(store, result: MappingResult, out: str | os.PathLike, build=No
     build(posed_store, folder, readout_s): how the map is built (default: build_map with MapConfig()), with the
     readout the mapper used (its estimate; 0: none)."""
     from photoloc.data.tum import trajectory_text
-    from photoloc.maploc.map import MAP_FILES, MapConfig, build_map, check_map_target
+    from photoloc.maploc.map import MapConfig, build_map
 
     out = Path(out)
-    own = out.is_dir() and all(e.name in MAP_FILES or e.name in MAPPING_FILES
-                               or e.name.startswith("trajectory-segment-") for e in out.iterdir())
-    check_map_target(out, overwrite or own)  # a mapped map (its trajectory, report) is replaced like a map
+    check_mapping_target(out, overwrite)
     frames = result.frames_in_main()
     if len(frames) == 0:
         raise DataError("the mapper found no pose for any frame: nothing to build", out)
@@ -160,18 +187,29 @@ def write_mapping(store, result: MappingResult, out: str | os.PathLike, build=No
     report = dict(result.report, timestamps="recording" if recorded else "frame index / 30 Hz")
     readout = float((report.get("rolling_shutter") or {}).get("readout_s") or 0.0)
 
-    def write(tmp: Path) -> None:
-        posed = PosedStore(store, frames, result.poses[frames])
+    def build_into(indices: np.ndarray, poses: np.ndarray, folder: Path) -> None:
+        posed = PosedStore(store, indices, poses)
         if build is None:
-            build_map(posed, tmp, MapConfig(readout_s=readout), progress=progress, overwrite=True)
+            build_map(posed, folder, MapConfig(readout_s=readout), progress=progress, overwrite=True)
         else:
-            build(posed, tmp, readout)
+            build(posed, folder, readout)
+
+    def write(tmp: Path) -> None:
+        build_into(frames, result.poses[frames], tmp)
         (tmp / "trajectory.txt").write_text(trajectory_text(times[frames], result.poses[frames],
                                                             "photoloc map build --poses estimate"))
         for s, poses in result.segment_poses.items():
             sel = np.flatnonzero(result.segment == s)
             (tmp / f"trajectory-segment-{s}.txt").write_text(
                 trajectory_text(times[sel], poses[sel], f"segment {s}, not joined to the main one: its own frame"))
+            entry = next(u for u in report["unjoined_segments"] if u["segment"] == s)
+            entry["map"] = None
+            if len(sel) >= SEGMENT_MAP_MIN_FRAMES:  # its own map: its frames can be localized, in its own frame
+                try:
+                    build_into(sel, poses[sel], tmp / f"segment-{s}")
+                    entry["map"] = f"segment-{s}"
+                except DataError as e:  # e.g. no 3D point: the main map does not depend on it
+                    entry["map_refused"] = str(e)
         (tmp / "mapping.json").write_text(json.dumps(report, indent=2, default=_json))
         (tmp / "mapping.md").write_text(report_markdown(report))
         plot_trajectory(result, tmp / "trajectory.png")
@@ -195,6 +233,7 @@ def map_and_write(root, scene: str | None, split: str, out: str | os.PathLike, b
     and print the report's summary."""
     from photoloc.mapping.mapper import Mapper, MapperConfig
 
+    check_mapping_target(out, overwrite)  # before the mapping, not after it
     if store is None:
         from photoloc.maploc.map import scene_store
 
@@ -211,8 +250,11 @@ def map_and_write(root, scene: str | None, split: str, out: str | os.PathLike, b
     if readout is not None:
         how = "estimated" if r["rolling_shutter"]["estimated"] else "given"
         print(f"rolling shutter: readout {1000 * readout:.0f} ms ({how}; 0: a global shutter)")
-    for s in r["unjoined_segments"]:
+    for s in result.report["unjoined_segments"]:
+        own = (f"; its own map in {s['map']}" if s.get("map") else
+               f"; too short for a map of its own (< {SEGMENT_MAP_MIN_FRAMES} frames)" if "map_refused" not in s else
+               f"; no map of its own ({s['map_refused']})")
         print(f"  segment {s['segment']}: frames {s['first_frame']}-{s['last_frame']} ({s['frames']}) never joined "
-              f"the main one: left out of the map, its trajectory in trajectory-segment-{s['segment']}.txt")
+              f"the main one: left out of the map, its trajectory in trajectory-segment-{s['segment']}.txt{own}")
     print(f"wrote {out} (trajectory.txt, mapping.json, mapping.md, trajectory.png)")
     return result
