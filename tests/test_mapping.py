@@ -1,7 +1,8 @@
 """photoloc.mapping: the Mapper on a small synthetic room whose trajectory returns to its start (exact ground
 truth): ATE after SE(3) alignment, a loop found and accepted, the first pose at the identity, a black burst
 relocalized, `photoloc map build --poses estimate` writing a map that MapLocalizer opens with trajectory.txt and
-the report, and bad input (no depth, zero depth, a size change, bad settings)."""
+the report (and a segment that never joins as a map of its own; rebuilt in place), and bad input (no depth, zero
+depth, a size change, bad settings)."""
 
 from __future__ import annotations
 
@@ -30,6 +31,20 @@ pytestmark = pytest.mark.slow  # a rendered room, mapped once through the CLI an
 W, H, N = 320, 240, 48
 
 
+def _write_sequence(folder: Path, scene: SyntheticScene, poses: np.ndarray, rng, inverted: bool = False) -> None:
+    """FOLDER/frame-NNNNNN.{color,depth,pose} of `scene` seen from `poses` (Kinect-like depth; inverted: 255 - the
+    colours)."""
+    folder.mkdir(parents=True)
+    for i, pose in enumerate(poses):
+        hits, rgb = scene._trace(pose)
+        rgb = 255 - rgb if inverted else rgb
+        depth = scene.config.kinect.apply(hits.depth, scene.layout.scene.incidence_cos(hits), rng)
+        stem = folder / f"frame-{i:06d}"
+        cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(f"{stem}.depth.png", np.round(depth * 1000).astype(np.uint16))
+        np.savetxt(f"{stem}.pose.txt", pose)
+
+
 @pytest.fixture(scope="module")
 def room(tmp_path_factory) -> tuple[Path, np.ndarray]:
     """ROOT/loop in the 7-Scenes layout: N frames (Kinect-like depth) of a loop, seq-01 the training split."""
@@ -38,19 +53,11 @@ def room(tmp_path_factory) -> tuple[Path, np.ndarray]:
     scene = SyntheticScene(SynthConfig(width=W, height=H, kinect_depth=True), seed=0)
     root = tmp_path_factory.mktemp("mapping") / "data"
     folder = root / "loop"
-    (folder / "seq-01").mkdir(parents=True)
+    poses = loop_poses(scene.trajectories()[0][0], N)
+    _write_sequence(folder / "seq-01", scene, poses, np.random.default_rng(0))
     (folder / "TrainSplit.txt").write_text("sequence1\n")
     (folder / "TestSplit.txt").write_text("sequence1\n")
     save_calibration(scene.calibration, folder)
-    poses = loop_poses(scene.trajectories()[0][0], N)
-    rng = np.random.default_rng(0)
-    for i, pose in enumerate(poses):
-        hits, rgb = scene._trace(pose)
-        depth = scene.config.kinect.apply(hits.depth, scene.layout.scene.incidence_cos(hits), rng)
-        stem = folder / "seq-01" / f"frame-{i:06d}"
-        cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        cv2.imwrite(f"{stem}.depth.png", np.round(depth * 1000).astype(np.uint16))
-        np.savetxt(f"{stem}.pose.txt", pose)
     return root, poses
 
 
@@ -245,18 +252,6 @@ def test_bad_input(store):
         MapperConfig(readout_s=-0.01)
     with pytest.raises(DataError, match="increasing timestamps"):
         Mapper().run(frames, times=np.zeros(len(frames)))
-
-
-def _write_sequence(folder: Path, scene: SyntheticScene, poses: np.ndarray, rng, inverted: bool = False) -> None:
-    folder.mkdir(parents=True)
-    for i, pose in enumerate(poses):
-        hits, rgb = scene._trace(pose)
-        rgb = 255 - rgb if inverted else rgb
-        depth = scene.config.kinect.apply(hits.depth, scene.layout.scene.incidence_cos(hits), rng)
-        stem = folder / f"frame-{i:06d}"
-        cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        cv2.imwrite(f"{stem}.depth.png", np.round(depth * 1000).astype(np.uint16))
-        np.savetxt(f"{stem}.pose.txt", pose)
 
 
 @pytest.fixture(scope="module")
