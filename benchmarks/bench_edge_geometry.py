@@ -28,8 +28,16 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.bench_mapping import sevenscenes, synthetic, tum
-from benchmarks.common import REPO, default_root, default_tum, record, write_results
+from benchmarks.common import (
+    REPO,
+    default_root,
+    default_tum,
+    mapping_sevenscenes,
+    mapping_synthetic,
+    mapping_tum,
+    record,
+    write_results,
+)
 from photoloc.mapping import Mapper, MapperConfig
 from photoloc.poses import pose_error
 
@@ -70,23 +78,30 @@ def recording_row(data: dict, reference: str) -> dict:
 
     criteria = reg.ICPConvergenceCriteria(max_iteration=30)
     errors: dict[str, list] = {name: [] for name in ROWS}
+    failed = dict.fromkeys(ROWS, 0)
     t0 = time.perf_counter()
     for e in mapper.edges:
         if e.a not in poses or e.b not in poses:
             continue
         ref = np.linalg.inv(gt[kf[e.a].frame]) @ gt[kf[e.b].frame]
-        icp = reg.registration_icp(cloud(e.b), cloud(e.a), 0.03, e.T_ab, reg.TransformationEstimationPointToPlane(),
-                                   criteria).transformation
-        coloured = reg.registration_colored_icp(cloud(e.b), cloud(e.a), 0.03, e.T_ab,
-                                                reg.TransformationEstimationForColoredICP(), criteria).transformation
-        for name, T in zip(ROWS, (np.linalg.inv(poses[e.a]) @ poses[e.b], e.T_ab, icp, coloured)):
+        aligned_T = []
+        for k, estimation in enumerate((reg.TransformationEstimationPointToPlane(),
+                                        reg.TransformationEstimationForColoredICP())):
+            register = reg.registration_icp if k == 0 else reg.registration_colored_icp
+            try:
+                aligned_T.append(register(cloud(e.b), cloud(e.a), 0.03, e.T_ab, estimation, criteria).transformation)
+            except RuntimeError:  # Open3D: no correspondence within 3 cm: the alignment keeps its start
+                aligned_T.append(e.T_ab)
+                failed[ROWS[2 + k]] += 1
+        for name, T in zip(ROWS, (np.linalg.inv(poses[e.a]) @ poses[e.b], e.T_ab, *aligned_T)):
             errors[name].append([float(x) for x in pose_error(np.asarray(T), ref)])
     aligned = time.perf_counter() - t0
     rows = {}
     for name, errs in errors.items():
         a = np.asarray(errs, float).reshape(-1, 2)
-        rows[name] = {"edges": len(a), "median_m": float(np.median(a[:, 0])), "median_deg": float(np.median(a[:, 1])),
-                      "mean_m": float(a[:, 0].mean()), "mean_deg": float(a[:, 1].mean())}
+        rows[name] = {"edges": len(a), "failed": failed[name], "median_m": float(np.median(a[:, 0])),
+                      "median_deg": float(np.median(a[:, 1])), "mean_m": float(a[:, 0].mean()),
+                      "mean_deg": float(a[:, 1].mean())}
     print(data["name"], {k: round(v["median_m"] * 1000, 1) for k, v in rows.items()}, flush=True)
     return {"name": data["name"], "reference": reference, "rows": rows, "mapping_seconds": round(mapped, 1),
             "alignment_seconds": round(aligned, 1)}
@@ -123,11 +138,11 @@ def main(argv: list[str] | None = None) -> int:
     info = {**record(__spec__.name, argv), "recordings": []}
     datasets = []
     if "tum" in only and args.tum.is_dir():
-        datasets += [(tum(args.tum, args.cache, c), "motion capture (independent)") for c in ("fr1", "ros")]
+        datasets += [(mapping_tum(args.tum, args.cache, c), "motion capture (independent)") for c in ("fr1", "ros")]
     if "synthetic" in only:
-        datasets.append((synthetic(args.synthetic_frames, (640, 480)), "exact (rendered)"))
+        datasets.append((mapping_synthetic(args.synthetic_frames, (640, 480)), "exact (rendered)"))
     if "7scenes" in only and args.sevenscenes.is_dir():
-        datasets += [(d, "KinectFusion (depth ICP)") for d in sevenscenes(args.sevenscenes, args.cache)]
+        datasets += [(d, "KinectFusion (depth ICP)") for d in mapping_sevenscenes(args.sevenscenes, args.cache)]
     for data, reference in datasets:
         info["recordings"].append(recording_row(data, reference))
         info["wall_seconds"] = time.perf_counter() - started

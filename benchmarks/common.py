@@ -311,3 +311,78 @@ def reusable_map(path: Path, store, descriptor_size: tuple[int, int] | None = No
             and (jpeg_quality is None or the_map.manifest["encoding"]["jpeg_quality"] == jpeg_quality)
             and (jpeg_chroma is None or the_map.manifest["encoding"].get("jpeg_chroma", "420") == jpeg_chroma))
     return the_map if same else None
+
+
+# --- recordings for the mapping benchmarks (bench_mapping, bench_edge_geometry): each a dict {"name",
+# "frames": [(rgb HxWx3 uint8, depth HxW m, K 3x3)], "gt": Nx4x4 camera-to-world, "times": N s} ------------------
+def mapping_synthetic(n: int, size: tuple[int, int], seed: int = 1, depth_lag: float = 0.0) -> dict:
+    """A synthetic room: n frames of a loop, Kinect-like depth, the second half under another lighting.
+    depth_lag: each depth image is rendered this many frames later than its colour image (the pose interpolated),
+    as an unsynchronised RGB-D camera pairs them; the ground truth stays the colour camera's."""
+    from photoloc.data.synth import SynthConfig, SyntheticScene
+    from photoloc.data.synth.motion import loop_poses
+    from photoloc.poses import interpolate_poses
+
+    scene = SyntheticScene(SynthConfig(width=size[0], height=size[1], kinect_depth=True, lighting_change=True),
+                           seed=seed)
+    poses = loop_poses(scene.trajectories()[0][0], n, radius=0.4, yaw_deg=30.0)
+    t = np.arange(n, dtype=np.float64)
+    _, lagged = interpolate_poses(t, poses, np.clip(t + depth_lag, 0, n - 1))
+    rng = np.random.default_rng(seed)
+    frames = []
+    for i, pose in enumerate(poses):
+        light = None if i < n // 2 else 1
+        hits, rgb = scene._trace(pose, light)
+        if depth_lag:
+            hits, _ = scene._trace(lagged[i], light)
+        depth = scene.config.kinect.apply(hits.depth, scene.layout.scene.incidence_cos(hits), rng)
+        frames.append((rgb, depth.astype(np.float32), scene.K.copy()))
+    lag = f", depth {depth_lag:g} frames late" if depth_lag else ""
+    return {"name": f"synthetic room ({n} frames, loop, lighting change{lag})", "frames": frames, "gt": poses,
+            "times": np.arange(n) / 30.0}
+
+
+def mapping_kinect_room(synth_dir: Path) -> dict:
+    """benchmarks.bench_maploc's synthetic Kinect room (Kinect-like depth, a lighting change; rendered into
+    synth_dir when absent): its training split's three sequences as one stream, returns and look-alike places
+    (a loop 0.85 m off passed the front end's drift bound there)."""
+    args = argparse.Namespace(root=None, scene="redkitchen", synth="kinect", synth_dir=synth_dir, tune=False, every=1)
+    use_synth(args)
+    store, _, _ = stores(args)
+    frames = [(f.image, f.depth, f.K) for f in (store.frame(i) for i in range(len(store)))]
+    return {"name": f"synthetic Kinect room, its training split as one stream ({len(frames)} frames, 3 sequences)",
+            "frames": frames, "gt": store.poses(), "times": np.arange(len(frames)) / 30.0}
+
+
+def mapping_tum(root: Path, cache: Path, calibration: str = "ros") -> dict:
+    """The TUM sample read with `calibration` ("ros": the benchmark's recommended 525 px pinhole, as recorded; a
+    distorted one such as "fr1": undistorted on read)."""
+    from photoloc.data.frames import FrameSettings
+    from photoloc.data.recording import RecordingSettings
+    from photoloc.data.tum import open_tum
+
+    options = RecordingSettings(calibration=calibration, undistort=calibration != "ros")
+    store = open_tum(root, "all", FrameSettings(640, 480), options, cache_dir=cache / calibration, progress=False)
+    frames = [(f.image, f.depth, f.K) for f in (store.frame(i) for i in range(len(store)))]
+    how = "the ROS default 525 px, as recorded" if calibration == "ros" else f"{calibration}, undistorted"
+    return {"name": f"TUM fr1/rpy sample ({len(frames)} frames), calibration {how}", "frames": frames,
+            "gt": store.poses(), "times": np.array([r.timestamp for r in store.records])}
+
+
+def mapping_sevenscenes(root: Path, cache: Path) -> list[dict]:
+    from photoloc.data.cache import FrameStore
+    from photoloc.data.camera import load_calibration
+    from photoloc.data.frames import FrameSettings
+    from photoloc.data.sevenscenes import list_frames
+
+    out = []
+    records = list_frames(root, "redkitchen", "all")
+    calibration = load_calibration(root / "redkitchen")
+    for seq in sorted({r.sequence for r in records}):
+        recs = [r for r in records if r.sequence == seq]
+        store = FrameStore.from_records(recs, calibration, FrameSettings(640, 480, register_depth=True),
+                                        cache_dir=cache, progress=False, split=seq)
+        frames = [(f.image, f.depth, f.K) for f in (store.frame(i) for i in range(len(store)))]
+        out.append({"name": f"7-Scenes RedKitchen {seq} ({len(frames)} frames)", "frames": frames,
+                    "gt": store.poses(), "times": np.arange(len(frames)) / 30.0, "sequence": seq})
+    return out
