@@ -174,7 +174,8 @@ def write_mapping(store, result: MappingResult, out: str | os.PathLike, build=No
     """Write the map of `store`'s frames with the estimated poses (the main segment's) into `out`, with
     trajectory.txt, mapping.json / .md and trajectory.png (module docstring); all or nothing.
     build(posed_store, folder, readout_s): how the map is built (default: build_map with MapConfig()), with the
-    readout the mapper used (its estimate; 0: none)."""
+    readout the mapper used (its estimate; 0: none). Each of result.report's unjoined segments gains "map" (its
+    own map's folder name in `out`, or None) and, where its build was refused, "map_refused" (why)."""
     from photoloc.data.tum import trajectory_text
     from photoloc.maploc.map import MapConfig, build_map
 
