@@ -440,11 +440,14 @@ def _run_map_build(args: argparse.Namespace) -> int:
         readout = estimate_readout(store, progress=True)
         print(f"rolling shutter: readout {1000 * readout:.1f} ms (estimated from the frames)")
 
+    from photoloc.mapping.output import mapping_entry
+
     def build(frames, out, readout_s=readout if isinstance(readout, float) else 0.0):
         return build_scene_map(args.data, args.scene, out, split=split, checkpoint=args.checkpoint,
                                every=args.every, image_scale=args.image_scale, max_keypoints=args.max_keypoints,
                                overwrite=args.overwrite or estimate, store=frames, jpeg_quality=args.jpeg_quality,
-                               jpeg_chroma=args.jpeg_chroma, max_overlap=args.max_overlap, readout_s=readout_s)
+                               jpeg_chroma=args.jpeg_chroma, max_overlap=args.max_overlap, readout_s=readout_s,
+                               also=mapping_entry)  # a map made by --poses estimate is replaced, trajectory and all
 
     if estimate:
         from photoloc.mapping import map_and_write

@@ -281,7 +281,8 @@ def test_a_segment_that_never_joins_gets_its_own_map_and_a_mapped_map_is_rebuilt
     """Two rooms in one recording: the second cannot be relocalized against the first nor joined by a loop, so it
     is a segment of its own: reported with its size, its trajectory in its own frame and its own map, which
     localizes its frames; the main map holds the first room only. The same command again replaces the mapped map
-    (its trajectory, report and segment maps are photoloc's); a user's file in it is refused before any mapping."""
+    (its trajectory, report and segment maps are photoloc's), so does a build from the recorded poses; a user's file
+    in it is refused before any mapping."""
     root, pa, pb = two_rooms
     monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "two.map"
@@ -308,6 +309,9 @@ def test_a_segment_that_never_joins_gets_its_own_map_and_a_mapped_map_is_rebuilt
 
     assert main(cmd) == 0  # again: a mapped map is replaced, segment maps and all
     assert json.loads((out / "mapping.json").read_text())["unjoined_segments"][0]["map"] == seg["map"]
+    assert main(cmd[:-4] + ["--out", str(out)]) == 0  # from the recorded poses: the mapped map is replaced too
+    assert not (out / "trajectory.txt").exists() and not (out / seg["map"]).exists()
+    assert len(MapLocalizer(out).map) > 24  # both rooms: the recorded poses put them side by side
     (out / "notes.txt").write_text("mine")
     capsys.readouterr()
     assert main(cmd) == 2

@@ -758,7 +758,8 @@ def _write_manifest(tmp: Path, store: FrameStore, cfg: MapConfig, descriptor: De
 
 
 def build_map(store: FrameStore, out: str | os.PathLike, cfg: MapConfig = MapConfig(),
-              descriptor: DescriptorModel | None = None, progress: bool = True, overwrite: bool = False) -> Map:
+              descriptor: DescriptorModel | None = None, progress: bool = True, overwrite: bool = False,
+              also: Callable[[Path], bool] | None = None) -> Map:
     """Build a map of every `cfg.every`-th frame of `store` (less those that overlap the last keyframe by
     cfg.max_overlap or more: select_keyframes) into the folder `out` and open it:
     check_map_target -> _write_keyframes (features, lifting, images, depth, descriptors) -> the arrays ->
@@ -767,7 +768,8 @@ def build_map(store: FrameStore, out: str | os.PathLike, cfg: MapConfig = MapCon
     store: frames at the source size (features are detected there), with depth registered to colour. A store
     whose depth is not registered to its colour images (7-Scenes with data.register_depth=false) is refused:
     its 3D points would sit 10-20 px off the keypoints. A build that finds no 3D point is refused (DataError).
-    overwrite: replace a map folder that also holds other files (never a folder that is not a map)."""
+    overwrite: replace a map folder that also holds other files (never a folder that is not a map); also: the
+    entries besides the map's own that photoloc wrote there and that go with it (check_map_target)."""
     from photoloc.data.sevenscenes import registers_depth
 
     if not isinstance(cfg, MapConfig):
@@ -776,7 +778,7 @@ def build_map(store: FrameStore, out: str | os.PathLike, cfg: MapConfig = MapCon
         raise ConfigError(f"{store.scene_dir}: the depth of this scene is not registered to its colour images and "
                           "registration is off (register_depth=false); a map needs registered depth")
     out = Path(out)
-    check_map_target(out, overwrite)
+    check_map_target(out, overwrite, also)
     descriptor = descriptor or DescriptorModel.imagenet(cfg.descriptor_size)
     keep = select_keyframes(store, cfg.every, cfg.max_overlap)
     W, H = store.settings.width, store.settings.height
@@ -813,12 +815,14 @@ def build_scene_map(root: str | os.PathLike, scene: str, out: str | os.PathLike,
                     checkpoint: str | os.PathLike | None = None, every: int = 1, image_scale: float = 0.5,
                     max_keypoints: int = 2000, progress: bool = True, overwrite: bool = False,
                     store: FrameStore | None = None, jpeg_quality: int = 95, max_overlap: float = 1.0,
-                    jpeg_chroma: str = "444", readout_s: float = 0.0) -> Map:
+                    jpeg_chroma: str = "444", readout_s: float = 0.0, also: Callable[[Path], bool] | None = None
+                    ) -> Map:
     """`photoloc map build`: the map of ROOT/scene's `split` at the scene's colour resolution, depth registered
     (or of `store`, e.g. a recording opened by photoloc.data.formats at its own size; root/scene then unused).
 
     checkpoint: global descriptors from that trained regressor's trunk at its input size (else ImageNet
-    EfficientNet-Lite0 at MapConfig.descriptor_size)."""
+    EfficientNet-Lite0 at MapConfig.descriptor_size); also: as build_map's."""
+    check_map_target(Path(out), overwrite, also)  # before the frames are read
     store = scene_store(root, scene, split, progress) if store is None else store
     cfg = MapConfig(every=every, image_scale=image_scale, features=FeatureConfig(max_keypoints=max_keypoints),
                     jpeg_quality=jpeg_quality, jpeg_chroma=jpeg_chroma, max_overlap=max_overlap, readout_s=readout_s)
@@ -829,4 +833,4 @@ def build_scene_map(root: str | os.PathLike, scene: str, out: str | os.PathLike,
         model = Checkpoint.read(checkpoint).build_model()
         h, w = getattr(model, "input_size", None) or (cfg.descriptor_size[1], cfg.descriptor_size[0])
         descriptor = DescriptorModel.from_checkpoint(model, checkpoint, (int(w), int(h)), file_sha256(checkpoint))
-    return build_map(store, out, cfg, descriptor, progress, overwrite)
+    return build_map(store, out, cfg, descriptor, progress, overwrite, also)

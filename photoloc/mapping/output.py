@@ -29,13 +29,13 @@ from photoloc.errors import DataError
 from photoloc.mapping.mapper import MappingResult, frame_timestamps
 
 __all__ = ["MAPPING_FILES", "SEGMENT_MAP_MIN_FRAMES", "PosedStore", "check_mapping_target", "map_and_write",
-           "plot_trajectory", "report_markdown", "write_mapping"]
+           "mapping_entry", "plot_trajectory", "report_markdown", "write_mapping"]
 
 MAPPING_FILES = ("trajectory.txt", "mapping.json", "mapping.md", "trajectory.png")
 SEGMENT_MAP_MIN_FRAMES = 10  #: an unjoined segment this long gets its own map (shorter: its trajectory only)
 
 
-def _own(path: Path) -> bool:
+def mapping_entry(path: Path) -> bool:
     """Whether `path`, inside a map folder, is what write_mapping writes beside the map's arrays: the trajectory,
     the report, a segment's trajectory, a segment's map (a replaceable photoloc map itself)."""
     from photoloc.maploc.map import check_map_target
@@ -45,7 +45,7 @@ def _own(path: Path) -> bool:
         return name in MAPPING_FILES or (name.startswith("trajectory-segment-") and name.endswith(".txt"))
     if path.is_dir() and name.startswith("segment-") and name[8:].isdigit():
         try:
-            check_map_target(path, False, _own)
+            check_map_target(path, False, mapping_entry)
         except DataError:
             return False
         return True
@@ -57,7 +57,7 @@ def check_mapping_target(out: str | os.PathLike, overwrite: bool = False) -> Non
     own files: a mapped map is replaced like a map) -> DataError naming it if not. Before the mapping, not after."""
     from photoloc.maploc.map import check_map_target
 
-    check_map_target(Path(out), overwrite, _own)
+    check_map_target(Path(out), overwrite, mapping_entry)
 
 
 class PosedStore:
