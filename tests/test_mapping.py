@@ -153,6 +153,19 @@ def test_frames_out_of_order_or_duplicated_are_relocalized_not_guessed(store, ro
     assert t < 0.005 and r < 0.5  # the same frame, the same pose
 
 
+def test_a_fast_camera_over_repeated_texture_is_not_locked_onto_the_next_brick():
+    """A synthetic loop in 30 frames (~8 cm / 6 deg a frame, brick walls): KLT started at the last positions locks
+    onto the next period of the texture everywhere at once, and its PnP accepts a pose 21 cm off (the map ended at
+    7 cm ATE); retried from the constant-velocity prediction where it strays from it, the frames stay right."""
+    from benchmarks.common import mapping_synthetic
+
+    data = mapping_synthetic(30, (640, 480), seed=1)
+    result = Mapper().run(data["frames"], times=data["times"])
+    assert result.tracked.all() and result.report["flow_retried"] >= 1
+    t = data["times"]
+    assert trajectory_metrics(t, result.poses, t, data["gt"], align=True)["ape_translation_m"]["rmse"] < 0.005
+
+
 def test_an_edge_that_contradicts_the_chain_is_dropped(store, room, monkeypatch):
     """A wrong PnP between keyframes (here: every local edge moved 0.5 m, as repeated texture can do) must not pull
     the graph: such edges disagree with the front end's chain and are dropped, the trajectory stays right; with

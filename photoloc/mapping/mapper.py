@@ -1,11 +1,13 @@
 """Mapping without poses: an RGB-D frame sequence -> every frame's camera-to-world pose, as a short composition:
 
     front end      each frame tracked against the current keyframe (KLT flow + PnP through the keyframe's depth,
-                   photoloc.mapping.frontend); a new keyframe when the view moved (translation / rotation) or the
-                   followed points thin out; its edge to the keyframe it came from re-solved with SIFT matches
-                   and the flow together, plus "local" edges to the few keyframes before; when tracking fails, a
-                   relocalization against the keyframes so far (the last ones and those the global descriptor
-                   retrieves); when that fails too, a new segment (joined to the others only by a verified loop)
+                   photoloc.mapping.frontend; started again from the constant-velocity prediction where its pose
+                   strays from it, the one with more inliers kept); a new keyframe when the view moved
+                   (translation / rotation) or the followed points thin out; its edge to the keyframe it came
+                   from re-solved with SIFT matches and the flow together, plus "local" edges to the few
+                   keyframes before; when tracking fails, a relocalization against the keyframes so far (the
+                   last ones and those the global descriptor retrieves); when that fails too, a new segment
+                   (joined to the others only by a verified loop)
     photometric    (photometric=True) the paper's L_P + L_S (photoloc.maploc.refine) refining each
                    keyframe-to-keyframe edge through the older keyframe's depth
     loops          retrieval of older keyframes by the global descriptor (DescriptorModel.imagenet, as the map),
@@ -268,7 +270,7 @@ class Mapper:
         self.size: tuple[int, int] | None = None
         self.counts = {"relocalized": 0, "segments_started": 0, "loop_candidates": 0, "loop_verified": 0,
                        "loop_accepted": 0, "loop_rejected_jump": 0, "local_edges": 0, "depth_frames_zero": 0,
-                       "edges_rejected_jump": 0, "frames_resolved_readout": 0}
+                       "edges_rejected_jump": 0, "frames_resolved_readout": 0, "flow_retried": 0}
         self.photometric: list[dict] = []
         self.seconds = {"flow": 0.0, "keyframes": 0.0, "relocalization": 0.0, "loops": 0.0, "photometric": 0.0,
                         "descriptor": 0.0}
@@ -311,6 +313,17 @@ class Mapper:
             t = time.perf_counter()
             rel, idx, uv = track_flow(key, grey, self.track_idx, self.track_uv, K, self.size, cfg.flow_window,
                                       cfg.flow_levels, cfg.pnp_threshold_px, cfg.min_inliers, cfg.depth_range)
+            # far from the constant-velocity prediction: KLT again from the corners' predicted positions, the one
+            # with more PnP inliers kept (a fast camera over repeated texture lets KLT lock onto the next brick
+            # everywhere at once: a synthetic loop at ~8 cm / 6 deg a frame had two 21 cm edges, 7 cm ATE)
+            predicted = self._predicted(i, key)
+            if predicted is not None and (rel.T is None or not self._agrees(rel.T, predicted)):
+                retry = track_flow(key, grey, self.track_idx, self._project(key, predicted, K), K, self.size,
+                                   cfg.flow_window, cfg.flow_levels, cfg.pnp_threshold_px, cfg.min_inliers,
+                                   cfg.depth_range)
+                if retry[0].T is not None and (rel.T is None or retry[0].evidence.inliers > rel.evidence.inliers):
+                    rel, idx, uv = retry
+                    self.counts["flow_retried"] += 1
             self.seconds["flow"] += time.perf_counter() - t
             if rel.T is not None:
                 self.track_idx, self.track_uv = idx, uv
@@ -324,6 +337,24 @@ class Mapper:
                     self._new_keyframe(i, rgb, depth, K, grey, key, rel)
                 return
         self._relocalize(i, rgb, depth, K, grey)
+
+    def _predicted(self, i: int, key: Keyframe) -> np.ndarray | None:
+        """Frame i's pose in `key`'s camera frame by constant velocity from frames i-2 and i-1 (tracked in this
+        segment, evenly spaced in time), else None."""
+        if (i < 2 or self.breaks[i - 1] or self.rel[i - 1] is None or self.rel[i - 2] is None
+                or not 0.8 <= (self.times[i] - self.times[i - 1]) / (self.times[i - 1] - self.times[i - 2]) <= 1.25):
+            return None
+        before, last = (self.init[self.rel[j][0]] @ self.rel[j][1] for j in (i - 2, i - 1))  # segment frame
+        return np.linalg.inv(self.init[key.id]) @ last @ np.linalg.inv(before) @ last
+
+    def _project(self, key: Keyframe, T: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """The followed corners' projections into a frame at pose T (key's camera frame), else their last positions."""
+        w2c = np.linalg.inv(T)
+        xyz = key.corner_xyz[self.track_idx].astype(np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
+        front = xyz[:, 2] > 1e-3
+        uv = self.track_uv.astype(np.float64).copy()
+        uv[front] = xyz[front, :2] / xyz[front, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        return uv.astype(np.float32)
 
     def _has_depth(self, depth: np.ndarray) -> bool:
         return float((depth > 0).mean()) >= self.cfg.min_depth_fraction
@@ -713,7 +744,7 @@ class Mapper:
             "loops": {"candidates": self.counts["loop_candidates"], "verified": self.counts["loop_verified"],
                       "accepted": self.counts["loop_accepted"], "rejected_jump": self.counts["loop_rejected_jump"]},
             "relocalizations": self.counts["relocalized"], "segments": segments,
-            "edges_rejected_jump": self.counts["edges_rejected_jump"],
+            "edges_rejected_jump": self.counts["edges_rejected_jump"], "flow_retried": self.counts["flow_retried"],
             "edges_rejected_by_pose_graph": self.stats.get("edges_rejected_by_pose_graph", {}),
             "unjoined_segments": [s for s in segments if not s["main"]],
             "frames_without_depth": self.counts["depth_frames_zero"],
