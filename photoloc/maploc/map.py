@@ -822,8 +822,9 @@ def build_scene_map(root: str | os.PathLike, scene: str, out: str | os.PathLike,
 
     checkpoint: global descriptors from that trained regressor's trunk at its input size (else ImageNet
     EfficientNet-Lite0 at MapConfig.descriptor_size); also: as build_map's."""
-    check_map_target(Path(out), overwrite, also)  # before the frames are read
-    store = scene_store(root, scene, split, progress) if store is None else store
+    if store is None:
+        check_map_target(Path(out), overwrite, also)  # before the frames are read (build_map checks it again)
+        store = scene_store(root, scene, split, progress)
     cfg = MapConfig(every=every, image_scale=image_scale, features=FeatureConfig(max_keypoints=max_keypoints),
                     jpeg_quality=jpeg_quality, jpeg_chroma=jpeg_chroma, max_overlap=max_overlap, readout_s=readout_s)
     descriptor = None

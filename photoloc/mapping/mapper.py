@@ -40,7 +40,16 @@ import torch
 
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, extract
-from photoloc.mapping.frontend import Edge, Keyframe, Relative, depth_at, make_keyframe, relative_pose, track_flow
+from photoloc.mapping.frontend import (
+    Edge,
+    Keyframe,
+    Relative,
+    depth_at,
+    make_keyframe,
+    project,
+    relative_pose,
+    track_flow,
+)
 from photoloc.poses import pose_error, rotation_angle_deg
 from photoloc.shutter import (
     READOUT_MAX_S,
@@ -349,12 +358,8 @@ class Mapper:
 
     def _project(self, key: Keyframe, T: np.ndarray, K: np.ndarray) -> np.ndarray:
         """The followed corners' projections into a frame at pose T (key's camera frame), else their last positions."""
-        w2c = np.linalg.inv(T)
-        xyz = key.corner_xyz[self.track_idx].astype(np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
-        front = xyz[:, 2] > 1e-3
-        uv = self.track_uv.astype(np.float64).copy()
-        uv[front] = xyz[front, :2] / xyz[front, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-        return uv.astype(np.float32)
+        uv, front = project(key.corner_xyz[self.track_idx], T, K)
+        return np.where(front[:, None], uv, self.track_uv).astype(np.float32)
 
     def _has_depth(self, depth: np.ndarray) -> bool:
         return float((depth > 0).mean()) >= self.cfg.min_depth_fraction
@@ -471,10 +476,8 @@ class Mapper:
                 self.rel[i], self.method[i] = (key.id, rel.T), "relocalized"
                 self.obs[i] = (rel.uv, rel.xyz, rel.uv_key)
                 self.active = key
-                cam = key.corner_xyz @ np.linalg.inv(rel.T)[:3, :3].T + np.linalg.inv(rel.T)[:3, 3]
-                front = cam[:, 2] > 1e-3
-                uv = (cam[front, :2] / cam[front, 2:]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-                self.track_idx, self.track_uv = np.flatnonzero(front), uv.astype(np.float32)
+                uv, front = project(key.corner_xyz, rel.T, K)
+                self.track_idx, self.track_uv = np.flatnonzero(front), uv[front].astype(np.float32)
             return
         if self._has_depth(depth) and self._new_keyframe(i, rgb, depth, K, grey, None, None) is not None:
             return
