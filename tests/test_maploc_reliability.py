@@ -93,6 +93,28 @@ def test_case01_pnp_counts_each_query_keypoint_once():
     assert one_per_keypoint(np.zeros((4, 2)), pts).tolist() == [0]
 
 
+def test_one_per_keypoint_keeps_the_candidate_most_others_agree_with_in_every_group():
+    """The vectorised groups against the definition, one group at a time: of a 2D point's 3D candidates (input
+    order) the first of those with the most candidates within agree_m; groups of 1 to 6, many points."""
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        n = int(rng.integers(1, 400))
+        uv = rng.integers(0, 30, (n, 2)).astype(float)
+        xyz = rng.normal(0, 0.05, (n, 3))
+        expected = []
+        for key in np.unique(uv, axis=0):
+            idx = np.flatnonzero((uv == key).all(axis=1))
+            support = [(np.linalg.norm(xyz[idx] - xyz[i], axis=1) < 0.05).sum() for i in idx]
+            expected.append(idx[int(np.argmax(support))])
+        assert one_per_keypoint(uv, xyz).tolist() == sorted(expected)
+    # one keypoint with 300 candidates (groups then go ~11 at a time), 40 with 2: candidate 1 of 2 far off the first
+    uv = np.concatenate([np.zeros((300, 2)), np.repeat(np.arange(1, 41), 2)[:, None] * [1.0, 0.0]])
+    xyz = np.concatenate([rng.normal(0, 0.001, (300, 3)) + [0, 0, 9.0], np.tile([[0, 0, 1.0], [0, 0, 1.02]], (40, 1))])
+    xyz[0] = [5, 5, 5]  # the big group's first candidate agrees with none: its second is kept
+    kept = one_per_keypoint(uv, xyz).tolist()
+    assert kept[0] == 1 and kept[1:] == list(range(300, 380, 2))
+
+
 def test_case01_pnp_inliers_at_implausible_depth_do_not_count():
     rng = np.random.default_rng(1)
     world = np.c_[rng.uniform(-1, 1, 40), rng.uniform(-0.7, 0.7, 40), rng.uniform(2, 4, 40)]

@@ -265,11 +265,19 @@ def one_per_keypoint(points2d: np.ndarray, points3d: np.ndarray, agree_m: float 
     chosen = first.astype(np.int64)
     order = np.argsort(inverse.ravel(), kind="stable")  # the correspondences grouped by 2D point, in input order
     starts = np.concatenate([[0], np.cumsum(counts)])
-    for g in np.flatnonzero(counts > 1):
-        idx = order[starts[g]:starts[g + 1]]
+    multi = np.flatnonzero(counts > 1)
+    width = int(counts.max())
+    step = max(1, (1 << 20) // (width * width))  # groups at a time, padded to the largest: <= ~1M pairs
+    for begin in range(0, len(multi), step):  # (one group at a time cost ~30 ms an anchor: ~1000 groups)
+        groups = multi[begin:begin + step]
+        n = counts[groups][:, None]
+        column = np.arange(int(n.max()))[None, :]
+        valid = column < n  # G x W: a real candidate, not padding
+        idx = order[starts[groups][:, None] + np.minimum(column, n - 1)]
         P = points3d[idx]
-        support = (np.linalg.norm(P[:, None] - P[None], axis=2) < agree_m).sum(axis=1)
-        chosen[g] = idx[int(np.argmax(support))]
+        agree = (np.linalg.norm(P[:, :, None] - P[:, None, :], axis=3) < agree_m) & valid[:, None, :]
+        support = np.where(valid, agree.sum(axis=2), -1)
+        chosen[groups] = idx[np.arange(len(groups)), np.argmax(support, axis=1)]
     return np.sort(chosen)
 
 
