@@ -7,9 +7,11 @@ as well as the map built from the ground-truth (KinectFusion) poses.
 The Mapper maps the training split (seq-01, 03, 04, 06 in one stream, their pose files unused: the jumps between
 sequences are relocalized or become segments); its main segment's poses are aligned to the ground truth by evo's
 SE(3) Umeyama alignment (no scale) over the frames both have, and the map of those frames is built with them
-(MapConfig(every=N), the same settings as the ground-truth map). Both maps localize the test queries with the
-default MapLocalizer (retrieval + PnP, refinement where PnP fails); median translation / rotation error and recall
-at 5 cm / 5 deg against the test split's ground truth. Target: the estimated-pose map within 10 % of the other.
+(MapConfig(every=N), the same settings as the ground-truth map); a second map from the same poses aligned on their
+orientations as well (align_poses), which fix the frame's rotation where positions only do through their errors.
+The maps localize the test queries with the default MapLocalizer (retrieval + PnP,
+refinement where PnP fails); median translation / rotation error and recall at 5 cm / 5 deg against the test split's
+ground truth. Target: the estimated-pose map within 10 % of the other.
 Writes benchmarks/results/mapping_chain.json and .md.
 
     .venv/bin/python -m benchmarks.bench_mapping_chain --synthetic --work /work/exp-chain/synthetic   (~15 min)
@@ -58,6 +60,31 @@ def align(est: np.ndarray, ref: np.ndarray) -> np.ndarray:
     M = np.eye(4)
     M[:3, :3], M[:3, 3] = R, tr
     return M @ est
+
+
+def align_poses(est: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """est (Nx4x4 c2w) moved into ref's frame by the rotation that best maps its orientations onto ref's (scipy's
+    chordal mean of the world offsets R_ref R_est^T), then the translation that best maps its positions (their mean
+    offset): positions fix a frame's rotation only through their errors' pattern; orientations fix it directly."""
+    from scipy.spatial.transform import Rotation
+
+    M = np.eye(4)
+    M[:3, :3] = Rotation.from_matrix(ref[:, :3, :3] @ np.transpose(est[:, :3, :3], (0, 2, 1))).mean().as_matrix()
+    M[:3, 3] = np.mean(ref[:, :3, 3] - est[:, :3, 3] @ M[:3, :3].T, axis=0)
+    return M @ est
+
+
+def training_errors(est: np.ndarray, ref: np.ndarray) -> dict:
+    """RMSE position (m) and median rotation (deg) of aligned poses est against ref (Nx4x4 each)."""
+    t, r = zip(*(pose_error(a, b) for a, b in zip(est, ref)))
+    return {"rmse_t_m": round(float(np.sqrt(np.mean(np.square(t)))), 4), "median_r_deg": round(float(np.median(r)), 3)}
+
+
+def within_10_percent(e: dict, g: dict) -> dict:
+    """The target: the estimated-pose map's figures within 10 % of the ground-truth map's."""
+    return {"median_t": e["median_t_m"] <= 1.1 * g["median_t_m"],
+            "median_r": e["median_r_deg"] <= 1.1 * g["median_r_deg"],
+            "recall": e["recall_5cm_5deg"] >= 0.9 * g["recall_5cm_5deg"]}
 
 
 def localize(map_path: Path, queries) -> dict:
@@ -428,15 +455,19 @@ def main(argv: list[str] | None = None) -> int:
     queries = FrameStore.from_records(list_frames(args.root, args.scene, "test")[::args.query_every], calibration,
                                       settings, progress=False, split=f"test-every{args.query_every}")
     cfg = MapConfig(every=args.every)
+    by_poses = align_poses(result.poses[frames], gt[frames])
+    info["mapping"]["aligned_on_poses"] = training_errors(by_poses, gt[frames])
+    info["mapping"]["aligned_on_positions"] = training_errors(aligned, gt[frames])
     with tempfile.TemporaryDirectory() as tmp:
         build_map(PosedStore(train, frames, gt[frames]), Path(tmp) / "gt.map", cfg, progress=False)
         build_map(PosedStore(train, frames, aligned), Path(tmp) / "est.map", cfg, progress=False)
+        build_map(PosedStore(train, frames, by_poses), Path(tmp) / "est-poses.map", cfg, progress=False)
         info["ground_truth_map"] = localize(Path(tmp) / "gt.map", queries)
         info["estimated_map"] = localize(Path(tmp) / "est.map", queries)
-    g, e = info["ground_truth_map"], info["estimated_map"]
-    info["within_10_percent"] = {
-        "median_t": e["median_t_m"] <= 1.1 * g["median_t_m"], "median_r": e["median_r_deg"] <= 1.1 * g["median_r_deg"],
-        "recall": e["recall_5cm_5deg"] >= 0.9 * g["recall_5cm_5deg"]}
+        info["estimated_map_aligned_on_poses"] = localize(Path(tmp) / "est-poses.map", queries)
+    g, e, ep = info["ground_truth_map"], info["estimated_map"], info["estimated_map_aligned_on_poses"]
+    info["within_10_percent"] = within_10_percent(e, g)
+    info["within_10_percent_aligned_on_poses"] = within_10_percent(ep, g)
     md = [f"# The chain: a map from estimated poses vs one from ground-truth poses ({title})", "",
           f"Command: `{info['command']}`  ", f"Machine: {info['machine']['cpu']}, load at start "
           f"{info['machine']['load_average_at_start']}; git {info['commit']}.", "",
@@ -447,8 +478,17 @@ def main(argv: list[str] | None = None) -> int:
           f"{e['queries']} test queries (every {args.query_every}-th).", "",
           "| map | median t (m) | median r (deg) | recall 5 cm / 5 deg |", "|---|---|---|---|",
           f"| ground-truth poses | {g['median_t_m']} | {g['median_r_deg']} | {g['recall_5cm_5deg']:.1%} |",
-          f"| estimated poses (aligned) | {e['median_t_m']} | {e['median_r_deg']} | {e['recall_5cm_5deg']:.1%} |",
-          "", f"Within 10 %: {info['within_10_percent']}", ""]
+          f"| estimated poses, aligned on positions (evo's Umeyama) | {e['median_t_m']} | {e['median_r_deg']} | "
+          f"{e['recall_5cm_5deg']:.1%} |",
+          f"| estimated poses, aligned on poses (orientations, then positions) | {ep['median_t_m']} | "
+          f"{ep['median_r_deg']} | {ep['recall_5cm_5deg']:.1%} |", "",
+          f"Within 10 %: aligned on positions {info['within_10_percent']}; aligned on poses "
+          f"{info['within_10_percent_aligned_on_poses']}.", "",
+          "The training frames' own error after each alignment (the Mapper's poses against the ground truth; the "
+          "alignment's only input): on positions "
+          f"{info['mapping']['aligned_on_positions']}; on poses {info['mapping']['aligned_on_poses']}. Both "
+          "alignments use the training frames only; the frame is a gauge (any rigid motion of the map is as good), "
+          "and positions fix its rotation only through the pattern of their errors.", ""]
     write_results(REPO / "benchmarks" / "results", name, info, "\n".join(md))
     return 0
 
