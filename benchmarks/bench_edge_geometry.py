@@ -73,7 +73,7 @@ def recording_row(data: dict, reference: str) -> dict:
 
     def cloud(k: int):
         if k not in clouds:
-            clouds[k] = _cloud(o3d, kf[k].image, kf[k].depth, kf[k].K)
+            clouds[k] = _cloud(o3d, data["frames"][kf[k].frame][0], kf[k].depth, kf[k].K)  # its colour: the input
         return clouds[k]
 
     criteria = reg.ICPConvergenceCriteria(max_iteration=30)

@@ -126,6 +126,24 @@ def test_the_map_localizes(mapped, store):
     assert res.stage.startswith("pnp") and np.linalg.norm(res.pose[:3, 3] - poses[30][:3, 3]) < 0.02, res
 
 
+def test_keyframes_keep_their_colour_image_only_for_the_photometric_edges(store, room):
+    """By default a keyframe drops its RGB image once its global descriptor is computed (~0.9 MB each at 640x480:
+    nothing reads it again); with photometric=True the edges' L_P + L_S need it, keep it, and refine every
+    keyframe edge of the chain (their costs reported), the trajectory still right."""
+    frames = frames_of(store)[:16]
+    mapper = Mapper(MapperConfig(bundle_adjustment=False))
+    plain = mapper.run(frames)
+    assert len(mapper.keyframes) >= 2 and all(k.image is None for k in mapper.keyframes.values())
+    mapper = Mapper(MapperConfig(bundle_adjustment=False, photometric=True))
+    refined = mapper.run(frames)
+    assert all(k.image is not None and k.image.shape == frames[0][0].shape for k in mapper.keyframes.values())
+    report = refined.report["photometric"]
+    assert report["edges"] == len(mapper.keyframes) - 1
+    assert report["cost_after_mean"] <= report["cost_before_mean"]
+    assert plain.tracked.all() and refined.tracked.all()
+    assert ate(refined.poses, room[1][:16]) < 0.015
+
+
 def test_a_black_burst_is_relocalized(store, room):
     frames = frames_of(store)[:32]
     for i in range(12, 15):

@@ -30,14 +30,15 @@ _EYE = np.eye(4)
 @dataclass
 class Keyframe:
     """One keyframe. id: its number (order of creation); frame: the input frame it is; segment: the segment it
-    started in; image HxWx3 uint8, grey HxW uint8, depth HxW float32 m (0 invalid), K 3x3; kp Mx2 px / desc MxD
-    RootSIFT / xyz Mx3 m (camera frame): its SIFT keypoints with valid depth; corners Cx2 px / corner_xyz Cx3 m:
-    the KLT corners with valid depth; global_desc: C float32 unit vector (or None before it is computed)."""
+    started in; image HxWx3 uint8 (None once described, unless the photometric edges need it), grey HxW uint8,
+    depth HxW float32 m (0 invalid), K 3x3; kp Mx2 px / desc MxD RootSIFT / xyz Mx3 m (camera frame): its SIFT
+    keypoints with valid depth; corners Cx2 px / corner_xyz Cx3 m: the KLT corners with valid depth; global_desc:
+    C float32 unit vector (or None before it is computed)."""
 
     id: int
     frame: int
     segment: int
-    image: np.ndarray
+    image: np.ndarray | None
     grey: np.ndarray
     depth: np.ndarray
     K: np.ndarray

@@ -406,6 +406,8 @@ class Mapper:
         t = time.perf_counter()
         new.global_desc = self._describe(rgb)
         self.seconds["descriptor"] += time.perf_counter() - t
+        if not cfg.photometric:  # only the photometric edges read it again: ~0.9 MB a keyframe kept for nothing
+            new.image = None
         self._loops(new)
         self.active = new
         self.track_idx = np.arange(len(new.corners))
