@@ -22,7 +22,8 @@ error of their own of a few cm). Writes benchmarks/results/mapping_chain_synthet
 
     .venv/bin/python -m benchmarks.bench_mapping_chain --regressor --work /work/exp-chain/regressor   (~35 min)
 
---regressor: the regressor half of the chain. The same mapping and alignment (over the training frames only), then
+--regressor: the regressor half of the chain. The same mapping and alignment on poses (align_poses, over the training
+frames only; until stop 38 on positions alone, which left the training labels 3.45 deg off), then
 the paper suite's "ours, L_D + L_P + L_S" training (benchmarks.paper_settings: PRESET, COMMON, EPOCHS, seed 0,
 runtime.threads=1, validation each epoch as its cell) on the aligned estimated poses, through photoloc.train.train,
 evaluated on the test split against its recorded poses. The estimated poses reach training as a 7-Scenes-layout
@@ -295,8 +296,10 @@ def regressor_markdown(info: dict, train_len: int) -> str:
              f"Mapper on the training split ({train_len} frames, one stream, pose files unused): "
              f"{m['in_main_segment']} in the main segment, {len(m['segments'])} segments, ATE after SE(3) alignment "
              f"(training frames only) {m['ate_rmse_m_main_segment']} m, {m['seconds']} s. Trained on the "
-             f"{info['training_frames']['main_segment']} main-segment frames with their aligned estimated poses "
-             f"({info['training_frames']['left_out']} left out); read back by the 7-Scenes reader: largest pose "
+             f"{info['training_frames']['main_segment']} main-segment frames with their estimated poses aligned "
+             f"on {m.get('training_poses_aligned_on', 'positions')} (on poses: {m.get('aligned_on_poses')}; on "
+             f"positions: {m.get('aligned_on_positions')}) ({info['training_frames']['left_out']} left out); "
+             "read back by the 7-Scenes reader: largest pose "
              f"matrix-element difference {info['scene_check']['max_train_pose_difference']:.1e}.", "",
              f"Training: the paper suite's cell `{ref['cell']}` (preset {tr['preset']}, overrides "
              f"`{' '.join(o for o in tr['overrides'] if o.split('=')[0] not in DATA_KEYS)}`), seed {seed}, "
@@ -447,17 +450,18 @@ def main(argv: list[str] | None = None) -> int:
     aligned = align(result.poses[frames], gt[frames])
     info["mapping"]["ate_rmse_m_main_segment"] = round(float(np.sqrt(np.mean(
         np.sum((aligned[:, :3, 3] - gt[frames][:, :3, 3]) ** 2, axis=1)))), 4)
-    if args.regressor:
-        regressor_chain(args, train, frames, aligned, calibration, settings, info)
+    by_poses = align_poses(result.poses[frames], gt[frames])
+    info["mapping"]["aligned_on_poses"] = training_errors(by_poses, gt[frames])
+    info["mapping"]["aligned_on_positions"] = training_errors(aligned, gt[frames])
+    if args.regressor:  # trained in the frame the orientations fix (a regressor learns the frame's rotation too)
+        info["mapping"]["training_poses_aligned_on"] = "poses"
+        regressor_chain(args, train, frames, by_poses, calibration, settings, info)
         write_results(REPO / "benchmarks" / "results", f"mapping_chain_regressor{suffix(args.seed)}", info,
                       regressor_markdown(info, len(train)))
         return 0
     queries = FrameStore.from_records(list_frames(args.root, args.scene, "test")[::args.query_every], calibration,
                                       settings, progress=False, split=f"test-every{args.query_every}")
     cfg = MapConfig(every=args.every)
-    by_poses = align_poses(result.poses[frames], gt[frames])
-    info["mapping"]["aligned_on_poses"] = training_errors(by_poses, gt[frames])
-    info["mapping"]["aligned_on_positions"] = training_errors(aligned, gt[frames])
     with tempfile.TemporaryDirectory() as tmp:
         build_map(PosedStore(train, frames, gt[frames]), Path(tmp) / "gt.map", cfg, progress=False)
         build_map(PosedStore(train, frames, aligned), Path(tmp) / "est.map", cfg, progress=False)
