@@ -9,9 +9,9 @@ sequences are relocalized or become segments); its main segment's poses are alig
 SE(3) Umeyama alignment (no scale) over the frames both have, and the map of those frames is built with them
 (MapConfig(every=N), the same settings as the ground-truth map); a second map from the same poses aligned on their
 orientations as well (align_poses), which fix the frame's rotation where positions only do through their errors.
-The maps localize the test queries with the default MapLocalizer (retrieval + PnP,
-refinement where PnP fails); median translation / rotation error and recall at 5 cm / 5 deg against the test split's
-ground truth. Target: the estimated-pose map within 10 % of the other.
+The maps localize the test queries with the default MapLocalizer (retrieval + PnP, refinement where PnP fails);
+median translation / rotation error and recall at 5 cm / 5 deg against the test split's ground truth. Target: the
+estimated-pose map within 10 % of the other.
 Writes benchmarks/results/mapping_chain.json and .md.
 
     .venv/bin/python -m benchmarks.bench_mapping_chain --synthetic --work /work/exp-chain/synthetic   (~15 min)
@@ -20,7 +20,7 @@ Writes benchmarks/results/mapping_chain.json and .md.
 whose ground truth is exact, so that the gap shows what the chain itself loses (7-Scenes' KinectFusion poses have an
 error of their own of a few cm). Writes benchmarks/results/mapping_chain_synthetic.json and .md.
 
-    .venv/bin/python -m benchmarks.bench_mapping_chain --regressor --work /work/exp-chain/regressor   (~35 min)
+    .venv/bin/python -m benchmarks.bench_mapping_chain --regressor --work /work/exp-chain/regressor   (~10-15 min)
 
 --regressor: the regressor half of the chain. The same mapping and alignment on poses (align_poses, over the training
 frames only; until stop 38 on positions alone, which left the training labels 3.45 deg off), then
