@@ -7,6 +7,8 @@ ground truth it never sees, beside Open3D's RGB-D odometry and the published row
     .venv/bin/python -m benchmarks.bench_mapping --only 7scenes     # one kind of recording (mapping_7scenes.*)
     .venv/bin/python -m benchmarks.bench_mapping --only 7scenes-stream --no-open3d   # 850 frames in one stream
     .venv/bin/python -m benchmarks.bench_mapping --merge results/mapping_7scenes.json ...   # runs side by side
+    .venv/bin/python -m benchmarks.bench_mapping --only synthetic --synthetic-seeds 1,2,3,4,5,6,7,8,9,10 --no-open3d \
+        --stem mapping_synthetic_seeds                              # ten rooms and loops, not one (~10 min)
 
 Recordings (every frame at 640x480; the poses of the readers are hidden from the mapper and compared only at the
 end): the shared TUM fr1/rpy sample (120 frames, mocap ground truth, the ROS default calibration the benchmark
@@ -224,6 +226,17 @@ def markdown(results: dict) -> str:
                 lines.append(f"| {name} (Kerl et al. 2013, Table III, whole sequence) | {v:.3f} | | | | | | "
                              "published |")
         lines.append("")
+    rooms = [rec for rec in results["recordings"] if rec["name"].startswith("synthetic room (")]
+    if len(rooms) > 1:  # --synthetic-seeds: the rooms side by side, and each step's median over them
+        names = [n for n in rooms[0]["rows"] if all("ate_rmse_m" in r["rows"].get(n, {}) for r in rooms)]
+        lines += [f"## The {len(rooms)} synthetic rooms side by side (ATE RMSE, mm)", "",
+                  "| method | " + " | ".join(r["name"].partition("lighting change")[2].strip(", )") or "seed 1"
+                                             for r in rooms) + " | median |",
+                  "|---|" + "---:|" * (len(rooms) + 1)]
+        for n in names:
+            ates = [1000 * r["rows"][n]["ate_rmse_m"] for r in rooms]
+            lines.append(f"| {n} | " + " | ".join(f"{a:.1f}" for a in ates) + f" | **{np.median(ates):.1f}** |")
+        lines.append("")
     return "\n".join(lines)
 
 
@@ -237,6 +250,8 @@ def main(argv: list[str] | None = None) -> int:
                         "ros: undistorted); the residuals (no ground truth) say which fits")
     p.add_argument("--sevenscenes", type=Path, default=default_root())
     p.add_argument("--synthetic-frames", type=int, default=120)
+    p.add_argument("--synthetic-seeds", default="1",
+                   help="the synthetic room's seeds (comma-separated; each another room and loop): one recording each")
     p.add_argument("--depth-lags", default="",
                    help="also the synthetic room with its depth rendered this many frames late (comma-separated, "
                         "e.g. 0.5,1,2: an unsynchronised RGB-D camera)")
@@ -283,7 +298,9 @@ def main(argv: list[str] | None = None) -> int:
     if "kinect-room" in only:
         datasets.append(("synthetic", mapping_kinect_room(args.synth_dir)))
     if "synthetic" in only or args.quick:
-        datasets.append(("synthetic", mapping_synthetic(60 if args.quick else args.synthetic_frames, (640, 480))))
+        datasets += [("synthetic", mapping_synthetic(60 if args.quick else args.synthetic_frames, (640, 480),
+                                                     seed=int(seed)))
+                     for seed in args.synthetic_seeds.split(",")]
         datasets += [("synthetic", mapping_synthetic(args.synthetic_frames, (640, 480), depth_lag=float(lag)))
                      for lag in args.depth_lags.split(",") if lag]
     if not args.quick:

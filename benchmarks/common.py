@@ -338,7 +338,8 @@ def mapping_synthetic(n: int, size: tuple[int, int], seed: int = 1, depth_lag: f
         depth = scene.config.kinect.apply(hits.depth, scene.layout.scene.incidence_cos(hits), rng)
         frames.append((rgb, depth.astype(np.float32), scene.K.copy()))
     lag = f", depth {depth_lag:g} frames late" if depth_lag else ""
-    return {"name": f"synthetic room ({n} frames, loop, lighting change{lag})", "frames": frames, "gt": poses,
+    which = f", seed {seed}" if seed != 1 else ""
+    return {"name": f"synthetic room ({n} frames, loop, lighting change{lag}{which})", "frames": frames, "gt": poses,
             "times": np.arange(n) / 30.0}
 
 
