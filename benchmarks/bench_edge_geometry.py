@@ -85,14 +85,14 @@ def recording_row(data: dict, reference: str) -> dict:
             continue
         ref = np.linalg.inv(gt[kf[e.a].frame]) @ gt[kf[e.b].frame]
         aligned_T = []
-        for k, estimation in enumerate((reg.TransformationEstimationPointToPlane(),
-                                        reg.TransformationEstimationForColoredICP())):
-            register = reg.registration_icp if k == 0 else reg.registration_colored_icp
+        for name, register, estimation in (
+                (ROWS[2], reg.registration_icp, reg.TransformationEstimationPointToPlane()),
+                (ROWS[3], reg.registration_colored_icp, reg.TransformationEstimationForColoredICP())):
             try:
                 aligned_T.append(register(cloud(e.b), cloud(e.a), 0.03, e.T_ab, estimation, criteria).transformation)
             except RuntimeError:  # Open3D: no correspondence within 3 cm: the alignment keeps its start
                 aligned_T.append(e.T_ab)
-                failed[ROWS[2 + k]] += 1
+                failed[name] += 1
         for name, T in zip(ROWS, (np.linalg.inv(poses[e.a]) @ poses[e.b], e.T_ab, *aligned_T)):
             errors[name].append([float(x) for x in pose_error(np.asarray(T), ref)])
     aligned = time.perf_counter() - t0

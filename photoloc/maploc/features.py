@@ -16,7 +16,7 @@ import numpy as np
 
 from photoloc.errors import ConfigError, DataError
 
-__all__ = ["FeatureConfig", "LocalFeatures", "XFeatDetector", "detect", "extract", "match", "lift"]
+__all__ = ["FeatureConfig", "LocalFeatures", "XFeatDetector", "detect", "extract", "match", "lift", "project"]
 
 
 @dataclass(frozen=True)
@@ -182,6 +182,16 @@ def match(query: np.ndarray, database: np.ndarray, ratio: float = 0.8, mutual: b
         keep = back == iq
         iq, idb = iq[keep], idb[keep]
     return (iq, idb) if len(iq) else empty
+
+
+def project(points: np.ndarray, c2w: np.ndarray, K: np.ndarray, near: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """lift's inverse: points Nx3 m seen by a camera at c2w (4x4 camera-to-world, in the points' frame) through K
+    -> (uv Nx2 px float64, front N bool: more than `near` metres in front of it; uv is meaningless elsewhere)."""
+    w2c = np.linalg.inv(np.asarray(c2w, np.float64))
+    cam = np.asarray(points, np.float64).reshape(-1, 3) @ w2c[:3, :3].T + w2c[:3, 3]
+    front = cam[:, 2] > near
+    uv = cam[:, :2] / np.where(front, cam[:, 2], 1.0)[:, None] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    return uv, front
 
 
 def lift(keypoints: np.ndarray, depth: np.ndarray, K: np.ndarray, c2w: np.ndarray,

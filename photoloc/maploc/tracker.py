@@ -49,7 +49,7 @@ from photoloc.choices import FEATURES, METHODS, MOTIONS
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.anchor import AnchorJob, AnchorWorker
 from photoloc.maploc.calibration import CalibrationConfig, check_views
-from photoloc.maploc.features import FeatureConfig, XFeatDetector, detect, extract, lift, match
+from photoloc.maploc.features import FeatureConfig, XFeatDetector, detect, extract, lift, match, project
 from photoloc.maploc.localizer import MapLocalizer, PnPAnswer, PnPEvidence, no_points
 from photoloc.poses import Posed, pose_error
 from photoloc.shutter import READOUT_MAX_S, unroll, valid_readout, velocities
@@ -323,17 +323,12 @@ class Tracker:
         """The cfg.keyframes keyframes with the most map points inside the view of `pose` (among the
         cfg.candidates nearest by position that look within 45 deg of it)."""
         candidates = self.localizer.nearest_keyframes(pose, self.cfg.candidates)
-        w2c = np.linalg.inv(pose)
         offsets = self.map.arrays["kp_offsets"]
         scores = []
         for i in candidates:
-            xyz = np.asarray(self.map.arrays["kp_xyz"][int(offsets[i]):int(offsets[i + 1])], np.float64)
-            cam = xyz @ w2c[:3, :3].T + w2c[:3, 3]
-            z = cam[:, 2]
-            ok = z > 0.05
-            u = K[0, 0] * cam[ok, 0] / z[ok] + K[0, 2]
-            v = K[1, 1] * cam[ok, 1] / z[ok] + K[1, 2]
-            scores.append(int(np.sum((u >= 0) & (u < size[0]) & (v >= 0) & (v < size[1]))))
+            uv, front = project(self.map.arrays["kp_xyz"][int(offsets[i]):int(offsets[i + 1])], pose, K, near=0.05)
+            scores.append(int(np.sum(front & (uv[:, 0] >= 0) & (uv[:, 0] < size[0]) & (uv[:, 1] >= 0)
+                                     & (uv[:, 1] < size[1]))))
         order = sorted(range(len(candidates)), key=lambda j: (-scores[j], j))
         return [candidates[j] for j in order[: self.cfg.keyframes]]
 
@@ -559,10 +554,8 @@ class Tracker:
                 points2d, points3d, reference = moved[ok], points3d[ok], g
             tracks = [_Track(reference, frame, points2d, points2d, points3d)]
         else:  # from the anchor's frame, started at the points' projections through the prediction
-            w2c = np.linalg.inv(prediction)
-            cam = anchor.points3d.astype(np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
-            front = cam[:, 2] > 1e-6
-            start = np.where(front[:, None], (cam @ K.T)[:, :2] / np.maximum(cam[:, 2:], 1e-6), anchor.points2d)
+            uv, front = project(anchor.points3d, prediction, K, near=1e-6)
+            start = np.where(front[:, None], uv, anchor.points2d)
             tracks = [_Track(reference, frame, anchor.points2d, start.astype(np.float32), anchor.points3d)]
         if self._grey is not None and len(self._points2d) >= 4:  # with the flow's points: the anchors before help
             tracks += [_Track(self._grey, self._ref_frame, self._ref2d, self._points2d, self._points3d), *self._older]

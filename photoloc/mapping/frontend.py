@@ -22,7 +22,7 @@ import numpy as np
 from photoloc.maploc.features import FeatureConfig, extract, lift, match
 from photoloc.maploc.localizer import PnPEvidence, pnp_evidence, solve_pnp
 
-__all__ = ["Keyframe", "Edge", "Relative", "depth_at", "make_keyframe", "project", "relative_pose", "track_flow"]
+__all__ = ["Keyframe", "Edge", "Relative", "depth_at", "make_keyframe", "relative_pose", "track_flow"]
 
 _EYE = np.eye(4)
 
@@ -84,16 +84,6 @@ def depth_at(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
     u = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, W - 1)
     v = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, H - 1)
     return depth[v, u].astype(np.float64)
-
-
-def project(xyz: np.ndarray, T: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Points xyz Nx3 m (a keyframe's camera frame) seen by a camera at pose T (4x4, in that frame) through K ->
-    (uv Nx2 px float64, front N bool: in front of it by more than 1 mm; uv is meaningless elsewhere)."""
-    w2c = np.linalg.inv(T)
-    cam = np.asarray(xyz, np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
-    front = cam[:, 2] > 1e-3
-    uv = cam[:, :2] / np.where(front, cam[:, 2], 1.0)[:, None] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-    return uv, front
 
 
 def _grey(image: np.ndarray) -> np.ndarray:

@@ -39,14 +39,13 @@ import numpy as np
 import torch
 
 from photoloc.errors import ConfigError, DataError
-from photoloc.maploc.features import FeatureConfig, extract
+from photoloc.maploc.features import FeatureConfig, extract, project
 from photoloc.mapping.frontend import (
     Edge,
     Keyframe,
     Relative,
     depth_at,
     make_keyframe,
-    project,
     relative_pose,
     track_flow,
 )
