@@ -61,6 +61,10 @@ ROWS = {  # key -> (label, TrackerConfig); rows whose config is asynchronous are
                     TrackerConfig(readout_s=0.0)),
     "flow_sync_global": ("tracker, the anchor in line, no rolling-shutter unroll (tracker.readout_s=0)",
                          TrackerConfig(asynchronous=False, readout_s=0.0)),
+    "coast0": ("tracker, default but a frame whose flow and anchor fail relocalizes at once (coast_frames=0, the "
+               "previous default)", TrackerConfig(coast_frames=0)),
+    "coast0_sync": ("tracker, in line, coast_frames=0 (the previous in-line default)",
+                    TrackerConfig(asynchronous=False, coast_frames=0)),
     "flow_window21": ("tracker, default but KLT's window 21 px (the previous default)", TrackerConfig(flow_window=21)),
     "flow_window21_sync": ("tracker, in line, KLT's window 21 px (the previous default)",
                            TrackerConfig(asynchronous=False, flow_window=21)),

@@ -101,7 +101,7 @@ def test_a_failed_anchor_keeps_the_flow_and_restarts_it_from_that_frame(localize
     """When the features anchor finds nothing the flow's pose stands (no relocalization), and the flow then
     follows its points from that frame; the next periodic anchor waits anchor_every frames again."""
     test = stores[0]
-    tracker = Tracker(localizer, TrackerConfig(anchor_every=3, asynchronous=False))
+    tracker = Tracker(localizer, TrackerConfig(anchor_every=3, asynchronous=False, coast_frames=0))
     for i in range(3):
         tracker.track(test.frame(i).image, i / 30, test.frame(i).K)
     real = tracker._features
@@ -116,7 +116,7 @@ def test_a_failed_anchor_keeps_the_flow_and_restarts_it_from_that_frame(localize
         [(r.state, r.method, r.note) for r in results]
     first = next(k for k, r in enumerate(results) if r is held[0])
     assert [r.method for r in results[first + 1:first + 3]] == ["flow", "flow"]  # not re-anchored at once
-    assert all(r.state != "lost" for r in results)  # when the flow too fails, the localizer takes over
+    assert all(r.state != "lost" for r in results)  # when the flow too fails, the localizer takes over (coast_frames 0)
     for i, r in zip(range(3, 10), results):
         assert error(r.pose, test.frame(i).pose)[0] < 0.03
 
@@ -319,6 +319,51 @@ def test_black_frames_are_lost_with_the_last_good_pose_then_relocalized(localize
     assert error(r.pose, test.frame(8).pose)[0] < 0.05
 
 
+def _noise(image: np.ndarray, seed: int) -> np.ndarray:
+    """Uniform noise the size of `image`: not flat (the contrast check passes), nothing to follow or match."""
+    return np.random.default_rng(seed).integers(0, 256, image.shape, dtype=np.uint8)
+
+
+@pytest.mark.parametrize("asynchronous", [False, True])
+def test_a_frame_nothing_tracks_is_coasted_then_the_flow_resumes_from_its_reference(localizer, stores, asynchronous):
+    """coast_frames: a frame whose flow and anchor fail is lost without a relocalization and the flow's reference is
+    kept; the next good frame is tracked by flow from it (started at the prediction over the two frames' time), not
+    relocalized. More failed frames than coast_frames: then the localizer is tried, as with coast_frames 0."""
+    test = stores[0]
+    tracker = Tracker(localizer, TrackerConfig(asynchronous=asynchronous, coast_frames=2, anchor_every=0,
+                                               min_flow_points=4))  # no periodic anchor: the flow alone
+    for i in range(4):
+        assert _track(tracker, test, i).state in ("relocalized", "tracking")
+        assert tracker._anchor.wait(60)
+    lost = tracker.track(_noise(test.frame(4).image, 0), 4 / 30, test.frame(4).K)
+    assert lost.state == "lost" and lost.confidence == 0.0 and "reference kept (1 frames)" in lost.note, lost.note
+    assert "relocalize" not in lost.timings_ms and np.array_equal(lost.pose, tracker._last_pose)
+    assert tracker._anchor.wait(60)  # asynchronous: the noise frame's anchor, beside (it finds nothing)
+    after = _track(tracker, test, 5)
+    assert after.state == "tracking" and after.method == "flow", (after.state, after.note)
+    assert "relocalize" not in after.timings_ms and error(after.pose, test.frame(5).pose)[0] < 0.03
+    assert tracker._coasting == 0
+    for n in range(6):  # unmatchable frames: two coasted, the third tries the localizer (which fails), and again
+        assert tracker._anchor.wait(60)
+        r = tracker.track(_noise(test.frame(6).image, 1 + n), (6 + n) / 30, test.frame(6).K)
+        assert r.state == "lost" and ("relocalize" in r.timings_ms) == (n % 3 == 2), (n, r.note, r.timings_ms)
+    assert tracker._coasting == 6 and tracker._grey is not None  # the reference is still kept
+    assert tracker._anchor.wait(60)
+    r = _track(tracker, test, 12)  # 7 frames after the last good one: the flow from the reference, or the localizer
+    assert r.state in ("tracking", "relocalized") and error(r.pose, test.frame(12).pose)[0] < 0.05, r.note
+    tracker.close()
+
+
+def test_without_coasting_a_failed_frame_is_relocalized_at_once(localizer, stores):
+    test = stores[0]
+    tracker = Tracker(localizer, TrackerConfig(asynchronous=False, coast_frames=0))
+    for i in range(4):
+        _track(tracker, test, i)
+    lost = tracker.track(_noise(test.frame(4).image, 0), 4 / 30, test.frame(4).K)
+    assert lost.state == "lost" and "relocalize" in lost.timings_ms
+    assert _track(tracker, test, 5).state == "relocalized"
+
+
 def test_a_jump_is_relocalized_not_tracked(localizer, stores):
     test, train = stores  # stream: the training sequence; the jump: to the test sequence's farthest frame
     tracker = Tracker(localizer, CFG)
@@ -405,10 +450,26 @@ def test_constant_velocity_prediction(localizer):
     tracker = Tracker(localizer, TrackerConfig())
     a, b = np.eye(4), np.eye(4)
     b[:3, 3] = [0.01, 0, 0]
-    tracker._good, tracker._last_dt = [a, b], 1 / 30
-    assert np.allclose(tracker._predict(1 / 30)[:3, 3], [0.02, 0, 0])
-    assert np.allclose(tracker._predict(2 / 30)[:3, 3], [0.03, 0, 0])  # scaled by the timestamps
-    assert np.allclose(Tracker(localizer, TrackerConfig(motion="constant"))._predict(None), np.eye(4))
+    tracker._good, tracker._good_t, tracker._good_n = [a, b], [0.0, 1 / 30], [1, 2]
+    tracker._now = 2 / 30
+    assert np.allclose(tracker._predict()[:3, 3], [0.02, 0, 0])
+    tracker._now = 3 / 30
+    assert np.allclose(tracker._predict()[:3, 3], [0.03, 0, 0])  # scaled by the timestamps
+    tracker._good_t, tracker._now, tracker.frames = [None, None], None, 3  # no timestamps: by the frames' indices
+    assert np.allclose(tracker._predict()[:3, 3], [0.02, 0, 0])
+    tracker._good_n = [1, 4]  # three frames lost between the two good poses: a third of their motion per frame
+    tracker.frames = 5
+    assert np.allclose(tracker._predict()[:3, 3], [0.01 + 0.01 / 3, 0, 0])
+    assert np.allclose(Tracker(localizer, TrackerConfig(motion="constant"))._predict(), np.eye(4))
+    # two frames lost since the last good pose (coasting): its motion over the three frames' time since it, at most
+    # coast_frames + 1 frames' motion
+    for coast_frames, moved in ((3, 0.04), (1, 0.03)):
+        coaster = Tracker(localizer, TrackerConfig(coast_frames=coast_frames))
+        coaster._good, coaster._good_t, coaster._good_n = [a, b], [0.0, 1 / 30], [1, 2]
+        coaster._now, coaster._coasting = 4 / 30, 2
+        assert np.allclose(coaster._predict()[:3, 3], [moved, 0, 0])
+        coaster._good_t, coaster._now, coaster.frames = [None, None], None, 5  # by the frames' indices
+        assert np.allclose(coaster._predict()[:3, 3], [moved, 0, 0])
 
 
 @pytest.fixture(scope="module")

@@ -19,9 +19,10 @@
                two poses and this one), kept where that reprojects them better (photoloc.shutter.unroll)
     decide     "tracking" when the estimate passes the localizer's own PnP acceptance (solve_pnp, min_inliers)
                and lies within max_jump_m / max_jump_deg of the prediction (photometric: its error within
-               max_cost_ratio of the running median); else relocalize with the full MapLocalizer (reusing the
-               anchor's SIFT): "relocalized" when its PnP accepts a pose, else "lost" with the last good pose and
-               confidence 0.
+               max_cost_ratio of the running median); else, when the flow and its anchor both failed, "lost" with
+               the flow's reference kept for the next frames' flow (coast_frames in a row), then relocalize with
+               the full MapLocalizer (reusing the anchor's SIFT): "relocalized" when its PnP accepts a pose, else
+               "lost" with the last good pose and confidence 0.
     intrinsics the last 6 anchors' and relocalizations' PnP inliers, pooled, check the frames' intrinsics
                against the map (photoloc.maploc.calibration.check_views, LocalizerConfig.check_intrinsics; at each
                of the first 6 views, then every third; an asynchronous anchor's check on its thread; a
@@ -98,7 +99,13 @@ class TrackerConfig:
     the frame it was computed on, carried forward through the flow into the frame it arrives at (no stall); False:
     the anchor runs in line with its frame (the same answers every run: tests); readout_s: the colour camera's
     rolling-shutter readout (s; None: the map's, Map.readout_s; 0: none), each estimate unrolled with it (the TUM
-    sample in line 3.91 -> 2.05 cm against its motion capture, benchmarks/results/tracker_tum_readout.md)."""
+    sample in line 3.91 -> 2.05 cm against its motion capture, benchmarks/results/tracker_tum_readout.md);
+    coast_frames: after the flow and the anchor in line both fail on a frame, keep the flow's reference: the next
+    frames try the flow from it again, started at the prediction over the time since the last good pose (at most
+    coast_frames + 1 frames' motion); up to coast_frames failed frames in a row are "lost" without a relocalization,
+    the next one relocalizes, and a failed relocalization keeps the reference too (0: relocalize at once, the flow
+    forgotten; 3 against 0 on the held-out seq-03 stream in line: lost 20 -> 1 frames, mean 6.0 -> 4.3 cm; seq-04
+    and the Kinect room unchanged, benchmarks/results/tracker_coast_*.md)."""
 
     method: str = "flow"
     motion: str = "velocity"
@@ -127,6 +134,7 @@ class TrackerConfig:
     relocalize: bool = True
     asynchronous: bool = True
     readout_s: float | None = None
+    coast_frames: int = 3
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -139,7 +147,7 @@ class TrackerConfig:
                           ("min_inliers", 4), ("flow_min_inliers", 4),
                           ("max_keypoints", 8), ("cost_window", 1), ("flow_window", 5), ("flow_levels", 0),
                           ("flow_sets", 1), ("anchor_retrieval", 0),
-                          ("feature_width", 0)):
+                          ("feature_width", 0), ("coast_frames", 0)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ConfigError(f"tracker.{name}: must be an integer >= {low}, got {value!r}")
@@ -267,7 +275,6 @@ class Tracker:
         self._size: tuple[int, int] | None = None
         self._last_time: float | None = None
         self._now: float | None = None  # this frame's timestamp (s)
-        self._last_dt: float | None = None
         self._last_pose = np.eye(4)
         self._K: np.ndarray | None = None  # the last frame's intrinsics (at the size it is matched at)
         self._since_anchor = 0
@@ -309,14 +316,20 @@ class Tracker:
         clipped = float(np.mean((small <= 2) | (small >= 253)))
         return float(small.std()) < self.cfg.min_contrast or clipped > 0.9
 
-    def _predict(self, dt: float | None) -> np.ndarray:
+    def _predict(self) -> np.ndarray:
+        """The pose from the last two good ones: their motion scaled to the time since the last (the timestamps, else
+        the frames' indices; frames lost between them or since: coasting, cfg.coast_frames), or constant."""
         if not self._good:
             return self._last_pose.copy()
         if self.cfg.motion == "constant" or len(self._good) < 2:
             return self._good[-1].copy()
         prev, last = self._good
         delta = np.linalg.inv(prev) @ last
-        ratio = dt / self._last_dt if dt is not None and self._last_dt else 1.0
+        times = [*self._good_t, self._now]
+        times = [float(x) for x in (times if None not in times else [*self._good_n, self.frames])]
+        ratio = (times[2] - times[1]) / (times[1] - times[0]) if times[1] > times[0] else 1.0
+        if self._coasting:  # a long gap: not extrapolated further
+            ratio = min(ratio, self.cfg.coast_frames + 1.0)
         return last @ (_scaled_motion(delta, ratio) if ratio != 1.0 else delta)
 
     def _choose_keyframes(self, pose: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> list[int]:
@@ -393,12 +406,21 @@ class Tracker:
                          answer.evidence if answer.pose is not None else None,
                          answer.note and "features: " + answer.note), t
 
-    def _flow(self, grey, K, size, scale, clock, t) -> tuple[_Estimate, float]:
+    def _flow(self, grey, K, size, scale, prediction, clock, t) -> tuple[_Estimate, float]:
         if self._grey is None or len(self._points2d) < 4:
             return _Estimate(None, 0, *no_points(), list(self._keyframes), None, None, "flow: no points to follow"), t
-        # from the reference frame (the last anchor), started at the last positions: no drift accumulates
-        newest = _Track(self._grey, self._ref_frame, self._ref2d, self._points2d, self._points3d)
-        return self._follow([newest, *self._older], list(self._keyframes), grey, K, size, scale, clock, t)
+        # from the reference frame (the last anchor): no drift accumulates
+        return self._follow([self._flow_track(prediction, K), *self._older], list(self._keyframes), grey, K, size,
+                            scale, clock, t)
+
+    def _flow_track(self, prediction: np.ndarray, K: np.ndarray) -> _Track:
+        """The flow's points as a _Track, started at their last positions (coasting: at their projections through
+        the prediction, the last positions being frames old)."""
+        start = self._points2d
+        if self._coasting:
+            uv, front = project(self._points3d, prediction, K, near=1e-6)
+            start = np.where(front[:, None], uv, start).astype(np.float32)
+        return _Track(self._grey, self._ref_frame, self._ref2d, start, self._points3d)
 
     def _klt(self, reference, ref2d, start2d, grey, size) -> tuple[np.ndarray, np.ndarray]:
         """KLT of ref2d (Nx2 px in the grey `reference`), started at start2d, into `grey` -> (Nx2 px, ok N bool)."""
@@ -558,7 +580,7 @@ class Tracker:
             start = np.where(front[:, None], uv, anchor.points2d)
             tracks = [_Track(reference, frame, anchor.points2d, start.astype(np.float32), anchor.points3d)]
         if self._grey is not None and len(self._points2d) >= 4:  # with the flow's points: the anchors before help
-            tracks += [_Track(self._grey, self._ref_frame, self._ref2d, self._points2d, self._points3d), *self._older]
+            tracks += [self._flow_track(prediction, K), *self._older]
         carried, t = self._follow(tracks, list(anchor.keyframes), grey, K, size, scale, clock, t)
         if carried.pose is not None and (jump := self._jump(carried.pose, prediction)):
             carried = carried._replace(pose=None, note=f"flow: {jump}")
@@ -583,7 +605,7 @@ class Tracker:
         if carried is not None:
             estimate = carried
         else:
-            estimate, t = self._flow(grey, K, size, scale, clock, t)
+            estimate, t = self._flow(grey, K, size, scale, prediction, clock, t)
             if estimate.pose is not None and (jump := self._jump(estimate.pose, prediction)):
                 estimate = estimate._replace(pose=None, note=f"flow: {jump}")
         flowing = estimate.pose is not None
@@ -595,6 +617,8 @@ class Tracker:
             if due and not self._anchor.busy:  # beside the next frames' flow, applied when it is done
                 self._submit_anchor(grey, K, size, scale, estimate.pose, query)
             due = False
+        coast = (not flowing and cfg.coast_frames > 0 and self._grey is not None
+                 and (self._coasting + 1) % (cfg.coast_frames + 1) != 0)  # else this frame relocalizes
         if self._relocalize_next and (due or not flowing):  # the anchor's worker failed: the localizer
             note = "; ".join(x for x in (note, "the anchor's worker failed: relocalizing") if x)
             estimate = estimate._replace(pose=None, note="")
@@ -610,6 +634,7 @@ class Tracker:
             if anchor.pose is not None or not flowing:
                 note = "; ".join(x for x in (note, estimate.note if not flowing else "") if x)
                 estimate, method, anchored = anchor, "features", True
+                self._coast = anchor.pose is None and coast
             else:  # the flow holds where the anchor failed: keep it, try again later
                 note, failed_anchor = "; ".join(x for x in (note, anchor.note) if x), True
         return estimate, method, anchored, failed_anchor, carried_from, note, t
@@ -624,7 +649,6 @@ class Tracker:
         query, K, scale, _ = self.localizer.prepare_query(image, K)
         grey = grey_full if query is image else cv2.cvtColor(query, cv2.COLOR_RGB2GRAY)
         size = (query.shape[1], query.shape[0])
-        dt = None if timestamp is None or self._last_time is None else float(timestamp) - self._last_time
         self.frames += 1
         self._sift_features = None
         self._now = None if timestamp is None else float(timestamp)
@@ -645,7 +669,6 @@ class Tracker:
                 result.note = (f"intrinsics disagree with the map (frame {self._disagree[2] - 1}): not tracked"
                                if said else self._disagree[1])
             if timestamp is not None:
-                self._last_dt = dt if dt is not None else self._last_dt
                 self._last_time = float(timestamp)
             result.timestamp = None if timestamp is None else float(timestamp)
             clock["total"] = round(1000 * (time.perf_counter() - started), 2)
@@ -656,9 +679,9 @@ class Tracker:
             self._lose()
             return finish(TrackResult(self._last_pose.copy(), "lost", 0.0, "none",
                                       note="frame is black, saturated or texture-less: not tracked"))
-        prediction = self._predict(dt)
+        prediction = self._predict()
         t = self._tick(clock, "predict", t)
-        estimate, note = None, ""
+        estimate, note, self._coast = None, "", False
         if self._good:  # tracking: estimate against the map from the prediction
             method, anchored, failed_anchor, carried_from = cfg.method, cfg.method != "flow", False, None
             if method == "flow":
@@ -684,12 +707,18 @@ class Tracker:
                 return finish(TrackResult(estimate.pose.copy(), "tracking", confidence, method, estimate.inliers,
                                           estimate.photometric, estimate.keyframes, note=note))
             note = "; ".join(x for x in (note, estimate.note) if x)
-        return finish(self._relocalize(query, K, size, grey, note, clock))
+            if self._coast:  # the flow's reference kept: the next frame tries it again (cfg.coast_frames)
+                self._coasting += 1
+                return finish(TrackResult(self._last_pose.copy(), "lost", 0.0, "none", note=(
+                    f"{note}; not relocalized: the flow's reference kept ({self._coasting} frames)")))
+        keep = bool(self._good) and cfg.coast_frames > 0 and self._grey is not None
+        return finish(self._relocalize(query, K, size, grey, note, clock, keep))
 
     def _relocalize(self, query: np.ndarray, K: np.ndarray, size: tuple[int, int], grey: np.ndarray, note: str,
-                    clock: dict) -> TrackResult:
+                    clock: dict, keep: bool = False) -> TrackResult:
         """Tracking failed (or the first frame): the full MapLocalizer, reusing this frame's SIFT -> "relocalized"
-        when its PnP accepts a pose (its inliers seed the flow), else "lost" with the last good pose."""
+        when its PnP accepts a pose (its inliers seed the flow), else "lost" with the last good pose (`keep`: the
+        flow's reference kept for the next frames, cfg.coast_frames)."""
         cfg = self.cfg
         if not cfg.relocalize:
             self._lose()
@@ -711,7 +740,10 @@ class Tracker:
             self._accept(result.pose, grey, seed, True)  # a fresh anchor: its inliers are the next frame's flow points
             return TrackResult(result.pose.copy(), "relocalized", float(result.confidence), "relocalize",
                                result.inliers, result.photometric_error, result.keyframes, note=why)
-        self._lose()
+        if keep:
+            self._coasting += 1
+        else:
+            self._lose()
         return TrackResult(self._last_pose.copy(), "lost", 0.0, "none", keyframes=result.keyframes,
                            note=(note + "; " if note else "") + f"relocalization failed ({result.note})")
 
@@ -759,6 +791,8 @@ class Tracker:
         they were `carried` (its grey image, its index) from it, else from the same reference."""
         self._good = (self._good + [pose.copy()])[-2:]
         self._good_t = (self._good_t + [self._now])[-2:]
+        self._good_n = (self._good_n + [self.frames])[-2:]
+        self._coasting = 0
         self._last_pose = pose.copy()
         if anchored and self._grey is not None and len(self._points2d) >= 4:  # the anchor before: an older track
             older = (_Track(self._grey, self._ref_frame, self._ref2d, self._points2d, self._points3d), *estimate.older)
@@ -788,6 +822,9 @@ class Tracker:
         """Forget the motion and the flow points (the last good pose stays the answer)."""
         self._good: list[np.ndarray] = []  # the last two accepted poses, oldest first
         self._good_t: list[float | None] = []  # their timestamps (s)
+        self._good_n: list[int] = []  # their frame indices
+        self._coasting = 0  # frames lost since the last good pose with the flow's reference kept (cfg.coast_frames)
+        self._coast = False  # this frame's flow and anchor failed and the reference is kept
         self._grey: np.ndarray | None = None  # the flow's reference frame (grey)
         self._points2d, self._points3d = no_points()  # the flow points' last pixels, their world points
         self._ref2d = self._points2d  # their pixels in the reference frame
