@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -431,20 +433,22 @@ def main(argv: list[str] | None = None) -> int:
     if "files" in wanted:  # the CLI's path: each stream's colour files decoded as they are tracked, at once
         from photoloc.maploc.stream import folder_frames
 
-        if args.tum:
-            folders = [args.tum / "rgb"]
-            first = len(map_store)  # the stream: the files after the map's (rgb.txt's order = the names' order)
+        links = None
+        if args.tum:  # the stream: the files after the map's (rgb.txt's order = the names' order), linked into a
+            # folder of their own: the map's files are neither decoded nor timed
+            links = tempfile.TemporaryDirectory(prefix="photoloc-bench-stream-")
+            names = sorted(p.name for p in (args.tum / "rgb").iterdir() if p.suffix == ".png")
+            for name in names[len(map_store):]:
+                os.symlink((args.tum / "rgb" / name).resolve(), Path(links.name) / name)
+            folders = [Path(links.name)]
         else:
             folders = [args.root / args.scene / seq for seq in sorted({r.sequence for r in queries.records})]
-            first = 0
         info["files"] = {}
         for mode, cfg in (("asynchronous", TrackerConfig()), ("in line", TrackerConfig(asynchronous=False))):
             tracker, ms, started = Tracker(localizer, cfg), [], time.perf_counter()
             for folder in folders:
                 tracker.reset()
-                for n, frame in enumerate(folder_frames(folder)):
-                    if n < first:
-                        continue
+                for frame in folder_frames(folder):
                     ms.append(tracker.track(frame.image, frame.timestamp).timings_ms["total"])
             seconds = time.perf_counter() - started
             tracker.close()
@@ -453,6 +457,8 @@ def main(argv: list[str] | None = None) -> int:
                                    "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99))}
             print(f"files ({mode}): {len(ms)} frames in {seconds:.1f} s, {len(ms) / seconds:.1f} frames/s, "
                   f"median {np.median(ms):.1f} ms, p99 {np.percentile(ms, 99):.1f} ms", flush=True)
+        if links is not None:
+            links.cleanup()
     if "photometric_step" in wanted:
         info["photometric_step"] = photometric_step(Tracker(localizer, TrackerConfig(asynchronous=False)), full)
     if "recovery" in wanted:

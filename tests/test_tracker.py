@@ -63,7 +63,7 @@ def tracked(localizer, stores):
     return [tracker.track(test.frame(i).image, i / 30, test.frame(i).K) for i in range(len(test))]
 
 
-def test_tracks_a_sequence_with_flow_and_anchors(tracked, stores):
+def test_tracks_a_sequence_with_flow_and_anchors(tracked, stores, localizer):
     test = stores[0]
     assert tracked[0].state == "relocalized" and tracked[0].method == "relocalize"
     assert tracked[1].method == "flow"  # the relocalization's PnP inliers are the next frame's flow points
@@ -77,6 +77,7 @@ def test_tracks_a_sequence_with_flow_and_anchors(tracked, stores):
         assert np.all(np.isfinite(r.pose)) and 0 <= r.confidence <= 1 and r.timings_ms["total"] > 0
         d = r.to_dict()
         assert d["state"] == r.state and len(d["quaternion"]) == 4 and d["timestamp"] is not None
+        assert d["unsure"] == r.unsure == (r.confidence < localizer.cfg.unsure_below or r.state == "lost")
     flow = [r for r in tracked if r.method == "flow"]
     assert all("flow" in r.timings_ms and "pnp" in r.timings_ms for r in flow)
     assert all(r.keyframes for r in tracked if r.method == "features")
@@ -143,7 +144,7 @@ def test_a_thinned_flow_is_tracked_down_to_flow_min_inliers_and_said_unsure(loca
     assert r.state == "tracking" and error(r.pose, test.frame(5).pose)[0] < 0.03, (r.state, r.method, r.note)
     if flow_min_inliers <= 17:
         assert r.method == "flow" and 15 <= r.inliers <= 17, (r.method, r.inliers, r.note)
-        assert 0 < r.confidence < localizer.cfg.unsure_below, r.confidence
+        assert 0 < r.confidence < localizer.cfg.unsure_below and r.unsure, r.confidence
     else:
         assert r.method == "features" and "flow: PnP failed" in r.note, (r.method, r.note)
 

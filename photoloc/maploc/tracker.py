@@ -182,7 +182,8 @@ class TrackResult(Posed):
     (0 when lost; with PnP the localizer's LocalizerConfig.confidence of its PnPEvidence); method: what gave
     the pose ("flow", "features", "photometric", "relocalize", or "none" when lost); inliers: PnP inliers
     (0 without PnP); photometric_error: λ_P·L_P + λ_S·L_S ("photometric" only); keyframes: map indices used;
-    timings_ms: per stage and "total"; timestamp: seconds (None when not given); note: why a frame was not tracked."""
+    timings_ms: per stage and "total"; timestamp: seconds (None when not given); note: why a frame was not tracked;
+    unsure: confidence below the localizer's LocalizerConfig.unsure_below (or 0): do not act on the pose."""
 
     pose: np.ndarray
     state: str
@@ -194,10 +195,11 @@ class TrackResult(Posed):
     timings_ms: dict[str, float] = field(default_factory=dict)
     timestamp: float | None = None
     note: str = ""
+    unsure: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return {"timestamp": self.timestamp, "state": self.state, "confidence": self.confidence,
-                "method": self.method, "position": self.position.tolist(),
+                "unsure": self.unsure, "method": self.method, "position": self.position.tolist(),
                 "quaternion": self.quaternion.tolist(), "pose": self.pose.tolist(),
                 "inliers": self.inliers, "photometric_error": self.photometric_error, "keyframes": self.keyframes,
                 "timings_ms": self.timings_ms, "note": self.note}
@@ -277,6 +279,7 @@ class Tracker:
         self._now: float | None = None  # this frame's timestamp (s)
         self._last_pose = np.eye(4)
         self._K: np.ndarray | None = None  # the last frame's intrinsics (at the size it is matched at)
+        self._new_K = False  # this frame's intrinsics differ from the last frame's
         self._since_anchor = 0
         self._keyframes: list[int] = []
         self._costs: deque[float] = deque(maxlen=self.cfg.cost_window)
@@ -617,7 +620,7 @@ class Tracker:
             if due and not self._anchor.busy:  # beside the next frames' flow, applied when it is done
                 self._submit_anchor(grey, K, size, scale, estimate.pose, query)
             due = False
-        coast = (not flowing and cfg.coast_frames > 0 and self._grey is not None
+        coast = (not flowing and cfg.coast_frames > 0 and self._grey is not None and not self._new_K
                  and (self._coasting + 1) % (cfg.coast_frames + 1) != 0)  # else this frame relocalizes
         if self._relocalize_next and (due or not flowing):  # the anchor's worker failed: the localizer
             note = "; ".join(x for x in (note, "the anchor's worker failed: relocalizing") if x)
@@ -654,8 +657,9 @@ class Tracker:
         self._now = None if timestamp is None else float(timestamp)
         t = self._tick(clock, "check", t)
 
-        if self._K is not None and not np.allclose(self._K, K):
-            self._epoch += 1  # an anchor computed under the other intrinsics (and its check of them) is dropped
+        self._new_K = self._K is not None and not np.allclose(self._K, K)
+        if self._new_K:  # an anchor computed under the other intrinsics (and its check of them) is dropped, and a
+            self._epoch += 1  # failed frame relocalizes at once (the flow's poses were solved with the others)
         self._K = K
         checked = self._disagree[0] if self._disagree is not None else (self._views_K if self._views else None)
         if checked is not None and not np.allclose(checked, K):
@@ -671,6 +675,7 @@ class Tracker:
             if timestamp is not None:
                 self._last_time = float(timestamp)
             result.timestamp = None if timestamp is None else float(timestamp)
+            result.unsure = bool(result.confidence == 0.0 or result.confidence < self.localizer.cfg.unsure_below)
             clock["total"] = round(1000 * (time.perf_counter() - started), 2)
             result.timings_ms = clock
             return result
@@ -711,7 +716,7 @@ class Tracker:
                 self._coasting += 1
                 return finish(TrackResult(self._last_pose.copy(), "lost", 0.0, "none", note=(
                     f"{note}; not relocalized: the flow's reference kept ({self._coasting} frames)")))
-        keep = bool(self._good) and cfg.coast_frames > 0 and self._grey is not None
+        keep = bool(self._good) and cfg.coast_frames > 0 and self._grey is not None and not self._new_K
         return finish(self._relocalize(query, K, size, grey, note, clock, keep))
 
     def _relocalize(self, query: np.ndarray, K: np.ndarray, size: tuple[int, int], grey: np.ndarray, note: str,
