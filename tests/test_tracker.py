@@ -355,6 +355,19 @@ def test_a_frame_nothing_tracks_is_coasted_then_the_flow_resumes_from_its_refere
     tracker.close()
 
 
+def test_an_anchor_pose_far_from_the_prediction_relocalizes_at_once(localizer, stores):
+    """The anchor in line finds a pose but far from the prediction (here every pose is: max_jump 0.1 mm / 0.001 deg):
+    the camera is elsewhere (a cut), so the frame is relocalized at once, not coasted."""
+    test = stores[0]
+    tracker = Tracker(localizer, TrackerConfig(asynchronous=False, max_jump_m=1e-4, max_jump_deg=1e-3))
+    assert _track(tracker, test, 0).state == "relocalized"
+    for i in (1, 2):
+        r = _track(tracker, test, i)
+        assert r.state == "relocalized" and "relocalize" in r.timings_ms, (r.state, r.note)
+        assert "features:" in r.note and "from the prediction" in r.note, r.note
+        assert error(r.pose, test.frame(i).pose)[0] < 0.03
+
+
 def test_without_coasting_a_failed_frame_is_relocalized_at_once(localizer, stores):
     test = stores[0]
     tracker = Tracker(localizer, TrackerConfig(asynchronous=False, coast_frames=0))
@@ -372,12 +385,16 @@ def test_a_jump_is_relocalized_not_tracked(localizer, stores):
         tracker.track(test.frame(i).image, i / 30, test.frame(i).K)
     far = max(range(len(train)), key=lambda j: np.linalg.norm(train.frame(j).pose[:3, 3] - test.frame(2).pose[:3, 3]))
     assert np.linalg.norm(train.frame(far).pose[:3, 3] - test.frame(2).pose[:3, 3]) > 0.3
-    r = tracker.track(train.frame(far).image, 3 / 30, train.frame(far).K)
-    assert r.state in ("relocalized", "lost"), (r.state, r.note)
-    if r.state == "relocalized":
-        assert error(r.pose, train.frame(far).pose)[0] < 0.05
-    else:
-        assert r.confidence == 0.0
+    # the camera stays there: never "tracking" from the old view; the localizer tried within coast_frames + 1 frames
+    # (at once when the anchor finds the far pose: a jump from the prediction is not coasted)
+    results = [tracker.track(train.frame(far).image, (3 + n) / 30, train.frame(far).K) for n in range(4)]
+    assert all(r.state in ("relocalized", "lost") for r in results), [(r.state, r.note) for r in results]
+    assert any("relocalize" in r.timings_ms for r in results)
+    for r in results:
+        if r.state == "relocalized":
+            assert error(r.pose, train.frame(far).pose)[0] < 0.05
+        else:
+            assert r.confidence == 0.0 and r.unsure
 
 
 def test_bad_stream_input(localizer, stores):

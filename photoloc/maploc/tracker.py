@@ -100,12 +100,13 @@ class TrackerConfig:
     the anchor runs in line with its frame (the same answers every run: tests); readout_s: the colour camera's
     rolling-shutter readout (s; None: the map's, Map.readout_s; 0: none), each estimate unrolled with it (the TUM
     sample in line 3.91 -> 2.05 cm against its motion capture, benchmarks/results/tracker_tum_readout.md);
-    coast_frames: after the flow and the anchor in line both fail on a frame, keep the flow's reference: the next
-    frames try the flow from it again, started at the prediction over the time since the last good pose (at most
-    coast_frames + 1 frames' motion); up to coast_frames failed frames in a row are "lost" without a relocalization,
-    the next one relocalizes, and a failed relocalization keeps the reference too (0: relocalize at once, the flow
-    forgotten; 3 against 0 on the held-out seq-03 stream in line: lost 20 -> 1 frames, mean 6.0 -> 4.3 cm; seq-04
-    and the Kinect room unchanged, benchmarks/results/tracker_coast_*.md)."""
+    coast_frames: after the flow and the anchor in line both fail on a frame (the anchor finding no pose: one far
+    from the prediction says the camera is elsewhere, and the frame relocalizes at once), keep the flow's
+    reference: the next frames try the flow from it again, started at the prediction over the time since the last
+    good pose (at most coast_frames + 1 frames' motion); up to coast_frames failed frames in a row are "lost"
+    without a relocalization, the next one relocalizes, and a failed relocalization keeps the reference too (0:
+    relocalize at once, the flow forgotten; 3 against 0 on the held-out seq-03 stream in line: lost 20 -> 1 frames,
+    mean 6.0 -> 4.3 cm; seq-04 and the Kinect room unchanged, benchmarks/results/tracker_coast_*.md)."""
 
     method: str = "flow"
     motion: str = "velocity"
@@ -632,12 +633,14 @@ class Tracker:
             # them in its PnP the anchor followed the drift: 7.3 cm instead of 3.3 on the test frames)
             anchor, t = self._features(grey, K, size, scale, estimate.pose if flowing else prediction,
                                        clock, t, image=query)
-            if anchor.pose is not None and (jump := self._jump(anchor.pose, prediction)):
+            jumped = anchor.pose is not None and (jump := self._jump(anchor.pose, prediction))
+            if jumped:
                 anchor = anchor._replace(pose=None, note=f"features: {jump}")
             if anchor.pose is not None or not flowing:
                 note = "; ".join(x for x in (note, estimate.note if not flowing else "") if x)
                 estimate, method, anchored = anchor, "features", True
-                self._coast = anchor.pose is None and coast
+                # a pose found far from the prediction says the camera is elsewhere (a cut, a jump): relocalize
+                self._coast = anchor.pose is None and coast and not jumped
             else:  # the flow holds where the anchor failed: keep it, try again later
                 note, failed_anchor = "; ".join(x for x in (note, anchor.note) if x), True
         return estimate, method, anchored, failed_anchor, carried_from, note, t
