@@ -668,6 +668,9 @@ def _add_tracker_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--readout", type=float, metavar="SECONDS",
                    help="the camera's rolling-shutter readout the poses are unrolled with (default: the map's, "
                         "`map build --readout`; 0: off)")
+    g.add_argument("--coast-frames", type=int, metavar="N",
+                   help="frames in a row a failed frame keeps the flow's reference before the localizer is tried "
+                        "(default 3; 0: relocalize at once)")
     g.add_argument("--fps", type=float, help="timestamps = index / FPS where the source has none (default 30)")
 
 
@@ -676,7 +679,8 @@ def _tracker(args: argparse.Namespace, localizer):
 
     given = {"method": args.method, "motion": args.motion, "anchor_every": args.anchor_every,
              "keyframes": args.track_keyframes, "features": args.features,
-             "asynchronous": False if args.in_line_anchor else None, "readout_s": args.readout}
+             "asynchronous": False if args.in_line_anchor else None, "readout_s": args.readout,
+             "coast_frames": args.coast_frames}
     cfg = TrackerConfig(**{name: value for name, value in given.items() if value is not None})
     return Tracker(localizer, cfg)
 

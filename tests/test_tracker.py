@@ -518,6 +518,10 @@ def test_cli_track_folder_writes_json_lines_and_tum(map_dir, stores, tmp_path, c
     assert all("unroll" in r["timings_ms"] for r in told[1:])  # from the second frame (a pose before it)
     assert main(["track", "--map", str(map_dir), str(folder), "--readout", "-1"]) == 2
     assert "tracker.readout_s" in capsys.readouterr().err
+    assert main(["track", "--map", str(map_dir), str(folder), "--coast-frames", "0"]) == 2  # 0006.png, as above
+    assert len(capsys.readouterr().out.splitlines()) == 6
+    assert main(["track", "--map", str(map_dir), str(folder), "--coast-frames", "-1"]) == 2
+    assert "tracker.coast_frames" in capsys.readouterr().err
 
 
 def test_cli_track_ctrl_c_flushes_the_trajectory(map_dir, scene, tmp_path, monkeypatch, capsys):
