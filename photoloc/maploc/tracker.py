@@ -719,7 +719,8 @@ class Tracker:
                 self._coasting += 1
                 return finish(TrackResult(self._last_pose.copy(), "lost", 0.0, "none", note=(
                     f"{note}; not relocalized: the flow's reference kept ({self._coasting} frames)")))
-        keep = bool(self._good) and cfg.coast_frames > 0 and self._grey is not None and not self._new_K
+        keep = (cfg.method == "flow" and bool(self._good) and cfg.coast_frames > 0 and self._grey is not None
+                and not self._new_K)
         return finish(self._relocalize(query, K, size, grey, note, clock, keep))
 
     def _relocalize(self, query: np.ndarray, K: np.ndarray, size: tuple[int, int], grey: np.ndarray, note: str,
