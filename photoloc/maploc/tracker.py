@@ -621,7 +621,7 @@ class Tracker:
             if due and not self._anchor.busy:  # beside the next frames' flow, applied when it is done
                 self._submit_anchor(grey, K, size, scale, estimate.pose, query)
             due = False
-        coast = (not flowing and cfg.coast_frames > 0 and self._grey is not None and not self._new_K
+        coast = (not flowing and self._can_coast()
                  and (self._coasting + 1) % (cfg.coast_frames + 1) != 0)  # else this frame relocalizes
         if self._relocalize_next and (due or not flowing):  # the anchor's worker failed: the localizer
             note = "; ".join(x for x in (note, "the anchor's worker failed: relocalizing") if x)
@@ -719,9 +719,12 @@ class Tracker:
                 self._coasting += 1
                 return finish(TrackResult(self._last_pose.copy(), "lost", 0.0, "none", note=(
                     f"{note}; not relocalized: the flow's reference kept ({self._coasting} frames)")))
-        keep = (cfg.method == "flow" and bool(self._good) and cfg.coast_frames > 0 and self._grey is not None
-                and not self._new_K)
-        return finish(self._relocalize(query, K, size, grey, note, clock, keep))
+        return finish(self._relocalize(query, K, size, grey, note, clock, bool(self._good) and self._can_coast()))
+
+    def _can_coast(self) -> bool:
+        """The flow's reference may be kept through a failed frame (cfg.coast_frames): "flow" with a reference, under
+        the same intrinsics as the last frame (the flow's poses were solved with them)."""
+        return self.cfg.method == "flow" and self.cfg.coast_frames > 0 and self._grey is not None and not self._new_K
 
     def _relocalize(self, query: np.ndarray, K: np.ndarray, size: tuple[int, int], grey: np.ndarray, note: str,
                     clock: dict, keep: bool = False) -> TrackResult:
