@@ -10,6 +10,13 @@ extrinsics.
     .venv/bin/python -m benchmarks.bench_reference_consistency            # 7-Scenes sample + the synthetic room
     .venv/bin/python -m benchmarks.bench_reference_consistency --gap 25 --min-deg 5
 
+Second, is the colour calibration wrong instead? (`calibration_scan`: no pose is used for its residual.) For the
+same 7-Scenes pairs, SIFT matches of frame a back-projected through a's registered depth, PnP in frame b (RANSAC at
+the published calibration, then LM on that inlier set): the median reprojection error under a common scale of
+both focal lengths (colour 525 k, depth 585 k, the registration redone) and under a colour radial distortion k1
+(OpenCV's model, keypoints undistorted). The calibration that fits the data best has the smallest error; the same
+PnP's rotation against the reference's shows which calibration would make the two agree.
+
 Each row: pairs used, median ratio (colour / reference) of the rotation angles with its quartiles, median angle
 between the two rotations, median reference angle. Pairs whose reference rotation is below --min-deg or with fewer
 than 50 essential-matrix inliers are left out (the rotation of a nearly pure translation is ill-conditioned).
@@ -18,6 +25,7 @@ than 50 essential-matrix inliers are left out (the rotation of a nearly pure tra
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
@@ -26,9 +34,11 @@ import numpy as np
 
 from benchmarks.common import REPO, SYNTH, default_root, record, synth_room, write_results
 from photoloc.data.cache import FrameStore
-from photoloc.data.camera import load_calibration
+from photoloc.data.camera import Calibration, Intrinsics, load_calibration
+from photoloc.data.depth import register_depth
 from photoloc.data.frames import FrameSettings
-from photoloc.data.sevenscenes import list_frames
+from photoloc.data.images import read_color
+from photoloc.data.sevenscenes import list_frames, read_depth_mm, read_pose
 from photoloc.maploc.features import FeatureConfig, extract, match
 from photoloc.poses import rotation_angle_deg
 
@@ -102,6 +112,89 @@ def scene_rows(root: Path, scene: str, args, gap: int) -> list[dict]:
     return rows + [row_of("all", *pooled)]
 
 
+def scaled(calibration: Calibration, k: float) -> Calibration:
+    """Both cameras' focal lengths times k (principal points and extrinsics kept)."""
+    def one(i: Intrinsics) -> Intrinsics:
+        return dataclasses.replace(i, fx=i.fx * k, fy=i.fy * k)
+    return dataclasses.replace(calibration, color=one(calibration.color), depth=one(calibration.depth))
+
+
+def pair_residuals(a: dict, b: dict, calibration: Calibration, scales: list[float], k1s: list[float]) -> dict | None:
+    """One pair's median PnP reprojection error (px) and PnP rotation angle (deg) per calibration variant
+    ("k=.." common focal scale, "k1=.." colour radial distortion), all on the inlier set found at the published
+    calibration; None if that PnP has < 40 inliers."""
+    ia, ib = match(a["f"].descriptors, b["f"].descriptors, FEATURES.ratio)
+    c = calibration.color
+    K0 = np.array([[c.fx, 0, c.cx], [0, c.fy, c.cy], [0, 0, 1.0]])
+    variants = [(f"k={k:g}", scaled(calibration, k), np.zeros(5)) for k in scales]
+    variants += [(f"k1={k1:+g}", calibration, np.array([k1, 0, 0, 0, 0.0])) for k1 in k1s if k1 != 0]
+    setups = []
+    for name, cal, dist in variants:
+        K = np.array([[cal.color.fx, 0, c.cx], [0, cal.color.fy, c.cy], [0, 0, 1.0]])
+        ua = cv2.undistortPoints(a["f"].keypoints[ia].reshape(-1, 1, 2).astype(np.float64), K, dist, P=K)[:, 0]
+        ub = cv2.undistortPoints(b["f"].keypoints[ib].reshape(-1, 1, 2).astype(np.float64), K, dist, P=K)[:, 0]
+        z = register_depth(a["depth"], cal)
+        iu, iv = np.floor(ua[:, 0] + 0.5).astype(int), np.floor(ua[:, 1] + 0.5).astype(int)
+        inside = (iu >= 0) & (iu < c.width) & (iv >= 0) & (iv < c.height)
+        zz = np.where(inside, z[np.clip(iv, 0, c.height - 1), np.clip(iu, 0, c.width - 1)], 0)
+        X = np.c_[(ua[:, 0] - c.cx) / K[0, 0] * zz, (ua[:, 1] - c.cy) / K[1, 1] * zz, zz]
+        setups.append((name, K, X, ub, zz > 0))
+    valid = np.all([s[4] for s in setups], axis=0)  # the same matches in every variant
+    if valid.sum() < 40:
+        return None
+    X0, u0 = setups[0][2][valid], setups[0][3][valid]
+    if scales[0] != 1.0:
+        raise ValueError("the first scale must be 1 (the published calibration picks the inliers)")
+    ok, _, _, inl = cv2.solvePnPRansac(X0, u0, K0, None, reprojectionError=3.0, iterationsCount=2000)
+    if not ok or inl is None or len(inl) < 40:
+        return None
+    out = {}
+    for name, K, X, ub, _ in setups:
+        obj, img = X[valid][inl[:, 0]], ub[valid][inl[:, 0]]
+        _, rv, tv = cv2.solvePnP(obj, img, K, None)
+        rv, tv = cv2.solvePnPRefineLM(obj, img, K, None, rv, tv)
+        err = np.linalg.norm(cv2.projectPoints(obj, rv, tv, K, None)[0][:, 0] - img, axis=1)
+        out[name] = (float(np.median(err)), float(np.degrees(np.linalg.norm(rv))))
+    return out
+
+
+def calibration_scan(root: Path, scene: str, gap: int, step: int, min_deg: float, scales: list[float],
+                     k1s: list[float]) -> dict:
+    """Per calibration variant over every sequence's pairs: the median of the pairs' reprojection errors (px) and
+    the median ratio PnP rotation / reference rotation (poses are read for that ratio and the pairs' choice only)."""
+    calibration = load_calibration(root / scene)
+    per: dict[str, list[tuple[float, float]]] = {}
+    pairs = 0
+    for split in ("train", "test"):
+        records = list_frames(root, scene, split)
+        for seq in sorted({r.sequence for r in records}):
+            recs = [r for r in records if r.sequence == seq]
+            cache: dict[int, dict] = {}
+
+            def frame(i: int) -> dict:
+                if i not in cache:
+                    cache[i] = {"f": extract(read_color(recs[i].color_path), FEATURES),
+                                "depth": read_depth_mm(recs[i].depth_path).astype(np.float32) / 1000.0,
+                                "pose": read_pose(recs[i].pose_path)}
+                    cache[i]["depth"][cache[i]["depth"] >= 65.535] = 0
+                return cache[i]
+
+            for i in range(0, len(recs) - gap, step):
+                ref = rotation_angle_deg((np.linalg.inv(read_pose(recs[i].pose_path))
+                                          @ read_pose(recs[i + gap].pose_path))[:3, :3], np.eye(3))
+                if ref < min_deg:
+                    continue
+                res = pair_residuals(frame(i), frame(i + gap), calibration, scales, k1s)
+                if res is None:
+                    continue
+                pairs += 1
+                for name, (err, angle) in res.items():
+                    per.setdefault(name, []).append((err, angle / ref))
+    variants = {name: {"reprojection_median_px": float(np.median([v[0] for v in vals])),
+                       "rotation_ratio_median": float(np.median([v[1] for v in vals]))} for name, vals in per.items()}
+    return {"pairs": pairs, "colour_f": calibration.color.fx, "depth_f": calibration.depth.fx, "variants": variants}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--root", type=Path, default=None, help="7-Scenes-layout root (default: the real sample)")
@@ -111,6 +204,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="the synthetic room's gap (its camera turns ~3x faster: comparable reference angles)")
     p.add_argument("--min-deg", type=float, default=5.0, help="pairs with less reference rotation are left out")
     p.add_argument("--step", type=int, default=3, help="a pair starts every STEP frames")
+    p.add_argument("--scales", default="1,0.88,0.92,0.96,1.04,1.08",
+                   help="common focal scales of the calibration scan (the first must be 1)")
+    p.add_argument("--k1", default="-0.2,-0.1,0.1,0.2", help="colour radial distortions of the calibration scan")
+    p.add_argument("--scan-step", type=int, default=10, help="a scan pair starts every SCAN_STEP frames")
     p.add_argument("--stem", default="reference_consistency")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
@@ -121,6 +218,9 @@ def main(argv: list[str] | None = None) -> int:
     root = args.root or default_root()
     info["scenes"]["7-Scenes RedKitchen (KinectFusion, depth camera, moved by the published extrinsics)"] = (
         scene_rows(root, "redkitchen", args, args.gap))
+    info["calibration_scan"] = calibration_scan(root, "redkitchen", args.gap, args.scan_step, args.min_deg,
+                                                [float(x) for x in args.scales.split(",")],
+                                                [float(x) for x in args.k1.split(",")])
     synth = synth_room(args.synth_dir, "room-kinect", **SYNTH["kinect"])
     info["scenes"]["synthetic Kinect room (exact colour-camera poses: the method's spread)"] = (
         scene_rows(synth, "room-kinect", args, args.synth_gap))
@@ -145,6 +245,26 @@ def markdown(info: dict) -> str:
             lines.append(f"| {scene} | {r['sequence']} | {r['pairs']} | {r['ratio_median']:.3f} "
                          f"({r['ratio_p25']:.3f}-{r['ratio_p75']:.3f}) | "
                          f"{'-' if between is None else f'{between:.2f}'} | {'-' if ref is None else f'{ref:.1f}'} |")
+    scan = info.get("calibration_scan")
+    if scan:
+        lines += ["", "## Is the colour calibration wrong instead?", "",
+                  f"7-Scenes RedKitchen, {scan['pairs']} pairs {s['gap']} frames apart: frame a's SIFT keypoints "
+                  "through its registered depth, PnP in frame b on the inliers found at the published calibration "
+                  "(RANSAC 3 px, then LM). The variant the data fit best has the smallest reprojection error "
+                  "(no pose used); the rotation ratio (PnP / reference) says which calibration would make the "
+                  "reference agree.", "",
+                  "| calibration variant | median reprojection error, px | rotation ratio PnP / reference, median |",
+                  "|---|---:|---:|"]
+        def label(name: str) -> str:
+            if name.startswith("k="):
+                k = float(name[2:])
+                focal = f"colour {scan['colour_f'] * k:.0f} px, depth {scan['depth_f'] * k:.0f} px"
+                return f"focal lengths x {k:g} ({focal})" + (", the published calibration" if k == 1 else "")
+            return f"colour radial distortion k1 = {name[3:]}"
+        def order(kv: tuple) -> tuple:
+            return kv[0][:2] != "k=", float(kv[0].split("=")[1])
+        for name, v in sorted(scan["variants"].items(), key=order):
+            lines.append(f"| {label(name)} | {v['reprojection_median_px']:.3f} | {v['rotation_ratio_median']:.3f} |")
     lines += ["", f"Wall time {info['wall_seconds']:.0f} s."]
     return "\n".join(lines) + "\n"
 
