@@ -544,11 +544,19 @@ def markdown(info: dict) -> str:
               "the CPU columns are CPU time per frame: the per-frame localizer's process (its SIFT thread included), "
               "the tracker's calling thread (an asynchronous anchor's thread not included: its own time is the "
               "anchor_worker latency in the JSON)). Wall time "
-              f"{info['wall_seconds']:.0f} s. `ONEDNN_MAX_CPU_ISA=AVX2` is moot here: "
-              f"this CPU's ISA is {mc.get('isa')} (AVX2, no AVX-512), so oneDNN already runs its AVX2 kernels; the "
-              "tracker's own steps (OpenCV KLT, SIFT, PoseLib) do not use oneDNN.", "",
+              f"{info['wall_seconds']:.0f} s. {isa_note(mc.get('isa') or [])}", "",
               f"Command: `{info['command']}`", ""]
     return "\n".join(lines)
+
+
+def isa_note(isa: list[str]) -> str:
+    """What `ONEDNN_MAX_CPU_ISA=AVX2` would change on this CPU (isa: photoloc.cpu's flags)."""
+    if "avx512f" not in isa:
+        return (f"`ONEDNN_MAX_CPU_ISA=AVX2` is moot here: this CPU's ISA is {isa} (AVX2, no AVX-512), so oneDNN "
+                "already runs its AVX2 kernels; the tracker's own steps (OpenCV KLT, SIFT, PoseLib) do not use oneDNN.")
+    return (f"This CPU has AVX-512 ({isa}): an AVX2-only CPU is slower; `ONEDNN_MAX_CPU_ISA=AVX2` caps only the "
+            "descriptor network's oneDNN kernels (the tracker's own steps, OpenCV KLT and SIFT, PoseLib, pick their "
+            "SIMD width themselves; OpenCV's through `OPENCV_CPU_DISABLE`).")
 
 
 if __name__ == "__main__":
