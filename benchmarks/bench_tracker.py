@@ -544,13 +544,18 @@ def markdown(info: dict) -> str:
               "the CPU columns are CPU time per frame: the per-frame localizer's process (its SIFT thread included), "
               "the tracker's calling thread (an asynchronous anchor's thread not included: its own time is the "
               "anchor_worker latency in the JSON)). Wall time "
-              f"{info['wall_seconds']:.0f} s. {isa_note(mc.get('isa') or [])}", "",
+              f"{info['wall_seconds']:.0f} s. {isa_note(mc.get('isa') or [], mc.get('isa_caps') or {})}", "",
               f"Command: `{info['command']}`", ""]
     return "\n".join(lines)
 
 
-def isa_note(isa: list[str]) -> str:
-    """What `ONEDNN_MAX_CPU_ISA=AVX2` would change on this CPU (isa: photoloc.cpu's flags)."""
+def isa_note(isa: list[str], caps: dict[str, str]) -> str:
+    """What `ONEDNN_MAX_CPU_ISA=AVX2` would change on this CPU (isa: photoloc.cpu's flags; caps: the capping
+    environment variables this run had, benchmarks.common.ISA_CAPS)."""
+    if caps:
+        return (f"This CPU has {isa}; this run capped the kernels ({', '.join(f'{k}={v}' for k, v in caps.items())}): "
+                "oneDNN's (torch: the descriptor network when it is eager) and OpenCV's (KLT, SIFT) as on an AVX2-only "
+                "CPU; ONNX Runtime (the descriptor engine) and PoseLib still pick their own SIMD width.")
     if "avx512f" not in isa:
         return (f"`ONEDNN_MAX_CPU_ISA=AVX2` is moot here: this CPU's ISA is {isa} (AVX2, no AVX-512), so oneDNN "
                 "already runs its AVX2 kernels; the tracker's own steps (OpenCV KLT, SIFT, PoseLib) do not use oneDNN.")

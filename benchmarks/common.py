@@ -25,6 +25,10 @@ def load_average() -> list[float] | None:
     return [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
 
 
+#: environment variables that cap the kernels a run uses below what the CPU has (recorded when set)
+ISA_CAPS = ("ONEDNN_MAX_CPU_ISA", "OPENCV_CPU_DISABLE", "PHOTOLOC_CPU_FEATURES")
+
+
 def machine() -> dict:
     """CPU model (from /proc/cpuinfo) and its int8 / bf16 features (photoloc.cpu: "isa", "vnni", "native_bf16",
     "cpu_features_source"), cores, load average, library versions (and the GPU when CUDA is up)."""
@@ -43,6 +47,9 @@ def machine() -> dict:
             "load_average_at_start": load_average(),
             "python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
             "platform": platform.platform()}
+    caps = {k: os.environ[k] for k in ISA_CAPS if os.environ.get(k)}
+    if caps:  # a run with the kernels capped (e.g. an AVX2-only CPU rehearsed on an AVX-512 one) says so
+        info["isa_caps"] = caps
     for name in ("torchvision", "kornia", "onnxruntime"):
         try:
             info[name] = __import__(name).__version__
@@ -99,6 +106,8 @@ def footer(result: dict) -> str:
     libs = f"torch {m.get('torch')} ({m.get('torch_threads')} thread(s))" + (
         f", onnxruntime {m['onnxruntime']}" if m.get("onnxruntime") else "")
     gpu = f", GPU {m['gpu']} (CUDA {m.get('cuda')})" if m.get("gpu") else ""
+    if m.get("isa_caps"):
+        libs += "; kernels capped: " + ", ".join(f"{k}={v}" for k, v in m["isa_caps"].items())
     lines = ["", "---", "",
              f"Machine: {m.get('cpu')}, {m.get('cores')} cores ({m.get('usable_cores')} usable; "
              f"{', '.join(m.get('isa') or []) or 'isa n/a'}; int8 VNNI {'yes' if m.get('vnni') else 'no'}, native "

@@ -12,6 +12,8 @@ systems). Only the flags of `FLAGS` are kept:
 
 ``PHOTOLOC_CPU_FEATURES`` (comma-separated names of `FLAGS`, or ``none``) replaces the detected flags, e.g.
 ``PHOTOLOC_CPU_FEATURES=avx2`` forces the path of an AVX2-only CPU (tests, or to rehearse another machine).
+``ONEDNN_MAX_CPU_ISA`` below oneDNN's bf16 ISAs (e.g. ``AVX2``) removes the bf16 flags: torch's oneDNN then has no
+bf16 kernels, whatever the CPU has.
 """
 
 from __future__ import annotations
@@ -23,10 +25,17 @@ from pathlib import Path
 
 from photoloc.errors import ConfigError
 
-__all__ = ["FLAGS", "ENV", "CpuFeatures", "cpu_features", "parse_cpuinfo", "emulated_bf16_warning", "one_blas_thread"]
+__all__ = ["FLAGS", "ENV", "ONEDNN_ENV", "CpuFeatures", "cpu_features", "parse_cpuinfo", "emulated_bf16_warning",
+           "one_blas_thread"]
 
 FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8")
 ENV = "PHOTOLOC_CPU_FEATURES"
+ONEDNN_ENV = "ONEDNN_MAX_CPU_ISA"
+#: the ONEDNN_MAX_CPU_ISA values that keep oneDNN's bf16 kernels (oneDNN's ISA names; others, AVX2 or AVX512_CORE_VNNI,
+#: are below them)
+_ONEDNN_BF16_ISAS = {"ALL", "AVX512_CORE_BF16", "AVX512_CORE_FP16", "AVX512_CORE_AMX", "AVX512_CORE_AMX_FP16",
+                     "AVX10_1_512", "AVX10_1_512_AMX", "AVX10_1_512_AMX_FP16", "AVX10_2_512", "AVX10_2_512_AMX_2"}
+_BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16"})
 _TORCH_PROBES = {"avx2": "_is_avx2_supported", "avx512f": "_is_avx512_supported", "avx512_vnni": "_is_vnni_supported",
                  "avx512_bf16": "_is_avx512_bf16_supported", "amx_tile": "_is_amx_tile_supported"}
 
@@ -86,22 +95,30 @@ def _detected(path: str) -> CpuFeatures:
 
 
 def cpu_features(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> CpuFeatures:
-    """This machine's CpuFeatures; PHOTOLOC_CPU_FEATURES (read on every call) replaces the flags."""
-    detected = _detected(str(cpuinfo))
+    """This machine's CpuFeatures; PHOTOLOC_CPU_FEATURES (read on every call) replaces the flags, and
+    ONEDNN_MAX_CPU_ISA below oneDNN's bf16 ISAs removes avx512_bf16 / amx_bf16 (torch's kernels cannot use them)."""
+    features = _detected(str(cpuinfo))
     override = os.environ.get(ENV)
-    if override is None:
-        return detected
-    names = {n.strip().lower() for n in override.split(",") if n.strip()} - {"none"}
-    unknown = sorted(names - set(FLAGS))
-    if unknown:
-        raise ConfigError(f"{ENV}={override!r}: unknown flag(s) {', '.join(unknown)}; use a comma-separated "
-                          f"subset of {', '.join(FLAGS)}, or 'none'")
-    return CpuFeatures(detected.model, frozenset(names), ENV)
+    if override is not None:
+        names = {n.strip().lower() for n in override.split(",") if n.strip()} - {"none"}
+        unknown = sorted(names - set(FLAGS))
+        if unknown:
+            raise ConfigError(f"{ENV}={override!r}: unknown flag(s) {', '.join(unknown)}; use a comma-separated "
+                              f"subset of {', '.join(FLAGS)}, or 'none'")
+        features = CpuFeatures(features.model, frozenset(names), ENV)
+    cap = os.environ.get(ONEDNN_ENV, "").strip().upper()
+    if cap and cap not in _ONEDNN_BF16_ISAS and features.flags & _BF16_FLAGS:
+        features = CpuFeatures(features.model, features.flags - _BF16_FLAGS,
+                               f"{features.source}, {ONEDNN_ENV}={cap}: no bf16 kernels")
+    return features
 
 
 #: time of a training step's network (forward + backward) with bf16 autocast / fp32 without native bf16
 #: (benchmarks/results/bf16_emulated.md: an Intel Xeon with AVX-512 but no AVX512-BF16 / AMX, 2 cores): {preset: ratio}
 EMULATED_BF16_SLOWDOWN = {"paper": 1.67, "cpu": 1.37}
+#: the same for a whole training step where oneDNN runs AVX2 kernels (an AVX2-only CPU; measured as one on an AVX-512
+#: EPYC with ONEDNN_MAX_CPU_ISA=AVX2, benchmarks/results/training_avx2_capped.md: "ours" vs "ours - bf16")
+EMULATED_BF16_SLOWDOWN_AVX2 = {"paper": 13.6, "cpu": 12.9}
 
 
 def emulated_bf16_warning(features: CpuFeatures | None = None) -> str | None:
@@ -109,10 +126,17 @@ def emulated_bf16_warning(features: CpuFeatures | None = None) -> str | None:
     features = features or cpu_features()
     if features.native_bf16:
         return None
-    measured = ", ".join(f"{ratio:.2f}x for the {preset} preset" for preset, ratio in EMULATED_BF16_SLOWDOWN.items())
-    return (f"runtime.bf16=true on a CPU without native bf16 ({features.model}: no amx_bf16 / avx512_bf16): bf16 "
-            f"autocast is emulated here and slower than fp32 (a step's network measured {measured} on "
-            "such a CPU, benchmarks/results/bf16_emulated.md); leave runtime.bf16=false on this machine")
+    cap = os.environ.get(ONEDNN_ENV, "").strip().upper()
+    avx2 = "avx512f" not in features.flags or (cap and not cap.startswith(("AVX512", "AVX10", "ALL")))
+    table, what = ((EMULATED_BF16_SLOWDOWN_AVX2, "a training step measured {} where oneDNN runs AVX2 kernels, "
+                    "benchmarks/results/training_avx2_capped.md") if avx2 else
+                   (EMULATED_BF16_SLOWDOWN, "a step's network measured {} on an AVX-512 CPU without bf16, "
+                    "benchmarks/results/bf16_emulated.md"))
+    measured = what.format(", ".join(f"{ratio:.2f}x for the {preset} preset" for preset, ratio in table.items()))
+    why = (f"{ONEDNN_ENV}={cap} leaves oneDNN no bf16 kernels" if cap and features.source.endswith("no bf16 kernels")
+           else "no amx_bf16 / avx512_bf16")
+    return (f"runtime.bf16=true on a CPU without native bf16 ({features.model}: {why}): bf16 autocast is emulated "
+            f"here and slower than fp32 ({measured}); leave runtime.bf16=false on this machine")
 
 
 @lru_cache(maxsize=1)

@@ -211,6 +211,21 @@ def test_harness_writes_json_and_markdown_with_one_footer(tmp_path):
         assert f"(commit {saved['commit']})" in md
 
 
+def test_harness_records_a_kernel_cap_the_run_had(tmp_path, monkeypatch):
+    """A run under ONEDNN_MAX_CPU_ISA / OPENCV_CPU_DISABLE (an AVX2-only CPU rehearsed on an AVX-512 one) says so in
+    its JSON and its footer; a run without them says nothing of caps."""
+    from benchmarks import common
+
+    for name in common.ISA_CAPS:
+        monkeypatch.delenv(name, raising=False)
+    assert "isa_caps" not in common.machine()
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
+    result = common.record("benchmarks.bench_example")
+    assert result["machine"]["isa_caps"] == {"ONEDNN_MAX_CPU_ISA": "AVX2"}
+    common.write_results(tmp_path, "x", result, "# Example\n")
+    assert "kernels capped: ONEDNN_MAX_CPU_ISA=AVX2" in (tmp_path / "x.md").read_text()
+
+
 def test_harness_makes_a_synthetic_room_once_and_opens_its_stores(tmp_path):
     from benchmarks import common
 

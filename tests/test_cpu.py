@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from photoloc.cpu import ENV, FLAGS, cpu_features, emulated_bf16_warning, parse_cpuinfo
+from photoloc.cpu import ENV, FLAGS, ONEDNN_ENV, cpu_features, emulated_bf16_warning, parse_cpuinfo
 from photoloc.errors import ConfigError
 from photoloc.export import NO_VNNI_INT8_FORMAT, choose_int8_format
 
@@ -70,7 +70,30 @@ def test_bf16_warning_only_without_native_bf16(tmp_path, monkeypatch):
     spr = tmp_path / "spr"
     spr.write_text(SAPPHIRE)
     monkeypatch.delenv(ENV, raising=False)
+    monkeypatch.delenv(ONEDNN_ENV, raising=False)
     assert emulated_bf16_warning(cpu_features(spr)) is None
     monkeypatch.setenv(ENV, "avx2,avx512f,avx512_vnni")  # VNNI without BF16: Cascade Lake
     note = emulated_bf16_warning()
     assert "runtime.bf16=true on a CPU without native bf16" in note and "leave runtime.bf16=false" in note
+
+
+def test_onednn_capped_below_its_bf16_kernels_is_not_native_bf16(tmp_path, monkeypatch):
+    """ONEDNN_MAX_CPU_ISA=AVX2 on a bf16 CPU (an AVX2-only CPU rehearsed): torch's bf16 is emulated there (a paper
+    training step 13.6x slower than fp32, measured), so the features say so and the warning quotes the AVX2 figure;
+    a cap that keeps the bf16 kernels changes nothing."""
+    spr = tmp_path / "spr"
+    spr.write_text(SAPPHIRE)
+    monkeypatch.delenv(ENV, raising=False)
+    monkeypatch.setenv(ONEDNN_ENV, "avx2")
+    capped = cpu_features(spr)
+    assert not capped.native_bf16 and capped.vnni and "avx512f" in capped.flags  # ONNX Runtime's int8 ignores it
+    assert capped.source.endswith("ONEDNN_MAX_CPU_ISA=AVX2: no bf16 kernels")
+    note = emulated_bf16_warning(capped)
+    assert "ONEDNN_MAX_CPU_ISA=AVX2 leaves oneDNN no bf16 kernels" in note and "13.60x for the paper preset" in note
+    monkeypatch.setenv(ONEDNN_ENV, "AVX512_CORE_AMX")
+    assert cpu_features(spr).native_bf16 and emulated_bf16_warning(cpu_features(spr)) is None
+    monkeypatch.delenv(ONEDNN_ENV)
+    monkeypatch.setenv(ENV, "avx2")  # an AVX2-only CPU, no cap: the AVX2 figure too
+    assert "13.60x for the paper preset" in emulated_bf16_warning()
+    monkeypatch.setenv(ENV, "avx2,avx512f")  # AVX-512 without bf16: the Xeon's figure
+    assert "1.67x for the paper preset" in emulated_bf16_warning()

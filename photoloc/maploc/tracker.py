@@ -136,6 +136,7 @@ class TrackerConfig:
     asynchronous: bool = True
     readout_s: float | None = None
     coast_frames: int = 3
+    carry_rebase: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -821,8 +822,10 @@ class Tracker:
         if self.cfg.flow_chain:  # the next frame's flow starts from this one
             self._grey, self._ref2d = grey, self._points2d
             self._older = tuple(tr._replace(grey=grey, ref2d=tr.points2d) for tr in self._older)
-        elif carried is not None:
+        elif carried is not None and not self.cfg.carry_rebase:
             self._grey, self._ref2d = carried[0], estimate.ref2d
+        elif carried is not None:  # the carried points, where KLT put them in this frame, are the flow's from now
+            self._grey, self._ref2d = grey, self._points2d
         elif anchored or rereference or estimate.ref2d is None:
             self._grey, self._ref2d = grey, self._points2d
         else:
