@@ -63,6 +63,8 @@ ROWS = {  # key -> (label, TrackerConfig); rows whose config is asynchronous are
                     TrackerConfig(readout_s=0.0)),
     "flow_sync_global": ("tracker, the anchor in line, no rolling-shutter unroll (tracker.readout_s=0)",
                          TrackerConfig(asynchronous=False, readout_s=0.0)),
+    "rebase0": ("tracker, default but a carried anchor's points followed from the anchor's own frame "
+                "(carry_rebase=false, the previous default)", TrackerConfig(carry_rebase=False)),
     "coast0": ("tracker, default but a frame whose flow and anchor fail relocalizes at once (coast_frames=0, the "
                "previous default)", TrackerConfig(coast_frames=0)),
     "coast0_sync": ("tracker, in line, coast_frames=0 (the previous in-line default)",

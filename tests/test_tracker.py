@@ -174,21 +174,28 @@ def _track(tracker: Tracker, store, i: int, stamp: float | None = None):
     return tracker.track(store.frame(i).image, i / 30 if stamp is None else stamp, store.frame(i).K)
 
 
-def test_the_async_anchor_is_applied_to_its_frame_and_carried_forward(localizer, stores):
+@pytest.mark.parametrize("rebase", [True, False])
+def test_the_async_anchor_is_applied_to_its_frame_and_carried_forward(localizer, stores, rebase):
     """The anchor runs beside the flow; when it arrives, its inliers (pixels of the frame it was computed on) are
-    followed from that frame into the current one: the flow's reference becomes the anchor's frame."""
+    followed from that frame into the current one. The flow then follows them from this frame, where KLT put them
+    (carry_rebase, the default), or from the anchor's own frame; anchors older than it are dropped either way."""
     test = stores[0]
-    tracker = Tracker(localizer, TrackerConfig(anchor_every=3))
+    tracker = Tracker(localizer, TrackerConfig(anchor_every=3, carry_rebase=rebase))
     gate = _gated(tracker)
     results = [_track(tracker, test, i) for i in range(6)]
     assert tracker._anchor.busy and [r.method for r in results] == ["relocalize"] + ["flow"] * 5
     submitted = tracker._anchor._job.frame
+    anchor_grey = tracker._anchor._job.data[0]
     assert submitted < tracker.frames
     gate.set()
     assert tracker._anchor.wait(60)
     r = _track(tracker, test, 6)
     assert r.state == "tracking" and r.method == "flow" and "anchor_worker" in r.timings_ms, (r.note, r.timings_ms)
-    assert tracker._ref_frame == submitted  # the flow now follows the anchor's inliers from the anchor's frame
+    assert tracker._ref_frame == submitted  # the anchor's frame: an anchor from before it is dropped
+    if rebase:  # the flow's reference is this frame, its points where the carried ones landed
+        assert tracker._grey is not anchor_grey and np.array_equal(tracker._ref2d, tracker._points2d)
+    else:  # the anchor's frame and its keypoints' pixels there
+        assert tracker._grey is anchor_grey and not np.array_equal(tracker._ref2d, tracker._points2d)
     results += [r] + [_track(tracker, test, i) for i in range(7, 10)]
     for i, r in enumerate(results):
         assert error(r.pose, test.frame(i).pose)[0] < 0.03, (i, r.note)

@@ -106,7 +106,11 @@ class TrackerConfig:
     good pose (at most coast_frames + 1 frames' motion); up to coast_frames failed frames in a row are "lost"
     without a relocalization, the next one relocalizes, and a failed relocalization keeps the reference too (0:
     relocalize at once, the flow forgotten; 3 against 0 on the held-out seq-03 stream in line: lost 20 -> 1 frames,
-    mean 6.0 -> 4.3 cm; seq-04 and the Kinect room unchanged, benchmarks/results/tracker_coast_*.md)."""
+    mean 6.0 -> 4.3 cm; seq-04 and the Kinect room unchanged, benchmarks/results/tracker_coast_*.md);
+    carry_rebase: once an asynchronous anchor is carried into a frame, the flow follows its points from that frame
+    (where KLT put them) instead of from the anchor's own frame, several frames back (asynchronous, 4 runs each,
+    the AVX-512 EPYC: the held-out seq-03 stream 4.17-4.38 cm, lost 3-8 frames, against 4.46-5.59, lost 7-35;
+    seq-04 equal in 6 runs, median 4.05 against 4.09 cm; the Kinect room 0.7-0.9 against 0.8-1.1 mm)."""
 
     method: str = "flow"
     motion: str = "velocity"
@@ -136,7 +140,7 @@ class TrackerConfig:
     asynchronous: bool = True
     readout_s: float | None = None
     coast_frames: int = 3
-    carry_rebase: bool = False
+    carry_rebase: bool = True
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -824,8 +828,8 @@ class Tracker:
             self._older = tuple(tr._replace(grey=grey, ref2d=tr.points2d) for tr in self._older)
         elif carried is not None and not self.cfg.carry_rebase:
             self._grey, self._ref2d = carried[0], estimate.ref2d
-        elif carried is not None:  # the carried points, where KLT put them in this frame, are the flow's from now
-            self._grey, self._ref2d = grey, self._points2d
+        elif carried is not None:  # cfg.carry_rebase: the carried points, where KLT put them here, are followed
+            self._grey, self._ref2d = grey, self._points2d  # from this frame (the anchor's is frames back)
         elif anchored or rereference or estimate.ref2d is None:
             self._grey, self._ref2d = grey, self._points2d
         else:
