@@ -122,18 +122,22 @@ def scaled(calibration: Calibration, k: float) -> Calibration:
 def pair_residuals(a: dict, b: dict, calibration: Calibration, scales: list[float], k1s: list[float]) -> dict | None:
     """One pair's median PnP reprojection error (px) and PnP rotation angle (deg) per calibration variant
     ("k=.." common focal scale, "k1=.." colour radial distortion), all on the inlier set found at the published
-    calibration; None if that PnP has < 40 inliers."""
+    calibration (scales[0] must be 1); None if that PnP has < 40 inliers."""
+    if scales[0] != 1.0:
+        raise ValueError("the first scale must be 1 (the published calibration picks the inliers)")
     ia, ib = match(a["f"].descriptors, b["f"].descriptors, FEATURES.ratio)
     c = calibration.color
-    K0 = np.array([[c.fx, 0, c.cx], [0, c.fy, c.cy], [0, 0, 1.0]])
-    variants = [(f"k={k:g}", scaled(calibration, k), np.zeros(5)) for k in scales]
-    variants += [(f"k1={k1:+g}", calibration, np.array([k1, 0, 0, 0, 0.0])) for k1 in k1s if k1 != 0]
+    # (name, focal scale, colour distortion); a's depth registered once per scale (the k1 variants share k = 1's)
+    variants = [(f"k={k:g}", k, np.zeros(5)) for k in scales]
+    variants += [(f"k1={k1:+g}", 1.0, np.array([k1, 0, 0, 0, 0.0])) for k1 in k1s if k1 != 0]
+    cals = {k: scaled(calibration, k) for k in scales}
+    depths = {k: register_depth(a["depth"], cal) for k, cal in cals.items()}
     setups = []
-    for name, cal, dist in variants:
-        K = np.array([[cal.color.fx, 0, c.cx], [0, cal.color.fy, c.cy], [0, 0, 1.0]])
+    for name, k, dist in variants:
+        K = cals[k].color.matrix()
         ua = cv2.undistortPoints(a["f"].keypoints[ia].reshape(-1, 1, 2).astype(np.float64), K, dist, P=K)[:, 0]
         ub = cv2.undistortPoints(b["f"].keypoints[ib].reshape(-1, 1, 2).astype(np.float64), K, dist, P=K)[:, 0]
-        z = register_depth(a["depth"], cal)
+        z = depths[k]
         iu, iv = np.floor(ua[:, 0] + 0.5).astype(int), np.floor(ua[:, 1] + 0.5).astype(int)
         inside = (iu >= 0) & (iu < c.width) & (iv >= 0) & (iv < c.height)
         zz = np.where(inside, z[np.clip(iv, 0, c.height - 1), np.clip(iu, 0, c.width - 1)], 0)
@@ -142,10 +146,8 @@ def pair_residuals(a: dict, b: dict, calibration: Calibration, scales: list[floa
     valid = np.all([s[4] for s in setups], axis=0)  # the same matches in every variant
     if valid.sum() < 40:
         return None
-    X0, u0 = setups[0][2][valid], setups[0][3][valid]
-    if scales[0] != 1.0:
-        raise ValueError("the first scale must be 1 (the published calibration picks the inliers)")
-    ok, _, _, inl = cv2.solvePnPRansac(X0, u0, K0, None, reprojectionError=3.0, iterationsCount=2000)
+    _, K0, X0, u0, _ = setups[0]
+    ok, _, _, inl = cv2.solvePnPRansac(X0[valid], u0[valid], K0, None, reprojectionError=3.0, iterationsCount=2000)
     if not ok or inl is None or len(inl) < 40:
         return None
     out = {}
@@ -174,8 +176,7 @@ def calibration_scan(root: Path, scene: str, gap: int, step: int, min_deg: float
             def frame(i: int) -> dict:
                 if i not in cache:
                     cache[i] = {"f": extract(read_color(recs[i].color_path), FEATURES),
-                                "depth": read_depth_mm(recs[i].depth_path).astype(np.float32) / 1000.0,
-                                "pose": read_pose(recs[i].pose_path)}
+                                "depth": read_depth_mm(recs[i].depth_path).astype(np.float32) / 1000.0}
                     cache[i]["depth"][cache[i]["depth"] >= 65.535] = 0
                 return cache[i]
 
