@@ -37,6 +37,7 @@ import torch
 from benchmarks.common import (
     REPO,
     SYNTH,
+    caps_text,
     command_line,
     load_average,
     machine,
@@ -555,7 +556,7 @@ def isa_note(isa: list[str], caps: dict[str, str]) -> str:
     """What `ONEDNN_MAX_CPU_ISA=AVX2` would change on this CPU (isa: photoloc.cpu's flags; caps: the capping
     environment variables this run had, benchmarks.common.ISA_CAPS)."""
     if caps:
-        return (f"This CPU has {isa}; this run capped the kernels ({', '.join(f'{k}={v}' for k, v in caps.items())}): "
+        return (f"This CPU has {isa}; this run capped the kernels ({caps_text(caps)}): "
                 "oneDNN's (torch: the descriptor network when it is eager) and OpenCV's (KLT, SIFT) as on an AVX2-only "
                 "CPU; ONNX Runtime (the descriptor engine) and PoseLib still pick their own SIMD width.")
     if "avx512f" not in isa:

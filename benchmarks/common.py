@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from photoloc import cpu
+
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 
@@ -26,7 +28,12 @@ def load_average() -> list[float] | None:
 
 
 #: environment variables that cap the kernels a run uses below what the CPU has (recorded when set)
-ISA_CAPS = ("ONEDNN_MAX_CPU_ISA", "OPENCV_CPU_DISABLE", "PHOTOLOC_CPU_FEATURES")
+ISA_CAPS = (cpu.ONEDNN_ENV, "OPENCV_CPU_DISABLE", cpu.ENV)
+
+
+def caps_text(caps: dict[str, str]) -> str:
+    """machine()["isa_caps"] as `NAME=value, ...`."""
+    return ", ".join(f"{k}={v}" for k, v in caps.items())
 
 
 def machine() -> dict:
@@ -107,7 +114,7 @@ def footer(result: dict) -> str:
         f", onnxruntime {m['onnxruntime']}" if m.get("onnxruntime") else "")
     gpu = f", GPU {m['gpu']} (CUDA {m.get('cuda')})" if m.get("gpu") else ""
     if m.get("isa_caps"):
-        libs += "; kernels capped: " + ", ".join(f"{k}={v}" for k, v in m["isa_caps"].items())
+        libs += "; kernels capped: " + caps_text(m["isa_caps"])
     lines = ["", "---", "",
              f"Machine: {m.get('cpu')}, {m.get('cores')} cores ({m.get('usable_cores')} usable; "
              f"{', '.join(m.get('isa') or []) or 'isa n/a'}; int8 VNNI {'yes' if m.get('vnni') else 'no'}, native "

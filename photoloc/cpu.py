@@ -94,6 +94,11 @@ def _detected(path: str) -> CpuFeatures:
     return CpuFeatures(platform.processor() or platform.machine() or "unknown", found, "torch.cpu")
 
 
+def _onednn_cap() -> str:
+    """ONEDNN_MAX_CPU_ISA as oneDNN reads it (upper case; "" when unset)."""
+    return os.environ.get(ONEDNN_ENV, "").strip().upper()
+
+
 def cpu_features(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> CpuFeatures:
     """This machine's CpuFeatures; PHOTOLOC_CPU_FEATURES (read on every call) replaces the flags, and
     ONEDNN_MAX_CPU_ISA below oneDNN's bf16 ISAs removes avx512_bf16 / amx_bf16 (torch's kernels cannot use them)."""
@@ -106,7 +111,7 @@ def cpu_features(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> CpuFeatures:
             raise ConfigError(f"{ENV}={override!r}: unknown flag(s) {', '.join(unknown)}; use a comma-separated "
                               f"subset of {', '.join(FLAGS)}, or 'none'")
         features = CpuFeatures(features.model, frozenset(names), ENV)
-    cap = os.environ.get(ONEDNN_ENV, "").strip().upper()
+    cap = _onednn_cap()
     if cap and cap not in _ONEDNN_BF16_ISAS and features.flags & _BF16_FLAGS:
         features = CpuFeatures(features.model, features.flags - _BF16_FLAGS,
                                f"{features.source}, {ONEDNN_ENV}={cap}: no bf16 kernels")
@@ -126,7 +131,7 @@ def emulated_bf16_warning(features: CpuFeatures | None = None) -> str | None:
     features = features or cpu_features()
     if features.native_bf16:
         return None
-    cap = os.environ.get(ONEDNN_ENV, "").strip().upper()
+    cap = _onednn_cap()
     avx2 = "avx512f" not in features.flags or (cap and not cap.startswith(("AVX512", "AVX10", "ALL")))
     table, what = ((EMULATED_BF16_SLOWDOWN_AVX2, "a training step measured {} where oneDNN runs AVX2 kernels, "
                     "benchmarks/results/training_avx2_capped.md") if avx2 else

@@ -828,10 +828,8 @@ class Tracker:
             self._older = tuple(tr._replace(grey=grey, ref2d=tr.points2d) for tr in self._older)
         elif carried is not None and not self.cfg.carry_rebase:
             self._grey, self._ref2d = carried[0], estimate.ref2d
-        elif carried is not None:  # cfg.carry_rebase: the carried points, where KLT put them here, are followed
-            self._grey, self._ref2d = grey, self._points2d  # from this frame (the anchor's is frames back)
-        elif anchored or rereference or estimate.ref2d is None:
-            self._grey, self._ref2d = grey, self._points2d
+        elif anchored or rereference or carried is not None or estimate.ref2d is None:  # followed from this frame
+            self._grey, self._ref2d = grey, self._points2d  # (carry_rebase: where KLT put the carried points)
         else:
             self._ref2d = estimate.ref2d
         self._history.append((self.frames, grey))
