@@ -66,6 +66,8 @@ ROWS = {  # key -> (label, TrackerConfig); rows whose config is asynchronous are
                          TrackerConfig(asynchronous=False, readout_s=0.0)),
     "rebase0": ("tracker, default but a carried anchor's points followed from the anchor's own frame "
                 "(carry_rebase=false, the previous default)", TrackerConfig(carry_rebase=False)),
+    "jump1": ("tracker, default but an anchor after lost frames held to one frame's jump bounds "
+              "(jump_per_frame=false, the previous default)", TrackerConfig(jump_per_frame=False)),
     "coast0": ("tracker, default but a frame whose flow and anchor fail relocalizes at once (coast_frames=0, the "
                "previous default)", TrackerConfig(coast_frames=0)),
     "coast0_sync": ("tracker, in line, coast_frames=0 (the previous in-line default)",
@@ -341,6 +343,9 @@ def main(argv: list[str] | None = None) -> int:
                         "poses with: seconds, or 'estimate': the Mapper's estimate on the map's frames (their poses "
                         "unused; `map build --poses estimate`'s); default 0")
     p.add_argument("--threads", type=int, default=1, help="torch / OpenCV threads (default 1)")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="run each asynchronous row this many times (their answers depend on the timing); the table "
+                        "shows the last run, a second table every run's median and lost frames")
     p.add_argument("--stem", help="result file name (default: tracker[_SYNTH][_tune])")
     p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = p.parse_args(argv)
@@ -414,14 +419,21 @@ def main(argv: list[str] | None = None) -> int:
     for key, (label, cfg) in ROWS.items():
         if key not in wanted:
             continue
-        tracker = Tracker(localizer, cfg)
-        clock = CpuClock(tracker, "track", time.thread_time)
-        paced = Paced(tracker, args.fps) if cfg.asynchronous else None
-        pred, results, trajectories = track_store(tracker, queries)
-        tracker.close()
-        info["rows"][key] = row_of(label + (f" (fed at {args.fps:g} frames/s)" if cfg.asynchronous and args.fps
-                                            else ""), pred, results, clock.ms, trajectories)
-        row = info["rows"][key]
+        runs = []
+        for _ in range(args.repeat if cfg.asynchronous else 1):
+            tracker = Tracker(localizer, cfg)
+            clock = CpuClock(tracker, "track", time.thread_time)
+            paced = Paced(tracker, args.fps) if cfg.asynchronous else None
+            pred, results, trajectories = track_store(tracker, queries)
+            tracker.close()
+            row = row_of(label + (f" (fed at {args.fps:g} frames/s)" if cfg.asynchronous and args.fps else ""),
+                         pred, results, clock.ms, trajectories)
+            runs.append({name: row[name] for name in ("median_translation_m", "median_rotation_deg", "frames")}
+                        | {"recall_5cm_5deg": row["recall"]["5cm_5deg"],
+                           "lost_frames": sum(r.state == "lost" for r in results)})
+        if len(runs) > 1:
+            row["runs"] = runs
+        info["rows"][key] = row
         if paced is not None:  # from each frame's arrival (a stall delays the frames queued behind it)
             first = set(stream_starts(trajectories))
             arrival = [ms for i, ms in enumerate(paced.arrival_ms) if i not in first]
@@ -514,6 +526,18 @@ def markdown(info: dict) -> str:
                      f"{first_fix(row)} | {from_arrival(row)} | {row['cpu_median_ms']:.1f} | {row['cpu_p99_ms']:.1f} | "
                      f"{row['cpu_frames_per_second']:.1f} | "
                      f"{states} |")
+    repeated = {key: row for key, row in info["rows"].items() if "runs" in row}
+    if repeated:
+        lines += ["", "Every run of the repeated rows (an asynchronous row's answers depend on which frames the "
+                  "anchors land on); median cm, lost frames:", "",
+                  "| row | runs | median cm, each run | lost frames, each run | runs losing over 10 % of the frames |",
+                  "|---|---:|---|---|---:|"]
+        for key, row in repeated.items():
+            runs = row["runs"]
+            cm = ", ".join(f"{100 * r['median_translation_m']:.2f}" for r in runs)
+            lost = ", ".join(str(r["lost_frames"]) for r in runs)
+            many = sum(r["lost_frames"] > 0.1 * r["frames"] for r in runs)
+            lines.append(f"| {key} | {len(runs)} | {cm} | {lost} | {many} |")
     if "files" in info:
         lines += ["", "Default tracker on the stream's colour files, decoded as they are tracked, as fast as they go "
                   "(what `photoloc track FOLDER` does), latency per frame (decoding not included) and frames/s "

@@ -375,6 +375,46 @@ def test_an_anchor_pose_far_from_the_prediction_relocalizes_at_once(localizer, s
         assert error(r.pose, test.frame(i).pose)[0] < 0.03
 
 
+def test_after_lost_frames_the_anchor_is_held_to_the_bounds_times_the_frames_since(localizer, stores, monkeypatch):
+    """Coasting, the prediction stays within coast_frames + 1 frames of motion of the last good pose while the
+    camera moves on (held-out seq-03: 20 frames whose anchor poses were 5-7 cm from the ground truth were rejected
+    as 12-24 cm from a prediction 9-21 cm off, then a wrong relocalization). An anchor n frames after the last good
+    pose is held to n times max_jump_m / max_jump_deg: a pose beyond the one-frame bound is taken, one beyond n
+    times it is a jump (relocalized at once)."""
+    test = stores[0]
+
+    def tracker_for(max_jump_m: float, per_frame: bool = True) -> Tracker:
+        tracker = Tracker(localizer, TrackerConfig(asynchronous=False, max_jump_m=max_jump_m, max_jump_deg=90.0,
+                                                   jump_per_frame=per_frame))
+        assert [_track(tracker, test, i).state for i in range(4)] == ["relocalized"] + 3 * ["tracking"]
+        for n in range(3):  # three lost frames, coasted (the reference kept, no relocalization)
+            lost = tracker.track(_noise(test.frame(4).image, n), (4 + n) / 30, test.frame(4).K)
+            assert lost.state == "lost" and "reference kept" in lost.note and "relocalize" not in lost.timings_ms
+        real = tracker._flow
+
+        def failed(*args):  # the flow fails on the next frame: its anchor in line decides
+            estimate, t = real(*args)
+            return estimate._replace(pose=None, note="flow: PnP failed (test)"), t
+        monkeypatch.setattr(tracker, "_flow", failed)
+        return tracker
+
+    probe = tracker_for(0.1)
+    probe._now = 12 / 30
+    prediction = probe._predict()  # what frame 12 (4 frames after the last good one) is judged against
+    bound = float(pose_error(prediction, test.frame(12).pose)[0]) / 2
+    assert bound > 0.04, bound  # above the frames' own motion (~3 cm a frame): frames 1-3 track under it
+    r = _track(tracker_for(bound), test, 12)
+    assert r.state == "tracking" and r.method == "features", (r.state, r.note)
+    assert error(r.pose, test.frame(12).pose)[0] < 0.01
+    assert float(pose_error(r.pose, prediction)[0]) > bound  # the one-frame bound refuses it:
+    r = _track(tracker_for(bound, per_frame=False), test, 12)
+    assert r.state == "relocalized" and "features:" in r.note and "from the prediction" in r.note, r.note
+    assert float(pose_error(prediction, test.frame(23).pose)[0]) > 1.1 * 4 * bound
+    r = _track(tracker_for(bound), test, 23)  # beyond 4 x the bound: a jump, relocalized at once (not coasted)
+    assert r.state == "relocalized" and "features:" in r.note and "from the prediction" in r.note, r.note
+    assert error(r.pose, test.frame(23).pose)[0] < 0.01
+
+
 def test_without_coasting_a_failed_frame_is_relocalized_at_once(localizer, stores):
     test = stores[0]
     tracker = Tracker(localizer, TrackerConfig(asynchronous=False, coast_frames=0))

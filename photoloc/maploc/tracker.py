@@ -110,7 +110,13 @@ class TrackerConfig:
     carry_rebase: once an asynchronous anchor is carried into a frame, the flow follows its points from that frame
     (where KLT put them) instead of from the anchor's own frame, several frames back (asynchronous, 4 runs each,
     the AVX-512 EPYC: the held-out seq-03 stream 4.17-4.38 cm, lost 3-8 frames, against 4.46-5.59, lost 7-35;
-    seq-04 equal in 6 runs, median 4.05 against 4.09 cm; the Kinect room 0.7-0.9 against 0.8-1.1 mm)."""
+    seq-04 equal in 6 runs, median 4.05 against 4.09 cm; the Kinect room 0.7-0.9 against 0.8-1.1 mm; but seq-03
+    lost 31-40 frames in 6 of 27 later runs: jump_per_frame);
+    jump_per_frame: the anchor in line n frames after the last good pose (lost frames between, the prediction capped
+    at coast_frames + 1 frames of motion) is held to n times max_jump_m / max_jump_deg (False: once, which on the
+    held-out seq-03 stream rejected anchor poses 5-7 cm from the ground truth for 20 frames against a prediction
+    9-21 cm off; asynchronously, OpenCV on 2 threads, 10 runs each: 1 run against 5 lost over 10 % of the frames;
+    in line the same answers on seq-03 / seq-04 and the Kinect room, benchmarks/results/tracker_jump_*.md)."""
 
     method: str = "flow"
     motion: str = "velocity"
@@ -141,6 +147,7 @@ class TrackerConfig:
     readout_s: float | None = None
     coast_frames: int = 3
     carry_rebase: bool = True
+    jump_per_frame: bool = True
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -177,7 +184,7 @@ class TrackerConfig:
         if self.readout_s is not None and not valid_readout(self.readout_s):
             raise ConfigError(f"tracker.readout_s: must be None (the map's) or seconds in [0, {READOUT_MAX_S}], got "
                               f"{self.readout_s!r}")
-        for name in ("relocalize", "asynchronous", "flow_chain"):
+        for name in ("relocalize", "asynchronous", "flow_chain", "carry_rebase", "jump_per_frame"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"tracker.{name}: must be a bool, got {getattr(self, name)!r}")
 
@@ -524,10 +531,11 @@ class Tracker:
             return estimate, view, t
         return estimate._replace(pose=out[0]), (out[1], estimate.points3d, out[0]), t
 
-    def _jump(self, pose: np.ndarray, prediction: np.ndarray) -> str:
-        """Why `pose` is too far from the prediction ("" when it is not)."""
+    def _jump(self, pose: np.ndarray, prediction: np.ndarray, frames: int = 1) -> str:
+        """Why `pose` is too far from the prediction ("" when it is not); `frames`: the frames the prediction spans
+        (since the last good pose), the bounds max_jump_m / max_jump_deg per frame."""
         dist, angle = (float(x) for x in pose_error(pose, prediction))
-        if dist > self.cfg.max_jump_m or angle > self.cfg.max_jump_deg:
+        if dist > frames * self.cfg.max_jump_m or angle > frames * self.cfg.max_jump_deg:
             return f"{dist:.3f} m / {angle:.1f} deg from the prediction"
         return ""
 
@@ -638,7 +646,10 @@ class Tracker:
             # them in its PnP the anchor followed the drift: 7.3 cm instead of 3.3 on the test frames)
             anchor, t = self._features(grey, K, size, scale, estimate.pose if flowing else prediction,
                                        clock, t, image=query)
-            jumped = anchor.pose is not None and (jump := self._jump(anchor.pose, prediction))
+            # after lost frames the prediction is stale (capped at coast_frames + 1 frames of motion) while the
+            # camera moves on: the anchor's pose (the full PnP bar) is held to the bounds times the frames since
+            gap = self.frames - self._good_n[-1] if cfg.jump_per_frame and self._good_n else 1
+            jumped = anchor.pose is not None and (jump := self._jump(anchor.pose, prediction, gap))
             if jumped:
                 anchor = anchor._replace(pose=None, note=f"features: {jump}")
             if anchor.pose is not None or not flowing:
@@ -704,7 +715,7 @@ class Tracker:
                 estimate, t = self._features(grey, K, size, scale, prediction, clock, t)
             else:
                 estimate, t = self._photometric(query, K, prediction, size, clock, t)
-            if estimate.pose is not None and method != "flow" and (jump := self._jump(estimate.pose, prediction)):
+            if estimate.pose is not None and cfg.method != "flow" and (jump := self._jump(estimate.pose, prediction)):
                 estimate = estimate._replace(pose=None, note=f"{method}: {jump}")
             if estimate.pose is not None:
                 estimate, view, t = self._unroll(estimate, K, size, clock, t)
