@@ -459,6 +459,7 @@ def test_bad_stream_input(localizer, stores):
                 {"feature_width": -1}, {"features": "surf"}, {"min_inliers": 3}, {"asynchronous": 1},
                 {"flow_min_coverage": 1.5}, {"flow_min_coverage": True}, {"flow_ransac_iterations": 0},
                 {"flow_check_px": -1.0}, {"flow_sets": 0}, {"anchor_retrieval": -1}, {"flow_chain": "yes"},
+                {"carry_rebase": 0}, {"jump_per_frame": "no"},
                 {"readout_s": -0.01}, {"readout_s": 0.5}, {"readout_s": True}):
         with pytest.raises(ConfigError):
             TrackerConfig(**bad)
