@@ -344,8 +344,9 @@ def main(argv: list[str] | None = None) -> int:
                         "unused; `map build --poses estimate`'s); default 0")
     p.add_argument("--threads", type=int, default=1, help="torch / OpenCV threads (default 1)")
     p.add_argument("--repeat", type=int, default=1,
-                   help="run each asynchronous row this many times (their answers depend on the timing); the table "
-                        "shows the last run, a second table every run's median and lost frames")
+                   help="run each asynchronous row this many times, the rows' runs interleaved (their answers "
+                        "depend on the timing); the table shows the last run, a second table every run's median and "
+                        "lost frames")
     p.add_argument("--stem", help="result file name (default: tracker[_SYNTH][_tune])")
     p.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results")
     args = p.parse_args(argv)
@@ -416,11 +417,12 @@ def main(argv: list[str] | None = None) -> int:
                              "frames_per_second": len(results) / max(pred.seconds, 1e-9), **cpu_stats(clock.ms),
                              "states": {"unsure": float(np.mean([r.unsure for r in results]))}}
         print(f"{key}: {np.median(pred.errors()[0]):.4f} m median, {np.median(ms):.0f} ms", flush=True)
-    for key, (label, cfg) in ROWS.items():
-        if key not in wanted:
-            continue
-        runs = []
-        for _ in range(args.repeat if cfg.asynchronous else 1):
+    chosen = [(key, label, cfg) for key, (label, cfg) in ROWS.items() if key in wanted]
+    runs: dict[str, list[dict]] = {key: [] for key, _, _ in chosen}
+    for repeat in range(args.repeat):  # the repeats interleaved: the machine's speed drifts between runs
+        for key, label, cfg in chosen:
+            if repeat and not cfg.asynchronous:  # in line: the same answers every run
+                continue
             tracker = Tracker(localizer, cfg)
             clock = CpuClock(tracker, "track", time.thread_time)
             paced = Paced(tracker, args.fps) if cfg.asynchronous else None
@@ -428,20 +430,20 @@ def main(argv: list[str] | None = None) -> int:
             tracker.close()
             row = row_of(label + (f" (fed at {args.fps:g} frames/s)" if cfg.asynchronous and args.fps else ""),
                          pred, results, clock.ms, trajectories)
-            runs.append({name: row[name] for name in ("median_translation_m", "median_rotation_deg", "frames")}
-                        | {"recall_5cm_5deg": row["recall"]["5cm_5deg"],
-                           "lost_frames": sum(r.state == "lost" for r in results)})
-        if len(runs) > 1:
-            row["runs"] = runs
-        info["rows"][key] = row
-        if paced is not None:  # from each frame's arrival (a stall delays the frames queued behind it)
-            first = set(stream_starts(trajectories))
-            arrival = [ms for i, ms in enumerate(paced.arrival_ms) if i not in first]
-            row["arrival_p99_after_first_ms"] = float(np.percentile(arrival, 99))
-            row["arrival_median_after_first_ms"] = float(np.median(arrival))
-        print(f"{key}: {row['median_translation_m']:.4f} m, {row['median_ms']:.1f} ms median, "
-              f"{row['p99_ms']:.1f} p99, CPU {row['cpu_median_ms']:.1f} / {row['cpu_p99_ms']:.1f} ms, "
-              f"states {row['states']}", flush=True)
+            runs[key].append({name: row[name] for name in ("median_translation_m", "median_rotation_deg", "frames")}
+                             | {"recall_5cm_5deg": row["recall"]["5cm_5deg"],
+                                "lost_frames": sum(r.state == "lost" for r in results)})
+            if len(runs[key]) > 1:
+                row["runs"] = runs[key]
+            info["rows"][key] = row  # the table shows the last run
+            if paced is not None:  # from each frame's arrival (a stall delays the frames queued behind it)
+                first = set(stream_starts(trajectories))
+                arrival = [ms for i, ms in enumerate(paced.arrival_ms) if i not in first]
+                row["arrival_p99_after_first_ms"] = float(np.percentile(arrival, 99))
+                row["arrival_median_after_first_ms"] = float(np.median(arrival))
+            print(f"{key}: {row['median_translation_m']:.4f} m, {row['median_ms']:.1f} ms median, "
+                  f"{row['p99_ms']:.1f} p99, CPU {row['cpu_median_ms']:.1f} / {row['cpu_p99_ms']:.1f} ms, "
+                  f"states {row['states']}", flush=True)
     if "orbslam3" in wanted:
         info["rows"]["orbslam3"] = orbslam3_row(map_store, queries)
         print(f"orbslam3: {info['rows']['orbslam3']['label']}", flush=True)

@@ -115,7 +115,7 @@ class TrackerConfig:
     jump_per_frame: the anchor in line n frames after the last good pose (lost frames between, the prediction capped
     at coast_frames + 1 frames of motion) is held to n times max_jump_m / max_jump_deg (False: once, which on the
     held-out seq-03 stream rejected anchor poses 5-7 cm from the ground truth for 20 frames against a prediction
-    9-21 cm off; asynchronously, OpenCV on 2 threads, 10 runs each: 1 run against 5 lost over 10 % of the frames;
+    9-21 cm off; asynchronously, OpenCV on 2 threads, 20 runs each: 1 run against 6 lost over 10 % of the frames;
     in line the same answers on seq-03 / seq-04 and the Kinect room, benchmarks/results/tracker_jump_*.md)."""
 
     method: str = "flow"
