@@ -235,5 +235,7 @@ def test_bf16_on_a_cpu_without_native_bf16_warns_once(tiny_scene, tmp_path, monk
         return real_warn(message, *args, **kwargs)
 
     monkeypatch.setattr(warnings, "warn", record)
-    assert train(cfg, tmp_path / "run")["stopped"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # recorded above: not shown again in the session's warnings summary
+        assert train(cfg, tmp_path / "run")["stopped"]
     assert sum("without native bf16" in m for m in caught) == 1, caught
