@@ -36,6 +36,7 @@ ONEDNN_ENV = "ONEDNN_MAX_CPU_ISA"
 _ONEDNN_BF16_ISAS = {"ALL", "AVX512_CORE_BF16", "AVX512_CORE_FP16", "AVX512_CORE_AMX", "AVX512_CORE_AMX_FP16",
                      "AVX10_1_512", "AVX10_1_512_AMX", "AVX10_1_512_AMX_FP16", "AVX10_2_512", "AVX10_2_512_AMX_2"}
 _BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16"})
+_CAPPED = "no bf16 kernels"  # the end of CpuFeatures.source when ONEDNN_MAX_CPU_ISA removed the bf16 flags
 _TORCH_PROBES = {"avx2": "_is_avx2_supported", "avx512f": "_is_avx512_supported", "avx512_vnni": "_is_vnni_supported",
                  "avx512_bf16": "_is_avx512_bf16_supported", "amx_tile": "_is_amx_tile_supported"}
 
@@ -114,7 +115,7 @@ def cpu_features(cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> CpuFeatures:
     cap = _onednn_cap()
     if cap and cap not in _ONEDNN_BF16_ISAS and features.flags & _BF16_FLAGS:
         features = CpuFeatures(features.model, features.flags - _BF16_FLAGS,
-                               f"{features.source}, {ONEDNN_ENV}={cap}: no bf16 kernels")
+                               f"{features.source}, {ONEDNN_ENV}={cap}: {_CAPPED}")
     return features
 
 
@@ -138,7 +139,7 @@ def emulated_bf16_warning(features: CpuFeatures | None = None) -> str | None:
                    (EMULATED_BF16_SLOWDOWN, "a step's network measured {} on an AVX-512 CPU without bf16, "
                     "benchmarks/results/bf16_emulated.md"))
     measured = what.format(", ".join(f"{ratio:.2f}x for the {preset} preset" for preset, ratio in table.items()))
-    why = (f"{ONEDNN_ENV}={cap} leaves oneDNN no bf16 kernels" if cap and features.source.endswith("no bf16 kernels")
+    why = (f"{ONEDNN_ENV}={cap} leaves oneDNN {_CAPPED}" if cap and features.source.endswith(_CAPPED)
            else "no amx_bf16 / avx512_bf16")
     return (f"runtime.bf16=true on a CPU without native bf16 ({features.model}: {why}): bf16 autocast is emulated "
             f"here and slower than fp32 ({measured}); leave runtime.bf16=false on this machine")
