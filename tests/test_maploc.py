@@ -17,7 +17,7 @@ from photoloc.data.frames import FrameSettings
 from photoloc.data.synth import SynthConfig, write_scene
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc import FeatureConfig, LocalizerConfig, Map, MapConfig, MapLocalizer, build_map
-from photoloc.maploc.features import extract, lift, match
+from photoloc.maploc.features import extract, lift, match, sift
 from photoloc.maploc.localizer import solve_pnp
 from photoloc.poses import pose_error
 
@@ -295,6 +295,24 @@ def test_map_build_leaves_no_partial_folder_on_failure(train_store, tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_low_contrast_image_is_detected_again_at_the_lower_threshold():
+    import cv2
+
+    rng = np.random.default_rng(0)
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (240, 320)).astype(np.float32), (0, 0), 2.0)
+    faint = np.clip(128 + 0.35 * (texture - texture.mean()), 0, 255).astype(np.uint8)  # a plain, faintly textured wall
+    image = np.repeat(faint[:, :, None], 3, axis=2)
+    plain = sift(image, FeatureConfig(max_keypoints=500))
+    retried = sift(image, FeatureConfig(max_keypoints=500, min_keypoints=200))
+    assert len(plain[0]) < 200 <= len(retried[0]) <= 500
+    assert retried[1].shape == (len(retried[0]), 128) and retried[1].dtype == np.uint8
+    # enough keypoints at the usual threshold: the same answer, bit for bit
+    strong = np.repeat(np.clip(128 + 4 * (texture - texture.mean()), 0, 255).astype(np.uint8)[:, :, None], 3, axis=2)
+    a, b = sift(strong, FeatureConfig(max_keypoints=500)), sift(strong, FeatureConfig(max_keypoints=500,
+                                                                                        min_keypoints=50))
+    assert len(a[0]) >= 50 and np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
 def test_settings_are_validated():
     with pytest.raises(ConfigError, match="every"):
         MapConfig(every=0)
@@ -304,6 +322,10 @@ def test_settings_are_validated():
         MapConfig(jpeg_chroma="422")
     with pytest.raises(ConfigError, match="max_keypoints"):
         FeatureConfig(max_keypoints=2)
+    with pytest.raises(ConfigError, match="min_keypoints"):
+        FeatureConfig(min_keypoints=-1)
+    with pytest.raises(ConfigError, match="low_contrast"):
+        FeatureConfig(low_contrast=0.05)
     with pytest.raises(ConfigError, match="min_inliers"):
         LocalizerConfig(min_inliers=3)
     with pytest.raises(ConfigError, match="candidate"):

@@ -26,7 +26,11 @@ class FeatureConfig:
     edge_tolerance: a keypoint is lifted only where its 3x3 depth neighbourhood spans less than this
     fraction of its depth (keypoints on depth edges would take the background's or the foreground's depth);
     width: keypoints are detected on the image resized to this width (px; never enlarged; 0: its own size) and
-    returned in the full image's pixels (SIFT's first octave doubles the image: half the width is ~4x faster)."""
+    returned in the full image's pixels (SIFT's first octave doubles the image: half the width is ~4x faster);
+    min_keypoints: an image with fewer keypoints than this at OpenCV's contrast threshold (0.04) is detected again
+    at `low_contrast`, the more kept (0: never; ORB-SLAM's extractor retries FAST at a lower threshold the same
+    way: plain walls and low-contrast texture, where a synthetic room's loop found 33 matches at 0.04 and 173 at
+    0.01, benchmarks/results/mapping_synthetic_seeds.md)."""
 
     kind: str = "sift"
     max_keypoints: int = 2000
@@ -34,6 +38,8 @@ class FeatureConfig:
     mutual: bool = False
     edge_tolerance: float = 0.05
     width: int = 0
+    min_keypoints: int = 0
+    low_contrast: float = 0.01
 
     def __post_init__(self) -> None:
         if self.kind != "sift":
@@ -48,6 +54,11 @@ class FeatureConfig:
             raise ConfigError(f"features.edge_tolerance: must be in (0, 1], got {self.edge_tolerance!r}")
         if isinstance(self.width, bool) or not isinstance(self.width, int) or not (self.width == 0 or self.width >= 32):
             raise ConfigError(f"features.width: must be 0 (the image's own) or an integer >= 32, got {self.width!r}")
+        if isinstance(self.min_keypoints, bool) or not isinstance(self.min_keypoints, int) or self.min_keypoints < 0:
+            raise ConfigError(f"features.min_keypoints: must be an integer >= 0, got {self.min_keypoints!r}")
+        if (isinstance(self.low_contrast, bool) or not isinstance(self.low_contrast, (int, float))
+                or not 0.0 < self.low_contrast <= SIFT_CONTRAST):
+            raise ConfigError(f"features.low_contrast: must be in (0, {SIFT_CONTRAST}], got {self.low_contrast!r}")
 
 
 class LocalFeatures(NamedTuple):
@@ -57,13 +68,14 @@ class LocalFeatures(NamedTuple):
     descriptors: np.ndarray
 
 
-_SIFT: dict[int, cv2.SIFT] = {}
+SIFT_CONTRAST = 0.04  #: OpenCV's (and Lowe's) SIFT contrast threshold
+_SIFT: dict[tuple[int, float], cv2.SIFT] = {}
 
 
-def _sift(max_keypoints: int) -> cv2.SIFT:
-    if max_keypoints not in _SIFT:  # creating a detector costs ~1 ms; keep one per setting
-        _SIFT[max_keypoints] = cv2.SIFT_create(nfeatures=max_keypoints)
-    return _SIFT[max_keypoints]
+def _sift(max_keypoints: int, contrast: float = SIFT_CONTRAST) -> cv2.SIFT:
+    if (max_keypoints, contrast) not in _SIFT:  # creating a detector costs ~1 ms; keep one per setting
+        _SIFT[max_keypoints, contrast] = cv2.SIFT_create(nfeatures=max_keypoints, contrastThreshold=contrast)
+    return _SIFT[max_keypoints, contrast]
 
 
 def detect(detector, grey: np.ndarray, width: int = 0) -> tuple[np.ndarray, np.ndarray | None]:
@@ -85,12 +97,17 @@ def sift(image: np.ndarray, cfg: FeatureConfig = FeatureConfig()) -> tuple[np.nd
     """SIFT keypoints and descriptors of an HxWx3 uint8 RGB (or HxW uint8 grey) image, detected at cfg.width
     -> (Nx2 float32 (u, v) in the given image's pixels, NxD uint8 descriptors as OpenCV computes them: whole
     numbers 0-255 that it returns as float32). The map stores these (128 bytes, lossless); root_sift makes
-    the descriptors that are matched. An image without texture (all black) gives zero keypoints."""
+    the descriptors that are matched. Fewer than cfg.min_keypoints: detected again at cfg.low_contrast. An image
+    without texture (all black) gives zero keypoints."""
     image = np.asarray(image)
     if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
         raise DataError(f"image must be HxWx3 (or HxW) uint8, got {image.shape} {image.dtype}")
     grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
     keypoints, desc = detect(_sift(cfg.max_keypoints), grey, cfg.width)
+    if len(keypoints) < cfg.min_keypoints:  # a low-contrast view: the weaker extrema too
+        more, more_desc = detect(_sift(cfg.max_keypoints, float(cfg.low_contrast)), grey, cfg.width)
+        if len(more) > len(keypoints):
+            keypoints, desc = more, more_desc
     if desc is None or not len(keypoints):
         return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8)
     return keypoints, np.clip(np.rint(desc), 0, 255).astype(np.uint8)

@@ -90,7 +90,7 @@ class MapperConfig:
     bundle adjustment leaves the least reprojection RMS: 22-23 ms on the TUM fr1 sample, 12-30 ms on the 7-Scenes
     sample's sequences (both Kinect v1), 0 on the synthetic rooms: benchmarks/results/mapping.md)."""
 
-    features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_keypoints=1500))
+    features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_keypoints=1500, min_keypoints=300))
     corners: int = 500
     flow_window: int = 21
     flow_levels: int = 3
