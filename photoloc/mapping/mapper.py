@@ -68,8 +68,11 @@ class MapperConfig:
     """Settings of the Mapper (defaults tuned on synthetic rooms and the 7-Scenes sample's training sequences:
     benchmarks/bench_mapping.py).
 
-    features: SIFT of keyframes and relocalization; corners: KLT corners per keyframe; flow_window / flow_levels:
-    KLT's window (px) and pyramid levels; pnp_threshold_px: PnP's inlier threshold; min_inliers: tracking and
+    features: SIFT of keyframes and relocalization (min_keypoints 150: a low-contrast view detected again at a lower
+    threshold, FeatureConfig; on synthetic rooms whose loops went unverified, seeds 2-5, ATE 3.6-7.1 -> 1.7-6.0 mm;
+    300 gained 0.1-0.4 mm more there but the TUM sample mapped at 8.0-9.1 instead of 11.4-11.6 frames/s);
+    corners: KLT corners per keyframe; flow_window / flow_levels: KLT's window (px) and pyramid levels;
+    pnp_threshold_px: PnP's inlier threshold; min_inliers: tracking and
     edges need this many distinct PnP inliers; depth_range: (near, far) m of plausible points;
     keyframe_translation_m / keyframe_rotation_deg: a frame this far from its keyframe becomes one;
     keyframe_min_tracked: ... or when fewer than this share of the keyframe's corners are still followed;
@@ -90,7 +93,7 @@ class MapperConfig:
     bundle adjustment leaves the least reprojection RMS: 22-23 ms on the TUM fr1 sample, 12-30 ms on the 7-Scenes
     sample's sequences (both Kinect v1), 0 on the synthetic rooms: benchmarks/results/mapping.md)."""
 
-    features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_keypoints=1500, min_keypoints=300))
+    features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_keypoints=1500, min_keypoints=150))
     corners: int = 500
     flow_window: int = 21
     flow_levels: int = 3
