@@ -138,8 +138,8 @@ class _Guard:
             if self._timer is not None:
                 self._timer.cancel()
             return
-        if not self._waiting_head():
-            self._head_started = None
+        if not self._waiting_head():  # the head is in: its count ends (a read that also carried body bytes
+            self._head_started, self._head_bytes = None, 0  # had been counted whole, and 431'd the next request)
         elif self._head_bytes > self.MAX_HEAD_BYTES and not self.transport.is_closing():
             self._refuse(431, f"request head larger than {self.MAX_HEAD_BYTES} bytes")
 
