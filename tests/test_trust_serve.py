@@ -195,10 +195,15 @@ def _read_response(sock: socket.socket, limit_s: float = 10) -> bytes:
 
 
 @pytest.mark.parametrize("protocol", ["httptools", "h11"])
-def test_a_body_arriving_after_its_early_answer_is_not_counted_as_the_next_head(service, protocol, monkeypatch):
+@pytest.mark.parametrize("first", [1_000, 40_000])
+def test_a_body_arriving_after_its_early_answer_is_not_counted_as_the_next_head(service, protocol, first,
+                                                                                 monkeypatch):
     """The app answers 415 from the headers alone; the rest of that 60 kB body arrives afterwards. It is still the
     request's body, not the next request's head: before, the guard counted it as head bytes and answered the next
-    request on the connection with 431 (seen as an intermittent failure of test_serve's bad-request cases)."""
+    request on the connection with 431 (seen as an intermittent failure of test_serve's bad-request cases).
+    first: the body's bytes written with the head. 40 kB: one read carries the head and more than the head limit
+    of its body; before, that read was counted whole as head, and the guard answered 431 when the body ended
+    (test_serve's chunked 413 case failed 4 times in 20)."""
     import photoloc.serve.connections as connections
     from photoloc.serve.connections import GuardedH11, GuardedHttpTools
 
@@ -209,9 +214,9 @@ def test_a_body_arriving_after_its_early_answer_is_not_counted_as_the_next_head(
         sock = _raw(running.port)
         body = b"{" + b"x" * 59_999
         sock.sendall(b"POST /localize HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
-                     b"Content-Length: 60000\r\n\r\n" + body[:1000])
+                     b"Content-Length: 60000\r\n\r\n" + body[:first])
         assert _read_response(sock).startswith(b"HTTP/1.1 415")
-        sock.sendall(body[1000:])
+        sock.sendall(body[first:])
         sock.sendall(b"GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
         answer = _read_response(sock)
         assert answer.startswith(b"HTTP/1.1 200"), answer[:200]
@@ -219,30 +224,3 @@ def test_a_body_arriving_after_its_early_answer_is_not_counted_as_the_next_head(
     finally:
         running.stop()
 
-
-@pytest.mark.parametrize("protocol", ["httptools", "h11"])
-def test_a_head_read_together_with_its_body_does_not_count_the_body_as_head(service, protocol, monkeypatch):
-    """One read carries a request's head and 40 kB of its body; the app answers 415 from the headers; the rest of the
-    body arrives afterwards. Only the head is a head: before, that first read was counted whole, and when the body
-    ended the guard answered 431 on a connection with no next request yet (test_serve's chunked 413 case failed 4
-    times in 20)."""
-    import photoloc.serve.connections as connections
-    from photoloc.serve.connections import GuardedH11, GuardedHttpTools
-
-    monkeypatch.setattr(connections, "http_protocol", lambda: GuardedH11 if protocol == "h11" else GuardedHttpTools)
-    options = ServeOptions(map="unused")
-    running = ThreadServer(create_app(options, service), options, graceful_s=2)
-    try:
-        sock = _raw(running.port)
-        body = b"{" + b"x" * 59_999
-        sock.sendall(b"POST /localize HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
-                     b"Content-Length: 60000\r\n\r\n" + body[:40_000])
-        first = _read_response(sock)
-        assert first.startswith(b"HTTP/1.1 415"), first[:200]
-        sock.sendall(body[40_000:])
-        sock.sendall(b"GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
-        answer = _read_response(sock)
-        assert answer.startswith(b"HTTP/1.1 200"), answer[:200]
-        sock.close()
-    finally:
-        running.stop()
