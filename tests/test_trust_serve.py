@@ -223,4 +223,3 @@ def test_a_body_arriving_after_its_early_answer_is_not_counted_as_the_next_head(
         sock.close()
     finally:
         running.stop()
-

@@ -29,8 +29,8 @@ class FeatureConfig:
     returned in the full image's pixels (SIFT's first octave doubles the image: half the width is ~4x faster);
     min_keypoints: an image with fewer keypoints than this at OpenCV's contrast threshold (0.04) is detected again
     at `low_contrast`, the more kept (0: never; ORB-SLAM's extractor retries FAST at a lower threshold the same
-    way: plain walls and low-contrast texture, where a synthetic room's loop found 33 matches at 0.04 and 173 at
-    0.01, benchmarks/results/mapping_synthetic_seeds.md)."""
+    way: plain walls and low-contrast texture; a synthetic room's return to its start had 33 ratio-test matches at
+    0.04 and 173 at 0.01; the Mapper's rooms with it: benchmarks/results/mapping_synthetic_seeds.md)."""
 
     kind: str = "sift"
     max_keypoints: int = 2000

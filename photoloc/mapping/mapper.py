@@ -72,8 +72,8 @@ class MapperConfig:
     threshold, FeatureConfig; on synthetic rooms whose loops went unverified, seeds 2-5, ATE 3.6-7.1 -> 1.7-6.0 mm;
     300 gained 0.1-0.4 mm more there but the TUM sample mapped at 8.0-9.1 instead of 11.4-11.6 frames/s);
     corners: KLT corners per keyframe; flow_window / flow_levels: KLT's window (px) and pyramid levels;
-    pnp_threshold_px: PnP's inlier threshold; min_inliers: tracking and
-    edges need this many distinct PnP inliers; depth_range: (near, far) m of plausible points;
+    pnp_threshold_px: PnP's inlier threshold; min_inliers: tracking and edges need this many distinct PnP inliers;
+    depth_range: (near, far) m of plausible points;
     keyframe_translation_m / keyframe_rotation_deg: a frame this far from its keyframe becomes one;
     keyframe_min_tracked: ... or when fewer than this share of the keyframe's corners are still followed;
     edge_max_jump_m / edge_max_jump_deg: a keyframe's edge to its parent re-solved with SIFT, and its local edges,
