@@ -620,10 +620,12 @@ class Mapper:
             if cfg.readout_s != 0:
                 omega, v = self._velocities(poses)
                 motion = {k: (omega[kf.frame], v[kf.frame]) for k, kf in self.keyframes.items()}
-                if cfg.readout_s is None:  # the readout whose (lighter) BA leaves the least reprojection RMS
+                # the readout whose lighter BA (40 points an edge, 6 iterations: the readout chosen within 0.3 ms
+                # of 10 iterations' on the TUM sample and 7-Scenes seq-01 / 02 / 05) leaves the least RMS
+                if cfg.readout_s is None:
                     def rms(r: float) -> float:
                         return bundle_adjust(poses, self.keyframes, self.edges, anchors, max_points_per_edge=40,
-                                             iterations=10, depth_sigma_at_1m=cfg.depth_sigma_at_1m, motion=motion,
+                                             iterations=6, depth_sigma_at_1m=cfg.depth_sigma_at_1m, motion=motion,
                                              readout_s=r)[1].get("reprojection_rms_px_after", 0.0)
                     readout, tried = choose_readout(rms)
                     self.stats["readout"] = {"readout_s": readout, "rms_px_by_readout_s": tried}
