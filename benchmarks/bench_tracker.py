@@ -68,6 +68,9 @@ ROWS = {  # key -> (label, TrackerConfig); rows whose config is asynchronous are
                 "(carry_rebase=false, the previous default)", TrackerConfig(carry_rebase=False)),
     "jump1": ("tracker, default but an anchor after lost frames held to one frame's jump bounds "
               "(jump_per_frame=false, the previous default)", TrackerConfig(jump_per_frame=False)),
+    "grow": ("tracker, default + the anchor's keyframe points re-found by projection, followed by the flow beside its "
+             "PnP inliers (grow_px=4)", TrackerConfig(grow_px=4.0)),
+    "grow_sync": ("tracker, in line, grow_px=4", TrackerConfig(asynchronous=False, grow_px=4.0)),
     "coast0": ("tracker, default but a frame whose flow and anchor fail relocalizes at once (coast_frames=0, the "
                "previous default)", TrackerConfig(coast_frames=0)),
     "coast0_sync": ("tracker, in line, coast_frames=0 (the previous in-line default)",

@@ -116,7 +116,15 @@ class TrackerConfig:
     at coast_frames + 1 frames of motion) is held to n times max_jump_m / max_jump_deg (False: once, which on the
     held-out seq-03 stream rejected anchor poses 5-7 cm from the ground truth for 20 frames against a prediction
     9-21 cm off; asynchronously, OpenCV on 2 threads, 20 runs each: 1 run against 6 lost over 10 % of the frames;
-    in line the same answers on seq-03 / seq-04 and the Kinect room, benchmarks/results/tracker_jump_*.md)."""
+    in line the same answers on seq-03 / seq-04 and the Kinect room, benchmarks/results/tracker_jump_*.md);
+    grow_px: after an anchor's PnP, its keyframes' points projected through its pose are paired with the frame's
+    keypoints within this many px (the nearest descriptor among the 8 nearest keypoints, Lowe's ratio among them, at
+    most grow_max_distance apart (unit-norm descriptors; not tuned); RootSIFT / XFeat only) and the flow follows
+    them beside the PnP's inliers; the anchor's own pose and its unroll use its inliers alone (ORB-SLAM's search by
+    projection after the pose, not guiding it). 0 (default): off; 4 (the PnP's threshold at 640 px): the flow
+    holds where an anchor has few inliers (the test split asynchronously: lost 0 frames, p99 after the first fix
+    ~25 ms) but the poses are less accurate on the recordings with an independent reference (TUM in line 2.11 ->
+    2.99 cm; rotation on the test split and TUM), benchmarks/results/tracker_*_grow.md, docs/maploc.md."""
 
     method: str = "flow"
     motion: str = "velocity"
@@ -148,6 +156,8 @@ class TrackerConfig:
     coast_frames: int = 3
     carry_rebase: bool = True
     jump_per_frame: bool = True
+    grow_px: float = 0.0
+    grow_max_distance: float = 0.7
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -181,6 +191,10 @@ class TrackerConfig:
                 or not 0.0 <= self.flow_min_coverage <= 1.0):
             raise ConfigError(f"tracker.flow_min_coverage: must be None or a number in [0, 1], got "
                               f"{self.flow_min_coverage!r}")
+        for name in ("grow_px", "grow_max_distance"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+                raise ConfigError(f"tracker.{name}: must be a number >= 0, got {value!r}")
         if self.readout_s is not None and not valid_readout(self.readout_s):
             raise ConfigError(f"tracker.readout_s: must be None (the map's) or seconds in [0, {READOUT_MAX_S}], got "
                               f"{self.readout_s!r}")
@@ -229,6 +243,14 @@ class _Estimate(NamedTuple):
     note: str
     ref2d: np.ndarray | None = None  # flow: the inliers' pixels in the reference frame they are followed from
     older: tuple = ()  # flow: the older anchors' _Tracks followed into this frame (their inliers), newest first
+    grown: tuple | None = None  # an anchor's (Mx2 px, Mx3 m) found by projection (grow_px): for the flow only
+
+    def followed(self) -> tuple[np.ndarray, np.ndarray]:
+        """The points the flow follows from this estimate: its inliers and the pairs grown beside them."""
+        if self.grown is None or not len(self.grown[0]):
+            return self.points2d, self.points3d
+        return (np.concatenate([self.points2d, self.grown[0]]).astype(np.float32),
+                np.concatenate([self.points3d, self.grown[1]]).astype(np.float32))
 
 
 class _Track(NamedTuple):
@@ -418,9 +440,55 @@ class Tracker:
         t = self._tick(clock, "match", t)
         answer = self._pnp(p2d, p3d, K, size, scale)
         t = self._tick(clock, "pnp", t)
+        grown = None
+        if answer.pose is not None and self.cfg.grow_px > 0:
+            grown = self._grow(answer.pose, keypoints, desc, keyframes, K, size, p2d[answer.inliers], self.cfg.grow_px)
+            t = self._tick(clock, "grow", t)
         return _Estimate(answer.pose, answer.count, p2d[answer.inliers], p3d[answer.inliers], keyframes, None,
                          answer.evidence if answer.pose is not None else None,
-                         answer.note and "features: " + answer.note), t
+                         answer.note and "features: " + answer.note, grown=grown), t
+
+    def _grow(self, pose, keypoints, desc, keyframes, K, size, taken, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """More 2D-3D pairs for the flow: the keyframes' points projected through the anchor's own pose, each paired
+        with the frame keypoint among the 8 nearest within `radius` px whose descriptor is nearest (Lowe's ratio
+        among them, at most cfg.grow_max_distance), a keypoint taken once and not one of the PnP's inliers
+        -> (Mx2 px, Mx3 m)."""
+        from scipy.spatial import cKDTree
+
+        none = (np.zeros((0, 2), np.float32), np.zeros((0, 3), np.float32))
+        if len(keypoints) < 2 or self.cfg.features == "orb":  # binary descriptors: no L2 distance
+            return none
+        tree = cKDTree(keypoints)
+        cand_uv, cand_desc, cand_xyz = [], [], []
+        for i in keyframes:
+            kdesc, xyz = self._keyframe_features(i)
+            uv, front = project(xyz, pose, K, near=0.05)
+            inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < size[0]) & (uv[:, 1] >= 0) & (uv[:, 1] < size[1])
+            cand_uv.append(uv[inside]), cand_desc.append(kdesc[inside]), cand_xyz.append(xyz[inside])
+        uv, kdesc, xyz = np.concatenate(cand_uv), np.concatenate(cand_desc), np.concatenate(cand_xyz)
+        if not len(uv):
+            return none
+        n = len(keypoints)
+        _, idx = tree.query(uv, k=min(8, n), distance_upper_bound=radius)
+        idx = idx.reshape(len(uv), -1)
+        d = np.full(idx.shape, np.inf)
+        r, c = np.nonzero(idx < n)  # only the keypoints in reach (a few per point): not an M x 8 x D array
+        d[r, c] = np.linalg.norm(desc[idx[r, c]].astype(np.float32) - kdesc[r].astype(np.float32), axis=1)
+        order = np.argsort(d, axis=1)
+        rows = np.arange(len(uv))
+        d1, d2 = d[rows, order[:, 0]], (d[rows, order[:, 1]] if d.shape[1] > 1 else np.full(len(uv), np.inf))
+        ok = np.isfinite(d1) & (d1 <= self.cfg.grow_max_distance) & (d1 <= self._feature_cfg.ratio * d2)
+        q, d1, xyz = idx[rows, order[:, 0]][ok], d1[ok], xyz[ok]
+        first = np.lexsort((d1, q))  # per keypoint, its nearest descriptor
+        q, d1, xyz = q[first], d1[first], xyz[first]
+        keep = np.r_[True, q[1:] != q[:-1]]
+        q, d1, xyz = q[keep], d1[keep], xyz[keep]
+        taken_set = set(map(tuple, np.round(np.asarray(taken, np.float64), 2)))
+        fresh = np.array([tuple(np.round(keypoints[k].astype(np.float64), 2)) not in taken_set for k in q], bool)
+        q, d1, xyz = q[fresh], d1[fresh], xyz[fresh]
+        if not len(q):
+            return none
+        return keypoints[q].astype(np.float32), xyz.astype(np.float32)
 
     def _flow(self, grey, K, size, scale, prediction, clock, t) -> tuple[_Estimate, float]:
         if self._grey is None or len(self._points2d) < 4:
@@ -587,15 +655,16 @@ class Tracker:
             since = [g for n, g in self._history if n > frame]
             if len(since) + 1 < self.frames - frame:
                 return None, f"anchor of frame {frame} dropped (older than the frames kept)", None, False, t
-            points2d, points3d = anchor.points2d, anchor.points3d
+            points2d, points3d = anchor.followed()
             for g in since:
                 moved, ok = self._klt(reference, points2d, points2d, g, size)
                 points2d, points3d, reference = moved[ok], points3d[ok], g
             tracks = [_Track(reference, frame, points2d, points2d, points3d)]
         else:  # from the anchor's frame, started at the points' projections through the prediction
-            uv, front = project(anchor.points3d, prediction, K, near=1e-6)
-            start = np.where(front[:, None], uv, anchor.points2d)
-            tracks = [_Track(reference, frame, anchor.points2d, start.astype(np.float32), anchor.points3d)]
+            points2d, points3d = anchor.followed()
+            uv, front = project(points3d, prediction, K, near=1e-6)
+            start = np.where(front[:, None], uv, points2d)
+            tracks = [_Track(reference, frame, points2d, start.astype(np.float32), points3d)]
         if self._grey is not None and len(self._points2d) >= 4:  # with the flow's points: the anchors before help
             tracks += [self._flow_track(prediction, K), *self._older]
         carried, t = self._follow(tracks, list(anchor.keyframes), grey, K, size, scale, clock, t)
@@ -827,7 +896,7 @@ class Tracker:
         else:
             older = estimate.older
         self._older = older[:self.cfg.flow_sets - 1]
-        self._points2d, self._points3d = estimate.points2d, estimate.points3d
+        self._points2d, self._points3d = estimate.followed()
         if anchored or carried is not None:
             self._keyframes = list(estimate.keyframes)
         if carried is not None:
