@@ -53,7 +53,8 @@ from photoloc.maploc.evaluate import localize_store, stage_summary
 from photoloc.maploc.stream import stream_starts, track_store, track_summary
 from photoloc.maploc.tracker import Tracker, TrackerConfig
 
-BEFORE = TrackerConfig(asynchronous=False, anchor_every=10, flow_check_px=0.0, anchor_retrieval=0)  # issue 19's
+BEFORE = TrackerConfig(asynchronous=False, anchor_every=10, flow_check_px=0.0, anchor_retrieval=0,
+                       grow_px=0.0)  # issue 19's
 
 ROWS = {  # key -> (label, TrackerConfig); rows whose config is asynchronous are fed at --fps (a camera's rate)
     "flow": ("tracker, default: KLT flow (forward-backward check) + PnP, SIFT anchor (chosen + retrieved "
@@ -68,9 +69,10 @@ ROWS = {  # key -> (label, TrackerConfig); rows whose config is asynchronous are
                 "(carry_rebase=false, the previous default)", TrackerConfig(carry_rebase=False)),
     "jump1": ("tracker, default but an anchor after lost frames held to one frame's jump bounds "
               "(jump_per_frame=false, the previous default)", TrackerConfig(jump_per_frame=False)),
-    "grow": ("tracker, default + the anchor's keyframe points re-found by projection, followed by the flow beside its "
-             "PnP inliers (grow_px=4)", TrackerConfig(grow_px=4.0)),
-    "grow_sync": ("tracker, in line, grow_px=4", TrackerConfig(asynchronous=False, grow_px=4.0)),
+    "grow0": ("tracker, default but the flow follows only the anchor's PnP inliers (grow_px=0, the previous "
+              "default)", TrackerConfig(grow_px=0.0)),
+    "grow0_sync": ("tracker, in line, grow_px=0 (the previous in-line default)",
+                   TrackerConfig(asynchronous=False, grow_px=0.0)),
     "coast0": ("tracker, default but a frame whose flow and anchor fail relocalizes at once (coast_frames=0, the "
                "previous default)", TrackerConfig(coast_frames=0)),
     "coast0_sync": ("tracker, in line, coast_frames=0 (the previous in-line default)",

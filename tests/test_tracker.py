@@ -297,7 +297,7 @@ def test_synchronous_runs_are_bit_exact(localizer, stores):
 
 
 def test_an_anchor_gives_the_flow_its_map_points_found_by_projection_too(localizer, stores):
-    """grow_px (off by default): after the anchor's PnP, the chosen keyframes' points projected through its pose are
+    """grow_px (4 px by default): after the anchor's PnP, the chosen keyframes' points projected through its pose are
     paired with the frame's keypoints near them (nearest descriptor, ratio test): the flow follows more points than
     the PnP's inliers, those pairs agree with the true pose, and the anchor's own pose and inliers are the same as
     without them."""

@@ -121,10 +121,11 @@ class TrackerConfig:
     keypoints within this many px (the nearest descriptor among the 8 nearest keypoints, Lowe's ratio among them, at
     most grow_max_distance apart (unit-norm descriptors; not tuned); RootSIFT / XFeat only) and the flow follows
     them beside the PnP's inliers; the anchor's own pose and its unroll use its inliers alone (ORB-SLAM's search by
-    projection after the pose, not guiding it). 0 (default): off; 4 (the PnP's threshold at 640 px): the flow
-    holds where an anchor has few inliers (the test split asynchronously: lost 0 frames, p99 after the first fix
-    ~25 ms) but the poses are less accurate on the recordings with an independent reference (TUM in line 2.11 ->
-    2.99 cm; rotation on the test split and TUM), benchmarks/results/tracker_*_grow.md, docs/maploc.md."""
+    projection after the pose, not guiding it). 4 px (the PnP's threshold at 640 px), chosen on the held-out
+    streams asynchronously, 3 runs each: seq-03 lost 8, 7, 8 -> 0, 2, 0 frames, p99 after the first fix 101 ->
+    28 ms, seq-04 lost 3, 2, 0 -> 0, 0, 0, p99 70 -> 26 ms, the medians within the spread
+    (benchmarks/results/tracker_grow_seq-0*.md); but less accurate on TUM (asynchronously 2.0-2.1 -> 2.5-2.7 cm,
+    in line 2.11 -> 2.99), docs/maploc.md; 0: off."""
 
     method: str = "flow"
     motion: str = "velocity"
@@ -156,7 +157,7 @@ class TrackerConfig:
     coast_frames: int = 3
     carry_rebase: bool = True
     jump_per_frame: bool = True
-    grow_px: float = 0.0
+    grow_px: float = 4.0
     grow_max_distance: float = 0.7
 
     def __post_init__(self) -> None:
