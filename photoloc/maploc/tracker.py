@@ -265,6 +265,14 @@ class _Track(NamedTuple):
     points3d: np.ndarray
 
 
+def _in_view(points: np.ndarray, pose: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray,
+                                                                                                  np.ndarray]:
+    """World points Nx3 m seen from a camera at `pose` (4x4 c2w) through K -> (uv Nx2 px, N bool: more than 5 cm in
+    front of it and inside the size (w, h) image)."""
+    uv, front = project(points, pose, K, near=0.05)
+    return uv, front & (uv[:, 0] >= 0) & (uv[:, 0] < size[0]) & (uv[:, 1] >= 0) & (uv[:, 1] < size[1])
+
+
 def _rotvec(R: np.ndarray) -> np.ndarray:
     return cv2.Rodrigues(np.asarray(R, np.float64))[0].ravel()
 
@@ -378,9 +386,8 @@ class Tracker:
         offsets = self.map.arrays["kp_offsets"]
         scores = []
         for i in candidates:
-            uv, front = project(self.map.arrays["kp_xyz"][int(offsets[i]):int(offsets[i + 1])], pose, K, near=0.05)
-            scores.append(int(np.sum(front & (uv[:, 0] >= 0) & (uv[:, 0] < size[0]) & (uv[:, 1] >= 0)
-                                     & (uv[:, 1] < size[1]))))
+            _, inside = _in_view(self.map.arrays["kp_xyz"][int(offsets[i]):int(offsets[i + 1])], pose, K, size)
+            scores.append(int(np.sum(inside)))
         order = sorted(range(len(candidates)), key=lambda j: (-scores[j], j))
         return [candidates[j] for j in order[: self.cfg.keyframes]]
 
@@ -463,8 +470,7 @@ class Tracker:
         cand_uv, cand_desc, cand_xyz = [], [], []
         for i in keyframes:
             kdesc, xyz = self._keyframe_features(i)
-            uv, front = project(xyz, pose, K, near=0.05)
-            inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < size[0]) & (uv[:, 1] >= 0) & (uv[:, 1] < size[1])
+            uv, inside = _in_view(xyz, pose, K, size)
             cand_uv.append(uv[inside]), cand_desc.append(kdesc[inside]), cand_xyz.append(xyz[inside])
         uv, kdesc, xyz = np.concatenate(cand_uv), np.concatenate(cand_desc), np.concatenate(cand_xyz)
         if not len(uv):
@@ -481,15 +487,14 @@ class Tracker:
         ok = np.isfinite(d1) & (d1 <= self.cfg.grow_max_distance) & (d1 <= self._feature_cfg.ratio * d2)
         q, d1, xyz = idx[rows, order[:, 0]][ok], d1[ok], xyz[ok]
         first = np.lexsort((d1, q))  # per keypoint, its nearest descriptor
-        q, d1, xyz = q[first], d1[first], xyz[first]
+        q, xyz = q[first], xyz[first]
         keep = np.r_[True, q[1:] != q[:-1]]
-        q, d1, xyz = q[keep], d1[keep], xyz[keep]
+        q, xyz = q[keep], xyz[keep]
         taken_set = set(map(tuple, np.round(np.asarray(taken, np.float64), 2)))
         fresh = np.array([tuple(np.round(keypoints[k].astype(np.float64), 2)) not in taken_set for k in q], bool)
-        q, d1, xyz = q[fresh], d1[fresh], xyz[fresh]
-        if not len(q):
+        if not fresh.any():
             return none
-        return keypoints[q].astype(np.float32), xyz.astype(np.float32)
+        return keypoints[q[fresh]].astype(np.float32), xyz[fresh].astype(np.float32)
 
     def _flow(self, grey, K, size, scale, prediction, clock, t) -> tuple[_Estimate, float]:
         if self._grey is None or len(self._points2d) < 4:
@@ -652,17 +657,16 @@ class Tracker:
             return None, f"anchor of frame {frame}: {anchor.note}", None, True, t
         self._check_intrinsics(outcome.job.data[1], outcome.job.data[2], *view, check, elsewhere=True)
         reference = outcome.job.data[0]
+        points2d, points3d = anchor.followed()
         if self.cfg.flow_chain:  # through the frames since the anchor's, one step at a time, into the last one
             since = [g for n, g in self._history if n > frame]
             if len(since) + 1 < self.frames - frame:
                 return None, f"anchor of frame {frame} dropped (older than the frames kept)", None, False, t
-            points2d, points3d = anchor.followed()
             for g in since:
                 moved, ok = self._klt(reference, points2d, points2d, g, size)
                 points2d, points3d, reference = moved[ok], points3d[ok], g
             tracks = [_Track(reference, frame, points2d, points2d, points3d)]
         else:  # from the anchor's frame, started at the points' projections through the prediction
-            points2d, points3d = anchor.followed()
             uv, front = project(points3d, prediction, K, near=1e-6)
             start = np.where(front[:, None], uv, points2d)
             tracks = [_Track(reference, frame, points2d, start.astype(np.float32), points3d)]

@@ -86,8 +86,8 @@ def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], 
     depth_sigma_at_1m: the depth's standard deviation at 1 m (m; it grows with z^2, the Kinect's noise);
     motion {id: (omega, v)} and readout_s: each observation moved to its keyframe's middle row's instant
     (photoloc.shutter.to_mid_row; 0: a global shutter); iterations: Levenberg-Marquardt's cap (20 against 30: the
-    same ATE to 0.1 mm on the TUM sample, 7-Scenes seq-01 / 02 / 05 and synthetic rooms 1 / 3, the TUM sample's BA
-    2.2 -> 1.5 s).
+    same ATE to 0.1 mm on the TUM sample, the six 7-Scenes sequences and ten synthetic rooms; the TUM sample's BA
+    stage 3.0 -> 2.1 s, benchmarks/results/mapping_ba20.md).
     -> (optimised poses, {"points", "observations", "reprojection_rms_px_before", "..._after", "error_before",
     "error_after"})."""
     import gtsam
@@ -165,7 +165,7 @@ def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], 
 def _reprojection_rms(values, rows: np.ndarray, uv: np.ndarray, keyframes: dict[int, Keyframe]) -> float:
     """RMS (px) over the observations rows Nx2 (keyframe id, point key) at uv Nx2 px of their left-image pixel error
     under `values` (the projection and stereo factors' first and last unwhitened components; numpy, not a Python
-    loop over the factors: 0.04 s a call on the TUM sample's BA)."""
+    loop over the factors: ~0.01 s a call on the TUM sample's BA against 0.06)."""
     import gtsam
 
     X = gtsam.symbol_shorthand.X
