@@ -256,6 +256,8 @@ SYNTH = {  # the demo's room (photoloc.demo.DEMO_SYNTH), and one with Kinect-lik
     "demo": dict(width=640, height=480, sequences=6, frames=150, test_sequences=(5, 6)),
     "kinect": dict(width=640, height=480, sequences=4, frames=150, test_sequences=(4,), kinect_depth=True,
                    lighting_change=True),
+    "kinect_rs": dict(width=640, height=480, sequences=4, frames=150, test_sequences=(4,), kinect_depth=True,
+                      lighting_change=True, readout_s=0.02),  # the same room seen by a rolling shutter (TUM's ~21 ms)
 }
 
 

@@ -38,6 +38,9 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-mipmap", action="store_true",
                    help="plain bilinear textures (exactly view-independent colour, aliases at low resolution)")
     p.add_argument("--png-level", type=int, default=1, help="deflate level of the PNG files, 0-3 (default 1)")
+    p.add_argument("--readout", type=float, default=0.0, dest="readout_s",
+                   help="a rolling-shutter colour camera: rows read out top to bottom over this many seconds at 30 "
+                        "frames/s (a Kinect's: ~0.02; default 0, a global shutter)")
     p.add_argument("--overwrite", action="store_true", help="replace ROOT/NAME if photoloc synth made it")
     p.set_defaults(func=_run_synth)
 
@@ -57,7 +60,7 @@ def _run_synth(args: argparse.Namespace) -> int:
     config = SynthConfig(width=args.width, height=args.height, sequences=args.sequences, frames=args.frames,
                          test_sequences=test, step_m=args.step_m, kinect_depth=args.kinect_depth,
                          lighting_change=args.lighting_change, outdoor=args.outdoor,
-                         mipmap=not args.no_mipmap, png_compress_level=args.png_level)
+                         mipmap=not args.no_mipmap, png_compress_level=args.png_level, readout_s=args.readout_s)
 
     def progress(done: int, total: int) -> None:  # a live counter on a terminal only
         if done == total or done % 20 == 0:

@@ -208,6 +208,76 @@ def test_the_tracker_says_so_once_and_stops_claiming_tracking(room):
                                                                                       for r in right)
 
 
+def there_and_back(n: int, times: int) -> list[int]:
+    """Frame indices 0..n-1, then back to 0, `times` legs: a longer stream from a short sequence."""
+    leg, back = list(range(n)), list(range(n - 2, 0, -1))
+    return (leg + back) * (times // 2) + (leg if times % 2 else [])
+
+
+@pytest.fixture
+def pools(monkeypatch) -> list[tuple[int, str]]:
+    """The tracker's pooled checks, recorded: (views in the pool, verdict) each."""
+    import photoloc.maploc.tracker as tracker_module
+
+    seen, real = [], tracker_module.check_views
+
+    def recorded(views, *args, **kwargs):
+        check = real(views, *args, **kwargs)
+        seen.append((len(views), check.verdict))
+        return check
+
+    monkeypatch.setattr(tracker_module, "check_views", recorded)
+    return seen
+
+
+@slow
+def test_a_wrong_calibration_stays_refused_over_a_long_stream(room, pools):
+    """A focal 10 % off, 3 legs of the sequence in line: every full pool of views after the verdict disagrees too,
+    so the verdict is never withdrawn and no frame claims tracking."""
+    localizer, frames, _ = room
+    tracker = Tracker(localizer, TrackerConfig(asynchronous=False))
+    K = scaled(frames.frame(0).K, 0.9)
+    results = [tracker.track(frames.frame(i).image, k / 30, K) for k, i in enumerate(there_and_back(len(frames), 3))]
+    assert all(r.state == "lost" and r.confidence == 0.0 for r in results), [(r.state, r.note) for r in results]
+    assert not any("agree with the map again" in r.note for r in results)
+    full = [verdict for n, verdict in pools if n == 6]
+    assert len(full) >= 3 and set(full) == {"disagree"}, pools  # rechecked on fresh pools, never agreeing
+
+
+@slow
+def test_a_verdict_later_views_contradict_is_withdrawn(room, pools, monkeypatch):
+    """One view that disagrees (the first relocalization's check, made to say so here, as a view skewed by a rolling
+    shutter under fast rotation does: docs/maploc.md) with the right intrinsics: the frames
+    after it are not claimed until a full pool of 6 later views agrees, then the stream is tracked again; before,
+    the verdict held for good and the stream was lost to its end."""
+    import dataclasses
+
+    localizer, frames, _ = room
+    real, calls = localizer.localize, []
+
+    def first_disagrees(image, K=None, features=None):
+        result = real(image, K, features)
+        if not calls:
+            result = dataclasses.replace(result, intrinsics=dataclasses.replace(
+                result.intrinsics, verdict="disagree", reason="intrinsics disagree with the map: made up by the test"))
+        calls.append(result)
+        return result
+
+    monkeypatch.setattr(localizer, "localize", first_disagrees)
+    tracker = Tracker(localizer, TrackerConfig(asynchronous=False))
+    order = there_and_back(len(frames), 3)
+    results = [tracker.track(frames.frame(i).image, k / 30, frames.frame(i).K) for k, i in enumerate(order)]
+    assert results[0].state == "lost" and results[0].note.endswith("made up by the test")
+    back = [k for k, r in enumerate(results) if "agree with the map again" in r.note]
+    assert len(back) == 1 and back[0] <= 25, [(r.state, r.note) for r in results]
+    assert all(r.state == "lost" for r in results[:back[0]])
+    after = results[back[0]:]
+    assert sum(r.state == "tracking" for r in after) >= len(after) - 2, [(r.state, r.note) for r in after]
+    errors = [np.linalg.norm(r.pose[:3, 3] - frames.frame(i).pose[:3, 3]) for r, i in zip(after, order[back[0]:])]
+    assert np.median(errors) < 0.01, errors
+    assert [n for n, verdict in pools if verdict == "ok"][0] == 6  # the withdrawal needed a full pool
+
+
 @slow
 def test_cli_calibrate_recovers_the_camera_and_writes_camera_json(room, tmp_path, capsys):
     localizer, frames, _ = room

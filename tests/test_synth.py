@@ -380,10 +380,36 @@ def test_texture_richness_is_comparable_to_real_7scenes(synth_texture_stats, sam
     assert np.median(synth_texture_stats[:, 0]) > 0.6 * np.median(real[:, 0])
 
 
+def test_a_rolling_shutter_sees_each_band_of_rows_at_its_own_instant():
+    """readout_s 20 ms: the top band is the view from the pose 10 ms before the frame's (interpolated between the
+    frames' poses), the middle rows that of the frame's own pose; the depth and the recorded pose are the global
+    shutter's."""
+    from photoloc.data.synth import FPS, ROLLING_BAND
+    from photoloc.poses import interpolate_poses
+
+    rolling = SyntheticScene(SynthConfig(width=160, height=120, sequences=2, frames=12, readout_s=0.02), seed=0)
+    still = SyntheticScene(SynthConfig(width=160, height=120, sequences=2, frames=12), seed=0)
+    rgb, depth, pose = rolling.frame(0, 6)
+    rgb0, depth0, pose0 = still.frame(0, 6)
+    assert np.array_equal(depth, depth0) and np.array_equal(pose, pose0)
+    traj = still.trajectories()[0]
+    assert pose_error(traj[5], traj[7])[1] > 1.0  # the camera turns: the shutter shows
+    top = 6 / FPS + 0.02 * ((ROLLING_BAND - 1) / 2 - (120 - 1) / 2) / 120
+    _, at = interpolate_poses(np.arange(12) / FPS, traj, [top])
+    seen = still.render(at[0], 0)[0][:ROLLING_BAND]
+    assert np.abs(seen.astype(int) - rgb[:ROLLING_BAND].astype(int)).max() <= 1  # rounding
+    diff = np.abs(rgb.astype(int) - rgb0.astype(int)).mean(axis=(1, 2))
+    band = lambda v: diff[v:v + ROLLING_BAND].mean()  # noqa: E731
+    assert band(56) < 0.2 * band(0) and band(56) < 0.2 * band(112), diff  # the middle band: the frame's instant
+    assert np.array_equal(SyntheticScene(SynthConfig(width=160, height=120, sequences=2, frames=12, readout_s=0.0),
+                                         seed=0).frame(0, 6)[0], rgb0)
+
+
 # --- config, bad input, CLI ------------------------------------------------------------------------------
 @pytest.mark.parametrize("kwargs", [dict(width=0), dict(sequences=1), dict(frames=-3), dict(test_sequences=(5,)),
                                     dict(sequences=2, test_sequences=(1, 2)), dict(step_m=0.0),
-                                    dict(png_compress_level=4), dict(focal_px=-1.0)])
+                                    dict(png_compress_level=4), dict(focal_px=-1.0),
+                                    dict(readout_s=-0.01), dict(readout_s=0.05), dict(readout_s=True)])
 def test_bad_config_is_a_config_error(kwargs):
     with pytest.raises(ConfigError):
         SynthConfig(**kwargs)

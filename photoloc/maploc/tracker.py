@@ -333,6 +333,7 @@ class Tracker:
         self.frames = 0  # frames accepted since the reset
         self.received = 0  # frames given since the reset, refused ones included: the index messages name
         self._disagree: tuple[np.ndarray, str, int] | None = None  # intrinsics the map contradicts: K, why, frame
+        self._agreed: tuple[int, int] | None = None  # a verdict withdrawn: (its frame index, the frame that did)
         self._new_views()
 
     # --- steps -------------------------------------------------------------------------------------
@@ -681,6 +682,7 @@ class Tracker:
 
     def _submit_anchor(self, grey, K, size, scale, pose, image) -> None:
         views = list(self._views) if self._checking() and self._check_due() else None
+        self._submitted_pool = self._pool  # the pool its check extends (one anchor runs at a time)
         self._anchor.submit(AnchorJob(self._epoch, self.frames, (grey, K, size, scale, pose.copy(), image, views,
                                                                  self._motion(pose))))
         self._since_anchor = 0
@@ -765,6 +767,10 @@ class Tracker:
                 result.state, result.confidence = "lost", 0.0
                 result.note = (f"intrinsics disagree with the map (frame {self._disagree[2] - 1}): not tracked"
                                if said else self._disagree[1])
+            elif self._agreed is not None and self._agreed[1] == self.frames:
+                result.note = "; ".join(x for x in (result.note, (
+                    f"intrinsics agree with the map again ({_POOLED_VIEWS} views since the verdict of frame "
+                    f"{self._agreed[0]}): tracked")) if x)
             if timestamp is not None:
                 self._last_time = float(timestamp)
             result.timestamp = None if timestamp is None else float(timestamp)
@@ -834,7 +840,7 @@ class Tracker:
         why = (note + "; " if note else "") + ("first frame" if self.frames == 1 else "relocalized")
         if result.stage.startswith("pnp"):  # the localizer accepted a PnP pose; its confidence says how sure
             if result.intrinsics is not None and result.intrinsics.disagrees and self._disagree is None:
-                self._disagree = (K.copy(), result.intrinsics.reason, self.frames)
+                self._disagrees(K, result.intrinsics.reason)
             self._check_intrinsics(K, size, result.points2d, result.points3d, result.pose)
             self._lose()
             seed = _Estimate(result.pose, result.inliers, result.points2d.astype(np.float32),
@@ -851,33 +857,55 @@ class Tracker:
 
     def _new_views(self) -> None:
         self._views: deque = deque(maxlen=_POOLED_VIEWS)  # the last anchors' (inliers 2D, 3D, pose): the pooled check
-        self._views_added = 0  # views pooled since the last reset or change of intrinsics
+        self._views_added = 0  # views pooled since the last reset or change of intrinsics (or the verdict)
+        self._pool = getattr(self, "_pool", 0) + 1  # this pool's number: an anchor's check of an older one is void
+        self._submitted_pool = 0
+
+    def _disagrees(self, K: np.ndarray, reason: str) -> None:
+        """The map contradicts the intrinsics K: claim nothing from this frame on, and pool views afresh: a full pool
+        of the views after it that agrees withdraws the verdict (one view skewed by a rolling shutter under fast
+        rotation, or a burst of motion blur, must not end tracking for good)."""
+        self._disagree = (K.copy(), reason, self.frames)
+        self._new_views()
 
     def _checking(self) -> bool:
-        """The intrinsics are still to be checked (the localizer checks them, and they do not disagree yet)."""
-        return self._disagree is None and self.localizer.cfg.check_intrinsics
+        """The intrinsics are checked: the localizer checks them (while they disagree too: a full pool that agrees
+        withdraws the verdict)."""
+        return self.localizer.cfg.check_intrinsics
 
     def _check_due(self) -> bool:
         """The next pooled view is checked: each while the pool fills, then every third (the pool of 6 barely
-        moves between two; the three nested fits cost 25-150 ms of the anchor's thread each)."""
+        moves between two; the three nested fits cost 25-150 ms of the anchor's thread each); while the intrinsics
+        disagree, only a full pool (the first time it fills, then every third)."""
+        if self._disagree is not None:
+            return len(self._views) == _POOLED_VIEWS - 1 or (len(self._views) == _POOLED_VIEWS
+                                                              and self._views_added % 3 == 2)
         return len(self._views) < _POOLED_VIEWS - 1 or self._views_added % 3 == 2
 
     def _check_intrinsics(self, K: np.ndarray, size: tuple[int, int], p2: np.ndarray, p3: np.ndarray,
                           pose: np.ndarray, check=None, elsewhere: bool = False) -> None:
         """Pool this view (inliers, pose) and check the frames' intrinsics on the last few anchors' and
-        relocalizations' inliers when due (photoloc.maploc.calibration.check_views; once they disagree, no more);
-        `elsewhere`: the check was due at the anchor's submission and is `check` (computed on its thread; None:
-        not due)."""
+        relocalizations' inliers when due (photoloc.maploc.calibration.check_views): a disagreement sets the
+        verdict, and while it holds, a full pool of later views that agrees ("ok") withdraws it; `elsewhere`: the
+        check was due at the anchor's submission and is `check` (computed on its thread; None: not due; void when
+        the pool it extends was started afresh since)."""
         if not self._checking() or len(p2) < self._calibration.min_points:
             return
+        if elsewhere and self._submitted_pool != self._pool:
+            check = None
         due = self._check_due()
         self._views.append((p2, p3, pose))
         self._views_added += 1
         self._views_K = K.copy()
         if not elsewhere and due:
             check = check_views(list(self._views), K, size, self._calibration)
-        if check is not None and check.disagrees:
-            self._disagree = (K.copy(), check.reason, self.frames)
+        if check is None:
+            return
+        if self._disagree is None and check.disagrees:
+            self._disagrees(K, check.reason)
+        elif self._disagree is not None and check.verdict == "ok" and len(self._views) == _POOLED_VIEWS:
+            self._agreed = (self._disagree[2] - 1, self.frames)  # (the verdict's frame, this one), said once
+            self._disagree = None
 
     def _cost_confidence(self, cost: float | None) -> float:
         """"photometric": 1 at or below the running median error, falling as median / error above it."""

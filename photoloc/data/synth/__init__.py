@@ -57,6 +57,10 @@ _BAND_PIXELS = 32768
 _STREAM_LAYOUT, _STREAM_MOTION, _STREAM_LIGHT, _STREAM_SENSOR, _STREAM_TOUR = 0, 1, 2, 3, 4
 
 
+FPS = 30.0  #: the frame rate a rolling shutter's readout is timed against (s between frames: 1 / FPS)
+ROLLING_BAND = 8  #: rows exposed at one instant in a rolling-shutter render (a 20 ms readout: 0.33 ms a band)
+
+
 @dataclass(frozen=True)
 class SynthConfig:
     """What to render. Defaults: a learnable but small indoor scene (4 sequences x 200 frames at
@@ -81,6 +85,11 @@ class SynthConfig:
       point's colour is exactly the same from every view (with mipmaps it changes only with the
       viewing distance and angle, smoothly: ~0.01 mip levels between consecutive frames).
     - png_compress_level: deflate level of the PNG files, 0-3 (ISA-L; 1 = fast, 3 = smallest).
+    - readout_s: the colour camera's rolling shutter (s, 0: a global shutter): its rows exposed top to bottom over
+      readout_s, the frames FPS (30) a second apart, each band of ROLLING_BAND rows seen from the trajectory's pose
+      at its own instant (interpolated between the frames' poses, held at the first / last frame's beyond them);
+      the middle row at the frame's instant, the pose the files record. Depth stays a global shutter (the frame's
+      instant). A Kinect's colour camera reads out in ~20 ms (the TUM sample's: 21 ms, photoloc.shutter).
     """
 
     width: int = 640
@@ -97,6 +106,7 @@ class SynthConfig:
     lidar: LidarModel = field(default_factory=LidarModel)
     mipmap: bool = True
     png_compress_level: int = 1
+    readout_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("width", "height", "sequences", "frames"):
@@ -118,6 +128,9 @@ class SynthConfig:
             raise ConfigError("synth test_sequences leave no training sequence")
         if not (np.isfinite(self.step_m) and self.step_m > 0):
             raise ConfigError(f"synth step_m must be positive, got {self.step_m}")
+        if (isinstance(self.readout_s, bool) or not isinstance(self.readout_s, (int, float))
+                or not 0.0 <= self.readout_s <= 1.0 / FPS):
+            raise ConfigError(f"synth readout_s must be seconds in [0, 1/{FPS:g}], got {self.readout_s!r}")
         if self.png_compress_level not in PNG_LEVELS:
             raise ConfigError(f"png_compress_level must be one of {PNG_LEVELS}, got {self.png_compress_level}")
 
@@ -249,9 +262,31 @@ class SyntheticScene:
         if not 0 <= index < len(traj):
             raise ConfigError(f"frame {index} outside 0..{len(traj) - 1}")
         pose = traj[index]
-        hits, rgb = self._trace(pose, sequence)
+        hits, rgb = self._trace(pose, sequence, colour=not self.config.readout_s)
+        if self.config.readout_s:
+            rgb = self.render_rolling(traj, index, sequence)
         depth = self.sensor_depth(hits, pose, sequence, index)
         return rgb, depth, pose.copy()
+
+    def render_rolling(self, trajectory: np.ndarray, index: int, sequence: int | None = None) -> np.ndarray:
+        """Frame `index` of `trajectory` (Nx4x4 camera-to-world, FPS frames a second) seen by a rolling shutter of
+        config.readout_s: each band of ROLLING_BAND rows from the pose at its own instant (position linear, rotation
+        Slerp between the frames', held at the ends) -> HxWx3 uint8 RGB (rounded as _trace rounds)."""
+        from photoloc.poses import interpolate_poses
+
+        c = self.config
+        H, W = c.height, c.width
+        times = np.arange(len(trajectory)) / FPS
+        u = np.arange(W, dtype=np.float64)
+        out = np.empty((H, W, 3), np.uint8)
+        for v0 in range(0, H, ROLLING_BAND):
+            v1 = min(H, v0 + ROLLING_BAND)
+            instant = index / FPS + c.readout_s * ((v0 + v1 - 1) / 2 - (H - 1) / 2) / H
+            _, at = interpolate_poses(times, trajectory, np.clip([instant], times[0], times[-1]))
+            uv = np.stack(np.broadcast_arrays(u[None], np.arange(v0, v1, dtype=np.float64)[:, None]), -1)
+            rgb, _ = self.render_points(at[0], uv.reshape(-1, 2), sequence)
+            out[v0:v1] = np.floor(rgb + 0.5).clip(0, 255).astype(np.uint8).reshape(v1 - v0, W, 3)
+        return out
 
     def _trajectory(self, sequence: int) -> np.ndarray:
         if self._traj is None:
