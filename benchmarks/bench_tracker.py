@@ -199,13 +199,19 @@ def tum_stores(path: Path) -> tuple:
             "TUM fr1/rpy sample: map = its first 2 s, stream = the last 2 s")
 
 
+def sure_and_wrong(pred, results) -> int:
+    """Frames answered sure (not `unsure`) yet more than 10 cm or 10 deg from the ground truth."""
+    t, r = pred.errors()
+    return int(sum(not x.unsure and (a > 0.10 or b > 10.0) for x, a, b in zip(results, t, r)))
+
+
 def row_of(label: str, pred, results, cpu: list[float], trajectories: dict) -> dict:
     s = track_summary(results, stream_starts(trajectories))
     total = s["latency_ms"]["total"]
     return {"label": label, **summary(pred), **s, "frames_per_second": len(results) / max(pred.seconds, 1e-9),
             "median_ms": total["median_ms"], "p99_ms": total["p99_ms"],
             "p99_after_first_ms": s["after_first_ms"]["p99_ms"], "first_frame_ms": s["first_frame_ms"],
-            **cpu_stats(cpu)}
+            "sure_and_wrong": sure_and_wrong(pred, results), **cpu_stats(cpu)}
 
 
 def _error(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
@@ -420,7 +426,8 @@ def main(argv: list[str] | None = None) -> int:
         info["rows"][key] = {"label": label, **summary(pred), **stats,
                              "median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
                              "frames_per_second": len(results) / max(pred.seconds, 1e-9), **cpu_stats(clock.ms),
-                             "states": {"unsure": float(np.mean([r.unsure for r in results]))}}
+                             "states": {"unsure": float(np.mean([r.unsure for r in results]))},
+                             "sure_and_wrong": sure_and_wrong(pred, results)}
         print(f"{key}: {np.median(pred.errors()[0]):.4f} m median, {np.median(ms):.0f} ms", flush=True)
     chosen = [(key, label, cfg) for key, (label, cfg) in ROWS.items() if key in wanted]
     runs: dict[str, list[dict]] = {key: [] for key, _, _ in chosen}
@@ -437,7 +444,9 @@ def main(argv: list[str] | None = None) -> int:
                          pred, results, clock.ms, trajectories)
             runs[key].append({name: row[name] for name in ("median_translation_m", "median_rotation_deg", "frames")}
                              | {"recall_5cm_5deg": row["recall"]["5cm_5deg"],
-                                "lost_frames": sum(r.state == "lost" for r in results)})
+                                "lost_frames": sum(r.state == "lost" for r in results),
+                                "p99_after_first_ms": row["p99_after_first_ms"],
+                                "sure_and_wrong": row["sure_and_wrong"]})
             if len(runs[key]) > 1:
                 row["runs"] = runs[key]
             info["rows"][key] = row  # the table shows the last run
@@ -528,6 +537,8 @@ def markdown(info: dict) -> str:
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for row in info["rows"].values():
         states = ", ".join(f"{k} {100 * v:.0f}%" for k, v in row.get("states", {}).items() if v)
+        if "sure_and_wrong" in row:
+            states += f"; sure but > 10 cm / 10 deg off: {row['sure_and_wrong']}"
         lines.append(f"| {row['label']} | {row['median_translation_m']:.4f} | {row['median_rotation_deg']:.3f} | "
                      f"{100 * row['recall']['5cm_5deg']:.1f}% | {row['median_ms']:.1f} | {row['p99_ms']:.1f} | "
                      f"{first_fix(row)} | {from_arrival(row)} | {row['cpu_median_ms']:.1f} | {row['cpu_p99_ms']:.1f} | "
@@ -537,14 +548,15 @@ def markdown(info: dict) -> str:
     if repeated:
         lines += ["", "Every run of the repeated rows (an asynchronous row's answers depend on which frames the "
                   "anchors land on); median cm, lost frames:", "",
-                  "| row | runs | median cm, each run | lost frames, each run | runs losing over 10 % of the frames |",
-                  "|---|---:|---|---|---:|"]
+                  "| row | runs | median cm, each run | lost frames, each run | runs losing over 10 % of the frames "
+                  "| p99 ms after the first fix, each run |", "|---|---:|---|---|---:|---|"]
         for key, row in repeated.items():
             runs = row["runs"]
             cm = ", ".join(f"{100 * r['median_translation_m']:.2f}" for r in runs)
             lost = ", ".join(str(r["lost_frames"]) for r in runs)
             many = sum(r["lost_frames"] > 0.1 * r["frames"] for r in runs)
-            lines.append(f"| {key} | {len(runs)} | {cm} | {lost} | {many} |")
+            p99 = ", ".join(f"{r['p99_after_first_ms']:.0f}" if "p99_after_first_ms" in r else "-" for r in runs)
+            lines.append(f"| {key} | {len(runs)} | {cm} | {lost} | {many} | {p99} |")
     if "files" in info:
         lines += ["", "Default tracker on the stream's colour files, decoded as they are tracked, as fast as they go "
                   "(what `photoloc track FOLDER` does), latency per frame (decoding not included) and frames/s "

@@ -28,8 +28,8 @@ from collections.abc import Callable, Sequence
 import cv2
 import numpy as np
 
-__all__ = ["READOUT_GRID_S", "READOUT_MAX_S", "choose_readout", "refine_pose", "reprojection_rms", "to_mid_row",
-           "unroll", "valid_readout", "velocities"]
+__all__ = ["READOUT_GRID_S", "READOUT_MAX_S", "choose_readout", "frame_times", "refine_pose", "reprojection_rms",
+           "to_mid_row", "unroll", "valid_readout", "velocities"]
 
 READOUT_GRID_S = (0.0, 0.01, 0.02, 0.03, 0.04)  # a global shutter to a slow 30 Hz sensor (Kinect v1 ~20 ms)
 READOUT_MAX_S = 0.1  # the longest readout a setting may give (a 10 Hz sensor's whole frame)
@@ -78,6 +78,20 @@ def velocities(times: np.ndarray, poses: np.ndarray, breaks: np.ndarray | None =
     omega[~keep] = 0.0
     v[keep] = np.einsum("nji,nj->ni", poses[keep, :3, :3], world[keep])  # into each frame's camera frame
     return omega, v
+
+
+def frame_times(records) -> tuple[np.ndarray, np.ndarray]:
+    """Each frame record's time (s) and whether it starts a run (the first, another sequence, a gap in the frame
+    numbers or a time not after the one before: no velocity across it) -> (N float64, N bool): the recording's
+    colour timestamps (`record.timestamp`) when every frame has one, else the frame number / 30 (7-Scenes: 30 Hz)."""
+    stamps = [getattr(r, "timestamp", None) for r in records]
+    recorded = all(t is not None for t in stamps)
+    times = np.array([t if recorded else r.frame / 30.0 for t, r in zip(stamps, records)], np.float64)
+    starts = np.ones(len(records), bool)
+    for i in range(1, len(records)):
+        same = records[i].sequence == records[i - 1].sequence and times[i] > times[i - 1]
+        starts[i] = not same or (not recorded and records[i].frame != records[i - 1].frame + 1)
+    return times, starts
 
 
 def to_mid_row(uv: np.ndarray, z: np.ndarray | None, K: np.ndarray, motion: tuple[np.ndarray, np.ndarray],

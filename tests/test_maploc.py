@@ -19,6 +19,7 @@ from photoloc.errors import ConfigError, DataError
 from photoloc.maploc import FeatureConfig, LocalizerConfig, Map, MapConfig, MapLocalizer, build_map
 from photoloc.maploc.features import extract, lift, match, sift
 from photoloc.maploc.localizer import solve_pnp
+from photoloc.maploc.map import select_keyframes
 from photoloc.poses import pose_error
 
 W, H = 320, 240
@@ -265,7 +266,7 @@ def test_version1_maps_are_refused_with_the_rebuild_command_and_rebuilt_in_place
 def test_keyframes_dropped_by_overlap(train_store, tmp_path):
     import dataclasses
 
-    from photoloc.maploc.map import select_keyframes, view_overlap
+    from photoloc.maploc.map import view_overlap
 
     a, b = train_store.frame(0), train_store.frame(1)
     assert view_overlap(a, a) == 1.0 and 0.0 < view_overlap(b, a) < 1.0
@@ -281,6 +282,41 @@ def test_keyframes_dropped_by_overlap(train_store, tmp_path):
     assert np.array_equal(the_map.poses(), train_store.poses()[kept])
     with pytest.raises(ConfigError, match="max_overlap"):
         MapConfig(max_overlap=0.0)
+
+
+def test_a_rolling_shutter_maps_points_where_the_middle_row_sees_them(tmp_path):
+    """A room seen by a 30 ms rolling shutter, its map built with that readout: each keypoint's world point is where
+    the camera at the frame's instant sees it (its row's pose is not the recorded one), so it lies on the surface
+    its pixel saw (rendered at its row's instant) far closer than the points lifted as a global shutter's; without
+    a readout the points are lifted as before."""
+    from photoloc.data.synth import FPS, SyntheticScene
+    from photoloc.poses import interpolate_poses
+
+    config = SynthConfig(width=W, height=H, sequences=2, frames=10, test_sequences=(2,), readout_s=0.03)
+    write_scene(tmp_path / "data", "rs", config, seed=0)
+    store = FrameStore.open(tmp_path / "data", "rs", "train", FrameSettings(W, H), cache_dir=tmp_path / "cache",
+                            progress=False)
+    maps = {r: build_map(store, tmp_path / f"rs{r}.map", MapConfig(every=3, readout_s=r), progress=False)
+            for r in (0.0, 0.03)}
+    assert maps[0.03].manifest["settings"]["points_mid_row"] and not maps[0.0].manifest["settings"]["points_mid_row"]
+    scene, poses = SyntheticScene(config, seed=0), store.poses()
+    times = np.arange(len(poses)) / FPS
+    off = {}
+    for r, the_map in maps.items():
+        gaps = []
+        for k, i in enumerate(select_keyframes(store, 3)):
+            if i in (0, len(poses) - 1):  # the render holds the end poses beyond the trajectory: no velocity there
+                continue
+            uv, _, xyz = the_map.keypoints(k)
+            instants = np.clip(times[i] + 0.03 * (uv[:, 1] - (H - 1) / 2) / H, times[0], times[-1])
+            _, at = interpolate_poses(times, poses, instants)
+            for (u, v), x, pose in zip(uv[::5], xyz[::5], at[::5]):
+                _, z = scene.render_points(pose, np.array([[u, v]]), 0)
+                ray = np.linalg.inv(scene.K) @ [u, v, 1.0]
+                truth = pose[:3, :3] @ (ray * z[0]) + pose[:3, 3]
+                gaps.append(np.linalg.norm(truth - x))
+        off[r] = float(np.median(gaps))
+    assert off[0.03] < 0.6 * off[0.0], off  # when written: 4.1 -> 2.1 mm (the depth's pixel rounding stays)
 
 
 def test_map_build_leaves_no_partial_folder_on_failure(train_store, tmp_path):

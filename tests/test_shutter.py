@@ -113,3 +113,23 @@ def test_unroll_recovers_the_middle_rows_pose_and_refuses_a_wrong_motion():
     assert after[0] < 0.1 * before[0] and after[1] < 0.1 * before[1], (before, after)
     assert unroll(seen, X, K, c2w, (-omega, -v), readout, H) is None
     assert unroll(seen, X, K, c2w, (omega, v), 0.0, H) is None
+
+
+def test_frame_times_from_timestamps_or_frame_numbers_with_their_runs():
+    """A recording's own timestamps when every frame has one, else the frame number / 30; a run starts at each new
+    sequence, at a gap in the frame numbers and where time does not increase (no velocity across any of them)."""
+    from types import SimpleNamespace as Record
+
+    from photoloc.shutter import frame_times
+
+    numbered = [Record(sequence=s, frame=f, timestamp=None) for s, f in
+                (("seq-01", 0), ("seq-01", 1), ("seq-01", 2), ("seq-01", 5), ("seq-02", 0), ("seq-02", 1))]
+    times, starts = frame_times(numbered)
+    np.testing.assert_allclose(times, np.array([0, 1, 2, 5, 0, 1]) / 30.0)
+    assert starts.tolist() == [True, False, False, True, True, False]
+    stamped = [Record(sequence="rgb", frame=i, timestamp=t) for i, t in enumerate((10.0, 10.04, 10.07, 10.07, 10.2))]
+    times, starts = frame_times(stamped)
+    np.testing.assert_allclose(times, [10.0, 10.04, 10.07, 10.07, 10.2])
+    assert starts.tolist() == [True, False, False, True, False]  # a repeated time: no velocity across it
+    mixed = stamped[:2] + [Record(sequence="rgb", frame=2, timestamp=None)]
+    np.testing.assert_allclose(frame_times(mixed)[0], np.arange(3) / 30.0)  # not every frame stamped: numbers

@@ -61,7 +61,7 @@ from photoloc.data.files import (
 from photoloc.data.frames import resize_image
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, LocalFeatures, lift, root_sift, sift
-from photoloc.shutter import READOUT_MAX_S, valid_readout
+from photoloc.shutter import READOUT_MAX_S, frame_times, to_mid_row, valid_readout, velocities
 
 __all__ = ["file_sha256", "MAP_FILES", "MAP_FORMAT", "MAP_VERSION", "MapConfig", "Map", "build_map",
            "check_map_target",
@@ -91,7 +91,9 @@ class MapConfig:
     one when at least this fraction of its view is already seen by the last keyframe kept (select_keyframes;
     1.0 keeps them all); readout_s: the colour camera's rolling-shutter readout (s, top row to bottom; 0: a global
     shutter or not known), recorded for the tracker (photoloc.shutter; `map build --poses estimate` writes its
-    estimate); the keyframes' points are stored as lifted."""
+    estimate); with it, each keyframe point is stored where the camera at the keyframe's instant (its middle row's,
+    the pose's) sees it, not where its own row's instant did (_mid_row_points; the velocity from the frames' poses:
+    a synthetic room seen by a 20 ms rolling shutter, tracked in line, 12.5 -> 1.9 mm; docs/maploc.md)."""
 
     every: int = 1
     image_scale: float = 0.5
@@ -638,16 +640,48 @@ def select_keyframes(store: FrameStore, every: int = 1, max_overlap: float = 1.0
     return kept
 
 
+def _mid_row_points(keypoints: np.ndarray, world: np.ndarray, frame, motion: tuple[np.ndarray, np.ndarray],
+                    readout_s: float) -> np.ndarray:
+    """Keypoints Nx2 px of a rolling-shutter frame, lifted (`world` Nx3 m) through its depth as if at the frame's
+    instant -> the surface points their rows saw (Nx3 float32 m): each moved to where the camera at the middle row's
+    instant sees it (photoloc.shutter.to_mid_row), then lifted again through the depth at that pixel (the depth is
+    the frame's instant's: the moved point's own depth misses by the camera's motion along the ray, 8 mm at 0.5 m/s
+    and 15 ms); where that pixel has no depth, the moved point."""
+    c2w, K, depth = np.asarray(frame.pose, np.float64), frame.K, frame.depth
+    H, W = depth.shape
+    z = (np.asarray(world, np.float64) - c2w[:3, 3]) @ c2w[:3, :3][:, 2]  # depth along the camera's axis
+    _, cam = to_mid_row(keypoints, z, K, motion, readout_s, H)
+    uv = cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+    inside = (cam[:, 2] > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    d = np.zeros(len(cam))
+    d[inside] = depth[v[inside], u[inside]]
+    again = d > 0
+    cam[again] = np.c_[(uv[again, 0] - K[0, 2]) / K[0, 0], (uv[again, 1] - K[1, 2]) / K[1, 1],
+                       np.ones(int(again.sum()))] * d[again, None]
+    return (cam @ c2w[:3, :3].T + c2w[:3, 3]).astype(np.float32)
+
+
 def _local_features(store: FrameStore, keep: list[int], cfg: MapConfig):
     """(frame, its LocalFeatures with sift's uint8 descriptors, lift mask, world points) of each kept frame, in
-    order. OpenCV's SIFT
-    releases the GIL: one frame per core (~2x on the 2-core machine), 16 frames at a time (bounded memory)."""
+    order; with cfg.readout_s each point where the camera sees it at the frame's middle row's instant (the pose's),
+    not at its own row's (photoloc.shutter.to_mid_row through its depth, the camera's velocity from the store's
+    poses and frame times). OpenCV's SIFT releases the GIL: one frame per core (~2x on the 2-core machine), 16
+    frames at a time (bounded memory)."""
     from concurrent.futures import ThreadPoolExecutor
+
+    motion = None
+    if cfg.readout_s:
+        times, breaks = frame_times(store.records)
+        motion = velocities(times, store.poses(), breaks)
 
     def local(i: int):
         frame = store.frame(i)
         feats = LocalFeatures(*sift(frame.image, cfg.features))
-        return frame, feats, *lift(feats.keypoints, frame.depth, frame.K, frame.pose, cfg.features.edge_tolerance)
+        keep, world = lift(feats.keypoints, frame.depth, frame.K, frame.pose, cfg.features.edge_tolerance)
+        if motion is not None and len(world):
+            world = _mid_row_points(feats.keypoints[keep], world, frame, (motion[0][i], motion[1][i]), cfg.readout_s)
+        return frame, feats, keep, world
 
     with ThreadPoolExecutor(max_workers=max(1, min(4, os.cpu_count() or 1))) as pool:
         for start in range(0, len(keep), 16):
@@ -744,7 +778,8 @@ def _write_manifest(tmp: Path, store: FrameStore, cfg: MapConfig, descriptor: De
         "source": {"scene_dir": str(Path(store.scene_dir).resolve()), "scene": store.records[0].scene,
                    "split": store.split, "size": [store.settings.width, store.settings.height], "K": first.K.tolist(),
                    "register_depth": store.settings.register_depth, "frames": len(store)},
-        "settings": {**asdict(cfg), "descriptor_size": list(cfg.descriptor_size)},
+        "settings": {**asdict(cfg), "descriptor_size": list(cfg.descriptor_size),
+                     "points_mid_row": bool(cfg.readout_s)},  # kp_xyz at the middle row's instant (_local_features)
         "descriptor": descriptor.spec,
         "encoding": {"image_size": list(size), "image": "jpeg", "jpeg_quality": cfg.jpeg_quality,
                      "jpeg_chroma": cfg.jpeg_chroma,

@@ -53,7 +53,7 @@ from photoloc.maploc.calibration import CalibrationConfig, check_views
 from photoloc.maploc.features import FeatureConfig, XFeatDetector, detect, extract, lift, match, project
 from photoloc.maploc.localizer import MapLocalizer, PnPAnswer, PnPEvidence, no_points
 from photoloc.poses import Posed, pose_error
-from photoloc.shutter import READOUT_MAX_S, unroll, valid_readout, velocities
+from photoloc.shutter import READOUT_MAX_S, to_mid_row, unroll, valid_readout, velocities
 
 __all__ = ["FEATURES", "METHODS", "MOTIONS", "STATES", "TrackerConfig", "TrackResult", "Tracker"]
 
@@ -434,10 +434,12 @@ class Tracker:
         good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
         return (np.array([g.queryIdx for g in good], np.int64), np.array([g.trainIdx for g in good], np.int64))
 
-    def _features(self, grey, K, size, scale, prediction, clock, t, keep: bool = True, image=None
+    def _features(self, grey, K, size, scale, prediction, clock, t, keep: bool = True, image=None, motion=None
                   ) -> tuple[_Estimate, float]:
         """Features of the frame matched against the keyframes that best see `prediction` (and, given the RGB
-        `image`, the cfg.anchor_retrieval keyframes retrieved by global descriptor) + PnP."""
+        `image`, the cfg.anchor_retrieval keyframes retrieved by global descriptor) + PnP; `motion`: the camera's
+        (omega, v) there: with a readout the PnP solves on the pixels moved to the middle row's instant (their
+        bearings turned; the estimate keeps them as imaged, for the flow and the unroll), None: not known."""
         keyframes = self._choose_keyframes(prediction, K, size)
         if image is not None and self.cfg.anchor_retrieval:
             retrieved = self.localizer.retrieve(image, self.cfg.anchor_retrieval)
@@ -447,7 +449,10 @@ class Tracker:
         t = self._tick(clock, "features", t)
         p2d, p3d, _ = self.localizer.correspondences(keypoints, desc, keyframes, self._keyframe_features, self._match)
         t = self._tick(clock, "match", t)
-        answer = self._pnp(p2d, p3d, K, size, scale)
+        fit2d = p2d  # with a rolling shutter and the camera's motion: the PnP on the pixels at the middle row's instant
+        if motion is not None and self.readout_s and len(p2d):
+            fit2d = to_mid_row(p2d, None, K, motion, self.readout_s, size[1])[0].astype(np.float32)
+        answer = self._pnp(fit2d, p3d, K, size, scale)
         t = self._tick(clock, "pnp", t)
         grown = None
         if answer.pose is not None and self.cfg.grow_px > 0:
@@ -461,7 +466,7 @@ class Tracker:
         """More 2D-3D pairs for the flow: the keyframes' points projected through the anchor's own pose, each paired
         with the frame keypoint among the 8 nearest within `radius` px whose descriptor is nearest (Lowe's ratio
         among them, at most cfg.grow_max_distance), a keypoint taken once and not one of the PnP's inliers
-        -> (Mx2 px, Mx3 m)."""
+        (`taken`, Nx2 px) -> (Mx2 px, Mx3 m)."""
         from scipy.spatial import cKDTree
 
         none = (np.zeros((0, 2), np.float32), np.zeros((0, 3), np.float32))
@@ -622,7 +627,7 @@ class Tracker:
         with `motion`, the camera's at submission) -> (estimate, ms, IntrinsicsCheck or None, the view it pools)."""
         grey, K, size, scale, pose, image, views, motion = data
         start = time.perf_counter()
-        estimate, _ = self._features(grey, K, size, scale, pose, {}, start, keep=False, image=image)
+        estimate, _ = self._features(grey, K, size, scale, pose, {}, start, keep=False, image=image, motion=motion)
         if estimate.pose is not None and (jump := self._jump(estimate.pose, pose)):
             estimate = estimate._replace(pose=None, note=f"features: {jump}")
         check, view = None, None  # the pooled intrinsics check here, not on the stream's thread (25-50 ms of scipy)
@@ -720,8 +725,8 @@ class Tracker:
         elif not flowing or due:
             # anchor: features matched against the keyframes alone (the flow's 2D tracks drift; with
             # them in its PnP the anchor followed the drift: 7.3 cm instead of 3.3 on the test frames)
-            anchor, t = self._features(grey, K, size, scale, estimate.pose if flowing else prediction,
-                                       clock, t, image=query)
+            at = estimate.pose if flowing else prediction
+            anchor, t = self._features(grey, K, size, scale, at, clock, t, image=query, motion=self._motion(at))
             # after lost frames the prediction is stale (capped at coast_frames + 1 frames of motion) while the
             # camera moves on: the anchor's pose (the full PnP bar) is held to the bounds times the frames since
             gap = self.frames - self._good_n[-1] if cfg.jump_per_frame and self._good_n else 1
@@ -792,7 +797,8 @@ class Tracker:
                 estimate, method, anchored, failed_anchor, carried_from, note, t = self._flow_step(
                     grey, K, size, scale, prediction, query, clock, t)
             elif method == "features":
-                estimate, t = self._features(grey, K, size, scale, prediction, clock, t)
+                estimate, t = self._features(grey, K, size, scale, prediction, clock, t,
+                                             motion=self._motion(prediction))
             else:
                 estimate, t = self._photometric(query, K, prediction, size, clock, t)
             if estimate.pose is not None and cfg.method != "flow" and (jump := self._jump(estimate.pose, prediction)):
