@@ -255,6 +255,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--depth-lags", default="",
                    help="also the synthetic room with its depth rendered this many frames late (comma-separated, "
                         "e.g. 0.5,1,2: an unsynchronised RGB-D camera)")
+    p.add_argument("--readouts", default="",
+                   help="also the synthetic room seen by a rolling shutter of this readout (s, comma-separated, e.g. "
+                        "0.02: a Kinect's)")
     p.add_argument("--only", default="synthetic,tum,7scenes",
                    help="recordings to run (default: all three kinds; 7scenes-stream: the 7-Scenes sample's six "
                         "sequences as one long stream, for the speed target; kinect-room: bench_maploc's synthetic "
@@ -303,6 +306,8 @@ def main(argv: list[str] | None = None) -> int:
                      for seed in args.synthetic_seeds.split(",")]
         datasets += [("synthetic", mapping_synthetic(args.synthetic_frames, (640, 480), depth_lag=float(lag)))
                      for lag in args.depth_lags.split(",") if lag]
+        datasets += [("synthetic", mapping_synthetic(args.synthetic_frames, (640, 480), readout_s=float(r)))
+                     for r in args.readouts.split(",") if r]
     if not args.quick:
         if "tum" in only and args.tum.is_dir():
             datasets += [("tum", mapping_tum(args.tum, args.cache, c)) for c in args.tum_calibrations.split(",")]

@@ -334,16 +334,18 @@ def reusable_map(path: Path, store, descriptor_size: tuple[int, int] | None = No
 
 # --- recordings for the mapping benchmarks (bench_mapping, bench_edge_geometry): each a dict {"name",
 # "frames": [(rgb HxWx3 uint8, depth HxW m, K 3x3)], "gt": Nx4x4 camera-to-world, "times": N s} ------------------
-def mapping_synthetic(n: int, size: tuple[int, int], seed: int = 1, depth_lag: float = 0.0) -> dict:
+def mapping_synthetic(n: int, size: tuple[int, int], seed: int = 1, depth_lag: float = 0.0,
+                      readout_s: float = 0.0) -> dict:
     """A synthetic room: n frames of a loop, Kinect-like depth, the second half under another lighting.
     depth_lag: each depth image is rendered this many frames later than its colour image (the pose interpolated),
-    as an unsynchronised RGB-D camera pairs them; the ground truth stays the colour camera's."""
+    as an unsynchronised RGB-D camera pairs them; the ground truth stays the colour camera's. readout_s: the colour
+    camera's rolling shutter (SyntheticScene.render_rolling at 30 frames/s; the ground truth: the middle row's)."""
     from photoloc.data.synth import SynthConfig, SyntheticScene
     from photoloc.data.synth.motion import loop_poses
     from photoloc.poses import interpolate_poses
 
-    scene = SyntheticScene(SynthConfig(width=size[0], height=size[1], kinect_depth=True, lighting_change=True),
-                           seed=seed)
+    scene = SyntheticScene(SynthConfig(width=size[0], height=size[1], kinect_depth=True, lighting_change=True,
+                                       readout_s=readout_s), seed=seed)
     poses = loop_poses(scene.trajectories()[0][0], n, radius=0.4, yaw_deg=30.0)
     t = np.arange(n, dtype=np.float64)
     _, lagged = interpolate_poses(t, poses, np.clip(t + depth_lag, 0, n - 1))
@@ -352,11 +354,14 @@ def mapping_synthetic(n: int, size: tuple[int, int], seed: int = 1, depth_lag: f
     for i, pose in enumerate(poses):
         light = None if i < n // 2 else 1
         hits, rgb = scene._trace(pose, light)
+        if readout_s:
+            rgb = scene.render_rolling(poses, i, light)
         if depth_lag:
             hits, _ = scene._trace(lagged[i], light)
         depth = scene.config.kinect.apply(hits.depth, scene.layout.scene.incidence_cos(hits), rng)
         frames.append((rgb, depth.astype(np.float32), scene.K.copy()))
-    lag = f", depth {depth_lag:g} frames late" if depth_lag else ""
+    lag = (f", depth {depth_lag:g} frames late" if depth_lag else "") + (
+        f", a {1000 * readout_s:g} ms rolling shutter" if readout_s else "")
     which = f", seed {seed}" if seed != 1 else ""
     return {"name": f"synthetic room ({n} frames, loop, lighting change{lag}{which})", "frames": frames, "gt": poses,
             "times": np.arange(n) / 30.0}
