@@ -324,7 +324,7 @@ def reusable_map(path: Path, store, descriptor_size: tuple[int, int] | None = No
     poses = store.poses()[select_keyframes(store, 1, max_overlap)] if max_overlap < 1 else store.poses()
     same = (len(the_map) == len(poses) and np.array_equal(the_map.poses(), poses)
             and the_map.manifest["settings"].get("max_overlap", 1.0) == max_overlap
-            and the_map.manifest["settings"].get("points_mid_row", False) == bool(the_map.readout_s)
+            and the_map.points_mid_row == bool(the_map.readout_s)
             and the_map.manifest["settings"]["features"] == vars(features or FeatureConfig())
             and (descriptor_size is None or the_map.manifest["descriptor"]["size"] == list(descriptor_size))
             and (jpeg_quality is None or the_map.manifest["encoding"]["jpeg_quality"] == jpeg_quality)

@@ -298,7 +298,16 @@ def test_a_rolling_shutter_maps_points_where_the_middle_row_sees_them(tmp_path):
                             progress=False)
     maps = {r: build_map(store, tmp_path / f"rs{r}.map", MapConfig(every=3, readout_s=r), progress=False)
             for r in (0.0, 0.03)}
-    assert maps[0.03].manifest["settings"]["points_mid_row"] and not maps[0.0].manifest["settings"]["points_mid_row"]
+    assert maps[0.03].points_mid_row and not maps[0.0].points_mid_row
+    assert "points at the middle row's instant" in maps[0.03].summary() and "instant" not in maps[0.0].summary()
+    import shutil  # a map an earlier photoloc built with a readout (no flag): read as built, and the summary says so
+
+    shutil.copytree(tmp_path / "rs0.03.map", tmp_path / "old.map")
+    manifest = json.loads((tmp_path / "old.map" / "manifest.json").read_text())
+    del manifest["settings"]["points_mid_row"]
+    (tmp_path / "old.map" / "manifest.json").write_text(json.dumps(manifest))
+    old = Map.open(tmp_path / "old.map")
+    assert not old.points_mid_row and "points as lifted" in old.summary() and old.readout_s == 0.03
     scene, poses = SyntheticScene(config, seed=0), store.poses()
     times = np.arange(len(poses)) / FPS
     off = {}

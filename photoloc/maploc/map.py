@@ -515,7 +515,16 @@ class Map:
         return (f"{self.path}: {len(self)} keyframes of {m['source']['scene']} {m['source']['split']}, "
                 f"{len(self.arrays['kp_xyz'])} 3D points, {self.nbytes() / 1e6:.1f} MB, "
                 f"keyframes {self.image_size[0]}x{self.image_size[1]}, descriptor {m['descriptor']['kind']}"
-                + (f", rolling-shutter readout {1000 * self.readout_s:.1f} ms" if self.readout_s else ""))
+                + (f", rolling-shutter readout {1000 * self.readout_s:.1f} ms" + (
+                    ", points at the middle row's instant" if self.points_mid_row else
+                    ", points as lifted (an earlier photoloc's map: rebuilt, they lie where the middle row sees them)")
+                   if self.readout_s else ""))
+
+    @property
+    def points_mid_row(self) -> bool:
+        """Whether the keyframe points were stored where the middle row's instant sees them (MapConfig.readout_s;
+        False for maps built before, whose points are as lifted)."""
+        return bool(self.manifest["settings"].get("points_mid_row", False))
 
     def overview(self, max_points: int) -> dict[str, Any]:
         """What a viewer draws (GET /map): keyframe positions and quaternions (w-first, camera-to-world), a
