@@ -660,7 +660,7 @@ def _mid_row_points(keypoints: np.ndarray, world: np.ndarray, frame, motion: tup
     H, W = depth.shape
     z = (np.asarray(world, np.float64) - c2w[:3, 3]) @ c2w[:3, :3][:, 2]  # depth along the camera's axis
     _, cam = to_mid_row(keypoints, z, K, motion, readout_s, H)
-    uv = cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    uv = cam[:, :2] / np.maximum(cam[:, 2:], 1e-6) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
     u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
     inside = (cam[:, 2] > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
     d = np.zeros(len(cam))
