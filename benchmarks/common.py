@@ -353,7 +353,7 @@ def mapping_synthetic(n: int, size: tuple[int, int], seed: int = 1, depth_lag: f
     frames = []
     for i, pose in enumerate(poses):
         light = None if i < n // 2 else 1
-        hits, rgb = scene._trace(pose, light)
+        hits, rgb = scene._trace(pose, light, colour=not readout_s)  # a rolling shutter: its own colour below
         if readout_s:
             rgb = scene.render_rolling(poses, i, light)
         if depth_lag:

@@ -310,6 +310,8 @@ class Tracker:
         self._epoch = 0  # bumped by every reset, lost frame, relocalization and change of intrinsics: an anchor from
         # before is dropped
         self._anchor = AnchorWorker(self._anchor_job, cfg.asynchronous)
+        self._pool = 0  # the pooled intrinsics views' number, bumped by _new_views (never reset: an anchor's check of
+        # an older pool is void)
         self.reset()
 
     def close(self) -> None:
@@ -864,7 +866,7 @@ class Tracker:
     def _new_views(self) -> None:
         self._views: deque = deque(maxlen=_POOLED_VIEWS)  # the last anchors' (inliers 2D, 3D, pose): the pooled check
         self._views_added = 0  # views pooled since the last reset or change of intrinsics (or the verdict)
-        self._pool = getattr(self, "_pool", 0) + 1  # this pool's number: an anchor's check of an older one is void
+        self._pool += 1
         self._submitted_pool = 0
 
     def _disagrees(self, K: np.ndarray, reason: str) -> None:
