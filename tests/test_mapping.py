@@ -459,3 +459,60 @@ def test_cli_map_build_estimates_the_readout_for_recorded_poses(tum_sample, tmp_
     _, ref_poses = read_trajectory(tum_sample / "groundtruth.txt")
     first = the_map.poses()[0]
     assert min(float(pose_error(first, p)[0]) for p in ref_poses) < 0.01  # a recorded pose, not an estimated one
+
+
+def test_a_plain_wall_is_tracked_by_the_direct_step_in_one_segment():
+    """24 frames of a synthetic room turning past a nearly bare wall (20-40 SIFT keypoints a view, grey std ~9):
+    KLT + PnP fails there and so does SIFT relocalization, so without the direct step the stretch is lost and
+    the recording falls apart into segments; with it (L_P + L_S against the last keyframe through its depth,
+    checked by the frame's own depth and the grey levels' correlation) every frame keeps a pose in one segment.
+    Two black frames in the stretch are not given one (their grey levels do not correlate)."""
+    scene = SyntheticScene(SynthConfig(width=640, height=480, kinect_depth=True), seed=4)
+    gt = loop_poses(scene.trajectories()[0][0], 120, radius=0.4, yaw_deg=30.0)[26:50]
+    rng = np.random.default_rng(0)
+    frames = []
+    for pose in gt:
+        hits, rgb = scene._trace(pose)
+        frames.append((rgb, scene.config.kinect.apply(hits.depth, scene.layout.scene.incidence_cos(hits), rng)
+                       .astype(np.float32), scene.K.copy()))
+    cfg = MapperConfig(bundle_adjustment=False)
+    without = Mapper(MapperConfig(bundle_adjustment=False, direct=False)).run(frames)
+    assert without.report["unjoined_segments"] and (~without.tracked).sum() >= 5  # the stretch is hard
+    result = Mapper(cfg).run(frames)
+    assert result.tracked.all() and not result.report["unjoined_segments"], result.report["segments"]
+    assert result.report["frames_by_method"].get("direct", 0) >= 3 and result.report["direct"]["frames"] >= 3
+    assert ate(result.poses, gt) < 0.003
+    black = list(frames)
+    for i in (14, 15):
+        black[i] = (np.zeros_like(frames[i][0]), frames[i][1], frames[i][2])
+    result = Mapper(cfg).run(black)
+    assert not result.tracked[[14, 15]].any()
+    ok = result.tracked
+    assert ok.sum() >= 20 and not result.report["unjoined_segments"], result.report["segments"]
+    assert ate(result.poses[ok], gt[ok]) < 0.003
+
+
+def test_the_direct_steps_alignment_and_agreement(store, room):
+    """frontend.align (L_P + L_S through the keyframe's depth) recovers a frame's pose from a start 2 cm / 1 deg off;
+    frontend.agreement scores the true pose near-perfect, a pose 5 cm off worse in depth, a black frame without
+    grey-level correlation and an inverted one anti-correlated."""
+    from photoloc.mapping.frontend import agreement, align, make_keyframe
+
+    frames, gt = frames_of(store), room[1]
+    (rgb0, depth0, K), (rgb2, depth2, _) = frames[0], frames[2]
+    key = make_keyframe(0, 0, 0, rgb0, depth0, K, MapperConfig().features, 200, 21, 3)
+    true = np.linalg.inv(gt[0]) @ gt[2]
+    off = true.copy()
+    off[:3, 3] += [0.02, 0.0, 0.0]
+    off[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(1.0), 0.0]))[0] @ off[:3, :3]
+    res = align(key, rgb2, off)
+    t, r = pose_error(res.c2w, true)
+    assert t < 0.005 and r < 0.3 and res.cost < res.cost_init
+    grey2 = cv2.cvtColor(rgb2, cv2.COLOR_RGB2GRAY)
+    good = agreement(key, grey2, depth2, K, true)
+    assert good.overlap > 0.8 and good.depth_error < 0.01 and good.ncc > 0.9
+    shifted = true.copy()
+    shifted[:3, 3] += [0.0, 0.0, 0.05]
+    assert agreement(key, grey2, depth2, K, shifted).depth_error > 3 * good.depth_error
+    assert abs(agreement(key, np.zeros_like(grey2), depth2, K, true).ncc) < 1e-6
+    assert agreement(key, 255 - grey2, depth2, K, true).ncc < -0.9

@@ -5,7 +5,9 @@ corners lifted the same way and (for retrieval) a global descriptor. A frame is 
 keyframe's corners from the keyframe image into the frame (started at their last positions, so no drift
 accumulates between keyframes), then PnP (photoloc.maploc.localizer.solve_pnp) against the corners' 3D points:
 the pose of the frame's camera in the keyframe's camera frame. SIFT against a keyframe (`relative_pose`) gives the
-same through descriptor matches: keyframe-to-keyframe edges, relocalization and loop verification.
+same through descriptor matches: keyframe-to-keyframe edges, relocalization and loop verification. Where neither
+has the texture (a bare wall), `align` gives it by the paper's L_P + L_S through the keyframe's depth
+(photoloc.maploc.refine) and `agreement` checks it with the frame's own depth and grey levels.
 
 Conventions: a relative pose T_ab is camera b's pose in camera a's frame (c2w_a^-1 @ c2w_b), 4x4 float64, metres;
 pixels (u, v), the centre of the top-left pixel at (0, 0).
@@ -13,16 +15,18 @@ pixels (u, v), the centre of the top-left pixel at (0, 0).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import cv2
 import numpy as np
 
-from photoloc.maploc.features import FeatureConfig, extract, lift, match
+from photoloc.maploc.features import FeatureConfig, extract, lift, match, project
 from photoloc.maploc.localizer import PnPEvidence, pnp_evidence, solve_pnp
 
-__all__ = ["Keyframe", "Edge", "Relative", "depth_at", "make_keyframe", "relative_pose", "track_flow"]
+__all__ = ["Keyframe", "Edge", "Relative", "Agreement", "agreement", "align", "depth_at", "make_keyframe",
+           "relative_pose", "track_flow"]
 
 _EYE = np.eye(4)
 
@@ -76,6 +80,16 @@ class Relative(NamedTuple):
     uv: np.ndarray
     xyz: np.ndarray
     uv_key: np.ndarray
+
+
+class Agreement(NamedTuple):
+    """How a frame at a pose agrees with a keyframe (`agreement`): overlap: the share of the keyframe's depth pixels
+    that land inside the frame on its valid depth; depth_error: the median |z moved - z frame| / z frame there;
+    ncc: the zero-mean normalised correlation of the grey levels there (-1..1; 0 without overlap)."""
+
+    overlap: float
+    depth_error: float
+    ncc: float
 
 
 def depth_at(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -161,3 +175,53 @@ def track_flow(key: Keyframe, grey: np.ndarray, idx: np.ndarray, last_uv: np.nda
     ev = pnp_evidence(uv[inliers], key.corner_xyz[sel[inliers]], K, size, T, threshold_px)
     rel = Relative(T, ev, uv[inliers], key.corner_xyz[sel[inliers]], key.corners[sel[inliers]])
     return rel, sel[inliers], uv[inliers]
+
+
+def align(key: Keyframe, rgb: np.ndarray, start: np.ndarray):
+    """The pose (4x4, in key's camera frame) of the frame `rgb` (HxWx3 uint8, key's size and K) by L_P + L_S
+    (photoloc.maploc.refine): key's image warped through its depth, started at `start`, at half resolution
+    (80x60 -> 320x240 for 640x480 frames) -> RefineResult (key.image must be kept)."""
+    import torch
+
+    from photoloc.data.depth import resize_depth
+    from photoloc.data.frames import resize_image
+    from photoloc.maploc.refine import RefineConfig, RefineView, refine_pose
+
+    H, W = key.depth.shape
+    w, h = max(8, W // 2), max(8, H // 2)
+    K = np.diag([w / W, h / H, 1.0]) @ key.K
+    K[0, 2], K[1, 2] = (key.K[0, 2] + 0.5) * w / W - 0.5, (key.K[1, 2] + 0.5) * h / H - 0.5
+
+    def tensor(image):
+        return torch.from_numpy(np.ascontiguousarray(resize_image(image, w, h))).permute(2, 0, 1).float() / 255.0
+
+    view = RefineView(tensor(key.image), torch.from_numpy(resize_depth(key.depth, w, h))[None],
+                      torch.from_numpy(K).float(), torch.from_numpy(_EYE).double())
+    return refine_pose(tensor(rgb), torch.from_numpy(K).float(), [view], start, RefineConfig(scales=(0.25, 0.5, 1.0)))
+
+
+def agreement(key: Keyframe, grey: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.ndarray,
+              edge_tolerance: float = 0.05, step: int = 4) -> Agreement:
+    """A frame (grey HxW uint8, depth HxW m, K) at T (its pose in key's camera frame) against the keyframe: key's
+    pixels with depth (every `step`-th, off depth edges: lift) moved into the frame -> Agreement. A black frame or
+    another place has no correlation; a change of lighting keeps it."""
+    H, W = key.depth.shape
+    grid = np.stack(np.meshgrid(np.arange(0, W, step), np.arange(0, H, step)), -1).reshape(-1, 2).astype(np.float64)
+    keep, xyz = lift(grid, key.depth, key.K, _EYE, edge_tolerance)
+    uv_key = grid[keep]
+    uv, front = project(xyz, T, K)
+    inside = front & (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)
+    z_frame = np.zeros(len(uv))
+    z_frame[inside] = depth_at(depth, uv[inside])
+    seen = inside & (z_frame > 0)
+    if seen.sum() < 2:
+        return Agreement(float(seen.mean()) if len(seen) else 0.0, math.inf, 0.0)
+    w2c = np.linalg.inv(T)
+    z_moved = xyz[seen].astype(np.float64) @ w2c[2, :3] + w2c[2, 3]
+    depth_error = float(np.median(np.abs(z_moved - z_frame[seen]) / z_frame[seen]))
+    a = key.grey[uv_key[seen, 1].astype(np.int64), uv_key[seen, 0].astype(np.int64)].astype(np.float64)
+    q = uv[seen].astype(np.float32)
+    b = cv2.remap(grey, q[:, :1], q[:, 1:], cv2.INTER_LINEAR).ravel().astype(np.float64)
+    a, b = a - a.mean(), b - b.mean()
+    ncc = float(a @ b / max(math.sqrt(float(a @ a) * float(b @ b)), 1e-9))
+    return Agreement(float(seen.mean()), depth_error, ncc)

@@ -80,12 +80,14 @@ def pose_graph(poses: dict[int, np.ndarray], edges: Sequence[Edge], anchors: Seq
 def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], edges: Sequence[Edge],
                   anchors: Sequence[int], pixel_sigma: float = 1.0, depth_sigma_at_1m: float = 0.01,
                   huber_px: float = 2.0, max_points_per_edge: int = 150, iterations: int = 20,
-                  motion: dict[int, tuple[np.ndarray, np.ndarray]] | None = None, readout_s: float = 0.0
-                  ) -> tuple[dict[int, np.ndarray], dict]:
+                  motion: dict[int, tuple[np.ndarray, np.ndarray]] | None = None, readout_s: float = 0.0,
+                  between: tuple[float, float] | None = None) -> tuple[dict[int, np.ndarray], dict]:
     """Bundle adjustment of keyframe poses {id: 4x4 c2w} and the edges' points (module docstring).
     depth_sigma_at_1m: the depth's standard deviation at 1 m (m; it grows with z^2, the Kinect's noise);
     motion {id: (omega, v)} and readout_s: each observation moved to its keyframe's middle row's instant
-    (photoloc.shutter.to_mid_row; 0: a global shutter); iterations: Levenberg-Marquardt's cap (20 against 30: the
+    (photoloc.shutter.to_mid_row; 0: a global shutter); between: (rotation sigma rad, translation sigma m) of the
+    pose factor an edge without correspondences (the front end's "direct" edges) adds, as in the pose graph (None:
+    such edges are left out); iterations: Levenberg-Marquardt's cap (20 against 30: the
     same ATE to 0.1 mm on the TUM sample, the six 7-Scenes sequences and ten synthetic rooms; the TUM sample's BA
     stage 3.0 -> 2.1 s, benchmarks/results/mapping_ba20.md).
     -> (optimised poses, {"points", "observations", "reprojection_rms_px_before", "..._after", "error_before",
@@ -121,7 +123,11 @@ def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], 
             return uv.astype(np.float64), None
         return to_mid_row(uv, z, keyframes[k].K, motion[k], readout_s, keyframes[k].depth.shape[0])
 
+    between_noise = None if between is None else _noise([between[0]] * 3 + [between[1]] * 3, 1.345)
     for e in edges:
+        if e.a in poses and e.b in poses and not len(e.uv_b) and between_noise is not None:
+            graph.add(gtsam.BetweenFactorPose3(X(e.a), X(e.b), gtsam.Pose3(np.asarray(e.T_ab, np.float64)),
+                                               between_noise))
         if e.a not in poses or e.b not in poses or not len(e.uv_b):
             continue
         sel = np.arange(len(e.uv_b))

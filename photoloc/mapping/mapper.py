@@ -5,9 +5,11 @@
                    strays from it, the one with more inliers kept); a new keyframe when the view moved
                    (translation / rotation) or the followed points thin out; its edge to the keyframe it came
                    from re-solved with SIFT matches and the flow together, plus "local" edges to the few
-                   keyframes before; when tracking fails, a relocalization against the keyframes so far (the
-                   last ones and those the global descriptor retrieves); when that fails too, a new segment
-                   (joined to the others only by a verified loop)
+                   keyframes before; when the flow fails, the direct step: the paper's L_P + L_S against the
+                   last keyframe through its depth (photoloc.maploc.refine), kept where the frame's own depth and
+                   grey levels agree with the keyframe's (a bare wall); then a relocalization against the keyframes
+                   so far (the last ones and those the global descriptor retrieves); when that fails too, a new
+                   segment (joined to the others only by a verified loop)
     photometric    (photometric=True) the paper's L_P + L_S (photoloc.maploc.refine) refining each
                    keyframe-to-keyframe edge through the older keyframe's depth
     loops          retrieval of older keyframes by the global descriptor (DescriptorModel.imagenet, as the map),
@@ -36,14 +38,16 @@ from typing import Any
 
 import cv2
 import numpy as np
-import torch
 
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, extract, project
+from photoloc.maploc.localizer import PnPEvidence
 from photoloc.mapping.frontend import (
     Edge,
     Keyframe,
     Relative,
+    agreement,
+    align,
     depth_at,
     make_keyframe,
     relative_pose,
@@ -91,7 +95,16 @@ class MapperConfig:
     descriptor's input (width, height); readout_s: the colour camera's rolling-shutter readout, top row to bottom
     (s; 0: a global shutter; None: estimated, the one of photoloc.shutter.READOUT_GRID_S, refined, whose
     bundle adjustment leaves the least reprojection RMS: 22-23 ms on the TUM fr1 sample, 12-30 ms on the 7-Scenes
-    sample's sequences (both Kinect v1), 0 on the synthetic rooms: benchmarks/results/mapping.md)."""
+    sample's sequences (both Kinect v1), 0 on the synthetic rooms: benchmarks/results/mapping.md);
+    direct: where the flow fails (or a frame was lost), align the frame to the last keyframe by L_P + L_S before
+    relocalizing (Mapper._direct; on the synthetic room seed 4, a turn past a nearly bare wall: 104 -> 120 of 120
+    frames in one segment, ATE 3.4 -> 3.1 mm; never triggered on the TUM and 7-Scenes samples, whose flow holds);
+    direct_max_depth_error: the median relative error of the frame's depth against the keyframe's moved through
+    the pose (0.2 % where right on the rooms); direct_min_overlap: the share of the keyframe's depth pixels that
+    must land on the frame's valid depth; direct_min_ncc: the grey levels' zero-mean correlation there (0.98-1.0
+    where right, 0 for a black frame, negative for an inverted one; not tuned on a real bare wall: none is here);
+    direct_max_gap: the frames back the direct step may start from (after lost frames; its jump bounds are the
+    edge bounds times the frames since)."""
 
     features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_keypoints=1500, min_keypoints=150))
     corners: int = 500
@@ -124,6 +137,11 @@ class MapperConfig:
     depth_sigma_at_1m: float = 0.01
     descriptor_size: tuple[int, int] = (320, 240)
     readout_s: float | None = None
+    direct: bool = True
+    direct_max_depth_error: float = 0.02
+    direct_min_overlap: float = 0.5
+    direct_min_ncc: float = 0.5
+    direct_max_gap: int = 3
 
     def __post_init__(self) -> None:
         if isinstance(self.features, dict):
@@ -131,23 +149,24 @@ class MapperConfig:
         if not isinstance(self.features, FeatureConfig):
             raise ConfigError(f"mapper.features: must be a FeatureConfig, got {type(self.features).__name__}")
         ints = {"corners": 8, "flow_window": 5, "flow_levels": 0, "min_inliers": 6, "local_window": 0,
-                "loop_candidates": 1, "loop_min_gap": 1, "loop_min_inliers": 6, "reloc_recent": 1}
+                "loop_candidates": 1, "loop_min_gap": 1, "loop_min_inliers": 6, "reloc_recent": 1, "direct_max_gap": 1}
         for name, low in ints.items():
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise ConfigError(f"mapper.{name}: must be an integer >= {low}, got {v!r}")
         positive = ("pnp_threshold_px", "keyframe_translation_m", "keyframe_rotation_deg", "loop_max_jump_m",
-                    "edge_max_jump_m", "edge_max_jump_deg",
-                    "loop_max_jump_deg", "rot_sigma_deg", "trans_sigma_m", "depth_sigma_at_1m")
+                    "edge_max_jump_m", "edge_max_jump_deg", "loop_max_jump_deg", "rot_sigma_deg", "trans_sigma_m",
+                    "depth_sigma_at_1m", "direct_max_depth_error")
         for name in positive:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ConfigError(f"mapper.{name}: must be a positive number, got {v!r}")
-        for name in ("keyframe_min_tracked", "min_depth_fraction", "loop_min_similarity", "loop_min_coverage"):
+        for name in ("keyframe_min_tracked", "min_depth_fraction", "loop_min_similarity", "loop_min_coverage",
+                     "direct_min_overlap", "direct_min_ncc"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
                 raise ConfigError(f"mapper.{name}: must be in [0, 1], got {v!r}")
-        for name in ("photometric", "loops", "pose_graph", "bundle_adjustment"):
+        for name in ("photometric", "loops", "pose_graph", "bundle_adjustment", "direct"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"mapper.{name}: must be a bool, got {getattr(self, name)!r}")
         near, far = (float(v) for v in self.depth_range)
@@ -249,6 +268,8 @@ class Mapper:
 
         for i, (rgb, depth, K) in enumerate(tqdm(frames, total=n, desc="mapping", unit="frame", disable=not progress)):
             self._frame(i, *self._check(i, rgb, depth, K))
+        if not self.cfg.photometric and self.recent is not None:  # the direct step is over: nothing reads it now
+            self.recent.image = None
         if not self.keyframes:
             raise DataError(f"no frame of {n} could become a keyframe (a keyframe needs valid depth on at least "
                             f"{self.cfg.min_depth_fraction:.0%} of its pixels and {self.cfg.min_inliers} SIFT "
@@ -276,15 +297,16 @@ class Mapper:
         self.method: list[str] = ["lost"] * n
         self.residual_px: list[float] = []
         self.active: Keyframe | None = None
+        self.recent: Keyframe | None = None  # the last keyframe made: it keeps its colour image for the direct step
         self.track_idx = np.zeros(0, np.int64)
         self.track_uv = np.zeros((0, 2), np.float32)
         self.size: tuple[int, int] | None = None
         self.counts = {"relocalized": 0, "segments_started": 0, "loop_candidates": 0, "loop_verified": 0,
                        "loop_accepted": 0, "loop_rejected_jump": 0, "local_edges": 0, "depth_frames_zero": 0,
-                       "edges_rejected_jump": 0, "frames_resolved_readout": 0, "flow_retried": 0}
+                       "edges_rejected_jump": 0, "frames_resolved_readout": 0, "flow_retried": 0, "direct": 0}
         self.photometric: list[dict] = []
-        self.seconds = {"flow": 0.0, "keyframes": 0.0, "relocalization": 0.0, "loops": 0.0, "photometric": 0.0,
-                        "descriptor": 0.0}
+        self.seconds = {"flow": 0.0, "direct": 0.0, "keyframes": 0.0, "relocalization": 0.0, "loops": 0.0,
+                        "photometric": 0.0, "descriptor": 0.0}
         self.stats: dict[str, Any] = {}
 
     def _root(self, s: int) -> int:
@@ -347,7 +369,68 @@ class Mapper:
                 if moved and self._has_depth(depth):
                     self._new_keyframe(i, rgb, depth, K, grey, key, rel)
                 return
+        if cfg.direct and self._direct(i, rgb, depth, K, grey):
+            return
         self._relocalize(i, rgb, depth, K, grey)
+
+    def _last_tracked(self, i: int, key: Keyframe) -> tuple[np.ndarray, int] | None:
+        """The pose in `key`'s camera frame of the last frame before i with one in key's segment, at most
+        direct_max_gap frames back, and how many frames back it is; else None."""
+        for j in range(i - 1, max(-1, i - 1 - self.cfg.direct_max_gap), -1):
+            if self.rel[j] is not None:
+                k, T = self.rel[j]
+                if self._root(self.keyframes[k].segment) != self._root(key.segment):
+                    return None
+                return np.linalg.inv(self.init[key.id]) @ self.init[k] @ T, i - j
+        return None
+
+    def _direct(self, i: int, rgb, depth, K, grey) -> bool:
+        """The flow failed (or frame i was lost): frame i aligned to the last keyframe by the paper's L_P + L_S
+        through the keyframe's depth (photoloc.maploc.refine, half resolution), from the constant-velocity
+        prediction (else the pose of the last frame tracked, at most direct_max_gap frames back); kept where it
+        agrees with the keyframe (_direct_agrees) and lies within the edge bounds (times the frames since) of its
+        start. A stretch too plain for KLT and SIFT (a bare wall) stays in its segment instead of starting new ones."""
+        cfg, key = self.cfg, self.active if self.active is not None else self.recent
+        if key is None or key.image is None or not self._has_depth(depth):
+            return False
+        start, gap = self._predicted(i, key), 1
+        if start is None:
+            last = self._last_tracked(i, key)
+            if last is None:
+                return False
+            start, gap = last
+        t = time.perf_counter()
+        res = align(key, rgb, start)
+        T = np.asarray(res.c2w, np.float64)
+        ok = (res.valid_fraction >= cfg.direct_min_overlap and bool(np.all(np.isfinite(T)))
+              and self._agrees(T, start, gap * cfg.edge_max_jump_m, gap * cfg.edge_max_jump_deg)
+              and self._direct_agrees(key, grey, depth, K, T))
+        self.seconds["direct"] += time.perf_counter() - t
+        if not ok:
+            return False
+        self.counts["direct"] += 1
+        self.rel[i], self.method[i] = (key.id, T), "direct"
+        self.active = key
+        uv, front = project(key.corner_xyz, T, K)
+        self.track_idx, self.track_uv = np.flatnonzero(front), uv[front].astype(np.float32)
+        moved = (np.linalg.norm(T[:3, 3]) > cfg.keyframe_translation_m
+                 or float(rotation_angle_deg(T[:3, :3], np.eye(3))) > cfg.keyframe_rotation_deg)
+        if moved:
+            empty = np.zeros((0, 2), np.float32)
+            self._new_keyframe(i, rgb, depth, K, grey, key, Relative(T, PnPEvidence(0, 0.0, 1.0), empty,
+                                                                      np.zeros((0, 3), np.float32), empty))
+        return True
+
+    def _direct_agrees(self, key: Keyframe, grey: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.ndarray
+                       ) -> bool:
+        """frontend.agreement within the direct_* bounds (the overlap, the depth's error, the grey levels' NCC)."""
+        cfg = self.cfg
+        check = agreement(key, grey, depth, K, T, cfg.features.edge_tolerance)
+        self.stats.setdefault("direct_checks", []).append({"overlap": round(check.overlap, 3),
+                                                           "depth_error": round(check.depth_error, 5),
+                                                           "ncc": round(check.ncc, 3)})
+        return (check.overlap >= cfg.direct_min_overlap and check.depth_error <= cfg.direct_max_depth_error
+                and check.ncc >= cfg.direct_min_ncc)
 
     def _predicted(self, i: int, key: Keyframe) -> np.ndarray | None:
         """Frame i's pose in `key`'s camera frame by constant velocity from frames i-2 and i-1 (tracked in this
@@ -391,7 +474,7 @@ class Mapper:
             T = rel.T
             if cfg.photometric:
                 T = self._photometric_edge(parent, new, T)
-            kind = "track" if reloc is None else "reloc"
+            kind = "reloc" if reloc is not None else ("track" if len(rel.uv) else "direct")  # direct: no matches
             self.edges.append(Edge(parent.id, new.id, T, kind, rel.evidence.inliers, rel.evidence.coverage,
                                    rel.uv_key, rel.xyz, rel.uv))
             self.init[new.id] = self.init[parent.id] @ T
@@ -408,8 +491,9 @@ class Mapper:
         t = time.perf_counter()
         new.global_desc = self._describe(rgb)
         self.seconds["descriptor"] += time.perf_counter() - t
-        if not cfg.photometric:  # only the photometric edges read it again: ~0.9 MB a keyframe kept for nothing
-            new.image = None
+        if not cfg.photometric and self.recent is not None:  # only the photometric edges and the direct step (the
+            self.recent.image = None  # last keyframe's) read it again: ~0.9 MB a keyframe kept for nothing
+        self.recent = new
         self._loops(new)
         self.active = new
         self.track_idx = np.arange(len(new.corners))
@@ -489,26 +573,9 @@ class Mapper:
 
     # --- photometric edges -------------------------------------------------------------------------------------
     def _photometric_edge(self, a: Keyframe, b: Keyframe, T: np.ndarray) -> np.ndarray:
-        """T_ab refined by L_P + L_S (photoloc.maploc.refine): b's image against a's through a's depth, at half
-        resolution (80x60 -> 320x240 for 640x480 frames)."""
-        from photoloc.data.depth import resize_depth
-        from photoloc.data.frames import resize_image
-        from photoloc.maploc.refine import RefineConfig, RefineView, refine_pose
-
+        """T_ab refined by L_P + L_S: b's image against a's through a's depth (frontend.align)."""
         t = time.perf_counter()
-        W, H = self.size
-        w, h = max(8, W // 2), max(8, H // 2)
-        S = np.diag([w / W, h / H, 1.0])
-        K = S @ a.K
-        K[0, 2], K[1, 2] = (a.K[0, 2] + 0.5) * w / W - 0.5, (a.K[1, 2] + 0.5) * h / H - 0.5
-
-        def tensor(image):
-            return torch.from_numpy(np.ascontiguousarray(resize_image(image, w, h))).permute(2, 0, 1).float() / 255.0
-
-        view = RefineView(tensor(a.image), torch.from_numpy(resize_depth(a.depth, w, h))[None],
-                          torch.from_numpy(K).float(), torch.from_numpy(np.eye(4)).double())
-        res = refine_pose(tensor(b.image), torch.from_numpy(K).float(), [view], T,
-                          RefineConfig(scales=(0.25, 0.5, 1.0)))
+        res = align(a, b.image, T)
         shift_m, shift_deg = pose_error(res.c2w, T)
         self.photometric.append({"cost_before": res.cost_init, "cost_after": res.cost,
                                  "shift_m": float(shift_m), "shift_deg": float(shift_deg)})
@@ -617,6 +684,7 @@ class Mapper:
         if cfg.bundle_adjustment and len(poses) > 1:
             t = time.perf_counter()
             readout, motion = cfg.readout_s or 0.0, None
+            between = (math.radians(cfg.rot_sigma_deg), cfg.trans_sigma_m)  # the direct edges (no points)
             if cfg.readout_s != 0:
                 omega, v = self._velocities(poses)
                 motion = {k: (omega[kf.frame], v[kf.frame]) for k, kf in self.keyframes.items()}
@@ -626,14 +694,15 @@ class Mapper:
                     def rms(r: float) -> float:
                         return bundle_adjust(poses, self.keyframes, self.edges, anchors, max_points_per_edge=40,
                                              iterations=6, depth_sigma_at_1m=cfg.depth_sigma_at_1m, motion=motion,
-                                             readout_s=r)[1].get("reprojection_rms_px_after", 0.0)
+                                             readout_s=r, between=between)[1].get("reprojection_rms_px_after", 0.0)
                     readout, tried = choose_readout(rms)
                     self.stats["readout"] = {"readout_s": readout, "rms_px_by_readout_s": tried}
                     self.seconds["readout"] = time.perf_counter() - t
                     t = time.perf_counter()
             poses, self.stats["bundle_adjustment"] = bundle_adjust(poses, self.keyframes, self.edges, anchors,
                                                                    depth_sigma_at_1m=cfg.depth_sigma_at_1m,
-                                                                   motion=motion, readout_s=readout)
+                                                                   motion=motion, readout_s=readout,
+                                                                   between=between)
             self.stats["bundle_adjustment"]["readout_s"] = readout
             self.seconds["bundle_adjustment"] = time.perf_counter() - t
             if readout:
@@ -754,6 +823,8 @@ class Mapper:
                       "accepted": self.counts["loop_accepted"], "rejected_jump": self.counts["loop_rejected_jump"]},
             "relocalizations": self.counts["relocalized"], "segments": segments,
             "edges_rejected_jump": self.counts["edges_rejected_jump"], "flow_retried": self.counts["flow_retried"],
+            "direct": {"frames": self.counts["direct"], "tried": len(self.stats.get("direct_checks", [])),
+                       "checks": self.stats.get("direct_checks", [])},
             "edges_rejected_by_pose_graph": self.stats.get("edges_rejected_by_pose_graph", {}),
             "unjoined_segments": [s for s in segments if not s["main"]],
             "frames_without_depth": self.counts["depth_frames_zero"],
