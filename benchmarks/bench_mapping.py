@@ -85,6 +85,7 @@ def run_mapper(data: dict, overrides: dict, descriptor) -> dict:
     row = ate(data["times"], result.poses, result.tracked, data)
     row.update(seconds=round(wall, 2), frames_per_s=round(len(data["frames"]) / wall, 2), load_before=load,
                keyframes=r["keyframes"], edges=r["edges"], loops=r["loops"], relocalizations=r["relocalizations"],
+               direct_frames=r["direct"]["frames"],
                rejected_by_pose_graph=r.get("edges_rejected_by_pose_graph") or {},
                unjoined_segments=len(r["unjoined_segments"]), stage_seconds=r["seconds"],
                tracking_pnp_px=r["residuals"]["tracking_pnp_px_median"],
@@ -210,6 +211,8 @@ def markdown(results: dict) -> str:
                 notes.append(f"photometric cost {p['cost_before_mean']:.4f} -> {p['cost_after_mean']:.4f}")
             if row.get("relocalizations"):
                 notes.append(f"{row['relocalizations']} relocalizations")
+            if row.get("direct_frames"):
+                notes.append(f"{row['direct_frames']} frames by the direct step (L_P + L_S, the flow failed)")
             if row.get("rejected_by_pose_graph"):
                 notes.append("dropped after the pose graph (it contradicts them): " + ", ".join(
                     f"{n} {kind}" for kind, n in row["rejected_by_pose_graph"].items()))
