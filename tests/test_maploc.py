@@ -126,6 +126,29 @@ def test_pnp_recovers_exact_pose_below_a_millimetre_with_outliers():
     assert none is None and not mask.any()
 
 
+def test_pnp_refined_with_a_tight_loss_is_pulled_less_by_points_with_wrong_3d():
+    """150 points of a wall 2 m away seen 3 cm / 2 deg apart, 0.1 px noise; a sixth of them 8 mm off in 3D (the
+    mixed pixels of a depth edge: ~2 px, inside the 3 px bar). PoseLib's own refinement (its Cauchy scale follows
+    the bar) leaves the pose ~4 mm off; refined once more at 0.5 px (refine_px) it is half as far."""
+    rng = np.random.default_rng(0)
+    K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
+    c2w = np.eye(4)
+    c2w[:3, :3] = Rotation.from_euler("xyz", [0, 2, 0], degrees=True).as_matrix()
+    c2w[:3, 3] = [0.03, 0.0, 0.0]
+    uv0 = rng.uniform([170, 90], [470, 390], (150, 2))
+    z = 2.0 + rng.normal(0, 0.002, 150)
+    world = np.c_[(uv0 - K[:2, 2]) / 525.0 * z[:, None], z]
+    cam = (world - c2w[:3, 3]) @ c2w[:3, :3]
+    uv = cam[:, :2] / cam[:, 2:] * 525.0 + K[:2, 2] + rng.normal(0, 0.1, (150, 2))
+    world[:25, 0] += 0.008
+    plain, inliers = solve_pnp(uv, world, K, (640, 480), 3.0)
+    tight, inliers_tight = solve_pnp(uv, world, K, (640, 480), 3.0, refine_px=0.5)
+    t_plain, r_plain = pose_error(plain, c2w)
+    t_tight, r_tight = pose_error(tight, c2w)
+    assert inliers.all() and inliers_tight.all()  # the wrong points are inliers: only the loss tells them apart
+    assert t_plain > 0.003 and t_tight < 0.6 * t_plain and r_tight < 0.6 * r_plain
+
+
 # --- the map on disk ------------------------------------------------------------------------------------
 def test_map_holds_keyframes_points_and_summary(scene_map, train_store):
     assert len(scene_map) == (len(train_store) + 1) // 2

@@ -41,6 +41,9 @@ def test_readme_python_example_runs(tmp_path, monkeypatch):
     assert len(namespace["images"]) == 4 and namespace["frame"].state in ("tracking", "relocalized", "lost")
     assert positions.shape == (4, 3) and quaternions.shape == (4, 4)
     assert (tmp_path / "runs" / "r1" / "checkpoints" / "final.pt").is_file()
+    mapped = namespace["mapped"]  # the Mapper: the training split's poses estimated, its pose files unread
+    assert mapped.tracked.all() and (tmp_path / "maps" / "room-mapped.map" / "trajectory.txt").is_file()
+    np.testing.assert_allclose(mapped.poses[0], np.eye(4), atol=1e-9)
     from photoloc.maploc.localizer import STAGES
 
     result = namespace["result"]

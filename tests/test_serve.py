@@ -219,7 +219,8 @@ def test_health_map_metrics_docs(client, service):
     assert the_map["camera"]["width"] == W and len(the_map["camera"]["K"]) == 3
     text = client.get("/metrics").text
     assert 'photoloc_requests_total{endpoint="/health",status="200"}' in text
-    assert "photoloc_localize_seconds_bucket" in text and "photoloc_track_frames_dropped_total" in text
+    # exposed before any request of theirs (their samples appear once one is served: not this test's order)
+    assert "# TYPE photoloc_localize_seconds histogram" in text and "# TYPE photoloc_track_frames_dropped" in text
     assert "/localize" in client.get("/openapi.json").json()["paths"]
     assert client.get("/docs").status_code == 200
     page = client.get("/")

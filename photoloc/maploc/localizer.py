@@ -73,7 +73,12 @@ class LocalizerConfig:
     1 % apart) is taken as right; off (the default), such an answer is capped at intrinsics_confidence ("unsure",
     `note` says why): a wrong K is the commonest mistake and one frame's inliers seldom show a focal 10-25 % off
     (benchmarks/results/confidence_calibration.md), so another camera's K must be vouched for (`photoloc
-    calibrate` checks it against the map; then --trust-intrinsics)."""
+    calibrate` checks it against the map; then --trust-intrinsics); pnp_refine_px: the PnP pose refined once more
+    on its inliers with a Cauchy loss of this scale (px at the map's source resolution, scaled like
+    max_reproj_error_px; None: PoseLib's own refinement only; solve_pnp): 0.5 against None on the synthetic room
+    0.87 -> 0.60 mm, the held-out training sequences seq-03 / seq-04 63.9 -> 62.1 / 39.1 -> 38.9 mm (per frame,
+    every 3rd; 1.0: 0.74, 62.9, 38.7). The tracker's PnPs, its relocalizations' too, keep
+    TrackerConfig.pnp_refine_px."""
 
     retrieval_k: int = 5
     prior_k: int = 3
@@ -95,6 +100,7 @@ class LocalizerConfig:
     intrinsics_confidence: float = 0.5
     calibration: Any = None
     trust_intrinsics: bool = False
+    pnp_refine_px: float | None = 0.5
 
     def confidence(self, evidence: PnPEvidence | None, min_inliers: int | None = None) -> float:
         """P(answer within 10 cm / 10 deg | its PnP evidence), a logistic of (1, ln inliers, coverage,
@@ -137,6 +143,10 @@ class LocalizerConfig:
                                   f"{type(self.calibration).__name__}")
         if not (math.isfinite(self.max_reproj_error_px) and self.max_reproj_error_px > 0):
             raise ConfigError(f"localizer.max_reproj_error_px: must be positive, got {self.max_reproj_error_px!r}")
+        if self.pnp_refine_px is not None and (
+                isinstance(self.pnp_refine_px, bool) or not isinstance(self.pnp_refine_px, (int, float))
+                or not math.isfinite(self.pnp_refine_px) or self.pnp_refine_px <= 0):
+            raise ConfigError(f"localizer.pnp_refine_px: must be None or a positive number, got {self.pnp_refine_px!r}")
         for name in ("min_coverage", "unsure_below", "intrinsics_confidence"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
@@ -312,8 +322,8 @@ def pnp_evidence(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, size
 
 def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, size: tuple[int, int],
               max_reproj_error_px: float = 4.0, min_inliers: int = 20,
-              depth_range: tuple[float, float] | None = None, min_iterations: int | None = None
-              ) -> tuple[np.ndarray | None, np.ndarray]:
+              depth_range: tuple[float, float] | None = None, min_iterations: int | None = None,
+              refine_px: float | None = None) -> tuple[np.ndarray | None, np.ndarray]:
     """Camera pose from 2D-3D correspondences: PoseLib's LO-RANSAC (P3P) with non-linear refinement of the
     inliers (Cauchy loss). points2d Nx2 (u, v) px, points3d Nx3 world metres, K 3x3, size (width, height).
 
@@ -321,6 +331,9 @@ def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, size: t
     once (one_per_keypoint). depth_range (near, far) metres: inliers whose camera-frame depth lies outside it
     do not count (a pose that puts its points behind the camera or hundreds of metres away is no support).
     min_iterations: RANSAC's least hypotheses (None: PoseLib's 1000; its adaptive stop still applies above it).
+    refine_px: the pose refined once more on its inliers with a Cauchy loss of this scale (px; None: PoseLib's
+    own refinement only, whose scale follows max_reproj_error_px): a few points with wrong 3D (a depth edge) pull
+    a pose on many sub-pixel points less.
     -> (4x4 float64 camera-to-world, or None when fewer than min_inliers inliers; inlier mask N bool)."""
     points2d = np.asarray(points2d, np.float64).reshape(-1, 2)
     points3d = np.asarray(points3d, np.float64).reshape(-1, 3)
@@ -346,6 +359,12 @@ def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, size: t
         inliers[np.flatnonzero(inliers)[~plausible]] = False
     if inliers.sum() < min_inliers:
         return None, inliers
+    if refine_px is not None:
+        pose, _ = poselib.refine_absolute_pose(points2d[inliers], points3d[inliers], pose, camera,
+                                               {"loss_type": "CAUCHY", "loss_scale": float(refine_px)})
+        R, t = np.asarray(pose.R), np.asarray(pose.t)
+        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+            return None, none
     c2w = np.eye(4)
     c2w[:3, :3] = R.T
     c2w[:3, 3] = -R.T @ t
@@ -521,17 +540,21 @@ class MapLocalizer:
 
     def accept_pnp(self, points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, size: tuple[int, int],
                    scale: float = 1.0, min_inliers: int | None = None, min_coverage: float | None = None,
-                   min_iterations: int | None = None) -> PnPAnswer:
+                   min_iterations: int | None = None, refine_px: float | None | str = "config") -> PnPAnswer:
         """The localizer's PnP acceptance: solve_pnp with the RANSAC threshold max_reproj_error_px * scale, the
         map's depth range (halved / doubled), min_inliers (default cfg.min_inliers) distinct inliers, then their
         PnPEvidence; a pose whose inliers cover less than min_coverage (default cfg.min_coverage) of the image is
-        rejected. min_iterations: RANSAC's least hypotheses (solve_pnp)."""
+        rejected. min_iterations: RANSAC's least hypotheses (solve_pnp); refine_px: solve_pnp's second refinement
+        (px at the map's source resolution, scaled; "config": cfg.pnp_refine_px)."""
         cfg = self.cfg
         need = cfg.min_inliers if min_inliers is None else min_inliers
         least = cfg.min_coverage if min_coverage is None else min_coverage
         threshold = cfg.max_reproj_error_px * scale
         near, far = self.map.depth_range
-        c2w, inliers = solve_pnp(points2d, points3d, K, size, threshold, need, (near / 2, far * 2), min_iterations)
+        refine_px = cfg.pnp_refine_px if refine_px == "config" else refine_px
+        refine = None if refine_px is None else float(refine_px) * scale
+        c2w, inliers = solve_pnp(points2d, points3d, K, size, threshold, need, (near / 2, far * 2), min_iterations,
+                                 refine)
         if c2w is None:
             return PnPAnswer(None, inliers, None, f"PnP failed ({int(inliers.sum())} distinct inliers of "
                                                   f"{len(points2d)} matches < {need})")
@@ -595,12 +618,13 @@ class MapLocalizer:
         feats = self.extract(image)
         return feats, round(1000 * (time.perf_counter() - start), 2)
 
-    def localize(self, image: np.ndarray, K: np.ndarray | None = None, features: LocalFeatures | None = None
-                 ) -> LocalizeResult:
+    def localize(self, image: np.ndarray, K: np.ndarray | None = None, features: LocalFeatures | None = None,
+                 refine_px: float | None | str = "config") -> LocalizeResult:
         """One HxWx3 uint8 RGB query -> LocalizeResult. K: the query's own 3x3 intrinsics at its size;
         without it the query is taken to be the map's camera (resized to the map's source size if needed).
         features: the query's SIFT LocalFeatures already extracted (pixels of the image as matched, see
-        prepare_query), e.g. by a tracker's anchor.
+        prepare_query), e.g. by a tracker's anchor. refine_px: the PnP's second refinement (accept_pnp; "config":
+        cfg.pnp_refine_px), e.g. a tracker's own setting.
 
         prepare_query -> (extract, on a second thread) | prior -> retrieve + nearest_keyframes(prior) ->
         correspondences -> accept_pnp -> refine (cfg.refine) -> the fallbacks (prior, top keyframe)."""
@@ -626,7 +650,8 @@ class MapLocalizer:
                 features = self.extract(query.image)
                 clock.tick("features")
             corr = self.correspondences(features.keypoints, features.descriptors, candidates)
-            answer = self.accept_pnp(corr.points2d, corr.points3d, query.K, query.size, query.scale)
+            answer = self.accept_pnp(corr.points2d, corr.points3d, query.K, query.size, query.scale,
+                                     refine_px=refine_px)
             clock.tick("pnp")
         return self._answer(query, prior, candidates, answer, corr, clock)
 

@@ -125,7 +125,11 @@ class TrackerConfig:
     streams asynchronously, 3 runs each: seq-03 lost 8, 7, 8 -> 0, 2, 0 frames, p99 after the first fix 101 ->
     28 ms, seq-04 lost 3, 2, 0 -> 0, 0, 0, p99 70 -> 26 ms, the medians within the spread
     (benchmarks/results/tracker_grow_seq-0*.md); but less accurate on TUM (asynchronously 2.0-2.1 -> 2.5-2.7 cm,
-    in line 2.11 -> 2.99), docs/maploc.md; 0: off."""
+    in line 2.11 -> 2.99), docs/maploc.md; 0: off; pnp_refine_px: the flow's and the anchors' PnP refined once
+    more with a Cauchy loss of this scale (px; solve_pnp; None: not), and the relocalizations' (the per-frame
+    localizer keeps LocalizerConfig.pnp_refine_px): 0.5 made the held-out seq-03 stream worse (in line 37.2 ->
+    41.5 mm, asynchronously 38.7 / 40.5 -> 41.5 / 41.4), seq-04 even (38.2 -> 37.5 in line, 39.2 / 38.6 -> 39.8 /
+    37.6), the synthetic room better (0.58 -> 0.45 mm in line): not the default."""
 
     method: str = "flow"
     motion: str = "velocity"
@@ -159,6 +163,7 @@ class TrackerConfig:
     jump_per_frame: bool = True
     grow_px: float = 4.0
     grow_max_distance: float = 0.7
+    pnp_refine_px: float | None = None
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -192,6 +197,10 @@ class TrackerConfig:
                 or not 0.0 <= self.flow_min_coverage <= 1.0):
             raise ConfigError(f"tracker.flow_min_coverage: must be None or a number in [0, 1], got "
                               f"{self.flow_min_coverage!r}")
+        if self.pnp_refine_px is not None and (
+                isinstance(self.pnp_refine_px, bool) or not isinstance(self.pnp_refine_px, (int, float))
+                or not math.isfinite(self.pnp_refine_px) or self.pnp_refine_px <= 0):
+            raise ConfigError(f"tracker.pnp_refine_px: must be None or a positive number, got {self.pnp_refine_px!r}")
         for name in ("grow_px", "grow_max_distance"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
@@ -399,7 +408,7 @@ class Tracker:
         """The localizer's PnP acceptance (MapLocalizer.accept_pnp) with the tracker's min_inliers (or `need`),
         the localizer's min_coverage (or `coverage`) and PoseLib's least RANSAC hypotheses (or `iterations`)."""
         return self.localizer.accept_pnp(p2d, p3d, K, size, scale, self.cfg.min_inliers if need is None else need,
-                                         coverage, iterations)
+                                         coverage, iterations, self.cfg.pnp_refine_px)
 
     def _keyframe_features(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Keyframe i's (descriptors, world points) for the configured feature kind."""
@@ -840,7 +849,7 @@ class Tracker:
             self._lose()
             return TrackResult(self._last_pose.copy(), "lost", 0.0, "none", note=note or "not tracked")
         self._relocalize_next = False
-        result = self.localizer.localize(query, K, features=self._sift_features)
+        result = self.localizer.localize(query, K, features=self._sift_features, refine_px=cfg.pnp_refine_px)
         for name, ms in result.timings_ms.items():
             if name != "total":
                 clock[f"relocalize_{name}"] = ms

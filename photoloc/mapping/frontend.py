@@ -126,7 +126,8 @@ def make_keyframe(kid: int, frame: int, segment: int, image: np.ndarray, depth: 
 
 def relative_pose(key: Keyframe, kp: np.ndarray, desc: np.ndarray, K: np.ndarray, size: tuple[int, int],
                   ratio: float, threshold_px: float, min_inliers: int, depth_range: tuple[float, float],
-                  extra: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> Relative:
+                  extra: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None, refine_px: float | None = None
+                  ) -> Relative:
     """The pose of a frame (SIFT kp Nx2 px / desc NxD RootSIFT, intrinsics K at size (w, h)) in `key`'s camera
     frame: ratio-test matches against key's lifted keypoints + PnP (solve_pnp: LO-RANSAC, min_inliers distinct
     inliers within threshold_px, their depth in depth_range). extra: more correspondences (frame px, key camera
@@ -135,11 +136,11 @@ def relative_pose(key: Keyframe, kp: np.ndarray, desc: np.ndarray, K: np.ndarray
     uv, xyz, uv_key = kp[iq], key.xyz[ik], key.kp[ik]
     if extra is not None and len(extra[0]):
         uv, xyz, uv_key = (np.concatenate([a, b]) for a, b in zip((uv, xyz, uv_key), extra))
-    return _solve(uv, xyz, uv_key, K, size, threshold_px, min_inliers, depth_range)
+    return _solve(uv, xyz, uv_key, K, size, threshold_px, min_inliers, depth_range, refine_px)
 
 
-def _solve(uv, xyz, uv_key, K, size, threshold_px, min_inliers, depth_range) -> Relative:
-    T, inliers = solve_pnp(uv, xyz, K, size, threshold_px, min_inliers, depth_range)
+def _solve(uv, xyz, uv_key, K, size, threshold_px, min_inliers, depth_range, refine_px=None) -> Relative:
+    T, inliers = solve_pnp(uv, xyz, K, size, threshold_px, min_inliers, depth_range, refine_px=refine_px)
     if T is None:
         return Relative(None, PnPEvidence(int(inliers.sum()), 0.0, 1.0), uv[:0], xyz[:0], uv_key[:0])
     ev = pnp_evidence(uv[inliers], xyz[inliers], K, size, T, threshold_px)
@@ -148,7 +149,8 @@ def _solve(uv, xyz, uv_key, K, size, threshold_px, min_inliers, depth_range) -> 
 
 def track_flow(key: Keyframe, grey: np.ndarray, idx: np.ndarray, last_uv: np.ndarray, K: np.ndarray,
                size: tuple[int, int], window: int, levels: int, threshold_px: float, min_inliers: int,
-               depth_range: tuple[float, float]) -> tuple[Relative, np.ndarray, np.ndarray]:
+               depth_range: tuple[float, float], refine_px: float | None = None
+               ) -> tuple[Relative, np.ndarray, np.ndarray]:
     """KLT flow of key's corners `idx` from the keyframe image into `grey`, started at their last positions
     last_uv (Nx2 px), checked backwards (< 1 px), then PnP against their 3D points.
     -> (Relative, the corner indices still followed (PnP inliers), their positions in this frame)."""
@@ -168,7 +170,8 @@ def track_flow(key: Keyframe, grey: np.ndarray, idx: np.ndarray, last_uv: np.nda
     ok &= (moved[:, 0] >= 0) & (moved[:, 0] <= size[0] - 1) & (moved[:, 1] >= 0) & (moved[:, 1] <= size[1] - 1)
     sel = idx[ok]
     uv = moved[ok].astype(np.float32)
-    T, inliers = solve_pnp(uv, key.corner_xyz[sel], K, size, threshold_px, min_inliers, depth_range)
+    T, inliers = solve_pnp(uv, key.corner_xyz[sel], K, size, threshold_px, min_inliers, depth_range,
+                           refine_px=refine_px)
     if T is None:
         return Relative(None, PnPEvidence(int(inliers.sum()), 0.0, 1.0), uv[:0], key.corner_xyz[:0],
                         uv[:0]), sel[:0], uv[:0]

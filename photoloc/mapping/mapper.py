@@ -76,7 +76,12 @@ class MapperConfig:
     threshold, FeatureConfig; on synthetic rooms whose loops went unverified, seeds 2-5, ATE 3.6-7.1 -> 1.7-6.0 mm;
     300 gained 0.1-0.4 mm more there but the TUM sample mapped at 8.0-9.1 instead of 11.4-11.6 frames/s);
     corners: KLT corners per keyframe; flow_window / flow_levels: KLT's window (px) and pyramid levels;
-    pnp_threshold_px: PnP's inlier threshold; min_inliers: tracking and edges need this many distinct PnP inliers;
+    pnp_threshold_px: PnP's inlier threshold; pnp_refine_px: every PnP's pose refined once more on its inliers with
+    a Cauchy loss of this scale (px; solve_pnp; None: PoseLib's own alone, its scale set by the threshold): on the
+    ten synthetic rooms ATE median 1.65 -> 1.45 mm, mean 1.99 -> 1.63 (seed 3, a wall 2 m away where a few
+    corners' depth is wrong: 6.0 -> 4.2), the six 7-Scenes training sequences unchanged to 0.1 mm (1.0: mean 1.84;
+    0.25: 1.53, not taken: under half a real sensor's keypoint noise the loss weighs by luck); min_inliers:
+    tracking and edges need this many distinct PnP inliers;
     depth_range: (near, far) m of plausible points;
     keyframe_translation_m / keyframe_rotation_deg: a frame this far from its keyframe becomes one;
     keyframe_min_tracked: ... or when fewer than this share of the keyframe's corners are still followed;
@@ -111,6 +116,7 @@ class MapperConfig:
     flow_window: int = 21
     flow_levels: int = 3
     pnp_threshold_px: float = 3.0
+    pnp_refine_px: float | None = 0.5
     min_inliers: int = 30
     depth_range: tuple[float, float] = (0.1, 10.0)
     keyframe_translation_m: float = 0.10
@@ -157,6 +163,9 @@ class MapperConfig:
         positive = ("pnp_threshold_px", "keyframe_translation_m", "keyframe_rotation_deg", "loop_max_jump_m",
                     "edge_max_jump_m", "edge_max_jump_deg", "loop_max_jump_deg", "rot_sigma_deg", "trans_sigma_m",
                     "depth_sigma_at_1m", "direct_max_depth_error")
+        if self.pnp_refine_px is not None and (isinstance(self.pnp_refine_px, bool) or not isinstance(
+                self.pnp_refine_px, (int, float)) or not math.isfinite(self.pnp_refine_px) or self.pnp_refine_px <= 0):
+            raise ConfigError(f"mapper.pnp_refine_px: must be None or a positive number, got {self.pnp_refine_px!r}")
         for name in positive:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
@@ -345,7 +354,8 @@ class Mapper:
         if key is not None and len(self.track_idx) >= cfg.min_inliers:
             t = time.perf_counter()
             rel, idx, uv = track_flow(key, grey, self.track_idx, self.track_uv, K, self.size, cfg.flow_window,
-                                      cfg.flow_levels, cfg.pnp_threshold_px, cfg.min_inliers, cfg.depth_range)
+                                      cfg.flow_levels, cfg.pnp_threshold_px, cfg.min_inliers, cfg.depth_range,
+                                      cfg.pnp_refine_px)
             # far from the constant-velocity prediction: KLT again from the corners' predicted positions, the one
             # with more PnP inliers kept (a fast camera over repeated texture lets KLT lock onto the next brick
             # everywhere at once: a synthetic loop at ~8 cm / 6 deg a frame had two 21 cm edges, 7 cm ATE)
@@ -353,7 +363,7 @@ class Mapper:
             if predicted is not None and (rel.T is None or not self._agrees(rel.T, predicted)):
                 retry = track_flow(key, grey, self.track_idx, self._project(key, predicted, K), K, self.size,
                                    cfg.flow_window, cfg.flow_levels, cfg.pnp_threshold_px, cfg.min_inliers,
-                                   cfg.depth_range)
+                                   cfg.depth_range, cfg.pnp_refine_px)
                 if retry[0].T is not None and (rel.T is None or retry[0].evidence.inliers > rel.evidence.inliers):
                     rel, idx, uv = retry
                     self.counts["flow_retried"] += 1
@@ -464,7 +474,7 @@ class Mapper:
         if parent is not None:
             extra = (flow.uv, flow.xyz, flow.uv_key) if flow is not None else None
             rel = relative_pose(parent, new.kp, new.desc, K, self.size, cfg.features.ratio, cfg.pnp_threshold_px,
-                                cfg.min_inliers, cfg.depth_range, extra)
+                                cfg.min_inliers, cfg.depth_range, extra, cfg.pnp_refine_px)
             base = flow if flow is not None else reloc
             if rel.T is not None and base is not None and base.T is not None and not self._agrees(rel.T, base.T):
                 self.counts["edges_rejected_jump"] += 1
@@ -508,7 +518,7 @@ class Mapper:
         for k in recent:
             key = self.keyframes[k]
             rel = relative_pose(key, new.kp, new.desc, new.K, self.size, cfg.features.ratio, cfg.pnp_threshold_px,
-                                cfg.min_inliers, cfg.depth_range)
+                                cfg.min_inliers, cfg.depth_range, refine_px=cfg.pnp_refine_px)
             if rel.T is not None and rel.evidence.coverage >= cfg.loop_min_coverage:
                 if not self._agrees(self.init[k] @ rel.T, self.init[new.id]):
                     self.counts["edges_rejected_jump"] += 1
@@ -549,7 +559,8 @@ class Mapper:
                 order += [k for _, k in sims[:cfg.loop_candidates]]
                 for k in order:
                     rel = relative_pose(self.keyframes[k], feats.keypoints, feats.descriptors, K, self.size,
-                                        cfg.features.ratio, cfg.pnp_threshold_px, cfg.min_inliers, cfg.depth_range)
+                                        cfg.features.ratio, cfg.pnp_threshold_px, cfg.min_inliers, cfg.depth_range,
+                                        refine_px=cfg.pnp_refine_px)
                     if rel.T is not None and rel.evidence.coverage >= cfg.loop_min_coverage and (
                             best is None or rel.evidence.inliers > best[1].evidence.inliers):
                         best = (self.keyframes[k], rel)
@@ -603,7 +614,7 @@ class Mapper:
             key = self.keyframes[k]
             self.counts["loop_candidates"] += 1
             rel = relative_pose(key, new.kp, new.desc, new.K, self.size, cfg.features.ratio, cfg.pnp_threshold_px,
-                                cfg.loop_min_inliers, cfg.depth_range)
+                                cfg.loop_min_inliers, cfg.depth_range, refine_px=cfg.pnp_refine_px)
             if rel.T is None or rel.evidence.coverage < cfg.loop_min_coverage:
                 continue
             self.counts["loop_verified"] += 1
