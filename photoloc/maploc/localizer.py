@@ -77,8 +77,10 @@ class LocalizerConfig:
     on its inliers with a Cauchy loss of this scale (px at the map's source resolution, scaled like
     max_reproj_error_px; None: PoseLib's own refinement only; solve_pnp): 0.5 against None on the synthetic room
     0.87 -> 0.60 mm, the held-out training sequences seq-03 / seq-04 63.9 -> 62.1 / 39.1 -> 38.9 mm (per frame,
-    every 3rd; 1.0: 0.74, 62.9, 38.7). The tracker's PnPs, its relocalizations' too, keep
-    TrackerConfig.pnp_refine_px."""
+    every 3rd; 1.0: 0.74, 62.9, 38.7): within 3 % on the real ones; the test split and the TUM sample, run with it
+    afterwards, went the other way (3.70 -> 3.87 cm with one answer sure and > 10 cm off, 2.78 -> 2.96 cm;
+    benchmarks/results/tracker_*_localizer_refine.md): not the default. The tracker's PnPs, its relocalizations'
+    too, follow TrackerConfig.pnp_refine_px."""
 
     retrieval_k: int = 5
     prior_k: int = 3
@@ -100,7 +102,7 @@ class LocalizerConfig:
     intrinsics_confidence: float = 0.5
     calibration: Any = None
     trust_intrinsics: bool = False
-    pnp_refine_px: float | None = 0.5
+    pnp_refine_px: float | None = None
 
     def confidence(self, evidence: PnPEvidence | None, min_inliers: int | None = None) -> float:
         """P(answer within 10 cm / 10 deg | its PnP evidence), a logistic of (1, ln inliers, coverage,
