@@ -255,8 +255,8 @@ def test_a_verdict_later_views_contradict_is_withdrawn(room, pools, monkeypatch)
     localizer, frames, _ = room
     real, calls = localizer.localize, []
 
-    def first_disagrees(image, K=None, features=None):
-        result = real(image, K, features)
+    def first_disagrees(image, K=None, features=None, **options):
+        result = real(image, K, features, **options)
         if not calls:
             result = dataclasses.replace(result, intrinsics=dataclasses.replace(
                 result.intrinsics, verdict="disagree", reason="intrinsics disagree with the map: made up by the test"))
