@@ -478,9 +478,10 @@ def test_a_plain_wall_is_tracked_by_the_direct_step_in_one_segment():
     cfg = MapperConfig(bundle_adjustment=False)
     without = Mapper(MapperConfig(bundle_adjustment=False, direct=False)).run(frames)
     assert without.report["unjoined_segments"] and (~without.tracked).sum() >= 5  # the stretch is hard
-    result = Mapper(cfg).run(frames)
+    result = Mapper().run(frames)  # with the bundle adjustment: a direct keyframe's edge has no points, a pose factor
     assert result.tracked.all() and not result.report["unjoined_segments"], result.report["segments"]
     assert result.report["frames_by_method"].get("direct", 0) >= 3 and result.report["direct"]["frames"] >= 3
+    assert result.report["edges"].get("direct", 0) >= 1 and result.report["residuals"]["bundle_adjustment"]
     assert ate(result.poses, gt) < 0.003
     black = list(frames)
     for i in (14, 15):
@@ -516,3 +517,43 @@ def test_the_direct_steps_alignment_and_agreement(store, room):
     assert agreement(key, grey2, depth2, K, shifted).depth_error > 3 * good.depth_error
     assert abs(agreement(key, np.zeros_like(grey2), depth2, K, true).ncc) < 1e-6
     assert agreement(key, 255 - grey2, depth2, K, true).ncc < -0.9
+
+
+def test_the_bundle_adjustment_carries_a_keyframe_joined_by_an_edge_without_points():
+    """Keyframe 1 starts 2 cm off and its points (seen by keyframe 0, depth in both) pull it back; keyframe 2, joined
+    to it only by a direct edge (no correspondences: the Mapper's direct step), follows it as a pose factor
+    (`between`); left out, keyframe 2 stays where it started."""
+    from photoloc.mapping.frontend import Edge, Keyframe
+    from photoloc.mapping.graph import bundle_adjust
+
+    rng = np.random.default_rng(0)
+    K = np.array([[525.0, 0, 319.5], [0, 525.0, 239.5], [0, 0, 1]])
+    truth = [np.eye(4), np.eye(4), np.eye(4)]
+    truth[1][:3, 3], truth[2][:3, 3] = [0.1, 0.0, 0.0], [0.2, 0.0, 0.02]
+    xyz0 = np.c_[rng.uniform(-1, 1, 200), rng.uniform(-0.7, 0.7, 200), rng.uniform(2, 3, 200)]
+
+    def seen(c2w):
+        cam = (xyz0 - c2w[:3, 3]) @ c2w[:3, :3]
+        return cam[:, :2] / cam[:, 2:] * 525.0 + K[:2, 2], cam[:, 2]
+
+    def keyframe(k, c2w):
+        uv, z = seen(c2w)
+        depth = np.zeros((480, 640), np.float32)
+        depth[np.rint(uv[:, 1]).astype(int), np.rint(uv[:, 0]).astype(int)] = z
+        return Keyframe(k, k, 0, None, np.zeros((480, 640), np.uint8), depth, K, *(np.zeros((0, 2)),) * 2,
+                        np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 3)))
+
+    keyframes = {k: keyframe(k, truth[k]) for k in range(3)}
+    uv0, _ = seen(truth[0])
+    uv1, _ = seen(truth[1])
+    empty = np.zeros((0, 2))
+    edges = [Edge(0, 1, truth[1], "track", 200, 1.0, uv0, xyz0, uv1),
+             Edge(1, 2, np.linalg.inv(truth[1]) @ truth[2], "direct", 0, 0.0, empty, np.zeros((0, 3)), empty)]
+    start = {k: T.copy() for k, T in enumerate(truth)}
+    for k in (1, 2):
+        start[k][:3, 3] += [0.0, 0.02, 0.0]
+    carried, _ = bundle_adjust(start, keyframes, edges, [0], max_points_per_edge=200, between=(0.01, 0.01))
+    left, _ = bundle_adjust(start, keyframes, edges, [0], max_points_per_edge=200)
+    assert pose_error(carried[1], truth[1])[0] < 0.002 and pose_error(left[1], truth[1])[0] < 0.002
+    assert pose_error(carried[2], truth[2])[0] < 0.002
+    assert pose_error(left[2], truth[2])[0] > 0.015
