@@ -84,6 +84,43 @@ def test_tracks_a_sequence_with_flow_and_anchors(tracked, stores, localizer):
     assert all(r.keyframes for r in tracked if r.method == "features")
 
 
+def test_an_anchor_in_line_extracts_its_features_beside_the_retrieval_with_the_same_answers(tracked, localizer,
+                                                                                           stores, monkeypatch):
+    """An anchor in line runs SIFT on a second thread while the stream's thread retrieves keyframes: on a thread
+    other than the stream's, and the answers are those of the two one after the other."""
+    import threading
+    from concurrent.futures import Future
+
+    test = stores[0]
+    threads = set()
+    original = Tracker._frame_features
+
+    def recorded(self, grey, keep=True):
+        threads.add(threading.current_thread().name)
+        return original(self, grey, keep)
+
+    monkeypatch.setattr(Tracker, "_frame_features", recorded)
+    tracker = Tracker(localizer, CFG)
+    beside = [tracker.track(test.frame(i).image, i / 30, test.frame(i).K) for i in range(12)]
+    tracker.close()
+    assert any(name.startswith("photoloc-tracker-features") for name in threads), threads
+
+    class InLine:  # the features on the stream's thread, before the retrieval
+        def submit(self, fn, *args):
+            done = Future()
+            done.set_result(fn(*args))
+            return done
+
+    monkeypatch.setattr(Tracker, "_beside", lambda self: InLine())
+    tracker = Tracker(localizer, CFG)
+    sequential = [tracker.track(test.frame(i).image, i / 30, test.frame(i).K) for i in range(12)]
+    assert [r.method for r in beside] == [r.method for r in sequential] == [r.method for r in tracked[:12]]
+    assert "features" in [r.method for r in beside]
+    for a, b, c in zip(beside, sequential, tracked):
+        np.testing.assert_array_equal(a.pose, b.pose)
+        np.testing.assert_array_equal(a.pose, c.pose)
+
+
 def test_the_anchor_with_retrieved_keyframes_and_the_flow_check_are_more_accurate(localizer, stores):
     """Issue 27's steps (the anchor every 3 frames, matching the retrieved keyframes too; the forward-backward
     check on the flow) against the previous defaults, on the stream's frames that are not keyframes (odd ones)."""
