@@ -11,7 +11,8 @@
                              every `anchor_every` frames, when the points thin out or when the flow fails; a failed
                              anchor leaves the flow's pose (the flow then restarts from this frame)
                "features"    SIFT (or ORB, XFeat) of the frame at `feature_width`, matched only against the chosen
-                             keyframes, lifted through their map points + PnP
+                             keyframes, lifted through their map points + PnP (an anchor in line: the features on a
+                             second thread while the stream's thread retrieves keyframes)
                "photometric" the paper's L_P + L_S against the chosen keyframes through their depth
                              (photoloc.maploc.refine), started from the prediction
     unroll     with a rolling-shutter readout (TrackerConfig.readout_s, else the map's; timestamps given), the pose
