@@ -86,8 +86,8 @@ def test_tracks_a_sequence_with_flow_and_anchors(tracked, stores, localizer):
 
 def test_an_anchor_in_line_extracts_its_features_beside_the_retrieval_with_the_same_answers(tracked, localizer,
                                                                                            stores, monkeypatch):
-    """An anchor in line runs SIFT on a second thread while the stream's thread retrieves keyframes: on a thread
-    other than the stream's, and the answers are those of the two one after the other."""
+    """An anchor in line runs SIFT on the localizer's features thread while the stream's thread retrieves keyframes:
+    on a thread other than the stream's, and the answers are those of the two one after the other."""
     import threading
     from concurrent.futures import Future
 
@@ -103,7 +103,7 @@ def test_an_anchor_in_line_extracts_its_features_beside_the_retrieval_with_the_s
     tracker = Tracker(localizer, CFG)
     beside = [tracker.track(test.frame(i).image, i / 30, test.frame(i).K) for i in range(12)]
     tracker.close()
-    assert any(name.startswith("photoloc-tracker-features") for name in threads), threads
+    assert any(name.startswith("photoloc-features") for name in threads), threads  # the localizer's thread
 
     class InLine:  # the features on the stream's thread, before the retrieval
         def submit(self, fn, *args):
@@ -111,7 +111,7 @@ def test_an_anchor_in_line_extracts_its_features_beside_the_retrieval_with_the_s
             done.set_result(fn(*args))
             return done
 
-    monkeypatch.setattr(Tracker, "_beside", lambda self: InLine())
+    monkeypatch.setattr(localizer, "beside", lambda: InLine())
     tracker = Tracker(localizer, CFG)
     sequential = [tracker.track(test.frame(i).image, i / 30, test.frame(i).K) for i in range(12)]
     assert [r.method for r in beside] == [r.method for r in sequential] == [r.method for r in tracked[:12]]

@@ -145,9 +145,7 @@ class LocalizerConfig:
                                   f"{type(self.calibration).__name__}")
         if not (math.isfinite(self.max_reproj_error_px) and self.max_reproj_error_px > 0):
             raise ConfigError(f"localizer.max_reproj_error_px: must be positive, got {self.max_reproj_error_px!r}")
-        if self.pnp_refine_px is not None and (
-                isinstance(self.pnp_refine_px, bool) or not isinstance(self.pnp_refine_px, (int, float))
-                or not math.isfinite(self.pnp_refine_px) or self.pnp_refine_px <= 0):
+        if not valid_refine_px(self.pnp_refine_px):
             raise ConfigError(f"localizer.pnp_refine_px: must be None or a positive number, got {self.pnp_refine_px!r}")
         for name in ("min_coverage", "unsure_below", "intrinsics_confidence"):
             value = getattr(self, name)
@@ -320,6 +318,12 @@ def pnp_evidence(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, size
     cv = np.clip((points2d[:, 1] / size[1] * grid).astype(int), 0, grid - 1)
     coverage = len(np.unique(cu * grid + cv)) / grid ** 2
     return PnPEvidence(len(points2d), float(coverage), float(min(residual, 1.0)))
+
+
+def valid_refine_px(value) -> bool:
+    """Whether `value` is a setting of solve_pnp's refine_px: None or a finite number of pixels > 0."""
+    return value is None or (not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+                             and value > 0)
 
 
 def solve_pnp(points2d: np.ndarray, points3d: np.ndarray, K: np.ndarray, size: tuple[int, int],
@@ -605,7 +609,10 @@ class MapLocalizer:
         return refine_pose(query, torch.from_numpy(K).float(), views, c2w, config)
 
     # --- the pipeline ------------------------------------------------------------------------------
-    def _worker(self):
+    def beside(self):
+        """The localizer's features thread (one, started on first use): work submitted to it runs beside the caller's
+        thread (SIFT, ONNX Runtime and PoseLib release the GIL), e.g. a query's SIFT while its keyframes are
+        retrieved; numpy's OpenBLAS is held to one thread from then on."""
         if self._pool is None:
             from concurrent.futures import ThreadPoolExecutor
 
@@ -634,7 +641,7 @@ class MapLocalizer:
         query = self.prepare_query(image, K)
         pending = None
         if cfg.pnp and cfg.overlap and features is None:  # SIFT releases the GIL: a second core, beside retrieval
-            pending = self._worker().submit(self._timed_extract, query.image)
+            pending = self.beside().submit(self._timed_extract, query.image)
         prior = self.prior(query.image)
         if prior is not None:
             clock.tick("prior")

@@ -52,7 +52,7 @@ from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.anchor import AnchorJob, AnchorWorker
 from photoloc.maploc.calibration import CalibrationConfig, check_views
 from photoloc.maploc.features import FeatureConfig, XFeatDetector, detect, extract, lift, match, project
-from photoloc.maploc.localizer import MapLocalizer, PnPAnswer, PnPEvidence, no_points
+from photoloc.maploc.localizer import MapLocalizer, PnPAnswer, PnPEvidence, no_points, valid_refine_px
 from photoloc.poses import Posed, pose_error
 from photoloc.shutter import READOUT_MAX_S, to_mid_row, unroll, valid_readout, velocities
 
@@ -198,9 +198,7 @@ class TrackerConfig:
                 or not 0.0 <= self.flow_min_coverage <= 1.0):
             raise ConfigError(f"tracker.flow_min_coverage: must be None or a number in [0, 1], got "
                               f"{self.flow_min_coverage!r}")
-        if self.pnp_refine_px is not None and (
-                isinstance(self.pnp_refine_px, bool) or not isinstance(self.pnp_refine_px, (int, float))
-                or not math.isfinite(self.pnp_refine_px) or self.pnp_refine_px <= 0):
+        if not valid_refine_px(self.pnp_refine_px):
             raise ConfigError(f"tracker.pnp_refine_px: must be None or a positive number, got {self.pnp_refine_px!r}")
         for name in ("grow_px", "grow_max_distance"):
             value = getattr(self, name)
@@ -320,26 +318,13 @@ class Tracker:
         self._epoch = 0  # bumped by every reset, lost frame, relocalization and change of intrinsics: an anchor from
         # before is dropped
         self._anchor = AnchorWorker(self._anchor_job, cfg.asynchronous)
-        self._side = None  # the features' thread of an anchor in line (_beside)
         self._pool = 0  # the pooled intrinsics views' number, bumped by _new_views (never reset: an anchor's check of
         # an older pool is void)
         self.reset()
 
     def close(self) -> None:
-        """Stop the anchor's thread and the features' one (a tracker is usable again after it: they restart on
-        demand)."""
+        """Stop the anchor's thread (a tracker is usable again after it: the thread restarts on demand)."""
         self._anchor.close()
-        if self._side is not None:
-            self._side.shutdown(wait=True)
-            self._side = None
-
-    def _beside(self):
-        """The thread an anchor in line extracts its features on while the stream's thread retrieves."""
-        if self._side is None:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self._side = ThreadPoolExecutor(max_workers=1, thread_name_prefix="photoloc-tracker-features")
-        return self._side
 
     def reset(self) -> None:
         """Forget the stream (the next frame is a first frame)."""
@@ -466,9 +451,9 @@ class Tracker:
         (omega, v) there: with a readout the PnP solves on the pixels moved to the middle row's instant (their
         bearings turned; the estimate keeps them as imaged, for the flow and the unroll), None: not known."""
         retrieving = image is not None and self.cfg.anchor_retrieval > 0
-        # on the stream's thread (an anchor in line): the features on a second thread beside the retrieval (SIFT and
-        # ONNX Runtime release the GIL; the same answers, ~70 -> ~40 ms on 2 cores for a TUM frame)
-        pending = self._beside().submit(self._frame_features, grey, keep) if retrieving and keep else None
+        # on the stream's thread (an anchor in line): the features on the localizer's features thread beside the
+        # retrieval (the same answers, ~70 -> ~40 ms on 2 cores for a TUM frame)
+        pending = self.localizer.beside().submit(self._frame_features, grey, keep) if retrieving and keep else None
         keyframes = self._choose_keyframes(prediction, K, size)
         if retrieving:
             retrieved = self.localizer.retrieve(image, self.cfg.anchor_retrieval)

@@ -186,14 +186,14 @@ def align(key: Keyframe, rgb: np.ndarray, start: np.ndarray):
     (80x60 -> 320x240 for 640x480 frames) -> RefineResult (key.image must be kept)."""
     import torch
 
+    from photoloc.data.camera import Intrinsics
     from photoloc.data.depth import resize_depth
     from photoloc.data.frames import resize_image
     from photoloc.maploc.refine import RefineConfig, RefineView, refine_pose
 
     H, W = key.depth.shape
     w, h = max(8, W // 2), max(8, H // 2)
-    K = np.diag([w / W, h / H, 1.0]) @ key.K
-    K[0, 2], K[1, 2] = (key.K[0, 2] + 0.5) * w / W - 0.5, (key.K[1, 2] + 0.5) * h / H - 0.5
+    K = Intrinsics(key.K[0, 0], key.K[1, 1], key.K[0, 2], key.K[1, 2], W, H).scaled(w, h).matrix()
 
     def tensor(image):
         return torch.from_numpy(np.ascontiguousarray(resize_image(image, w, h))).permute(2, 0, 1).float() / 255.0

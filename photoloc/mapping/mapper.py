@@ -41,7 +41,7 @@ import numpy as np
 
 from photoloc.errors import ConfigError, DataError
 from photoloc.maploc.features import FeatureConfig, extract, project
-from photoloc.maploc.localizer import PnPEvidence
+from photoloc.maploc.localizer import PnPEvidence, valid_refine_px
 from photoloc.mapping.frontend import (
     Edge,
     Keyframe,
@@ -163,8 +163,7 @@ class MapperConfig:
         positive = ("pnp_threshold_px", "keyframe_translation_m", "keyframe_rotation_deg", "loop_max_jump_m",
                     "edge_max_jump_m", "edge_max_jump_deg", "loop_max_jump_deg", "rot_sigma_deg", "trans_sigma_m",
                     "depth_sigma_at_1m", "direct_max_depth_error")
-        if self.pnp_refine_px is not None and (isinstance(self.pnp_refine_px, bool) or not isinstance(
-                self.pnp_refine_px, (int, float)) or not math.isfinite(self.pnp_refine_px) or self.pnp_refine_px <= 0):
+        if not valid_refine_px(self.pnp_refine_px):
             raise ConfigError(f"mapper.pnp_refine_px: must be None or a positive number, got {self.pnp_refine_px!r}")
         for name in positive:
             v = getattr(self, name)
