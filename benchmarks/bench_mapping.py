@@ -91,7 +91,7 @@ def run_mapper(data: dict, overrides: dict, descriptor) -> dict:
                tracking_pnp_px=r["residuals"]["tracking_pnp_px_median"],
                edge_depth_relative=r["residuals"]["edge_depth_relative_median"],
                bundle_adjustment=r["residuals"]["bundle_adjustment"], photometric=r["photometric"],
-               rolling_shutter=r["rolling_shutter"])
+               rolling_shutter=r["rolling_shutter"], intrinsics=r["intrinsics"])
     return row
 
 
@@ -204,6 +204,11 @@ def markdown(results: dict) -> str:
             if shutter.get("estimated"):
                 notes.append(f"readout {1000 * shutter['readout_s']:.0f} ms (estimated), {shutter['frames_resolved']}"
                              " frames re-solved")
+            if row.get("intrinsics"):
+                v = row["intrinsics"]
+                notes.append(f"intrinsics check: best fx fy cx cy {' '.join(f'{x:g}' for x in v['best'])}, RMS "
+                             f"{v['rms_given']:.3f} -> {v['rms_best']:.3f} px, {v['shift_px']:g} px apart: "
+                             + ("**suspect**" if v["suspect"] else "the given ones fit"))
             if row.get("edge_depth_relative") is not None:
                 notes.append(f"edge depth residual {100 * row['edge_depth_relative']:.2f} %")
             if row.get("photometric"):
@@ -250,7 +255,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tum", type=Path, default=default_tum())
     p.add_argument("--tum-calibrations", default="ros,fr1",
                    help="the TUM sample is mapped once per calibration (photoloc.data.tum.TUM_CALIBRATIONS; other than "
-                        "ros: undistorted); the residuals (no ground truth) say which fits")
+                        "ros: undistorted; or 'fx fy cx cy'); the residuals (no ground truth) say which fits; "
+                        "'suggested': mapped again with the intrinsics the first calibration's check found best, as a "
+                        "user told so would (front end and default rows)")
     p.add_argument("--sevenscenes", type=Path, default=default_root())
     p.add_argument("--synthetic-frames", type=int, default=120)
     p.add_argument("--synthetic-seeds", default="1",
@@ -313,7 +320,8 @@ def main(argv: list[str] | None = None) -> int:
                      for r in args.readouts.split(",") if r]
     if not args.quick:
         if "tum" in only and args.tum.is_dir():
-            datasets += [("tum", mapping_tum(args.tum, args.cache, c)) for c in args.tum_calibrations.split(",")]
+            datasets += [("tum", mapping_tum(args.tum, args.cache, c)) for c in args.tum_calibrations.split(",")
+                         if c != "suggested"]
         parts = (mapping_sevenscenes(args.sevenscenes, args.cache) if only & {"7scenes", "7scenes-stream"}
                  and args.sevenscenes.is_dir() else [])
         if "7scenes" in only:
@@ -336,7 +344,8 @@ def main(argv: list[str] | None = None) -> int:
         if (why := available()) is not None:
             raise SystemExit(f"--orbslam3: {why}")
         vocabulary = vocabulary_for([f[0] for _, d in datasets for f in d["frames"][::4]], args.cache / "orbslam3")
-    for kind, data in datasets:
+    suggested = None
+    for kind, data in datasets:  # (a 'suggested' TUM recording is appended on the way)
         rec = {"name": data["name"], "rows": {}}
         if kind == "tum":
             rec["published"] = PUBLISHED_FR1_RPY
@@ -356,6 +365,12 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
         results["recordings"].append(rec)
         write_results(REPO / "benchmarks" / "results", stem, results, markdown(results))
+        check = rec["rows"].get("photoloc Mapper: + rolling shutter (default)", {}).get("intrinsics")
+        if kind == "tum" and check and "suggested" in args.tum_calibrations.split(",") and not suggested:
+            suggested = " ".join(f"{x:g}" for x in check["best"])  # the first TUM recording's check, once
+            again = mapping_tum(args.tum, args.cache, suggested)
+            again["name"] += f", as suggested by the check of '{data['name']}'"
+            datasets.append(("tum-suggested", again))
     return 0
 
 

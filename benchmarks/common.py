@@ -381,15 +381,18 @@ def mapping_kinect_room(synth_dir: Path) -> dict:
 
 def mapping_tum(root: Path, cache: Path, calibration: str = "ros") -> dict:
     """The TUM sample read with `calibration` ("ros": the benchmark's recommended 525 px pinhole, as recorded; a
-    distorted one such as "fr1": undistorted on read)."""
+    distorted one such as "fr1": undistorted on read; "fx fy cx cy": that pinhole, as recorded)."""
     from photoloc.data.frames import FrameSettings
     from photoloc.data.recording import RecordingSettings
     from photoloc.data.tum import open_tum
 
-    options = RecordingSettings(calibration=calibration, undistort=calibration != "ros")
-    store = open_tum(root, "all", FrameSettings(640, 480), options, cache_dir=cache / calibration, progress=False)
+    pinhole = calibration == "ros" or calibration[:1].isdigit()  # "fx fy cx cy": as given, no distortion
+    options = RecordingSettings(calibration=calibration, undistort=not pinhole)
+    store = open_tum(root, "all", FrameSettings(640, 480), options, cache_dir=cache / calibration.replace(" ", "_"),
+                     progress=False)
     frames = [(f.image, f.depth, f.K) for f in (store.frame(i) for i in range(len(store)))]
-    how = "the ROS default 525 px, as recorded" if calibration == "ros" else f"{calibration}, undistorted"
+    how = ("the ROS default 525 px, as recorded" if calibration == "ros" else
+           f"fx fy cx cy {calibration}, as recorded" if pinhole else f"{calibration}, undistorted")
     return {"name": f"TUM fr1/rpy sample ({len(frames)} frames), calibration {how}", "frames": frames,
             "gt": store.poses(), "times": np.array([r.timestamp for r in store.records])}
 

@@ -402,6 +402,22 @@ def test_wrong_intrinsics_show_as_residuals(store):
     assert wrong["tracking_pnp_px_median"] > 1.2 * right["tracking_pnp_px_median"], summary
 
 
+def test_the_intrinsics_check_flags_a_principal_point_off_and_points_back(store):
+    frames = frames_of(store)[:32]
+    K = frames[0][2]
+    right = Mapper(MapperConfig(loops=False)).run(frames).report["intrinsics"]
+    off = K.copy()
+    off[1, 2] += 8.0  # 8 px at 320x240 (the TUM sample's ROS default is ~16 px off at 640x480)
+    wrong = Mapper(MapperConfig(loops=False)).run([(rgb, d, off) for rgb, d, _ in frames]).report["intrinsics"]
+    summary = {k: (v["best"], v["rms_given"], v["rms_best"], v["suspect"]) for k, v in (("right", right),
+                                                                                          ("wrong", wrong))}
+    assert not right["suspect"] and abs(right["best"][3] - K[1, 2]) < 1.5, summary
+    assert wrong["suspect"] and wrong["given"][3] == off[1, 2], summary
+    # measured: right 0.175 -> 0.174 px at cy 120.3 (truth 119.5), not suspect; wrong 0.196 -> 0.181 px at 119.4
+    assert abs(wrong["best"][3] - K[1, 2]) < 0.5 * 8.0, summary  # at least half way back to the truth
+    assert Mapper(MapperConfig(loops=False, check_intrinsics=False)).run(frames[:8]).report["intrinsics"] is None
+
+
 def test_cli_tum_recording_without_poses(tum_sample, tmp_path, monkeypatch):
     """The first 20 frames of the real fr1/rpy sample as a TUM folder with no groundtruth.txt: mapped from nothing
     but colour, depth and the calibration; compared with the mocap poses only here."""

@@ -24,6 +24,7 @@ from photoloc.shutter import to_mid_row
 
 __all__ = ["pose_graph", "bundle_adjust"]
 
+_ZERO = np.zeros(3)
 _STEREO_BASELINE_M = 0.1  #: the virtual stereo baseline of the depth factors (only its product with sigma matters)
 
 
@@ -81,15 +82,17 @@ def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], 
                   anchors: Sequence[int], pixel_sigma: float = 1.0, depth_sigma_at_1m: float = 0.01,
                   huber_px: float = 2.0, max_points_per_edge: int = 150, iterations: int = 20,
                   motion: dict[int, tuple[np.ndarray, np.ndarray]] | None = None, readout_s: float = 0.0,
-                  between: tuple[float, float] | None = None) -> tuple[dict[int, np.ndarray], dict]:
+                  between: tuple[float, float] | None = None, K: np.ndarray | None = None
+                  ) -> tuple[dict[int, np.ndarray], dict]:
     """Bundle adjustment of keyframe poses {id: 4x4 c2w} and the edges' points (module docstring).
     depth_sigma_at_1m: the depth's standard deviation at 1 m (m; it grows with z^2, the Kinect's noise);
     motion {id: (omega, v)} and readout_s: each observation moved to its keyframe's middle row's instant
     (photoloc.shutter.to_mid_row; 0: a global shutter); between: (rotation sigma rad, translation sigma m) of the
     pose factor an edge without correspondences (the front end's "direct" edges) adds, as in the pose graph (None:
-    such edges are left out); iterations: Levenberg-Marquardt's cap (20 against 30: the
-    same ATE to 0.1 mm on the TUM sample, the six 7-Scenes sequences and ten synthetic rooms; the TUM sample's BA
-    stage 3.0 -> 2.1 s, benchmarks/results/mapping_ba20.md).
+    such edges are left out); K: 3x3 intrinsics for every keyframe instead of its own, the points lifted through
+    them from their depth (photoloc.mapping.intrinsics' check); iterations: Levenberg-Marquardt's cap (20 against
+    30: the same ATE to 0.1 mm on the TUM sample, the six 7-Scenes sequences and ten synthetic rooms; the TUM
+    sample's BA stage 3.0 -> 2.1 s, benchmarks/results/mapping_ba20.md).
     -> (optimised poses, {"points", "observations", "reprojection_rms_px_before", "..._after", "error_before",
     "error_after"})."""
     import gtsam
@@ -98,14 +101,17 @@ def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], 
     graph, values = _posed_graph(poses, anchors)
     cal_cache: dict[int, tuple] = {}
 
+    def intrinsics(k: int) -> np.ndarray:
+        return keyframes[k].K if K is None else K
+
     def cal(k: int):
         if k not in cal_cache:
-            K = keyframes[k].K
-            cal_cache[k] = (gtsam.Cal3_S2(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2]),
-                            gtsam.Cal3_S2Stereo(K[0, 0], K[1, 1], 0.0, K[0, 2], K[1, 2], _STEREO_BASELINE_M))
+            Kk = intrinsics(k)
+            cal_cache[k] = (gtsam.Cal3_S2(Kk[0, 0], Kk[1, 1], 0.0, Kk[0, 2], Kk[1, 2]),
+                            gtsam.Cal3_S2Stereo(Kk[0, 0], Kk[1, 1], 0.0, Kk[0, 2], Kk[1, 2], _STEREO_BASELINE_M))
         return cal_cache[k]
 
-    fx = float(next(iter(keyframes.values())).K[0, 0])
+    fx = float(intrinsics(next(iter(keyframes)))[0, 0])
     disparity_sigma = fx * _STEREO_BASELINE_M * depth_sigma_at_1m  # sigma_z = s z^2 -> sigma_d = f b s (px)
     stereo_noise = _noise([pixel_sigma, float(np.hypot(pixel_sigma, disparity_sigma)), pixel_sigma], huber_px)
     mono_noise = _noise([pixel_sigma, pixel_sigma], huber_px)
@@ -119,9 +125,11 @@ def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], 
             stereo_noise, X(k), lkey, cal(k)[1])
 
     def moved(k: int, uv: np.ndarray, z: np.ndarray | None):
-        if not readout_s or motion is None or k not in motion:
+        if readout_s and motion is not None and k in motion:
+            return to_mid_row(uv, z, intrinsics(k), motion[k], readout_s, keyframes[k].depth.shape[0])
+        if K is None or z is None:  # as observed (the edge's own points)
             return uv.astype(np.float64), None
-        return to_mid_row(uv, z, keyframes[k].K, motion[k], readout_s, keyframes[k].depth.shape[0])
+        return to_mid_row(uv, z, K, (_ZERO, _ZERO), 0.0, 1)  # no motion: the pixels lifted through K
 
     between_noise = None if between is None else _noise([between[0]] * 3 + [between[1]] * 3, 1.345)
     for e in edges:
@@ -160,18 +168,20 @@ def bundle_adjust(poses: dict[int, np.ndarray], keyframes: dict[int, Keyframe], 
         return dict(poses), {"points": 0, "observations": 0}
     rows = np.array([(k, lk) for k, lk, _, _ in seen], np.int64)
     uv = np.array([(u, v) for _, _, u, v in seen], np.float64)
-    before, rms_before = graph.error(values), _reprojection_rms(values, rows, uv, keyframes)
+    before, rms_before = graph.error(values), _reprojection_rms(values, rows, uv, keyframes, K)
     result = _optimise(graph, values, iterations)
     out = {k: result.atPose3(X(k)).matrix() for k in poses}
     return out, {"points": len(points), "observations": len(seen), "error_before": float(before),
                  "error_after": float(graph.error(result)), "reprojection_rms_px_before": rms_before,
-                 "reprojection_rms_px_after": _reprojection_rms(result, rows, uv, keyframes)}
+                 "reprojection_rms_px_after": _reprojection_rms(result, rows, uv, keyframes, K)}
 
 
-def _reprojection_rms(values, rows: np.ndarray, uv: np.ndarray, keyframes: dict[int, Keyframe]) -> float:
+def _reprojection_rms(values, rows: np.ndarray, uv: np.ndarray, keyframes: dict[int, Keyframe],
+                      K: np.ndarray | None = None) -> float:
     """RMS (px) over the observations rows Nx2 (keyframe id, point key) at uv Nx2 px of their left-image pixel error
-    under `values` (the projection and stereo factors' first and last unwhitened components; numpy, not a Python
-    loop over the factors: ~0.01 s a call on the TUM sample's BA against 0.06)."""
+    under `values` through K (else each keyframe's own) (the projection and stereo factors' first and last
+    unwhitened components; numpy, not a Python loop over the factors: ~0.01 s a call on the TUM sample's BA against
+    0.06)."""
     import gtsam
 
     X = gtsam.symbol_shorthand.X
@@ -183,8 +193,8 @@ def _reprojection_rms(values, rows: np.ndarray, uv: np.ndarray, keyframes: dict[
     err = np.empty(len(rows))
     for k in ids:
         sel = np.flatnonzero(rows[:, 0] == k)
-        T, K = w2c[int(k)], keyframes[int(k)].K
+        T, Kk = w2c[int(k)], keyframes[int(k)].K if K is None else K
         P = np.array([xyz[int(lk)] for lk in rows[sel, 1]], np.float64) @ T[:3, :3].T + T[:3, 3]
-        proj = P[:, :2] / P[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        proj = P[:, :2] / P[:, 2:] * [Kk[0, 0], Kk[1, 1]] + [Kk[0, 2], Kk[1, 2]]
         err[sel] = np.sum((proj - uv[sel]) ** 2, axis=1)
     return float(np.sqrt(np.mean(err)))

@@ -20,7 +20,8 @@
                    place's matches would drag the bundle adjustment)
     bundle adj.    GTSAM over keyframe poses and points, the depth as a stereo-like prior; a rolling shutter's
                    readout (estimated: the one whose BA leaves the least reprojection RMS) moves each observation
-                   to its frame's middle row's instant (photoloc.shutter)
+                   to its frame's middle row's instant (photoloc.shutter); the given intrinsics checked the same way
+                   (photoloc.mapping.intrinsics: reported, not applied)
     every frame    keyframes from the optimisation, the other frames through their pose relative to their keyframe
                    (re-solved from their tracked points moved to the middle row's instant under a rolling shutter)
 
@@ -109,7 +110,10 @@ class MapperConfig:
     must land on the frame's valid depth; direct_min_ncc: the grey levels' zero-mean correlation there (0.98-1.0
     where right, 0 for a black frame, negative for an inverted one; not tuned on a real bare wall: none is here);
     direct_max_gap: the frames back the direct step may start from (after lost frames; its jump bounds are the
-    edge bounds times the frames since)."""
+    edge bounds times the frames since); check_intrinsics: after the pose graph, the pinhole intrinsics whose bundle
+    adjustment fits best about the given ones, reported as suspect where they fit clearly better
+    (photoloc.mapping.intrinsics; no pose changes: the TUM sample given the ROS default fits best near fr1's own
+    calibration, 16-18 px lower in y; four synthetic rooms given their exact K within 0.7 px, not suspect; ~1 s)."""
 
     features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_keypoints=1500, min_keypoints=150))
     corners: int = 500
@@ -148,6 +152,7 @@ class MapperConfig:
     direct_min_overlap: float = 0.5
     direct_min_ncc: float = 0.5
     direct_max_gap: int = 3
+    check_intrinsics: bool = True
 
     def __post_init__(self) -> None:
         if isinstance(self.features, dict):
@@ -709,6 +714,9 @@ class Mapper:
                     self.stats["readout"] = {"readout_s": readout, "rms_px_by_readout_s": tried}
                     self.seconds["readout"] = time.perf_counter() - t
                     t = time.perf_counter()
+            if cfg.check_intrinsics:
+                self._check_intrinsics(poses, anchors, motion, readout, between)
+                t = time.perf_counter()
             poses, self.stats["bundle_adjustment"] = bundle_adjust(poses, self.keyframes, self.edges, anchors,
                                                                    depth_sigma_at_1m=cfg.depth_sigma_at_1m,
                                                                    motion=motion, readout_s=readout,
@@ -718,6 +726,35 @@ class Mapper:
             if readout:
                 self._resolve_frames(omega, v, readout)
         return poses
+
+    def _check_intrinsics(self, poses, anchors, motion, readout: float, between) -> None:
+        """The intrinsics whose lighter bundle adjustment (as the readout's) leaves the least RMS, about the given
+        ones (photoloc.mapping.intrinsics) -> stats["intrinsics"] (poses unchanged); skipped when the keyframes'
+        intrinsics differ."""
+        from photoloc.mapping.graph import bundle_adjust
+        from photoloc.mapping.intrinsics import (
+            CHECK_ITERATIONS,
+            CHECK_POINTS_PER_EDGE,
+            fit_intrinsics,
+            intrinsics_verdict,
+        )
+
+        Ks = [kf.K for kf in self.keyframes.values()]
+        if any(not np.allclose(k, Ks[0]) for k in Ks[1:]):
+            return
+        t = time.perf_counter()
+
+        def rms(K: np.ndarray) -> float:
+            return bundle_adjust(poses, self.keyframes, self.edges, anchors, max_points_per_edge=CHECK_POINTS_PER_EDGE,
+                                 iterations=CHECK_ITERATIONS,
+                                 depth_sigma_at_1m=self.cfg.depth_sigma_at_1m, motion=motion, readout_s=readout,
+                                 between=between, K=K)[1].get("reprojection_rms_px_after", 0.0)
+
+        best, fit = fit_intrinsics(rms, Ks[0])
+        if fit["rms_given"] > 0:
+            self.stats["intrinsics"] = {**intrinsics_verdict(Ks[0], best, fit["rms_given"], fit["rms_best"],
+                                                             self.size), "tried": fit["tried"]}
+        self.seconds["intrinsics"] = time.perf_counter() - t
 
     def _raw_poses(self, kf_poses: dict[int, np.ndarray]) -> np.ndarray:
         """Every frame's c2w in its component's frame (Nx4x4, NaN where it has none)."""
@@ -846,6 +883,7 @@ class Mapper:
             "rolling_shutter": {"readout_s": (self.stats.get("bundle_adjustment") or {}).get("readout_s"),
                                 "estimated": self.stats.get("readout"),
                                 "frames_resolved": self.counts["frames_resolved_readout"]},
+            "intrinsics": self.stats.get("intrinsics"),
             "photometric": photometric,
             "seconds": {k: round(v, 3) for k, v in self.seconds.items()},
             "frames_per_s": round(n / total, 2) if total > 0 else None,

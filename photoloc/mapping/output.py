@@ -26,6 +26,7 @@ import numpy as np
 
 from photoloc.data.files import write_folder_atomic
 from photoloc.errors import DataError
+from photoloc.mapping.intrinsics import intrinsics_line
 from photoloc.mapping.mapper import MappingResult, frame_timestamps
 
 __all__ = ["MAPPING_FILES", "SEGMENT_MAP_MIN_FRAMES", "PosedStore", "check_mapping_target", "map_and_write",
@@ -124,6 +125,8 @@ def report_markdown(report: dict) -> str:
         if shutter.get("estimated"):
             lines.append("  - BA reprojection RMS by readout: " + ", ".join(
                 f"{1000 * float(k):.0f} ms {v:.3f} px" for k, v in shutter["estimated"]["rms_px_by_readout_s"].items()))
+    if r.get("intrinsics"):
+        lines.append("- " + intrinsics_line(r["intrinsics"]))
     if r.get("photometric"):
         p = r["photometric"]
         lines.append(f"- photometric edges: {p['edges']}, cost {_f(p['cost_before_mean'])} -> "
@@ -251,6 +254,8 @@ def map_and_write(root, scene: str | None, split: str, out: str | os.PathLike, b
     if readout is not None:
         how = "estimated" if r["rolling_shutter"]["estimated"] else "given"
         print(f"rolling shutter: readout {1000 * readout:.0f} ms ({how}; 0: a global shutter)")
+    if (r.get("intrinsics") or {}).get("suspect"):
+        print(intrinsics_line(r["intrinsics"]))
     for s in result.report["unjoined_segments"]:
         own = (f"; its own map in {s['map']}" if s.get("map") else
                f"; too short for a map of its own (< {SEGMENT_MAP_MIN_FRAMES} frames)" if "map_refused" not in s else
