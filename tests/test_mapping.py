@@ -112,6 +112,8 @@ def test_maps_a_loop_with_its_closure(mapped, room):
     assert set(r["seconds"]) >= {"front_end", "pose_graph", "bundle_adjustment", "total"}
     assert r["rolling_shutter"]["readout_s"] <= 0.005, r["rolling_shutter"]  # rendered with a global shutter
     assert (mapped / "mapping.md").read_text().startswith("# Mapping report")
+    assert not r["intrinsics"]["suspect"], r["intrinsics"]  # the room's exact K
+    assert "- intrinsics: the given fx fy cx cy" in (mapped / "mapping.md").read_text()
     assert (mapped / "trajectory.png").stat().st_size > 1000
 
 

@@ -2,10 +2,11 @@
 RMS, searched about the given one, the keyframe poses and observations held (the readout's choice, for K).
 
 Why: a wrong calibration maps without complaint, only worse. The TUM fr1/rpy sample mapped with the benchmark's
-recommended ROS default (525 px, principal point 319.5 / 239.5) fits best about 16 px lower in y, near the
-benchmark's own fr1 calibration (255.3): benchmarks/results (docs/benchmarks.md). The check reports; it changes no
-pose: the calibration is the user's to change (`data.recording.calibration="fx fy cx cy"`), since localizing and
-tracking against the map take the recording's intrinsics too.
+recommended ROS default (525 px, principal point 319.5 / 239.5) fits best 18 px lower in y (521 px, 316 / 257),
+near the benchmark's own fr1 calibration (517 px, 319 / 255); mapped again with it, 17.6 -> 12.4 mm against the
+motion capture (benchmarks/results/mapping_intrinsics.md). The check reports; it changes no pose: the calibration
+is the user's to change (`data.recording.calibration="fx fy cx cy"`), since localizing and tracking against the map
+take the recording's intrinsics too.
 
 Search: one focal length (fx and fy scaled together) and the principal point, each through a parabola over the
 given value and a step either side (the other two held), the three vertices together evaluated once more: 8
@@ -29,7 +30,7 @@ MIN_GAIN = 0.01  #: the best K must lower the RMS by this fraction (as the reado
 MIN_SHIFT_PX = 2.0  #: ... and move some pixel of the image by this much, or the given K stands
 #: the bundle adjustments' size: 20 points an edge, 3 Levenberg-Marquardt iterations from the pose graph's poses (40 /
 #: 6, the readout's: the same verdicts on the TUM sample and four synthetic rooms, the best K within 2.5 px; 2.6 s
-#: against 1.2 s on the TUM sample)
+#: against 1.2 s on the TUM sample, one run each)
 CHECK_POINTS_PER_EDGE = 20
 CHECK_ITERATIONS = 3
 

@@ -113,7 +113,8 @@ class MapperConfig:
     edge bounds times the frames since); check_intrinsics: after the pose graph, the pinhole intrinsics whose bundle
     adjustment fits best about the given ones, reported as suspect where they fit clearly better
     (photoloc.mapping.intrinsics; no pose changes: the TUM sample given the ROS default fits best near fr1's own
-    calibration, 16-18 px lower in y; four synthetic rooms given their exact K within 0.7 px, not suspect; ~1 s)."""
+    calibration, 18 px lower in y, and maps at 12.4 instead of 17.6 mm with it; ten synthetic rooms given their
+    exact K within 3.4 px, never suspect; 0.5-1.1 s a recording: benchmarks/results/mapping_intrinsics.md)."""
 
     features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_keypoints=1500, min_keypoints=150))
     corners: int = 500
