@@ -199,10 +199,15 @@ def tum_stores(path: Path) -> tuple:
             "TUM fr1/rpy sample: map = its first 2 s, stream = the last 2 s")
 
 
+def far(t_m: float, r_deg: float) -> bool:
+    """A pose more than 10 cm or 10 deg from the ground truth: wrong, for the rows that count wrong answers."""
+    return t_m > 0.10 or r_deg > 10.0
+
+
 def sure_and_wrong(pred, results) -> int:
-    """Frames answered sure (not `unsure`) yet more than 10 cm or 10 deg from the ground truth."""
+    """Frames answered sure (not `unsure`) yet `far` from the ground truth."""
     t, r = pred.errors()
-    return int(sum(not x.unsure and (a > 0.10 or b > 10.0) for x, a, b in zip(results, t, r)))
+    return int(sum(not x.unsure and far(a, b) for x, a, b in zip(results, t, r)))
 
 
 def row_of(label: str, pred, results, cpu: list[float], trajectories: dict) -> dict:
@@ -244,7 +249,7 @@ def recovery(tracker: Tracker, store: FrameStore, kind: str) -> dict:
         if "relocalize" in r.timings_ms:
             reloc_ms.append(r.timings_ms["relocalize"])
         if n >= event and not black:
-            if r.confidence >= 0.5 and (t > 0.10 or deg > 10):
+            if r.confidence >= 0.5 and far(t, deg):  # a lower bar than `unsure`'s: more answers count
                 wrong_confident += 1
             if answered is None and r.state != "lost":
                 answered = n - (event + (10 if kind == "black" else 0))
