@@ -204,7 +204,9 @@ def markdown(results: dict) -> str:
             if shutter.get("estimated"):
                 notes.append(f"readout {1000 * shutter['readout_s']:.0f} ms (estimated), {shutter['frames_resolved']}"
                              " frames re-solved")
-            if row.get("intrinsics"):
+            if row.get("intrinsics") and not row["intrinsics"].get("checked", True):
+                notes.append(f"intrinsics not checked ({row['intrinsics']['keyframes']} keyframes)")
+            elif row.get("intrinsics"):
                 v = row["intrinsics"]
                 notes.append(f"intrinsics check: best fx fy cx cy {' '.join(f'{x:g}' for x in v['best'])}, RMS "
                              f"{v['rms_given']:.3f} -> {v['rms_best']:.3f} px, {v['shift_px']:g} px apart: "
@@ -366,7 +368,8 @@ def main(argv: list[str] | None = None) -> int:
         results["recordings"].append(rec)
         write_results(REPO / "benchmarks" / "results", stem, results, markdown(results))
         check = rec["rows"].get("photoloc Mapper: + rolling shutter (default)", {}).get("intrinsics")
-        if kind == "tum" and check and "suggested" in args.tum_calibrations.split(",") and not suggested:
+        if kind == "tum" and check and check.get("checked") and "suggested" in args.tum_calibrations.split(",") \
+                and not suggested:
             suggested = " ".join(f"{x:g}" for x in check["best"])  # the first TUM recording's check, once
             again = mapping_tum(args.tum, args.cache, suggested)
             again["name"] += f", as suggested by the check of '{data['name']}'"

@@ -112,7 +112,7 @@ def test_maps_a_loop_with_its_closure(mapped, room):
     assert set(r["seconds"]) >= {"front_end", "pose_graph", "bundle_adjustment", "total"}
     assert r["rolling_shutter"]["readout_s"] <= 0.005, r["rolling_shutter"]  # rendered with a global shutter
     assert (mapped / "mapping.md").read_text().startswith("# Mapping report")
-    assert not r["intrinsics"]["suspect"], r["intrinsics"]  # the room's exact K
+    assert not r["intrinsics"]["suspect"], r["intrinsics"]  # the room's exact K (its few keyframes: not checked)
     assert "- intrinsics: the given fx fy cx cy" in (mapped / "mapping.md").read_text()
     assert (mapped / "trajectory.png").stat().st_size > 1000
 
@@ -404,9 +404,15 @@ def test_wrong_intrinsics_show_as_residuals(store):
     assert wrong["tracking_pnp_px_median"] > 1.2 * right["tracking_pnp_px_median"], summary
 
 
-def test_the_intrinsics_check_flags_a_principal_point_off_and_points_back(store):
+def test_the_intrinsics_check_flags_a_principal_point_off_and_points_back(store, monkeypatch):
+    import photoloc.mapping.intrinsics as check
+
     frames = frames_of(store)[:32]
     K = frames[0][2]
+    short = Mapper(MapperConfig(loops=False)).run(frames).report["intrinsics"]
+    assert not short["checked"] and not short["suspect"] and short["keyframes"] < check.MIN_KEYFRAMES, short
+    # this short loop's few keyframes: the bar is for clips whose noise could pass for a better K (8 px is far above it)
+    monkeypatch.setattr(check, "MIN_KEYFRAMES", 4)
     right = Mapper(MapperConfig(loops=False)).run(frames).report["intrinsics"]
     off = K.copy()
     off[1, 2] += 8.0  # 8 px at 320x240 (the TUM sample's ROS default is ~16 px off at 640x480)

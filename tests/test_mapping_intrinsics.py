@@ -8,9 +8,11 @@ import numpy as np
 from photoloc.mapping.intrinsics import (
     CENTRE_STEP_PX,
     MIN_GAIN,
+    MIN_KEYFRAMES,
     fit_intrinsics,
     intrinsics_line,
     intrinsics_verdict,
+    unchecked,
 )
 
 K = np.array([[525.0, 0.0, 319.5], [0.0, 525.0, 239.5], [0.0, 0.0, 1.0]])
@@ -61,3 +63,6 @@ def test_the_verdict_needs_both_a_gain_and_a_shift():
     assert "may be off" in line and 'data.recording.calibration="525 525 319.5 255.5"' in line
     assert "fit" in intrinsics_line(intrinsics_verdict(K, K, 0.9, 0.9, size)) and "may be off" not in intrinsics_line(
         intrinsics_verdict(K, K, 0.9, 0.9, size))
+    none = unchecked(K, 7)
+    assert not none["suspect"]
+    assert f"not checked (7 keyframes; the check needs {MIN_KEYFRAMES})" in intrinsics_line(none)

@@ -21,13 +21,17 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CENTRE_STEP_PX", "CHECK_ITERATIONS", "CHECK_POINTS_PER_EDGE", "FOCAL_STEP", "MIN_GAIN", "MIN_SHIFT_PX",
-           "fit_intrinsics", "intrinsics_line", "intrinsics_verdict"]
+__all__ = ["CENTRE_STEP_PX", "CHECK_ITERATIONS", "CHECK_POINTS_PER_EDGE", "FOCAL_STEP", "MIN_GAIN", "MIN_KEYFRAMES",
+           "MIN_SHIFT_PX", "fit_intrinsics", "intrinsics_line", "intrinsics_verdict", "unchecked"]
 
 FOCAL_STEP = 0.02  #: the focal length's step, a fraction of it (10 px at 525)
 CENTRE_STEP_PX = 10.0  #: the principal point's step (px)
 MIN_GAIN = 0.01  #: the best K must lower the RMS by this fraction (as the readout's choice) ...
 MIN_SHIFT_PX = 2.0  #: ... and move some pixel of the image by this much, or the given K stands
+#: no verdict below this many keyframes: on clips of the synthetic rooms with their exact K, 2-5 keyframes were
+#: mostly "suspect" (gains up to 44 %), 8-10 in 2 of 10 clips, 12-15 in none of 16 (gains <= 0.89 %), 20-23 in
+#: none of 10 (<= 0.34 %); the 7-Scenes sequences of 4-10 keyframes were suspect, those of 15-22 not
+MIN_KEYFRAMES = 15
 #: the bundle adjustments' size: 20 points an edge, 3 Levenberg-Marquardt iterations from the pose graph's poses (40 /
 #: 6, the readout's: the same verdicts on the TUM sample and four synthetic rooms, the best K within 2.5 px; 2.6 s
 #: against 1.2 s on the TUM sample, one run each)
@@ -89,16 +93,25 @@ def intrinsics_verdict(K: np.ndarray, K_best: np.ndarray, rms_given: float, rms_
     moved = rays @ np.asarray(K_best, np.float64).T
     shift = float(np.max(np.linalg.norm(moved[:, :2] / moved[:, 2:] - grid, axis=1)))
     suspect = bool(rms_best <= (1.0 - MIN_GAIN) * rms_given and shift >= MIN_SHIFT_PX)
+    return {"given": _four(K), "best": _four(K_best), "rms_given": rms_given, "rms_best": rms_best,
+            "shift_px": round(shift, 2), "checked": True, "suspect": suspect}
 
-    def four(k: np.ndarray) -> list[float]:
-        return [round(float(k[0, 0]), 2), round(float(k[1, 1]), 2), round(float(k[0, 2]), 2), round(float(k[1, 2]), 2)]
 
-    return {"given": four(K), "best": four(K_best), "rms_given": rms_given, "rms_best": rms_best,
-            "shift_px": round(shift, 2), "suspect": suspect}
+def _four(k: np.ndarray) -> list[float]:
+    return [round(float(k[0, 0]), 2), round(float(k[1, 1]), 2), round(float(k[0, 2]), 2), round(float(k[1, 2]), 2)]
+
+
+def unchecked(K: np.ndarray, keyframes: int) -> dict[str, Any]:
+    """The verdict of a recording with too few keyframes (< MIN_KEYFRAMES) for the check: none."""
+    return {"given": _four(K), "checked": False, "keyframes": keyframes, "suspect": False}
 
 
 def intrinsics_line(verdict: dict[str, Any]) -> str:
-    """One line for the report and the command line: what the check found (intrinsics_verdict's dict)."""
+    """One line for the report and the command line: what the check found (intrinsics_verdict's or unchecked's
+    dict)."""
+    if not verdict.get("checked", True):
+        return (f"intrinsics: the given fx fy cx cy {' '.join(f'{x:g}' for x in verdict['given'])} not checked "
+                f"({verdict['keyframes']} keyframes; the check needs {MIN_KEYFRAMES})")
     given, best = (" ".join(f"{x:g}" for x in verdict[k]) for k in ("given", "best"))
     rms = f"reprojection RMS {verdict['rms_given']:.3f} -> {verdict['rms_best']:.3f} px"
     if not verdict["suspect"]:

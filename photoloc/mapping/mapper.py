@@ -730,31 +730,29 @@ class Mapper:
 
     def _check_intrinsics(self, poses, anchors, motion, readout: float, between) -> None:
         """The intrinsics whose lighter bundle adjustment (as the readout's) leaves the least RMS, about the given
-        ones (photoloc.mapping.intrinsics) -> stats["intrinsics"] (poses unchanged); skipped when the keyframes'
-        intrinsics differ."""
+        ones (photoloc.mapping.intrinsics) -> stats["intrinsics"] (poses unchanged); unchecked below MIN_KEYFRAMES
+        keyframes, skipped when the keyframes' intrinsics differ."""
+        from photoloc.mapping import intrinsics as check
         from photoloc.mapping.graph import bundle_adjust
-        from photoloc.mapping.intrinsics import (
-            CHECK_ITERATIONS,
-            CHECK_POINTS_PER_EDGE,
-            fit_intrinsics,
-            intrinsics_verdict,
-        )
 
         Ks = [kf.K for kf in self.keyframes.values()]
         if any(not np.allclose(k, Ks[0]) for k in Ks[1:]):
             return
+        if len(Ks) < check.MIN_KEYFRAMES:  # too little evidence: short clips of the rooms cried wolf
+            self.stats["intrinsics"] = check.unchecked(Ks[0], len(Ks))
+            return
         t = time.perf_counter()
 
         def rms(K: np.ndarray) -> float:
-            return bundle_adjust(poses, self.keyframes, self.edges, anchors, max_points_per_edge=CHECK_POINTS_PER_EDGE,
-                                 iterations=CHECK_ITERATIONS,
+            return bundle_adjust(poses, self.keyframes, self.edges, anchors,
+                                 max_points_per_edge=check.CHECK_POINTS_PER_EDGE, iterations=check.CHECK_ITERATIONS,
                                  depth_sigma_at_1m=self.cfg.depth_sigma_at_1m, motion=motion, readout_s=readout,
                                  between=between, K=K)[1].get("reprojection_rms_px_after", 0.0)
 
-        best, fit = fit_intrinsics(rms, Ks[0])
+        best, fit = check.fit_intrinsics(rms, Ks[0])
         if fit["rms_given"] > 0:
-            self.stats["intrinsics"] = {**intrinsics_verdict(Ks[0], best, fit["rms_given"], fit["rms_best"],
-                                                             self.size), "tried": fit["tried"]}
+            self.stats["intrinsics"] = {**check.intrinsics_verdict(Ks[0], best, fit["rms_given"], fit["rms_best"],
+                                                                   self.size), "tried": fit["tried"]}
         self.seconds["intrinsics"] = time.perf_counter() - t
 
     def _raw_poses(self, kf_poses: dict[int, np.ndarray]) -> np.ndarray:
