@@ -32,9 +32,9 @@ MIN_SHIFT_PX = 2.0  #: ... and move some pixel of the image by this much, or the
 #: mostly "suspect" (gains up to 44 %), 8-10 in 2 of 10 clips, 12-15 in none of 16 (gains <= 0.89 %), 20-23 in
 #: none of 10 (<= 0.34 %); the 7-Scenes sequences of 4-10 keyframes were suspect, those of 15-22 not
 MIN_KEYFRAMES = 15
-#: the bundle adjustments' size: 20 points an edge, 3 Levenberg-Marquardt iterations from the pose graph's poses (40 /
-#: 6, the readout's: the same verdicts on the TUM sample and four synthetic rooms, the best K within 2.5 px; 2.6 s
-#: against 1.2 s on the TUM sample, one run each)
+#: the bundle adjustments' size: 20 points an edge, 3 Levenberg-Marquardt iterations from the pose graph's poses
+#: (against 40 / 6, the readout's, on the TUM sample: the same verdict, the best K within 2.4 px, 1.2 s against 2.6 s,
+#: one run each)
 CHECK_POINTS_PER_EDGE = 20
 CHECK_ITERATIONS = 3
 
@@ -86,7 +86,7 @@ def intrinsics_verdict(K: np.ndarray, K_best: np.ndarray, rms_given: float, rms_
                        size: tuple[int, int]) -> dict[str, Any]:
     """Whether K_best fits clearly better than the given K (at least MIN_GAIN lower RMS and MIN_SHIFT_PX at some image
     corner or the centre, for an image of size (w, h)) -> {"given": [fx, fy, cx, cy], "best": [...], "rms_given",
-    "rms_best", "shift_px", "suspect": bool}."""
+    "rms_best", "shift_px", "checked": True, "suspect": bool}."""
     w, h = size
     grid = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1], [(w - 1) / 2, (h - 1) / 2]], np.float64)
     rays = np.c_[grid, np.ones(len(grid))] @ np.linalg.inv(np.asarray(K, np.float64)).T

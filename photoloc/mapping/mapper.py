@@ -110,11 +110,11 @@ class MapperConfig:
     must land on the frame's valid depth; direct_min_ncc: the grey levels' zero-mean correlation there (0.98-1.0
     where right, 0 for a black frame, negative for an inverted one; not tuned on a real bare wall: none is here);
     direct_max_gap: the frames back the direct step may start from (after lost frames; its jump bounds are the
-    edge bounds times the frames since); check_intrinsics: after the pose graph, the pinhole intrinsics whose bundle
-    adjustment fits best about the given ones, reported as suspect where they fit clearly better
-    (photoloc.mapping.intrinsics; no pose changes: the TUM sample given the ROS default fits best near fr1's own
-    calibration, 18 px lower in y, and maps at 12.4 instead of 17.6 mm with it; ten synthetic rooms given their
-    exact K within 3.4 px, never suspect; 0.5-1.1 s a recording: benchmarks/results/mapping_intrinsics.md)."""
+    edge bounds times the frames since); check_intrinsics: after the pose graph (15 keyframes or more), the pinhole
+    intrinsics whose bundle adjustment fits best about the given ones, reported as suspect where they fit clearly
+    better (photoloc.mapping.intrinsics; no pose changes: the TUM sample given the ROS default fits best near fr1's
+    own calibration, 18 px lower in y, and maps at 12.4 instead of 17.6 mm with it; ten synthetic rooms given their
+    exact K within 3.4 px, never suspect; 0.3-1.2 s a recording: benchmarks/results/mapping_intrinsics.md)."""
 
     features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_keypoints=1500, min_keypoints=150))
     corners: int = 500
