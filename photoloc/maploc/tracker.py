@@ -11,8 +11,8 @@
                              every `anchor_every` frames, when the points thin out or when the flow fails; a failed
                              anchor leaves the flow's pose (the flow then restarts from this frame)
                "features"    SIFT (or ORB, XFeat) of the frame at `feature_width`, matched only against the chosen
-                             keyframes, lifted through their map points + PnP (an anchor in line: the features on a
-                             second thread while the stream's thread retrieves keyframes)
+                             keyframes (an anchor in line: and the retrieved ones, its features on a second thread
+                             while the stream's thread retrieves them), lifted through their map points + PnP
                "photometric" the paper's L_P + L_S against the chosen keyframes through their depth
                              (photoloc.maploc.refine), started from the prediction
     unroll     with a rolling-shutter readout (TrackerConfig.readout_s, else the map's; timestamps given), the pose
@@ -93,7 +93,12 @@ class TrackerConfig:
     (0: no check); flow_sets: the flow follows
     the points of this many anchors (the last one's and those before it, while they last) in one PnP;
     anchor_retrieval: "flow"'s anchor also matches the keyframes the localizer retrieves (this many, by global
-    descriptor; 0: none); flow_chain: KLT from the previous frame (a carried anchor's points stepped through the
+    descriptor; 0: none); async_retrieval: the asynchronous anchor does so too (False: it matches the keyframes
+    chosen at the flow's pose alone; the retrieval is for an anchor in line after a failed flow, whose prediction
+    may be wrong). Chosen on the held-out streams against True, 6-8 runs each: the anchor's median 89-233 -> 61-121
+    ms; seq-03 median 39.7 -> 38.3 mm (runs 39.1-42.0 -> 37.4-39.4); seq-04 37.6 -> 38.6 mm (36.1-53.3 ->
+    38.2-40.0), sure-and-wrong frames per run 0-71 -> 0-4; the Kinect room 0.8 -> 0.8 mm (0.6-1.4 -> 0.7-1.0);
+    flow_chain: KLT from the previous frame (a carried anchor's points stepped through the
     frames since its own; each step forward-backward checked) instead of from the anchor's frame; relocalize:
     try the full localizer when tracking fails (else "lost");
     asynchronous: "flow" runs its periodic anchor on a second thread (photoloc.maploc.anchor) and applies it to
@@ -165,6 +170,7 @@ class TrackerConfig:
     grow_px: float = 4.0
     grow_max_distance: float = 0.7
     pnp_refine_px: float | None = None
+    async_retrieval: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -207,7 +213,7 @@ class TrackerConfig:
         if self.readout_s is not None and not valid_readout(self.readout_s):
             raise ConfigError(f"tracker.readout_s: must be None (the map's) or seconds in [0, {READOUT_MAX_S}], got "
                               f"{self.readout_s!r}")
-        for name in ("relocalize", "asynchronous", "flow_chain", "carry_rebase", "jump_per_frame"):
+        for name in ("relocalize", "asynchronous", "flow_chain", "carry_rebase", "jump_per_frame", "async_retrieval"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"tracker.{name}: must be a bool, got {getattr(self, name)!r}")
 
@@ -702,6 +708,7 @@ class Tracker:
     def _submit_anchor(self, grey, K, size, scale, pose, image) -> None:
         views = list(self._views) if self._checking() and self._check_due() else None
         self._submitted_pool = self._pool  # the pool its check extends (one anchor runs at a time)
+        image = image if self.cfg.async_retrieval else None  # no image: no retrieval (Tracker._features)
         self._anchor.submit(AnchorJob(self._epoch, self.frames, (grey, K, size, scale, pose.copy(), image, views,
                                                                  self._motion(pose))))
         self._since_anchor = 0
