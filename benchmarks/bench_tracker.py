@@ -57,11 +57,10 @@ BEFORE = TrackerConfig(asynchronous=False, anchor_every=10, flow_check_px=0.0, a
                        grow_px=0.0)  # issue 19's
 
 ROWS = {  # key -> (label, TrackerConfig); rows whose config is asynchronous are fed at --fps (a camera's rate)
-    "flow": ("tracker, default: KLT flow (forward-backward check) + PnP, SIFT anchor every 3 frames on a second "
-             "thread (the keyframes chosen at the flow's pose; in line after a failed flow, + retrieved)",
-             TrackerConfig()),
-    "flow_retrieved": ("tracker, default but the asynchronous anchor also matches the retrieved keyframes "
-                       "(async_retrieval=true, the previous default)", TrackerConfig(async_retrieval=True)),
+    "flow": ("tracker, default: KLT flow (forward-backward check) + PnP, SIFT anchor (chosen + retrieved "
+             "keyframes) every 3 frames on a second thread", TrackerConfig()),
+    "flow_chosen": ("tracker, default but the asynchronous anchor matches only the keyframes chosen at the flow's "
+                    "pose (async_retrieval=false)", TrackerConfig(async_retrieval=False)),
     "flow_sync": ("tracker, default settings, the anchor in line (tracker.asynchronous=false)",
                   TrackerConfig(asynchronous=False)),
     "flow_global": ("tracker, default, no rolling-shutter unroll (tracker.readout_s=0: a global shutter)",

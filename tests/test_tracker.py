@@ -4,8 +4,10 @@ lost) on black frames and jumps, bad input (order, size), `photoloc track` (fold
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -119,6 +121,32 @@ def test_an_anchor_in_line_extracts_its_features_beside_the_retrieval_with_the_s
     for a, b, c in zip(beside, sequential, tracked):
         np.testing.assert_array_equal(a.pose, b.pose)
         np.testing.assert_array_equal(a.pose, c.pose)
+
+
+def test_the_asynchronous_anchor_retrieves_keyframes_only_when_told(localizer, stores, monkeypatch):
+    """tracker.async_retrieval: the anchor's thread retrieves keyframes by global descriptor (True, the default) or
+    matches those chosen at the flow's pose alone (False); an anchor in line after a failed flow retrieves either
+    way."""
+    import threading
+
+    test = stores[0]
+    threads: list[str] = []
+    original = localizer.retrieve
+
+    def recorded(*args, **kwargs):
+        threads.append(threading.current_thread().name)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(localizer, "retrieve", recorded)
+    for retrieval in (True, False):
+        threads.clear()
+        tracker = Tracker(localizer, dataclasses.replace(CFG, asynchronous=True, async_retrieval=retrieval))
+        for i in range(24):
+            tracker.track(test.frame(i).image, i / 30, test.frame(i).K)
+            time.sleep(0.02)  # a camera's pace, so that anchors run beside the frames
+        tracker.close()
+        on_anchor = sum(name.startswith("photoloc-anchor") for name in threads)
+        assert (on_anchor > 0) == retrieval, (retrieval, threads)
 
 
 def test_the_anchor_with_retrieved_keyframes_and_the_flow_check_are_more_accurate(localizer, stores):
@@ -558,7 +586,7 @@ def test_bad_stream_input(localizer, stores):
                 {"flow_check_px": -1.0}, {"flow_sets": 0}, {"anchor_retrieval": -1}, {"flow_chain": "yes"},
                 {"carry_rebase": 0}, {"jump_per_frame": "no"}, {"grow_px": -1.0}, {"grow_px": True},
                 {"grow_max_distance": float("nan")}, {"grow_px": "4"}, {"grow_px": None},
-                {"readout_s": -0.01}, {"readout_s": 0.5}, {"readout_s": True}):
+                {"readout_s": -0.01}, {"readout_s": 0.5}, {"readout_s": True}, {"async_retrieval": "no"}):
         with pytest.raises(ConfigError):
             TrackerConfig(**bad)
 

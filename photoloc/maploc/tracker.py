@@ -94,10 +94,12 @@ class TrackerConfig:
     the points of this many anchors (the last one's and those before it, while they last) in one PnP;
     anchor_retrieval: "flow"'s anchor also matches the keyframes the localizer retrieves (this many, by global
     descriptor; 0: none); async_retrieval: the asynchronous anchor does so too (False: it matches the keyframes
-    chosen at the flow's pose alone; the retrieval is for an anchor in line after a failed flow, whose prediction
-    may be wrong). Chosen on the held-out streams against True, 6-8 runs each: the anchor's median 89-233 -> 61-121
-    ms; seq-03 median 39.7 -> 38.3 mm (runs 39.1-42.0 -> 37.4-39.4); seq-04 37.6 -> 38.6 mm (36.1-53.3 ->
-    38.2-40.0), sure-and-wrong frames per run 0-71 -> 0-4; the Kinect room 0.8 -> 0.8 mm (0.6-1.4 -> 0.7-1.0);
+    chosen at the flow's pose alone, the retrieval kept for an anchor in line after a failed flow). False against
+    True on the held-out streams, 6-8 runs each: the anchor's median 89-233 -> 61-121 ms; seq-03 median 39.7 ->
+    38.3 mm; seq-04 37.6 -> 38.6 mm (runs 36.1-53.3 -> 38.2-40.0; sure-and-wrong frames per run 0-71 -> 0-4); the
+    Kinect room 0.8 -> 0.8 mm. On the reported streams, 3 runs each, it was worse in translation (TUM 1.28-1.56 ->
+    1.60-1.63 cm, the test split 3.40-3.72 -> 3.68-3.82), better in rotation and recall on the test split (1.72 ->
+    1.65 deg, 62.5 -> 72 %): not the default (benchmarks/results/tracker_{tum,test}_noret.md);
     flow_chain: KLT from the previous frame (a carried anchor's points stepped through the
     frames since its own; each step forward-backward checked) instead of from the anchor's frame; relocalize:
     try the full localizer when tracking fails (else "lost");
@@ -170,7 +172,7 @@ class TrackerConfig:
     grow_px: float = 4.0
     grow_max_distance: float = 0.7
     pnp_refine_px: float | None = None
-    async_retrieval: bool = False
+    async_retrieval: bool = True
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
