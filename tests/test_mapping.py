@@ -426,6 +426,33 @@ def test_the_intrinsics_check_flags_a_principal_point_off_and_points_back(store,
     assert Mapper(MapperConfig(loops=False, check_intrinsics=False)).run(frames[:8]).report["intrinsics"] is None
 
 
+def test_cli_map_build_says_when_the_intrinsics_look_off(room, tmp_path, monkeypatch, capsys):
+    """`map build --poses estimate` of the loop with its camera.json's principal point 8 px off: the command line
+    and mapping.md name the intrinsics that fit better and the setting to try; nothing else changes."""
+    import dataclasses
+    import shutil
+
+    import photoloc.mapping.intrinsics as check
+    from photoloc.data.camera import load_calibration, save_calibration
+
+    root = tmp_path / "data"
+    shutil.copytree(room[0], root)
+    cal = load_calibration(root / "loop")
+    off = dataclasses.replace(cal.color, cy=cal.color.cy + 8.0)
+    save_calibration(dataclasses.replace(cal, color=off, depth=off if cal.depth_registered else cal.depth),
+                     root / "loop")
+    monkeypatch.setattr(check, "MIN_KEYFRAMES", 4)  # the loop's few keyframes (the bar is for noise; 8 px is not)
+    monkeypatch.setenv("PHOTOLOC_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "off.map"
+    assert main(["map", "build", "--data", str(root), "--scene", "loop", "--poses", "estimate", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "intrinsics: the bundle adjustment fits fx fy cx cy" in printed and "may be off" in printed, printed
+    r = json.loads((out / "mapping.json").read_text())
+    assert r["intrinsics"]["suspect"] and r["intrinsics"]["given"][3] == cal.color.cy + 8.0, r["intrinsics"]
+    assert abs(r["intrinsics"]["best"][3] - cal.color.cy) < 4.0, r["intrinsics"]  # at least half way back
+    assert "may be off" in (out / "mapping.md").read_text()
+
+
 def test_cli_tum_recording_without_poses(tum_sample, tmp_path, monkeypatch):
     """The first 20 frames of the real fr1/rpy sample as a TUM folder with no groundtruth.txt: mapped from nothing
     but colour, depth and the calibration; compared with the mocap poses only here."""

@@ -224,7 +224,7 @@ def estimate_readout(source, progress: bool = False) -> float:
     """The colour camera's rolling-shutter readout (s) as the Mapper estimates it from `source`'s frames alone (a
     FrameStore's poses unused: the trajectory is mapped, the readout the one its bundle adjustment's residual
     chose; 0: a global shutter, or too little motion to tell)."""
-    result = Mapper().run(source, progress=progress)
+    result = Mapper(MapperConfig(check_intrinsics=False)).run(source, progress=progress)  # the readout only
     return float((result.report.get("rolling_shutter") or {}).get("readout_s") or 0.0)
 
 
