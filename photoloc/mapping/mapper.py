@@ -707,11 +707,8 @@ class Mapper:
                 # the readout whose lighter BA (40 points an edge, 6 iterations: the readout chosen within 0.3 ms
                 # of 10 iterations' on the TUM sample and 7-Scenes seq-01 / 02 / 05) leaves the least RMS
                 if cfg.readout_s is None:
-                    def rms(r: float) -> float:
-                        return bundle_adjust(poses, self.keyframes, self.edges, anchors, max_points_per_edge=40,
-                                             iterations=6, depth_sigma_at_1m=cfg.depth_sigma_at_1m, motion=motion,
-                                             readout_s=r, between=between)[1].get("reprojection_rms_px_after", 0.0)
-                    readout, tried = choose_readout(rms)
+                    readout, tried = choose_readout(
+                        lambda r: self._light_rms(poses, anchors, motion, between, r, points=40, iterations=6))
                     self.stats["readout"] = {"readout_s": readout, "rms_px_by_readout_s": tried}
                     self.seconds["readout"] = time.perf_counter() - t
                     t = time.perf_counter()
@@ -728,12 +725,22 @@ class Mapper:
                 self._resolve_frames(omega, v, readout)
         return poses
 
+    def _light_rms(self, poses, anchors, motion, between, readout: float, points: int, iterations: int,
+                   K: np.ndarray | None = None) -> float:
+        """The reprojection RMS (px) a lighter bundle adjustment (`points` an edge, `iterations`) leaves from the
+        pose graph's `poses` with this readout (s) and intrinsics K (None: the keyframes' own): how the readout and
+        the intrinsics check choose."""
+        from photoloc.mapping.graph import bundle_adjust
+
+        return bundle_adjust(poses, self.keyframes, self.edges, anchors, max_points_per_edge=points,
+                             iterations=iterations, depth_sigma_at_1m=self.cfg.depth_sigma_at_1m, motion=motion,
+                             readout_s=readout, between=between, K=K)[1].get("reprojection_rms_px_after", 0.0)
+
     def _check_intrinsics(self, poses, anchors, motion, readout: float, between) -> None:
         """The intrinsics whose lighter bundle adjustment (as the readout's) leaves the least RMS, about the given
         ones (photoloc.mapping.intrinsics) -> stats["intrinsics"] (poses unchanged); unchecked below MIN_KEYFRAMES
         keyframes, skipped when the keyframes' intrinsics differ."""
         from photoloc.mapping import intrinsics as check
-        from photoloc.mapping.graph import bundle_adjust
 
         Ks = [kf.K for kf in self.keyframes.values()]
         if any(not np.allclose(k, Ks[0]) for k in Ks[1:]):
@@ -743,13 +750,9 @@ class Mapper:
             return
         t = time.perf_counter()
 
-        def rms(K: np.ndarray) -> float:
-            return bundle_adjust(poses, self.keyframes, self.edges, anchors,
-                                 max_points_per_edge=check.CHECK_POINTS_PER_EDGE, iterations=check.CHECK_ITERATIONS,
-                                 depth_sigma_at_1m=self.cfg.depth_sigma_at_1m, motion=motion, readout_s=readout,
-                                 between=between, K=K)[1].get("reprojection_rms_px_after", 0.0)
-
-        best, fit = check.fit_intrinsics(rms, Ks[0])
+        best, fit = check.fit_intrinsics(
+            lambda K: self._light_rms(poses, anchors, motion, between, readout, points=check.CHECK_POINTS_PER_EDGE,
+                                      iterations=check.CHECK_ITERATIONS, K=K), Ks[0])
         if fit["rms_given"] > 0:
             self.stats["intrinsics"] = {**check.intrinsics_verdict(Ks[0], best, fit["rms_given"], fit["rms_best"],
                                                                    self.size), "tried": fit["tried"]}
